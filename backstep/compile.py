@@ -1,0 +1,64 @@
+"""Compile a CasADi Function to a shared library once, and reuse it (content-hashed cache).
+
+CasADi's virtual machine runs the closed-loop rollout about 4x slower than compiled
+code (see ``bench/``). The generated C is hashed, so an unchanged graph compiles once
+per machine; the cache lives in ``$XDG_CACHE_HOME/backstep`` (default
+``~/.cache/backstep``) and can be deleted at any time.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import casadi as ca
+
+__all__ = ["compiled", "cache_dir"]
+
+
+def cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    path = Path(base) / "backstep" / f"casadi-{ca.__version__}"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def compiled(f: ca.Function, *, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
+    """``f`` as compiled C loaded with ``casadi.external``, or ``f`` itself without gcc.
+
+    The result has the same name, inputs and outputs (and derivatives are not
+    needed of it: use it for evaluation only).
+    """
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        warnings.warn("no C compiler found: running in CasADi's virtual machine", stacklevel=2)
+        return f
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator(f"{f.name()}.c", {"with_header": False})
+        cg.add(f)
+        cg.generate(tmp + "/")
+        source = (Path(tmp) / f"{f.name()}.c").read_bytes()
+        key = hashlib.sha256(source + " ".join(flags).encode()).hexdigest()[:20]
+        so = cache_dir() / f"{f.name()}_{key}.so"
+        if not so.exists():
+            tmp_so = Path(tmp) / "out.so"
+            proc = subprocess.run(
+                [cc, *flags, "-shared", "-fPIC", str(Path(tmp) / f"{f.name()}.c"), "-o",
+                 str(tmp_so), "-lm"],
+                capture_output=True,
+                text=True,
+            )
+            if proc.returncode != 0:
+                warnings.warn(f"compiling {f.name()} failed, using the VM: {proc.stderr[:500]}",
+                              stacklevel=2)
+                return f
+            # Atomic publish: concurrent processes never load a half-written library.
+            partial = so.with_suffix(f".{os.getpid()}.tmp")
+            shutil.copyfile(tmp_so, partial)
+            os.replace(partial, so)
+    return ca.external(f.name(), str(so))

@@ -1,0 +1,422 @@
+"""Reference profiles with four continuous derivatives, and the feasibility check.
+
+Analytic references (sine, swept sine) are CasADi expressions of t whose derivatives
+come from AD. Profiles with corners (ramp-and-hold, triangle, trapezoid, a user's
+sampled profile) go through a 5th-order critically damped prefilter
+``Y(s)/R(s) = w^5/(s + w)^5``: its state *is* (y, y', y'', y''', y'''') in controllable
+form, so the derivatives are exact, bounded, and y'''' is continuous for any bounded
+profile; a critically damped filter never overshoots a step (a quintic interpolating
+spline through a trapezoid's corners would ring). The price is a lag of 5/w, which a
+test engineer sees as part of the profile generator: the error is measured against
+the filtered reference, the one the controller is asked to track.
+
+Examples
+--------
+>>> import numpy as np
+>>> ref = SineReference(frequency_Hz=30.0, low_m=0.8e-3, high_m=1.8e-3)
+>>> yr = ref.evaluate(np.array([0.0]))
+>>> round(float(yr[0, 0]) * 1e3, 3), round(float(yr[1, 0]), 4)    # mid, amp*w
+(1.3, 0.0942)
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import casadi as ca
+import numpy as np
+import scipy.signal
+
+__all__ = [
+    "Reference",
+    "SineReference",
+    "SweptSineReference",
+    "FilteredProfile",
+    "ramp_hold",
+    "triangle",
+    "trapezoid",
+    "profile_from_csv",
+    "reference_from_dict",
+    "FeasibilityReport",
+    "check_feasibility",
+    "InfeasibleReference",
+]
+
+N_DERIVATIVES = 4
+
+
+class InfeasibleReference(ValueError):
+    """The pure feedforward along the reference exceeds the input limit."""
+
+
+def _check_positive(owner: str, **values: float) -> None:
+    for name, v in values.items():
+        if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{owner}.{name} must be a positive finite number, got {v!r}")
+
+
+def _check_levels(owner: str, low: float, high: float) -> None:
+    if not (math.isfinite(low) and math.isfinite(high)):
+        raise ValueError(f"{owner}: low and high must be finite")
+    if not low < high:
+        raise ValueError(f"{owner}: low ({low}) must be below high ({high})")
+
+
+class Reference:
+    """Base: ``evaluate(t)`` returns an array (5, N) of y_r and its 4 derivatives (SI)."""
+
+    kind: str = "reference"
+
+    def evaluate(self, t: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    @property
+    def period_s(self) -> float | None:
+        """The period for periodic references (metrics use the final 5 periods)."""
+        return None
+
+    @property
+    def span_m(self) -> float:
+        raise NotImplementedError
+
+    def to_dict(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+
+class _AnalyticReference(Reference):
+    def expression(self, t: ca.SX) -> ca.SX:
+        raise NotImplementedError
+
+    def function(self) -> ca.Function:
+        """``Function`` t -> yr (5), derivatives by AD."""
+        t = ca.SX.sym("t")
+        y = [self.expression(t)]
+        for _ in range(N_DERIVATIVES):
+            y.append(ca.jacobian(y[-1], t))
+        return ca.Function(f"reference_{self.kind}", [t], [ca.vertcat(*y)], ["t"], ["yr"])
+
+    def evaluate(self, t: np.ndarray) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        return np.asarray(self.function().map(t.size)(t.reshape(1, -1)))
+
+
+@dataclass(frozen=True)
+class SineReference(_AnalyticReference):
+    """y_r(t) = mid + amp sin(2 pi f t + phase), between ``low_m`` and ``high_m``."""
+
+    frequency_Hz: float
+    low_m: float
+    high_m: float
+    phase_rad: float = 0.0
+    kind: str = "sine"
+
+    def __post_init__(self) -> None:
+        _check_positive("reference", frequency_Hz=self.frequency_Hz)
+        _check_levels("reference", self.low_m, self.high_m)
+
+    def expression(self, t: ca.SX) -> ca.SX:
+        mid = 0.5 * (self.low_m + self.high_m)
+        amp = 0.5 * (self.high_m - self.low_m)
+        return mid + amp * ca.sin(2 * math.pi * self.frequency_Hz * t + self.phase_rad)
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.frequency_Hz
+
+    @property
+    def span_m(self) -> float:
+        return self.high_m - self.low_m
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": "sine",
+            "frequency_Hz": self.frequency_Hz,
+            "low_m": self.low_m,
+            "high_m": self.high_m,
+            "phase_rad": self.phase_rad,
+        }
+
+
+@dataclass(frozen=True)
+class SweptSineReference(_AnalyticReference):
+    """Linear chirp from ``f0_Hz`` to ``f1_Hz`` over ``sweep_s``, then held at f1."""
+
+    f0_Hz: float
+    f1_Hz: float
+    sweep_s: float
+    low_m: float
+    high_m: float
+    kind: str = "swept_sine"
+
+    def __post_init__(self) -> None:
+        _check_positive("reference", f0_Hz=self.f0_Hz, f1_Hz=self.f1_Hz, sweep_s=self.sweep_s)
+        _check_levels("reference", self.low_m, self.high_m)
+
+    def expression(self, t: ca.SX) -> ca.SX:
+        mid = 0.5 * (self.low_m + self.high_m)
+        amp = 0.5 * (self.high_m - self.low_m)
+        k = (self.f1_Hz - self.f0_Hz) / self.sweep_s
+        # Beyond the sweep the phase continues at f1 (C-infinity only inside; the
+        # held part is analytic too, and the junction is C1 - smoothed by the
+        # loop's own bandwidth; keep sweeps longer than the test to avoid it).
+        theta = 2 * math.pi * (self.f0_Hz * t + 0.5 * k * t**2)
+        return mid + amp * ca.sin(theta)
+
+    @property
+    def span_m(self) -> float:
+        return self.high_m - self.low_m
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": "swept_sine",
+            "f0_Hz": self.f0_Hz,
+            "f1_Hz": self.f1_Hz,
+            "sweep_s": self.sweep_s,
+            "low_m": self.low_m,
+            "high_m": self.high_m,
+        }
+
+
+ProfileKind = Literal["ramp_hold", "triangle", "trapezoid", "profile"]
+
+
+@dataclass(frozen=True)
+class FilteredProfile(Reference):
+    """A piecewise-linear profile through a 5th-order critically damped prefilter.
+
+    ``times_s`` and ``values_m`` are the corners; the profile is held at its last value.
+    ``smoothing_Hz`` is the prefilter's corner w/(2 pi).
+    """
+
+    times_s: tuple[float, ...]
+    values_m: tuple[float, ...]
+    smoothing_Hz: float = 100.0
+    period: float | None = None
+    kind: str = "profile"
+
+    def __post_init__(self) -> None:
+        _check_positive("reference", smoothing_Hz=self.smoothing_Hz)
+        t = np.asarray(self.times_s, dtype=float)
+        v = np.asarray(self.values_m, dtype=float)
+        if t.size < 2 or t.size != v.size:
+            raise ValueError("reference: a profile needs >= 2 (time, value) pairs of equal count")
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(v))):
+            raise ValueError("reference: profile times and values must be finite")
+        if np.any(np.diff(t) <= 0) or t[0] != 0.0:
+            raise ValueError("reference: profile times must start at 0 and increase strictly")
+        object.__setattr__(self, "times_s", tuple(float(x) for x in t))
+        object.__setattr__(self, "values_m", tuple(float(x) for x in v))
+
+    def _filter(self) -> scipy.signal.StateSpace:
+        w = 2 * math.pi * self.smoothing_Hz
+        n = N_DERIVATIVES + 1
+        A = np.diag(np.ones(n - 1), 1)
+        # Last row: y^(5) = -sum binom(5,k) w^(5-k) y^(k) + w^5 r
+        A[-1, :] = [-math.comb(n, k) * w ** (n - k) for k in range(n)]
+        B = np.zeros((n, 1))
+        B[-1, 0] = w**n
+        return scipy.signal.StateSpace(A, B, np.eye(n), np.zeros((n, 1)))
+
+    def raw(self, t: np.ndarray) -> np.ndarray:
+        """The unfiltered piecewise-linear profile."""
+        return np.interp(t, self.times_s, self.values_m)
+
+    def evaluate(self, t: np.ndarray) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if t.size == 1:
+            t_grid = np.linspace(0.0, max(float(t[0]), 1e-9), 2001)
+            return self.evaluate(t_grid)[:, -1:]
+        # Exact for a piecewise-linear input on the grid (first-order hold); the
+        # profile's corners are added to the grid so they are not cut.
+        corners = np.asarray(self.times_s)
+        grid = np.union1d(t, corners[(corners > t[0]) & (corners < t[-1])])
+        if grid[0] > 0:
+            grid = np.r_[0.0, grid]
+        x0 = np.zeros(N_DERIVATIVES + 1)
+        x0[0] = self.values_m[0]
+        _, _, states = scipy.signal.lsim(self._filter(), self.raw(grid), grid, X0=x0)
+        states = np.atleast_2d(states)
+        idx = np.searchsorted(grid, t)
+        return states[idx, :].T
+
+    @property
+    def period_s(self) -> float | None:
+        return self.period
+
+    @property
+    def span_m(self) -> float:
+        return float(max(self.values_m) - min(self.values_m))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "times_s": list(self.times_s),
+            "values_m": list(self.values_m),
+            "smoothing_Hz": self.smoothing_Hz,
+            "period_s": self.period,
+        }
+
+
+def ramp_hold(start_m: float, target_m: float, ramp_s: float, hold_s: float,
+              smoothing_Hz: float = 100.0) -> FilteredProfile:
+    """Ramp from ``start_m`` to ``target_m`` in ``ramp_s``, then hold for ``hold_s``."""
+    _check_positive("reference", ramp_s=ramp_s, hold_s=hold_s)
+    return FilteredProfile((0.0, ramp_s, ramp_s + hold_s), (start_m, target_m, target_m),
+                           smoothing_Hz, None, "ramp_hold")
+
+
+def triangle(low_m: float, high_m: float, frequency_Hz: float, cycles: int,
+             smoothing_Hz: float = 200.0) -> FilteredProfile:
+    """Triangle wave between two levels, starting at the midpoint going up."""
+    _check_levels("reference", low_m, high_m)
+    _check_positive("reference", frequency_Hz=frequency_Hz)
+    T = 1.0 / frequency_Hz
+    mid = 0.5 * (low_m + high_m)
+    times, values = [0.0], [mid]
+    for c in range(cycles):
+        times += [c * T + T / 4, c * T + 3 * T / 4]
+        values += [high_m, low_m]
+    times.append(cycles * T)
+    values.append(mid)
+    return FilteredProfile(tuple(times), tuple(values), smoothing_Hz, T, "triangle")
+
+
+def trapezoid(low_m: float, high_m: float, frequency_Hz: float, cycles: int,
+              rise_fraction: float = 0.1, smoothing_Hz: float = 200.0) -> FilteredProfile:
+    """Block loading: dwell at low, rise, dwell at high, fall (rise = fraction of period)."""
+    _check_levels("reference", low_m, high_m)
+    _check_positive("reference", frequency_Hz=frequency_Hz)
+    if not 0 < rise_fraction < 0.5:
+        raise ValueError("reference.rise_fraction must be in (0, 0.5)")
+    T = 1.0 / frequency_Hz
+    r = rise_fraction * T
+    dwell = 0.5 * T - r
+    times, values = [0.0], [low_m]
+    for c in range(cycles):
+        t0 = c * T
+        times += [t0 + dwell / 2, t0 + dwell / 2 + r, t0 + dwell * 1.5 + r, t0 + 1.5 * dwell + 2 * r]
+        values += [low_m, high_m, high_m, low_m]
+    times.append(cycles * T)
+    values.append(low_m)
+    return FilteredProfile(tuple(times), tuple(values), smoothing_Hz, T, "trapezoid")
+
+
+_LENGTH_UNITS = {"m": 1.0, "mm": 1e-3}
+
+
+def profile_from_csv(path: str | Path, smoothing_Hz: float = 100.0,
+                     displacement_V_per_m: float | None = None) -> FilteredProfile:
+    """A user's sampled profile: CSV with columns ``time_s`` and ``displacement_{m,mm,V}``."""
+    path = Path(path)
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.reader(fh))
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read ({exc.strerror})") from None
+    if not rows:
+        raise ValueError(f"{path}: empty file, expected a header 'time_s,displacement_mm'")
+    header = [h.strip() for h in rows[0]]
+    if "time_s" not in header:
+        raise ValueError(f"{path}: column 'time_s' missing in header {header}")
+    col = next((h for h in header if h.startswith("displacement_")), None)
+    if col is None:
+        raise ValueError(f"{path}: expected a column displacement_m, displacement_mm or displacement_V")
+    unit = col.split("_", 1)[1]
+    if unit == "V":
+        if displacement_V_per_m is None:
+            raise ValueError(f"{path}: displacement_V needs the rig's displacement calibration")
+        scale = 1.0 / displacement_V_per_m
+    elif unit in _LENGTH_UNITS:
+        scale = _LENGTH_UNITS[unit]
+    else:
+        raise ValueError(f"{path}: column {col!r}: unit must be m, mm or V")
+    it, iv = header.index("time_s"), header.index(col)
+    t, v = [], []
+    for n, row in enumerate(rows[1:], start=2):
+        try:
+            t.append(float(row[it]))
+            v.append(float(row[iv]) * scale)
+        except (ValueError, IndexError):
+            raise ValueError(f"{path}: line {n}: expected numbers in time_s and {col}") from None
+    if len(t) < 2:
+        raise ValueError(f"{path}: expected at least 2 data rows, got {len(t)}")
+    try:
+        return FilteredProfile(tuple(t), tuple(v), smoothing_Hz)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+def reference_from_dict(data: dict[str, Any]) -> Reference:
+    """Rebuild a reference from its ``to_dict`` form (design file). Raises ValueError."""
+    kind = data.get("kind") if isinstance(data, dict) else None
+    try:
+        if kind == "sine":
+            return SineReference(float(data["frequency_Hz"]), float(data["low_m"]),
+                                 float(data["high_m"]), float(data.get("phase_rad", 0.0)))
+        if kind == "swept_sine":
+            return SweptSineReference(float(data["f0_Hz"]), float(data["f1_Hz"]),
+                                      float(data["sweep_s"]), float(data["low_m"]),
+                                      float(data["high_m"]))
+        if kind in ("ramp_hold", "triangle", "trapezoid", "profile"):
+            return FilteredProfile(tuple(data["times_s"]), tuple(data["values_m"]),
+                                   float(data.get("smoothing_Hz", 100.0)), data.get("period_s"),
+                                   kind)
+    except KeyError as exc:
+        raise ValueError(f"reference.{exc.args[0]} is missing") from None
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"reference: {exc}") from None
+    raise ValueError(
+        f"reference.kind must be sine, swept_sine, ramp_hold, triangle, trapezoid or profile, got {kind!r}"
+    )
+
+
+@dataclass(frozen=True)
+class FeasibilityReport:
+    """The pure feedforward (the plant model inverted along the reference)."""
+
+    feasible: bool
+    max_abs_u_V: float
+    u_max_V: float
+    worst_time_s: float
+    max_abs_spool: float
+    max_abs_pressure_Pa: float
+    supply_pressure_Pa: float
+
+    @property
+    def message(self) -> str:
+        verdict = "feasible" if self.feasible else "NOT feasible"
+        return (
+            f"reference {verdict}: the feedforward alone needs |u| up to {self.max_abs_u_V:.3g} V"
+            f" (limit {self.u_max_V:.3g} V, worst at t = {self.worst_time_s:.4g} s), spool up to"
+            f" {self.max_abs_spool:.3g} of full opening, |pressure| up to"
+            f" {self.max_abs_pressure_Pa / 1e6:.3g} MPa (supply {self.supply_pressure_Pa / 1e6:.3g} MPa)"
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__} | {"message": self.message}
+
+
+def check_feasibility(law: Any, reference: Reference, p: np.ndarray, t: np.ndarray,
+                      u_max_V: float, supply_pressure_Pa: float,
+                      force_model: Any = None) -> FeasibilityReport:
+    """Feedforward along the reference against the limits.
+
+    The reference state is where every error coordinate vanishes; since z_i is affine
+    in x_i, it is found exactly by one Newton step per state on the law's own ``z``.
+    The feedforward input is the law at that state (independent of the gains).
+    """
+    from backstep.law import reference_state
+
+    yr = reference.evaluate(t)
+    x_ref, u_ref = reference_state(law, yr, p, force_model)
+    k = int(np.argmax(np.abs(u_ref)))
+    max_u = float(np.abs(u_ref[k]))
+    max_spool = float(np.max(np.abs(x_ref[3])))
+    max_p = float(np.max(np.abs(x_ref[2])))
+    feasible = max_u <= u_max_V and max_spool <= 1.0 and max_p < supply_pressure_Pa
+    return FeasibilityReport(feasible, max_u, u_max_V, float(t[k]), max_spool, max_p,
+                             supply_pressure_Pa)

@@ -1,0 +1,161 @@
+"""Plants to simulate: the 4th-order design model, and the validation ("truth") plant.
+
+Designs are tuned on the model and judged on the validation plant, which differs from
+it in every way the paper's model reduction and specimen fit leave out:
+
+* **Servovalve**: second order (250 Hz, damping 0.8 on the paper rig) instead of the
+  first-order lag; the first-order model's time constant is 2 zeta/omega_n, so the two
+  agree to about 100 Hz, as the paper reports for its reduction.
+* **Orifice flow** with supply pressure: ``Q = K' x_v sqrt((P_s - sgn(x_v) P_L)/P_s)``
+  instead of ``Q = K' x_v``; the square root is made linear within 1 % of P_s and sgn is
+  smoothed (tanh over 0.5 % of the stroke) so derivatives stay finite; flow reverses
+  when the load pressure exceeds the supply.
+* **Leakage** across the piston, ``C_L P_L``, and smoothed Coulomb seal friction.
+* **Specimen**: a viscoelastic elastomer. Its static backbone is the paper's Case 1
+  curve (the best estimate of the measured curve); on top of it a viscous term
+  ``c x2`` and a Maxwell branch (stiffness k_m in series with a damper, relaxation
+  time tau_m) make the force rate-dependent and hysteretic under cyclic loading, which
+  no static fit (polynomial, piecewise linear, spline) can represent.
+* **Sensors**: noise and ADC quantisation (applied by the simulator, see
+  :class:`backstep.simulation.SimulationOptions`).
+
+Examples
+--------
+>>> from backstep.rig import paper_rig
+>>> plant = validation_plant(paper_rig())
+>>> plant.n_states, plant.state_names[-1]
+(6, 'maxwell_force')
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from backstep.plant import plant_rhs
+from backstep.rig import PARAMETER_NAMES, Rig
+from backstep.specimen import SpecimenModel, paper_case
+
+__all__ = ["PlantModel", "ValidationSpecimen", "model_plant", "validation_plant",
+           "VALIDATION_PARAMETER_NAMES"]
+
+VALIDATION_PARAMETER_NAMES = PARAMETER_NAMES + (
+    "supply_pressure_Pa",
+    "valve_natural_frequency_rad_s",
+    "valve_damping_ratio",
+    "leakage_m3_per_s_Pa",
+    "coulomb_friction_N",
+    "specimen_damping_N_s_per_m",
+    "maxwell_stiffness_N_per_m",
+    "maxwell_time_constant_s",
+)
+
+
+@dataclass(frozen=True, eq=False)
+class PlantModel:
+    """A plant to simulate: ``rhs`` (x, u, p) -> (xdot, y, velocity).
+
+    ``y`` is what the rig measures, noise-free: (position m, differential pressure Pa,
+    spool position, load-cell force N). ``velocity`` is the true x2 (for ideal
+    full-state feedback). ``state_scale`` gives typical magnitudes for the integrators.
+    """
+
+    name: str
+    rhs: ca.Function
+    parameters: np.ndarray
+    state_names: tuple[str, ...]
+    state_scale: np.ndarray
+    divergence_bounds: np.ndarray = field(repr=False, default_factory=lambda: np.array([]))
+
+    @property
+    def n_states(self) -> int:
+        return len(self.state_names)
+
+    def initial_state(self, x0: np.ndarray) -> np.ndarray:
+        """Plant state from the design-model state (x1..x4); extra states start at 0."""
+        out = np.zeros(self.n_states)
+        out[:4] = np.asarray(x0, dtype=float)[:4]
+        return out
+
+
+def model_plant(rig: Rig, specimen: SpecimenModel, parameters: np.ndarray | None = None
+                ) -> PlantModel:
+    """The design model itself (Eq. 5), optionally with perturbed parameters."""
+    x = ca.SX.sym("x", 4)
+    u = ca.SX.sym("u")
+    p = ca.SX.sym("p", len(PARAMETER_NAMES))
+    xdot = plant_rhs(x, u, p, specimen.force_expr)
+    y = ca.vertcat(x[0], x[2], x[3], specimen.force_expr(x[0]))
+    f = ca.Function("model_plant", [x, u, p], [xdot, y, x[1]], ["x", "u", "p"],
+                    ["xdot", "y", "velocity"])
+    params = rig.parameter_vector() if parameters is None else np.asarray(parameters, float)
+    return PlantModel(
+        name="model",
+        rhs=f,
+        parameters=params,
+        state_names=("position", "velocity", "pressure", "spool"),
+        state_scale=np.array([1e-3, 0.1, 1e6, 0.1]),
+        divergence_bounds=np.array([rig.actuator.stroke_m, 100.0, 10 * rig.supply_pressure_Pa, 100.0]),
+    )
+
+
+@dataclass(frozen=True)
+class ValidationSpecimen:
+    """The true elastomer: static backbone plus viscous and Maxwell (relaxing) branches."""
+
+    backbone: SpecimenModel
+    damping_N_s_per_m: float = 100.0
+    maxwell_stiffness_N_per_m: float = 5.0e4
+    maxwell_time_constant_s: float = 3.0e-3
+
+
+def validation_plant(rig: Rig, specimen: ValidationSpecimen | None = None,
+                     *, leakage_m3_per_s_Pa: float = 2e-13, coulomb_friction_N: float = 5.0
+                     ) -> PlantModel:
+    """The higher-fidelity plant: 6 states (x1, x2, P_L, x_v, x_v', F_maxwell)."""
+    spec = specimen or ValidationSpecimen(backbone=paper_case(1, rig))
+    x = ca.SX.sym("x", 6)
+    u = ca.SX.sym("u")
+    p = ca.SX.sym("p", len(VALIDATION_PARAMETER_NAMES))
+    M, b, A, Vt, beta, Kq, _tau, K, Ps, wn, zeta, CL, Fc, cs, km, tm = (p[i] for i in range(16))
+    x1, x2, PL, xv, vv, Fm = (x[i] for i in range(6))
+    force = spec.backbone.force_expr(x1) + cs * x2 + Fm
+    dp = Ps - ca.tanh(xv / 5e-3) * PL
+    # sign(dp) sqrt(|dp|/Ps), made linear within 1 % of Ps so that its derivative is finite
+    dp_abs = ca.sqrt(dp**2 + (0.01 * Ps) ** 2)
+    Q = Kq * xv * dp / ca.sqrt(dp_abs * Ps)
+    friction = Fc * ca.tanh(x2 / 1e-3)
+    xdot = ca.vertcat(
+        x2,
+        (A * PL - b * x2 - force - friction) / M,
+        4 * beta / Vt * (Q - A * x2 - CL * PL),
+        vv,
+        wn**2 * (K * u - xv) - 2 * zeta * wn * vv,
+        km * x2 - Fm / tm,
+    )
+    y = ca.vertcat(x1, PL, xv, force)
+    f = ca.Function("validation_plant", [x, u, p], [xdot, y, x2], ["x", "u", "p"],
+                    ["xdot", "y", "velocity"])
+    params = np.r_[
+        rig.parameter_vector(),
+        rig.supply_pressure_Pa,
+        2 * np.pi * rig.valve.true_natural_frequency_Hz,
+        rig.valve.true_damping_ratio,
+        leakage_m3_per_s_Pa,
+        coulomb_friction_N,
+        spec.damping_N_s_per_m,
+        spec.maxwell_stiffness_N_per_m,
+        spec.maxwell_time_constant_s,
+    ]
+    return PlantModel(
+        name="validation",
+        rhs=f,
+        parameters=params,
+        state_names=("position", "velocity", "pressure", "spool", "spool_velocity",
+                     "maxwell_force"),
+        state_scale=np.array([1e-3, 0.1, 1e6, 0.1, 100.0, 100.0]),
+        divergence_bounds=np.array([rig.actuator.stroke_m, 100.0, 10 * rig.supply_pressure_Pa,
+                                    100.0, 1e7, 1e7]),
+    )

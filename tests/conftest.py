@@ -1,0 +1,31 @@
+"""Shared fixtures: the paper rig, its parameter vector and the paper's specimen models."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from backstep.rig import Rig, paper_rig
+from backstep.specimen import SpecimenModel, paper_case
+
+PAPER_GAINS = np.array([900.0, 1000.0, 1000.0, 1000.0])
+
+
+@pytest.fixture(scope="session")
+def rig() -> Rig:
+    return paper_rig()
+
+
+@pytest.fixture(scope="session")
+def p(rig: Rig) -> np.ndarray:
+    return rig.parameter_vector()
+
+
+@pytest.fixture(scope="session")
+def case1(rig: Rig) -> SpecimenModel:
+    return paper_case(1, rig)
+
+
+@pytest.fixture(scope="session")
+def cases(rig: Rig) -> dict[int, SpecimenModel]:
+    return {k: paper_case(k, rig) for k in (1, 2, 3)}

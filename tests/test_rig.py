@@ -1,0 +1,81 @@
+"""Rig parameters: validation, the paper preset's stated numbers, Eq. 5 coefficients."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from backstep.rig import (
+    PARAMETER_NAMES,
+    Actuator,
+    Fluid,
+    Limits,
+    Rig,
+    Sensors,
+    Servovalve,
+    coefficients,
+    paper_rig,
+    parameter_symbol,
+)
+
+
+def test_paper_rig_reproduces_stated_numbers(rig):
+    assert rig.actuator.area_m2 == pytest.approx(0.56 * 0.0254**2)
+    assert rig.max_force_N == pytest.approx(1680 * 4.4482216, rel=1e-6)
+    assert rig.no_load_velocity_m_per_s == pytest.approx(2.34)
+    assert rig.limits.sample_rate_Hz == 5000.0
+    # The valve is much faster than the 30 Hz test and slower than the oil column.
+    corner_Hz = 1 / (2 * np.pi * rig.valve.time_constant_s)
+    assert 100 < corner_Hz < rig.hydraulic_natural_frequency_Hz
+    # The paper's 0.8-1.8 V sine lies inside the stroke.
+    assert 1.8 / rig.sensors.displacement_V_per_m < rig.actuator.stroke_m / 2
+    assert set(rig.notes) >= {"mass_kg", "bulk_modulus_Pa", "displacement_V_per_m"}
+
+
+@pytest.mark.parametrize(
+    ("cls", "kwargs", "field"),
+    [
+        (Actuator, {"mass_kg": 0.0, "damping_N_s_per_m": 1, "area_m2": 1, "total_volume_m3": 1,
+                    "stroke_m": 1}, "mass_kg"),
+        (Actuator, {"mass_kg": 1.0, "damping_N_s_per_m": -1, "area_m2": 1, "total_volume_m3": 1,
+                    "stroke_m": 1}, "damping_N_s_per_m"),
+        (Actuator, {"mass_kg": 1.0, "damping_N_s_per_m": 1, "area_m2": 1, "total_volume_m3": -2,
+                    "stroke_m": 1}, "total_volume_m3"),
+        (Servovalve, {"flow_gain_m3_per_s": 1, "time_constant_s": 0, "amplifier_gain_per_V": 1},
+         "time_constant_s"),
+        (Fluid, {"bulk_modulus_Pa": float("nan"), "supply_pressure_Pa": 1}, "bulk_modulus_Pa"),
+        (Sensors, {"displacement_V_per_m": 1, "force_V_per_N": 0}, "force_V_per_N"),
+        (Limits, {"u_max_V": 0, "sample_rate_Hz": 5000}, "u_max_V"),
+    ],
+)
+def test_invalid_values_name_the_field(cls, kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        cls(**kwargs)
+
+
+def test_coefficients_numeric_and_symbolic_agree(rig):
+    p = rig.parameter_vector()
+    num = coefficients(p)
+    ps = parameter_symbol()
+    sym = coefficients(ps)
+    f = ca.Function("a", [ps], [ca.vertcat(*sym.values())])
+    np.testing.assert_allclose(np.asarray(f(p)).ravel(), list(num.values()), rtol=1e-15)
+    M, b, A, Vt, beta, Kq, tau, K = p
+    assert num["a4"] == pytest.approx(4 * beta * A / Vt)
+    assert num["a7"] == pytest.approx(K / tau)
+
+
+def test_round_trip_and_with_parameters(rig):
+    again = Rig.from_dict(rig.to_dict())
+    assert again == dataclasses.replace(rig, notes={})
+    heavier = rig.with_parameters(mass_kg=3.0, bulk_modulus_Pa=0.8e9)
+    assert heavier.parameter_vector()[PARAMETER_NAMES.index("mass_kg")] == 3.0
+    assert heavier.fluid.bulk_modulus_Pa == 0.8e9
+    with pytest.raises(ValueError, match="unknown plant parameter"):
+        rig.with_parameters(mass=3.0)
+    with pytest.raises(ValueError, match="rig: .*missing"):
+        Rig.from_dict({"actuator": {}})
+    assert paper_rig() == rig
