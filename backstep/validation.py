@@ -110,6 +110,30 @@ class ValidationSpecimen:
     maxwell_stiffness_N_per_m: float = 5.0e4
     maxwell_time_constant_s: float = 3.0e-3
 
+    def cyclic_test(self, low_m: float, high_m: float, frequency_Hz: float, cycles: int = 2,
+                    samples_per_cycle: int = 400) -> tuple[np.ndarray, np.ndarray]:
+        """Force (N) along a triangle displacement (m): a cyclic characterisation test.
+
+        The Maxwell branch ``F_m' = k_m x' - F_m / tau_m`` is integrated exactly for the
+        piecewise-constant velocity of the triangle, so loading and unloading branches
+        differ (hysteresis) as in a real elastomer test.
+        """
+        n = cycles * samples_per_cycle
+        t = np.arange(n + 1) / (samples_per_cycle * frequency_Hz)
+        phase = (t * frequency_Hz) % 1.0
+        tri = np.where(phase < 0.5, 2 * phase, 2 - 2 * phase)
+        x = low_m + (high_m - low_m) * tri
+        v = np.gradient(x, t)
+        dt = t[1] - t[0]
+        decay = np.exp(-dt / self.maxwell_time_constant_s)
+        fm = np.zeros_like(t)
+        for k in range(1, t.size):
+            vk = (x[k] - x[k - 1]) / dt
+            fm[k] = fm[k - 1] * decay + self.maxwell_stiffness_N_per_m * vk * \
+                self.maxwell_time_constant_s * (1 - decay)
+        force = self.backbone.evaluate(x)[0] + self.damping_N_s_per_m * v + fm
+        return x, force
+
 
 def validation_plant(rig: Rig, specimen: ValidationSpecimen | None = None,
                      *, leakage_m3_per_s_Pa: float = 2e-13, coulomb_friction_N: float = 5.0
