@@ -18,7 +18,7 @@ from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["compiled", "cache_dir"]
+__all__ = ["compiled", "compiled_map", "cache_dir"]
 
 
 def cache_dir() -> Path:
@@ -28,12 +28,33 @@ def cache_dir() -> Path:
     return path
 
 
+_LOADED: dict[tuple[int, tuple[str, ...]], tuple[ca.Function, ca.Function]] = {}
+
+
 def compiled(f: ca.Function, *, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
     """``f`` as compiled C loaded with ``casadi.external``, or ``f`` itself without gcc.
 
     The result has the same name, inputs and outputs (and derivatives are not
-    needed of it: use it for evaluation only).
+    needed of it: use it for evaluation only). Within a process the loaded library is
+    kept for the Function object (which the cache keeps alive, so its id is not reused).
     """
+    key = (id(f), flags)
+    if key in _LOADED:
+        return _LOADED[key][1]
+    out = _compile(f, flags)
+    _LOADED[key] = (f, out)
+    return out
+
+
+def compiled_map(f: ca.Function, n: int) -> ca.Function:
+    """``f.map(n)`` compiled (cached per Function object and n)."""
+    key = (id(f), ("map", str(n)))
+    if key not in _LOADED:
+        _LOADED[key] = (f, compiled(f.map(n)))
+    return _LOADED[key][1]
+
+
+def _compile(f: ca.Function, flags: tuple[str, ...]) -> ca.Function:
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         warnings.warn("no C compiler found: running in CasADi's virtual machine", stacklevel=2)

@@ -31,7 +31,8 @@ True
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+from dataclasses import dataclass, field
 from typing import Literal
 
 import casadi as ca
@@ -86,6 +87,7 @@ class BacksteppingLaw:
     function: ca.Function
     error_rates: ca.Function
     force_feedback: bool = False
+    force_model: SpecimenModel | None = field(default=None, compare=False)
 
     def control(self, x, yr, C, p, w=None) -> float:  # type: ignore[no-untyped-def]
         """u in V at one point (numpy in, float out)."""
@@ -103,6 +105,11 @@ class BacksteppingLaw:
         u_ff = self.function(np.zeros(self.n), yr, C, p, *extra)[3]
         grad = np.asarray(ca.evalf(ca.jacobian(u_ff, yr))).ravel()
         return grad / grad[-1]  # the y_r^(n) coefficient is 1/g: normalise it to 1
+
+    @functools.cached_property
+    def reference_state_function(self) -> ca.Function:
+        """(yr, p) -> (x_ref, u_ref); see :func:`reference_state_function`."""
+        return reference_state_function(self, self.force_model)
 
     @property
     def operations(self) -> int:
@@ -254,6 +261,7 @@ def hydraulic_law(specimen: SpecimenModel, *, force_feedback: bool = False) -> B
         function=law.function,
         error_rates=law.error_rates,
         force_feedback=True,
+        force_model=specimen,
     )
 
 
@@ -313,9 +321,10 @@ def reference_state_function(law: BacksteppingLaw, force_model: SpecimenModel | 
     return ca.Function("reference_state", [yr, p], [xr, u], ["yr", "p"], ["x_ref", "u_ref"])
 
 
-def reference_state(law: BacksteppingLaw, yr: np.ndarray, p: np.ndarray,
-                    force_model: SpecimenModel | None = None) -> tuple[np.ndarray, np.ndarray]:
+def reference_state(law: BacksteppingLaw, yr: np.ndarray, p: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """Reference states (n, N) and feedforward inputs (N,) along ``yr`` (n+1, N)."""
-    f = reference_state_function(law, force_model).map(yr.shape[1])
-    xr, u = f(yr, p)
+    from backstep.compile import compiled_map
+
+    xr, u = compiled_map(law.reference_state_function, yr.shape[1])(yr, p)
     return np.asarray(xr), np.asarray(u).ravel()

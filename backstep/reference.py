@@ -22,6 +22,7 @@ Examples
 from __future__ import annotations
 
 import csv
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +30,7 @@ from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
-import scipy.signal
+import scipy.linalg
 
 __all__ = [
     "Reference",
@@ -92,7 +93,11 @@ class _AnalyticReference(Reference):
         raise NotImplementedError
 
     def function(self) -> ca.Function:
-        """``Function`` t -> yr (5), derivatives by AD."""
+        """``Function`` t -> yr (5), derivatives by AD (built once)."""
+        return self._function
+
+    @functools.cached_property
+    def _function(self) -> ca.Function:
         t = ca.SX.sym("t")
         y = [self.expression(t)]
         for _ in range(N_DERIVATIVES):
@@ -101,7 +106,9 @@ class _AnalyticReference(Reference):
 
     def evaluate(self, t: np.ndarray) -> np.ndarray:
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        return np.asarray(self.function().map(t.size)(t.reshape(1, -1)))
+        from backstep.compile import compiled_map
+
+        return np.asarray(compiled_map(self.function(), t.size)(t.reshape(1, -1)))
 
 
 @dataclass(frozen=True)
@@ -211,15 +218,15 @@ class FilteredProfile(Reference):
         object.__setattr__(self, "times_s", tuple(float(x) for x in t))
         object.__setattr__(self, "values_m", tuple(float(x) for x in v))
 
-    def _filter(self) -> scipy.signal.StateSpace:
+    def _filter_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         w = 2 * math.pi * self.smoothing_Hz
         n = N_DERIVATIVES + 1
         A = np.diag(np.ones(n - 1), 1)
-        # Last row: y^(5) = -sum binom(5,k) w^(5-k) y^(k) + w^5 r
+        # Last row: y^(5) = -sum_k binom(5, k) w^(5-k) y^(k) + w^5 r
         A[-1, :] = [-math.comb(n, k) * w ** (n - k) for k in range(n)]
-        B = np.zeros((n, 1))
-        B[-1, 0] = w**n
-        return scipy.signal.StateSpace(A, B, np.eye(n), np.zeros((n, 1)))
+        B = np.zeros(n)
+        B[-1] = w**n
+        return A, B
 
     def raw(self, t: np.ndarray) -> np.ndarray:
         """The unfiltered piecewise-linear profile."""
@@ -227,21 +234,34 @@ class FilteredProfile(Reference):
 
     def evaluate(self, t: np.ndarray) -> np.ndarray:
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        if t.size == 1:
-            t_grid = np.linspace(0.0, max(float(t[0]), 1e-9), 2001)
-            return self.evaluate(t_grid)[:, -1:]
-        # Exact for a piecewise-linear input on the grid (first-order hold); the
-        # profile's corners are added to the grid so they are not cut.
+        if t.size and (t[0] < 0 or np.any(np.diff(t) < 0)):
+            raise ValueError("reference: evaluation times must be >= 0 and non-decreasing")
+        # Exact propagation for an input linear between grid points (the profile's
+        # corners are added to the grid): one matrix exponential of the augmented
+        # system [x; r; r'] per distinct interval length.
         corners = np.asarray(self.times_s)
-        grid = np.union1d(t, corners[(corners > t[0]) & (corners < t[-1])])
-        if grid[0] > 0:
-            grid = np.r_[0.0, grid]
-        x0 = np.zeros(N_DERIVATIVES + 1)
-        x0[0] = self.values_m[0]
-        _, _, states = scipy.signal.lsim(self._filter(), self.raw(grid), grid, X0=x0)
-        states = np.atleast_2d(states)
-        idx = np.searchsorted(grid, t)
-        return states[idx, :].T
+        grid = np.union1d(np.r_[0.0, t], corners[corners < (t[-1] if t.size else 0.0)])
+        A, B = self._filter_matrices()
+        n = A.shape[0]
+        aug = np.zeros((n + 2, n + 2))
+        aug[:n, :n] = A
+        aug[:n, n] = B
+        aug[n, n + 1] = 1.0
+        cache: dict[float, np.ndarray] = {}
+        r = self.raw(grid)
+        x = np.zeros(n)
+        x[0] = self.values_m[0]
+        states = np.empty((n, grid.size))
+        states[:, 0] = x
+        for k in range(1, grid.size):
+            dt = grid[k] - grid[k - 1]
+            key = round(dt, 15)
+            if key not in cache:
+                cache[key] = scipy.linalg.expm(aug * dt)
+            slope = (r[k] - r[k - 1]) / dt
+            x = (cache[key] @ np.r_[x, r[k - 1], slope])[:n]
+            states[:, k] = x
+        return states[:, np.searchsorted(grid, t)]
 
     @property
     def period_s(self) -> float | None:
@@ -402,17 +422,18 @@ class FeasibilityReport:
 
 def check_feasibility(law: Any, reference: Reference, p: np.ndarray, t: np.ndarray,
                       u_max_V: float, supply_pressure_Pa: float,
-                      force_model: Any = None) -> FeasibilityReport:
+                      yr: np.ndarray | None = None) -> FeasibilityReport:
     """Feedforward along the reference against the limits.
 
     The reference state is where every error coordinate vanishes; since z_i is affine
     in x_i, it is found exactly by one Newton step per state on the law's own ``z``.
     The feedforward input is the law at that state (independent of the gains).
+    ``yr`` may pass ``reference.evaluate(t)`` when the caller has it already.
     """
     from backstep.law import reference_state
 
-    yr = reference.evaluate(t)
-    x_ref, u_ref = reference_state(law, yr, p, force_model)
+    yr = reference.evaluate(t) if yr is None else yr
+    x_ref, u_ref = reference_state(law, yr, p)
     k = int(np.argmax(np.abs(u_ref)))
     max_u = float(np.abs(u_ref[k]))
     max_spool = float(np.max(np.abs(x_ref[3])))

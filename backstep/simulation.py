@@ -58,6 +58,9 @@ __all__ = [
     "simulate_cvodes",
     "controller_step_function",
     "closed_loop_step_function",
+    "rollout_function",
+    "schedule_expression",
+    "schedule_parameters",
     "velocity_observer",
     "measurement_quantisation",
     "compute_metrics",
@@ -319,38 +322,80 @@ def _plant_integrator(plant: PlantModel, T: float, substeps: int) -> ca.Function
                          {"simplify": True, "number_of_finite_elements": substeps})
 
 
-def closed_loop_step_function(plant: PlantModel, controller: Controller, rig: Rig,
-                              substeps: int = 4, quantise: bool = False) -> ca.Function:
-    """One period: ``closed_loop_step(xp, xc, yr, rho, noise, C, pc, pp)``.
+def schedule_expression(t: ca.SX | ca.MX, sched: ca.SX | ca.MX) -> ca.SX | ca.MX:
+    """rho(t) as an expression of ``sched = (rho0_1..rho0_4, T_r, smooth)`` (Section 4).
 
-    Outputs ``(xp_next, xc_next, u_cmd, u, v_hat, y)`` with ``y`` the measurement taken
-    at the start of the period (noise added, optionally quantised).
+    The same formula as :meth:`Schedule.factors`, for use inside rollouts and NLPs where
+    rho0 and T_r may be decision variables. ``smooth`` is 1 for smoothstep, 0 for linear.
     """
-    T = 1.0 / rig.limits.sample_rate_Hz
+    tau = ca.fmin(t / ca.fmax(sched[4], 1e-12), 1.0)
+    s = ca.if_else(sched[5] > 0.5, 3 * tau**2 - 2 * tau**3, tau)
+    return sched[:4] + (1 - sched[:4]) * s
+
+
+def schedule_parameters(schedule: Schedule) -> np.ndarray:
+    """``sched`` vector of :func:`schedule_expression` for a :class:`Schedule`."""
+    if not schedule.active:
+        return np.array([1.0, 1.0, 1.0, 1.0, 0.0, 0.0])
+    return np.r_[schedule.rho0, schedule.duration_s, float(schedule.shape == "smoothstep")]
+
+
+def closed_loop_step_function(plant: PlantModel, controller: Controller, rig: Rig,
+                              substeps: int = 2, quantise: bool = False,
+                              noise: bool = True) -> ca.Function:
+    """One period: ``closed_loop_step(xp, xc, k, yr, [noise], C, sched, pc, pp)``.
+
+    ``k`` is the sample counter (t = k/fs for the schedule), ``sched`` the schedule
+    parameters (:func:`schedule_parameters`), ``pc`` the plant parameters the controller
+    believes, ``pp`` the plant's own. Outputs ``(xp_next, xc_next, k_next, u_cmd, u,
+    v_hat[, y])`` with ``y`` the measurement taken at the start of the period (noise
+    added, optionally quantised), output only when noise or quantisation is on.
+    """
+    fs = rig.limits.sample_rate_Hz
     ctrl = controller_step_function(controller, rig)
-    integ = _plant_integrator(plant, T, substeps)
+    integ = _plant_integrator(plant, 1.0 / fs, substeps)
     xp = ca.SX.sym("xp", plant.n_states)
     xc = ca.SX.sym("xc", ctrl.size1_in(0))
+    k = ca.SX.sym("k")
     yr = ca.SX.sym("yr", 5)
-    rho = ca.SX.sym("rho", 4)
-    noise = ca.SX.sym("noise", 4)
+    nz = ca.SX.sym("noise", 4)
     C = ca.SX.sym("C", 4)
+    sched = ca.SX.sym("sched", 6)
     pc = ca.SX.sym("pc", 8)
     pp = ca.SX.sym("pp", plant.rhs.size1_in(2))
     _, y_true, v_true = plant.rhs(xp, 0, pp)
-    y = y_true + noise
+    y = y_true + nz if noise else y_true
     if quantise:
         q = ca.DM(measurement_quantisation(rig))
         y = ca.floor(y / q + 0.5) * q
+    rho = schedule_expression(k / fs, sched)
     xc_next, u_cmd, u, v_hat = ctrl(xc, y, v_true, yr, rho, C, pc)
     xp_next = integ(x0=xp, u=u, p=pp)["xf"]
-    return ca.Function(
-        "closed_loop_step",
-        [xp, xc, yr, rho, noise, C, pc, pp],
-        [xp_next, xc_next, u_cmd, u, v_hat, y],
-        ["xp", "xc", "yr", "rho", "noise", "C", "pc", "pp"],
-        ["xp_next", "xc_next", "u_cmd", "u", "v_hat", "y"],
-    )
+    ins = [xp, xc, k, yr] + ([nz] if noise else []) + [C, sched, pc, pp]
+    names = ["xp", "xc", "k", "yr"] + (["noise"] if noise else []) + ["C", "sched", "pc", "pp"]
+    outs = [xp_next, xc_next, k + 1, u_cmd, u, v_hat]
+    out_names = ["xp_next", "xc_next", "k_next", "u_cmd", "u", "v_hat"]
+    if noise or quantise:
+        outs.append(y)
+        out_names.append("y")
+    return ca.Function("closed_loop_step", ins, outs, names, out_names)
+
+
+def rollout_function(step: ca.Function, n: int, name: str = "closed_loop_rollout"
+                     ) -> ca.Function:
+    """``step`` unrolled over ``n`` samples with ``mapaccum``.
+
+    Inputs: initial (xp, xc, k), per-sample matrices (yr and noise, n columns), and
+    the constant inputs (C, sched, pc, pp) as single columns, repeated inside the graph
+    (not copied in from Python). Outputs as the step's, with n columns.
+    """
+    acc = step.mapaccum(f"{name}_acc", n, 3)
+    n_seq = step.n_in() - 7  # yr [, noise]
+    ins = [ca.MX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(3)]
+    ins += [ca.MX.sym(step.name_in(i), step.size1_in(i), n) for i in range(3, 3 + n_seq)]
+    ins += [ca.MX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(3 + n_seq, step.n_in())]
+    args = ins[: 3 + n_seq] + [ca.repmat(v, 1, n) for v in ins[3 + n_seq:]]
+    return ca.Function(name, ins, acc(*args), step.name_in(), step.name_out())
 
 
 @dataclass(frozen=True)
@@ -359,7 +404,7 @@ class SimulationOptions:
     by default; ``seed`` makes noisy runs reproducible."""
 
     duration_s: float = 0.5
-    substeps: int = 4
+    substeps: int = 2
     noise: bool = False
     quantise: bool = False
     seed: int = 0
@@ -394,7 +439,11 @@ class Metrics:
 
 @dataclass(frozen=True)
 class SimulationResult:
-    """A closed-loop run; arrays are indexed (signal, time)."""
+    """A closed-loop run; arrays are indexed (signal, time).
+
+    ``measured`` holds the signals the controller saw (position, pressure, spool,
+    force) when noise or quantisation was on, else None (they equal the plant's).
+    """
 
     t: np.ndarray
     x: np.ndarray
@@ -404,7 +453,7 @@ class SimulationResult:
     error_m: np.ndarray
     schedule: np.ndarray
     velocity_estimate: np.ndarray
-    measured: np.ndarray
+    measured: np.ndarray | None
     metrics: Metrics
     plant: str
     displacement_V_per_m: float
@@ -424,7 +473,8 @@ class SimulationResult:
         np.savez_compressed(
             path, t=self.t, x=self.x, u_cmd=self.u_cmd, u_applied=self.u_applied,
             reference=self.reference, error_m=self.error_m, schedule=self.schedule,
-            velocity_estimate=self.velocity_estimate, measured=self.measured,
+            velocity_estimate=self.velocity_estimate,
+            **({} if self.measured is None else {"measured": self.measured}),
             info=np.array(json.dumps(self.to_dict())),
         )
 
@@ -456,9 +506,9 @@ def compute_metrics(t: np.ndarray, error_m: np.ndarray, u_cmd: np.ndarray, refer
 
 @functools.lru_cache(maxsize=32)
 def _rollout(plant: PlantModel, controller: Controller, rig: Rig, substeps: int, quantise: bool,
-             chunk: int, use_compiled: bool) -> ca.Function:
-    step = closed_loop_step_function(plant, controller, rig, substeps, quantise)
-    roll = step.mapaccum("closed_loop_rollout", chunk, 2)
+             noise: bool, chunk: int, use_compiled: bool) -> ca.Function:
+    step = closed_loop_step_function(plant, controller, rig, substeps, quantise, noise)
+    roll = rollout_function(step, chunk)
     return compiled(roll) if use_compiled else roll
 
 
@@ -473,7 +523,7 @@ def _default_initial_state(plant: PlantModel, yr0: np.ndarray) -> np.ndarray:
 
 def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: PlantModel | None,
              options: SimulationOptions) -> tuple[PlantModel, np.ndarray, np.ndarray, np.ndarray,
-                                                  np.ndarray, np.ndarray]:
+                                                  np.ndarray]:
     if plant is None:
         if not isinstance(controller, BacksteppingController):
             raise ValueError("a PID controller needs an explicit plant")
@@ -483,13 +533,13 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
     t = np.arange(n) / fs
     yr = reference.evaluate(t)
     if options.check_feasibility and isinstance(controller, BacksteppingController):
-        report = check_feasibility(controller.law, reference, rig.parameter_vector(), t,
-                                   rig.limits.u_max_V, rig.supply_pressure_Pa,
-                                   controller.specimen)
+        # A periodic reference repeats: one period (plus a sample) decides feasibility.
+        period = reference.period_s
+        m = n if period is None else min(n, int(math.ceil(period * fs)) + 1)
+        report = check_feasibility(controller.law, reference, rig.parameter_vector(), t[:m],
+                                   rig.limits.u_max_V, rig.supply_pressure_Pa, yr=yr[:, :m])
         if not report.feasible:
             raise InfeasibleReference(report.message)
-    rho = (controller.schedule.factors(t) if isinstance(controller, BacksteppingController)
-           else np.ones((4, n)))
     if options.noise:
         s = rig.sensors
         sig = np.array([s.displacement_noise_m, s.pressure_noise_Pa, s.spool_noise, s.force_noise_N])
@@ -500,7 +550,11 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
         xp0 = _default_initial_state(plant, yr[:, 0])
     else:
         xp0 = plant.initial_state(np.asarray(options.initial_state))
-    return plant, t, yr, rho, noise, xp0
+    return plant, t, yr, noise, xp0
+
+
+def _schedule(controller: Controller) -> Schedule:
+    return controller.schedule if isinstance(controller, BacksteppingController) else Schedule()
 
 
 def _gains(controller: Controller) -> np.ndarray:
@@ -537,39 +591,43 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
         If a state leaves the plant's envelope or becomes NaN/Inf.
     """
     options = options or SimulationOptions()
-    plant, t, yr, rho, noise, xp0 = _prepare(rig, controller, reference, plant, options)
+    plant, t, yr, noise, xp0 = _prepare(rig, controller, reference, plant, options)
     n = t.size
     chunk = min(options.chunk, n)
-    roll = _rollout(plant, controller, rig, options.substeps, options.quantise, chunk,
-                    options.compiled)
-    C = _gains(controller)
-    pc = rig.parameter_vector()
+    measured = options.noise or options.quantise
+    roll = _rollout(plant, controller, rig, options.substeps, options.quantise, options.noise,
+                    chunk, options.compiled)
+    const = [_gains(controller), schedule_parameters(_schedule(controller)),
+             rig.parameter_vector(), plant.parameters]
     y0 = np.asarray(plant.rhs(xp0, 0, plant.parameters)[1]).ravel() + noise[:, 0]
     xc = initial_controller_state(controller, y0, yr[:, 0])
     xp = xp0
     pad = (-n) % chunk
     yr_p = np.pad(yr, ((0, 0), (0, pad)), mode="edge")
-    rho_p = np.pad(rho, ((0, 0), (0, pad)), mode="edge")
     noise_p = np.pad(noise, ((0, 0), (0, pad)))
-    outs: list[list[np.ndarray]] = [[] for _ in range(6)]
+    parts: dict[str, list[np.ndarray]] = {"x": [], "u_cmd": [], "u": [], "v_hat": [], "y": []}
     for k0 in range(0, n + pad, chunk):
         sl = slice(k0, k0 + chunk)
-        res = roll(xp, xc, yr_p[:, sl], rho_p[:, sl], noise_p[:, sl], C, pc, plant.parameters)
+        seq = [yr_p[:, sl]] + ([noise_p[:, sl]] if options.noise else [])
+        res = roll(xp, xc, float(k0), *seq, *const)
         xs = np.asarray(res[0])
         xp_traj = np.hstack([np.asarray(xp).reshape(-1, 1), xs[:, :-1]])
-        _check_envelope(plant, xp_traj, t[min(k0, n - 1):][: xp_traj.shape[1]]
-                        if k0 < n else t[-1:])
-        outs[0].append(xp_traj)
-        for j in range(2, 6):
-            outs[j - 1].append(np.asarray(res[j]))
+        _check_envelope(plant, xp_traj, (k0 + np.arange(chunk)) / rig.limits.sample_rate_Hz)
+        parts["x"].append(xp_traj)
+        parts["u_cmd"].append(np.asarray(res[3]))
+        parts["u"].append(np.asarray(res[4]))
+        parts["v_hat"].append(np.asarray(res[5]))
+        if measured:
+            parts["y"].append(np.asarray(res[6]))
         xp, xc = xs[:, -1], np.asarray(res[1])[:, -1]
         if progress is not None:
             progress(min(1.0, (k0 + chunk) / n))
-    x = np.hstack(outs[0])[:, :n]
-    u_cmd = np.hstack(outs[1]).ravel()[:n]
-    u = np.hstack(outs[2]).ravel()[:n]
-    v_hat = np.hstack(outs[3]).ravel()[:n]
-    y = np.hstack(outs[4])[:, :n]
+    x = np.hstack(parts["x"])[:, :n]
+    u_cmd = np.hstack(parts["u_cmd"]).ravel()[:n]
+    u = np.hstack(parts["u"]).ravel()[:n]
+    v_hat = np.hstack(parts["v_hat"]).ravel()[:n]
+    y = np.hstack(parts["y"])[:, :n] if measured else None
+    rho = _schedule(controller).factors(t)
     for arr, name in ((u_cmd, "commanded input"), (v_hat, "velocity estimate")):
         if not np.isfinite(arr).all():
             k = int(np.argmax(~np.isfinite(arr)))
@@ -593,7 +651,8 @@ def simulate_cvodes(rig: Rig, controller: Controller, reference: Reference,
     tolerances apply to the scaled states. Slow (a Python loop): for tests and checks.
     """
     options = options or SimulationOptions()
-    plant, t, yr, rho, noise, xp0 = _prepare(rig, controller, reference, plant, options)
+    plant, t, yr, noise, xp0 = _prepare(rig, controller, reference, plant, options)
+    rho = _schedule(controller).factors(t)
     T = 1.0 / rig.limits.sample_rate_Hz
     xs = ca.SX.sym("xs", plant.n_states)
     u = ca.SX.sym("u")

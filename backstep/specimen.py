@@ -23,6 +23,7 @@ Examples
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -76,7 +77,11 @@ class SpecimenModel:
         raise NotImplementedError
 
     def function(self) -> ca.Function:
-        """Named ``Function`` x1 -> (phi, dphi, ddphi), derivatives by AD."""
+        """Named ``Function`` x1 -> (phi, dphi, ddphi), derivatives by AD (built once)."""
+        return self._function
+
+    @functools.cached_property
+    def _function(self) -> ca.Function:
         x = ca.SX.sym("x1")
         phi = self.force_expr(x)
         d1 = ca.jacobian(phi, x)
@@ -88,8 +93,7 @@ class SpecimenModel:
     def evaluate(self, x1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """phi, phi', phi'' at the points ``x1`` (m), as numpy arrays."""
         x1 = np.atleast_1d(np.asarray(x1, dtype=float))
-        f = self.function().map(x1.size)
-        phi, d1, d2 = f(x1.reshape(1, -1))
+        phi, d1, d2 = self.function()(x1.reshape(1, -1))  # evaluated column-wise
         return (np.asarray(phi).ravel(), np.asarray(d1).ravel(), np.asarray(d2).ravel())
 
     def to_dict(self) -> dict[str, Any]:

@@ -29,6 +29,7 @@ Examples
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -82,7 +83,17 @@ class PlantModel:
 
 def model_plant(rig: Rig, specimen: SpecimenModel, parameters: np.ndarray | None = None
                 ) -> PlantModel:
-    """The design model itself (Eq. 5), optionally with perturbed parameters."""
+    """The design model itself (Eq. 5), optionally with perturbed parameters.
+
+    The same arguments give the same object, so compiled rollouts are reused.
+    """
+    key = None if parameters is None else tuple(np.asarray(parameters, float).tolist())
+    return _model_plant(rig, specimen, key)
+
+
+@functools.lru_cache(maxsize=64)
+def _model_plant(rig: Rig, specimen: SpecimenModel, parameters: tuple[float, ...] | None
+                 ) -> PlantModel:
     x = ca.SX.sym("x", 4)
     u = ca.SX.sym("u")
     p = ca.SX.sym("p", len(PARAMETER_NAMES))
@@ -135,6 +146,7 @@ class ValidationSpecimen:
         return x, force
 
 
+@functools.lru_cache(maxsize=32)
 def validation_plant(rig: Rig, specimen: ValidationSpecimen | None = None,
                      *, leakage_m3_per_s_Pa: float = 2e-13, coulomb_friction_N: float = 5.0
                      ) -> PlantModel:
