@@ -247,15 +247,17 @@ def controller_state_size(controller: Controller) -> int:
     return 5 if isinstance(controller, BacksteppingController) else 4
 
 
-def controller_step_function(controller: Controller, rig: Rig) -> ca.Function:
+def controller_step_function(controller: Controller, rig: Rig, saturate: bool = True
+                             ) -> ca.Function:
     """``Function`` controller_step(xc, y, v_true, yr, rho, C, p) -> (xc_next, u_cmd, u, v_hat).
 
     ``y`` is the measured (position, pressure, spool, force), ``u_cmd`` the unsaturated
     command, ``u`` the command applied over the coming period (saturated, and one sample
     old with ``delay_samples=1``). Backstepping state ``xc = (x1_hat, x2_hat, P_prev,
-    F_prev, u_prev)``.
+    F_prev, u_prev)``. ``saturate=False`` leaves the limit out (for the tuning NLP, which
+    constrains the command instead, so that its rollout stays smooth).
     """
-    u_max = rig.limits.u_max_V
+    u_max = rig.limits.u_max_V if saturate else math.inf
     T = 1.0 / rig.limits.sample_rate_Hz
     nc = controller_state_size(controller)
     xc = ca.SX.sym("xc", nc)
@@ -278,7 +280,7 @@ def controller_step_function(controller: Controller, rig: Rig) -> ca.Function:
             law, x_ctrl, yr, C, rho, p, y[3] if law.n_w else None,
             controller.schedule.applies_to,
         )
-        u_sat = ca.fmin(ca.fmax(u_cmd, -u_max), u_max)
+        u_sat = ca.fmin(ca.fmax(u_cmd, -u_max), u_max) if saturate else u_cmd
         u_out = xc[4] if controller.delay_samples else u_sat
         xc_next = ca.vertcat(est, y[1], y[3], u_sat)
         v_hat = est[1]
@@ -342,7 +344,7 @@ def schedule_parameters(schedule: Schedule) -> np.ndarray:
 
 def closed_loop_step_function(plant: PlantModel, controller: Controller, rig: Rig,
                               substeps: int = 2, quantise: bool = False,
-                              noise: bool = True) -> ca.Function:
+                              noise: bool = True, saturate: bool = True) -> ca.Function:
     """One period: ``closed_loop_step(xp, xc, k, yr, [noise], C, sched, pc, pp)``.
 
     ``k`` is the sample counter (t = k/fs for the schedule), ``sched`` the schedule
@@ -352,7 +354,7 @@ def closed_loop_step_function(plant: PlantModel, controller: Controller, rig: Ri
     added, optionally quantised), output only when noise or quantisation is on.
     """
     fs = rig.limits.sample_rate_Hz
-    ctrl = controller_step_function(controller, rig)
+    ctrl = controller_step_function(controller, rig, saturate)
     integ = _plant_integrator(plant, 1.0 / fs, substeps)
     xp = ca.SX.sym("xp", plant.n_states)
     xc = ca.SX.sym("xc", ctrl.size1_in(0))

@@ -257,6 +257,33 @@ class BSplineSpecimen(SpecimenModel):
         }
 
 
+@dataclass(frozen=True)
+class ScaledSpecimen(SpecimenModel):
+    """phi_s(x) = phi(pivot) + scale (phi(x) - phi(pivot)): a stiffer or softer specimen.
+
+    Used for robustness scenarios (the true specimen differs from its fitted model); it
+    is not a design-file specimen kind.
+    """
+
+    base: SpecimenModel | None = None
+    scale: float = 1.0
+    pivot_m: float = 0.0
+    kind: ClassVar[SpecimenKind] = "scaled"  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.base is None or not (math.isfinite(self.scale) and self.scale > 0):
+            raise ValueError("ScaledSpecimen needs a base model and a positive scale")
+
+    def force_expr(self, x1: ca.SX | ca.MX) -> ca.SX | ca.MX:
+        assert self.base is not None
+        pivot = self.base.force_expr(ca.DM(self.pivot_m))
+        return pivot + self.scale * (self.base.force_expr(x1) - pivot)
+
+    def to_dict(self) -> dict[str, Any]:
+        raise ValueError("a scaled specimen is a robustness scenario, not a design-file model")
+
+
 # The paper's fits, load-cell volts as a function of displacement volts.
 PAPER_CASES_V: dict[int, dict[str, Any]] = {
     1: {"kind": "polynomial", "coefficients_V": [0.1876, 0.7805, -2.4435, 2.0256, -0.3548]},
