@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from backstep.simulation import SimulationResult
     from backstep.specimen import SpecimenModel
 
-__all__ = ["save_figure", "fit_figure", "tracking_error_figure", "schedule_figure",
+__all__ = ["save_figure", "fit_figure", "fit_report_figure", "tracking_error_figure", "schedule_figure",
            "simulation_figure", "table_figure"]
 
 
@@ -70,6 +70,29 @@ def fit_figure(rig: Rig, models: dict[str, SpecimenModel], data: tuple[np.ndarra
     axes[1].set(xlabel="displacement [V]", ylabel="phi' [V/V]", title="slope (enters z4)")
     axes[2].set(xlabel="displacement [V]", ylabel="phi'' [V/V^2]", title="curvature (enters u)")
     axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def fit_report_figure(rig: Rig, model: SpecimenModel, x: np.ndarray, f: np.ndarray,
+                      data_derivs: tuple[np.ndarray, np.ndarray, np.ndarray], title: str) -> Any:
+    """Data and fit (SI), and the model's phi', phi'' against estimates from the data."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    xs = np.linspace(x.min(), x.max(), 600)
+    phi, d1, d2 = model.evaluate(xs)
+    xm, e1, e2 = data_derivs
+    axes[0].plot(x * 1e3, f, ".", ms=2, color="0.6", label="data")
+    axes[0].plot(xs * 1e3, phi, lw=1.6, label=f"fit ({model.kind})")
+    axes[0].set(xlabel="displacement [mm]", ylabel="force [N]", title=title)
+    axes[1].plot(xm * 1e3, e1 * 1e-3, "o", ms=3, color="0.5", label="from data")
+    axes[1].plot(xs * 1e3, d1 * 1e-3, lw=1.6, label="model")
+    axes[1].set(xlabel="displacement [mm]", ylabel="phi' [N/mm]", title="slope")
+    axes[2].plot(xm * 1e3, e2 * 1e-6, "o", ms=3, color="0.5", label="from data")
+    axes[2].plot(xs * 1e3, d2 * 1e-6, lw=1.6, label="model")
+    axes[2].set(xlabel="displacement [mm]", ylabel="phi'' [N/mm^2]", title="curvature")
+    for ax in axes:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
 

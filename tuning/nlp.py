@@ -338,6 +338,7 @@ def tune(rig: Rig, specimen: SpecimenModel, reference: Reference,
     objective = prob.objective(th) / J0
     x = th
     lim = prob.u_limit / rig.limits.u_max_V
+    n_u = g.shape[0]
     lbg = -lim * np.ones(g.shape[0])
     ubg = lim * np.ones(g.shape[0])
     if options.objective == "peak":
@@ -358,12 +359,16 @@ def tune(rig: Rig, specimen: SpecimenModel, reference: Reference,
         "acceptable_tol": options.acceptable_tol,
         "acceptable_iter": 5,
         "hessian_approximation": options.hessian,
-        "print_level": 5 if progress is not None else 0,
+        "print_level": 0,
         "sb": "yes",
         **options.ipopt_options,
     }
     # No jit: compiling this graph took ~40 s here against ~5 s of solving in the VM.
     nlp_opts: dict[str, Any] = {"ipopt": ipopt, "print_time": False}
+    if progress is not None and not options.ipopt_options.get("print_level"):
+        ipopt["print_level"] = 0
+        printer = _IterationPrinter(x.shape[0], g.shape[0], say, n_u=n_u)
+        nlp_opts["iteration_callback"] = printer
     solver = ca.nlpsol("tuning", "ipopt", {"x": x, "f": objective, "g": g}, nlp_opts)
     x0 = prob.theta0
     lbx, ubx = prob.lbx, prob.ubx
@@ -404,6 +409,46 @@ def tune(rig: Rig, specimen: SpecimenModel, reference: Reference,
         scenarios=tuple(sc.name for sc in options.scenarios),
         stats=_plain(stats),
     )
+
+
+class _IterationPrinter(ca.Callback):
+    """IPOPT iteration callback: one progress line per iteration."""
+
+    def __init__(self, nx: int, ng: int, say: Callable[[str], None], n_u: int):
+        ca.Callback.__init__(self)
+        self.nx, self.ng, self.say, self.k, self.n_u = nx, ng, say, 0, n_u
+        self.construct("tuning_progress", {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        name = ca.nlpsol_out(i)
+        if name == "f":
+            return ca.Sparsity.scalar()
+        if name in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.nx)
+        if name in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.ng)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg: list[Any]) -> list[Any]:
+        names = [ca.nlpsol_out(i) for i in range(ca.nlpsol_n_out())]
+        f = float(arg[names.index("f")])
+        g = np.asarray(arg[names.index("g")]).ravel()
+        self.say(f"  IPOPT iteration {self.k:3d}: objective {f:.4g} (relative to the start),"
+                 f" max |u|/u_max {np.max(np.abs(g[: self.n_u])) if g.size else 0:.3f}")
+        self.k += 1
+        return [0]
 
 
 def _plain(stats: dict[str, Any]) -> dict[str, Any]:
