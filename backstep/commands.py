@@ -143,7 +143,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     f0 = float(specimen.evaluate(np.array([x_lo]))[0][0])
     x0 = (x_lo, 0.0, f0 / rig.actuator.area_m2, 0.0)
     horizon = min(args.duration_s, 0.25)
-    options = TuningOptions(duration_s=horizon,
+    if args.max_iter < 1:
+        raise ValueError(f"--max-iter: expected a positive count, got {args.max_iter}")
+    options = TuningOptions(duration_s=horizon, max_iter=args.max_iter,
                             scenarios=robust_scenarios() if args.robust else TuningOptions().scenarios)
     try:
         result = tune(rig, specimen, reference, options, force_feedback=args.force_feedback,
@@ -310,6 +312,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--robust", action="store_true",
                    help="tune over robust scenarios (valve, delay, noise, parameters, specimen)")
     p.add_argument("--force-feedback", action="store_true")
+    p.add_argument("--max-iter", type=int, default=200, help="IPOPT iteration limit")
     p.add_argument("-o", "--output", required=True, metavar="DESIGN.json")
     p.add_argument("--plot", metavar="TUNE.png")
     p.set_defaults(func=cmd_tune, argv=None)

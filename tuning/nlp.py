@@ -4,9 +4,11 @@ The problem, single shooting through the sampled-data closed loop of
 :mod:`backstep.simulation` (the same step Function the simulator compiles):
 
 * decision variables ``theta = (log(C_i / 1000), rho0_i, T_r / 10 ms)``, so every
-  variable is O(1) for IPOPT; bounds keep C_i in [C_min, C_max] (C_max defaults to a
-  tenth of the sample rate in rad/s: 3,142 1/s at 5 kHz, a loop bandwidth the 5 kHz
-  sampling can still represent), rho0 in [0.05, 1] and T_r in [1, 100] ms;
+  variable is O(1) for IPOPT; bounds keep C_i in [C_min, C_max] (C_max defaults to
+  2 pi fs / 20, 1,571 1/s at 5 kHz: the usual rule for emulating a continuous-time design
+  digitally is to sample 20 times faster than the loop; faster gains were seen to make
+  the sampled loop slowly unstable beyond the NLP's horizon), rho0 in [0.05, 1] and T_r
+  in [1, 100] ms;
 * objective: the mean over scenarios of the squared tracking error, in displacement
   volts, over the steady-state window (the final 5 reference periods), plus a tenth
   of it over the transient. Squared error rather than the peak: it is smooth, and
@@ -41,6 +43,7 @@ from backstep.rig import PARAMETER_NAMES, Rig
 from backstep.simulation import (
     BacksteppingController,
     Schedule,
+    SimulationDiverged,
     SimulationOptions,
     SimulationResult,
     closed_loop_step_function,
@@ -228,7 +231,7 @@ def build_problem(rig: Rig, specimen: SpecimenModel, reference: Reference,
     period = reference.period_s
     window = t >= (t[-1] + 1 / fs - (5 * period if period and 5 * period < 0.8 * t[-1]
                                      else 0.3 * t[-1])) - 1e-12
-    C_max = options.C_max or 2 * math.pi * fs / 10
+    C_max = options.C_max or 2 * math.pi * fs / 20
     th = ca.MX.sym("theta", 9)
     C = 1000.0 * ca.exp(th[:4])
     sched = ca.vertcat(th[4:8], th[8] * 0.01, 1.0)
@@ -364,7 +367,9 @@ def tune(rig: Rig, specimen: SpecimenModel, reference: Reference,
         **options.ipopt_options,
     }
     # No jit: compiling this graph took ~40 s here against ~5 s of solving in the VM.
-    nlp_opts: dict[str, Any] = {"ipopt": ipopt, "print_time": False}
+    # Trial steps into unstable gains give NaN rollouts; IPOPT backtracks from them, so
+    # CasADi's per-evaluation warnings are noise here.
+    nlp_opts: dict[str, Any] = {"ipopt": ipopt, "print_time": False, "show_eval_warnings": False}
     if progress is not None and not options.ipopt_options.get("print_level"):
         ipopt["print_level"] = 0
         printer = _IterationPrinter(x.shape[0], g.shape[0], say, n_u=n_u)
@@ -396,6 +401,23 @@ def tune(rig: Rig, specimen: SpecimenModel, reference: Reference,
         raise TuningFailed(f"re-simulation violates the limit: max |u| = "
                            f"{np.max(np.abs(res.u_cmd)):.4g} V > {rig.limits.u_max_V:g} V",
                            status, _plain(stats))
+    # Beyond the horizon: a slowly growing mode does not show within it. Four horizons
+    # must keep the limit and not grow the steady-state error.
+    try:
+        long = simulate(rig, ctrl, reference, options=SimulationOptions(
+            duration_s=4 * options.duration_s, initial_state=initial_state))
+    except SimulationDiverged as exc:
+        raise TuningFailed(f"the optimum diverges beyond the NLP horizon: {exc}", status,
+                           _plain(stats)) from None
+    if (np.max(np.abs(long.u_cmd)) > rig.limits.u_max_V
+            or long.metrics.steady_state_peak_error_V > 2 * res.metrics.steady_state_peak_error_V
+            + 1e-6):
+        raise TuningFailed(
+            f"the optimum is not stable beyond the NLP horizon: over {4 * options.duration_s:g} s"
+            f" max |u| = {np.max(np.abs(long.u_cmd)):.4g} V, steady-state peak"
+            f" {long.metrics.steady_state_peak_error_V:.3g} V (within the horizon"
+            f" {res.metrics.steady_state_peak_error_V:.3g} V); lower C_max or tune robustly",
+            status, _plain(stats))
     return TuningResult(
         gains=tuple(float(g) for g in gains),  # type: ignore[arg-type]
         schedule=schedule,

@@ -1,0 +1,239 @@
+"""The command line: real subcommands end to end, and every user error as one clean line."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from backstep.cli import main
+
+
+def run(capsys, *argv):  # type: ignore[no-untyped-def]
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def assert_clean_error(code, err, *needles):  # type: ignore[no-untyped-def]
+    assert code == 2, err
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data")
+    assert main(["--quiet", "example-data", "-o", str(d)]) == 0
+    return d
+
+
+def test_help_for_every_subcommand():
+    for cmd in ([], ["law"], ["fit"], ["tune"], ["simulate"], ["export-c"], ["reproduce-paper"],
+                ["example-data"]):
+        proc = subprocess.run([sys.executable, "-m", "backstep.cli", *cmd, "--help"],
+                              capture_output=True, text=True)
+        assert proc.returncode == 0 and "usage: backstep" in proc.stdout
+
+
+def test_law_prints_the_derived_law(capsys):
+    code, out, _ = run(capsys, "law", "--rig", "paper")
+    assert code == 0
+    assert "beta1 = 9.00003e+11" in out and "Eq. 29 eigenvalues" in out
+    assert "operation count of u" in out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("csv", "model", "extra"), [
+    ("case1_volts.csv", "poly", []),
+    ("rubber_mm_N.csv", "pwl", ["--low", "0.8", "--high", "2.2", "--units", "mm",
+                                "--freq-hz", "20"]),
+    ("cyclic_hysteresis.csv", "spline", []),
+])
+def test_fit_tune_simulate_export_workflow(capsys, data, tmp_path, csv, model, extra):
+    spec = tmp_path / "spec.json"
+    code, out, _ = run(capsys, "fit", str(data / csv), "--model", model, "-o", str(spec),
+                       "--plot", str(tmp_path / "fit.png"))
+    assert code == 0 and spec.exists() and (tmp_path / "fit.png").stat().st_size > 1000
+    assert "phi-2prime err" in out
+    design = tmp_path / "design.json"
+    code, out, err = run(capsys, "tune", "--specimen", str(spec), "-o", str(design),
+                         "--duration-s", "0.3", *extra)
+    assert code == 0, err
+    assert "IPOPT iteration" in err  # progress on stderr
+    d = json.loads(design.read_text())
+    assert d["schema"] == "backstep.design/1" and d["specimen"]["kind"] in (
+        "polynomial", "piecewise_linear", "bspline")
+    assert d["predicted"]["max_abs_u_V"] <= d["u_max_V"]
+    metrics = tmp_path / "m.json"
+    code, out, _ = run(capsys, "simulate", str(design), "--plant", "validation",
+                       "--metrics-json", str(metrics), "--plot", str(tmp_path / "sim.png"))
+    assert code == 0 and json.loads(metrics.read_text())["plant"] == "validation"
+    code, out, _ = run(capsys, "simulate", str(design))
+    assert code == 0 and "design file predicted" in out
+    code, out, _ = run(capsys, "export-c", str(design), "-o", str(tmp_path / "c"),
+                       "--precision", "float32")
+    assert code == 0
+    proc = subprocess.run(["make", "-C", str(tmp_path / "c"), "check"], capture_output=True,
+                          text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_tune_from_csv_directly_and_robust(capsys, data, tmp_path):
+    design = tmp_path / "d.json"
+    code, _, err = run(capsys, "--quiet", "tune", "--specimen", str(data / "case1_volts.csv"),
+                       "--model", "poly", "-o", str(design), "--duration-s", "0.2")
+    assert code == 0, err
+    assert json.loads(design.read_text())["provenance"]["input_sha256"]
+
+
+CSV_ERRORS = [
+    ("", "empty file"),
+    ("displacement_mm,force_N\n", "header only"),
+    ("position_mm,force_N\n1,2\n", "expected one displacement_"),
+    ("displacement_in,force_N\n1,2\n2,3\n", "unit must be m, mm or V"),
+    ("displacement_mm,force_lbf\n1,2\n2,3\n", "unit must be N, kN or V"),
+    ("displacement_mm,force_N\n1,2\n2,abc\n", "line 3: column 'force_N': expected a number"),
+    ("displacement_mm,force_N\n1,2\n2,nan\n", "expected a finite number"),
+    ("displacement_mm,force_N\n1,2\ninf,3\n", "expected a finite number"),
+    ("displacement_mm,force_N\n1,2\n1,3\n1,4\n", "zero displacement span"),
+    ("displacement_m,force_N\n1,2\n5,3\n", "wrong unit?"),
+    ("displacement_mm,force_kN\n1,2\n2,3e9\n", "wrong unit?"),
+    ("displacement_mm,force_N\n1,2\n2,3\n3,5\n", "needs at least 5"),
+]
+
+
+@pytest.mark.parametrize(("text", "needle"), CSV_ERRORS)
+def test_fit_bad_data_is_one_line_exit_2_no_output(capsys, tmp_path, text, needle):
+    bad = tmp_path / "bad.csv"
+    bad.write_text(text)
+    out = tmp_path / "spec.json"
+    code, _, err = run(capsys, "fit", str(bad), "--model", "poly", "-o", str(out))
+    assert_clean_error(code, err, "bad.csv", needle)
+    assert not out.exists()
+    assert not list(tmp_path.glob(".spec.json*"))
+
+
+def test_fit_missing_file_and_bad_options(capsys, tmp_path, data):
+    out = tmp_path / "s.json"
+    code, _, err = run(capsys, "fit", str(tmp_path / "nope.csv"), "-o", str(out))
+    assert_clean_error(code, err, "nope.csv", "file not found")
+    code, _, err = run(capsys, "fit", str(data / "case1_volts.csv"), "--degree", "40",
+                       "-o", str(out))
+    assert_clean_error(code, err, "degree")
+    code, _, err = run(capsys, "fit", str(data / "case1_volts.csv"), "-o", str(tmp_path / "x.txt"))
+    assert_clean_error(code, err, "-o", ".json")
+    code, _, err = run(capsys, "fit", str(data / "case1_volts.csv"), "--rig",
+                       str(tmp_path / "rig.toml"), "-o", str(out))
+    assert_clean_error(code, err, "rig.toml", "file not found")
+    assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def good_design(tmp_path_factory, data):
+    d = tmp_path_factory.mktemp("design")
+    spec = d / "spec.json"
+    assert main(["--quiet", "fit", str(data / "case1_volts.csv"), "-o", str(spec)]) == 0
+    design = d / "design.json"
+    assert main(["--quiet", "tune", "--specimen", str(spec), "-o", str(design),
+                 "--duration-s", "0.2"]) == 0
+    return json.loads(design.read_text())
+
+
+def _mutate(doc, path, value):  # type: ignore[no-untyped-def]
+    import copy
+
+    doc = copy.deepcopy(doc)
+    cur = doc
+    for key in path[:-1]:
+        cur = cur[key]
+    if value is KeyError:
+        del cur[path[-1]]
+    else:
+        cur[path[-1]] = value
+    return doc
+
+
+DESIGN_ERRORS = [
+    (("gains", "C2"), -3.0, "gains.C2: expected a positive number"),
+    (("gains", "C4"), KeyError, "gains.C4: missing"),
+    (("plant", "mass_kg"), KeyError, "plant.mass_kg: missing"),
+    (("plant", "total_volume_m3"), 0.0, "plant.total_volume_m3: expected a positive"),
+    (("sensors",), KeyError, "sensors: missing"),
+    (("schema",), "backstep.design/0", "schema: expected"),
+    (("specimen", "kind"), "cubic", "specimen.kind"),
+    (("reference", "frequency_Hz"), KeyError, "reference.frequency_Hz is missing"),
+    (("initial_state",), [0, 0], "initial_state"),
+    (("delay_samples",), 3, "delay_samples"),
+    (("u_max_V",), "ten", "u_max_V: expected a finite number"),
+]
+
+
+@pytest.mark.parametrize(("path", "value", "needle"), DESIGN_ERRORS)
+def test_simulate_bad_design_is_one_line(capsys, tmp_path, good_design, path, value, needle):
+    f = tmp_path / "design.json"
+    f.write_text(json.dumps(_mutate(good_design, path, value)))
+    metrics = tmp_path / "m.json"
+    code, _, err = run(capsys, "simulate", str(f), "--metrics-json", str(metrics))
+    assert_clean_error(code, err, "design.json", needle)
+    assert not metrics.exists()
+    code, _, err = run(capsys, "export-c", str(f), "-o", str(tmp_path / "c"))
+    assert_clean_error(code, err, needle)
+    assert not (tmp_path / "c").exists()
+
+
+def test_design_file_not_json_or_empty(capsys, tmp_path):
+    for text, needle in (("", "empty file"), ("{nope", "not valid JSON"), ("[1]", "JSON object"),
+                         ('{"schema": NaN}', "not a finite number")):
+        f = tmp_path / "d.json"
+        f.write_text(text)
+        code, _, err = run(capsys, "simulate", str(f))
+        assert_clean_error(code, err, "d.json", needle)
+
+
+@pytest.mark.parametrize(("argv", "needle"), [
+    (["--low", "1.8", "--high", "0.8"], "expected low < high"),
+    (["--freq-hz", "-30"], "--freq-hz"),
+    (["--u-max-v", "0"], "--u-max-v"),
+    (["--duration-s", "0"], "--duration-s"),
+    (["--low", "0", "--high", "100", "--units", "mm"], "outside the actuator stroke"),
+    (["--u-max-v", "0.1"], "NOT feasible"),
+])
+def test_tune_impossible_options(capsys, tmp_path, data, argv, needle):
+    out = tmp_path / "d.json"
+    code, _, err = run(capsys, "--quiet", "tune", "--specimen", str(data / "case1_volts.csv"),
+                       "--model", "poly", "-o", str(out), *argv)
+    assert_clean_error(code, err, needle)
+    assert not out.exists()
+
+
+def test_tune_solver_failure_exits_nonzero_and_says_so(capsys, tmp_path, data):
+    out = tmp_path / "d.json"
+    code, _, err = run(capsys, "--quiet", "tune", "--specimen", str(data / "case1_volts.csv"),
+                       "--model", "poly", "-o", str(out), "--max-iter", "1",
+                       "--duration-s", "0.1")
+    assert code == 1
+    assert "solver failed" in err and "Maximum_Iterations_Exceeded" in err
+    assert not out.exists()
+
+
+def test_errors_in_a_subprocess_have_no_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "backstep.cli", "simulate",
+                           str(tmp_path / "missing.json")], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr
+    assert "missing.json: file not found" in proc.stderr
+
+
+def test_reproduce_paper_rejects_a_file_as_output(capsys, tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    code, _, err = run(capsys, "reproduce-paper", "-o", str(f))
+    assert_clean_error(code, err, "not a directory")
+    assert Path(f).read_text() == "x"
