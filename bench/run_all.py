@@ -1,0 +1,38 @@
+"""Run every benchmark in bench/ in turn and print each one's ratio against its baseline.
+
+    .venv/bin/python bench/run_all.py
+"""
+
+from __future__ import annotations
+
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).parent
+SCRIPTS = ["bench_simulation.py", "bench_tuning.py", "bench_c.py"]
+
+
+def main() -> int:
+    print(f"# backstep benchmarks on {platform.node() or 'this machine'}: {platform.machine()},"
+          f" {platform.system()} {platform.release()}, Python {platform.python_version()}")
+    try:
+        import os
+
+        print(f"# {os.cpu_count()} CPUs")
+    except Exception:  # pragma: no cover - informational only
+        pass
+    status = 0
+    for name in SCRIPTS:
+        print(f"\n## {name}\n")
+        proc = subprocess.run([sys.executable, str(HERE / name)], capture_output=True, text=True)
+        print(proc.stdout.rstrip())
+        if proc.returncode != 0:
+            print(proc.stderr.rstrip()[-2000:])
+            status = 1
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
