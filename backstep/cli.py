@@ -9,6 +9,7 @@ exits with status 1 and says so.
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -102,7 +103,16 @@ def build_parser() -> argparse.ArgumentParser:
     verbosity = parser.add_mutually_exclusive_group()
     verbosity.add_argument("--quiet", action="store_true", help="no progress output")
     verbosity.add_argument("--verbose", action="store_true", help="more detail (solver logs)")
+    # The same flags after the subcommand (SUPPRESS: they do not reset the global ones).
+    common = argparse.ArgumentParser(add_help=False)
+    common_v = common.add_mutually_exclusive_group()
+    common_v.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS,
+                          help="no progress output")
+    common_v.add_argument("--verbose", action="store_true", default=argparse.SUPPRESS,
+                          help="more detail (solver logs)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    add_parser = sub.add_parser
+    sub.add_parser = functools.partial(add_parser, parents=[common])  # type: ignore[method-assign]
 
     p_law = sub.add_parser("law", help="derive and print the backstepping law for a rig")
     p_law.add_argument("--rig", default="paper", help="'paper' or a RIG.toml (default: paper)")

@@ -146,7 +146,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.max_iter < 1:
         raise ValueError(f"--max-iter: expected a positive count, got {args.max_iter}")
     options = TuningOptions(duration_s=horizon, max_iter=args.max_iter,
-                            scenarios=robust_scenarios() if args.robust else TuningOptions().scenarios)
+                            scenarios=robust_scenarios() if args.robust else TuningOptions().scenarios,
+                            ipopt_options={"print_level": 5} if args.verbose else {})
     try:
         result = tune(rig, specimen, reference, options, force_feedback=args.force_feedback,
                       initial_state=x0, progress=say)
