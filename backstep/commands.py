@@ -43,8 +43,13 @@ def _check_output(path: str | None, flag: str, suffixes: tuple[str, ...]) -> Pat
 # ---------------------------------------------------------------- fit
 def cmd_fit(args: argparse.Namespace) -> int:
     from backstep import plots
-    from backstep.fitting import compare_models, fit_specimen, load_specimen_csv, report_table
-    from backstep.fitting import specimen_file
+    from backstep.fitting import (
+        compare_models,
+        fit_specimen,
+        load_specimen_csv,
+        report_table,
+        specimen_file,
+    )
     from backstep.io import load_rig, write_atomic
 
     out = _check_output(args.output, "-o", (".json",))
@@ -238,7 +243,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(f"  max |u| {m.max_abs_u_V:.4g} V (limit {design.rig.limits.u_max_V:g} V),"
               f" saturated {100 * m.saturated_fraction:.2g} %, settling {1e3 * m.settling_time_s:.1f} ms")
         if design.predicted and args.plant == "model" and not args.delay:
-            print(f"  design file predicted +-{design.predicted.get('steady_state_peak_error_V', float('nan')):.4g} V")
+            predicted = design.predicted.get("steady_state_peak_error_V", float("nan"))
+            print(f"  design file predicted +-{predicted:.4g} V")
     return 0
 
 

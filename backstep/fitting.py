@@ -106,7 +106,8 @@ def load_specimen_csv(path: str | Path, rig: Rig) -> SpecimenData:
     if len(rows) < 2:
         raise ValueError(f"{path}: header only, expected data rows below {header}")
     di, fi = header.index(d_col), header.index(f_col)
-    xs, fs = [], []
+    xs: list[float] = []
+    fs: list[float] = []
     for n, row in enumerate(rows[1:], start=2):
         for col, idx, out in ((d_col, di, xs), (f_col, fi, fs)):
             try:

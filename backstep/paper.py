@@ -28,6 +28,7 @@ from backstep.simulation import (
     SimulationDiverged,
     SimulationOptions,
     SimulationResult,
+    Velocity,
     simulate,
 )
 from backstep.specimen import paper_case
@@ -86,9 +87,10 @@ def _run(rig: Rig, ctrl: Any, plant: Any, noisy: bool, duration_s: float) -> Sim
     return simulate(rig, ctrl, paper_reference(rig), plant=plant, options=opts)
 
 
-def _try(label: str, fn: Callable[[], SimulationResult]) -> tuple[SimulationResult | None, str]:
+def _try(label: str, fn: Callable[..., SimulationResult], *args: Any
+         ) -> tuple[SimulationResult | None, str]:
     try:
-        return fn(), ""
+        return fn(*args), ""
     except SimulationDiverged as exc:
         return None, f"{label} diverged: {exc}"
 
@@ -115,16 +117,14 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
     for k, (label, spec, ff) in enumerate(configs, start=1):
         say(f"[{k}/{steps}] {label}: validation plant and design model")
         ctrl = BacksteppingController(spec, PAPER_GAINS, PAPER_SCHEDULE, force_feedback=ff)
-        v, note = _try(label, lambda ctrl=ctrl: _run(rig, ctrl, vplant, True, duration_s))
-        m, note_m = _try(label, lambda ctrl=ctrl, spec=spec: _run(
-            rig, ctrl, model_plant(rig, cases[1]), False, duration_s))
+        v, note = _try(label, _run, rig, ctrl, vplant, True, duration_s)
+        m, note_m = _try(label, _run, rig, ctrl, model_plant(rig, cases[1]), False, duration_s)
         runs.append(PaperRun(label, PAPER_RESULTS_V[label], v, m, note or note_m))
 
     say(f"[{len(configs) + 1}/{steps}] PI baseline tuned with python-control")
     pi = tune_pi(rig, cases[1], 1.3 / rig.sensors.displacement_V_per_m)
-    v, note = _try("PI", lambda: _run(rig, pi.controller, vplant, True, duration_s))
-    m, _ = _try("PI", lambda: _run(rig, pi.controller, model_plant(rig, cases[1]), False,
-                                   duration_s))
+    v, note = _try("PI", _run, rig, pi.controller, vplant, True, duration_s)
+    m, _ = _try("PI", _run, rig, pi.controller, model_plant(rig, cases[1]), False, duration_s)
     runs.append(PaperRun(
         f"PI baseline (kp {pi.controller.kp_V_per_m:.0f} V/m, ki {pi.controller.ki_V_per_m_s:.3g}"
         f" V/(m s))", None, v, m,
@@ -140,15 +140,16 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
          Schedule(PAPER_SCHEDULE.rho0, PAPER_SCHEDULE.duration_s, PAPER_SCHEDULE.shape, "feedback")),
     ]:
         ctrl = BacksteppingController(cases[1], PAPER_GAINS, sch)
-        res, note = _try(label, lambda ctrl=ctrl: _run(rig, ctrl, vplant, True, duration_s))
+        res, note = _try(label, _run, rig, ctrl, vplant, True, duration_s)
         schedule_runs.append((label, res, note))
 
     say(f"[{len(configs) + 3}/{steps}] velocity observer against full-state feedback")
     observer_runs = []
-    for label, vel in [("observer (measured signals only)", "observer"),
-                       ("true velocity (ideal)", "true")]:
+    velocities: list[tuple[str, Velocity]] = [("observer (measured signals only)", "observer"),
+                                              ("true velocity (ideal)", "true")]
+    for label, vel in velocities:
         ctrl = BacksteppingController(cases[1], PAPER_GAINS, PAPER_SCHEDULE, velocity=vel)
-        res, note = _try(label, lambda ctrl=ctrl: _run(rig, ctrl, vplant, True, duration_s))
+        res, note = _try(label, _run, rig, ctrl, vplant, True, duration_s)
         observer_runs.append((label, res, note))
 
     say(f"[{steps}/{steps}] figures and tables")
@@ -214,7 +215,8 @@ def results_markdown(summary: dict[str, Any]) -> str:
         "30 Hz sine between 0.8 and 1.8 V, C = (900, 1000, 1000, 1000), 5 kHz, start at rest at"
         " 0.8 V. Steady-state peak error over the final 5 periods, in displacement volts.",
         "",
-        "| case | paper (experiment) | ours, validation plant | ours, design model | RMS (validation) | max abs u | saturated |",
+        "| case | paper (experiment) | ours, validation plant | ours, design model"
+        " | RMS (validation) | max abs u | saturated |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in summary["results"]:

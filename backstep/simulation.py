@@ -472,13 +472,15 @@ class SimulationResult:
 
     def save(self, path: str | Path) -> None:
         """Arrays to ``.npz`` (no pickles), with metrics as JSON inside."""
-        np.savez_compressed(
-            path, t=self.t, x=self.x, u_cmd=self.u_cmd, u_applied=self.u_applied,
-            reference=self.reference, error_m=self.error_m, schedule=self.schedule,
-            velocity_estimate=self.velocity_estimate,
-            **({} if self.measured is None else {"measured": self.measured}),
-            info=np.array(json.dumps(self.to_dict())),
-        )
+        arrays: dict[str, np.ndarray] = {
+            "t": self.t, "x": self.x, "u_cmd": self.u_cmd, "u_applied": self.u_applied,
+            "reference": self.reference, "error_m": self.error_m, "schedule": self.schedule,
+            "velocity_estimate": self.velocity_estimate,
+            "info": np.array(json.dumps(self.to_dict())),
+        }
+        if self.measured is not None:
+            arrays["measured"] = self.measured
+        np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
 
 
 def compute_metrics(t: np.ndarray, error_m: np.ndarray, u_cmd: np.ndarray, reference: Reference,

@@ -101,7 +101,7 @@ def main() -> None:
     cycles = 2 * sum(CYCLES[k] * v for k, v in mix.items())
     print(f"machine: {platform.machine()} {platform.processor() or ''}, gcc -O2, Python "
           f"{platform.python_version()}")
-    print(f"bs_step_measured (estimator + law + guard + saturation), mean of 2e6 calls:")
+    print("bs_step_measured (estimator + law + guard + saturation), mean of 2e6 calls:")
     print(f"  C double : {results['float64']:7.1f} ns/call")
     print(f"  C float  : {results['float32']:7.1f} ns/call")
     print(f"  CasADi law Function from Python (law only, numpy in): {py_ns:8.0f} ns/call")

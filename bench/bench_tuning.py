@@ -76,9 +76,10 @@ def main() -> None:
                  for _, pr in profiles]
         g = ", ".join(f"{c:.0f}" for c in gains)
         print(f"  {name:22s} {g:34s} " + " ".join(f"{p:15.4f}" for p in peaks))
-    print(f"\nrobust NLP gains vs paper on the 30 Hz test: "
-          f"{validation_peak(rig, spec, PAPER_GAINS, PAPER_SCHEDULE, ref, x0) / validation_peak(rig, spec, nlp.gains, nlp.schedule, ref, x0):.2f}x"
-          " lower peak error (target 2x)")
+    paper = validation_peak(rig, spec, PAPER_GAINS, PAPER_SCHEDULE, ref, x0)
+    ours = validation_peak(rig, spec, nlp.gains, nlp.schedule, ref, x0)
+    print(f"\nrobust NLP gains vs paper on the 30 Hz test: {paper / ours:.2f}x lower peak error"
+          " (target 2x)")
 
 
 if __name__ == "__main__":

@@ -245,9 +245,9 @@ def build_problem(rig: Rig, specimen: SpecimenModel, reference: Reference,
     rng = np.random.default_rng(options.seed)
     s = rig.sensors
     sig = np.array([s.displacement_noise_m, s.pressure_noise_Pa, s.spool_noise, s.force_noise_N])
-    J = 0
-    us = []
-    es = []
+    J: Any = 0
+    us: list[Any] = []
+    es: list[Any] = []
     total_w = sum(sc.weight for sc in options.scenarios)
     for sc in options.scenarios:
         pp = pc.copy()
