@@ -29,7 +29,7 @@ import numpy as np
 
 from backstep.plant import plant_function
 from backstep.rig import Rig
-from backstep.simulation import PIDController
+from backstep.simulation import PIDController, rest_state
 from backstep.specimen import SpecimenModel
 
 __all__ = ["linearised_plant", "PITuning", "tune_pi"]
@@ -39,8 +39,7 @@ def linearised_plant(rig: Rig, specimen: SpecimenModel, position_m: float) -> co
     """Continuous ``StateSpace`` from u (V) to x1 (m) at rest at ``position_m``."""
     f = plant_function(specimen)
     p = rig.parameter_vector()
-    force = float(specimen.evaluate(np.array([position_m]))[0][0])
-    x0 = np.array([position_m, 0.0, force / rig.actuator.area_m2, 0.0])
+    x0 = np.array(rest_state(rig, specimen, position_m))
     x = ca.SX.sym("x", 4)
     u = ca.SX.sym("u")
     xdot = f(x, u, p)[0]

@@ -144,9 +144,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.profile:
         inputs.append(Path(args.profile))
     say = _say(args)
-    x_lo = float(reference.evaluate(np.array([0.0]))[0, 0])
-    f0 = float(specimen.evaluate(np.array([x_lo]))[0][0])
-    x0 = (x_lo, 0.0, f0 / rig.actuator.area_m2, 0.0)
+    from backstep.simulation import rest_state
+
+    x0 = rest_state(rig, specimen, float(reference.evaluate(np.array([0.0]))[0, 0]))
     horizon = min(args.duration_s, 0.25)
     if args.max_iter < 1:
         raise ValueError(f"--max-iter: expected a positive count, got {args.max_iter}")

@@ -29,6 +29,7 @@ from backstep.simulation import (
     SimulationOptions,
     SimulationResult,
     Velocity,
+    rest_state,
     simulate,
 )
 from backstep.specimen import paper_case
@@ -51,9 +52,7 @@ def paper_reference(rig: Rig) -> SineReference:
 
 def paper_initial_state(rig: Rig) -> tuple[float, float, float, float]:
     """At rest at the sine's low level (0.8 V), the pressure holding the specimen."""
-    x1 = 0.8 / rig.sensors.displacement_V_per_m
-    force = float(paper_case(1, rig).evaluate(np.array([x1]))[0][0])
-    return (x1, 0.0, force / rig.actuator.area_m2, 0.0)
+    return rest_state(rig, paper_case(1, rig), 0.8 / rig.sensors.displacement_V_per_m)
 
 
 @dataclass(frozen=True)

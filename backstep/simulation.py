@@ -63,6 +63,8 @@ __all__ = [
     "schedule_parameters",
     "velocity_observer",
     "measurement_quantisation",
+    "sensor_noise_sigma",
+    "rest_state",
     "compute_metrics",
 ]
 
@@ -226,6 +228,20 @@ def velocity_observer(rig: Rig, bandwidth_Hz: float) -> tuple[np.ndarray, np.nda
     Cm = np.array([[1.0, 0.0]])
     L = scipy.signal.place_poles(Ad.T, (Cm @ Ad).T, poles).gain_matrix.T
     return Ad, Bd.ravel(), L.ravel()
+
+
+def sensor_noise_sigma(rig: Rig) -> np.ndarray:
+    """1-sigma noise of (position m, pressure Pa, spool, force N) from the rig's sensors."""
+    s = rig.sensors
+    return np.array([s.displacement_noise_m, s.pressure_noise_Pa, s.spool_noise,
+                     s.force_noise_N])
+
+
+def rest_state(rig: Rig, specimen: SpecimenModel, position_m: float
+               ) -> tuple[float, float, float, float]:
+    """At rest at ``position_m``, the pressure holding the specimen's force (design model)."""
+    force = float(specimen.evaluate(np.array([position_m]))[0][0])
+    return (float(position_m), 0.0, force / rig.actuator.area_m2, 0.0)
 
 
 def measurement_quantisation(rig: Rig) -> np.ndarray:
@@ -545,8 +561,7 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
         if not report.feasible:
             raise InfeasibleReference(report.message)
     if options.noise:
-        s = rig.sensors
-        sig = np.array([s.displacement_noise_m, s.pressure_noise_Pa, s.spool_noise, s.force_noise_N])
+        sig = sensor_noise_sigma(rig)
         noise = sig[:, None] * np.random.default_rng(options.seed).standard_normal((4, n))
     else:
         noise = np.zeros((4, n))

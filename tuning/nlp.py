@@ -49,6 +49,7 @@ from backstep.simulation import (
     closed_loop_step_function,
     initial_controller_state,
     rollout_function,
+    sensor_noise_sigma,
     simulate,
 )
 from backstep.specimen import ScaledSpecimen, SpecimenModel
@@ -243,8 +244,7 @@ def build_problem(rig: Rig, specimen: SpecimenModel, reference: Reference,
     pc = rig.parameter_vector()
     weights = np.where(window, 1.0, 0.1) / max(window.sum(), 1)
     rng = np.random.default_rng(options.seed)
-    s = rig.sensors
-    sig = np.array([s.displacement_noise_m, s.pressure_noise_Pa, s.spool_noise, s.force_noise_N])
+    sig = sensor_noise_sigma(rig)
     J: Any = 0
     us: list[Any] = []
     es: list[Any] = []
