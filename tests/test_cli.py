@@ -55,6 +55,7 @@ def test_law_prints_the_derived_law(capsys):
     ("rubber_mm_N.csv", "pwl", ["--low", "0.8", "--high", "2.2", "--units", "mm",
                                 "--freq-hz", "20"]),
     ("cyclic_hysteresis.csv", "spline", []),
+    ("case1_volts.csv", "linear", ["--force-feedback"]),
 ])
 def test_fit_tune_simulate_export_workflow(capsys, data, tmp_path, csv, model, extra):
     spec = tmp_path / "spec.json"
@@ -69,7 +70,8 @@ def test_fit_tune_simulate_export_workflow(capsys, data, tmp_path, csv, model, e
     assert "IPOPT iteration" in err  # progress on stderr
     d = json.loads(design.read_text())
     assert d["schema"] == "backstep.design/1" and d["specimen"]["kind"] in (
-        "polynomial", "piecewise_linear", "bspline")
+        "polynomial", "piecewise_linear", "bspline", "linear")
+    assert d["force_feedback"] == ("--force-feedback" in extra)
     assert d["predicted"]["max_abs_u_V"] <= d["u_max_V"]
     metrics = tmp_path / "m.json"
     code, out, _ = run(capsys, "simulate", str(design), "--plant", "validation",
