@@ -18,7 +18,7 @@ from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["compiled", "compiled_map", "cache_dir"]
+__all__ = ["compiled", "compiled_map", "cache_dir", "shared_library"]
 
 
 def cache_dir() -> Path:
@@ -54,32 +54,36 @@ def compiled_map(f: ca.Function, n: int) -> ca.Function:
     return _LOADED[key][1]
 
 
-def _compile(f: ca.Function, flags: tuple[str, ...]) -> ca.Function:
+def shared_library(source: Path, name: str, flags: tuple[str, ...]) -> Path | None:
+    """Compile a C file into the cache (keyed by its content and flags); None without gcc
+    or when gcc fails (a warning says why)."""
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None:
-        warnings.warn("no C compiler found: running in CasADi's virtual machine", stacklevel=2)
-        return f
+        warnings.warn("no C compiler found: running in CasADi's virtual machine", stacklevel=3)
+        return None
+    key = hashlib.sha256(source.read_bytes() + " ".join(flags).encode()).hexdigest()[:20]
+    so = cache_dir() / f"{name}_{key}.so"
+    if so.exists():
+        return so
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp_so = Path(tmp) / "out.so"
+        proc = subprocess.run([cc, *flags, "-shared", "-fPIC", str(source), "-o", str(tmp_so),
+                               "-lm"], capture_output=True, text=True)
+        if proc.returncode != 0:
+            warnings.warn(f"compiling {name} failed, using the VM: {proc.stderr[:500]}",
+                          stacklevel=3)
+            return None
+        # Atomic publish: concurrent processes never load a half-written library.
+        partial = so.with_suffix(f".{os.getpid()}.tmp")
+        shutil.copyfile(tmp_so, partial)
+        os.replace(partial, so)
+    return so
+
+
+def _compile(f: ca.Function, flags: tuple[str, ...]) -> ca.Function:
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{f.name()}.c", {"with_header": False})
         cg.add(f)
         cg.generate(tmp + "/")
-        source = (Path(tmp) / f"{f.name()}.c").read_bytes()
-        key = hashlib.sha256(source + " ".join(flags).encode()).hexdigest()[:20]
-        so = cache_dir() / f"{f.name()}_{key}.so"
-        if not so.exists():
-            tmp_so = Path(tmp) / "out.so"
-            proc = subprocess.run(
-                [cc, *flags, "-shared", "-fPIC", str(Path(tmp) / f"{f.name()}.c"), "-o",
-                 str(tmp_so), "-lm"],
-                capture_output=True,
-                text=True,
-            )
-            if proc.returncode != 0:
-                warnings.warn(f"compiling {f.name()} failed, using the VM: {proc.stderr[:500]}",
-                              stacklevel=2)
-                return f
-            # Atomic publish: concurrent processes never load a half-written library.
-            partial = so.with_suffix(f".{os.getpid()}.tmp")
-            shutil.copyfile(tmp_so, partial)
-            os.replace(partial, so)
-    return ca.external(f.name(), str(so))
+        so = shared_library(Path(tmp) / f"{f.name()}.c", f.name(), flags)
+    return f if so is None else ca.external(f.name(), str(so))

@@ -7,6 +7,7 @@ the paper's 30 Hz test and on a second profile (a 5 Hz trapezoid, block loading)
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 import time
 
@@ -48,6 +49,11 @@ def main() -> None:
     t0 = time.perf_counter()
     nlp = tune(rig, spec, ref, robust, initial_state=x0)
     t_nlp = time.perf_counter() - t0
+    compiled_times = []
+    for _ in range(2):  # cold (gcc -O0 of the NLP), then warm (the library from the cache)
+        t0 = time.perf_counter()
+        comp = tune(rig, spec, ref, dataclasses.replace(robust, compile="O0"), initial_state=x0)
+        compiled_times.append(time.perf_counter() - t0)
     nominal = tune(rig, spec, ref, TuningOptions(), initial_state=x0)
     prob = build_problem(rig, spec, ref, robust, initial_state=x0)
     nm = nelder_mead(prob, max_evaluations=1500)
@@ -57,9 +63,12 @@ def main() -> None:
     print("tuning the paper rig, 30 Hz 0.8-1.8 V sine, 6 robust scenarios x 1,250 samples")
     print(f"  IPOPT (this NLP)   : {t_nlp:6.1f} s wall (build + solve + re-simulation),"
           f" {nlp.iterations} iterations, objective {nlp.objective:.4e} V^2, {nlp.status}")
+    print(f"  IPOPT, NLP compiled: {compiled_times[0]:6.1f} s cold (gcc -O0 of the NLP),"
+          f" {compiled_times[1]:.1f} s warm (cached library), objective {comp.objective:.4e} V^2")
     print(f"  Nelder-Mead (scipy): {nm.wall_time_s:6.1f} s wall, {nm.evaluations} evaluations,"
           f" objective {nm.objective:.4e} V^2, converged={nm.converged}")
-    print(f"  ratio NM/IPOPT: time {nm.wall_time_s / t_nlp:.2f}x, objective"
+    print(f"  ratio NM/IPOPT: time {nm.wall_time_s / t_nlp:.2f}x (VM),"
+          f" {nm.wall_time_s / compiled_times[1]:.2f}x (compiled, warm); objective"
           f" {nm.objective / nlp.objective:.3f}x")
     designs = [
         ("paper (hand-picked)", PAPER_GAINS, PAPER_SCHEDULE),

@@ -109,3 +109,12 @@ def test_derivative_free_baseline_runs_on_the_same_problem(rig, case1, ref):
     res = nelder_mead(prob, max_evaluations=150)
     assert res.evaluations <= 160
     assert res.objective <= float(prob.objective(prob.theta0))
+
+
+def test_compiled_nlp_gives_the_same_optimum(rig, case1, ref):
+    opts = TuningOptions(duration_s=0.06)
+    x0 = paper_initial_state(rig)
+    vm = tune(rig, case1, ref, opts, initial_state=x0)
+    comp = tune(rig, case1, ref, dataclasses.replace(opts, compile="O0"), initial_state=x0)
+    np.testing.assert_allclose(comp.gains, vm.gains, rtol=1e-6)
+    assert comp.status == vm.status

@@ -139,6 +139,7 @@ class TuningOptions:
     acceptable_tol: float = 1e-3
     seed: int = 0
     u_margin: float = 0.98
+    compile: Literal["none", "O0", "O1"] = "none"
     ipopt_options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -152,6 +153,8 @@ class TuningOptions:
             raise ValueError("TuningOptions.hessian must be 'limited-memory' or 'exact'")
         if not 0 < self.u_margin <= 1:
             raise ValueError("TuningOptions.u_margin must be in (0, 1]")
+        if self.compile not in ("none", "O0", "O1"):
+            raise ValueError("TuningOptions.compile must be 'none', 'O0' or 'O1'")
 
 
 @dataclass(frozen=True)
@@ -375,6 +378,8 @@ def tune(rig: Rig, specimen: SpecimenModel, reference: Reference,
         printer = _IterationPrinter(x.shape[0], g.shape[0], say, n_u=n_u)
         nlp_opts["iteration_callback"] = printer
     solver = ca.nlpsol("tuning", "ipopt", {"x": x, "f": objective, "g": g}, nlp_opts)
+    if options.compile != "none":
+        solver = _compiled_solver(solver, nlp_opts, options.compile, say)
     x0 = prob.theta0
     lbx, ubx = prob.lbx, prob.ubx
     if options.objective == "peak":
@@ -431,6 +436,31 @@ def tune(rig: Rig, specimen: SpecimenModel, reference: Reference,
         scenarios=tuple(sc.name for sc in options.scenarios),
         stats=_plain(stats),
     )
+
+
+def _compiled_solver(solver: ca.Function, nlp_opts: dict[str, Any], level: str,
+                     say: Callable[[str], None]) -> ca.Function:
+    """The same NLP with its functions as compiled C, cached by the generated source.
+
+    Measured on the paper rig (6 scenarios): the generated C is 7 MB; gcc -O0 takes ~10 s
+    and solves in ~4 s, -O1 ~45 s and ~2 s, against ~8.5 s in the VM. Worth it when the
+    same problem is solved again (the library is reused from the cache).
+    """
+    import contextlib
+    import tempfile
+    from pathlib import Path
+
+    from backstep.compile import shared_library
+
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "tuning_nlp.c"
+        with contextlib.chdir(tmp):  # generate_dependencies writes to the working folder
+            solver.generate_dependencies(src.name)
+        say(f"compiling the NLP with gcc -{level} (cached once built)")
+        so = shared_library(src, "tuning_nlp", (f"-{level}",))
+    if so is None:
+        return solver
+    return ca.nlpsol("tuning", "ipopt", str(so), nlp_opts)
 
 
 class _IterationPrinter(ca.Callback):
