@@ -3,6 +3,24 @@
 SI units throughout. Validated on load: every missing key, wrong type or non-positive
 value raises ``ValueError`` naming the file and the field. The schema is documented in
 ``docs/design-file.md``.
+
+Examples
+--------
+>>> from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
+>>> from backstep.rig import paper_rig
+>>> from backstep.specimen import paper_case
+>>> rig = paper_rig()
+>>> d = Design(rig, paper_case(1, rig), paper_reference(rig), PAPER_GAINS, PAPER_SCHEDULE,
+...            paper_initial_state(rig))
+>>> again = design_from_dict(d.to_dict())
+>>> again.gains == d.gains and design_hash(again) == design_hash(d)
+True
+>>> bad = d.to_dict()
+>>> bad["gains"]["C3"] = 0
+>>> design_from_dict(bad)
+Traceback (most recent call last):
+...
+ValueError: gains.C3: expected a positive number, got 0
 """
 
 from __future__ import annotations

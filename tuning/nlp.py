@@ -24,6 +24,19 @@ The problem, single shooting through the sampled-data closed loop of
 
 Gradients are exact (CasADi AD through the rollout); IPOPT uses a limited-memory
 Hessian by default (``hessian="exact"`` is available).
+
+Examples
+--------
+>>> from backstep.paper import paper_initial_state, paper_reference
+>>> from backstep.rig import paper_rig
+>>> from backstep.specimen import paper_case
+>>> rig = paper_rig()
+>>> res = tune(rig, paper_case(1, rig), paper_reference(rig), TuningOptions(duration_s=0.1),
+...            initial_state=paper_initial_state(rig))
+>>> res.status, res.objective < res.objective_start
+('Solve_Succeeded', True)
+>>> bool(max(abs(res.resimulation.u_cmd)) <= rig.limits.u_max_V)
+True
 """
 
 from __future__ import annotations
