@@ -12,7 +12,7 @@ import argparse
 import functools
 import sys
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -93,8 +93,15 @@ def cmd_law(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors as one line on stderr (exit 2), like every other error."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="backstep",
         description="Nonlinear backstepping control of electrohydraulic material testing machines.",
     )
@@ -103,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     verbosity.add_argument("--quiet", action="store_true", help="no progress output")
     verbosity.add_argument("--verbose", action="store_true", help="more detail (solver logs)")
     # The same flags after the subcommand (SUPPRESS: they do not reset the global ones).
-    common = argparse.ArgumentParser(add_help=False)
+    common = _Parser(add_help=False)
     common_v = common.add_mutually_exclusive_group()
     common_v.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS,
                           help="no progress output")

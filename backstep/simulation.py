@@ -663,7 +663,8 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
 
 def simulate_cvodes(rig: Rig, controller: Controller, reference: Reference,
                     plant: PlantModel | None = None, options: SimulationOptions | None = None,
-                    *, abstol: float = 1e-10, reltol: float = 1e-10) -> SimulationResult:
+                    *, abstol: float = 1e-10, reltol: float = 1e-10,
+                    max_num_steps: int = 100000) -> SimulationResult:
     """The same closed loop with cvodes over each hold interval (accuracy reference).
 
     States are scaled by the plant's ``state_scale`` inside the integrator; the
@@ -679,7 +680,7 @@ def simulate_cvodes(rig: Rig, controller: Controller, reference: Reference,
     scale = ca.DM(plant.state_scale)
     ode = plant.rhs(xs * scale, u, p)[0] / scale
     integ = ca.integrator("cvodes_hold", "cvodes", {"x": xs, "u": u, "p": p, "ode": ode}, 0.0, T,
-                          {"abstol": abstol, "reltol": reltol, "max_num_steps": 100000})
+                          {"abstol": abstol, "reltol": reltol, "max_num_steps": max_num_steps})
     ctrl = controller_step_function(controller, rig)
     meas = ca.Function("meas", [xs, p], plant.rhs(xs, 0, p)[1:])
     q = measurement_quantisation(rig)

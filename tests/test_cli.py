@@ -239,3 +239,14 @@ def test_reproduce_paper_rejects_a_file_as_output(capsys, tmp_path):
     code, _, err = run(capsys, "reproduce-paper", "-o", str(f))
     assert_clean_error(code, err, "not a directory")
     assert Path(f).read_text() == "x"
+
+
+@pytest.mark.parametrize("argv", [["tune", "--specimen", "x.json", "-o", "d.json", "--freq-hz", "abc"],
+                                  ["export-c", "d.json", "-o", "c", "--precision", "float16"],
+                                  ["fit"], ["nonsense"]])
+def test_usage_errors_are_one_line_too(capsys, argv):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2
+    assert len(err.strip().splitlines()) == 1 and "error:" in err

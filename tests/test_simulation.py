@@ -10,6 +10,7 @@ import pytest
 from backstep.reference import InfeasibleReference, SineReference
 from backstep.simulation import (
     BacksteppingController,
+    IntegratorFailure,
     PIDController,
     Schedule,
     SimulationDiverged,
@@ -211,3 +212,9 @@ def test_symbolic_schedule_matches_numeric():
         ts = ca.SX.sym("t")
         f = ca.Function("rho", [ts], [schedule_expression(ts, schedule_parameters(sch))])
         np.testing.assert_allclose(np.asarray(f(t.reshape(1, -1))), sch.factors(t), rtol=1e-14)
+
+
+def test_cvodes_failure_is_reported_not_returned(rig, ctrl):
+    with pytest.raises(IntegratorFailure, match="cvodes failed at t = 0 s"):
+        simulate_cvodes(rig, ctrl, REF, options=SimulationOptions(duration_s=0.01, initial_state=X0),
+                        max_num_steps=2)
