@@ -188,7 +188,7 @@ class SweptSineReference(_AnalyticReference):
         }
 
 
-ProfileKind = Literal["ramp_hold", "triangle", "trapezoid", "profile"]
+ProfileKind = Literal["ramp_hold", "triangle", "trapezoid", "profile"]  # FilteredProfile.kind
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ from backstep.rig import (
     PARAMETER_NAMES,
     Actuator,
     Fluid,
+    GPM_m3_per_s,
     Limits,
     Rig,
     Sensors,
@@ -33,6 +34,10 @@ def test_paper_rig_reproduces_stated_numbers(rig):
     # The paper's 0.8-1.8 V sine lies inside the stroke.
     assert 1.8 / rig.sensors.displacement_V_per_m < rig.actuator.stroke_m / 2
     assert set(rig.notes) >= {"mass_kg", "bulk_modulus_Pa", "displacement_V_per_m"}
+    # The 7.5 gpm rating (at 1,000 psi valve drop) scaled to the 3,000 psi supply agrees
+    # with the stated 2.34 m/s: the chosen flow gain is consistent with both.
+    rated = 7.5 * GPM_m3_per_s * np.sqrt(rig.supply_pressure_Pa / (1000 * 6894.757))
+    assert rig.valve.flow_gain_m3_per_s == pytest.approx(rated, rel=0.05)
 
 
 @pytest.mark.parametrize(

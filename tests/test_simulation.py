@@ -218,3 +218,14 @@ def test_cvodes_failure_is_reported_not_returned(rig, ctrl):
     with pytest.raises(IntegratorFailure, match="cvodes failed at t = 0 s"):
         simulate_cvodes(rig, ctrl, REF, options=SimulationOptions(duration_s=0.01, initial_state=X0),
                         max_num_steps=2)
+
+
+def test_result_saves_arrays_without_pickles(rig, ctrl, tmp_path):
+    import json
+
+    res = simulate(rig, ctrl, REF, options=SimulationOptions(duration_s=0.02, noise=True))
+    res.save(tmp_path / "run.npz")
+    data = np.load(tmp_path / "run.npz", allow_pickle=False)
+    np.testing.assert_array_equal(data["u_cmd"], res.u_cmd)
+    assert data["measured"].shape == (4, res.t.size)
+    assert json.loads(str(data["info"]))["metrics"]["max_abs_u_V"] == res.metrics.max_abs_u_V
