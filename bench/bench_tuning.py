@@ -85,10 +85,23 @@ def main() -> None:
                  for _, pr in profiles]
         g = ", ".join(f"{c:.0f}" for c in gains)
         print(f"  {name:22s} {g:34s} " + " ".join(f"{p:15.4f}" for p in peaks))
+    # An oracle no rig allows: Nelder-Mead on the noisy validation-plant metric itself. It
+    # shows what a direct search over the four gains reaches on this plant (a local search:
+    # an estimate of the ceiling, not a proof).
+    import scipy.optimize
+
+    z0 = np.log(np.asarray(PAPER_GAINS) / 1000.0)
+    oracle = scipy.optimize.minimize(
+        lambda z: validation_peak(rig, spec, 1000.0 * np.exp(z), PAPER_SCHEDULE, ref, x0),
+        z0, method="Nelder-Mead",
+        options={"maxfev": 200, "xatol": 1e-2, "fatol": 1e-4,
+                 "initial_simplex": np.vstack([z0, z0 + 0.35 * np.eye(4)])})
+    print(f"  {'oracle (NM on validation)':22s} "
+          f"{', '.join(f'{c:.0f}' for c in 1000.0 * np.exp(oracle.x)):34s} {oracle.fun:15.4f}")
     paper = validation_peak(rig, spec, PAPER_GAINS, PAPER_SCHEDULE, ref, x0)
     ours = validation_peak(rig, spec, nlp.gains, nlp.schedule, ref, x0)
     print(f"\nrobust NLP gains vs paper on the 30 Hz test: {paper / ours:.2f}x lower peak error"
-          " (target 2x)")
+          f" (target 2x; the oracle reaches {paper / oracle.fun:.2f}x)")
 
 
 if __name__ == "__main__":
