@@ -327,6 +327,7 @@ def report_table(results: list[FitResult], chosen: str | None = None) -> str:
 def specimen_file(model: SpecimenModel, source: str, units_note: str = "") -> dict[str, Any]:
     """The JSON document ``backstep fit`` writes."""
     from backstep import __version__
+    from backstep.io import SPECIMEN_SCHEMA
 
-    return {"schema": "backstep.specimen/1", "specimen": model.to_dict(), "source": source,
+    return {"schema": SPECIMEN_SCHEMA, "specimen": model.to_dict(), "source": source,
             "toolkit": f"backstep {__version__}", **({"note": units_note} if units_note else {})}
