@@ -202,14 +202,8 @@ def derive_backstepping(
 
 
 def _error_matrix_sx(C: ca.SX) -> ca.SX:
-    n = C.numel()
-    A = ca.SX.zeros(n, n)
-    for i in range(n):
-        A[i, i] = -C[i]
-        if i + 1 < n:
-            A[i, i + 1] = 1
-            A[i + 1, i] = -1
-    return A
+    # Eq. 29 with symbolic gains: the off-diagonal part from error_matrix at C = 0.
+    return ca.diag(-C) + ca.DM(error_matrix(np.zeros(C.numel())))
 
 
 def _check_strict_feedback(f: ca.SX, x: ca.SX, u: ca.SX) -> None:

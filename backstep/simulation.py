@@ -65,6 +65,7 @@ __all__ = [
     "measurement_quantisation",
     "sensor_noise_sigma",
     "rest_state",
+    "plant_rest_state",
     "compute_metrics",
 ]
 
@@ -532,9 +533,9 @@ def _rollout(plant: PlantModel, controller: Controller, rig: Rig, substeps: int,
     return compiled(roll) if use_compiled else roll
 
 
-def _default_initial_state(plant: PlantModel, yr0: np.ndarray) -> np.ndarray:
-    # At rest at the reference's start, the pressure holding the specimen force.
-    x = plant.initial_state(np.array([yr0[0], 0.0, 0.0, 0.0]))
+def plant_rest_state(plant: PlantModel, position_m: float) -> np.ndarray:
+    """The plant at rest at ``position_m``, its pressure holding its own specimen force."""
+    x = plant.initial_state(np.array([position_m, 0.0, 0.0, 0.0]))
     force = float(plant.rhs(x, 0, plant.parameters)[1][3])
     area = float(plant.parameters[2])
     x[2] = force / area
@@ -566,7 +567,7 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
     else:
         noise = np.zeros((4, n))
     if options.initial_state is None:
-        xp0 = _default_initial_state(plant, yr[:, 0])
+        xp0 = plant_rest_state(plant, yr[0, 0])
     else:
         xp0 = plant.initial_state(np.asarray(options.initial_state))
     return plant, t, yr, noise, xp0

@@ -61,6 +61,7 @@ from backstep.simulation import (
     SimulationResult,
     closed_loop_step_function,
     initial_controller_state,
+    plant_rest_state,
     rollout_function,
     sensor_noise_sigma,
     simulate,
@@ -282,8 +283,7 @@ def build_problem(rig: Rig, specimen: SpecimenModel, reference: Reference,
         roll = rollout_function(step, n, f"tuning_rollout_{len(us)}")
         ppl = plant.parameters
         if initial_state is None:
-            x0 = plant.initial_state(np.array([yr[0, 0], 0.0, 0.0, 0.0]))
-            x0[2] = float(plant.rhs(x0, 0, ppl)[1][3]) / pp[2]
+            x0 = plant_rest_state(plant, yr[0, 0])
         else:
             x0 = plant.initial_state(np.asarray(initial_state, dtype=float))
         y0 = np.asarray(plant.rhs(x0, 0, ppl)[1]).ravel()
