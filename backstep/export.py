@@ -48,7 +48,7 @@ from backstep.simulation import (
     simulate,
 )
 
-__all__ = ["ExportedCode", "export_c", "register_cli", "FLOAT32_BOUND_FACTOR"]
+__all__ = ["ExportedCode", "export_c", "FLOAT32_BOUND_FACTOR"]
 
 Precision = Literal["float32", "float64"]
 FLOAT32_BOUND_FACTOR = 64.0
@@ -640,35 +640,3 @@ def export_c(design: Design, folder: str | Path, *, precision: Precision = "floa
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
         files = tuple(manifest["files"]) + ("manifest.json",)
     return ExportedCode(out_path, prefix, precision, files, manifest)
-
-
-def cmd_export_c(args: Any) -> int:
-    from backstep.design import load_design
-
-    design = load_design(args.design)
-    out = Path(args.output)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"-o {out}: exists and is not a directory")
-    exp = export_c(design, out, precision=args.precision, prefix=args.prefix)
-    if not args.quiet:
-        m = exp.manifest
-        sa = m["static_analysis"]
-        print(f"wrote {len(exp.files)} files to {out} ({args.precision}, prefix {args.prefix}):"
-              f" {', '.join(exp.files)}")
-        print(f"operation counts: {m['operation_counts']}")
-        if sa.get("available"):
-            misra = sa.get("misra", {})
-            print(f"cppcheck: {sa['cppcheck']['findings']} finding(s); MISRA add-on:"
-                  f" {misra.get('findings', 'n/a')} finding(s) (reported, not claimed compliant)")
-        print(f"build and self-check: make -C {out} check")
-    return 0
-
-
-def register_cli(sub: Any) -> None:
-    p = sub.add_parser("export-c", help="export the design's controller as C99 for a DSP")
-    p.add_argument("design", metavar="DESIGN.json")
-    p.add_argument("-o", "--output", required=True, metavar="DIR")
-    p.add_argument("--precision", choices=("float32", "float64"), default="float64")
-    p.add_argument("--prefix", default="bs", help="C identifier prefix (default bs)")
-    p.set_defaults(func=cmd_export_c)
-

@@ -35,6 +35,7 @@ __all__ = [
     "Rig",
     "paper_rig",
     "PARAMETER_NAMES",
+    "RIG_PARAMETERS",
     "coefficients",
 ]
 
@@ -55,6 +56,28 @@ PARAMETER_NAMES: tuple[str, ...] = (
 )
 
 
+#: Every named rig parameter a model can read: name -> (section, attribute, unit, meaning).
+#: Design models, scenarios, identification and the design file address parameters by
+#: these names (one place; no positional patching of vectors elsewhere).
+RIG_PARAMETERS: dict[str, tuple[str, str, str, str]] = {
+    "mass_kg": ("actuator", "mass_kg", "kg", "moving mass M"),
+    "damping_N_s_per_m": ("actuator", "damping_N_s_per_m", "N s/m", "viscous damping b"),
+    "area_m2": ("actuator", "area_m2", "m^2", "ram area A"),
+    "total_volume_m3": ("actuator", "total_volume_m3", "m^3", "total actuator volume V_t"),
+    "bulk_modulus_Pa": ("fluid", "bulk_modulus_Pa", "Pa", "effective bulk modulus beta_e"),
+    "flow_gain_m3_per_s": ("valve", "flow_gain_m3_per_s", "m^3/s", "no-load flow at full opening K'"),
+    "valve_time_constant_s": ("valve", "time_constant_s", "s", "first-order valve time constant tau"),
+    "valve_gain_per_V": ("valve", "amplifier_gain_per_V", "1/V", "spool per volt K"),
+    "supply_pressure_Pa": ("fluid", "supply_pressure_Pa", "Pa", "supply pressure P_s"),
+    "leakage_m3_per_s_Pa": ("actuator", "leakage_m3_per_s_Pa", "m^3/(s Pa)",
+                            "cross-piston leakage coefficient C_L"),
+    "coulomb_friction_N": ("actuator", "coulomb_friction_N", "N", "Coulomb seal friction F_c"),
+    "valve_natural_frequency_Hz": ("valve", "true_natural_frequency_Hz", "Hz",
+                                   "second-order valve natural frequency"),
+    "valve_damping_ratio": ("valve", "true_damping_ratio", "1", "second-order valve damping"),
+}
+
+
 def _positive(obj: Any, *names: str) -> None:
     for name in names:
         value = getattr(obj, name)
@@ -73,19 +96,32 @@ def _non_negative(obj: Any, *names: str) -> None:
             )
 
 
+def _optional_non_negative(obj: Any, *names: str) -> None:
+    for name in names:
+        if getattr(obj, name) is not None:
+            _non_negative(obj, name)
+
+
 @dataclass(frozen=True)
 class Actuator:
-    """Double-acting equal-area cylinder with its moving mass (Eq. 1: M, b, A, V_t)."""
+    """Double-acting equal-area cylinder with its moving mass (Eq. 1: M, b, A, V_t).
+
+    ``coulomb_friction_N`` and ``leakage_m3_per_s_Pa`` are None when unknown (a rig file
+    that does not give them): the design models that need them are then not available.
+    """
 
     mass_kg: float
     damping_N_s_per_m: float
     area_m2: float
     total_volume_m3: float
     stroke_m: float
+    coulomb_friction_N: float | None = None
+    leakage_m3_per_s_Pa: float | None = None
 
     def __post_init__(self) -> None:
         _positive(self, "mass_kg", "area_m2", "total_volume_m3", "stroke_m")
         _non_negative(self, "damping_N_s_per_m")
+        _optional_non_negative(self, "coulomb_friction_N", "leakage_m3_per_s_Pa")
 
 
 @dataclass(frozen=True)
@@ -163,7 +199,13 @@ class Limits:
 
 @dataclass(frozen=True)
 class Rig:
-    """A complete servo-hydraulic test rig."""
+    """A complete servo-hydraulic test rig.
+
+    ``standard_errors`` holds, for identified rigs, the 1-sigma standard error of each
+    parameter in SI (keys from :data:`RIG_PARAMETERS`); robust tuning and Monte-Carlo
+    verification draw their scenarios from it when present. ``notes`` records where
+    each value came from. Neither takes part in equality or hashing.
+    """
 
     actuator: Actuator
     valve: Servovalve
@@ -172,6 +214,36 @@ class Rig:
     limits: Limits
     name: str = "custom"
     notes: dict[str, str] = field(default_factory=dict, compare=False)
+    standard_errors: dict[str, float] = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        for key, value in self.standard_errors.items():
+            if key not in RIG_PARAMETERS:
+                raise ValueError(f"rig.standard_errors: unknown parameter {key!r}; allowed:"
+                                 f" {', '.join(RIG_PARAMETERS)}")
+            if isinstance(value, bool) or not isinstance(value, int | float) \
+                    or not math.isfinite(value) or value < 0:
+                raise ValueError(f"rig.standard_errors.{key} must be a non-negative finite"
+                                 f" number, got {value!r}")
+
+    def value(self, name: str) -> float | None:
+        """The parameter ``name`` (a key of :data:`RIG_PARAMETERS`) in SI, None if unknown."""
+        if name not in RIG_PARAMETERS:
+            raise ValueError(f"unknown rig parameter {name!r}; allowed: {', '.join(RIG_PARAMETERS)}")
+        section, attr = RIG_PARAMETERS[name][:2]
+        value = getattr(getattr(self, section), attr)
+        return None if value is None else float(value)
+
+    def values(self, names: tuple[str, ...]) -> np.ndarray:
+        """Parameters by name, as a vector; ValueError naming the first unknown one."""
+        out = []
+        for n in names:
+            v = self.value(n)
+            if v is None:
+                raise ValueError(f"rig '{self.name}': {n} ({RIG_PARAMETERS[n][3]}) is not given;"
+                                 f" add it to the rig file (or identify it)")
+            out.append(v)
+        return np.array(out, dtype=float)
 
     @property
     def supply_pressure_Pa(self) -> float:
@@ -209,57 +281,63 @@ class Rig:
         )
 
     def with_parameters(self, **changes: float) -> Rig:
-        """A copy with some plant parameters (named as in PARAMETER_NAMES) changed."""
-        act = {
-            "mass_kg": "mass_kg",
-            "damping_N_s_per_m": "damping_N_s_per_m",
-            "area_m2": "area_m2",
-            "total_volume_m3": "total_volume_m3",
-        }
-        valve = {
-            "flow_gain_m3_per_s": "flow_gain_m3_per_s",
-            "valve_time_constant_s": "time_constant_s",
-            "valve_gain_per_V": "amplifier_gain_per_V",
-        }
-        a_kw = {act[k]: v for k, v in changes.items() if k in act}
-        v_kw = {valve[k]: v for k, v in changes.items() if k in valve}
-        f_kw = {"bulk_modulus_Pa": changes["bulk_modulus_Pa"]} if "bulk_modulus_Pa" in changes else {}
-        unknown = set(changes) - set(act) - set(valve) - {"bulk_modulus_Pa"}
+        """A copy with some parameters (named as in :data:`RIG_PARAMETERS`) changed."""
+        unknown = set(changes) - set(RIG_PARAMETERS)
         if unknown:
-            raise ValueError(f"unknown plant parameter(s) {sorted(unknown)}; allowed: {PARAMETER_NAMES}")
+            raise ValueError(f"unknown plant parameter(s) {sorted(unknown)}; allowed:"
+                             f" {', '.join(RIG_PARAMETERS)}")
+        by_section: dict[str, dict[str, float]] = {}
+        for name, v in changes.items():
+            section, attr = RIG_PARAMETERS[name][:2]
+            by_section.setdefault(section, {})[attr] = v
         return dataclasses.replace(
-            self,
-            actuator=dataclasses.replace(self.actuator, **a_kw),
-            valve=dataclasses.replace(self.valve, **v_kw),
-            fluid=dataclasses.replace(self.fluid, **f_kw),
-        )
+            self, **{sec: dataclasses.replace(getattr(self, sec), **kw)
+                     for sec, kw in by_section.items()})
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        """Sections as a RIG.toml holds them (unknown optional values left out)."""
+        def plain(obj: Any) -> dict[str, Any]:
+            return {k: v for k, v in dataclasses.asdict(obj).items() if v is not None}
+
+        out: dict[str, Any] = {
             "name": self.name,
-            "actuator": dataclasses.asdict(self.actuator),
-            "valve": dataclasses.asdict(self.valve),
-            "fluid": dataclasses.asdict(self.fluid),
-            "sensors": dataclasses.asdict(self.sensors),
-            "limits": dataclasses.asdict(self.limits),
+            "actuator": plain(self.actuator),
+            "valve": plain(self.valve),
+            "fluid": plain(self.fluid),
+            "sensors": plain(self.sensors),
+            "limits": plain(self.limits),
         }
+        if self.standard_errors:
+            out["standard_errors"] = dict(self.standard_errors)
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Rig:
         """Build a rig from :meth:`to_dict` output (e.g. a RIG.toml). Raises ValueError."""
-        try:
-            return cls(
-                actuator=Actuator(**data["actuator"]),
-                valve=Servovalve(**data["valve"]),
-                fluid=Fluid(**data["fluid"]),
-                sensors=Sensors(**data["sensors"]),
-                limits=Limits(**data["limits"]),
-                name=str(data.get("name", "custom")),
-            )
-        except KeyError as exc:
-            raise ValueError(f"rig: missing section {exc.args[0]!r}") from None
-        except TypeError as exc:
-            raise ValueError(f"rig: {exc}") from None
+        sections = {"actuator": Actuator, "valve": Servovalve, "fluid": Fluid,
+                    "sensors": Sensors, "limits": Limits}
+        built: dict[str, Any] = {}
+        for key, klass in sections.items():
+            if key not in data:
+                raise ValueError(f"rig: missing section {key!r}")
+            if not isinstance(data[key], dict):
+                raise ValueError(f"rig: section {key!r} must be a table of values")
+            allowed = {f.name for f in dataclasses.fields(klass)}
+            extra = set(data[key]) - allowed
+            if extra:
+                raise ValueError(f"rig: {key}.{sorted(extra)[0]}: unknown field; allowed:"
+                                 f" {', '.join(sorted(allowed))}")
+            try:
+                built[key] = klass(**data[key])
+            except TypeError as exc:
+                raise ValueError(f"rig: {key}: {exc}") from None
+        errors = data.get("standard_errors", {})
+        if not isinstance(errors, dict):
+            raise ValueError("rig: section 'standard_errors' must be a table of values")
+        notes = data.get("notes", {})
+        return cls(**built, name=str(data.get("name", "custom")),
+                   notes={str(k): str(v) for k, v in notes.items()} if isinstance(notes, dict)
+                   else {}, standard_errors=dict(errors))
 
 
 def coefficients(p: Any) -> dict[str, Any]:
@@ -338,6 +416,13 @@ def paper_rig() -> Rig:
             "chosen: 1 um laser noise, 20 kPa pressure, 0.2 % spool, 1 N force (1 sigma),"
             " 12-bit ADC over +-10 V (4.9 mV steps)"
         ),
+        "coulomb_friction_N": (
+            "chosen: 5 N seal friction, 0.6 % of the specimen's 800 N (a low-friction"
+            " servo-actuator with hydrostatic bearings)"
+        ),
+        "leakage_m3_per_s_Pa": (
+            "chosen: 2e-13 m^3/(s Pa) across the piston, 4 cm^3/s at 20 MPa (0.5 % of K')"
+        ),
     }
     return Rig(
         actuator=Actuator(
@@ -346,6 +431,8 @@ def paper_rig() -> Rig:
             area_m2=area,
             total_volume_m3=5.0e-5,
             stroke_m=2.0 * INCH_m,
+            coulomb_friction_N=5.0,
+            leakage_m3_per_s_Pa=2.0e-13,
         ),
         valve=Servovalve(
             flow_gain_m3_per_s=area * v_max,

@@ -43,7 +43,12 @@ from backstep.law import BacksteppingLaw, hydraulic_law, scheduled_control
 from backstep.reference import InfeasibleReference, Reference, check_feasibility
 from backstep.rig import Rig
 from backstep.specimen import SpecimenModel
-from backstep.validation import PlantModel, model_plant
+from backstep.validation import (
+    PlantModel,
+    measurement_quantisation,
+    model_plant,
+    sensor_noise_sigma,
+)
 
 __all__ = [
     "Schedule",
@@ -231,33 +236,11 @@ def velocity_observer(rig: Rig, bandwidth_Hz: float) -> tuple[np.ndarray, np.nda
     return Ad, Bd.ravel(), L.ravel()
 
 
-def sensor_noise_sigma(rig: Rig) -> np.ndarray:
-    """1-sigma noise of (position m, pressure Pa, spool, force N) from the rig's sensors."""
-    s = rig.sensors
-    return np.array([s.displacement_noise_m, s.pressure_noise_Pa, s.spool_noise,
-                     s.force_noise_N])
-
-
 def rest_state(rig: Rig, specimen: SpecimenModel, position_m: float
                ) -> tuple[float, float, float, float]:
     """At rest at ``position_m``, the pressure holding the specimen's force (design model)."""
     force = float(specimen.evaluate(np.array([position_m]))[0][0])
     return (float(position_m), 0.0, force / rig.actuator.area_m2, 0.0)
-
-
-def measurement_quantisation(rig: Rig) -> np.ndarray:
-    """ADC steps in SI for (position, pressure, spool, force).
-
-    Position and force through their calibrations; the pressure transducer is taken as
-    10 V at the supply pressure and the LVDT as 10 V at full spool opening.
-    """
-    q = rig.sensors.adc_step_V
-    return np.array([
-        q / rig.sensors.displacement_V_per_m,
-        q * rig.supply_pressure_Pa / 10.0,
-        q / 10.0,
-        q / rig.sensors.force_V_per_N,
-    ])
 
 
 def controller_state_size(controller: Controller) -> int:
@@ -361,8 +344,12 @@ def schedule_parameters(schedule: Schedule) -> np.ndarray:
 
 def closed_loop_step_function(plant: PlantModel, controller: Controller, rig: Rig,
                               substeps: int = 2, quantise: bool = False,
-                              noise: bool = True, saturate: bool = True) -> ca.Function:
-    """One period: ``closed_loop_step(xp, xc, k, yr, [noise], C, sched, pc, pp)``.
+                              noise: bool = True, saturate: bool = True,
+                              offset: bool = False) -> ca.Function:
+    """One period: ``closed_loop_step(xp, xc, k, yr, [noise], [du], C, sched, pc, pp)``.
+
+    ``du`` (with ``offset``) is added to the controller's command before the valve (an
+    excitation or dither signal, V); the sum is saturated again.
 
     ``k`` is the sample counter (t = k/fs for the schedule), ``sched`` the schedule
     parameters (:func:`schedule_parameters`), ``pc`` the plant parameters the controller
@@ -377,27 +364,46 @@ def closed_loop_step_function(plant: PlantModel, controller: Controller, rig: Ri
     xc = ca.SX.sym("xc", ctrl.size1_in(0))
     k = ca.SX.sym("k")
     yr = ca.SX.sym("yr", 5)
-    nz = ca.SX.sym("noise", 4)
+    nz = ca.SX.sym("noise", plant.n_sensors)
     C = ca.SX.sym("C", 4)
     sched = ca.SX.sym("sched", 6)
     pc = ca.SX.sym("pc", 8)
     pp = ca.SX.sym("pp", plant.rhs.size1_in(2))
-    _, y_true, v_true = plant.rhs(xp, 0, pp)
-    y = y_true + nz if noise else y_true
-    if quantise:
-        q = ca.DM(measurement_quantisation(rig))
-        y = ca.floor(y / q + 0.5) * q
+    v_true = plant.rhs(xp, 0, pp)[2]
+    y = _measure(plant, xp, pp, nz if noise else None, quantise)
     rho = schedule_expression(k / fs, sched)
     xc_next, u_cmd, u, v_hat = ctrl(xc, y, v_true, yr, rho, C, pc)
+    du = ca.SX.sym("du")
+    if offset:
+        u_max = rig.limits.u_max_V
+        u = u + du
+        if saturate:
+            u = ca.fmin(ca.fmax(u, -u_max), u_max)
     xp_next = integ(x0=xp, u=u, p=pp)["xf"]
-    ins = [xp, xc, k, yr] + ([nz] if noise else []) + [C, sched, pc, pp]
-    names = ["xp", "xc", "k", "yr"] + (["noise"] if noise else []) + ["C", "sched", "pc", "pp"]
+    ins = [xp, xc, k, yr] + ([nz] if noise else []) + ([du] if offset else []) + [C, sched, pc, pp]
+    names = (["xp", "xc", "k", "yr"] + (["noise"] if noise else []) + (["du"] if offset else [])
+             + ["C", "sched", "pc", "pp"])
     outs = [xp_next, xc_next, k + 1, u_cmd, u, v_hat]
     out_names = ["xp_next", "xc_next", "k_next", "u_cmd", "u", "v_hat"]
     if noise or quantise:
         outs.append(y)
         out_names.append("y")
     return ca.Function("closed_loop_step", ins, outs, names, out_names)
+
+
+def _measure(plant: PlantModel, xp: ca.SX, pp: ca.SX, noise: ca.SX | None, quantise: bool
+             ) -> ca.SX:
+    """What the controller reads: raw transducers + noise, each rounded to its ADC step,
+    combined into (position, pressure difference, spool, force)."""
+    s = plant.sensor_function()(xp, pp)
+    if noise is not None:
+        s = s + noise
+    if quantise:
+        q = plant.sensor_quantum
+        steps = [ca.floor(s[i] / q[i] + 0.5) * q[i] if q[i] > 0 else s[i]
+                 for i in range(plant.n_sensors)]
+        s = ca.vertcat(*steps)
+    return ca.mtimes(ca.DM(plant.sensor_matrix), s)
 
 
 def rollout_function(step: ca.Function, n: int, name: str = "closed_loop_rollout"
@@ -409,7 +415,7 @@ def rollout_function(step: ca.Function, n: int, name: str = "closed_loop_rollout
     (not copied in from Python). Outputs as the step's, with n columns.
     """
     acc = step.mapaccum(f"{name}_acc", n, 3)
-    n_seq = step.n_in() - 7  # yr [, noise]
+    n_seq = step.n_in() - 7  # yr [, noise] [, du]
     ins = [ca.MX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(3)]
     ins += [ca.MX.sym(step.name_in(i), step.size1_in(i), n) for i in range(3, 3 + n_seq)]
     ins += [ca.MX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(3 + n_seq, step.n_in())]
@@ -527,19 +533,16 @@ def compute_metrics(t: np.ndarray, error_m: np.ndarray, u_cmd: np.ndarray, refer
 
 @functools.lru_cache(maxsize=32)
 def _rollout(plant: PlantModel, controller: Controller, rig: Rig, substeps: int, quantise: bool,
-             noise: bool, chunk: int, use_compiled: bool) -> ca.Function:
-    step = closed_loop_step_function(plant, controller, rig, substeps, quantise, noise)
+             noise: bool, chunk: int, use_compiled: bool, offset: bool = False) -> ca.Function:
+    step = closed_loop_step_function(plant, controller, rig, substeps, quantise, noise,
+                                     offset=offset)
     roll = rollout_function(step, chunk)
     return compiled(roll) if use_compiled else roll
 
 
 def plant_rest_state(plant: PlantModel, position_m: float) -> np.ndarray:
     """The plant at rest at ``position_m``, its pressure holding its own specimen force."""
-    x = plant.initial_state(np.array([position_m, 0.0, 0.0, 0.0]))
-    force = float(plant.rhs(x, 0, plant.parameters)[1][3])
-    area = float(plant.parameters[2])
-    x[2] = force / area
-    return x
+    return plant.rest_state(position_m)
 
 
 def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: PlantModel | None,
@@ -562,10 +565,10 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
         if not report.feasible:
             raise InfeasibleReference(report.message)
     if options.noise:
-        sig = sensor_noise_sigma(rig)
-        noise = sig[:, None] * np.random.default_rng(options.seed).standard_normal((4, n))
+        noise = plant.sensor_noise[:, None] * np.random.default_rng(options.seed).standard_normal(
+            (plant.n_sensors, n))
     else:
-        noise = np.zeros((4, n))
+        noise = np.zeros((plant.n_sensors, n))
     if options.initial_state is None:
         xp0 = plant_rest_state(plant, yr[0, 0])
     else:
@@ -599,8 +602,12 @@ def _check_envelope(plant: PlantModel, xp: np.ndarray, t: np.ndarray) -> None:
 
 def simulate(rig: Rig, controller: Controller, reference: Reference,
              plant: PlantModel | None = None, options: SimulationOptions | None = None,
-             progress: Callable[[float], None] | None = None) -> SimulationResult:
+             progress: Callable[[float], None] | None = None,
+             input_offset: np.ndarray | None = None) -> SimulationResult:
     """Simulate the sampled-data closed loop with the fixed-step (RK4) integrator.
+
+    ``input_offset`` (V, one value per sample) is added to the controller's command
+    before the valve: an excitation or dither for identification experiments.
 
     Raises
     ------
@@ -615,20 +622,29 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     n = t.size
     chunk = min(options.chunk, n)
     measured = options.noise or options.quantise
+    offset = input_offset is not None
+    if offset:
+        input_offset = np.asarray(input_offset, dtype=float).ravel()
+        if input_offset.shape != (n,) or not np.isfinite(input_offset).all():
+            raise ValueError(f"input_offset: expected {n} finite values (one per sample), got"
+                             f" shape {input_offset.shape}")
     roll = _rollout(plant, controller, rig, options.substeps, options.quantise, options.noise,
-                    chunk, options.compiled)
+                    chunk, options.compiled, offset)
     const = [_gains(controller), schedule_parameters(_schedule(controller)),
              rig.parameter_vector(), plant.parameters]
-    y0 = np.asarray(plant.rhs(xp0, 0, plant.parameters)[1]).ravel() + noise[:, 0]
+    y0 = plant.sensor_matrix @ (np.asarray(plant.sensor_function()(xp0, plant.parameters)).ravel()
+                                + noise[:, 0])
     xc = initial_controller_state(controller, y0, yr[:, 0])
     xp = xp0
     pad = (-n) % chunk
     yr_p = np.pad(yr, ((0, 0), (0, pad)), mode="edge")
     noise_p = np.pad(noise, ((0, 0), (0, pad)))
+    du_p = np.pad(input_offset, (0, pad)).reshape(1, -1) if input_offset is not None else None
     parts: dict[str, list[np.ndarray]] = {"x": [], "u_cmd": [], "u": [], "v_hat": [], "y": []}
     for k0 in range(0, n + pad, chunk):
         sl = slice(k0, k0 + chunk)
-        seq = [yr_p[:, sl]] + ([noise_p[:, sl]] if options.noise else [])
+        seq = ([yr_p[:, sl]] + ([noise_p[:, sl]] if options.noise else [])
+               + ([du_p[:, sl]] if du_p is not None else []))
         res = roll(xp, xc, float(k0), *seq, *const)
         xs = np.asarray(res[0])
         xp_traj = np.hstack([np.asarray(xp).reshape(-1, 1), xs[:, :-1]])
@@ -683,8 +699,9 @@ def simulate_cvodes(rig: Rig, controller: Controller, reference: Reference,
     integ = ca.integrator("cvodes_hold", "cvodes", {"x": xs, "u": u, "p": p, "ode": ode}, 0.0, T,
                           {"abstol": abstol, "reltol": reltol, "max_num_steps": max_num_steps})
     ctrl = controller_step_function(controller, rig)
-    meas = ca.Function("meas", [xs, p], plant.rhs(xs, 0, p)[1:])
-    q = measurement_quantisation(rig)
+    nz = ca.SX.sym("noise", plant.n_sensors)
+    meas = ca.Function("meas", [xs, p, nz],
+                       [_measure(plant, xs, p, nz, options.quantise), plant.rhs(xs, 0, p)[2]])
     C = _gains(controller)
     pc = rig.parameter_vector()
     n = t.size
@@ -695,10 +712,8 @@ def simulate_cvodes(rig: Rig, controller: Controller, reference: Reference,
     xc = None
     for k in range(n):
         X[:, k] = xp
-        y_true, v_true = meas(xp, plant.parameters)
-        y = np.asarray(y_true).ravel() + noise[:, k]
-        if options.quantise:
-            y = np.floor(y / q + 0.5) * q
+        y_m, v_true = meas(xp, plant.parameters, noise[:, k])
+        y = np.asarray(y_m).ravel()
         if xc is None:
             xc = initial_controller_state(controller, y, yr[:, 0])
         xc_next, u_cmd, u_k, v_hat = ctrl(xc, y, v_true, yr[:, k], rho[:, k], C, pc)

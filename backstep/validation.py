@@ -30,6 +30,7 @@ Examples
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -40,7 +41,7 @@ from backstep.rig import PARAMETER_NAMES, Rig
 from backstep.specimen import SpecimenModel, paper_case
 
 __all__ = ["PlantModel", "ValidationSpecimen", "model_plant", "validation_plant",
-           "VALIDATION_PARAMETER_NAMES"]
+           "VALIDATION_PARAMETER_NAMES", "sensor_noise_sigma", "measurement_quantisation"]
 
 VALIDATION_PARAMETER_NAMES = PARAMETER_NAMES + (
     "supply_pressure_Pa",
@@ -58,9 +59,18 @@ VALIDATION_PARAMETER_NAMES = PARAMETER_NAMES + (
 class PlantModel:
     """A plant to simulate: ``rhs`` (x, u, p) -> (xdot, y, velocity).
 
-    ``y`` is what the rig measures, noise-free: (position m, differential pressure Pa,
-    spool position, load-cell force N). ``velocity`` is the true x2 (for ideal
+    ``y`` is what the controller is given, noise-free: (position m, differential pressure
+    Pa, spool position, load-cell force N). ``velocity`` is the true x2 (for ideal
     full-state feedback). ``state_scale`` gives typical magnitudes for the integrators.
+
+    The transducers themselves: ``sensors`` (x, p) -> s gives the raw readings named
+    ``sensor_names`` (e.g. two chamber pressures where the rig measures them apart);
+    the simulator adds noise of 1 sigma ``sensor_noise`` to each, rounds each to its ADC
+    step ``sensor_quantum`` (0: none), and forms ``y = sensor_matrix @ s``. Without them
+    the raw readings are ``y`` itself.
+
+    ``rest`` (position m) -> x is the plant at rest holding its own specimen force there;
+    ``from_design_state`` maps a design-model state (x1..x4) to the plant's state.
     """
 
     name: str
@@ -69,16 +79,85 @@ class PlantModel:
     state_names: tuple[str, ...]
     state_scale: np.ndarray
     divergence_bounds: np.ndarray = field(repr=False, default_factory=lambda: np.array([]))
+    parameter_names: tuple[str, ...] = ()
+    sensors: ca.Function | None = field(default=None, repr=False)
+    sensor_names: tuple[str, ...] = ("position", "pressure", "spool", "force")
+    sensor_matrix: np.ndarray = field(default_factory=lambda: np.eye(4), repr=False)
+    sensor_noise: np.ndarray = field(default_factory=lambda: np.zeros(4), repr=False)
+    sensor_quantum: np.ndarray = field(default_factory=lambda: np.zeros(4), repr=False)
+    rest: Callable[[float], np.ndarray] | None = field(default=None, repr=False)
+    from_design_state: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        n_raw = len(self.sensor_names)
+        if self.sensor_matrix.shape != (4, n_raw):
+            raise ValueError(f"PlantModel {self.name}: sensor_matrix must be 4 x {n_raw}")
+        for name in ("sensor_noise", "sensor_quantum"):
+            if np.shape(getattr(self, name)) != (n_raw,):
+                raise ValueError(f"PlantModel {self.name}: {name} must have {n_raw} entries")
+        if self.parameter_names and len(self.parameter_names) != self.parameters.size:
+            raise ValueError(f"PlantModel {self.name}: {len(self.parameter_names)} parameter"
+                             f" names for {self.parameters.size} parameters")
 
     @property
     def n_states(self) -> int:
         return len(self.state_names)
 
+    @property
+    def n_sensors(self) -> int:
+        return len(self.sensor_names)
+
+    def sensor_function(self) -> ca.Function:
+        """(x, p) -> raw transducer readings (``y`` itself when the plant gives none)."""
+        if self.sensors is not None:
+            return self.sensors
+        x = ca.SX.sym("x", self.n_states)
+        p = ca.SX.sym("p", self.rhs.size1_in(2))
+        return ca.Function(f"{self.name}_sensors", [x, p], [self.rhs(x, 0, p)[1]], ["x", "p"],
+                           ["s"])
+
     def initial_state(self, x0: np.ndarray) -> np.ndarray:
         """Plant state from the design-model state (x1..x4); extra states start at 0."""
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (4,) or not np.isfinite(x0).all():
+            raise ValueError(f"initial state: expected 4 finite numbers (x1..x4, SI), got {x0}")
+        if self.from_design_state is not None:
+            return np.asarray(self.from_design_state(x0), dtype=float)
         out = np.zeros(self.n_states)
-        out[:4] = np.asarray(x0, dtype=float)[:4]
+        out[:4] = x0
         return out
+
+    def rest_state(self, position_m: float) -> np.ndarray:
+        """At rest at ``position_m``, holding the plant's own specimen force."""
+        if self.rest is not None:
+            return np.asarray(self.rest(position_m), dtype=float)
+        x = self.initial_state(np.array([position_m, 0.0, 0.0, 0.0]))
+        force = float(self.rhs(x, 0, self.parameters)[1][3])
+        area = float(self.parameters[2])
+        x[2] = force / area
+        return x
+
+
+def sensor_noise_sigma(rig: Rig) -> np.ndarray:
+    """1-sigma noise of (position m, pressure Pa, spool, force N) from the rig's sensors."""
+    s = rig.sensors
+    return np.array([s.displacement_noise_m, s.pressure_noise_Pa, s.spool_noise,
+                     s.force_noise_N])
+
+
+def measurement_quantisation(rig: Rig) -> np.ndarray:
+    """ADC steps in SI for (position, pressure, spool, force).
+
+    Position and force through their calibrations; the pressure transducer is taken as
+    10 V at the supply pressure and the LVDT as 10 V at full spool opening.
+    """
+    q = rig.sensors.adc_step_V
+    return np.array([
+        q / rig.sensors.displacement_V_per_m,
+        q * rig.supply_pressure_Pa / 10.0,
+        q / 10.0,
+        q / rig.sensors.force_V_per_N,
+    ])
 
 
 def model_plant(rig: Rig, specimen: SpecimenModel, parameters: np.ndarray | None = None
@@ -109,6 +188,9 @@ def _model_plant(rig: Rig, specimen: SpecimenModel, parameters: tuple[float, ...
         state_names=("position", "velocity", "pressure", "spool"),
         state_scale=np.array([1e-3, 0.1, 1e6, 0.1]),
         divergence_bounds=np.array([rig.actuator.stroke_m, 100.0, 10 * rig.supply_pressure_Pa, 100.0]),
+        parameter_names=PARAMETER_NAMES,
+        sensor_noise=sensor_noise_sigma(rig),
+        sensor_quantum=measurement_quantisation(rig),
     )
 
 
@@ -146,12 +228,29 @@ class ValidationSpecimen:
         return x, force
 
 
+#: Truth values used where a rig file leaves friction or leakage unknown (the paper preset's).
+DEFAULT_COULOMB_FRICTION_N = 5.0
+DEFAULT_LEAKAGE_m3_per_s_Pa = 2.0e-13
+
+
 @functools.lru_cache(maxsize=32)
 def validation_plant(rig: Rig, specimen: ValidationSpecimen | None = None,
-                     *, leakage_m3_per_s_Pa: float = 2e-13, coulomb_friction_N: float = 5.0
-                     ) -> PlantModel:
-    """The higher-fidelity plant: 6 states (x1, x2, P_L, x_v, x_v', F_maxwell)."""
+                     *, leakage_m3_per_s_Pa: float | None = None,
+                     coulomb_friction_N: float | None = None) -> PlantModel:
+    """The higher-fidelity plant: 6 states (x1, x2, P_L, x_v, x_v', F_maxwell).
+
+    Leakage and Coulomb friction default to the rig's values (the paper preset's where
+    the rig does not give them).
+    """
     spec = specimen or ValidationSpecimen(backbone=paper_case(1, rig))
+    if leakage_m3_per_s_Pa is None:
+        leakage_m3_per_s_Pa = rig.actuator.leakage_m3_per_s_Pa
+    if leakage_m3_per_s_Pa is None:
+        leakage_m3_per_s_Pa = DEFAULT_LEAKAGE_m3_per_s_Pa
+    if coulomb_friction_N is None:
+        coulomb_friction_N = rig.actuator.coulomb_friction_N
+    if coulomb_friction_N is None:
+        coulomb_friction_N = DEFAULT_COULOMB_FRICTION_N
     x = ca.SX.sym("x", 6)
     u = ca.SX.sym("u")
     p = ca.SX.sym("p", len(VALIDATION_PARAMETER_NAMES))
@@ -194,4 +293,7 @@ def validation_plant(rig: Rig, specimen: ValidationSpecimen | None = None,
         state_scale=np.array([1e-3, 0.1, 1e6, 0.1, 100.0, 100.0]),
         divergence_bounds=np.array([rig.actuator.stroke_m, 100.0, 10 * rig.supply_pressure_Pa,
                                     100.0, 1e7, 1e7]),
+        parameter_names=VALIDATION_PARAMETER_NAMES,
+        sensor_noise=sensor_noise_sigma(rig),
+        sensor_quantum=measurement_quantisation(rig),
     )

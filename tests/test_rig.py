@@ -84,3 +84,32 @@ def test_round_trip_and_with_parameters(rig):
     with pytest.raises(ValueError, match="rig: .*missing"):
         Rig.from_dict({"actuator": {}})
     assert paper_rig() == rig
+
+
+def test_named_parameters_friction_leakage_and_standard_errors(rig):
+    from backstep.rig import RIG_PARAMETERS
+
+    assert rig.value("coulomb_friction_N") == 5.0
+    assert rig.value("supply_pressure_Pa") == rig.supply_pressure_Pa
+    np.testing.assert_array_equal(rig.values(PARAMETER_NAMES), rig.parameter_vector())
+    changed = rig.with_parameters(coulomb_friction_N=7.0, supply_pressure_Pa=1e7)
+    assert changed.actuator.coulomb_friction_N == 7.0 and changed.fluid.supply_pressure_Pa == 1e7
+    unknown = dataclasses.replace(rig, actuator=dataclasses.replace(rig.actuator,
+                                                                    coulomb_friction_N=None))
+    assert unknown.value("coulomb_friction_N") is None
+    with pytest.raises(ValueError, match="coulomb_friction_N .* is not given"):
+        unknown.values(("mass_kg", "coulomb_friction_N"))
+    # Unknown friction is left out of the file and comes back unknown.
+    assert "coulomb_friction_N" not in unknown.to_dict()["actuator"]
+    assert Rig.from_dict(unknown.to_dict()).actuator.coulomb_friction_N is None
+    identified = dataclasses.replace(rig, standard_errors={"mass_kg": 0.05})
+    assert Rig.from_dict(identified.to_dict()).standard_errors == {"mass_kg": 0.05}
+    with pytest.raises(ValueError, match="standard_errors: unknown parameter 'mass'"):
+        dataclasses.replace(rig, standard_errors={"mass": 0.05})
+    with pytest.raises(ValueError, match="standard_errors.mass_kg"):
+        dataclasses.replace(rig, standard_errors={"mass_kg": -1.0})
+    with pytest.raises(ValueError, match="actuator.colour: unknown field"):
+        Rig.from_dict({**rig.to_dict(), "actuator": {**rig.to_dict()["actuator"], "colour": 1}})
+    with pytest.raises(ValueError, match="coulomb_friction_N"):
+        dataclasses.replace(rig.actuator, coulomb_friction_N=-1.0)
+    assert set(PARAMETER_NAMES) < set(RIG_PARAMETERS)

@@ -63,7 +63,6 @@ from backstep.simulation import (
     initial_controller_state,
     plant_rest_state,
     rollout_function,
-    sensor_noise_sigma,
     simulate,
 )
 from backstep.specimen import ScaledSpecimen, SpecimenModel
@@ -261,7 +260,6 @@ def build_problem(rig: Rig, specimen: SpecimenModel, reference: Reference,
     pc = rig.parameter_vector()
     weights = np.where(window, 1.0, 0.1) / max(window.sum(), 1)
     rng = np.random.default_rng(options.seed)
-    sig = sensor_noise_sigma(rig)
     J: Any = 0
     us: list[Any] = []
     es: list[Any] = []
@@ -288,7 +286,8 @@ def build_problem(rig: Rig, specimen: SpecimenModel, reference: Reference,
             x0 = plant.initial_state(np.asarray(initial_state, dtype=float))
         y0 = np.asarray(plant.rhs(x0, 0, ppl)[1]).ravel()
         xc0 = initial_controller_state(ctrl, y0, yr[:, 0])
-        seq = [yr] + ([sig[:, None] * rng.standard_normal((4, n))] if sc.noise else [])
+        seq = [yr] + ([plant.sensor_noise[:, None] * rng.standard_normal((plant.n_sensors, n))]
+                      if sc.noise else [])
         out = roll(x0, xc0, 0.0, *seq, C, sched, pc, ppl)
         xs = out[0]
         x1 = ca.horzcat(x0[0], xs[0, :-1])

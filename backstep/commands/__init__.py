@@ -1,0 +1,30 @@
+"""The subcommands, registered in one place (:data:`MODULES`, in the order of ``--help``).
+
+Each module defines ``register(sub)`` adding its parser and handler; handlers raise
+``ValueError``/``OSError`` for user errors and :class:`backstep.errors.SolverFailed` when
+a run does not succeed. They never import :mod:`backstep.cli`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from backstep.commands import (
+    example_data,
+    export_c,
+    fit,
+    law,
+    reproduce_paper,
+    simulate,
+    tune,
+)
+
+__all__ = ["MODULES", "register"]
+
+MODULES = (law, fit, tune, simulate, export_c, reproduce_paper, example_data)
+
+
+def register(sub: Any) -> None:
+    """Add every subcommand to the ``argparse`` sub-parser collection ``sub``."""
+    for module in MODULES:
+        module.register(sub)

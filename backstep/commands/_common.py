@@ -1,0 +1,36 @@
+"""Helpers shared by the subcommands: progress output, output-path checks."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+__all__ = ["say_for", "check_output"]
+
+
+def say_for(args: argparse.Namespace) -> Callable[[str], None] | None:
+    """A progress printer on stderr, or None with ``--quiet``."""
+    if getattr(args, "quiet", False):
+        return None
+
+    def say(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    return say
+
+
+def check_output(path: str | None, flag: str, suffixes: tuple[str, ...]) -> Path | None:
+    """Validate an output file name before any work is done (ValueError naming the flag)."""
+    if path is None:
+        return None
+    out = Path(path)
+    if out.suffix.lower() not in suffixes:
+        raise ValueError(f"{flag} {out}: expected a {' or '.join(suffixes)} file name")
+    if out.exists() and out.is_dir():
+        raise ValueError(f"{flag} {out}: is a directory, expected a file name")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.exists():
+        raise ValueError(f"{flag} {out}: folder {parent} does not exist")
+    return out

@@ -1,0 +1,38 @@
+"""``backstep export-c``: the design's controller as C99 for the DSP."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+
+def cmd_export_c(args: Any) -> int:
+    from backstep.design import load_design
+    from backstep.export import export_c
+
+    design = load_design(args.design)
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"-o {out}: exists and is not a directory")
+    exp = export_c(design, out, precision=args.precision, prefix=args.prefix)
+    if not args.quiet:
+        m = exp.manifest
+        sa = m["static_analysis"]
+        print(f"wrote {len(exp.files)} files to {out} ({args.precision}, prefix {args.prefix}):"
+              f" {', '.join(exp.files)}")
+        print(f"operation counts: {m['operation_counts']}")
+        if sa.get("available"):
+            misra = sa.get("misra", {})
+            print(f"cppcheck: {sa['cppcheck']['findings']} finding(s); MISRA add-on:"
+                  f" {misra.get('findings', 'n/a')} finding(s) (reported, not claimed compliant)")
+        print(f"build and self-check: make -C {out} check")
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("export-c", help="export the design's controller as C99 for a DSP")
+    p.add_argument("design", metavar="DESIGN.json")
+    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.add_argument("--precision", choices=("float32", "float64"), default="float64")
+    p.add_argument("--prefix", default="bs", help="C identifier prefix (default bs)")
+    p.set_defaults(func=cmd_export_c)
