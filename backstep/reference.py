@@ -36,6 +36,7 @@ __all__ = [
     "Reference",
     "SineReference",
     "SweptSineReference",
+    "MultisineReference",
     "FilteredProfile",
     "ramp_hold",
     "triangle",
@@ -381,6 +382,8 @@ def reference_from_dict(data: dict[str, Any]) -> Reference:
             return SweptSineReference(float(data["f0_Hz"]), float(data["f1_Hz"]),
                                       float(data["sweep_s"]), float(data["low_m"]),
                                       float(data["high_m"]))
+        if kind == "multisine":
+            return MultisineReference.from_dict(data)
         if kind in ("ramp_hold", "triangle", "trapezoid", "profile"):
             return FilteredProfile(tuple(data["times_s"]), tuple(data["values_m"]),
                                    float(data.get("smoothing_Hz", 100.0)), data.get("period_s"),
@@ -390,7 +393,8 @@ def reference_from_dict(data: dict[str, Any]) -> Reference:
     except (TypeError, ValueError) as exc:
         raise ValueError(f"reference: {exc}") from None
     raise ValueError(
-        f"reference.kind must be sine, swept_sine, ramp_hold, triangle, trapezoid or profile, got {kind!r}"
+        f"reference.kind must be sine, swept_sine, multisine, ramp_hold, triangle, trapezoid or profile,"
+        f" got {kind!r}"
     )
 
 
@@ -441,3 +445,92 @@ def check_feasibility(law: Any, reference: Reference, p: np.ndarray, t: np.ndarr
     feasible = max_u <= u_max_V and max_spool <= 1.0 and max_p < supply_pressure_Pa
     return FeasibilityReport(feasible, max_u, u_max_V, float(t[k]), max_spool, max_p,
                              supply_pressure_Pa)
+
+
+@dataclass(frozen=True)
+class MultisineReference(_AnalyticReference):
+    """y_r(t) = mid + sum_i a_i sin(2 pi f_i t + phase_i): an identification experiment.
+
+    The tones ``frequencies_Hz`` with amplitudes ``amplitudes_m`` and phases ``phases_rad``
+    (equal lengths); derivatives by AD as for :class:`SineReference`. When every tone is a
+    multiple of a common fundamental (to 1 mHz) the profile is periodic with its period.
+
+    Examples
+    --------
+    >>> ref = MultisineReference(1.3e-3, (1.0, 3.0), (0.2e-3, 0.1e-3), (0.0, 0.5))
+    >>> ref.period_s, round(ref.high_m * 1e3, 3)
+    (1.0, 1.6)
+    >>> reference_from_dict(ref.to_dict()) == ref
+    True
+    """
+
+    mid_m: float
+    frequencies_Hz: tuple[float, ...]
+    amplitudes_m: tuple[float, ...]
+    phases_rad: tuple[float, ...]
+    kind: str = "multisine"
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.mid_m, int | float) and math.isfinite(self.mid_m)):
+            raise ValueError(f"reference.mid_m must be a finite number, got {self.mid_m!r}")
+        tones = {}
+        for name in ("frequencies_Hz", "amplitudes_m", "phases_rad"):
+            try:
+                values = tuple(float(v) for v in getattr(self, name))
+            except (TypeError, ValueError):
+                raise ValueError(f"reference.{name} must be a list of numbers") from None
+            if not all(math.isfinite(v) for v in values):
+                raise ValueError(f"reference.{name} must be finite, got {values}")
+            tones[name] = values
+            object.__setattr__(self, name, values)
+        n = len(tones["frequencies_Hz"])
+        if n == 0 or any(len(v) != n for v in tones.values()):
+            raise ValueError("reference: a multisine needs >= 1 tone and as many amplitudes and"
+                             f" phases as frequencies, got {[len(v) for v in tones.values()]}")
+        if any(f <= 0 for f in self.frequencies_Hz):
+            raise ValueError(f"reference.frequencies_Hz must be positive, got {self.frequencies_Hz}")
+
+    def expression(self, t: ca.SX) -> ca.SX:
+        y = self.mid_m
+        for f, a, ph in zip(self.frequencies_Hz, self.amplitudes_m, self.phases_rad, strict=True):
+            y = y + a * ca.sin(2 * math.pi * f * t + ph)
+        return y
+
+    @property
+    def period_s(self) -> float | None:
+        milli = [f * 1000.0 for f in self.frequencies_Hz]
+        if any(abs(m - round(m)) > 1e-6 for m in milli):
+            return None
+        return 1000.0 / math.gcd(*(int(round(m)) for m in milli))
+
+    @property
+    def low_m(self) -> float:
+        """The lowest the profile can reach (mid minus the sum of the amplitudes)."""
+        return self.mid_m - sum(abs(a) for a in self.amplitudes_m)
+
+    @property
+    def high_m(self) -> float:
+        """The highest the profile can reach (mid plus the sum of the amplitudes)."""
+        return self.mid_m + sum(abs(a) for a in self.amplitudes_m)
+
+    @property
+    def span_m(self) -> float:
+        return self.high_m - self.low_m
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": "multisine",
+            "mid_m": self.mid_m,
+            "frequencies_Hz": list(self.frequencies_Hz),
+            "amplitudes_m": list(self.amplitudes_m),
+            "phases_rad": list(self.phases_rad),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> MultisineReference:
+        """From :meth:`to_dict` output; KeyError/ValueError for missing or bad fields."""
+        for key in ("frequencies_Hz", "amplitudes_m", "phases_rad"):
+            if not isinstance(data[key], list | tuple):
+                raise ValueError(f"reference.{key} must be a list of numbers")
+        return cls(float(data["mid_m"]), tuple(data["frequencies_Hz"]),
+                   tuple(data["amplitudes_m"]), tuple(data["phases_rad"]))
