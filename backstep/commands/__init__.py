@@ -11,8 +11,10 @@ from typing import Any
 
 from backstep.commands import (
     example_data,
+    excite,
     export_c,
     fit,
+    identify,
     law,
     reproduce_paper,
     simulate,
@@ -21,7 +23,7 @@ from backstep.commands import (
 
 __all__ = ["MODULES", "register"]
 
-MODULES = (law, fit, tune, simulate, export_c, reproduce_paper, example_data)
+MODULES = (law, fit, tune, simulate, export_c, reproduce_paper, example_data, excite, identify)
 
 
 def register(sub: Any) -> None:

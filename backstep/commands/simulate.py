@@ -13,6 +13,10 @@ from backstep.commands._common import check_output, say_for
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    from backstep.commands.excite import simulate_if_experiment
+
+    if (code := simulate_if_experiment(args)) is not None:  # an experiment file (excite)
+        return code
     import dataclasses
 
     from backstep import plots
@@ -73,4 +77,5 @@ def register(sub: Any) -> None:
     noise.add_argument("--no-noise", dest="noise", action="store_false")
     p.add_argument("--metrics-json", metavar="M.json")
     p.add_argument("--plot", metavar="SIM.png")
+    p.add_argument("--log", metavar="LOG.csv", help="experiment files: write the log for identify")
     p.set_defaults(func=cmd_simulate)

@@ -1,0 +1,68 @@
+"""``backstep identify``: rig parameters from a logged experiment, written as a RIG.toml."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from backstep.commands._common import check_output, say_for
+from backstep.commands.excite import refuse_overwrite
+
+__all__ = ["register", "cmd_identify"]
+
+
+def cmd_identify(args: argparse.Namespace) -> int:
+    from backstep.identification import IdentificationOptions, identify, read_log
+    from backstep.identification.report import figure, report_lines, rig_toml
+    from backstep.io import load_rig, write_atomic
+
+    out = check_output(args.output, "-o", (".toml",))
+    plot = check_output(args.plot, "--plot", (".png",))
+    report = check_output(args.report, "--report", (".json",))
+    assert out is not None
+    inputs = [Path(args.log)] + ([Path(args.rig)] if args.rig != "paper" else [])
+    refuse_overwrite([("-o", out), ("--plot", plot), ("--report", report)], inputs)
+    if args.max_iter < 1:
+        raise ValueError(f"--max-iter: expected a positive count, got {args.max_iter}")
+    rig = load_rig(args.rig)
+    log = read_log(args.log, rig)
+    options = IdentificationOptions(partial=args.partial, max_iter=args.max_iter)
+    result = identify(log, rig, options, progress=say_for(args))
+    identified = result.rig(rig)
+    text = rig_toml(identified)
+    load_check = __import__("tomllib").loads(text)
+    from backstep.rig import Rig
+
+    Rig.from_dict(load_check)  # what load_rig will read back
+    if plot is not None:
+        from backstep import plots
+
+        plots.save_figure(figure(result, f"{Path(args.log).name}: held-out part"), plot)
+    if report is not None:
+        write_atomic(report, json.dumps(result.to_dict(), indent=2, allow_nan=False) + "\n")
+    write_atomic(out, text)
+    if not args.quiet:
+        for line in report_lines(result):
+            print(line)
+        wrote = [str(p) for p in (out, plot, report) if p is not None]
+        print(f"wrote {', '.join(wrote)}")
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("identify", help="identify the rig's parameters from a logged experiment")
+    p.add_argument("log", metavar="LOG.csv",
+                   help="time_s, command_V, position_{m,mm,V}, pressure_{Pa,kPa,MPa,bar}"
+                        " [, spool or spool_V] [, force_{N,kN,V}]")
+    p.add_argument("--rig", default="paper",
+                   help="'paper' or a RIG.toml: start values, sensors, V_t (default paper)")
+    p.add_argument("-o", "--output", required=True, metavar="RIG_ID.toml")
+    p.add_argument("--plot", metavar="ID.png", help="held-out fit of the physical and design models")
+    p.add_argument("--report", metavar="ID.json", help="everything identified, as JSON")
+    p.add_argument("--partial", action="store_true",
+                   help="a log lacking some excitation keeps the rig's values for what it cannot"
+                        " show (default: refuse it)")
+    p.add_argument("--max-iter", type=int, default=100, help="IPOPT iteration limit (default 100)")
+    p.set_defaults(func=cmd_identify)

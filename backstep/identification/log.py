@@ -1,0 +1,403 @@
+"""The experiment log ``identify`` reads, and its checks.
+
+A log is a CSV with units in the column names, as the specimen CSVs: ``time_s``,
+``command_V`` (the command sent to the servo amplifier, dither included), ``position_m`` /
+``_mm`` / ``_V``, ``pressure_Pa`` / ``_kPa`` / ``_MPa`` / ``_bar`` (the load pressure
+P_L = P_A - P_B), and optionally ``spool`` (dimensionless, +-1 at full opening) or
+``spool_V`` (LVDT, 10 V at full opening) and ``force_N`` / ``_kN`` / ``_V`` (load cell).
+Volts are converted with the rig's calibrations. Other columns are ignored.
+
+:func:`check_log` finds what makes a log unusable (``defect``: sampling, gaps, a saturated
+command, clipped sensors) and what it lacks for some parameters (``excitation``: power
+above ~150 Hz, velocity reversals, the pressure range and both spool directions), each one
+line naming the column and the problem.
+
+Examples
+--------
+>>> import numpy as np
+>>> from backstep.rig import paper_rig
+>>> t = np.arange(2000) / 5000.0
+>>> log = ExperimentLog(t, np.sin(2 * np.pi * 5 * t), 1.3e-3 + 0 * t, 0 * t)
+>>> check = check_log(log, paper_rig())
+>>> [i.message for i in check.defects]
+["column 'position_mm': constant (0.0013 SI): no signal", "column 'pressure_MPa': constant (0 SI): no signal"]
+>>> [i.column for i in check.lacks][:1]     # a plain 5 Hz command: no dither band
+['command_V']
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import scipy.signal
+
+from backstep.identification._tables import ColumnSpec, read_table  # stand-in: backstep.tables
+from backstep.rig import Rig
+from backstep.validation import measurement_quantisation
+
+__all__ = ["ExperimentLog", "LogIssue", "LogCheck", "LogDefect", "log_columns", "read_log",
+           "write_log", "check_log", "MAX_LOG_ROWS", "LOG_HEADER"]
+
+#: At most 10 minutes at 5 kHz: the reader refuses longer files (bounded memory and work).
+MAX_LOG_ROWS = 3_000_000
+#: Header written by :func:`write_log` (and read back by :func:`read_log`).
+LOG_HEADER = ("time_s", "command_V", "position_mm", "pressure_MPa", "spool", "force_N")
+#: Below this the valve (~250 Hz) and the oil column are not resolved.
+MIN_SAMPLE_RATE_Hz = 2000.0
+MIN_DURATION_s = 0.25
+#: The band the dither must reach: the valve's and the oil column's dynamics (Section "what
+#: an experiment must excite" in docs/identification.md).
+HIGH_BAND_Hz = 150.0
+#: Thresholds (measured on excitation logs and plain sine tests; see the docs).
+MIN_HIGH_BAND_FRACTION = 0.02
+MIN_VELOCITY_REVERSALS = 20
+REVERSAL_VELOCITY_m_per_s = 5.0e-3
+MIN_PRESSURE_FRACTION = 0.15
+MIN_SPOOL_FRACTION_EACH_WAY = 0.05
+
+
+def log_columns(rig: Rig) -> tuple[ColumnSpec, ...]:
+    """The columns of a log, with the rig's calibrations for volt columns."""
+    s = rig.sensors
+    return (
+        ColumnSpec("time", {"s": 1.0, "ms": 1e-3}),
+        ColumnSpec("command", {"V": 1.0}, aliases=("u",)),
+        ColumnSpec("position", {"m": 1.0, "mm": 1e-3, "um": 1e-6}, 1.0 / s.displacement_V_per_m,
+                   aliases=("displacement",)),
+        ColumnSpec("pressure", {"Pa": 1.0, "kPa": 1e3, "MPa": 1e6, "bar": 1e5},
+                   aliases=("load_pressure",)),
+        ColumnSpec("spool", {"": 1.0}, 0.1, required=False),
+        ColumnSpec("force", {"N": 1.0, "kN": 1e3}, 1.0 / s.force_V_per_N, required=False),
+    )
+
+
+def _column_array(name: str, values: Any, n: int | None) -> np.ndarray:
+    arr = np.asarray(values, dtype=float)
+    if arr.ndim != 1 or (n is not None and arr.size != n):
+        raise ValueError(f"log.{name}: expected a 1-D array of {n} samples, got shape {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"log.{name}: expected finite values")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class ExperimentLog:
+    """A logged experiment in SI, one value per sample (arrays of equal length).
+
+    ``spool`` and ``force_N`` are None when the rig did not log them. ``columns`` maps the
+    canonical names to the column headers of the file (used in messages).
+    """
+
+    time_s: np.ndarray
+    command_V: np.ndarray
+    position_m: np.ndarray
+    pressure_Pa: np.ndarray
+    spool: np.ndarray | None = None
+    force_N: np.ndarray | None = None
+    source: str = ""
+    columns: dict[str, str] = field(default_factory=lambda: dict(zip(
+        ("time", "command", "position", "pressure", "spool", "force"), LOG_HEADER, strict=True)))
+
+    def __post_init__(self) -> None:
+        t = _column_array("time_s", self.time_s, None)
+        object.__setattr__(self, "time_s", t)
+        for name in ("command_V", "position_m", "pressure_Pa", "spool", "force_N"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, _column_array(name, getattr(self, name), t.size))
+        if t.size < 2:
+            raise ValueError("log: expected at least 2 samples")
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.time_s.size)
+
+    @property
+    def sample_period_s(self) -> float:
+        """The median sample spacing."""
+        return float(np.median(np.diff(self.time_s)))
+
+    @property
+    def sample_rate_Hz(self) -> float:
+        return 1.0 / self.sample_period_s
+
+    @property
+    def duration_s(self) -> float:
+        return self.n_samples * self.sample_period_s
+
+    def column(self, name: str) -> str:
+        """The header of the canonical column ``name`` (as in the file)."""
+        return self.columns.get(name, name)
+
+    def segment(self, start: int, stop: int) -> ExperimentLog:
+        """Samples ``start:stop`` as a log of their own."""
+        def cut(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a[start:stop]
+
+        return ExperimentLog(self.time_s[start:stop], self.command_V[start:stop],
+                             self.position_m[start:stop], self.pressure_Pa[start:stop],
+                             cut(self.spool), cut(self.force_N), self.source, dict(self.columns))
+
+    def without(self, *names: str) -> ExperimentLog:
+        """The same log with the optional signals ``"spool"`` and/or ``"force"`` removed."""
+        unknown = set(names) - {"spool", "force"}
+        if unknown:
+            raise ValueError(f"log.without: only 'spool' and 'force' can be removed, got {unknown}")
+        return ExperimentLog(self.time_s, self.command_V, self.position_m, self.pressure_Pa,
+                             None if "spool" in names else self.spool,
+                             None if "force" in names else self.force_N, self.source,
+                             dict(self.columns))
+
+    def to_csv(self) -> str:
+        """CSV text with the header :data:`LOG_HEADER` (columns given only)."""
+        cols = [("time_s", self.time_s), ("command_V", self.command_V),
+                ("position_mm", self.position_m * 1e3), ("pressure_MPa", self.pressure_Pa * 1e-6)]
+        if self.spool is not None:
+            cols.append(("spool", self.spool))
+        if self.force_N is not None:
+            cols.append(("force_N", self.force_N))
+        buf = io.StringIO()
+        np.savetxt(buf, np.column_stack([c for _, c in cols]), fmt="%.10g", delimiter=",",
+                   header=",".join(n for n, _ in cols), comments="")
+        return buf.getvalue()
+
+
+def read_log(path: str | Path, rig: Rig, *, max_rows: int = MAX_LOG_ROWS) -> ExperimentLog:
+    """Read a log CSV (units in the column names). ValueError naming file, line, column."""
+    table = read_table(path, log_columns(rig), max_rows=max_rows)
+    d = table.data
+    return ExperimentLog(d["time"], d["command"], d["position"], d["pressure"], d.get("spool"),
+                         d.get("force"), str(path), dict(table.header))
+
+
+def write_log(path: str | Path, log: ExperimentLog) -> None:
+    """Write ``log`` as CSV atomically (the format :func:`read_log` reads)."""
+    from backstep.io import write_atomic
+
+    write_atomic(path, log.to_csv())
+
+
+IssueKind = Literal["defect", "excitation"]
+
+
+@dataclass(frozen=True)
+class LogIssue:
+    """One problem of a log: ``defect`` (unusable) or ``excitation`` (some parameters lack
+    information: ``parameters`` names them)."""
+
+    column: str
+    problem: str
+    kind: IssueKind = "defect"
+    parameters: tuple[str, ...] = ()
+
+    @property
+    def message(self) -> str:
+        return f"column {self.column!r}: {self.problem}"
+
+
+class LogDefect(ValueError):
+    """A log that cannot be identified from; ``issues`` holds every problem found."""
+
+    def __init__(self, source: str, issues: tuple[LogIssue, ...]):
+        self.issues = issues
+        more = f" (and {len(issues) - 1} more problem(s))" if len(issues) > 1 else ""
+        super().__init__(f"{source}: {issues[0].message}{more}")
+
+
+@dataclass(frozen=True)
+class LogCheck:
+    """What :func:`check_log` found, and the figures it judged by."""
+
+    issues: tuple[LogIssue, ...]
+    sample_rate_Hz: float
+    high_band_fraction: float
+    velocity_reversals: int
+    pressure_fraction: float
+    spool_fraction_each_way: tuple[float, float]
+
+    @property
+    def defects(self) -> tuple[LogIssue, ...]:
+        return tuple(i for i in self.issues if i.kind == "defect")
+
+    @property
+    def lacks(self) -> tuple[LogIssue, ...]:
+        return tuple(i for i in self.issues if i.kind == "excitation")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"issues": [{"column": i.column, "problem": i.problem, "kind": i.kind,
+                            "parameters": list(i.parameters)} for i in self.issues],
+                "sample_rate_Hz": self.sample_rate_Hz,
+                "high_band_fraction": self.high_band_fraction,
+                "velocity_reversals": self.velocity_reversals,
+                "pressure_fraction": self.pressure_fraction,
+                "spool_fraction_each_way": list(self.spool_fraction_each_way)}
+
+
+def _sampling_issues(log: ExperimentLog) -> list[LogIssue]:
+    col = log.column("time")
+    dt = np.diff(log.time_s)
+    bad = np.nonzero(dt <= 0)[0]
+    if bad.size:
+        k = int(bad[0]) + 1
+        return [LogIssue(col, f"not increasing at sample {k} (data line {k + 2}, t ="
+                              f" {log.time_s[k]:.6g} s)")]
+    T = float(np.median(dt))
+    issues = []
+    gaps = np.nonzero(dt > 1.5 * T)[0]
+    if gaps.size:
+        k = int(gaps[0])
+        issues.append(LogIssue(col, f"{gaps.size} gap(s) in the sampling, the first of"
+                                    f" {1e3 * dt[k]:.4g} ms at t = {log.time_s[k]:.6g} s (data line"
+                                    f" {k + 2}; sample period {1e3 * T:.4g} ms)"))
+    jitter = np.abs(dt - T) > 0.01 * T
+    jitter &= dt <= 1.5 * T
+    if jitter.any():
+        k = int(np.argmax(jitter))
+        issues.append(LogIssue(col, f"not uniformly sampled: {int(jitter.sum())} interval(s)"
+                                    f" differ from the median {1e3 * T:.4g} ms by more than 1 %,"
+                                    f" the first at t = {log.time_s[k]:.6g} s"))
+    fs = 1.0 / T
+    if fs < MIN_SAMPLE_RATE_Hz:
+        issues.append(LogIssue(col, f"sampled at {fs:.4g} Hz; the valve and the oil column"
+                                    f" (~250 Hz) need at least {MIN_SAMPLE_RATE_Hz:g} Hz"))
+    if log.n_samples * T < MIN_DURATION_s:
+        issues.append(LogIssue(col, f"{log.n_samples * T:.3g} s of log; at least"
+                                    f" {MIN_DURATION_s:g} s needed"))
+    return issues
+
+
+def _flat_extremes(x: np.ndarray, min_run: int = 5, min_places: int = 2) -> tuple[float, int] | None:
+    """A value at the signal's max or min held for >= ``min_run`` samples at >= ``min_places``
+    places, entered steeply (10 quanta within 3 samples): the signature of a clipped signal.
+    Returns (level, samples held) or None."""
+    steps = np.abs(np.diff(x))
+    positive = steps[steps > 0]
+    if positive.size == 0:
+        return None
+    quantum = float(positive.min())
+    for level in (float(x.max()), float(x.min())):
+        at = np.r_[False, x == level, False]
+        starts = np.nonzero(~at[:-1] & at[1:])[0]
+        ends = np.nonzero(at[:-1] & ~at[1:])[0]
+        runs = [(s, e) for s, e in zip(starts, ends, strict=True) if e - s >= min_run]
+        steep = [(s, e) for s, e in runs if s >= 3 and abs(x[s] - x[s - 3]) >= 10 * quantum]
+        if len(steep) >= min_places:
+            return level, int(sum(e - s for s, e in steep))
+    return None
+
+
+def _signal_issues(log: ExperimentLog, rig: Rig) -> list[LogIssue]:
+    issues = []
+    u_max = rig.limits.u_max_V
+    col = log.column("command")
+    sat = np.abs(log.command_V) >= u_max * (1 - 1e-6)
+    if sat.any():
+        k = int(np.argmax(sat))
+        issues.append(LogIssue(col, f"{int(sat.sum())} sample(s) at the +-{u_max:g} V limit, the"
+                                    f" first at t = {log.time_s[k]:.6g} s: the valve input is not"
+                                    f" known while saturated; lower the excitation"))
+    quantum = dict(zip(("position", "pressure", "spool", "force"), measurement_quantisation(rig),
+                       strict=True))
+    full_scale = {"position": 10.0 / rig.sensors.displacement_V_per_m,
+                  "spool": 1.0, "force": 10.0 / rig.sensors.force_V_per_N}
+    signals: list[tuple[str, np.ndarray | None]] = [
+        ("command", log.command_V), ("position", log.position_m), ("pressure", log.pressure_Pa),
+        ("spool", log.spool), ("force", log.force_N)]
+    for name, x in signals:
+        if x is None:
+            continue
+        col = log.column(name)
+        if name in full_scale:
+            at_fs = np.abs(x) >= full_scale[name] * (1 - 1e-3) - quantum[name]
+            if at_fs.any():
+                k = int(np.argmax(at_fs))
+                issues.append(LogIssue(col, f"{int(at_fs.sum())} sample(s) at the transducer's"
+                                            f" full scale (+-{full_scale[name]:.4g} SI), the first"
+                                            f" at t = {log.time_s[k]:.6g} s: clipped"))
+                continue
+        if np.ptp(x) == 0:
+            issues.append(LogIssue(col, f"constant ({x[0]:.6g} SI): no signal"))
+            continue
+        flat = _flat_extremes(x)
+        if flat is not None and not (name == "command" and sat.any()):
+            level, held = flat
+            issues.append(LogIssue(col, f"held at its extreme {level:.6g} (SI) for {held} samples,"
+                                        f" entered steeply: clipped (a transducer or amplifier"
+                                        f" range)"))
+    return issues
+
+
+def _velocity(log: ExperimentLog) -> np.ndarray:
+    from backstep.identification.equation_error import smoothed
+
+    return smoothed(log.position_m, log.sample_period_s, 1)
+
+
+def _reversals(v: np.ndarray, threshold: float) -> int:
+    """Sign changes of ``v`` counted with hysteresis +-``threshold``."""
+    state = 0
+    count = 0
+    for s in np.sign(v[np.abs(v) > threshold]):
+        if state and s != state:
+            count += 1
+        state = int(s)
+    return count
+
+
+def check_log(log: ExperimentLog, rig: Rig) -> LogCheck:
+    """Check a log before identification; thresholds as the module constants.
+
+    Defects (any of them: nothing can be identified): time not increasing, gaps, non-uniform
+    sampling, too slow or too short; a command at the limit; a sensor at its full scale or
+    held flat at its extreme; a constant signal. Lacks (these parameters cannot be
+    identified): less than 2 % of the command's power above 150 Hz (valve dynamics),
+    fewer than 20 velocity reversals (Coulomb friction), max |P_L| below 15 % of the rig's
+    P_s or a spool (command, without spool signal) that does not move both ways (P_s).
+    """
+    issues = _sampling_issues(log)
+    if issues and "not increasing" in issues[0].problem:
+        return LogCheck(tuple(issues), math.nan, math.nan, 0, math.nan, (math.nan, math.nan))
+    issues += _signal_issues(log, rig)
+    fs = log.sample_rate_Hz
+    u = log.command_V
+    f, psd = scipy.signal.welch(u - u.mean(), fs=fs, nperseg=min(u.size, 1024))
+    total = float(np.sum(psd))
+    hf = float(np.sum(psd[f >= HIGH_BAND_Hz]) / total) if total > 0 else 0.0
+    if hf < MIN_HIGH_BAND_FRACTION:
+        issues.append(LogIssue(log.column("command"),
+                               f"{100 * hf:.2g} % of its power above {HIGH_BAND_Hz:g} Hz (need"
+                               f" >= {100 * MIN_HIGH_BAND_FRACTION:g} %): the experiment lacks the"
+                               f" dither band that shows the valve's natural frequency and damping"
+                               f" (run `backstep excite`)", "excitation",
+                               ("valve_natural_frequency_Hz", "valve_damping_ratio")))
+    reversals = _reversals(_velocity(log), REVERSAL_VELOCITY_m_per_s) if log.n_samples > 20 else 0
+    if reversals < MIN_VELOCITY_REVERSALS:
+        issues.append(LogIssue(log.column("position"),
+                               f"{reversals} velocity reversal(s) beyond +-{1e3 * REVERSAL_VELOCITY_m_per_s:g}"
+                               f" mm/s (need >= {MIN_VELOCITY_REVERSALS}): Coulomb friction shows"
+                               f" only where the motion reverses", "excitation",
+                               ("coulomb_friction_N",)))
+    ps = rig.supply_pressure_Pa
+    p_frac = float(np.max(np.abs(log.pressure_Pa)) / ps)
+    if p_frac < MIN_PRESSURE_FRACTION:
+        issues.append(LogIssue(log.column("pressure"),
+                               f"|P_L| reaches {100 * p_frac:.2g} % of the rig's supply pressure"
+                               f" {ps / 1e6:.4g} MPa (need >= {100 * MIN_PRESSURE_FRACTION:g} %):"
+                               f" the supply pressure shows only in the flow at a sizeable load",
+                               "excitation", ("supply_pressure_Pa",)))
+    opening = log.spool if log.spool is not None else log.command_V * rig.valve.amplifier_gain_per_V
+    name = "spool" if log.spool is not None else "command"
+    each = (float(np.mean(opening > 0.01)), float(np.mean(opening < -0.01)))
+    if min(each) < MIN_SPOOL_FRACTION_EACH_WAY:
+        way = "positive" if each[0] < each[1] else "negative"
+        issues.append(LogIssue(log.column(name),
+                               f"the spool is {way} (beyond 1 % opening) in only"
+                               f" {100 * min(each):.2g} % of the samples (need >="
+                               f" {100 * MIN_SPOOL_FRACTION_EACH_WAY:g} % each way): the supply"
+                               f" pressure shows in the difference between the two directions",
+                               "excitation", ("supply_pressure_Pa",)))
+    return LogCheck(tuple(issues), fs, hf, reversals, p_frac, each)
