@@ -8,21 +8,28 @@ without a model of it:
   the baseline's 6 dB / 45 degrees): it holds the piston in the safe part of the stroke
   whatever the hydraulics really are;
 * a **multisine position reference**, tones from 1 to 40 Hz (log-spaced on a 1 Hz grid,
-  amplitudes falling as 1/sqrt(f)) over the middle ``position_fraction`` of the specimen's
-  valid range: slow, large motion with many velocity reversals (Coulomb friction, damping,
-  the mass through the force balance) and a load pressure that follows the specimen;
+  amplitudes falling as 1/sqrt(f)) within the middle ``position_fraction`` of the specimen's
+  valid range (all of it by default; the stroke bounds it too): slow, large motion with
+  velocity reversals (Coulomb friction, damping, the mass through the force balance) and a
+  load pressure that follows the specimen;
 * a **dither** added to the command, tones from 50 to 400 Hz every 10 Hz with amplitudes
-  rising with frequency (a flat displacement below the oil column): it excites the valve
-  (a natural frequency near 250 Hz), the oil column (~230 Hz: beta_e/V_t against the mass)
-  and drives the spool both ways at every instant, so that the load pressure swings across
-  a sizeable part of the supply pressure with the spool open in both directions - what
-  separates P_s from K' in the orifice flow.
+  falling as 1/f (``dither_slope`` -1; displacement then falls as 1/f^2): it excites the
+  valve (a natural frequency near 250 Hz) and the oil column (~230 Hz: beta_e/V_t against
+  the mass), reverses the motion hundreds of times a second with the low tones carrying
+  most of the displacement (Coulomb friction and leakage show in the slow reversals), and
+  drives the spool both ways at every instant so that the load pressure swings across a
+  sizeable part of the supply pressure with the spool open in both directions - what
+  separates P_s from K' in the orifice flow. Measured (``bench/bench_identify.py``): with
+  amplitudes rising as f instead, F_c came out up to 12 % off from 2 s of log (C_L 3 %),
+  with 1/f within 1.5 % (C_L 1.3 %); the other nine parameters within 1 % either way.
+  The reference takes ``reference_fraction`` of the range and leaves the rest to the dither.
 
 Both multisines use random phases from a fixed seed, the lowest crest factor of
 ``phase_draws`` draws. The dither's amplitude is set by simulating the experiment on the
 rig file's own (nominal) validation plant: the largest scale that keeps |u| below
-``max_command_fraction`` of u_max and the position inside the specimen's range, aiming at
-max |P_L| = ``target_pressure_fraction`` of P_s.
+``max_command_fraction`` of u_max and the position inside that range, aiming at
+max |P_L| = ``target_pressure_fraction`` of P_s (on the paper rig the range binds first, at
+|P_L| = 17 % of P_s and |u| = 1.1 V).
 
 Examples
 --------
@@ -143,8 +150,9 @@ class ExcitationOptions:
     reference_tones: int = 10
     dither_band_Hz: tuple[float, float] = (50.0, 400.0)
     dither_step_Hz: float = 10.0
-    position_fraction: float = 0.8
-    reference_fraction: float = 0.55
+    dither_slope: float = -1.0
+    position_fraction: float = 1.0
+    reference_fraction: float = 0.35
     target_pressure_fraction: float = 0.3
     max_command_fraction: float = 0.5
     gain_margin_dB: float = 10.0
@@ -169,8 +177,8 @@ class ExcitationOptions:
             raise bad("dither_step_Hz", "positive and within the band")
         for name in ("position_fraction", "reference_fraction", "target_pressure_fraction",
                      "max_command_fraction"):
-            if not 0 < getattr(self, name) < 1:
-                raise bad(name, "in (0, 1)")
+            if not 0 < getattr(self, name) <= 1:
+                raise bad(name, "in (0, 1]")
         if not (self.gain_margin_dB > 0 and 0 < self.phase_margin_deg < 90):
             raise bad("gain_margin_dB", "positive (and phase_margin_deg in (0, 90))")
         if not (isinstance(self.phase_draws, int) and 1 <= self.phase_draws <= 10_000):
@@ -415,7 +423,7 @@ def design_experiment(rig: Rig, options: ExcitationOptions | None = None,
         raise ValueError(f"dither band up to {d_hi:g} Hz: must stay below 0.45 x the sample rate"
                          f" ({rig.limits.sample_rate_Hz:g} Hz)")
     f_d = np.arange(d_lo, d_hi + 1e-9, options.dither_step_Hz)
-    a_d = f_d / d_lo
+    a_d = (f_d / d_lo) ** options.dither_slope
     ph_d, _ = low_crest_phases(f_d, a_d, options.seed + 1, options.phase_draws)
     a_d = a_d / float(np.sqrt(np.sum(a_d**2) / 2))  # unit RMS
     unit = Multisine(tuple(f_d.tolist()), tuple(a_d.tolist()), tuple(ph_d.tolist()))
@@ -428,7 +436,7 @@ def design_experiment(rig: Rig, options: ExcitationOptions | None = None,
         exp = Experiment(rig, specimen, tuning.controller, reference, unit.scaled(scale),
                          options.duration_s, margins)
         summary = _summary(run_experiment(exp, plant="load-pressure", noise=False), rig, mid,
-                           0.5 * (hi - lo))
+                           half)
         ok = summary["max_abs_command_V"] <= u_limit and summary["position_excursion_fraction"] <= 1
         if ok and (best is None or scale > best[0]):
             best = (scale, summary)

@@ -174,8 +174,10 @@ def test_held_out_part_shows_the_physical_model_beats_the_design_model(result_a)
     design = {f.signal: f for f in held.fits["design"]}
     for signal in ("position", "pressure", "spool"):
         assert phys[signal].fit_percent > 90
-        assert phys[signal].fit_percent > design[signal].fit_percent + 20
         assert phys[signal].rms_residual < 1.5 * phys[signal].noise
+        # The 4th-order model (first-order valve, no orifice, leakage or friction) misses
+        # what the physical model explains: several times the residual.
+        assert design[signal].rms_residual > 2.5 * phys[signal].rms_residual, signal
 
 
 def test_identified_rig_file_round_trips(result_a, preset, tmp_path):

@@ -437,7 +437,8 @@ def _held_out(model: IdentificationModel, log: ExperimentLog, m: int, p: np.ndar
                     for i, s in enumerate(signals))
         for name, yhat in predicted.items()}
     return HeldOut(log.time_s[:n], signals, measured, predicted, fits,
-                   2 * frozen.cost / max(frozen.n_residuals, 1), window * log.sample_period_s)
+                   2 * frozen.cost / max(frozen.n_residuals, 1),
+                   round(window * log.sample_period_s, 9))
 
 
 def identify(log: ExperimentLog, rig: Rig, options: IdentificationOptions | None = None,

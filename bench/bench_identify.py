@@ -1,0 +1,141 @@
+"""Identification: accuracy and wall time from 2 s and 0.5 s logs, and what it buys the design.
+
+Truths: the two off-preset rigs of :mod:`backstep.identification.truths` (every hydraulic
+value 3-20 % off the paper preset), logs simulated on their load-pressure validation plant
+(the identified model's structure) with sensor noise and 12-bit quantisation, five noise
+seeds each; identification starts from the paper preset. Then robust tuning on the
+identified rig, on the true values and on the preset, each design judged on the true rig's
+validation plant (noise, quantisation; 30 Hz paper test, Case 1).
+
+    .venv/bin/python bench/bench_identify.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+
+from backstep.excitation import ExcitationOptions, design_experiment, run_experiment
+from backstep.identification import identify
+from backstep.identification.model import IDENTIFIED_NAMES
+from backstep.identification.truths import off_preset_rig, truth_values
+from backstep.paper import paper_initial_state, paper_reference
+from backstep.rig import Rig, paper_rig
+from backstep.simulation import BacksteppingController, SimulationOptions, simulate
+from backstep.specimen import paper_case
+from backstep.validation import validation_plant
+
+SHORT = {"mass_kg": "M", "damping_N_s_per_m": "b", "area_m2": "A", "bulk_modulus_Pa": "beta_e",
+         "flow_gain_m3_per_s": "K'", "valve_gain_per_V": "K", "valve_natural_frequency_Hz": "f_n",
+         "valve_damping_ratio": "zeta", "supply_pressure_Pa": "P_s",
+         "leakage_m3_per_s_Pa": "C_L", "coulomb_friction_N": "F_c"}
+
+
+def accuracy(duration: float, seeds: int, slope: float) -> Rig:
+    preset = paper_rig()
+    t0 = time.perf_counter()
+    exp = design_experiment(preset, ExcitationOptions(duration_s=duration, dither_slope=slope))
+    print(f"\n### {duration:g} s logs (fit {0.8 * duration:g} s, held out {0.2 * duration:g} s);"
+          f" experiment designed in {time.perf_counter() - t0:.1f} s: max |P_L|"
+          f" {exp.predicted['max_abs_pressure_fraction']:.2f} P_s, max |u|"
+          f" {exp.predicted['max_abs_command_V']:.2f} V, {exp.predicted['velocity_reversals']:.0f}"
+          f" velocity reversals")
+    errors: dict[str, list[float]] = {n: [] for n in IDENTIFIED_NAMES}
+    zscores: dict[str, list[float]] = {n: [] for n in IDENTIFIED_NAMES}
+    start_errors: dict[str, list[float]] = {n: [] for n in IDENTIFIED_NAMES}
+    walls, solves, iters, costs, ee_times = [], [], [], [], []
+    first_rig = None
+    for which in ("A", "B"):
+        truth = off_preset_rig(which)
+        expected = truth_values(truth, preset)
+        for seed in range(seeds):
+            log = run_experiment(exp, rig=truth, plant="load-pressure", seed=seed)
+            t1 = time.perf_counter()
+            res = identify(log, preset)
+            walls.append(time.perf_counter() - t1)
+            solves.append(res.timings_s["solve"])
+            iters.append(res.fit.iterations)
+            costs.append(res.cost_per_residual)
+            ee_times.append(res.timings_s["equation_error"])
+            for p in res.parameters:
+                assert p.value is not None and p.standard_error is not None
+                errors[p.name].append(100 * (p.value / expected[p.name] - 1))
+                zscores[p.name].append((p.value - expected[p.name]) / p.standard_error)
+                start_errors[p.name].append(100 * (res.start.parameters[p.name] / expected[p.name] - 1))
+            if first_rig is None:
+                first_rig = res.rig(preset)
+            print(f"  rig {which} seed {seed}: {walls[-1]:5.2f} s ({res.fit.iterations} iterations,"
+                  f" {res.fit.status}), cost {res.cost_per_residual:.3f} per residual, worst"
+                  f" {max(IDENTIFIED_NAMES, key=lambda n: abs(errors[n][-1]))}"
+                  f" {max(abs(errors[n][-1]) for n in IDENTIFIED_NAMES):.2f} %")
+    print(f"  wall time per identification: median {np.median(walls):.2f} s, max {max(walls):.2f} s"
+          f" (solve median {np.median(solves):.2f} s; {min(iters)}-{max(iters)} IPOPT iterations;"
+          f" the first call includes building the NLP); cost per residual"
+          f" {min(costs):.3f}..{max(costs):.3f}")
+    print(f"  {'parameter':8s} {'max |err| %':>11s} {'RMS err %':>10s} {'RMS z':>6s}"
+          f" {'eq.-error start: max |err| %':>29s}")
+    for n in IDENTIFIED_NAMES:
+        e = np.abs(errors[n])
+        print(f"  {SHORT[n]:8s} {e.max():11.2f} {np.sqrt(np.mean(e**2)):10.2f}"
+              f" {np.sqrt(np.mean(np.square(zscores[n]))):6.2f} {np.max(np.abs(start_errors[n])):29.1f}")
+    target = 2.0 if duration >= 2 else 3.0
+    over = [SHORT[n] for n in IDENTIFIED_NAMES if np.max(np.abs(errors[n])) > target]
+    print(f"  target: every parameter within {target:g} % -> "
+          + ("met" if not over else f"not met for {', '.join(over)}")
+          + f"; equation-error start {np.median(ee_times) * 1e3:.0f} ms")
+    assert first_rig is not None
+    return first_rig
+
+
+def validation_peak(rig: Rig, gains: tuple[float, ...], schedule, truth: Rig) -> float:  # type: ignore[no-untyped-def]
+    spec = paper_case(1, rig)
+    res = simulate(rig, BacksteppingController(spec, gains, schedule), paper_reference(rig),
+                   plant=validation_plant(truth),
+                   options=SimulationOptions(duration_s=0.5, noise=True, quantise=True,
+                                             initial_state=paper_initial_state(rig)))
+    return res.metrics.steady_state_peak_error_V
+
+
+def design(identified: Rig) -> None:
+    from tuning import TuningOptions, robust_scenarios, tune
+
+    truth = off_preset_rig("A")
+    print("\n### robust designs judged on the true rig's validation plant (rig A; 30 Hz"
+          " 0.8-1.8 V, Case 1, noise and quantisation, 0.5 s)")
+    peaks = {}
+    for label, rig in (("true values", truth), ("identified (2 s log, seed 0)", identified),
+                       ("paper preset (no identification)", paper_rig())):
+        t0 = time.perf_counter()
+        res = tune(rig, paper_case(1, rig), paper_reference(rig),
+                   TuningOptions(scenarios=robust_scenarios()),
+                   initial_state=paper_initial_state(rig))
+        peak = validation_peak(rig, res.gains, res.schedule, truth)
+        peaks[label] = peak
+        print(f"  tuned on {label:34s}: C = {', '.join(f'{c:.0f}' for c in res.gains)};"
+              f" {res.status}, {time.perf_counter() - t0:.1f} s; validation peak error"
+              f" +-{peak:.4f} V")
+    ratio = peaks["identified (2 s log, seed 0)"] / peaks["true values"]
+    print(f"  identified / true: {ratio:.3f} (target within 10 %: {'met' if abs(ratio - 1) <= 0.1 else 'not met'})")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true", help="two seeds, no design")
+    parser.add_argument("--dither-slope", type=float, default=ExcitationOptions().dither_slope,
+                        help="dither amplitudes as (f / 50 Hz)^slope")
+    args = parser.parse_args()
+    print(f"machine: {platform.machine()}, Python {platform.python_version()}, {os.cpu_count()}"
+          f" cores; load average {os.getloadavg()[0]:.2f}; dither slope {args.dither_slope:g}")
+    seeds = 2 if args.quick else 5
+    identified = accuracy(2.0, seeds, args.dither_slope)
+    accuracy(0.5, seeds, args.dither_slope)
+    if not args.quick:
+        design(identified)
+
+
+if __name__ == "__main__":
+    main()
