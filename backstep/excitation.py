@@ -19,9 +19,9 @@ without a model of it:
   most of the displacement (Coulomb friction and leakage show in the slow reversals), and
   drives the spool both ways at every instant so that the load pressure swings across a
   sizeable part of the supply pressure with the spool open in both directions - what
-  separates P_s from K' in the orifice flow. Measured (``bench/bench_identify.py``): with
-  amplitudes rising as f instead, F_c came out up to 12 % off from 2 s of log (C_L 3 %),
-  with 1/f within 1.5 % (C_L 1.3 %); the other nine parameters within 1 % either way.
+  separates P_s from K' in the orifice flow. Measured (``bench/bench_identify.py``, 10 logs
+  of 2 s): with amplitudes rising as f instead, F_c came out up to 12.5 % off (C_L 3.1 %),
+  with 1/f within 2.1 % (C_L 2.0 %); the other nine parameters within 0.9 % either way.
   The reference takes ``reference_fraction`` of the range and leaves the rest to the dither.
 
 Both multisines use random phases from a fixed seed, the lowest crest factor of

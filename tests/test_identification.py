@@ -408,3 +408,36 @@ def test_command_line_errors(tmp_path, capsys, log_a, preset):
     assert not out.exists()
     code = main(["--quiet", "simulate", str(good), "--log", str(tmp_path / "l.csv")])
     _one_line_error(code, capsys.readouterr().err, "log.csv")
+
+
+def test_ctrl_c_during_the_solve_is_an_interrupt(experiment, preset):
+    import os
+    import signal
+    import threading
+
+    log = run_experiment(experiment, rig=off_preset_rig("A"), plant="load-pressure",
+                         duration_s=2.0)
+
+    def progress(msg):
+        if msg.startswith("multiple shooting"):
+            threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGINT)).start()
+
+    with pytest.raises(KeyboardInterrupt):
+        identify(log, preset, progress=progress)
+
+
+def test_tune_takes_the_identified_rig(tmp_path, capsys, result_a, preset):
+    rig_file = tmp_path / "rig_id.toml"
+    rig_file.write_text(rig_toml(result_a.rig(preset)))
+    assert main(["--quiet", "example-data", "-o", str(tmp_path)]) == 0
+    design = tmp_path / "design.json"
+    code = main(["--quiet", "tune", "--rig", str(rig_file), "--specimen",
+                 str(tmp_path / "case1_volts.csv"), "--model", "poly", "--duration-s", "0.1",
+                 "-o", str(design)])
+    assert code == 0, capsys.readouterr().err
+    from backstep.design import load_design
+
+    tuned = load_design(design)
+    assert tuned.rig.actuator.mass_kg == pytest.approx(result_a.value("mass_kg"))
+    assert tuned.rig.valve.time_constant_s == pytest.approx(
+        result_a.rig(preset).valve.time_constant_s)

@@ -25,9 +25,13 @@ residual variance.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -256,6 +260,25 @@ def _to_scipy(M: ca.DM) -> scipy.sparse.csc_matrix:
     return scipy.sparse.csc_matrix((np.asarray(M.nonzeros()), (r, c)), shape=M.shape)
 
 
+@contextlib.contextmanager
+def _interrupts_recorded() -> Iterator[list[int]]:
+    """Record SIGINT while IPOPT runs (CasADi stops IPOPT on it and reports a status)."""
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        received.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield received
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def start_cost(problem: ShootingProblem, data: ShootingData, theta: np.ndarray, x0: np.ndarray
                ) -> float:
     """The objective plus the continuity violation (scaled, as the NLP sees it) at a start."""
@@ -289,17 +312,18 @@ def solve(problem: ShootingProblem, data: ShootingData, theta0: np.ndarray, x0: 
     w0 = np.r_[theta0, np.asarray(x0, float).ravel(order="F")]
     pv = data.vector
     t0 = time.perf_counter()
-    try:
-        sol = problem.solver(x0=w0, p=pv, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
-    except RuntimeError as exc:
-        if "KeyboardInterrupt" in str(exc) or "interrupt" in str(exc).lower():
-            raise KeyboardInterrupt from None
-        raise SolverFailed(f"IPOPT failed inside the multiple-shooting fit: {exc}") from None
+    with _interrupts_recorded() as interrupted:
+        try:
+            sol = problem.solver(x0=w0, p=pv, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+        except RuntimeError as exc:
+            if interrupted:
+                raise KeyboardInterrupt from None
+            raise SolverFailed(f"IPOPT failed inside the multiple-shooting fit: {exc}") from None
+    if interrupted:  # CasADi turns Ctrl-C into an IPOPT status: make it an interrupt again
+        raise KeyboardInterrupt
     elapsed = time.perf_counter() - t0
     stats = problem.solver.stats()
     status = str(stats.get("return_status", "unknown"))
-    if status == "User_Requested_Stop":
-        raise KeyboardInterrupt
     iterations = int(stats.get("iter_count", -1))
     if status not in ACCEPTED_STATUSES:
         raise SolverFailed(f"multiple shooting did not converge: IPOPT {status} after"
