@@ -441,3 +441,23 @@ def test_tune_takes_the_identified_rig(tmp_path, capsys, result_a, preset):
     assert tuned.rig.actuator.mass_kg == pytest.approx(result_a.value("mass_kg"))
     assert tuned.rig.valve.time_constant_s == pytest.approx(
         result_a.rig(preset).valve.time_constant_s)
+
+
+def test_log_length_is_bounded(log_a, preset, tmp_path):
+    path = tmp_path / "log.csv"
+    write_log(path, log_a)
+    with pytest.raises(ValueError, match="at most 100 allowed"):
+        read_log(path, preset, max_rows=100)
+
+
+def test_help_of_the_new_subcommands():
+    import subprocess
+    import sys
+
+    for cmd in ("excite", "identify"):
+        proc = subprocess.run([sys.executable, "-m", "backstep.cli", cmd, "--help"],
+                              capture_output=True, text=True)
+        assert proc.returncode == 0 and "usage: backstep" in proc.stdout
+    proc = subprocess.run([sys.executable, "-m", "backstep.cli", "simulate", "--help"],
+                          capture_output=True, text=True)
+    assert "--log" in proc.stdout

@@ -65,9 +65,15 @@ def read_table(path: str | Path, columns: Sequence[ColumnSpec], *,
                max_rows: int | None = None) -> Table:
     """Read the ``columns`` of a CSV file in SI. ValueError naming file, line and column."""
     path = Path(path)
+    rows: list[list[str]] = []
     try:
         with path.open(newline="", encoding="utf-8") as fh:
-            rows = [r for r in csv.reader(fh) if any(c.strip() for c in r)]
+            for r in csv.reader(fh):
+                if any(c.strip() for c in r):
+                    rows.append(r)
+                    if max_rows is not None and len(rows) > max_rows + 1:
+                        raise ValueError(f"{path}: more than {max_rows} data rows; at most"
+                                         f" {max_rows} allowed")
     except FileNotFoundError:
         raise ValueError(f"{path}: file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -88,8 +94,6 @@ def read_table(path: str | Path, columns: Sequence[ColumnSpec], *,
                              f" {_expected(spec)}")
     if len(rows) < 2:
         raise ValueError(f"{path}: header only, expected data rows below it")
-    if max_rows is not None and len(rows) - 1 > max_rows:
-        raise ValueError(f"{path}: {len(rows) - 1} data rows, at most {max_rows} allowed")
     data: dict[str, np.ndarray] = {}
     units: dict[str, str] = {}
     names: dict[str, str] = {}

@@ -288,7 +288,7 @@ class IdentificationResult:
         notes["total_volume_m3"] = (f"not identified: beta_e and V_t enter only as beta_e/V_t;"
                                     f" V_t = {self.total_volume_m3:.4g} m^3 is the input rig's and"
                                     f" beta_e is identified for it")
-        notes.update(self.notes)
+        notes.update({f"identification_{k}": v for k, v in self.notes.items()})
         rig = base.with_parameters(**changes)
         notes["hydraulic_natural_frequency"] = (
             f"follows from the identified values: sqrt(4 beta A^2/(V_t M)) ="
@@ -569,7 +569,13 @@ def identify(log: ExperimentLog, rig: Rig, options: IdentificationOptions | None
     timings["total"] = time.perf_counter() - t0
     notes.update({f"noise_{i}": note for i, note in enumerate(noise_notes)})
     if not has_force:
-        notes["design_model"] = ("no held-out fit of the design model: it needs the force")
+        q = dict(zip(IDENTIFIED_NAMES, fit.parameters.tolist(), strict=True))
+        A = q["area_m2"]
+        notes["ratios"] = (f"without a load cell these are what the log determines:"
+                           f" K'/A = {q['flow_gain_m3_per_s'] / A:.5g} m/s,"
+                           f" C_L/A = {q['leakage_m3_per_s_Pa'] / A:.4g} m/(s Pa),"
+                           f" 4 beta_e A/V_t = {4 * q['bulk_modulus_Pa'] * A / Vt:.5g} N/m^3")
+        notes["design_model"] = "no held-out fit of the design model: it needs the force"
     return IdentificationResult(
         parameters=tuple(estimates), model=model.name, total_volume_m3=Vt, check=check,
         start=start, fit=fit, cost_per_residual=2 * fit.cost / max(fit.n_residuals, 1),

@@ -43,8 +43,9 @@ from backstep.validation import measurement_quantisation
 __all__ = ["ExperimentLog", "LogIssue", "LogCheck", "LogDefect", "log_columns", "read_log",
            "write_log", "check_log", "MAX_LOG_ROWS", "LOG_HEADER"]
 
-#: At most 10 minutes at 5 kHz: the reader refuses longer files (bounded memory and work).
-MAX_LOG_ROWS = 3_000_000
+#: At most 2 minutes at 5 kHz: the reader refuses longer files (bounded memory and work;
+#: identification fits at most ``IdentificationOptions.max_fit_s`` of it).
+MAX_LOG_ROWS = 600_000
 #: Header written by :func:`write_log` (and read back by :func:`read_log`).
 LOG_HEADER = ("time_s", "command_V", "position_mm", "pressure_MPa", "spool", "force_N")
 #: Below this the valve (~250 Hz) and the oil column are not resolved.
@@ -339,13 +340,8 @@ def _velocity(log: ExperimentLog) -> np.ndarray:
 
 def _reversals(v: np.ndarray, threshold: float) -> int:
     """Sign changes of ``v`` counted with hysteresis +-``threshold``."""
-    state = 0
-    count = 0
-    for s in np.sign(v[np.abs(v) > threshold]):
-        if state and s != state:
-            count += 1
-        state = int(s)
-    return count
+    signs = np.sign(v[np.abs(v) > threshold])
+    return int(np.count_nonzero(np.diff(signs)))
 
 
 def check_log(log: ExperimentLog, rig: Rig) -> LogCheck:
