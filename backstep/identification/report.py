@@ -1,6 +1,15 @@
 """What ``backstep identify`` prints and plots, and the identified rig file (TOML).
 
 matplotlib is imported inside :func:`figure` only (never at package import).
+
+Examples
+--------
+>>> import tomllib
+>>> from backstep.rig import Rig, paper_rig
+>>> rig = paper_rig()
+>>> back = Rig.from_dict(tomllib.loads(rig_toml(rig)))
+>>> back == rig, back.notes["area_m2"]
+(True, 'stated: 0.56 in^2')
 """
 
 from __future__ import annotations

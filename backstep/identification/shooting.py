@@ -19,8 +19,17 @@ sparsity patterns: 0.2 s to build at N = 1000.
 The Gauss-Newton Hessian J_r' J_r leaves out the residuals' and the constraints' curvature;
 at a fit to noise level both are small against J_r' J_r (measured: 5-6 iterations from the
 equation-error start). Standard errors come from the same J_r at the optimum, on the
-constraint manifold (the KKT system with the continuity Jacobian, sparse LU), scaled by the
-residual variance.
+constraint manifold (a Schur complement of the banded state block, see ``_covariance``),
+scaled by the residual variance.
+
+Examples
+--------
+>>> from backstep.identification.model import physical_model
+>>> prob = shooting_problem(physical_model(), 10, 2e-4, 50)
+>>> prob.n_w, prob.solver.name()                  # 11 parameters + 5 states x 50 intervals
+(261, 'identify_physical_50')
+>>> shooting_problem(physical_model(), 10, 2e-4, 50) is prob   # built once per structure
+True
 """
 
 from __future__ import annotations
