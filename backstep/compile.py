@@ -15,10 +15,13 @@ import subprocess
 import tempfile
 import warnings
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
+import numpy as np
 
-__all__ = ["compiled", "compiled_map", "cache_dir", "shared_library"]
+__all__ = ["compiled", "compiled_map", "cache_dir", "shared_library", "BufferedFunction",
+           "map_columns"]
 
 
 def cache_dir() -> Path:
@@ -87,3 +90,75 @@ def _compile(f: ca.Function, flags: tuple[str, ...]) -> ca.Function:
         cg.generate(tmp + "/")
         so = shared_library(Path(tmp) / f"{f.name()}.c", f.name(), flags)
     return f if so is None else ca.external(f.name(), str(so))
+
+
+class BufferedFunction:
+    """Call a Function on preallocated numpy arrays, without DM conversion.
+
+    Every array must be float64 and laid out as CasADi stores the input or output
+    (column-major: a C-contiguous vector, or a Fortran-ordered matrix or a contiguous
+    column slice of one). Its shape is checked against the Function's at each call.
+    A non-zero return code of the evaluation raises ``RuntimeError``.
+    """
+
+    def __init__(self, f: ca.Function):
+        self.function = f
+        self._buf, self._eval = f.buffer()
+        self._shapes_in = [(f.size1_in(i), f.size2_in(i)) for i in range(f.n_in())]
+        self._shapes_out = [(f.size1_out(i), f.size2_out(i)) for i in range(f.n_out())]
+        for i in range(f.n_in()):
+            if not f.sparsity_in(i).is_dense():
+                raise ValueError(f"{f.name()}: input {f.name_in(i)} is sparse")
+        for i in range(f.n_out()):
+            if not f.sparsity_out(i).is_dense():
+                raise ValueError(f"{f.name()}: output {f.name_out(i)} is sparse")
+
+    @staticmethod
+    def _view(a: np.ndarray, shape: tuple[int, int], what: str) -> memoryview:
+        if a.dtype != np.float64:
+            raise TypeError(f"{what}: expected float64, got {a.dtype}")
+        if a.size != shape[0] * shape[1] or (a.ndim == 2 and a.shape != shape):
+            raise ValueError(f"{what}: expected shape {shape}, got {a.shape}")
+        if a.ndim == 2 and not a.flags.f_contiguous:
+            raise ValueError(f"{what}: expected a column-major (Fortran-ordered) array")
+        if a.ndim <= 1 and not a.flags.c_contiguous:
+            raise ValueError(f"{what}: expected a contiguous vector")
+        flat: Any = a.reshape(-1, order="F") if a.ndim == 2 else a
+        return memoryview(flat)
+
+    def __call__(self, args: list[np.ndarray], outs: list[np.ndarray]) -> None:
+        f = self.function
+        if len(args) != f.n_in() or len(outs) != f.n_out():
+            raise ValueError(f"{f.name()}: expected {f.n_in()} inputs and {f.n_out()} outputs")
+        for i, a in enumerate(args):
+            self._buf.set_arg(i, self._view(a, self._shapes_in[i], f"{f.name()} {f.name_in(i)}"))
+        for i, r in enumerate(outs):
+            self._buf.set_res(i, self._view(r, self._shapes_out[i], f"{f.name()} {f.name_out(i)}"))
+        self._eval()
+        if self._buf.ret() != 0:
+            raise RuntimeError(f"{f.name()}: evaluation failed (return code {self._buf.ret()})")
+
+
+_BUFFERED: dict[tuple[int, int], BufferedFunction] = {}
+
+
+def map_columns(f: ca.Function, *args: np.ndarray) -> list[np.ndarray]:
+    """``f`` evaluated column by column (compiled ``map``, buffered, no DM conversion).
+
+    Each argument is a matrix with one column per point (N columns), or a single column
+    repeated for every point. Returns one Fortran-ordered array (rows, N) per output.
+    """
+    cols = [np.atleast_2d(np.asarray(a, dtype=float).T).T if np.ndim(a) <= 1 else
+            np.asarray(a, dtype=float) for a in args]
+    n = max(c.shape[1] for c in cols)
+    full = [np.asfortranarray(np.broadcast_to(c, (c.shape[0], n)) if c.shape[1] == 1 else c)
+            for c in cols]
+    key = (id(f), n)
+    if key not in _BUFFERED:
+        _BUFFERED[key] = BufferedFunction(compiled_map(f, n))
+    call = _BUFFERED[key]
+    mapped = call.function
+    outs = [np.zeros((mapped.size1_out(i), mapped.size2_out(i)), order="F")
+            for i in range(mapped.n_out())]
+    call(full, outs)
+    return outs

@@ -1,26 +1,32 @@
-"""The design file (``"schema": "backstep.design/1"``): everything to rebuild and re-run.
+"""The design file (``"schema": "backstep.design/2"``): everything to rebuild and re-run.
 
-SI units throughout. Validated on load: every missing key, wrong type or non-positive
-value raises ``ValueError`` naming the file and the field. The schema is documented in
-``docs/design-file.md``.
+SI units throughout. A design is a rig, a controller (its structure: design model,
+integral action, force feedback, estimator, delay; and its values: gains named after the
+controller's structure, schedule), the reference, the initial state, and what is known
+of it: the prediction on the design model and on the validation plant, the stability
+margin, a Monte-Carlo verification, the tuning record and the provenance. Validated on
+load: every missing key, wrong type or impossible value raises ``ValueError`` naming the
+file and the field. Version-1 files (``backstep.design/1``: the paper's law only) still
+load. The schema is documented in ``docs/design-file.md``.
 
 Examples
 --------
+>>> from backstep.controller import BacksteppingController
 >>> from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
 >>> from backstep.rig import paper_rig
 >>> from backstep.specimen import paper_case
 >>> rig = paper_rig()
->>> d = Design(rig, paper_case(1, rig), paper_reference(rig), PAPER_GAINS, PAPER_SCHEDULE,
-...            paper_initial_state(rig))
+>>> ctrl = BacksteppingController(paper_case(1, rig), PAPER_GAINS, PAPER_SCHEDULE)
+>>> d = Design(rig, ctrl, paper_reference(rig), paper_initial_state(rig))
 >>> again = design_from_dict(d.to_dict())
->>> again.gains == d.gains and design_hash(again) == design_hash(d)
+>>> again.controller == d.controller and design_hash(again) == design_hash(d)
 True
 >>> bad = d.to_dict()
->>> bad["gains"]["C3"] = 0
+>>> bad["controller"]["gains"]["C3"] = 0
 >>> design_from_dict(bad)
 Traceback (most recent call last):
 ...
-ValueError: gains.C3: expected a positive number, got 0
+ValueError: controller.gains.C3: expected a positive number, got 0
 """
 
 from __future__ import annotations
@@ -39,33 +45,24 @@ import casadi as ca
 import numpy as np
 
 from backstep import __version__
+from backstep.controller import ESTIMATORS, BacksteppingController, Schedule
 from backstep.io import load_json, write_atomic
+from backstep.models import DesignModel
 from backstep.reference import Reference, reference_from_dict
-from backstep.rig import Actuator, Fluid, Limits, Rig, Sensors, Servovalve
-from backstep.simulation import BacksteppingController, Schedule
+from backstep.rig import RIG_PARAMETERS, Actuator, Fluid, Limits, Rig, Sensors, Servovalve
 from backstep.specimen import SpecimenModel, specimen_from_dict
 
-__all__ = ["Design", "SCHEMA", "load_design", "save_design", "design_hash"]
+__all__ = ["Design", "SCHEMA", "SCHEMA_V1", "load_design", "save_design", "design_hash",
+           "design_from_dict", "provenance"]
 
-SCHEMA = "backstep.design/1"
+SCHEMA = "backstep.design/2"
+SCHEMA_V1 = "backstep.design/1"
 
-_PLANT_KEYS = {
-    "mass_kg": ("actuator", "mass_kg"),
-    "damping_N_s_per_m": ("actuator", "damping_N_s_per_m"),
-    "area_m2": ("actuator", "area_m2"),
-    "total_volume_m3": ("actuator", "total_volume_m3"),
-    "bulk_modulus_Pa": ("fluid", "bulk_modulus_Pa"),
-    "flow_gain_m3_per_s": ("valve", "flow_gain_m3_per_s"),
-    "valve_time_constant_s": ("valve", "time_constant_s"),
-    "valve_gain_per_V": ("valve", "amplifier_gain_per_V"),
-}
-#: Optional plant fields (the validation plant needs them; defaults from the paper rig).
-_PLANT_OPTIONAL = {
-    "supply_pressure_Pa": ("fluid", "supply_pressure_Pa"),
-    "stroke_m": ("actuator", "stroke_m"),
-    "valve_natural_frequency_Hz": ("valve", "true_natural_frequency_Hz"),
-    "valve_damping_ratio": ("valve", "true_damping_ratio"),
-}
+#: Version-1 plant keys (a subset of RIG_PARAMETERS, plus the stroke).
+_V1_PLANT_KEYS = ("mass_kg", "damping_N_s_per_m", "area_m2", "total_volume_m3",
+                  "bulk_modulus_Pa", "flow_gain_m3_per_s", "valve_time_constant_s",
+                  "valve_gain_per_V")
+_V1_PLANT_OPTIONAL = ("supply_pressure_Pa", "valve_natural_frequency_Hz", "valve_damping_ratio")
 _SENSOR_KEYS = ("displacement_V_per_m", "force_V_per_N")
 _SENSOR_OPTIONAL = ("displacement_noise_m", "pressure_noise_Pa", "spool_noise", "force_noise_N",
                     "adc_step_V")
@@ -73,48 +70,89 @@ _SENSOR_OPTIONAL = ("displacement_noise_m", "pressure_noise_Pa", "spool_noise", 
 
 @dataclass(frozen=True)
 class Design:
-    """A complete controller design."""
+    """A complete controller design, with what is known of it."""
 
     rig: Rig
-    specimen: SpecimenModel
+    controller: BacksteppingController
     reference: Reference
-    gains: tuple[float, float, float, float]
-    schedule: Schedule
     initial_state: tuple[float, float, float, float]
-    force_feedback: bool = False
-    delay_samples: int = 0
     simulation_duration_s: float = 0.5
     predicted: dict[str, float] = field(default_factory=dict)
-    provenance: dict[str, Any] = field(default_factory=dict)
+    validation: dict[str, Any] = field(default_factory=dict)
+    stability: dict[str, Any] = field(default_factory=dict)
+    verification: dict[str, Any] = field(default_factory=dict)
     tuning: dict[str, Any] = field(default_factory=dict)
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.rig, Rig):
+            raise TypeError(f"rig: expected a Rig, got {type(self.rig).__name__}")
+        if not isinstance(self.controller, BacksteppingController):
+            raise TypeError(f"controller: expected a BacksteppingController, got"
+                            f" {type(self.controller).__name__}")
+        if not isinstance(self.reference, Reference):
+            raise TypeError(f"reference: expected a Reference, got {type(self.reference).__name__}")
+        x0 = tuple(float(v) for v in self.initial_state)
+        if len(x0) != 4 or not all(math.isfinite(v) for v in x0):
+            raise ValueError(f"initial_state: expected 4 finite numbers (x1..x4, SI), got"
+                             f" {self.initial_state!r}")
+        object.__setattr__(self, "initial_state", x0)
+        self.controller.parameters(self.rig)  # the rig provides what the model needs
 
     @property
-    def controller(self) -> BacksteppingController:
-        return BacksteppingController(self.specimen, self.gains, self.schedule,
-                                      force_feedback=self.force_feedback,
-                                      delay_samples=self.delay_samples)
+    def specimen(self) -> SpecimenModel:
+        return self.controller.specimen
+
+    @property
+    def gains(self) -> tuple[float, ...]:
+        assert self.controller.gains is not None
+        return self.controller.gains
+
+    @property
+    def schedule(self) -> Schedule:
+        return self.controller.schedule
+
+    @property
+    def force_feedback(self) -> bool:
+        return self.controller.force_feedback
+
+    @property
+    def delay_samples(self) -> int:
+        return self.controller.delay_samples
 
     def to_dict(self) -> dict[str, Any]:
-        r = self.rig
-        plant = {}
-        for key, (section, attr) in {**_PLANT_KEYS, **_PLANT_OPTIONAL}.items():
-            plant[key] = getattr(getattr(r, section), attr)
-        sensors = {k: getattr(r.sensors, k) for k in (*_SENSOR_KEYS, *_SENSOR_OPTIONAL)}
+        c = self.controller
+        st = c.structure
+        m = c.model
         return {
             "schema": SCHEMA,
-            "plant": plant,
-            "sensors": sensors,
-            "specimen": self.specimen.to_dict(),
+            "rig": self.rig.to_dict(),
+            "controller": {
+                "design_model": m.name,
+                "design_model_options": {
+                    "friction_velocity_m_per_s": m.friction_velocity_m_per_s,
+                    "orifice_linear_fraction": m.orifice_linear_fraction,
+                    "spool_sign_width": m.spool_sign_width,
+                },
+                "integral": c.integral,
+                "force_feedback": c.force_feedback,
+                "estimator": c.estimator,
+                "observer_bandwidth_Hz": c.observer_bandwidth_Hz,
+                "spool_gain": c.spool_gain,
+                "anti_windup": c.anti_windup,
+                "delay_samples": c.delay_samples,
+                "gains": dict(zip(st.gain_names, self.gains, strict=True)),
+                "schedule": c.schedule.to_dict(),
+                "parameter_names": list(st.parameter_names),
+            },
+            "specimen": c.specimen.to_dict(),
             "reference": self.reference.to_dict(),
-            "sample_rate_Hz": r.limits.sample_rate_Hz,
-            "u_max_V": r.limits.u_max_V,
             "initial_state": list(self.initial_state),
-            "force_feedback": self.force_feedback,
-            "delay_samples": self.delay_samples,
-            "gains": {f"C{i + 1}": g for i, g in enumerate(self.gains)},
-            "schedule": self.schedule.to_dict(),
             "simulation": {"duration_s": self.simulation_duration_s},
             "predicted": dict(self.predicted),
+            "validation": dict(self.validation),
+            "stability": dict(self.stability),
+            "verification": dict(self.verification),
             "tuning": dict(self.tuning),
             "provenance": dict(self.provenance),
         }
@@ -144,9 +182,14 @@ def save_design(design: Design, path: str | Path) -> None:
 
 
 def design_hash(design: Design) -> str:
-    """SHA-256 of the design's content (provenance excluded)."""
+    """SHA-256 of what defines the controller (rig, controller, specimen, reference, x0).
+
+    Predictions, verification, tuning record and provenance are excluded: re-verifying a
+    design does not change its hash.
+    """
     d = design.to_dict()
-    d.pop("provenance", None)
+    for key in ("provenance", "predicted", "validation", "stability", "verification", "tuning"):
+        d.pop(key, None)
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
@@ -160,33 +203,57 @@ def _num(where: str, value: Any, *, positive: bool = False, nonneg: bool = False
     return float(value)
 
 
-def _section(data: dict[str, Any], key: str) -> dict[str, Any]:
+def _section(data: dict[str, Any], key: str, where: str = "") -> dict[str, Any]:
     if key not in data:
-        raise ValueError(f"{key}: missing")
+        raise ValueError(f"{where}{key}: missing")
     if not isinstance(data[key], dict):
-        raise ValueError(f"{key}: expected an object")
+        raise ValueError(f"{where}{key}: expected an object")
     return data[key]
 
 
-def design_from_dict(data: dict[str, Any]) -> Design:
-    """Validate and build. Raises ValueError('field: what was expected')."""
+def _rig_v2(data: dict[str, Any]) -> Rig:
+    rig_d = _section(data, "rig")
+    checked: dict[str, Any] = {"name": str(rig_d.get("name", "design"))}
+    for sec in ("actuator", "valve", "fluid", "sensors", "limits"):
+        s = dict(_section(rig_d, sec, "rig."))
+        for k, v in s.items():
+            if v is not None:
+                s[k] = _num(f"rig.{sec}.{k}", v)
+        checked[sec] = s
+    if "standard_errors" in rig_d:
+        se = _section(rig_d, "standard_errors", "rig.")
+        checked["standard_errors"] = {k: _num(f"rig.standard_errors.{k}", v, nonneg=True)
+                                      for k, v in se.items()}
+    try:
+        return Rig.from_dict(checked)
+    except ValueError as exc:
+        msg = str(exc)
+        raise ValueError(msg if msg.startswith("rig") else f"rig: {msg}") from None
+
+
+def _rig_v1(data: dict[str, Any]) -> Rig:
     from backstep.rig import paper_rig
 
-    if data.get("schema") != SCHEMA:
-        raise ValueError(f"schema: expected {SCHEMA!r}, got {data.get('schema')!r}")
     base = paper_rig()
     plant = _section(data, "plant")
-    sections: dict[str, dict[str, float]] = {
+    sections: dict[str, dict[str, Any]] = {
         "actuator": dataclasses.asdict(base.actuator), "valve": dataclasses.asdict(base.valve),
         "fluid": dataclasses.asdict(base.fluid)}
-    for key, (sec, attr) in _PLANT_KEYS.items():
+    # A v1 design knew nothing of friction and leakage.
+    sections["actuator"]["coulomb_friction_N"] = None
+    sections["actuator"]["leakage_m3_per_s_Pa"] = None
+    for key in _V1_PLANT_KEYS:
         if key not in plant:
             raise ValueError(f"plant.{key}: missing")
+        sec, attr = RIG_PARAMETERS[key][:2]
         sections[sec][attr] = _num(f"plant.{key}", plant[key],
                                    positive=key != "damping_N_s_per_m", nonneg=True)
-    for key, (sec, attr) in _PLANT_OPTIONAL.items():
+    for key in _V1_PLANT_OPTIONAL:
         if key in plant:
+            sec, attr = RIG_PARAMETERS[key][:2]
             sections[sec][attr] = _num(f"plant.{key}", plant[key], positive=True)
+    if "stroke_m" in plant:
+        sections["actuator"]["stroke_m"] = _num("plant.stroke_m", plant["stroke_m"], positive=True)
     sens_in = _section(data, "sensors")
     sens = dataclasses.asdict(base.sensors)
     for key in _SENSOR_KEYS:
@@ -199,11 +266,110 @@ def design_from_dict(data: dict[str, Any]) -> Design:
     for key in ("sample_rate_Hz", "u_max_V"):
         if key not in data:
             raise ValueError(f"{key}: missing")
-    rig = Rig(Actuator(**sections["actuator"]), Servovalve(**sections["valve"]),
-              Fluid(**sections["fluid"]), Sensors(**sens),
-              Limits(u_max_V=_num("u_max_V", data["u_max_V"], positive=True),
-                     sample_rate_Hz=_num("sample_rate_Hz", data["sample_rate_Hz"], positive=True)),
-              name="design")
+    return Rig(Actuator(**sections["actuator"]), Servovalve(**sections["valve"]),
+               Fluid(**sections["fluid"]), Sensors(**sens),
+               Limits(u_max_V=_num("u_max_V", data["u_max_V"], positive=True),
+                      sample_rate_Hz=_num("sample_rate_Hz", data["sample_rate_Hz"],
+                                          positive=True)),
+               name="design")
+
+
+def _gains(g: dict[str, Any], names: tuple[str, ...], where: str) -> tuple[float, ...]:
+    unknown = set(g) - set(names)
+    if unknown:
+        raise ValueError(f"{where}.{sorted(unknown)[0]}: unknown gain; this controller has"
+                         f" {', '.join(names)}")
+    out = []
+    for k in names:
+        if k not in g:
+            raise ValueError(f"{where}.{k}: missing")
+        out.append(_num(f"{where}.{k}", g[k], positive=True))
+    return tuple(out)
+
+
+def _schedule(d: dict[str, Any], n: int, where: str) -> Schedule:
+    try:
+        s = Schedule.from_dict(d)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{where}: {exc}") from None
+    if s.active and len(s.rho0) != n:
+        raise ValueError(f"{where}.rho0: expected {n} entries (one per gain), got {len(s.rho0)}")
+    return s.resized(n)
+
+
+def _bool(where: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{where}: expected true or false, got {value!r}")
+    return value
+
+
+def _controller_v2(data: dict[str, Any], specimen: SpecimenModel) -> BacksteppingController:
+    c = _section(data, "controller")
+    try:
+        model = DesignModel.parse(str(c.get("design_model", "paper")))
+    except ValueError as exc:
+        raise ValueError(f"controller.design_model: {exc}") from None
+    opts = c.get("design_model_options", {})
+    if not isinstance(opts, dict):
+        raise ValueError("controller.design_model_options: expected an object")
+    allowed = ("friction_velocity_m_per_s", "orifice_linear_fraction", "spool_sign_width")
+    for k, v in opts.items():
+        if k not in allowed:
+            raise ValueError(f"controller.design_model_options.{k}: unknown; allowed:"
+                             f" {', '.join(allowed)}")
+        value: Any = _num(f"controller.design_model_options.{k}", v, positive=True)
+        model = dataclasses.replace(model, **{k: value})
+    integral = _bool("controller.integral", c.get("integral", False))
+    estimator = c.get("estimator", "observer")
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"controller.estimator: expected one of {', '.join(ESTIMATORS)}, got"
+                         f" {estimator!r}")
+    delay = c.get("delay_samples", 0)
+    if delay not in (0, 1) or isinstance(delay, bool):
+        raise ValueError(f"controller.delay_samples: expected 0 or 1, got {delay!r}")
+    names = (("C0",) if integral else ()) + ("C1", "C2", "C3", "C4")
+    gains = _gains(_section(c, "gains", "controller."), names, "controller.gains")
+    schedule = _schedule(_section(c, "schedule", "controller."), len(names), "controller.schedule")
+    spool_gain = _num("controller.spool_gain", c.get("spool_gain", 0.02), positive=True)
+    if spool_gain > 1:
+        raise ValueError(f"controller.spool_gain: expected a value in (0, 1], got {spool_gain}")
+    return BacksteppingController(
+        specimen, gains, schedule,
+        force_feedback=_bool("controller.force_feedback", c.get("force_feedback", False)),
+        estimator=estimator,
+        observer_bandwidth_Hz=_num("controller.observer_bandwidth_Hz",
+                                   c.get("observer_bandwidth_Hz", 200.0), positive=True),
+        delay_samples=int(delay), model=model, integral=integral, spool_gain=spool_gain,
+        anti_windup=_bool("controller.anti_windup", c.get("anti_windup", True)))
+
+
+def _controller_v1(data: dict[str, Any], specimen: SpecimenModel) -> BacksteppingController:
+    gains = _gains(_section(data, "gains"), ("C1", "C2", "C3", "C4"), "gains")
+    schedule = _schedule(_section(data, "schedule"), 4, "schedule")
+    ff = _bool("force_feedback", data.get("force_feedback", False))
+    delay = data.get("delay_samples", 0)
+    if delay not in (0, 1) or isinstance(delay, bool):
+        raise ValueError(f"delay_samples: expected 0 or 1, got {delay!r}")
+    return BacksteppingController(specimen, gains, schedule, force_feedback=ff,
+                                  delay_samples=int(delay))
+
+
+def _record(data: dict[str, Any], key: str) -> dict[str, Any]:
+    v = data.get(key, {})
+    if not isinstance(v, dict):
+        raise ValueError(f"{key}: expected an object")
+    return dict(v)
+
+
+def design_from_dict(data: dict[str, Any]) -> Design:
+    """Validate and build (v2, or v1 for files written before design models). Raises
+    ValueError('field: what was expected')."""
+    if not isinstance(data, dict):
+        raise ValueError("expected a JSON object")
+    schema = data.get("schema")
+    if schema not in (SCHEMA, SCHEMA_V1):
+        raise ValueError(f"schema: expected {SCHEMA!r} (or {SCHEMA_V1!r}), got {schema!r}")
+    rig = _rig_v2(data) if schema == SCHEMA else _rig_v1(data)
     try:
         specimen = specimen_from_dict(_section(data, "specimen"))
     except ValueError as exc:
@@ -214,37 +380,31 @@ def design_from_dict(data: dict[str, Any]) -> Design:
     except ValueError as exc:
         msg = str(exc)
         raise ValueError(msg if msg.startswith("reference") else f"reference: {msg}") from None
-    g = _section(data, "gains")
-    gains = []
-    for k in ("C1", "C2", "C3", "C4"):
-        if k not in g:
-            raise ValueError(f"gains.{k}: missing")
-        gains.append(_num(f"gains.{k}", g[k], positive=True))
+    controller = (_controller_v2 if schema == SCHEMA else _controller_v1)(data, specimen)
     try:
-        schedule = Schedule.from_dict(_section(data, "schedule"))
-    except (ValueError, TypeError) as exc:
-        raise ValueError(f"schedule: {exc}") from None
+        controller.parameters(rig)
+    except ValueError as exc:
+        raise ValueError(f"controller.design_model: {exc}") from None
     x0 = data.get("initial_state")
     if not isinstance(x0, list) or len(x0) != 4:
         raise ValueError("initial_state: expected a list of 4 numbers (x1..x4, SI)")
     x0v = tuple(_num(f"initial_state[{i}]", v) for i, v in enumerate(x0))
-    ff = data.get("force_feedback", False)
-    if not isinstance(ff, bool):
-        raise ValueError(f"force_feedback: expected true or false, got {ff!r}")
-    delay = data.get("delay_samples", 0)
-    if delay not in (0, 1) or isinstance(delay, bool):
-        raise ValueError(f"delay_samples: expected 0 or 1, got {delay!r}")
+    if abs(x0v[0]) > rig.actuator.stroke_m:
+        raise ValueError(f"initial_state[0]: position {x0v[0]:.4g} m is outside the stroke"
+                         f" (+-{rig.actuator.stroke_m:.4g} m)")
     sim = data.get("simulation", {"duration_s": 0.5})
     if not isinstance(sim, dict):
         raise ValueError("simulation: expected an object")
     duration = _num("simulation.duration_s", sim.get("duration_s", 0.5), positive=True)
-    return Design(rig=rig, specimen=specimen, reference=reference,
-                  gains=tuple(gains),  # type: ignore[arg-type]
-                  schedule=schedule, initial_state=x0v,  # type: ignore[arg-type]
-                  force_feedback=ff, delay_samples=int(delay), simulation_duration_s=duration,
-                  predicted=dict(data.get("predicted", {})),
-                  provenance=dict(data.get("provenance", {})),
-                  tuning=dict(data.get("tuning", {})))
+    predicted = _record(data, "predicted")
+    for k, v in predicted.items():
+        _num(f"predicted.{k}", v)
+    return Design(rig=rig, controller=controller, reference=reference,
+                  initial_state=x0v,  # type: ignore[arg-type]
+                  simulation_duration_s=duration, predicted=predicted,
+                  validation=_record(data, "validation"), stability=_record(data, "stability"),
+                  verification=_record(data, "verification"), tuning=_record(data, "tuning"),
+                  provenance=_record(data, "provenance"))
 
 
 def load_design(path: str | Path) -> Design:

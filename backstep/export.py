@@ -22,6 +22,7 @@ cancellation where it actually happens (at 30 Hz on the paper rig S is ~10 V aga
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -40,7 +41,6 @@ from backstep.design import Design, design_hash
 from backstep.law import operation_count, scheduled_control
 from backstep.reference import SineReference, SweptSineReference
 from backstep.simulation import (
-    BacksteppingController,
     SimulationOptions,
     controller_step_function,
     schedule_expression,
@@ -70,11 +70,19 @@ class ExportedCode:
     manifest: dict[str, Any]
 
 
+def _supported(design: Design) -> None:
+    c = design.controller
+    if c.integral or c.estimator != "observer" or c.model.name != "paper":
+        raise ValueError(f"export-c: this exporter handles the paper's design model with the"
+                         f" velocity observer only; the design has {c.describe()}")
+
+
 def _functions(design: Design, prefix: str) -> dict[str, ca.Function]:
+    _supported(design)
     ctrl = design.controller
     law = ctrl.law
     rig = design.rig
-    p = rig.parameter_vector()
+    p = ctrl.parameters(rig)
     x = ca.SX.sym("x", 4)
     yr = ca.SX.sym("yr", 5)
     ts = ca.SX.sym("t_sched")
@@ -89,11 +97,9 @@ def _functions(design: Design, prefix: str) -> dict[str, ca.Function]:
                         ["x", "yr", "t_sched", "C", "sched"], ["u"], {"cse": True})
     xc = ca.SX.sym("xc", 4)
     y = ca.SX.sym("y", 4)
-    step = controller_step_function(
-        BacksteppingController(design.specimen, design.gains, design.schedule,
-                               force_feedback=design.force_feedback, velocity="observer",
-                               delay_samples=0), rig, saturate=False)
-    xc_next, u_m, _, v_hat = step(ca.vertcat(xc, 0), y, 0, yr, rho, C, p)
+    step = controller_step_function(dataclasses.replace(ctrl, delay_samples=0), rig,
+                                    saturate=False)
+    xc_next, u_m, _, v_hat = step(ca.vertcat(xc, 0, 0), y, 0, yr, rho, C, p)
     f_meas = ca.Function(f"{prefix}_measured", [xc, y, yr, ts, C, sched],
                          [xc_next[:4], u_m, v_hat],
                          ["xc", "y", "yr", "t_sched", "C", "sched"], ["xc_next", "u", "v_hat"],
@@ -401,14 +407,12 @@ void {prefix}_reference(const {prefix}_state *s, {r} yr[5]) {{
 def _golden(design: Design, funcs: dict[str, ca.Function], n: int) -> dict[str, np.ndarray]:
     """Replay the wrapper's logic in Python on a design-model run (start-up + steady state)."""
     rig = design.rig
-    ctrl = BacksteppingController(design.specimen, design.gains, design.schedule,
-                                  force_feedback=design.force_feedback, velocity="observer",
-                                  delay_samples=design.delay_samples)
+    ctrl = design.controller
     res = simulate(rig, ctrl, design.reference, options=SimulationOptions(
         duration_s=n / rig.limits.sample_rate_Hz, initial_state=design.initial_state))
-    from backstep.validation import model_plant
+    from backstep.simulation import default_plant
 
-    plant = model_plant(rig, design.specimen)
+    plant = default_plant(rig, ctrl)
     y = np.asarray(plant.rhs(res.x, 0, plant.parameters)[1])
     yr = res.reference
     C = np.asarray(design.gains)

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from backstep.baseline import tune_pi
+from backstep.controller import EstimatorKind
 from backstep.reference import SineReference
 from backstep.rig import Rig, paper_rig
 from backstep.simulation import (
@@ -28,7 +29,6 @@ from backstep.simulation import (
     SimulationDiverged,
     SimulationOptions,
     SimulationResult,
-    Velocity,
     rest_state,
     simulate,
 )
@@ -144,10 +144,10 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
 
     say(f"[{len(configs) + 3}/{steps}] velocity observer against full-state feedback")
     observer_runs = []
-    velocities: list[tuple[str, Velocity]] = [("observer (measured signals only)", "observer"),
-                                              ("true velocity (ideal)", "true")]
+    velocities: list[tuple[str, EstimatorKind]] = [
+        ("observer (measured signals only)", "observer"), ("true velocity (ideal)", "true")]
     for label, vel in velocities:
-        ctrl = BacksteppingController(cases[1], PAPER_GAINS, PAPER_SCHEDULE, velocity=vel)
+        ctrl = BacksteppingController(cases[1], PAPER_GAINS, PAPER_SCHEDULE, estimator=vel)
         res, note = _try(label, _run, rig, ctrl, vplant, True, duration_s)
         observer_runs.append((label, res, note))
 

@@ -106,9 +106,9 @@ class _AnalyticReference(Reference):
 
     def evaluate(self, t: np.ndarray) -> np.ndarray:
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        from backstep.compile import compiled_map
+        from backstep.compile import map_columns
 
-        return np.asarray(compiled_map(self.function(), t.size)(t.reshape(1, -1)))
+        return np.ascontiguousarray(map_columns(self.function(), t.reshape(1, -1))[0])
 
 
 @dataclass(frozen=True)
@@ -434,6 +434,7 @@ def check_feasibility(law: Any, reference: Reference, p: np.ndarray, t: np.ndarr
 
     yr = reference.evaluate(t) if yr is None else yr
     x_ref, u_ref = reference_state(law, yr, p)
+    x_ref = x_ref[int(law.integral):]  # the plant's states (the integral state is 0 there)
     k = int(np.argmax(np.abs(u_ref)))
     max_u = float(np.abs(u_ref[k]))
     max_spool = float(np.max(np.abs(x_ref[3])))

@@ -331,6 +331,10 @@ class Rig:
                 built[key] = klass(**data[key])
             except TypeError as exc:
                 raise ValueError(f"rig: {key}: {exc}") from None
+            except ValueError as exc:
+                # "Fluid.bulk_modulus_Pa must be ..." -> "fluid.bulk_modulus_Pa must be ..."
+                raise ValueError(f"rig: {str(exc).replace(klass.__name__ + '.', key + '.', 1)}"
+                                 ) from None
         errors = data.get("standard_errors", {})
         if not isinstance(errors, dict):
             raise ValueError("rig: section 'standard_errors' must be a table of values")

@@ -30,6 +30,7 @@ Examples
 from __future__ import annotations
 
 import functools
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -107,13 +108,18 @@ class PlantModel:
     def n_sensors(self) -> int:
         return len(self.sensor_names)
 
+    @property
+    def identifier(self) -> str:
+        """The name as a CasADi/C identifier (for the Functions built from the plant)."""
+        return re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9]", "_", self.name)).strip("_") or "plant"
+
     def sensor_function(self) -> ca.Function:
         """(x, p) -> raw transducer readings (``y`` itself when the plant gives none)."""
         if self.sensors is not None:
             return self.sensors
         x = ca.SX.sym("x", self.n_states)
         p = ca.SX.sym("p", self.rhs.size1_in(2))
-        return ca.Function(f"{self.name}_sensors", [x, p], [self.rhs(x, 0, p)[1]], ["x", "p"],
+        return ca.Function(f"{self.identifier}_sensors", [x, p], [self.rhs(x, 0, p)[1]], ["x", "p"],
                            ["s"])
 
     def initial_state(self, x0: np.ndarray) -> np.ndarray:

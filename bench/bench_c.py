@@ -15,6 +15,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from backstep.controller import BacksteppingController
 from backstep.design import Design
 from backstep.export import export_c
 from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
@@ -68,9 +69,9 @@ def op_mix(f: ca.Function) -> dict[str, int]:
 
 def main() -> None:
     rig = paper_rig()
-    design = Design(rig=rig, specimen=paper_case(1, rig), reference=paper_reference(rig),
-                    gains=PAPER_GAINS, schedule=PAPER_SCHEDULE,
-                    initial_state=paper_initial_state(rig))
+    design = Design(rig=rig, controller=BacksteppingController(paper_case(1, rig), PAPER_GAINS,
+                                                               PAPER_SCHEDULE),
+                    reference=paper_reference(rig), initial_state=paper_initial_state(rig))
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         for precision in ("float64", "float32"):

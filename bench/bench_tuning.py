@@ -47,15 +47,15 @@ def main() -> None:
     robust = TuningOptions(scenarios=robust_scenarios())
 
     t0 = time.perf_counter()
-    nlp = tune(rig, spec, ref, robust, initial_state=x0)
+    nlp = tune(rig, BacksteppingController(spec), ref, robust, initial_state=x0)
     t_nlp = time.perf_counter() - t0
     compiled_times = []
     for _ in range(2):  # cold (gcc -O0 of the NLP), then warm (the library from the cache)
         t0 = time.perf_counter()
-        comp = tune(rig, spec, ref, dataclasses.replace(robust, compile="O0"), initial_state=x0)
+        comp = tune(rig, BacksteppingController(spec), ref, dataclasses.replace(robust, compile="O0"), initial_state=x0)
         compiled_times.append(time.perf_counter() - t0)
-    nominal = tune(rig, spec, ref, TuningOptions(), initial_state=x0)
-    prob = build_problem(rig, spec, ref, robust, initial_state=x0)
+    nominal = tune(rig, BacksteppingController(spec), ref, TuningOptions(), initial_state=x0)
+    prob = build_problem(rig, BacksteppingController(spec), ref, robust, initial_state=x0)
     nm = nelder_mead(prob, max_evaluations=1500)
     _, nm_schedule = prob.decode(nm.theta)
 

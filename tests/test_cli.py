@@ -69,10 +69,10 @@ def test_fit_tune_simulate_export_workflow(capsys, data, tmp_path, csv, model, e
     assert code == 0, err
     assert "IPOPT iteration" in err  # progress on stderr
     d = json.loads(design.read_text())
-    assert d["schema"] == "backstep.design/1" and d["specimen"]["kind"] in (
+    assert d["schema"] == "backstep.design/2" and d["specimen"]["kind"] in (
         "polynomial", "piecewise_linear", "bspline", "linear")
-    assert d["force_feedback"] == ("--force-feedback" in extra)
-    assert d["predicted"]["max_abs_u_V"] <= d["u_max_V"]
+    assert d["controller"]["force_feedback"] == ("--force-feedback" in extra)
+    assert d["predicted"]["max_abs_u_V"] <= d["rig"]["limits"]["u_max_V"]
     metrics = tmp_path / "m.json"
     code, out, _ = run(capsys, "simulate", str(design), "--plant", "validation",
                        "--metrics-json", str(metrics), "--plot", str(tmp_path / "sim.png"))
@@ -163,17 +163,21 @@ def _mutate(doc, path, value):  # type: ignore[no-untyped-def]
 
 
 DESIGN_ERRORS = [
-    (("gains", "C2"), -3.0, "gains.C2: expected a positive number"),
-    (("gains", "C4"), KeyError, "gains.C4: missing"),
-    (("plant", "mass_kg"), KeyError, "plant.mass_kg: missing"),
-    (("plant", "total_volume_m3"), 0.0, "plant.total_volume_m3: expected a positive"),
-    (("sensors",), KeyError, "sensors: missing"),
+    (("controller", "gains", "C2"), -3.0, "controller.gains.C2: expected a positive number"),
+    (("controller", "gains", "C4"), KeyError, "controller.gains.C4: missing"),
+    (("controller", "gains", "C0"), 300.0, "controller.gains.C0: unknown gain"),
+    (("controller", "design_model"), "orifice+turbulence", "controller.design_model"),
+    (("controller", "estimator"), "magic", "controller.estimator"),
+    (("controller", "schedule", "rho0"), [0.5, 0.5], "rho0"),
+    (("rig", "actuator", "mass_kg"), KeyError, "mass_kg"),
+    (("rig", "actuator", "total_volume_m3"), 0.0, "total_volume_m3 must be a positive"),
+    (("rig", "sensors"), KeyError, "rig.sensors: missing"),
     (("schema",), "backstep.design/0", "schema: expected"),
     (("specimen", "kind"), "cubic", "specimen.kind"),
     (("reference", "frequency_Hz"), KeyError, "reference.frequency_Hz is missing"),
     (("initial_state",), [0, 0], "initial_state"),
-    (("delay_samples",), 3, "delay_samples"),
-    (("u_max_V",), "ten", "u_max_V: expected a finite number"),
+    (("controller", "delay_samples"), 3, "delay_samples"),
+    (("rig", "limits", "u_max_V"), "ten", "rig.limits.u_max_V: expected a finite number"),
 ]
 
 

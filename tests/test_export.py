@@ -30,10 +30,12 @@ FLOAT_STRICT = ["-Wdouble-promotion", "-Wfloat-conversion"]
 
 
 def _design(rig, specimen, *, ff=False, delay=0, schedule=None):  # type: ignore[no-untyped-def]
-    return Design(rig=rig, specimen=specimen, reference=paper_reference(rig),
-                  gains=(900.0, 1000.0, 1000.0, 1000.0),
-                  schedule=schedule or Schedule((0.3,) * 4, 0.02, "smoothstep", "all"),
-                  initial_state=paper_initial_state(rig), force_feedback=ff, delay_samples=delay)
+    ctrl = BacksteppingController(
+        specimen, (900.0, 1000.0, 1000.0, 1000.0),
+        schedule or Schedule((0.3,) * 4, 0.02, "smoothstep", "all"), force_feedback=ff,
+        delay_samples=delay)
+    return Design(rig=rig, controller=ctrl, reference=paper_reference(rig),
+                  initial_state=paper_initial_state(rig))
 
 
 def _spline(rig):  # type: ignore[no-untyped-def]
@@ -183,7 +185,7 @@ def test_c_controller_in_the_python_loop_reproduces_the_simulation(designs, rig,
     plant = model_plant(rig, d.specimen)
     step = _plant_integrator(plant, 1 / rig.limits.sample_rate_Hz, 2)
     n = 1500
-    py = simulate(rig, BacksteppingController(d.specimen, d.gains, d.schedule), d.reference,
+    py = simulate(rig, d.controller, d.reference,
                   options=SimulationOptions(duration_s=n / 5000, initial_state=d.initial_state))
     x = np.array(d.initial_state)
     e = np.zeros(n)

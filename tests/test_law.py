@@ -76,13 +76,17 @@ def test_closed_loop_error_dynamics_equal_eq29(x, yr, C, coefs, ff):
     z = out[1]
     xdot = plant(xs, u, P)[0]
     zdot = ca.jtimes(z, xs, xdot) + ca.jtimes(z, ys[:4], ys[1:])
-    f = ca.Function("f", [xs, ys], [zdot, z])
-    zdot_v, z_v = (np.asarray(v).ravel() for v in f(x, yr))
+    # The size of the terms the chain rule sums (and that cancel): |dz_i/dx_j xdot_j| and
+    # |dz_i/dyr_k yr_(k+1)|, where xdot_4 itself is the sum of |a6 x4| and |a7 u|.
+    a = coefficients(P)
+    xdot_size = ca.vertcat(ca.fabs(xdot[:3]), ca.fabs(a["a6"] * xs[3]) + ca.fabs(a["a7"] * u))
+    size = (ca.mtimes(ca.fabs(ca.jacobian(z, xs)), xdot_size)
+            + ca.mtimes(ca.fabs(ca.jacobian(z, ys[:4])), ca.fabs(ys[1:])))
+    f = ca.Function("f", [xs, ys], [zdot, z, size])
+    zdot_v, z_v, size_v = (np.asarray(v).ravel() for v in f(x, yr))
     Az = error_matrix(C) @ z_v
-    # Scale: the size of the terms that cancel in each row (|C_i z_i| + neighbours).
-    scale = np.abs(C) * np.abs(z_v) + np.abs(np.r_[z_v[1:], 0]) + np.abs(np.r_[0, z_v[:-1]])
-    scale = np.maximum(scale, 1e-300)
-    assert _rel_err(zdot_v, Az, scale + np.abs(zdot_v)) <= 1e-9
+    scale = np.maximum(size_v + np.abs(error_matrix(C)) @ np.abs(z_v), 1e-300)
+    assert _rel_err(zdot_v, Az, scale) <= 1e-12
 
 
 @settings(max_examples=200, deadline=None)
@@ -246,9 +250,15 @@ def test_non_strict_feedback_plant_is_rejected():
     bad = ca.Function("bad", [x, u, p], [ca.vertcat(x[2], x[2], u)])
     with pytest.raises(ValueError, match="xdot\\[0\\] depends on x\\[2\\]"):
         derive_backstepping(bad)
-    nonaffine = ca.Function("na", [x, u, p], [ca.vertcat(x[1] ** 2, x[2], u)])
-    with pytest.raises(ValueError, match="affine"):
-        derive_backstepping(nonaffine)
+    missing = ca.Function("ms", [x, u, p], [ca.vertcat(x[0], x[2], u)])
+    with pytest.raises(ValueError, match="xdot\\[0\\] does not depend on x\\[1\\]"):
+        derive_backstepping(missing)
+    not_affine_in_u = ca.Function("nu", [x, u, p], [ca.vertcat(x[1], x[2], u**3)])
+    with pytest.raises(ValueError, match="not affine in u"):
+        derive_backstepping(not_affine_in_u)
+    early_u = ca.Function("eu", [x, u, p], [ca.vertcat(x[1] + u, x[2], u)])
+    with pytest.raises(ValueError, match="xdot\\[0\\] depends on u"):
+        derive_backstepping(early_u)
 
 
 def test_schedule_variants_agree_at_full_gain(case1):

@@ -59,7 +59,7 @@ def test_compiled_and_vm_rollouts_agree(rig, ctrl):
 
 def test_model_plant_tracking_improves_with_sample_rate(rig, case1):
     # The sampled-data floor of the continuous-time design shrinks ~linearly with T.
-    ctrl = BacksteppingController(case1, velocity="true")
+    ctrl = BacksteppingController(case1, estimator="true")
     peaks = []
     for fs in (5000.0, 20000.0):
         r = dataclasses.replace(rig, limits=dataclasses.replace(rig.limits, sample_rate_Hz=fs))
@@ -181,13 +181,13 @@ def test_step_function_is_named_and_differentiable(rig, ctrl, case1):
 
     f = closed_loop_step_function(model_plant(rig, case1), ctrl, rig)
     assert f.name() == "closed_loop_step"
-    assert f.name_in() == ["xp", "xc", "k", "yr", "noise", "C", "sched", "pc", "pp"]
+    assert f.name_in() == ["xp", "xc", "k", "yr", "noise", "du", "C", "sched", "pc", "pp"]
     # Derivative of the next state w.r.t. the gains against central differences.
     C0 = np.array(ctrl.gains)
     xp = np.array([0.9e-3, 0.01, 1e6, 0.01])
-    xc = np.array([0.9e-3, 0.01, 1e6, 80.0, 0.0])
+    xc = np.array([0.9e-3, 0.01, 1e6, 80.0, 0.0, 0.0])
     yr = REF.evaluate(np.array([0.001]))[:, 0]
-    args = [xp, xc, 5.0, yr, np.zeros(4)]
+    args = [xp, xc, 5.0, yr, np.zeros(4), 0.0]
     sched = schedule_parameters(Schedule((0.3,) * 4, 0.01))
     Cs = ca.MX.sym("C", 4)
     J = ca.Function("J", [Cs], [ca.jacobian(f(*args, Cs, sched, rig.parameter_vector(),

@@ -25,7 +25,7 @@ def test_objective_gradient_matches_finite_differences(rig, case1, ref):
 
     opts = TuningOptions(duration_s=0.08, scenarios=(Scenario("nominal"),
                                                      Scenario("noise", noise=True)))
-    prob = build_problem(rig, case1, ref, opts, initial_state=paper_initial_state(rig))
+    prob = build_problem(rig, BacksteppingController(case1), ref, opts, initial_state=paper_initial_state(rig))
     th = ca.MX.sym("th", 9)
     grad = ca.Function("g", [th], [ca.gradient(prob.objective(th), th)])
     theta = prob.theta0 + np.array([0.05, -0.03, 0.02, 0.04, -0.1, -0.1, -0.1, -0.1, 0.5])
@@ -40,7 +40,7 @@ def test_objective_gradient_matches_finite_differences(rig, case1, ref):
 
 @pytest.mark.slow
 def test_nominal_tuning_honours_the_limit_in_resimulation(rig, case1, ref):
-    res = tune(rig, case1, ref, TuningOptions(duration_s=0.2),
+    res = tune(rig, BacksteppingController(case1), ref, TuningOptions(duration_s=0.2),
                initial_state=paper_initial_state(rig))
     assert res.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     assert res.objective < res.objective_start
@@ -52,7 +52,7 @@ def test_nominal_tuning_honours_the_limit_in_resimulation(rig, case1, ref):
 
 def test_a_tight_limit_binds_and_still_holds(rig, case1, ref):
     tight = dataclasses.replace(rig, limits=dataclasses.replace(rig.limits, u_max_V=1.0))
-    res = tune(tight, case1, ref, TuningOptions(duration_s=0.15),
+    res = tune(tight, BacksteppingController(case1), ref, TuningOptions(duration_s=0.15),
                initial_state=paper_initial_state(rig))
     assert np.max(np.abs(res.resimulation.u_cmd)) <= 1.0
     assert min(res.u_margin_V.values()) < 0.1  # the constraint is active
@@ -61,12 +61,12 @@ def test_a_tight_limit_binds_and_still_holds(rig, case1, ref):
 def test_infeasible_limit_is_reported_not_returned(rig, case1, ref):
     impossible = dataclasses.replace(rig, limits=dataclasses.replace(rig.limits, u_max_V=0.1))
     with pytest.raises(InfeasibleReference, match="NOT feasible"):
-        tune(impossible, case1, ref, TuningOptions(duration_s=0.1))
+        tune(impossible, BacksteppingController(case1), ref, TuningOptions(duration_s=0.1))
 
 
 def test_non_convergence_is_a_failure(rig, case1, ref):
     with pytest.raises(TuningFailed, match="did not converge: Maximum_Iterations_Exceeded") as exc:
-        tune(rig, case1, ref, TuningOptions(duration_s=0.1, max_iter=1),
+        tune(rig, BacksteppingController(case1), ref, TuningOptions(duration_s=0.1, max_iter=1),
              initial_state=paper_initial_state(rig))
     assert exc.value.status == "Maximum_Iterations_Exceeded"
 
@@ -83,8 +83,9 @@ def test_options_are_validated():
 @pytest.mark.slow
 def test_robust_tuning_beats_nominal_and_paper_on_validation_plant(rig, case1, ref):
     x0 = paper_initial_state(rig)
-    nominal = tune(rig, case1, ref, TuningOptions(), initial_state=x0)
-    robust = tune(rig, case1, ref, TuningOptions(scenarios=robust_scenarios()), initial_state=x0)
+    nominal = tune(rig, BacksteppingController(case1), ref, TuningOptions(), initial_state=x0)
+    robust = tune(rig, BacksteppingController(case1), ref,
+                  TuningOptions(scenarios=robust_scenarios()), initial_state=x0)
     vp = validation_plant(rig)
     opts = SimulationOptions(duration_s=0.5, noise=True, quantise=True, initial_state=x0)
 
@@ -104,7 +105,7 @@ def test_robust_tuning_beats_nominal_and_paper_on_validation_plant(rig, case1, r
 
 @pytest.mark.slow
 def test_derivative_free_baseline_runs_on_the_same_problem(rig, case1, ref):
-    prob = build_problem(rig, case1, ref, TuningOptions(duration_s=0.1),
+    prob = build_problem(rig, BacksteppingController(case1), ref, TuningOptions(duration_s=0.1),
                          initial_state=paper_initial_state(rig))
     res = nelder_mead(prob, max_evaluations=150)
     assert res.evaluations <= 160
@@ -114,7 +115,7 @@ def test_derivative_free_baseline_runs_on_the_same_problem(rig, case1, ref):
 def test_compiled_nlp_gives_the_same_optimum(rig, case1, ref):
     opts = TuningOptions(duration_s=0.06)
     x0 = paper_initial_state(rig)
-    vm = tune(rig, case1, ref, opts, initial_state=x0)
-    comp = tune(rig, case1, ref, dataclasses.replace(opts, compile="O0"), initial_state=x0)
+    vm = tune(rig, BacksteppingController(case1), ref, opts, initial_state=x0)
+    comp = tune(rig, BacksteppingController(case1), ref, dataclasses.replace(opts, compile="O0"), initial_state=x0)
     np.testing.assert_allclose(comp.gains, vm.gains, rtol=1e-6)
     assert comp.status == vm.status

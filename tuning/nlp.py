@@ -31,7 +31,9 @@ Examples
 >>> from backstep.rig import paper_rig
 >>> from backstep.specimen import paper_case
 >>> rig = paper_rig()
->>> res = tune(rig, paper_case(1, rig), paper_reference(rig), TuningOptions(duration_s=0.1),
+>>> from backstep.controller import BacksteppingController
+>>> ctrl = BacksteppingController(paper_case(1, rig))
+>>> res = tune(rig, ctrl, paper_reference(rig), TuningOptions(duration_s=0.1),
 ...            initial_state=paper_initial_state(rig))
 >>> res.status, res.objective < res.objective_start
 ('Solve_Succeeded', True)
@@ -51,27 +53,19 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 
+from backstep.controller import BacksteppingController, Schedule
+from backstep.models import design_plant, second_order_valve_plant
 from backstep.reference import InfeasibleReference, Reference, check_feasibility
-from backstep.rig import PARAMETER_NAMES, Rig
+from backstep.rig import RIG_PARAMETERS, Rig
 from backstep.simulation import (
-    BacksteppingController,
-    Schedule,
     SimulationDiverged,
     SimulationOptions,
     SimulationResult,
     closed_loop_step_function,
-    initial_controller_state,
-    plant_rest_state,
     rollout_function,
     simulate,
 )
 from backstep.specimen import ScaledSpecimen, SpecimenModel
-from backstep.validation import (
-    VALIDATION_PARAMETER_NAMES,
-    ValidationSpecimen,
-    model_plant,
-    validation_plant,
-)
 
 __all__ = ["Scenario", "TuningOptions", "TuningResult", "TuningFailed", "tune",
            "robust_scenarios", "TuningProblem", "build_problem"]
@@ -106,7 +100,7 @@ class Scenario:
     weight: float = 1.0
 
     def __post_init__(self) -> None:
-        unknown = set(self.parameter_scale) - set(PARAMETER_NAMES)
+        unknown = set(self.parameter_scale) - set(RIG_PARAMETERS)
         if unknown:
             raise ValueError(f"Scenario.parameter_scale: unknown {sorted(unknown)}")
         if self.delay_samples not in (0, 1):
@@ -143,7 +137,7 @@ class TuningOptions:
     objective: Objective = "ise"
     C_min: float = 50.0
     C_max: float | None = None
-    C_start: tuple[float, float, float, float] = (900.0, 1000.0, 1000.0, 1000.0)
+    C_start: tuple[float, ...] | None = None
     tune_schedule: bool = True
     schedule_start: Schedule = Schedule((0.3, 0.3, 0.3, 0.3), 0.02, "smoothstep", "all")
     max_iter: int = 200
@@ -190,7 +184,7 @@ class TuningProblem:
 class TuningResult:
     """An optimised design, re-simulated. Never built from a failed solve."""
 
-    gains: tuple[float, float, float, float]
+    gains: tuple[float, ...]
     schedule: Schedule
     objective: float
     objective_start: float
@@ -201,10 +195,11 @@ class TuningResult:
     resimulation: SimulationResult
     scenarios: tuple[str, ...]
     stats: dict[str, Any] = field(repr=False, default_factory=dict)
+    gain_names: tuple[str, ...] = ("C1", "C2", "C3", "C4")
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "gains": {f"C{i + 1}": g for i, g in enumerate(self.gains)},
+            "gains": dict(zip(self.gain_names, self.gains, strict=True)),
             "schedule": self.schedule.to_dict(),
             "objective": self.objective,
             "objective_start": self.objective_start,
@@ -224,23 +219,28 @@ def _scaled_specimen(spec: SpecimenModel, scale: float) -> SpecimenModel:
                           pivot_m=0.5 * sum(spec.valid_range_m))
 
 
-def _second_order_valve_plant(rig: Rig, specimen: SpecimenModel, pp: np.ndarray,
-                              zeta: float) -> Any:
-    # The validation plant's structure with everything but the valve switched off.
-    vp = validation_plant(rig, ValidationSpecimen(specimen, 0.0, 0.0, 1.0),
-                          leakage_m3_per_s_Pa=0.0, coulomb_friction_N=0.0)
-    p = vp.parameters.copy()
-    p[:8] = pp
-    p[VALIDATION_PARAMETER_NAMES.index("supply_pressure_Pa")] = 1e15  # no orifice drop
-    p[VALIDATION_PARAMETER_NAMES.index("valve_natural_frequency_rad_s")] = 2 * zeta / pp[6]
-    p[VALIDATION_PARAMETER_NAMES.index("valve_damping_ratio")] = zeta
-    return dataclasses.replace(vp, parameters=p)
+def _scenario_plant(rig: Rig, controller: BacksteppingController, sc: Scenario) -> Any:
+    model = controller.model
+    names = model.parameter_names
+    pp = controller.parameters(rig).copy()
+    for name, factor in sc.parameter_scale.items():
+        if name in names:
+            pp[names.index(name)] *= factor
+    spec_sc = _scaled_specimen(controller.specimen, sc.specimen_scale)
+    if sc.valve_damping_ratio is None:
+        return design_plant(rig, spec_sc, model, pp)
+    return second_order_valve_plant(rig, spec_sc, model, pp, sc.valve_damping_ratio)
 
 
-def build_problem(rig: Rig, specimen: SpecimenModel, reference: Reference,
-                  options: TuningOptions, *, force_feedback: bool = False,
+def build_problem(rig: Rig, controller: BacksteppingController, reference: Reference,
+                  options: TuningOptions, *,
                   initial_state: tuple[float, ...] | None = None) -> TuningProblem:
-    """Assemble the single-shooting NLP (no solve)."""
+    """Assemble the single-shooting NLP (no solve) for the controller's structure."""
+    if not isinstance(controller, BacksteppingController):
+        raise TypeError(f"controller: expected a BacksteppingController, got"
+                        f" {type(controller).__name__}")
+    st = controller.structure
+    ng = st.n_gains
     fs = rig.limits.sample_rate_Hz
     n = int(round(options.duration_s * fs))
     t = np.arange(n) / fs
@@ -249,15 +249,21 @@ def build_problem(rig: Rig, specimen: SpecimenModel, reference: Reference,
     window = t >= (t[-1] + 1 / fs - (5 * period if period and 5 * period < 0.8 * t[-1]
                                      else 0.3 * t[-1])) - 1e-12
     C_max = options.C_max or 2 * math.pi * fs / 20
-    th = ca.MX.sym("theta", 9)
-    C = 1000.0 * ca.exp(th[:4])
-    sched = ca.vertcat(th[4:8], th[8] * 0.01, 1.0)
+    C_start = np.asarray(options.C_start if options.C_start is not None else controller.gains,
+                         dtype=float)
+    if C_start.size != ng:
+        raise ValueError(f"TuningOptions.C_start: expected {ng} gains ({', '.join(st.gain_names)}),"
+                         f" got {C_start.size}")
+    schedule_start = options.schedule_start.resized(ng)
+    th = ca.MX.sym("theta", 2 * ng + 1)
+    C = 1000.0 * ca.exp(th[:ng])
+    sched = ca.vertcat(th[ng:2 * ng], th[2 * ng] * 0.01, 1.0)
     if not options.tune_schedule:
-        sp = options.schedule_start
-        sched = ca.DM([*sp.rho0, sp.duration_s, float(sp.shape == "smoothstep")]) if sp.active \
-            else ca.DM([1, 1, 1, 1, 0, 0])
+        sched = ca.DM(np.r_[schedule_start.rho0, schedule_start.duration_s,
+                            float(schedule_start.shape == "smoothstep")]) \
+            if schedule_start.active else ca.DM(np.r_[np.ones(ng), 0.0, 0.0])
     sd = rig.sensors.displacement_V_per_m
-    pc = rig.parameter_vector()
+    pc = controller.parameters(rig)
     weights = np.where(window, 1.0, 0.1) / max(window.sum(), 1)
     rng = np.random.default_rng(options.seed)
     J: Any = 0
@@ -265,52 +271,42 @@ def build_problem(rig: Rig, specimen: SpecimenModel, reference: Reference,
     es: list[Any] = []
     total_w = sum(sc.weight for sc in options.scenarios)
     for sc in options.scenarios:
-        pp = pc.copy()
-        for name, factor in sc.parameter_scale.items():
-            pp[PARAMETER_NAMES.index(name)] *= factor
-        spec_sc = _scaled_specimen(specimen, sc.specimen_scale)
-        if sc.valve_damping_ratio is None:
-            plant = model_plant(rig, spec_sc, pp)
-        else:
-            plant = _second_order_valve_plant(rig, spec_sc, pp, sc.valve_damping_ratio)
-        ctrl = BacksteppingController(specimen, options.C_start,
-                                      options.schedule_start, force_feedback=force_feedback,
-                                      delay_samples=sc.delay_samples)
-        step = closed_loop_step_function(plant, ctrl, rig, substeps=2, noise=sc.noise,
-                                         saturate=False)
+        plant = _scenario_plant(rig, controller, sc)
+        ctrl = dataclasses.replace(controller, delay_samples=sc.delay_samples)
+        step = closed_loop_step_function(plant, ctrl, rig, substeps=2, saturate=False)
         roll = rollout_function(step, n, f"tuning_rollout_{len(us)}")
         ppl = plant.parameters
         if initial_state is None:
-            x0 = plant_rest_state(plant, yr[0, 0])
+            x0 = plant.rest_state(float(yr[0, 0]))
         else:
             x0 = plant.initial_state(np.asarray(initial_state, dtype=float))
         y0 = np.asarray(plant.rhs(x0, 0, ppl)[1]).ravel()
-        xc0 = initial_controller_state(ctrl, y0, yr[:, 0])
-        seq = [yr] + ([plant.sensor_noise[:, None] * rng.standard_normal((plant.n_sensors, n))]
-                      if sc.noise else [])
-        out = roll(x0, xc0, 0.0, *seq, C, sched, pc, ppl)
+        xc0 = ctrl.structure.initial_state(y0, yr[:, 0])
+        noise = (plant.sensor_noise[:, None] * rng.standard_normal((plant.n_sensors, n))
+                 if sc.noise else np.zeros((plant.n_sensors, n)))
+        out = roll(x0, xc0, 0.0, yr, noise, np.zeros((1, n)), C, sched, pc, ppl)
         xs = out[0]
         x1 = ca.horzcat(x0[0], xs[0, :-1])
         e = (x1 - yr[0:1, :]) * sd
         es.append(e.T)
         us.append(out[3].T)
         J = J + sc.weight / total_w * ca.dot(ca.DM(weights), (e**2).T)
-    theta0 = np.r_[np.log(np.asarray(options.C_start) / 1000.0),
-                   options.schedule_start.rho0 if options.schedule_start.active else [1.0] * 4,
-                   max(options.schedule_start.duration_s, 0.001) / 0.01]
-    lbx = np.r_[[math.log(options.C_min / 1000.0)] * 4, [0.05] * 4, 0.1]
-    ubx = np.r_[[math.log(C_max / 1000.0)] * 4, [1.0] * 4, 10.0]
+    theta0 = np.r_[np.log(C_start / 1000.0),
+                   schedule_start.rho0 if schedule_start.active else [1.0] * ng,
+                   max(schedule_start.duration_s, 0.001) / 0.01]
+    lbx = np.r_[[math.log(options.C_min / 1000.0)] * ng, [0.05] * ng, 0.1]
+    ubx = np.r_[[math.log(C_max / 1000.0)] * ng, [1.0] * ng, 10.0]
     if not options.tune_schedule:
-        lbx[4:] = ubx[4:] = theta0[4:]
+        lbx[ng:] = ubx[ng:] = theta0[ng:]
     theta0 = np.clip(theta0, lbx, ubx)
 
     def decode(theta: np.ndarray) -> tuple[np.ndarray, Schedule]:
         theta = np.asarray(theta, dtype=float).ravel()
-        gains = 1000.0 * np.exp(theta[:4])
+        gains = 1000.0 * np.exp(theta[:ng])
         if not options.tune_schedule:
-            return gains, options.schedule_start
-        rho0 = tuple(float(min(1.0, max(r, 0.05))) for r in theta[4:8])
-        return gains, Schedule(rho0, float(theta[8] * 0.01), "smoothstep", "all")
+            return gains, schedule_start
+        rho0 = tuple(float(min(1.0, max(r, 0.05))) for r in theta[ng:2 * ng])
+        return gains, Schedule(rho0, float(theta[2 * ng] * 0.01), "smoothstep", "all")
 
     return TuningProblem(
         objective=ca.Function("tuning_objective", [th], [J], ["theta"], ["J"]),
@@ -321,11 +317,14 @@ def build_problem(rig: Rig, specimen: SpecimenModel, reference: Reference,
     )
 
 
-def tune(rig: Rig, specimen: SpecimenModel, reference: Reference,
-         options: TuningOptions | None = None, *, force_feedback: bool = False,
+def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
+         options: TuningOptions | None = None, *,
          initial_state: tuple[float, ...] | None = None,
          progress: Callable[[str], None] | None = None) -> TuningResult:
     """Tune gains and schedule; re-simulate the optimum with :func:`backstep.simulation.simulate`.
+
+    ``controller`` fixes the structure (design model, integral action, estimator, force
+    feedback) and the starting gains.
 
     Raises
     ------
@@ -338,17 +337,17 @@ def tune(rig: Rig, specimen: SpecimenModel, reference: Reference,
     say = progress or (lambda _m: None)
     t_start = time.perf_counter()
     fs = rig.limits.sample_rate_Hz
-    law = BacksteppingController(specimen, force_feedback=force_feedback).law
+    st = controller.structure
+    ng = st.n_gains
     t_chk = np.arange(int(round(options.duration_s * fs))) / fs
-    report = check_feasibility(law, reference, rig.parameter_vector(), t_chk,
+    report = check_feasibility(controller.law, reference, controller.parameters(rig), t_chk,
                                options.u_margin * rig.limits.u_max_V, rig.supply_pressure_Pa)
     if not report.feasible:
         raise InfeasibleReference(report.message)
     say(f"building the NLP: {len(options.scenarios)} scenario(s),"
         f" {int(round(options.duration_s * fs))} samples each")
-    prob = build_problem(rig, specimen, reference, options, force_feedback=force_feedback,
-                         initial_state=initial_state)
-    th = ca.MX.sym("theta", 9)
+    prob = build_problem(rig, controller, reference, options, initial_state=initial_state)
+    th = ca.MX.sym("theta", 2 * ng + 1)
     J0 = float(prob.objective(prob.theta0))
     # Scaling: objective relative to the starting design, inputs relative to the limit,
     # so that IPOPT sees O(1) numbers (the raw objective is ~1e-3 V^2).
@@ -405,13 +404,13 @@ def tune(rig: Rig, specimen: SpecimenModel, reference: Reference,
     if not stats.get("success", False):
         raise TuningFailed(f"IPOPT did not converge: {status} after {stats.get('iter_count')}"
                            f" iterations", status, _plain(stats))
-    theta = np.asarray(sol["x"]).ravel()[:9]
+    theta = np.asarray(sol["x"]).ravel()[:2 * ng + 1]
     gains, schedule = prob.decode(theta)
     u_all = np.asarray(prob.constraints(theta)).ravel().reshape(len(options.scenarios), -1)
     margins = {sc.name: float(rig.limits.u_max_V - np.max(np.abs(u_all[i])))
                for i, sc in enumerate(options.scenarios)}
     say("re-simulating the optimum with the simulator")
-    ctrl = BacksteppingController(specimen, tuple(gains), schedule, force_feedback=force_feedback)
+    ctrl = controller.with_gains(gains, schedule)
     res = simulate(rig, ctrl, reference, options=SimulationOptions(
         duration_s=options.duration_s, initial_state=initial_state))
     if np.max(np.abs(res.u_cmd)) > rig.limits.u_max_V:
@@ -447,9 +446,8 @@ def tune(rig: Rig, specimen: SpecimenModel, reference: Reference,
         resimulation=res,
         scenarios=tuple(sc.name for sc in options.scenarios),
         stats=_plain(stats),
+        gain_names=st.gain_names,
     )
-
-
 def _compiled_solver(solver: ca.Function, nlp_opts: dict[str, Any], level: str,
                      say: Callable[[str], None]) -> ca.Function:
     """The same NLP with its functions as compiled C, cached by the generated source.

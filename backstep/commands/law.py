@@ -16,19 +16,26 @@ def _rig(spec: str) -> Any:
     return load_rig(spec)
 
 
-def _parse_gains(text: str) -> np.ndarray:
+def _parse_gains(text: str | None, names: tuple[str, ...]) -> np.ndarray | None:
+    if text is None:
+        return None
+    n = len(names)
     try:
         g = np.array([float(v) for v in text.split(",")])
     except ValueError:
-        raise CLIError(f"--gains: expected four comma-separated numbers, got {text!r}") from None
-    if g.size != 4 or not np.all(np.isfinite(g)) or np.any(g <= 0):
-        raise CLIError(f"--gains: expected four positive numbers C1..C4, got {text!r}")
+        raise CLIError(f"--gains: expected {n} comma-separated numbers {','.join(names)}, got"
+                       f" {text!r}") from None
+    if g.size != n or not np.all(np.isfinite(g)) or np.any(g <= 0):
+        raise CLIError(f"--gains: expected {n} positive numbers {','.join(names)} (1/s), got"
+                       f" {text!r}")
     return g
 
 
 def cmd_law(args: argparse.Namespace) -> int:
-    from backstep.law import error_matrix, hydraulic_law
-    from backstep.rig import coefficients
+    from backstep.commands._controller_args import controller_from_args
+    from backstep.law import error_matrix
+    from backstep.models import input_gain_report
+    from backstep.rig import RIG_PARAMETERS
     from backstep.specimen import paper_case
 
     rig = _rig(args.rig)
@@ -42,30 +49,42 @@ def cmd_law(args: argparse.Namespace) -> int:
         from backstep.io import load_specimen
 
         specimen = load_specimen(args.specimen, rig)
-    C = _parse_gains(args.gains)
-    p = rig.parameter_vector()
-    law = hydraulic_law(specimen, force_feedback=args.force_feedback)
-    a = coefficients(p)
+    ctrl = controller_from_args(args, rig, specimen)
+    st = ctrl.structure
+    gains = _parse_gains(args.gains, st.gain_names)
+    if gains is not None:
+        ctrl = ctrl.with_gains(gains)
+    C = ctrl.gain_vector()
+    p = ctrl.parameters(rig)
+    law = ctrl.law
     beta = law.feedforward_coefficients(C, p)
     eig = np.linalg.eigvals(error_matrix(C))
-    g = a["a3"] * a["a5"] * a["a7"]
     out = [
-        f"backstepping law for rig '{rig.name}', specimen {specimen.kind}"
-        f"{' with force feedback' if law.force_feedback else ''}, n = {law.n}",
-        f"gains C = ({', '.join(f'{c:g}' for c in C)}) 1/s",
-        "Eq. 5 coefficients: " + ", ".join(f"{k} = {float(v):.5g}" for k, v in a.items()),
-        "Eq. 31 feedforward, a3*a5*a7*u = ... + sum beta_k y_r^(k-1):",
+        f"backstepping law for rig '{rig.name}', specimen {specimen.kind}: {ctrl.describe()};"
+        f" chain of n = {law.n} states",
+        f"gains {', '.join(st.gain_names)} = ({', '.join(f'{c:g}' for c in C)}) 1/s",
+        "design-model parameters: " + ", ".join(
+            f"{n} = {v:.5g} {RIG_PARAMETERS[n][2]}" for n, v in zip(st.parameter_names, p,
+                                                                     strict=True)),
+        "Eq. 31 feedforward: u = u_fb(x) + sum beta_k y_r^(k-1) / g, scaled so that the last"
+        " beta is 1:",
     ]
     for k, b in enumerate(beta, start=1):
-        out.append(f"  beta{k} = {b:.6g}   (u per y_r^({k - 1}): {b / g:.6g} V s^{k - 1}/m)")
-    out.append("Eq. 29 eigenvalues: " + ", ".join(f"{complex(e):.5g}" for e in eig))
+        out.append(f"  beta{k} = {b:.6g}")
+    out.append(f"Eq. 29 eigenvalues ({law.n} x {law.n}): "
+               + ", ".join(f"{complex(e):.5g}" for e in eig))
     out.append(f"operation count of u: {law.operations}")
+    report = input_gain_report(law, rig, p)
+    out.append(f"input gains dz(i+1)/dx(i+1) over the envelope: {report.message}")
     yr = np.array([1.3e-3, 0.0942, 0.0, -3.35e3, 0.0])
-    x = np.array([1.25e-3, 0.09, float(specimen.evaluate(np.array([1.25e-3]))[0][0]) / p[2], 0.02])
+    x = np.array([1.25e-3, 0.09, float(specimen.evaluate(np.array([1.25e-3]))[0][0])
+                  / rig.actuator.area_m2, 0.02])
+    x_chain = np.r_[0.0, x] if law.integral else x
     extra = [float(specimen.evaluate(np.array([x[0]]))[0][0])] if law.n_w else []
-    res = law.function(x, yr, C, p, *extra)
+    res = law.function(x_chain, yr, C, p, *extra)
     out.append(
-        "sample state x = (1.25 mm, 0.09 m/s, phi/A, 0.02), y_r = 30 Hz sine at mid-stroke:"
+        "sample state x = (1.25 mm, 0.09 m/s, phi/A, 0.02)"
+        + (", xi = 0" if law.integral else "") + ", y_r = 30 Hz sine at mid-stroke:"
     )
     out.append(f"  u = {float(res[0]):.6g} V  (feedforward {float(res[3]):.6g} V,"
                f" feedback {float(res[4]):.6g} V)")
@@ -75,11 +94,14 @@ def cmd_law(args: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
+    from backstep.commands._controller_args import add_controller_arguments
+
     p_law = sub.add_parser("law", help="derive and print the backstepping law for a rig")
     p_law.add_argument("--rig", default="paper", help="'paper' or a RIG.toml (default: paper)")
     p_law.add_argument("--specimen", default="case1",
                        help="case1|case2|case3 (the paper's fits) or a SPECIMEN.json")
-    p_law.add_argument("--gains", default="900,1000,1000,1000", help="C1,C2,C3,C4 in 1/s")
-    p_law.add_argument("--force-feedback", action="store_true",
-                       help="replace phi(x1) by the measured load-cell force")
+    p_law.add_argument("--gains", default=None,
+                       help="C1,C2,C3,C4 in 1/s (C0 first with --integral); default the"
+                            " paper's 900,1000,1000,1000 (and C0 300)")
+    add_controller_arguments(p_law, integral_default=False, estimator_default="observer")
     p_law.set_defaults(func=cmd_law)

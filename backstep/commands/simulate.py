@@ -19,7 +19,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from backstep.design import load_design
     from backstep.io import write_atomic
     from backstep.simulation import SimulationOptions, simulate
-    from backstep.validation import validation_plant
+    from backstep.validation import ValidationSpecimen, validation_plant
 
     metrics_out = check_output(args.metrics_json, "--metrics-json", (".json",))
     plot = check_output(args.plot, "--plot", (".png",))
@@ -31,7 +31,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.delay:
         ctrl = dataclasses.replace(ctrl, delay_samples=1)
     validation = args.plant == "validation"
-    plant = validation_plant(design.rig) if validation else None
+    # The truth's static backbone is the design's own specimen model (the best estimate of
+    # the measured curve); the validation plant adds what no static fit has.
+    plant = validation_plant(design.rig, ValidationSpecimen(backbone=design.specimen)) \
+        if validation else None
     noisy = validation if args.noise is None else args.noise
     say = say_for(args)
     res = simulate(design.rig, ctrl, design.reference, plant=plant,

@@ -72,8 +72,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.profile:
         inputs.append(Path(args.profile))
     say = say_for(args)
+    from backstep.commands._controller_args import controller_from_args
     from backstep.simulation import rest_state
 
+    controller = controller_from_args(args, rig, specimen)
     x0 = rest_state(rig, specimen, float(reference.evaluate(np.array([0.0]))[0, 0]))
     horizon = min(args.duration_s, 0.25)
     if args.max_iter < 1:
@@ -82,20 +84,19 @@ def cmd_tune(args: argparse.Namespace) -> int:
                             scenarios=robust_scenarios() if args.robust else TuningOptions().scenarios,
                             ipopt_options={"print_level": 5} if args.verbose else {})
     try:
-        result = tune(rig, specimen, reference, options, force_feedback=args.force_feedback,
-                      initial_state=x0, progress=say)
+        result = tune(rig, controller, reference, options, initial_state=x0, progress=say)
     except TuningFailed as exc:
         from backstep.errors import SolverFailed
 
         raise SolverFailed(str(exc)) from None
     if say:
         say(f"simulating the design for {args.duration_s:g} s")
-    ctrl_res = simulate(rig, _controller(specimen, result, args.force_feedback), reference,
+    tuned = controller.with_gains(result.gains, result.schedule)
+    ctrl_res = simulate(rig, tuned, reference,
                         options=SimulationOptions(duration_s=args.duration_s, initial_state=x0))
     design = Design(
-        rig=rig, specimen=specimen, reference=reference, gains=result.gains,
-        schedule=result.schedule, initial_state=x0, force_feedback=args.force_feedback,
-        delay_samples=0, simulation_duration_s=args.duration_s,
+        rig=rig, controller=tuned, reference=reference, initial_state=x0,
+        simulation_duration_s=args.duration_s,
         predicted=ctrl_res.metrics.to_dict(),
         tuning=result.to_dict(),
         provenance=provenance(["backstep", *sys.argv[1:]] if args.argv is None else args.argv,
@@ -111,7 +112,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
         g = ", ".join(f"{c:.1f}" for c in result.gains)
         print(f"IPOPT: {result.status}, {result.iterations} iterations,"
               f" {result.wall_time_s:.1f} s ({len(options.scenarios)} scenario(s))")
-        print(f"gains C1..C4 = {g} 1/s; schedule {result.schedule.to_dict()}")
+        print(f"{tuned.describe()}")
+        print(f"gains {', '.join(result.gain_names)} = {g} 1/s; schedule"
+              f" {result.schedule.describe()}")
         print(f"predicted on the design model: steady-state peak +-{m.steady_state_peak_error_V:.4g} V,"
               f" RMS {m.rms_error_V:.4g} V, max |u| {m.max_abs_u_V:.3g} V"
               f" (limit {rig.limits.u_max_V:g} V), saturated {100 * m.saturated_fraction:.2g} %")
@@ -119,14 +122,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
-def _controller(specimen: Any, result: Any, force_feedback: bool) -> Any:
-    from backstep.simulation import BacksteppingController
-
-    return BacksteppingController(specimen, result.gains, result.schedule,
-                                  force_feedback=force_feedback)
-
-
 def register(sub: Any) -> None:
+    from backstep.commands._controller_args import add_controller_arguments
     from backstep.fitting import MODEL_KINDS
 
     p = sub.add_parser("tune", help="tune gains and schedule by NLP (IPOPT) and write a design")
@@ -147,7 +144,7 @@ def register(sub: Any) -> None:
                    help="simulated time for the prediction (the NLP uses min(this, 0.25 s))")
     p.add_argument("--robust", action="store_true",
                    help="tune over robust scenarios (valve, delay, noise, parameters, specimen)")
-    p.add_argument("--force-feedback", action="store_true")
+    add_controller_arguments(p, integral_default=False, estimator_default="observer")
     p.add_argument("--max-iter", type=int, default=200, help="IPOPT iteration limit")
     p.add_argument("-o", "--output", required=True, metavar="DESIGN.json")
     p.add_argument("--plot", metavar="TUNE.png")
