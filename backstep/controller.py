@@ -35,7 +35,7 @@ Examples
 >>> c.structure.gain_names, c.gains[0]
 (('C0', 'C1', 'C2', 'C3', 'C4'), 300.0)
 >>> c.structure.state_names
-('x1_hat', 'x2_hat', 'P_prev', 'F_prev', 'x4_hat', 'xi', 'u_last', 'u_applied')
+('x1_hat', 'x2_hat', 'P_prev', 'F_prev', 'x4_hat', 'xi', 'u_applied')
 >>> c.structure.step_function(rig).name()
 'controller_step'
 """
@@ -68,6 +68,7 @@ __all__ = [
     "EstimatorKind",
     "PAPER_GAINS",
     "DEFAULT_C0",
+    "MAX_DELAY_SAMPLES",
     "velocity_observer",
     "schedule_expression",
     "schedule_parameters",
@@ -82,6 +83,8 @@ ESTIMATORS: tuple[str, ...] = ("observer", "spool", "true")
 PAPER_GAINS = (900.0, 1000.0, 1000.0, 1000.0)
 #: Default integral gain C0, 1/s (a starting point: tune it robustly, never keep it fixed).
 DEFAULT_C0 = 300.0
+#: The longest computation delay a controller models (samples).
+MAX_DELAY_SAMPLES = 2
 
 
 @dataclass(frozen=True)
@@ -310,7 +313,8 @@ class ControllerStructure:
             names.append("x4_hat")
         if self.integral:
             names.append("xi")
-        return (*names, "u_last", "u_applied")
+        names += [f"u_hist{i + 1}" for i in range(self.delay_samples)]
+        return (*names, "u_applied")
 
     def initial_state(self, y0: np.ndarray, yr0: np.ndarray) -> np.ndarray:
         """From the first measurement y0 = (position, pressure, spool, force)."""
@@ -329,7 +333,7 @@ class ControllerStructure:
 
         ``y`` is the measured (position, pressure, spool, force), ``u_cmd`` the
         unsaturated command, ``u`` the command applied over the coming period
-        (saturated, and one sample old with ``delay_samples=1``). ``saturate=False``
+        (saturated, and ``delay_samples`` samples old). ``saturate=False``
         leaves the limit (and the anti-windup) out, for the tuning NLP, which constrains
         the command instead, so that its rollout stays smooth.
         """
@@ -350,7 +354,8 @@ def _backstepping_init(st: ControllerStructure) -> ca.Function:
     y = ca.SX.sym("y", 4)
     yr = ca.SX.sym("yr", st.n_ref)
     init = {"x1_hat": y[0], "x2_hat": ca.SX(0), "P_prev": y[1], "F_prev": y[3],
-            "x4_hat": y[2], "xi": ca.SX(0), "u_last": ca.SX(0), "u_applied": ca.SX(0)}
+            "x4_hat": y[2], "xi": ca.SX(0), "u_applied": ca.SX(0)}
+    init.update({f"u_hist{i + 1}": ca.SX(0) for i in range(st.delay_samples)})
     return ca.Function("controller_init", [y, yr], [ca.vertcat(*[init[n] for n in st.state_names])],
                        ["y", "yr"], ["xc"])
 
@@ -368,7 +373,9 @@ def _law_and_history(st: ControllerStructure, rig: Rig, saturate: bool, xc: ca.S
     u_cmd = scheduled_control(law, x_ctrl, yr, C, rho, p, force if law.n_w else None,
                               st.schedule_variant)
     u_sat = ca.fmin(ca.fmax(u_cmd, -u_max), u_max) if saturate else u_cmd
-    u_out = xc[ix["u_last"]] if st.delay_samples else u_sat
+    d = st.delay_samples
+    # Computation delay: a FIFO of the last d saturated commands; the oldest is applied.
+    u_out = xc[ix[f"u_hist{d}"]] if d else u_sat
     if st.integral:
         e = x_plant[0] - yr[0]
         xi_next = xc[ix["xi"]] + T * e
@@ -379,7 +386,8 @@ def _law_and_history(st: ControllerStructure, rig: Rig, saturate: bool, xc: ca.S
             winding = ca.logic_and(ca.fabs(u_cmd) > u_max, du_dxi * e * u_cmd > 0)
             xi_next = ca.if_else(winding, xc[ix["xi"]], xi_next)
         nxt["xi"] = xi_next
-    nxt["u_last"] = u_sat
+    for i in range(d):
+        nxt[f"u_hist{i + 1}"] = u_sat if i == 0 else xc[ix[f"u_hist{i}"]]
     nxt["u_applied"] = u_out
     return u_cmd, u_out
 
@@ -453,8 +461,8 @@ class BacksteppingController:
 
     ``gains`` default to the paper's (900, 1000, 1000, 1000), preceded by C0 =
     :data:`DEFAULT_C0` with ``integral``. ``model`` defaults to the paper's Eq. 5. See
-    the module docstring for ``estimator``; ``delay_samples`` is 0 or 1 sample of
-    computation delay.
+    the module docstring for ``estimator``; ``delay_samples`` is 0 to
+    :data:`MAX_DELAY_SAMPLES` samples of computation delay.
     """
 
     specimen: SpecimenModel
@@ -503,8 +511,10 @@ class BacksteppingController:
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"estimator: expected one of {', '.join(ESTIMATORS)}, got"
                              f" {self.estimator!r}")
-        if self.delay_samples not in (0, 1) or isinstance(self.delay_samples, bool):
-            raise ValueError(f"delay_samples must be 0 or 1, got {self.delay_samples!r}")
+        if self.delay_samples not in range(MAX_DELAY_SAMPLES + 1) or isinstance(
+                self.delay_samples, bool):
+            raise ValueError(f"delay_samples must be an integer 0..{MAX_DELAY_SAMPLES}, got"
+                             f" {self.delay_samples!r}")
         _positive_number("controller", "observer_bandwidth_Hz", self.observer_bandwidth_Hz)
         if not 0 < _positive_number("controller", "spool_gain", self.spool_gain) <= 1:
             raise ValueError(f"controller.spool_gain must be in (0, 1], got {self.spool_gain}")
@@ -538,7 +548,7 @@ class BacksteppingController:
             parts.append("force feedback")
         parts.append(f"estimator {self.estimator}")
         if self.delay_samples:
-            parts.append("one-sample delay")
+            parts.append(f"{self.delay_samples}-sample delay")
         return ", ".join(parts)
 
     def with_gains(self, gains: tuple[float, ...] | np.ndarray, schedule: Schedule | None = None

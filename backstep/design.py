@@ -45,7 +45,7 @@ import casadi as ca
 import numpy as np
 
 from backstep import __version__
-from backstep.controller import ESTIMATORS, BacksteppingController, Schedule
+from backstep.controller import ESTIMATORS, MAX_DELAY_SAMPLES, BacksteppingController, Schedule
 from backstep.io import load_json, write_atomic
 from backstep.models import DesignModel
 from backstep.reference import Reference, reference_from_dict
@@ -325,8 +325,9 @@ def _controller_v2(data: dict[str, Any], specimen: SpecimenModel) -> Backsteppin
         raise ValueError(f"controller.estimator: expected one of {', '.join(ESTIMATORS)}, got"
                          f" {estimator!r}")
     delay = c.get("delay_samples", 0)
-    if delay not in (0, 1) or isinstance(delay, bool):
-        raise ValueError(f"controller.delay_samples: expected 0 or 1, got {delay!r}")
+    if delay not in range(MAX_DELAY_SAMPLES + 1) or isinstance(delay, bool):
+        raise ValueError(f"controller.delay_samples: expected an integer 0..{MAX_DELAY_SAMPLES},"
+                         f" got {delay!r}")
     names = (("C0",) if integral else ()) + ("C1", "C2", "C3", "C4")
     gains = _gains(_section(c, "gains", "controller."), names, "controller.gains")
     schedule = _schedule(_section(c, "schedule", "controller."), len(names), "controller.schedule")

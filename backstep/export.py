@@ -99,7 +99,8 @@ def _functions(design: Design, prefix: str) -> dict[str, ca.Function]:
     y = ca.SX.sym("y", 4)
     step = controller_step_function(dataclasses.replace(ctrl, delay_samples=0), rig,
                                     saturate=False)
-    xc_next, u_m, _, v_hat = step(ca.vertcat(xc, 0, 0), y, 0, yr, rho, C, p)
+    xc_next, u_m, _, v_hat = step(ca.vertcat(xc, ca.DM.zeros(step.size1_in(0) - 4)), y, 0, yr,
+                                  rho, C, p)
     f_meas = ca.Function(f"{prefix}_measured", [xc, y, yr, ts, C, sched],
                          [xc_next[:4], u_m, v_hat],
                          ["xc", "y", "yr", "t_sched", "C", "sched"], ["xc_next", "u", "v_hat"],

@@ -185,7 +185,7 @@ def test_step_function_is_named_and_differentiable(rig, ctrl, case1):
     # Derivative of the next state w.r.t. the gains against central differences.
     C0 = np.array(ctrl.gains)
     xp = np.array([0.9e-3, 0.01, 1e6, 0.01])
-    xc = np.array([0.9e-3, 0.01, 1e6, 80.0, 0.0, 0.0])
+    xc = np.array([0.9e-3, 0.01, 1e6, 80.0, 0.0])
     yr = REF.evaluate(np.array([0.001]))[:, 0]
     args = [xp, xc, 5.0, yr, np.zeros(4), 0.0]
     sched = schedule_parameters(Schedule((0.3,) * 4, 0.01))
