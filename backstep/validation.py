@@ -1,7 +1,28 @@
-"""Plants to simulate: the 4th-order design model, and the validation ("truth") plant.
+"""Plants to simulate: the 4th-order design model, and the validation ("truth") plants.
 
-Designs are tuned on the model and judged on the validation plant, which differs from
-it in every way the paper's model reduction and specimen fit leave out:
+Designs are tuned on the model and judged on a validation plant, which differs from it
+in every way the paper's model reduction and specimen fit leave out. Two variants:
+
+``"two-chamber"`` (v2, the default judge; :func:`validation_plant`):
+
+* **Cylinder**: two chamber pressures P_A, P_B with position-dependent volumes
+  ``V_A = V_A0 + A x1``, ``V_B = V_B0 - A x1``; the split and the mid-stroke position are
+  truth values (:class:`TwoChamberOptions`), the total chosen so that the hydraulic
+  stiffness ``beta A^2 (1/V_A + 1/V_B)`` equals the design model's ``4 beta A^2 / V_t`` at
+  mid-stroke. Cross-port leakage ``C_L (P_A - P_B)``.
+* **Valve**: critical-centre 4-way spool, a square-root orifice on each of its four
+  metering edges (supply to chamber, chamber to tank at a tank pressure), smoothed below
+  a laminar pressure drop; a small null opening (the spool's radial-clearance leakage);
+  flow-gain asymmetry between the extending and retracting edges; a null bias between
+  the LVDT's zero and the hydraulic null; second-order spool dynamics with a smooth
+  spool velocity limit.
+* **Friction**: viscous, Coulomb and Stribeck (breakaway) seal friction, tanh-smoothed.
+* **Specimen**: :class:`ValidationSpecimen` (viscoelastic: backbone, viscous, Maxwell).
+* **Sensors**: position, one transducer per chamber (the controller gets
+  ``P_A - P_B``, whose noise and quantisation come from both), spool LVDT, load cell;
+  noise and ADC quantisation per transducer (applied by the simulator).
+
+``"load-pressure"`` (the first validation plant, kept for comparison):
 
 * **Servovalve**: second order (250 Hz, damping 0.8 on the paper rig) instead of the
   first-order lag; the first-order model's time constant is 2 zeta/omega_n, so the two
@@ -24,14 +45,20 @@ Examples
 >>> from backstep.rig import paper_rig
 >>> plant = validation_plant(paper_rig())
 >>> plant.n_states, plant.state_names[-1]
-(6, 'maxwell_force')
+(7, 'maxwell_force')
+>>> validation_plant(paper_rig(), variant="load-pressure").state_names[2]
+'pressure'
 """
+
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import ClassVar, Literal
 
 import casadi as ca
 import numpy as np
@@ -40,9 +67,11 @@ from backstep.plant import plant_rhs
 from backstep.rig import PARAMETER_NAMES, Rig
 from backstep.specimen import SpecimenModel, paper_case
 
-__all__ = ["PlantModel", "ValidationSpecimen", "model_plant", "validation_plant",
-           "VALIDATION_PARAMETER_NAMES", "sensor_noise_sigma", "measurement_quantisation"]
+__all__ = ["PlantModel", "ValidationSpecimen", "TwoChamberOptions", "model_plant",
+           "validation_plant", "two_chamber_flows", "VALIDATION_PARAMETER_NAMES",
+           "TWO_CHAMBER_PARAMETER_NAMES", "sensor_noise_sigma", "measurement_quantisation"]
 
+#: Parameters of the load-pressure validation plant, in the order of its ``p``.
 VALIDATION_PARAMETER_NAMES = PARAMETER_NAMES + (
     "supply_pressure_Pa",
     "valve_natural_frequency_rad_s",
@@ -234,23 +263,9 @@ DEFAULT_LEAKAGE_m3_per_s_Pa = 2.0e-13
 
 
 @functools.lru_cache(maxsize=32)
-def validation_plant(rig: Rig, specimen: ValidationSpecimen | None = None,
-                     *, leakage_m3_per_s_Pa: float | None = None,
-                     coulomb_friction_N: float | None = None) -> PlantModel:
-    """The higher-fidelity plant: 6 states (x1, x2, P_L, x_v, x_v', F_maxwell).
-
-    Leakage and Coulomb friction default to the rig's values (the paper preset's where
-    the rig does not give them).
-    """
-    spec = specimen or ValidationSpecimen(backbone=paper_case(1, rig))
-    if leakage_m3_per_s_Pa is None:
-        leakage_m3_per_s_Pa = rig.actuator.leakage_m3_per_s_Pa
-    if leakage_m3_per_s_Pa is None:
-        leakage_m3_per_s_Pa = DEFAULT_LEAKAGE_m3_per_s_Pa
-    if coulomb_friction_N is None:
-        coulomb_friction_N = rig.actuator.coulomb_friction_N
-    if coulomb_friction_N is None:
-        coulomb_friction_N = DEFAULT_COULOMB_FRICTION_N
+def _load_pressure_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: float,
+                         coulomb_friction_N: float) -> PlantModel:
+    """The first validation plant: 6 states (x1, x2, P_L, x_v, x_v', F_maxwell)."""
     x = ca.SX.sym("x", 6)
     u = ca.SX.sym("u")
     p = ca.SX.sym("p", len(VALIDATION_PARAMETER_NAMES))
@@ -285,7 +300,7 @@ def validation_plant(rig: Rig, specimen: ValidationSpecimen | None = None,
         spec.maxwell_time_constant_s,
     ]
     return PlantModel(
-        name="validation",
+        name="validation_load_pressure",
         rhs=f,
         parameters=params,
         state_names=("position", "velocity", "pressure", "spool", "spool_velocity",
@@ -297,3 +312,441 @@ def validation_plant(rig: Rig, specimen: ValidationSpecimen | None = None,
         sensor_noise=sensor_noise_sigma(rig),
         sensor_quantum=measurement_quantisation(rig),
     )
+
+
+Variant = Literal["two-chamber", "load-pressure"]
+ValveModel = Literal["second-order", "first-order"]
+
+#: Parameters of the two-chamber plant, in the order of its ``p``. The first eight are
+#: :data:`backstep.rig.PARAMETER_NAMES` (so ``p[:8]`` is the design model's vector); the
+#: rest reuse :data:`backstep.rig.RIG_PARAMETERS` names where the meaning is the same.
+TWO_CHAMBER_PARAMETER_NAMES: tuple[str, ...] = PARAMETER_NAMES + (
+    "supply_pressure_Pa",
+    "valve_natural_frequency_Hz",
+    "valve_damping_ratio",
+    "leakage_m3_per_s_Pa",
+    "coulomb_friction_N",
+    "tank_pressure_Pa",
+    "chamber_A_volume_share",
+    "mid_stroke_position_m",
+    "flow_gain_asymmetry",
+    "spool_null_bias",
+    "null_opening",
+    "laminar_pressure_drop_Pa",
+    "spool_velocity_limit_per_s",
+    "breakaway_friction_N",
+    "stribeck_velocity_m_per_s",
+    "friction_smoothing_velocity_m_per_s",
+    "specimen_damping_N_s_per_m",
+    "maxwell_stiffness_N_per_m",
+    "maxwell_time_constant_s",
+)
+
+
+@dataclass(frozen=True)
+class TwoChamberOptions:
+    """Truth values of the two-chamber plant that no rig file holds.
+
+    The defaults are chosen for a servo-hydraulic test frame like the paper's; each
+    carries its reasoning in :attr:`NOTES` (and ``docs/validation.md``). Switching an
+    effect off (for consistency checks and the ablation) is setting its value to the
+    neutral one: ``flow_gain_asymmetry=0``, ``spool_null_bias=0``, ``tank_pressure_Pa=0``,
+    ``breakaway_to_coulomb_ratio=1``, ``chamber_A_volume_share=0.5``, a very large
+    ``supply_pressure_Pa`` (each metering edge's flow then becomes linear in the opening),
+    ``valve="first-order"`` (the design model's lag, no spool velocity limit).
+
+    Examples
+    --------
+    >>> o = TwoChamberOptions()
+    >>> o.flow_gain_asymmetry, o.spool_null_bias
+    (0.04, 0.001)
+    >>> sorted(TwoChamberOptions.NOTES) == sorted(f.name for f in dataclasses.fields(o))
+    True
+    """
+
+    chamber_A_volume_share: float = 0.45
+    mid_stroke_position_m: float = -10.0e-3
+    tank_pressure_Pa: float = 0.3e6
+    flow_gain_asymmetry: float = 0.04
+    spool_null_bias: float = 0.001
+    null_opening: float = 0.03
+    laminar_pressure_drop_Pa: float = 0.2e6
+    spool_velocity_limit_per_s: float = 600.0
+    breakaway_to_coulomb_ratio: float = 2.0
+    stribeck_velocity_m_per_s: float = 0.01
+    friction_smoothing_velocity_m_per_s: float = 1.0e-3
+    supply_pressure_Pa: float | None = None
+    valve: ValveModel = "second-order"
+
+    NOTES: ClassVar[dict[str, str]] = {
+        "chamber_A_volume_share": (
+            "chosen: chamber A holds 45 % of the oil at mid-stroke (its manifold passage and hose"
+            " are shorter than B's); the total at mid-stroke is V_t / (4 s (1 - s)) so that"
+            " beta A^2 (1/V_A + 1/V_B) = 4 beta A^2 / V_t, the design model's stiffness, there"
+        ),
+        "mid_stroke_position_m": (
+            "chosen: mid-stroke sits 10 mm below the specimen's zero (x1 = 0), so the 0.8-1.8 mm"
+            " test runs 11 mm (a fifth of the 50.8 mm stroke) into the extending half, as on a"
+            " frame whose crosshead was not re-set for this specimen; V_A = V_A0 + A x1,"
+            " V_B = V_B0 - A x1 with V_A0, V_B0 from the share and this position"
+        ),
+        "tank_pressure_Pa": (
+            "chosen: 0.3 MPa return-line back-pressure (return filter, cooler and line), 1.5 %"
+            " of the supply; every tank-side edge sees it"
+        ),
+        "flow_gain_asymmetry": (
+            "chosen: 4 %: the extending edges (P->A, B->T) pass (1 + a/2) and the retracting"
+            " edges (P->B, A->T) (1 - a/2) of the nominal flow; servovalve catalogues allow a"
+            " flow-gain symmetry error up to 10 %"
+        ),
+        "spool_null_bias": (
+            "chosen: 0.1 % of full opening between the spool LVDT's zero and the hydraulic null"
+            " (the metering edges see x_v + bias): what a valve-balance trim at installation"
+            " leaves (catalogues allow null shifts up to 2 % with temperature and supply"
+            " pressure). The paper's law has no integral action and turns 0.1 % into ~18 um"
+            " (0.018 V) of static offset, so the paper's measured +-0.05 V on Case 1 bounds its"
+            " rig's bias to about 0.2 %"
+        ),
+        "null_opening": (
+            "chosen: 3 %: each edge opens as (z + sqrt(z^2 + d^2))/2, a critical-centre spool"
+            " whose radial clearance leaks at null: null leakage d K' = 3 % of the rated flow"
+            " (1.5 L/min here) and a blocked-port pressure gain 2 (P_s - P_T)/d, 66 % of P_s per"
+            " 1 % of opening (catalogues: at least 30 %)"
+        ),
+        "laminar_pressure_drop_Pa": (
+            "chosen: 0.2 MPa (1 % of P_s): below it an edge's flow is linear in its pressure drop"
+            " (Q ~ dp / (dp^2 + dp_l^2)^(1/4)): laminar flow at small drops, and finite"
+            " derivatives where the drop crosses zero (d sqrt(x)/dx is infinite at 0)"
+        ),
+        "spool_velocity_limit_per_s": (
+            "chosen: 600 full openings per second (a full stroke in 1.7 ms), the first stage's"
+            " flow limit: the +-100 % response of a 250 Hz valve falls off near 100 Hz, as"
+            " catalogues show; smooth (v_max tanh(w / v_max))"
+        ),
+        "breakaway_to_coulomb_ratio": (
+            "chosen: breakaway (static) seal friction twice the Coulomb level, decaying with"
+            " the Stribeck velocity: elastomer seals typically break away at 1.5-3 x"
+        ),
+        "stribeck_velocity_m_per_s": (
+            "chosen: 10 mm/s, the Stribeck velocity of lubricated rod and piston seals"
+            " (reported 5-50 mm/s); the 30 Hz test peaks at 94 mm/s"
+        ),
+        "friction_smoothing_velocity_m_per_s": (
+            "chosen: 1 mm/s, the tanh that replaces sgn(x2) (pre-sliding; 1 % of the test's peak"
+            " velocity); as in the load-pressure plant"
+        ),
+        "supply_pressure_Pa": (
+            "None: the rig's. A large value (1e3 x) makes every edge linear in its opening and"
+            " the plant the design model's flow; the pressure transducers keep the rig's range"
+        ),
+        "valve": (
+            "second-order (250 Hz, zeta 0.8 on the paper rig) with the spool velocity limit;"
+            " 'first-order' is the design model's lag, for consistency checks and the ablation"
+        ),
+    }
+
+    def __post_init__(self) -> None:
+        def bad(name: str, allowed: str) -> ValueError:
+            return ValueError(f"TwoChamberOptions.{name} = {getattr(self, name)!r}: expected"
+                              f" {allowed}")
+
+        finite = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                  if f.name not in ("valve", "supply_pressure_Pa")}
+        for name, value in finite.items():
+            if isinstance(value, bool) or not isinstance(value, int | float) \
+                    or not math.isfinite(value):
+                raise bad(name, "a finite number")
+        if not 0 < self.chamber_A_volume_share < 1:
+            raise bad("chamber_A_volume_share", "a share in (0, 1)")
+        if self.tank_pressure_Pa < 0:
+            raise bad("tank_pressure_Pa", "a pressure >= 0")
+        if not abs(self.flow_gain_asymmetry) < 1:
+            raise bad("flow_gain_asymmetry", "a fraction with |a| < 1")
+        if not abs(self.spool_null_bias) < 0.5:
+            raise bad("spool_null_bias", "a fraction of full opening with |bias| < 0.5")
+        for name in ("null_opening", "laminar_pressure_drop_Pa", "spool_velocity_limit_per_s",
+                     "stribeck_velocity_m_per_s", "friction_smoothing_velocity_m_per_s"):
+            if getattr(self, name) <= 0:
+                raise bad(name, "a positive number")
+        if self.breakaway_to_coulomb_ratio < 0:
+            raise bad("breakaway_to_coulomb_ratio", "a ratio >= 0")
+        if self.supply_pressure_Pa is not None and not (
+                isinstance(self.supply_pressure_Pa, int | float)
+                and math.isfinite(self.supply_pressure_Pa) and self.supply_pressure_Pa > 0):
+            raise bad("supply_pressure_Pa", "None (the rig's) or a positive pressure")
+        if self.valve not in ("second-order", "first-order"):
+            raise bad("valve", "'second-order' or 'first-order'")
+
+
+def _edge_flows(P: dict[str, ca.SX], PA: ca.SX, PB: ca.SX, xv: ca.SX) -> dict[str, ca.SX]:
+    """Flows (m^3/s) through the four metering edges and across the piston."""
+    Ps, PT = P["supply_pressure_Pa"], P["tank_pressure_Pa"]
+    z = xv + P["spool_null_bias"]  # the opening the metering edges see
+    d = P["null_opening"]
+    open_ext = 0.5 * (z + ca.sqrt(z**2 + d**2))  # P->A and B->T
+    open_ret = 0.5 * (-z + ca.sqrt(z**2 + d**2))  # P->B and A->T
+    g_ext = 1 + 0.5 * P["flow_gain_asymmetry"]
+    g_ret = 1 - 0.5 * P["flow_gain_asymmetry"]
+    # K' is the no-load flow at full opening with the tank at 0: each edge then drops P_s/2.
+    k = P["flow_gain_m3_per_s"] * ca.sqrt(2 / Ps)
+    dp_l = P["laminar_pressure_drop_Pa"]
+
+    def root(dp: ca.SX) -> ca.SX:  # sgn(dp) sqrt(|dp|), linear within dp_l of zero
+        return dp / (dp**2 + dp_l**2) ** 0.25
+
+    return {
+        "supply_to_A": k * g_ext * open_ext * root(Ps - PA),
+        "A_to_tank": k * g_ret * open_ret * root(PA - PT),
+        "supply_to_B": k * g_ret * open_ret * root(Ps - PB),
+        "B_to_tank": k * g_ext * open_ext * root(PB - PT),
+        "A_to_B": P["leakage_m3_per_s_Pa"] * (PA - PB),
+    }
+
+
+def _chamber_volumes(P: dict[str, ca.SX], x1: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """V_A = V_A0 + A x1, V_B = V_B0 - A x1, matching 4 beta A^2/V_t at mid-stroke."""
+    s = P["chamber_A_volume_share"]
+    v_mid = P["total_volume_m3"] / (4 * s * (1 - s))
+    dx = x1 - P["mid_stroke_position_m"]
+    return s * v_mid + P["area_m2"] * dx, (1 - s) * v_mid - P["area_m2"] * dx
+
+
+def _two_chamber_state_names(valve: ValveModel) -> tuple[str, ...]:
+    spool = ("spool", "spool_velocity") if valve == "second-order" else ("spool",)
+    return ("position", "velocity", "pressure_A", "pressure_B", *spool, "maxwell_force")
+
+
+@functools.lru_cache(maxsize=32)
+def _two_chamber_structure(spec: ValidationSpecimen, valve: ValveModel
+                           ) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """The symbolic plant (rhs, sensors, rest residual); values enter through ``p``."""
+    names = _two_chamber_state_names(valve)
+    x = ca.SX.sym("x", len(names))
+    u = ca.SX.sym("u")
+    p = ca.SX.sym("p", len(TWO_CHAMBER_PARAMETER_NAMES))
+    P = {n: p[i] for i, n in enumerate(TWO_CHAMBER_PARAMETER_NAMES)}
+    s = {n: x[i] for i, n in enumerate(names)}
+    x1, x2, PA, PB, xv, Fm = (s[n] for n in ("position", "velocity", "pressure_A", "pressure_B",
+                                             "spool", "maxwell_force"))
+    A, beta = P["area_m2"], P["bulk_modulus_Pa"]
+    q = _edge_flows(P, PA, PB, xv)
+    VA, VB = _chamber_volumes(P, x1)
+    force = spec.backbone.force_expr(x1) + P["specimen_damping_N_s_per_m"] * x2 + Fm
+    Fc, Fs = P["coulomb_friction_N"], P["breakaway_friction_N"]
+    friction = (Fc + (Fs - Fc) * ca.exp(-(x2 / P["stribeck_velocity_m_per_s"]) ** 2)) \
+        * ca.tanh(x2 / P["friction_smoothing_velocity_m_per_s"])
+    rates = {
+        "position": x2,
+        "velocity": (A * (PA - PB) - P["damping_N_s_per_m"] * x2 - force - friction)
+        / P["mass_kg"],
+        "pressure_A": beta / VA * (q["supply_to_A"] - q["A_to_tank"] - A * x2 - q["A_to_B"]),
+        "pressure_B": beta / VB * (q["supply_to_B"] - q["B_to_tank"] + A * x2 + q["A_to_B"]),
+        "maxwell_force": P["maxwell_stiffness_N_per_m"] * x2 - Fm / P["maxwell_time_constant_s"],
+    }
+    command = P["valve_gain_per_V"] * u
+    if valve == "second-order":
+        wn = 2 * math.pi * P["valve_natural_frequency_Hz"]
+        w, v_max = s["spool_velocity"], P["spool_velocity_limit_per_s"]
+        rates["spool"] = v_max * ca.tanh(w / v_max)  # the first stage's flow limit
+        rates["spool_velocity"] = wn**2 * (command - xv) - 2 * P["valve_damping_ratio"] * wn * w
+    else:
+        rates["spool"] = (command - xv) / P["valve_time_constant_s"]
+    xdot = ca.vertcat(*(rates[n] for n in names))
+    y = ca.vertcat(x1, PA - PB, xv, force)
+    rhs = ca.Function("validation_two_chamber", [x, u, p], [xdot, y, x2], ["x", "u", "p"],
+                      ["xdot", "y", "velocity"])
+    sensors = ca.Function("validation_two_chamber_sensors", [x, p],
+                          [ca.vertcat(x1, PA, PB, xv, force)], ["x", "p"], ["s"])
+    # At rest (x2 = 0, F_m = 0, the valve settled): the valve's net flow into each chamber
+    # is the cross-port leakage, and the pressure difference holds the specimen.
+    v = ca.SX.sym("v", 3)  # P_A / P_s, P_B / P_s, x_v
+    Ps = P["supply_pressure_Pa"]
+    qr = _edge_flows(P, v[0] * Ps, v[1] * Ps, v[2])
+    Kq = P["flow_gain_m3_per_s"]
+    residual = ca.vertcat(
+        (qr["supply_to_A"] - qr["A_to_tank"] - qr["A_to_B"]) / Kq,
+        (qr["supply_to_B"] - qr["B_to_tank"] + qr["A_to_B"]) / Kq,
+        (A * (v[0] - v[1]) * Ps - spec.backbone.force_expr(x1)) / (A * Ps),
+    )
+    rest = ca.Function("validation_two_chamber_rest_residual", [v, x1, p], [residual],
+                       ["v", "position", "p"], ["residual"])
+    return rhs, sensors, rest
+
+
+def two_chamber_flows(plant: PlantModel) -> ca.Function:
+    """``Function`` (x, p) -> the flows and chamber volumes of a two-chamber plant.
+
+    Outputs (m^3/s, m^3): ``supply_to_A``, ``A_to_tank``, ``supply_to_B``, ``B_to_tank``
+    (the four metering edges), ``A_to_B`` (cross-port leakage), ``volume_A``,
+    ``volume_B``; the same expressions the plant's ``rhs`` integrates (for mass and
+    energy audits).
+
+    Examples
+    --------
+    >>> from backstep.rig import paper_rig
+    >>> plant = validation_plant(paper_rig())
+    >>> f = two_chamber_flows(plant)
+    >>> out = f(x=plant.rest_state(1e-3), p=plant.parameters)
+    >>> bool(abs(float(out["supply_to_A"] - out["A_to_tank"] - out["A_to_B"])) < 1e-12)
+    True
+    """
+    if "pressure_A" not in plant.state_names:
+        raise ValueError(f"two_chamber_flows: plant {plant.name!r} has no chamber pressures")
+    x = ca.SX.sym("x", plant.n_states)
+    p = ca.SX.sym("p", len(TWO_CHAMBER_PARAMETER_NAMES))
+    P = {n: p[i] for i, n in enumerate(TWO_CHAMBER_PARAMETER_NAMES)}
+    idx = {n: i for i, n in enumerate(plant.state_names)}
+    q = _edge_flows(P, x[idx["pressure_A"]], x[idx["pressure_B"]], x[idx["spool"]])
+    VA, VB = _chamber_volumes(P, x[idx["position"]])
+    outs = {**q, "volume_A": VA, "volume_B": VB}
+    return ca.Function("validation_two_chamber_flows", [x, p], list(outs.values()), ["x", "p"],
+                       list(outs))
+
+
+@functools.lru_cache(maxsize=64)
+def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: float,
+                       coulomb_friction_N: float, options: TwoChamberOptions) -> PlantModel:
+    rhs, sensors, rest_residual = _two_chamber_structure(spec, options.valve)
+    supply = rig.supply_pressure_Pa if options.supply_pressure_Pa is None \
+        else float(options.supply_pressure_Pa)
+    if not options.tank_pressure_Pa < supply:
+        raise ValueError(f"TwoChamberOptions.tank_pressure_Pa = {options.tank_pressure_Pa:g}:"
+                         f" must be below the supply pressure {supply:g} Pa")
+    values = dict(zip(PARAMETER_NAMES, rig.parameter_vector().tolist(), strict=True))
+    values.update(
+        supply_pressure_Pa=supply,
+        valve_natural_frequency_Hz=rig.valve.true_natural_frequency_Hz,
+        valve_damping_ratio=rig.valve.true_damping_ratio,
+        leakage_m3_per_s_Pa=leakage_m3_per_s_Pa,
+        coulomb_friction_N=coulomb_friction_N,
+        tank_pressure_Pa=options.tank_pressure_Pa,
+        chamber_A_volume_share=options.chamber_A_volume_share,
+        mid_stroke_position_m=options.mid_stroke_position_m,
+        flow_gain_asymmetry=options.flow_gain_asymmetry,
+        spool_null_bias=options.spool_null_bias,
+        null_opening=options.null_opening,
+        laminar_pressure_drop_Pa=options.laminar_pressure_drop_Pa,
+        spool_velocity_limit_per_s=options.spool_velocity_limit_per_s,
+        breakaway_friction_N=options.breakaway_to_coulomb_ratio * coulomb_friction_N,
+        stribeck_velocity_m_per_s=options.stribeck_velocity_m_per_s,
+        friction_smoothing_velocity_m_per_s=options.friction_smoothing_velocity_m_per_s,
+        specimen_damping_N_s_per_m=spec.damping_N_s_per_m,
+        maxwell_stiffness_N_per_m=spec.maxwell_stiffness_N_per_m,
+        maxwell_time_constant_s=spec.maxwell_time_constant_s,
+    )
+    params = np.array([values[n] for n in TWO_CHAMBER_PARAMETER_NAMES], dtype=float)
+    names = _two_chamber_state_names(options.valve)
+    stroke = rig.actuator.stroke_m
+    # Both chambers keep oil over the whole envelope the simulator allows (|x1| <= stroke).
+    s, area = options.chamber_A_volume_share, rig.actuator.area_m2
+    v_mid = rig.actuator.total_volume_m3 / (4 * s * (1 - s))
+    v_min = min(s * v_mid - area * (stroke + options.mid_stroke_position_m),
+                (1 - s) * v_mid - area * (stroke - options.mid_stroke_position_m))
+    if v_min <= 0:
+        raise ValueError(f"TwoChamberOptions: a chamber empties within the stroke (+-{stroke:g} m)"
+                         f" with chamber_A_volume_share = {s:g} and mid_stroke_position_m ="
+                         f" {options.mid_stroke_position_m:g}")
+    common = 0.5 * (supply + options.tank_pressure_Pa)
+    rootfinder = ca.rootfinder("validation_two_chamber_rest", "newton", rest_residual,
+                               {"abstol": 1e-13, "max_iter": 60, "error_on_fail": False})
+
+    def rest(position_m: float) -> np.ndarray:
+        force = float(spec.backbone.evaluate(np.array([position_m]))[0][0])
+        dp = force / area
+        guess = np.array([(common + 0.5 * dp) / supply, (common - 0.5 * dp) / supply,
+                          -options.spool_null_bias])
+        v = np.asarray(rootfinder(guess, position_m, params)).ravel()
+        res = np.asarray(rest_residual(v, position_m, params)).ravel()
+        if not (np.isfinite(v).all() and np.max(np.abs(res)) < 1e-10):
+            raise RuntimeError(f"validation plant: no rest state found at x1 = {position_m:g} m"
+                               f" (residual {np.max(np.abs(res)):.3g})")
+        state = dict.fromkeys(names, 0.0)
+        state.update(position=position_m, pressure_A=v[0] * supply, pressure_B=v[1] * supply,
+                     spool=v[2])
+        return np.array([state[n] for n in names])
+
+    def from_design_state(x0: np.ndarray) -> np.ndarray:
+        # The pressure difference split about the blocked-port common mode (P_s + P_T)/2.
+        state = dict.fromkeys(names, 0.0)
+        state.update(position=x0[0], velocity=x0[1], pressure_A=common + 0.5 * x0[2],
+                     pressure_B=common - 0.5 * x0[2], spool=x0[3])
+        return np.array([state[n] for n in names])
+
+    scale = {"position": 1e-3, "velocity": 0.1, "pressure_A": 1e7, "pressure_B": 1e7,
+             "spool": 0.1, "spool_velocity": 100.0, "maxwell_force": 100.0}
+    bounds = {"position": stroke, "velocity": 100.0, "pressure_A": 10 * supply,
+              "pressure_B": 10 * supply, "spool": 100.0, "spool_velocity": 1e7,
+              "maxwell_force": 1e7}
+    noise, quantum = sensor_noise_sigma(rig), measurement_quantisation(rig)
+    return PlantModel(
+        name="validation_two_chamber",
+        rhs=rhs,
+        parameters=params,
+        state_names=names,
+        state_scale=np.array([scale[n] for n in names]),
+        divergence_bounds=np.array([bounds[n] for n in names]),
+        parameter_names=TWO_CHAMBER_PARAMETER_NAMES,
+        sensors=sensors,
+        sensor_names=("position", "pressure_A", "pressure_B", "spool", "force"),
+        sensor_matrix=np.array([[1.0, 0, 0, 0, 0], [0, 1, -1, 0, 0], [0, 0, 0, 1, 0],
+                                [0, 0, 0, 0, 1]]),
+        # Each chamber has its own transducer of the rig's pressure noise and ADC step
+        # (10 V at the rig's supply): the difference has twice the variance of either.
+        sensor_noise=noise[[0, 1, 1, 2, 3]],
+        sensor_quantum=quantum[[0, 1, 1, 2, 3]],
+        rest=rest,
+        from_design_state=from_design_state,
+    )
+
+
+def validation_plant(rig: Rig, specimen: ValidationSpecimen | None = None,
+                     *, variant: Variant = "two-chamber",
+                     leakage_m3_per_s_Pa: float | None = None,
+                     coulomb_friction_N: float | None = None,
+                     options: TwoChamberOptions | None = None) -> PlantModel:
+    """The plant designs are judged on (the "truth").
+
+    ``variant="two-chamber"`` (v2, the default): 7 states (x1, x2, P_A, P_B, x_v, the
+    valve's first-stage velocity w, F_maxwell) — a double-acting cylinder with
+    position-dependent chamber volumes, a critical-centre 4-way valve with a square-root
+    orifice per metering edge (supply to chamber, chamber to tank at a tank pressure),
+    flow-gain asymmetry, a spool null bias, a second-order valve with a spool velocity
+    limit, cross-port leakage, Coulomb and Stribeck friction, the viscoelastic specimen,
+    and a transducer per chamber. ``options`` holds its truth values
+    (:class:`TwoChamberOptions`). ``variant="load-pressure"``: the first validation
+    plant, 6 states (x1, x2, P_L, x_v, x_v', F_maxwell), load-pressure orifice flow.
+
+    Leakage and Coulomb friction default to the rig's values (the paper preset's where
+    the rig does not give them). The same arguments give the same object (after the
+    defaults are filled in: ``options=None`` is ``TwoChamberOptions()``), so compiled
+    rollouts are reused.
+
+    Examples
+    --------
+    >>> from backstep.rig import paper_rig
+    >>> v2 = validation_plant(paper_rig())
+    >>> v2.state_names[2:4], v2.sensor_names[1:3]
+    (('pressure_A', 'pressure_B'), ('pressure_A', 'pressure_B'))
+    >>> validation_plant(paper_rig(), variant="load-pressure").n_states
+    6
+    """
+    if variant not in ("two-chamber", "load-pressure"):
+        raise ValueError(f"validation_plant: variant = {variant!r}; expected 'two-chamber' or"
+                         f" 'load-pressure'")
+    spec = specimen or ValidationSpecimen(backbone=paper_case(1, rig))
+    if leakage_m3_per_s_Pa is None:
+        leakage_m3_per_s_Pa = rig.actuator.leakage_m3_per_s_Pa
+    if leakage_m3_per_s_Pa is None:
+        leakage_m3_per_s_Pa = DEFAULT_LEAKAGE_m3_per_s_Pa
+    if coulomb_friction_N is None:
+        coulomb_friction_N = rig.actuator.coulomb_friction_N
+    if coulomb_friction_N is None:
+        coulomb_friction_N = DEFAULT_COULOMB_FRICTION_N
+    if variant == "load-pressure":
+        if options is not None:
+            raise ValueError("validation_plant: options (TwoChamberOptions) apply to the"
+                             " 'two-chamber' variant only")
+        return _load_pressure_plant(rig, spec, float(leakage_m3_per_s_Pa),
+                                    float(coulomb_friction_N))
+    return _two_chamber_plant(rig, spec, float(leakage_m3_per_s_Pa), float(coulomb_friction_N),
+                              options or TwoChamberOptions())

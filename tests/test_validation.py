@@ -1,16 +1,28 @@
-"""The validation plant: agreement with the design model where it should, and not elsewhere."""
+"""The validation plants: agreement with the design model where it should, and not elsewhere.
+
+The first tests are the load-pressure variant's (its structure: P_L, 16 named parameters);
+the rest check the two-chamber plant (v2), the default judge.
+"""
 
 from __future__ import annotations
+
+import dataclasses
 
 import casadi as ca
 import control
 import numpy as np
 import pytest
 
+from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
+from backstep.simulation import BacksteppingController, SimulationOptions, simulate
+from backstep.specimen import LinearSpecimen
 from backstep.validation import (
+    TWO_CHAMBER_PARAMETER_NAMES,
     VALIDATION_PARAMETER_NAMES,
+    TwoChamberOptions,
     ValidationSpecimen,
     model_plant,
+    two_chamber_flows,
     validation_plant,
 )
 
@@ -31,7 +43,7 @@ def test_first_order_valve_fits_true_valve_to_100_Hz(rig):
 
 
 def test_validation_plant_reduces_to_model_without_extras(rig, case1):
-    vp = validation_plant(rig, ValidationSpecimen(case1, 0.0, 0.0, 1e-3),
+    vp = validation_plant(rig, ValidationSpecimen(case1, 0.0, 0.0, 1e-3), variant="load-pressure",
                           leakage_m3_per_s_Pa=0.0, coulomb_friction_N=0.0)
     mp = model_plant(rig, case1)
     x = np.array([1.2e-3, 0.05, 1.0e5, 0.01])
@@ -45,7 +57,7 @@ def test_validation_plant_reduces_to_model_without_extras(rig, case1):
 
 
 def test_orifice_flow_falls_with_load_and_reverses_past_supply(rig):
-    vp = validation_plant(rig, leakage_m3_per_s_Pa=0.0)
+    vp = validation_plant(rig, variant="load-pressure", leakage_m3_per_s_Pa=0.0)
     p = vp.parameters
     Ps = rig.supply_pressure_Pa
 
@@ -73,7 +85,291 @@ def test_cyclic_test_shows_hysteresis(rig, case1):
 
 
 def test_initial_state_and_names(rig):
-    vp = validation_plant(rig)
+    vp = validation_plant(rig, variant="load-pressure")
     x = vp.initial_state(np.array([1.0, 2.0, 3.0, 4.0]))
     np.testing.assert_array_equal(x, [1, 2, 3, 4, 0, 0])
     assert len(VALIDATION_PARAMETER_NAMES) == vp.parameters.size == 16
+
+
+# --- the two-chamber plant (v2) ---------------------------------------------------------
+
+
+def _value(plant, name):  # type: ignore[no-untyped-def]
+    return float(plant.parameters[plant.parameter_names.index(name)])
+
+
+def _reduced(rig, valve, supply_factor=1e3):  # type: ignore[no-untyped-def]
+    """v2 with asymmetry, bias, tank pressure, friction and leakage off, a static specimen,
+    equal chambers with mid-stroke at the test's centre, at supply_factor x P_s."""
+    opts = TwoChamberOptions(chamber_A_volume_share=0.5, mid_stroke_position_m=1.3e-3,
+                             tank_pressure_Pa=0.0, flow_gain_asymmetry=0.0, spool_null_bias=0.0,
+                             breakaway_to_coulomb_ratio=1.0,
+                             supply_pressure_Pa=supply_factor * rig.supply_pressure_Pa, valve=valve)
+    return opts
+
+
+@pytest.fixture(scope="module")
+def v2(rig):
+    return validation_plant(rig)
+
+
+def test_v2_is_cached_and_keeps_the_load_pressure_variant(rig, v2):
+    assert validation_plant(rig) is v2
+    assert validation_plant(rig, options=TwoChamberOptions()) is v2
+    assert v2.name == "validation_two_chamber" and v2.n_states == 7
+    assert v2.parameter_names == TWO_CHAMBER_PARAMETER_NAMES
+    assert v2.parameter_names[:8] == VALIDATION_PARAMETER_NAMES[:8]  # p[:8] is the design vector
+    np.testing.assert_array_equal(v2.parameters[:8], rig.parameter_vector())
+    lp = validation_plant(rig, variant="load-pressure")
+    assert lp.name == "validation_load_pressure" and lp.parameter_names == VALIDATION_PARAMETER_NAMES
+    with pytest.raises(ValueError, match="variant"):
+        validation_plant(rig, variant="two chamber")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="two-chamber"):
+        validation_plant(rig, variant="load-pressure", options=TwoChamberOptions())
+    for bad, field in [({"chamber_A_volume_share": 1.0}, "chamber_A_volume_share"),
+                       ({"spool_null_bias": float("nan")}, "spool_null_bias"),
+                       ({"null_opening": 0.0}, "null_opening"),
+                       ({"valve": "third-order"}, "valve"),
+                       ({"supply_pressure_Pa": -1.0}, "supply_pressure_Pa")]:
+        with pytest.raises(ValueError, match=f"TwoChamberOptions.{field}"):
+            TwoChamberOptions(**bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="tank_pressure_Pa"):
+        validation_plant(rig, options=TwoChamberOptions(tank_pressure_Pa=2 * rig.supply_pressure_Pa))
+
+
+def test_v2_stiffness_matches_the_design_model_at_mid_stroke(rig, v2):
+    # beta A^2 (1/V_A + 1/V_B) at mid-stroke = 4 beta A^2 / V_t, although the chambers differ.
+    x = v2.rest_state(1.3e-3)
+    x[0] = _value(v2, "mid_stroke_position_m")
+    vol = two_chamber_flows(v2)(x=x, p=v2.parameters)
+    va, vb = float(vol["volume_A"]), float(vol["volume_B"])
+    assert va / (va + vb) == pytest.approx(0.45, rel=1e-12)
+    A, Vt = rig.actuator.area_m2, rig.actuator.total_volume_m3
+    assert A**2 * (1 / va + 1 / vb) == pytest.approx(4 * A**2 / Vt, rel=1e-12)
+    # ... and off mid-stroke the volumes move with the piston.
+    x[0] += 1e-3
+    moved = two_chamber_flows(v2)(x=x, p=v2.parameters)
+    assert float(moved["volume_A"]) - va == pytest.approx(A * 1e-3, rel=1e-9)
+    assert float(moved["volume_B"]) - vb == pytest.approx(-A * 1e-3, rel=1e-9)
+
+
+def test_v2_edge_flows_match_the_orifice_equation(rig, v2):
+    # An independent numpy oracle of one edge at large openings and drops, where the
+    # smoothing (null opening 3 %, laminar drop 0.2 MPa) is negligible.
+    f = two_chamber_flows(v2)
+    Ps, PT = rig.supply_pressure_Pa, _value(v2, "tank_pressure_Pa")
+    bias, asym = _value(v2, "spool_null_bias"), _value(v2, "flow_gain_asymmetry")
+    k = rig.valve.flow_gain_m3_per_s * np.sqrt(2 / Ps)
+    x = v2.rest_state(1.3e-3)
+    x[2], x[3], x[4] = 8e6, 5e6, 0.4
+    out = f(x=x, p=v2.parameters)
+    z = 0.4 + bias
+    assert float(out["supply_to_A"]) == pytest.approx(k * (1 + asym / 2) * z * np.sqrt(Ps - 8e6), rel=2e-3)
+    assert float(out["B_to_tank"]) == pytest.approx(k * (1 + asym / 2) * z * np.sqrt(5e6 - PT), rel=2e-3)
+    # A closed edge passes the clearance leakage of a null opening d: ~ d^2 / (4 z).
+    d = _value(v2, "null_opening")
+    assert float(out["A_to_tank"]) == pytest.approx(k * (1 - asym / 2) * d**2 / (4 * z) * np.sqrt(8e6 - PT),
+                                                    rel=2e-3)
+    x[4] = -0.4
+    out = f(x=x, p=v2.parameters)
+    assert float(out["supply_to_B"]) == pytest.approx(k * (1 - asym / 2) * (0.4 - bias) * np.sqrt(Ps - 5e6),
+                                                      rel=2e-3)
+    assert float(out["A_to_B"]) == pytest.approx(rig.actuator.leakage_m3_per_s_Pa * 3e6, rel=1e-12)
+
+
+def test_v2_reduces_to_the_design_model(rig, case1):
+    """Closed loop, the paper's law (Case 1, paper gains and schedule), from rest at 0.8 V.
+
+    With a first-order valve, what remains is the orifice at finite supply (each edge's flow
+    is off linear by ~dP/(2 P_s'), ~5e-5 at 1,000 x P_s, times the 0.86 mm start-up error:
+    ~5e-8 m) and the position-dependent volumes (stiffness off by (2 A dx/V_t)^2 < 6e-5
+    within +-0.5 mm of mid-stroke). Tolerance 2e-7 m on x1 over the whole run (0.2 mV, 5 %
+    of the 4 mV tracking error), and the orifice part must fall ~1/P_s. With the
+    second-order valve the difference to the design model is the valve's (3e-5 m): v2 then
+    matches the load-pressure plant reduced the same way (the same valve) to 2e-7 m.
+    """
+    spec = ValidationSpecimen(case1, 0.0, 0.0, 1e-3)
+    ctrl = BacksteppingController(case1, PAPER_GAINS, PAPER_SCHEDULE)
+    opts = SimulationOptions(duration_s=0.3, initial_state=paper_initial_state(rig))
+    ref = paper_reference(rig)
+
+    def x1(plant):  # type: ignore[no-untyped-def]
+        return simulate(rig, ctrl, ref, plant=plant, options=opts).x[0]
+
+    def v2(valve, factor=1e3):  # type: ignore[no-untyped-def]
+        return validation_plant(rig, spec, leakage_m3_per_s_Pa=0.0, coulomb_friction_N=0.0,
+                                options=_reduced(rig, valve, factor))
+
+    model = x1(model_plant(rig, case1))
+    first = np.max(np.abs(x1(v2("first-order")) - model))
+    assert first < 2e-7
+    coarse = np.max(np.abs(x1(v2("first-order", 1e2)) - model))
+    assert coarse > 5 * first  # the orifice effect shrinks with 1/P_s
+    lp = validation_plant(rig, spec, variant="load-pressure", leakage_m3_per_s_Pa=0.0,
+                          coulomb_friction_N=0.0)
+    p = lp.parameters.copy()
+    p[VALIDATION_PARAMETER_NAMES.index("supply_pressure_Pa")] = 1e15
+    lp_x1 = x1(dataclasses.replace(lp, parameters=p))
+    second = x1(v2("second-order"))
+    assert np.max(np.abs(second - lp_x1)) < 2e-7
+    valve_effect = np.max(np.abs(lp_x1 - model))
+    assert valve_effect > 50 * 2e-7  # the comparison above can tell the valves apart
+    assert np.max(np.abs(second - model)) == pytest.approx(valve_effect, rel=0.02)
+
+
+@pytest.mark.parametrize("bias, leakage", [(None, None), (0.01, 2e-12), (-0.005, 0.0)])
+def test_v2_rest_state_is_an_equilibrium_at_any_position(rig, case1, bias, leakage):
+    """At rest (with the command that holds the spool there) every state rate vanishes,
+    the chamber pressures hold the specimen, and each chamber's valve flow is its leakage."""
+    opts = TwoChamberOptions() if bias is None else TwoChamberOptions(spool_null_bias=bias)
+    spring = LinearSpecimen(valid_range_m=(-0.05, 0.05), coefficients_N=(100.0, 5.0e4))
+    cases = [(ValidationSpecimen(case1), np.linspace(*case1.valid_range_m, 5)),
+             (ValidationSpecimen(spring), np.linspace(-0.045, 0.045, 7))]  # over the stroke
+    for spec, positions in cases:
+        plant = validation_plant(rig, spec, leakage_m3_per_s_Pa=leakage, options=opts)
+        f = two_chamber_flows(plant)
+        A, Kq = rig.actuator.area_m2, rig.valve.flow_gain_m3_per_s
+        beta, Vt = rig.fluid.bulk_modulus_Pa, rig.actuator.total_volume_m3
+        CL = _value(plant, "leakage_m3_per_s_Pa")
+        b = _value(plant, "spool_null_bias")
+        for x1 in positions:
+            x = plant.rest_state(x1)
+            u = x[4] / rig.valve.amplifier_gain_per_V
+            xdot = np.asarray(plant.rhs(x, u, plant.parameters)[0]).ravel()
+            force = float(spec.backbone.evaluate(np.array([x1]))[0][0])
+            assert x[0] == x1 and x[1] == 0.0
+            assert A * (x[2] - x[3]) == pytest.approx(force, rel=1e-9, abs=1e-9)
+            # Rates against their scales: full-opening pressure rate, full-pressure acceleration.
+            assert np.all(np.abs(xdot[2:4]) < 1e-9 * 4 * beta * Kq / Vt)
+            assert abs(xdot[1]) < 1e-9 * A * rig.supply_pressure_Pa / rig.actuator.mass_kg
+            assert np.all(xdot[[0, 4, 6]] == 0.0)
+            assert abs(xdot[5]) < 1e-12 * (2 * np.pi * rig.valve.true_natural_frequency_Hz) ** 2
+            q = {k: float(v) for k, v in f(x=x, p=plant.parameters).items()}
+            assert q["supply_to_A"] - q["A_to_tank"] == pytest.approx(CL * (x[2] - x[3]), abs=1e-12 * Kq)
+            assert q["supply_to_B"] - q["B_to_tank"] == pytest.approx(-CL * (x[2] - x[3]), abs=1e-12 * Kq)
+            # Holding a load, the spool opens towards the loaded chamber to make up what that
+            # chamber loses through its null clearance and across the piston.
+            if abs(x[2] - x[3]) > 2e6:
+                assert (x[4] + b) * (x[2] - x[3]) > 0
+            if b != 0.0:
+                naive = x.copy()
+                naive[4] = 0.0  # a centred spool is not at rest with a null bias
+                assert np.max(np.abs(np.asarray(plant.rhs(naive, 0.0, plant.parameters)[0])[2:4])) \
+                    > 1e3 * 1e-9 * 4 * beta * Kq / Vt
+
+
+def test_v2_oil_mass_balance_over_a_run(rig, v2, case1):
+    """Each chamber's oil, V e^(P/beta) (density at constant bulk modulus), changes by the
+    integral of its valve flow less the leakage, weighted by e^(P/beta), along a closed-loop
+    run (the applied commands replayed through cvodes with the balance as quadratures).
+
+    Tolerance 1e-7 of the oil a 1 mm stroke moves (cvodes at 1e-11 on scaled states). The
+    same balance with the volumes taken fixed (V_t/2, what the design model assumes) misses
+    by the swept volume, >1e4 x the tolerance: the check sees a wrong volume or flow.
+    """
+    ctrl = BacksteppingController(case1, PAPER_GAINS, PAPER_SCHEDULE)
+    res = simulate(rig, ctrl, paper_reference(rig), plant=v2,
+                   options=SimulationOptions(duration_s=0.12, initial_state=paper_initial_state(rig)))
+    n = v2.n_states
+    xs, u, p = ca.SX.sym("xs", n), ca.SX.sym("u"), ca.SX.sym("p", v2.parameters.size)
+    scale = ca.DM(v2.state_scale)
+    x = xs * scale
+    q = two_chamber_flows(v2)(x=x, p=p)
+    beta = p[v2.parameter_names.index("bulk_modulus_Pa")]
+    unit = rig.actuator.area_m2 * 1e-3  # the oil of a 1 mm stroke
+    quad = ca.vertcat(ca.exp(x[2] / beta) * (q["supply_to_A"] - q["A_to_tank"] - q["A_to_B"]),
+                      ca.exp(x[3] / beta) * (q["supply_to_B"] - q["B_to_tank"] + q["A_to_B"])) / unit
+    dae = {"x": xs, "u": u, "p": p, "ode": v2.rhs(x, u, p)[0] / scale, "quad": quad}
+    T = 1 / rig.limits.sample_rate_Hz
+    integ = ca.integrator("balance", "cvodes", dae, 0.0, T,
+                          {"abstol": 1e-11, "reltol": 1e-11, "quad_err_con": True})
+    xk, total = res.x[:, 0] / v2.state_scale, np.zeros(2)
+    start = xk * v2.state_scale
+    replay = np.zeros(res.t.size)
+    for k in range(res.t.size):
+        out = integ(x0=xk, u=res.u_applied[k], p=v2.parameters)
+        xk = np.asarray(out["xf"]).ravel()
+        total += np.asarray(out["qf"]).ravel()
+        replay[k] = xk[0] * v2.state_scale[0]
+    end = xk * v2.state_scale
+    # The open-loop replay stays on the RK4 run it replays (7.5e-10 m measured).
+    assert np.max(np.abs(replay[:-1] - res.x[0, 1:])) < 1e-8
+
+    def oil(state, fixed=False):  # type: ignore[no-untyped-def]
+        vol = two_chamber_flows(v2)(x=state, p=v2.parameters)
+        va, vb = (0.5 * rig.actuator.total_volume_m3,) * 2 if fixed else \
+            (float(vol["volume_A"]), float(vol["volume_B"]))
+        beta_e = rig.fluid.bulk_modulus_Pa
+        return np.array([va * np.exp(state[2] / beta_e), vb * np.exp(state[3] / beta_e)]) / unit
+
+    stored = oil(end) - oil(start)
+    assert np.max(np.abs(stored)) > 0.1  # the run moved oil (> 0.1 mm of stroke)
+    np.testing.assert_allclose(total, stored, rtol=0, atol=1e-7)
+    wrong = oil(end, fixed=True) - oil(start, fixed=True)
+    assert np.max(np.abs(total - wrong)) > 1e4 * 1e-7
+
+
+def test_v2_derivatives_are_finite_at_the_critical_points_and_along_a_run(rig, v2, case1):
+    """The square roots at zero drop (P_A = P_s, P_B = P_T, ...), the closed edges (x_v at
+    the hydraulic null), zero velocity (friction) and zero spool velocity: the Jacobian of
+    rhs is finite, equals central differences there (the smoothing is what it says), and
+    the Hessian of the rates is finite too."""
+    Ps, PT = rig.supply_pressure_Pa, _value(v2, "tank_pressure_Pa")
+    b = _value(v2, "spool_null_bias")
+    xs, us = ca.SX.sym("x", v2.n_states), ca.SX.sym("u")
+    xu = ca.vertcat(xs, us)
+    rates = v2.rhs(xs, us, v2.parameters)[0]
+    J = ca.Function("J", [xu], [ca.jacobian(rates, xu)])
+    H = ca.Function("H", [xu], [ca.hessian(ca.sum1(rates / ca.DM(v2.state_scale)), xu)[0]])
+    base = v2.rest_state(1.3e-3)
+    points = []
+    for PA, PB in [(Ps, PT), (PT, Ps), (Ps, Ps), (PT, PT), (0.5 * Ps, 0.5 * Ps)]:
+        for xv in (0.0, -b, 0.3, -0.3):
+            x = base.copy()
+            x[[2, 3, 4]] = PA, PB, xv
+            points.append(np.r_[x, 0.0])
+    scale = np.r_[v2.state_scale, 1.0]
+    for pt in points:
+        Jn = np.asarray(J(pt))
+        assert np.isfinite(Jn).all() and np.isfinite(np.asarray(H(pt))).all(), pt
+        for j in (2, 3, 4, 1):  # pressures, spool, velocity: the smoothed inputs
+            h = 1e-5 * scale[j]
+            e = np.zeros_like(pt)
+            e[j] = h
+            fd = (np.asarray(v2.rhs(pt[:-1] + e[:-1], 0.0, v2.parameters)[0])
+                  - np.asarray(v2.rhs(pt[:-1] - e[:-1], 0.0, v2.parameters)[0])).ravel() / (2 * h)
+            np.testing.assert_allclose(Jn[:, j], fd, rtol=1e-4, atol=1e-6 * np.abs(Jn[:, j]).max())
+    ctrl = BacksteppingController(case1, PAPER_GAINS, PAPER_SCHEDULE)
+    res = simulate(rig, ctrl, paper_reference(rig), plant=v2,
+                   options=SimulationOptions(duration_s=0.1, noise=True, quantise=True,
+                                             initial_state=paper_initial_state(rig)))
+    along = np.asarray(J.map(res.t.size)(np.vstack([res.x, res.u_applied])))
+    assert np.isfinite(along).all()
+
+
+def test_v2_pressure_difference_comes_from_two_transducers(rig, v2, case1):
+    """ΔP's noise is the difference of two independent transducer noises (variance the sum),
+    and each chamber reading is rounded to its own ADC step before the difference."""
+    ctrl = BacksteppingController(case1, PAPER_GAINS, PAPER_SCHEDULE)
+    ref, x0 = paper_reference(rig), paper_initial_state(rig)
+    noise = v2.sensor_noise.copy()
+    noise[1:3] = 2.0e4, 5.0e4  # different transducers, so that the sum can be told apart
+    plant = dataclasses.replace(v2, sensor_noise=noise)
+    o = SimulationOptions(duration_s=0.5, noise=True, quantise=False, seed=3, initial_state=x0)
+    res = simulate(rig, ctrl, ref, plant=plant, options=o)
+    e = res.measured[1] - (res.x[2] - res.x[3])
+    draws = np.random.default_rng(3).standard_normal((5, res.t.size))  # the simulator's draws
+    np.testing.assert_allclose(e, noise[1] * draws[1] - noise[2] * draws[2], rtol=0, atol=1e-6)
+    # Variance: 2.9e9 Pa^2 = 2e4^2 + 5e4^2; its estimate from 2,500 samples has a 2.8 %
+    # standard error, so 10 % is 3.5 sigma (and either transducer alone is off by > 14 %).
+    assert np.var(e) == pytest.approx(noise[1] ** 2 + noise[2] ** 2, rel=0.10)
+    assert np.std(res.measured[0] - res.x[0]) == pytest.approx(noise[0], rel=0.10)
+    q = v2.sensor_quantum
+    assert q[1] == q[2] == pytest.approx(rig.supply_pressure_Pa * rig.sensors.adc_step_V / 10)
+    res_q = simulate(rig, ctrl, ref, plant=v2, options=dataclasses.replace(o, noise=False, quantise=True))
+    PA, PB = res_q.x[2], res_q.x[3]
+    per_transducer = q[1] * np.floor(PA / q[1] + 0.5) - q[2] * np.floor(PB / q[2] + 0.5)
+    np.testing.assert_allclose(res_q.measured[1], per_transducer, rtol=0, atol=1e-6)
+    # ... which is not the rounding of the difference itself on a good share of samples.
+    of_difference = q[1] * np.floor((PA - PB) / q[1] + 0.5)
+    assert np.mean(np.abs(res_q.measured[1] - of_difference) > 0.5 * q[1]) > 0.2

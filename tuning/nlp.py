@@ -227,7 +227,7 @@ def _scaled_specimen(spec: SpecimenModel, scale: float) -> SpecimenModel:
 def _second_order_valve_plant(rig: Rig, specimen: SpecimenModel, pp: np.ndarray,
                               zeta: float) -> Any:
     # The validation plant's structure with everything but the valve switched off.
-    vp = validation_plant(rig, ValidationSpecimen(specimen, 0.0, 0.0, 1.0),
+    vp = validation_plant(rig, ValidationSpecimen(specimen, 0.0, 0.0, 1.0), variant="load-pressure",
                           leakage_m3_per_s_Pa=0.0, coulomb_friction_N=0.0)
     p = vp.parameters.copy()
     p[:8] = pp
