@@ -636,16 +636,17 @@ def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: 
     )
     params = np.array([values[n] for n in TWO_CHAMBER_PARAMETER_NAMES], dtype=float)
     names = _two_chamber_state_names(options.valve)
-    stroke = rig.actuator.stroke_m
-    # Both chambers keep oil over the whole envelope the simulator allows (|x1| <= stroke).
+    # The piston's travel is mid-stroke +- half the stroke; both chambers keep oil there.
+    # The envelope (``divergence_bounds``) is |x1| up to the nearer end stop: the model
+    # has no end stops, so a run that reaches one has left what it describes.
+    stroke, mid = rig.actuator.stroke_m, options.mid_stroke_position_m
+    end_stop = 0.5 * stroke - abs(mid)
     s, area = options.chamber_A_volume_share, rig.actuator.area_m2
     v_mid = rig.actuator.total_volume_m3 / (4 * s * (1 - s))
-    v_min = min(s * v_mid - area * (stroke + options.mid_stroke_position_m),
-                (1 - s) * v_mid - area * (stroke - options.mid_stroke_position_m))
-    if v_min <= 0:
-        raise ValueError(f"TwoChamberOptions: a chamber empties within the stroke (+-{stroke:g} m)"
-                         f" with chamber_A_volume_share = {s:g} and mid_stroke_position_m ="
-                         f" {options.mid_stroke_position_m:g}")
+    if end_stop <= 0 or min(s, 1 - s) * v_mid <= area * 0.5 * stroke:
+        raise ValueError(f"TwoChamberOptions: mid_stroke_position_m = {mid:g} and"
+                         f" chamber_A_volume_share = {s:g} put x1 = 0 outside the stroke"
+                         f" (+-{0.5 * stroke:g} m about mid-stroke) or empty a chamber within it")
     common = 0.5 * (supply + options.tank_pressure_Pa)
     rootfinder = ca.rootfinder("validation_two_chamber_rest", "newton", rest_residual,
                                {"abstol": 1e-13, "max_iter": 60, "error_on_fail": False})
@@ -674,7 +675,7 @@ def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: 
 
     scale = {"position": 1e-3, "velocity": 0.1, "pressure_A": 1e7, "pressure_B": 1e7,
              "spool": 0.1, "spool_velocity": 100.0, "maxwell_force": 100.0}
-    bounds = {"position": stroke, "velocity": 100.0, "pressure_A": 10 * supply,
+    bounds = {"position": end_stop, "velocity": 100.0, "pressure_A": 10 * supply,
               "pressure_B": 10 * supply, "spool": 100.0, "spool_velocity": 1e7,
               "maxwell_force": 1e7}
     noise, quantum = sensor_noise_sigma(rig), measurement_quantisation(rig)

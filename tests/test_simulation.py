@@ -125,10 +125,13 @@ def test_saturation_and_saturated_fraction(rig, case1):
 
 
 def test_divergence_is_detected_not_returned(rig, case1):
-    # Gains far too low for this sampled-data loop: it leaves the envelope.
+    # Gains far too low for this sampled-data loop: it leaves the envelope of the
+    # load-pressure plant. (The two-chamber plant's orifices bound its pressures: the same
+    # loop saturates 93 % of the samples pinned at full force, within its envelope; its
+    # own envelope is tested in test_validation.py.)
     unstable = BacksteppingController(case1, gains=(5.0, 5.0, 5.0, 5.0))
     with pytest.raises(SimulationDiverged, match="diverged at t = "):
-        simulate(rig, unstable, REF, plant=validation_plant(rig),
+        simulate(rig, unstable, REF, plant=validation_plant(rig, variant="load-pressure"),
                  options=SimulationOptions(duration_s=0.5, initial_state=X0))
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
-from backstep.simulation import BacksteppingController, SimulationOptions, simulate
+from backstep.simulation import BacksteppingController, SimulationDiverged, SimulationOptions, simulate
 from backstep.specimen import LinearSpecimen
 from backstep.validation import (
     TWO_CHAMBER_PARAMETER_NAMES,
@@ -135,6 +135,21 @@ def test_v2_is_cached_and_keeps_the_load_pressure_variant(rig, v2):
             TwoChamberOptions(**bad)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="tank_pressure_Pa"):
         validation_plant(rig, options=TwoChamberOptions(tank_pressure_Pa=2 * rig.supply_pressure_Pa))
+
+
+def test_v2_envelope_is_the_nearer_end_stop(rig, v2, case1):
+    # Mid-stroke at -10 mm: the piston travels -35.4..+15.4 mm; the model has no end stops.
+    mid = _value(v2, "mid_stroke_position_m")
+    assert v2.divergence_bounds[0] == pytest.approx(0.5 * rig.actuator.stroke_m - abs(mid))
+    assert v2.divergence_bounds[2] == v2.divergence_bounds[3] == 10 * rig.supply_pressure_Pa
+    ctrl = BacksteppingController(case1, PAPER_GAINS)
+    beyond = (v2.divergence_bounds[0] + 1e-4, 0.0, 0.0, 0.0)
+    with pytest.raises(SimulationDiverged, match=r"diverged at t = 0 s \(position=0.0155"):
+        simulate(rig, ctrl, paper_reference(rig), plant=v2,
+                 options=SimulationOptions(duration_s=0.01, initial_state=beyond,
+                                           check_feasibility=False))
+    with pytest.raises(ValueError, match="outside the stroke"):
+        validation_plant(rig, options=TwoChamberOptions(mid_stroke_position_m=-0.03))
 
 
 def test_v2_stiffness_matches_the_design_model_at_mid_stroke(rig, v2):
