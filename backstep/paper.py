@@ -1,11 +1,13 @@
-"""Reproduce the paper's experimental comparison on the validation plant.
+"""Reproduce the paper's experimental comparison on the validation plants.
 
 The 30 Hz, 0.8-1.8 V sine with C = (900, 1000, 1000, 1000): Case 1, Case 2, Case 3,
-Case 1 with force feedback, and a PI loop tuned with python-control, all on the
-validation plant with sensor noise and quantisation (seed 0). The same runs on the
-design model (no noise) separate what the sampled-data law itself leaves from what the
-unmodelled dynamics add. Also: the two reduction-schedule variants, and the cost of the
-velocity observer against ideal full-state feedback.
+Case 1 with force feedback, and a PI loop tuned with python-control, each on both
+validation plants with sensor noise and quantisation (seed 0): the two-chamber plant
+(v2, the default judge) and the load-pressure plant (the first one, kept for the paper
+table as it stood). The same runs on the design model (no noise) separate what the
+sampled-data law itself leaves from what the unmodelled dynamics add. Also, on each
+plant: the two reduction-schedule variants, and the cost of the velocity observer
+against ideal full-state feedback.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from backstep.baseline import tune_pi
+from backstep.baseline import PITuning, tune_pi
 from backstep.reference import SineReference
 from backstep.rig import Rig, paper_rig
 from backstep.simulation import (
@@ -32,10 +34,11 @@ from backstep.simulation import (
     rest_state,
     simulate,
 )
-from backstep.specimen import paper_case
-from backstep.validation import ValidationSpecimen, model_plant, validation_plant
+from backstep.specimen import SpecimenModel, paper_case
+from backstep.validation import PlantModel, ValidationSpecimen, Variant, model_plant, validation_plant
 
-__all__ = ["PAPER_RESULTS_V", "PAPER_GAINS", "paper_reference", "PaperRun", "reproduce"]
+__all__ = ["PAPER_RESULTS_V", "PAPER_GAINS", "PAPER_PLANTS", "paper_reference", "PaperRun",
+           "reproduce"]
 
 PAPER_GAINS = (900.0, 1000.0, 1000.0, 1000.0)
 #: The paper's steady-state tracking errors (Figures 5-8), +-V.
@@ -43,6 +46,13 @@ PAPER_RESULTS_V = {"Case 1": 0.05, "Case 2": 0.1, "Case 3": 0.24, "Case 1 + forc
 #: The reduction schedule of the reproduction (the paper gives none of its values).
 PAPER_SCHEDULE = Schedule(rho0=(0.3, 0.3, 0.3, 0.3), duration_s=0.03, shape="smoothstep",
                           applies_to="all")
+
+
+#: The validation plants of the reproduction: key -> (variant, how the tables name it).
+PAPER_PLANTS: dict[str, tuple[Variant, str]] = {
+    "validation_load_pressure": ("load-pressure", "load-pressure plant"),
+    "validation_two_chamber": ("two-chamber", "two-chamber plant (v2)"),
+}
 
 
 def paper_reference(rig: Rig) -> SineReference:
@@ -94,43 +104,24 @@ def _try(label: str, fn: Callable[..., SimulationResult], *args: Any
         return None, f"{label} diverged: {exc}"
 
 
-def reproduce(out_dir: Path, *, duration_s: float = 0.5,
-              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run everything, write ``results.md``, ``results.json`` and the figures to ``out_dir``."""
-    from backstep import plots
-
-    say = progress or (lambda _msg: None)
-    t_start = time.perf_counter()
-    rig = paper_rig()
-    truth = ValidationSpecimen(backbone=paper_case(1, rig))
-    vplant = validation_plant(rig, truth)
-    cases = {1: paper_case(1, rig), 2: paper_case(2, rig), 3: paper_case(3, rig)}
-    configs = [
-        ("Case 1", cases[1], False),
-        ("Case 2", cases[2], False),
-        ("Case 3", cases[3], False),
-        ("Case 1 + force feedback", cases[1], True),
-    ]
-    steps = len(configs) + 4
+def _plant_runs(rig: Rig, vplant: PlantModel, configs: list[tuple[str, SpecimenModel, bool]],
+                model_runs: dict[str, tuple[SimulationResult | None, str]], pi: PITuning,
+                duration_s: float) -> dict[str, Any]:
+    """The paper's table, the schedule variants and the velocity estimate on one plant."""
+    case1 = paper_case(1, rig)
     runs: list[PaperRun] = []
-    for k, (label, spec, ff) in enumerate(configs, start=1):
-        say(f"[{k}/{steps}] {label}: validation plant and design model")
+    for label, spec, ff in configs:
         ctrl = BacksteppingController(spec, PAPER_GAINS, PAPER_SCHEDULE, force_feedback=ff)
         v, note = _try(label, _run, rig, ctrl, vplant, True, duration_s)
-        m, note_m = _try(label, _run, rig, ctrl, model_plant(rig, cases[1]), False, duration_s)
+        m, note_m = model_runs[label]
         runs.append(PaperRun(label, PAPER_RESULTS_V[label], v, m, note or note_m))
-
-    say(f"[{len(configs) + 1}/{steps}] PI baseline tuned with python-control")
-    pi = tune_pi(rig, cases[1], 1.3 / rig.sensors.displacement_V_per_m)
     v, note = _try("PI", _run, rig, pi.controller, vplant, True, duration_s)
-    m, _ = _try("PI", _run, rig, pi.controller, model_plant(rig, cases[1]), False, duration_s)
+    m, _ = model_runs["PI"]
     runs.append(PaperRun(
         f"PI baseline (kp {pi.controller.kp_V_per_m:.0f} V/m, ki {pi.controller.ki_V_per_m_s:.3g}"
         f" V/(m s))", None, v, m,
         note or f"GM {pi.gain_margin_dB:.1f} dB, PM {pi.phase_margin_deg:.0f} deg, crossover"
                 f" {pi.crossover_Hz:.0f} Hz on the linearised model"))
-
-    say(f"[{len(configs) + 2}/{steps}] reduction schedule variants")
     schedule_runs = []
     for label, sch in [
         ("no schedule", Schedule()),
@@ -138,20 +129,57 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
         ("applies_to=feedback (paper's literal scheme)",
          Schedule(PAPER_SCHEDULE.rho0, PAPER_SCHEDULE.duration_s, PAPER_SCHEDULE.shape, "feedback")),
     ]:
-        ctrl = BacksteppingController(cases[1], PAPER_GAINS, sch)
+        ctrl = BacksteppingController(case1, PAPER_GAINS, sch)
         res, note = _try(label, _run, rig, ctrl, vplant, True, duration_s)
         schedule_runs.append((label, res, note))
-
-    say(f"[{len(configs) + 3}/{steps}] velocity observer against full-state feedback")
     observer_runs = []
     velocities: list[tuple[str, Velocity]] = [("observer (measured signals only)", "observer"),
                                               ("true velocity (ideal)", "true")]
     for label, vel in velocities:
-        ctrl = BacksteppingController(cases[1], PAPER_GAINS, PAPER_SCHEDULE, velocity=vel)
+        ctrl = BacksteppingController(case1, PAPER_GAINS, PAPER_SCHEDULE, velocity=vel)
         res, note = _try(label, _run, rig, ctrl, vplant, True, duration_s)
         observer_runs.append((label, res, note))
+    return {"runs": runs, "schedule": schedule_runs, "observer": observer_runs}
 
-    say(f"[{steps}/{steps}] figures and tables")
+
+def reproduce(out_dir: Path, *, duration_s: float = 0.5,
+              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run everything, write ``results.md``, ``results.json`` and the figures to ``out_dir``.
+
+    ``results.json`` holds, under ``plants``, the paper's table, the schedule variants and
+    the velocity-estimation runs on each validation plant (:data:`PAPER_PLANTS`); the
+    top-level ``results``, ``schedule_variants`` and ``velocity_estimation`` repeat those
+    of the default judge (``judge``, the two-chamber plant).
+    """
+    from backstep import plots
+
+    say = progress or (lambda _msg: None)
+    t_start = time.perf_counter()
+    rig = paper_rig()
+    truth = ValidationSpecimen(backbone=paper_case(1, rig))
+    cases = {1: paper_case(1, rig), 2: paper_case(2, rig), 3: paper_case(3, rig)}
+    configs = [
+        ("Case 1", cases[1], False),
+        ("Case 2", cases[2], False),
+        ("Case 3", cases[3], False),
+        ("Case 1 + force feedback", cases[1], True),
+    ]
+    steps = len(PAPER_PLANTS) + 3
+    say(f"[1/{steps}] the design model (Case 1, 2, 3, force feedback) and the PI baseline")
+    model_runs: dict[str, tuple[SimulationResult | None, str]] = {}
+    for label, spec, ff in configs:
+        ctrl = BacksteppingController(spec, PAPER_GAINS, PAPER_SCHEDULE, force_feedback=ff)
+        model_runs[label] = _try(label, _run, rig, ctrl, model_plant(rig, cases[1]), False, duration_s)
+    pi = tune_pi(rig, cases[1], 1.3 / rig.sensors.displacement_V_per_m)
+    model_runs["PI"] = _try("PI", _run, rig, pi.controller, model_plant(rig, cases[1]), False,
+                            duration_s)
+    per_plant: dict[str, dict[str, Any]] = {}
+    for k, (key, (variant, title)) in enumerate(PAPER_PLANTS.items(), start=2):
+        say(f"[{k}/{steps}] {title}: the paper's table, schedule variants, velocity estimate")
+        per_plant[key] = _plant_runs(rig, validation_plant(rig, truth, variant=variant), configs,
+                                     model_runs, pi, duration_s)
+
+    say(f"[{steps - 1}/{steps}] figures")
     out_dir.mkdir(parents=True, exist_ok=True)
     data = truth.cyclic_test(0.75 / rig.sensors.displacement_V_per_m,
                              1.85 / rig.sensors.displacement_V_per_m, 1.0)
@@ -162,22 +190,33 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
     plots.save_figure(plots.fit_figure(rig, {f"Case {k}": cases[k] for k in (1, 2, 3)}, data,
                                        "The three fits and their derivatives"),
                       out_dir / "fig_fits_derivatives.png")
-    for fig_no, run in zip((5, 6, 7, 8), runs[:4], strict=True):
-        if run.validation is not None:
+    judge, other = "validation_two_chamber", "validation_load_pressure"
+    for fig_no, k in zip((5, 6, 7, 8), range(4), strict=True):
+        panels = [(f"{per_plant[key]['runs'][k].label}, {PAPER_PLANTS[key][1]}",
+                   per_plant[key]["runs"][k].validation, per_plant[key]["runs"][k].paper_V)
+                  for key in (judge, other) if per_plant[key]["runs"][k].validation is not None]
+        if panels:
             plots.save_figure(plots.tracking_error_figure(
-                [(f"{run.label}, validation plant", run.validation, run.paper_V)],
-                f"Figure {fig_no} analogue: {run.label}"), out_dir / f"fig{fig_no}_error.png")
-    plots.save_figure(plots.tracking_error_figure(
-        [(r.label, r.validation, r.paper_V) for r in runs if r.validation is not None],
-        "Tracking errors on the validation plant, 30 Hz 0.8-1.8 V sine"),
-        out_dir / "fig_errors_all.png")
-    plots.save_figure(plots.schedule_figure([(lbl, r) for lbl, r, _ in schedule_runs
-                                             if r is not None], rig.limits.u_max_V),
-                      out_dir / "fig_schedule.png")
-    rows = [r.row() for r in runs]
-    plots.save_figure(plots.table_figure([r for r in rows if r["ours_validation_V"] is not None],
-                                         "Steady-state peak tracking error"),
-                      out_dir / "fig_table.png")
+                panels, f"Figure {fig_no} analogue: {configs[k][0]} on the"
+                        f" {PAPER_PLANTS[judge][1]} and the {PAPER_PLANTS[other][1]}"),
+                out_dir / f"fig{fig_no}_error.png")
+    for key, suffix in ((judge, ""), (other, "_load_pressure")):
+        title = PAPER_PLANTS[key][1]
+        runs = per_plant[key]["runs"]
+        plots.save_figure(plots.tracking_error_figure(
+            [(r.label, r.validation, r.paper_V) for r in runs if r.validation is not None],
+            f"Tracking errors on the {title}, 30 Hz 0.8-1.8 V sine"),
+            out_dir / f"fig_errors_all{suffix}.png")
+        plots.save_figure(plots.schedule_figure(
+            [(lbl, r) for lbl, r, _ in per_plant[key]["schedule"] if r is not None],
+            rig.limits.u_max_V, title=f"Start-up on the {title}: commanded input (limit dashed)"),
+            out_dir / f"fig_schedule{suffix}.png")
+        rows = [r.row() for r in runs]
+        plots.save_figure(plots.table_figure([r for r in rows if r["ours_validation_V"] is not None],
+                                             f"Steady-state peak tracking error, {title}"),
+                          out_dir / f"fig_table{suffix}.png")
+
+    say(f"[{steps}/{steps}] tables")
 
     def sched_row(label: str, res: SimulationResult | None, note: str) -> dict[str, Any]:
         if res is None:
@@ -186,6 +225,11 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
         return {"variant": label, "diverged": False, **res.metrics.to_dict(),
                 "max_abs_error_first_50ms_V": e_start}
 
+    plants = {key: {"variant": PAPER_PLANTS[key][0], "title": PAPER_PLANTS[key][1],
+                    "results": [r.row() for r in per_plant[key]["runs"]],
+                    "schedule_variants": [sched_row(*r) for r in per_plant[key]["schedule"]],
+                    "velocity_estimation": [sched_row(*r) for r in per_plant[key]["observer"]]}
+              for key in PAPER_PLANTS}
     summary = {
         "rig": rig.name,
         "reference": paper_reference(rig).to_dict(),
@@ -193,9 +237,11 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
         "schedule": PAPER_SCHEDULE.to_dict(),
         "initial_state": paper_initial_state(rig),
         "duration_s": duration_s,
-        "results": rows,
-        "schedule_variants": [sched_row(*r) for r in schedule_runs],
-        "velocity_estimation": [sched_row(*r) for r in observer_runs],
+        "judge": judge,
+        "results": plants[judge]["results"],
+        "schedule_variants": plants[judge]["schedule_variants"],
+        "velocity_estimation": plants[judge]["velocity_estimation"],
+        "plants": plants,
         "wall_time_s": time.perf_counter() - t_start,
     }
     (out_dir / "results.json").write_text(json.dumps(summary, indent=2, default=float))
@@ -212,13 +258,32 @@ def results_markdown(summary: dict[str, Any]) -> str:
         "## The paper's comparison, reproduced",
         "",
         "30 Hz sine between 0.8 and 1.8 V, C = (900, 1000, 1000, 1000), 5 kHz, start at rest at"
-        " 0.8 V. Steady-state peak error over the final 5 periods, in displacement volts.",
+        " 0.8 V. Steady-state peak error over the final 5 periods, in displacement volts. Each"
+        " table is on one validation plant (noise and quantisation, seed 0); the design-model"
+        " column is the same in both.",
+    ]
+    plants = summary.get("plants") or {"validation": {"title": "validation plant",
+                                                      "results": summary["results"],
+                                                      "schedule_variants": summary["schedule_variants"],
+                                                      "velocity_estimation": summary["velocity_estimation"]}}
+    order = sorted(plants, key=lambda k: k != summary.get("judge"))
+    for key in order:
+        lines += _plant_markdown(plants[key], default=key == summary.get("judge"))
+    lines += ["", f"Wall time {summary['wall_time_s']:.1f} s."]
+    return "\n".join(lines) + "\n"
+
+
+def _plant_markdown(plant: dict[str, Any], default: bool) -> list[str]:
+    title = plant["title"]
+    lines = [
         "",
-        "| case | paper (experiment) | ours, validation plant | ours, design model"
+        f"### On the {title}{', the default judge' if default else ''}",
+        "",
+        f"| case | paper (experiment) | ours, {title} | ours, design model"
         " | RMS (validation) | max abs u | saturated |",
         "|---|---|---|---|---|---|---|",
     ]
-    for r in summary["results"]:
+    for r in plant["results"]:
         paper = "-" if r["paper_V"] is None else f"+-{r['paper_V']:g} V"
         val = _fmt(r["ours_validation_V"])
         sat = r["saturated_fraction"]
@@ -228,10 +293,10 @@ def results_markdown(summary: dict[str, Any]) -> str:
             f" {_fmt(r['rms_validation_V'])} V | {_fmt(r['max_abs_u_V'])} V |"
             f" {sat_txt} |"
         )
-    lines += ["", "### Reduction schedule variants (Case 1, validation plant)", "",
+    lines += ["", f"#### Reduction schedule variants (Case 1, {title})", "",
               "| variant | steady-state peak | max abs u | saturated | settling time | max abs error, first 50 ms |",
               "|---|---|---|---|---|---|"]
-    for r in summary["schedule_variants"]:
+    for r in plant["schedule_variants"]:
         if r["diverged"]:
             lines.append(f"| {r['variant']} | diverged | | | | |")
         else:
@@ -239,16 +304,15 @@ def results_markdown(summary: dict[str, Any]) -> str:
                 f"| {r['variant']} | +-{r['steady_state_peak_error_V']:.3g} V |"
                 f" {r['max_abs_u_V']:.3g} V | {100 * r['saturated_fraction']:.2g} % |"
                 f" {1e3 * r['settling_time_s']:.1f} ms | {r['max_abs_error_first_50ms_V']:.3g} V |")
-    lines += ["", "### Velocity estimation (Case 1, validation plant)", "",
+    lines += ["", f"#### Velocity estimation (Case 1, {title})", "",
               "| velocity from | steady-state peak | RMS |", "|---|---|---|"]
-    for r in summary["velocity_estimation"]:
+    for r in plant["velocity_estimation"]:
         if r["diverged"]:
             lines.append(f"| {r['variant']} | diverged | |")
         else:
             lines.append(f"| {r['variant']} | +-{r['steady_state_peak_error_V']:.3g} V |"
                          f" {r['rms_error_V']:.3g} V |")
-    notes = [r for r in summary["results"] if r.get("note")]
+    notes = [r for r in plant["results"] if r.get("note")]
     if notes:
         lines += ["", "Notes:"] + [f"- {r['case']}: {r['note']}" for r in notes]
-    lines += ["", f"Wall time {summary['wall_time_s']:.1f} s."]
-    return "\n".join(lines) + "\n"
+    return lines

@@ -124,8 +124,9 @@ def tracking_error_figure(results: Sequence[tuple[str, SimulationResult, float |
 
 
 def schedule_figure(results: Sequence[tuple[str, SimulationResult]], u_max_V: float,
-                    t_end_s: float = 0.06) -> Any:
-    """Start-up command and tracking error for schedule variants."""
+                    t_end_s: float = 0.06,
+                    title: str = "Start-up: commanded input (limit dashed)") -> Any:
+    """Start-up command and tracking error for schedule variants (``title`` on top)."""
     plt = _plt()
     fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
     for label, res in results:
@@ -135,7 +136,7 @@ def schedule_figure(results: Sequence[tuple[str, SimulationResult]], u_max_V: fl
         axes[2].plot(res.t[sel] * 1e3, res.schedule[0, sel], lw=0.9, label=label)
     for s in (-1, 1):
         axes[0].axhline(s * u_max_V, color="k", ls="--", lw=0.8)
-    axes[0].set(ylabel="commanded u [V]", title="Start-up: commanded input (limit dashed)")
+    axes[0].set(ylabel="commanded u [V]", title=title)
     axes[1].set(ylabel="error [V]", title="tracking error")
     axes[2].set(ylabel="rho_1 [-]", xlabel="time [ms]", title="reduction factor")
     axes[0].legend(fontsize=8)
