@@ -30,8 +30,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     ctrl = design.controller
     if args.delay:
         ctrl = dataclasses.replace(ctrl, delay_samples=1)
-    validation = args.plant == "validation"
-    plant = validation_plant(design.rig) if validation else None
+    validation = args.plant != "model"
+    plant = validation_plant(design.rig, variant="two-chamber" if args.plant == "validation"
+                             else "load-pressure") if validation else None
     noisy = validation if args.noise is None else args.noise
     say = say_for(args)
     res = simulate(design.rig, ctrl, design.reference, plant=plant,
@@ -64,7 +65,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def register(sub: Any) -> None:
     p = sub.add_parser("simulate", help="simulate a design file")
     p.add_argument("design", metavar="DESIGN.json")
-    p.add_argument("--plant", choices=("model", "validation"), default="model")
+    p.add_argument("--plant", choices=("model", "validation", "load-pressure"), default="model",
+                   help="validation: the two-chamber plant (v2); load-pressure: the first one")
     p.add_argument("--duration-s", type=float, default=None)
     p.add_argument("--delay", action="store_true", help="one-sample computation delay")
     noise = p.add_mutually_exclusive_group()
