@@ -1,6 +1,9 @@
 """Tuning the paper rig: our NLP (IPOPT, exact gradients) against Nelder-Mead on the same
 objective, limit and scenarios. Also evaluates every design on the validation plant, on
-the paper's 30 Hz test and on a second profile (a 5 Hz trapezoid, block loading).
+the paper's 30 Hz test and on a second profile (a 5 Hz trapezoid, block loading). The
+validation plant here is the load-pressure variant, the one the numbers in bench/README.md
+and the README come from (``validation_plant(rig)``, the two-chamber v2, is the default
+judge elsewhere).
 
     .venv/bin/python bench/bench_tuning.py
 """
@@ -33,7 +36,7 @@ def validation_peak(rig, spec, gains, schedule, ref, x0) -> float:  # type: igno
     opts = SimulationOptions(duration_s=0.5, noise=True, quantise=True, initial_state=x0)
     try:
         res = simulate(rig, BacksteppingController(spec, tuple(gains), schedule), ref,
-                       plant=validation_plant(rig), options=opts)
+                       plant=validation_plant(rig, variant="load-pressure"), options=opts)
         return res.metrics.steady_state_peak_error_V
     except SimulationDiverged:
         return float("inf")
