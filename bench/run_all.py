@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).parent
-SCRIPTS = ["bench_simulation.py", "bench_tuning.py", "bench_c.py"]
+SCRIPTS = ["bench_simulation.py", "bench_tuning.py", "bench_c.py", "ablation_validation.py"]
 
 
 def main() -> int:

@@ -238,8 +238,9 @@ def test_v2_rest_state_is_an_equilibrium_at_any_position(rig, case1, bias, leaka
     the chamber pressures hold the specimen, and each chamber's valve flow is its leakage."""
     opts = TwoChamberOptions() if bias is None else TwoChamberOptions(spool_null_bias=bias)
     spring = LinearSpecimen(valid_range_m=(-0.05, 0.05), coefficients_N=(100.0, 5.0e4))
+    mid, half = opts.mid_stroke_position_m, 0.5 * rig.actuator.stroke_m
     cases = [(ValidationSpecimen(case1), np.linspace(*case1.valid_range_m, 5)),
-             (ValidationSpecimen(spring), np.linspace(-0.045, 0.045, 7))]  # over the stroke
+             (ValidationSpecimen(spring), np.linspace(mid - 0.98 * half, mid + 0.98 * half, 7))]
     for spec, positions in cases:
         plant = validation_plant(rig, spec, leakage_m3_per_s_Pa=leakage, options=opts)
         f = two_chamber_flows(plant)
