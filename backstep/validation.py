@@ -654,6 +654,10 @@ def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: 
     def rest(position_m: float) -> np.ndarray:
         force = float(spec.backbone.evaluate(np.array([position_m]))[0][0])
         dp = force / area
+        if not abs(dp) < supply - options.tank_pressure_Pa:
+            raise ValueError(f"validation plant: no rest state at x1 = {position_m:g} m: the"
+                             f" specimen's {force:.4g} N needs {abs(dp):.4g} Pa, more than the"
+                             f" supply can hold ({supply - options.tank_pressure_Pa:.4g} Pa)")
         guess = np.array([(common + 0.5 * dp) / supply, (common - 0.5 * dp) / supply,
                           -options.spool_null_bias])
         v = np.asarray(rootfinder(guess, position_m, params)).ravel()

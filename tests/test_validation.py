@@ -150,6 +150,8 @@ def test_v2_envelope_is_the_nearer_end_stop(rig, v2, case1):
                                            check_feasibility=False))
     with pytest.raises(ValueError, match="outside the stroke"):
         validation_plant(rig, options=TwoChamberOptions(mid_stroke_position_m=-0.03))
+    with pytest.raises(ValueError, match="more than the supply can hold"):
+        v2.rest_state(-20e-3)  # the Case 1 polynomial far outside its range: -3.3e7 N
 
 
 def test_v2_stiffness_matches_the_design_model_at_mid_stroke(rig, v2):
