@@ -33,19 +33,13 @@ def _plt() -> Any:
 
 
 def save_figure(fig: Any, path: str | Path) -> None:
-    """Save atomically (temporary file, then rename) and close."""
-    import os
-    import tempfile
+    """Save atomically (temporary file, then rename, the umask's mode) and close."""
+    from backstep.io import atomic_path
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, bbox_inches="tight")
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, bbox_inches="tight")
     finally:
-        Path(tmp).unlink(missing_ok=True)
         _plt().close(fig)
 
 
