@@ -49,6 +49,9 @@ SpecimenKind = Literal["polynomial", "linear", "piecewise_linear", "bspline"]
 
 
 def _finite_tuple(name: str, values: Sequence[float], owner: str) -> tuple[float, ...]:
+    if isinstance(values, str | bytes) or any(isinstance(v, str | bytes | bool) for v in
+                                              (values if isinstance(values, Sequence) else ())):
+        raise ValueError(f"{owner}.{name} must be a list of numbers, got {values!r}")
     try:
         out = tuple(float(v) for v in values)
     except (TypeError, ValueError):
@@ -56,6 +59,17 @@ def _finite_tuple(name: str, values: Sequence[float], owner: str) -> tuple[float
     if not all(math.isfinite(v) for v in out):
         raise ValueError(f"{owner}.{name} must be finite, got {out}")
     return out
+
+
+def _points(name: str, values: Any) -> np.ndarray:
+    """Numbers as a flat float array; TypeError naming the argument otherwise."""
+    if isinstance(values, str | bytes) or (isinstance(values, np.ndarray) and values.dtype.kind
+                                           not in "biuf"):
+        raise TypeError(f"{name}: expected numbers (displacements in m), got {values!r}")
+    try:
+        return np.atleast_1d(np.asarray(values, dtype=float)).ravel()
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: expected numbers (displacements in m), got {values!r}") from None
 
 
 @dataclass(frozen=True)
@@ -91,9 +105,13 @@ class SpecimenModel:
         )
 
     def evaluate(self, x1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """phi, phi', phi'' at the points ``x1`` (m), as numpy arrays."""
-        x1 = np.atleast_1d(np.asarray(x1, dtype=float))
-        phi, d1, d2 = self.function()(x1.reshape(1, -1))  # evaluated column-wise
+        """phi, phi', phi'' at the points ``x1`` (m), as numpy arrays (flattened)."""
+        x1 = _points("x1", x1)
+        if x1.size == 0:
+            return x1.copy(), x1.copy(), x1.copy()
+        # map(n), not a call with n columns: CasADi's column-wise call is quadratic in n
+        # when an output is structurally zero (phi'' of a line: 1e4 points 0.9 s, 2e4 2.4 s).
+        phi, d1, d2 = self.function().map(x1.size)(x1.reshape(1, -1))
         return (np.asarray(phi).ravel(), np.asarray(d1).ravel(), np.asarray(d2).ravel())
 
     def to_dict(self) -> dict[str, Any]:
@@ -272,8 +290,14 @@ class ScaledSpecimen(SpecimenModel):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.base is None or not (math.isfinite(self.scale) and self.scale > 0):
-            raise ValueError("ScaledSpecimen needs a base model and a positive scale")
+        if not isinstance(self.base, SpecimenModel):
+            raise TypeError(f"ScaledSpecimen.base: expected a SpecimenModel, got {self.base!r}")
+        for name in ("scale", "pivot_m"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ValueError(f"ScaledSpecimen.{name}: expected a finite number, got {v!r}")
+        if not self.scale > 0:
+            raise ValueError(f"ScaledSpecimen.scale: expected a positive number, got {self.scale!r}")
 
     def force_expr(self, x1: ca.SX | ca.MX) -> ca.SX | ca.MX:
         assert self.base is not None
@@ -303,8 +327,10 @@ def paper_case(case: int, rig: Rig) -> SpecimenModel:
     With displacement sensitivity ``s_d`` (V/m) and load-cell sensitivity ``s_f``
     (V/N), phi(x1) = f_V(s_d x1) / s_f.
     """
-    if case not in PAPER_CASES_V:
+    if isinstance(case, bool) or case not in PAPER_CASES_V:
         raise ValueError(f"case must be 1, 2 or 3, got {case!r}")
+    if not isinstance(rig, Rig):
+        raise TypeError(f"rig: expected a backstep.rig.Rig, got {rig!r}")
     sd = rig.sensors.displacement_V_per_m
     sf = rig.sensors.force_V_per_N
     spec = PAPER_CASES_V[case]
@@ -324,7 +350,7 @@ def paper_case(case: int, rig: Rig) -> SpecimenModel:
 def specimen_from_dict(data: dict[str, Any]) -> SpecimenModel:
     """Rebuild a model from its :meth:`~SpecimenModel.to_dict` form (design file)."""
     if not isinstance(data, dict) or "kind" not in data:
-        raise ValueError("specimen: expected an object with a 'kind' field")
+        raise ValueError(f"specimen: expected an object with a 'kind' field, got {data!r:.60}")
     kinds: dict[str, type[SpecimenModel]] = {
         "polynomial": PolynomialSpecimen,
         "linear": LinearSpecimen,
@@ -332,16 +358,20 @@ def specimen_from_dict(data: dict[str, Any]) -> SpecimenModel:
         "bspline": BSplineSpecimen,
     }
     kind = data["kind"]
-    if kind not in kinds:
+    if not isinstance(kind, str) or kind not in kinds:
         raise ValueError(f"specimen.kind must be one of {sorted(kinds)}, got {kind!r}")
     fields = {k: v for k, v in data.items() if k != "kind"}
     if "valid_range_m" not in fields:
         raise ValueError("specimen.valid_range_m is missing")
-    fields["valid_range_m"] = tuple(fields["valid_range_m"])
-    fields.setdefault("fit_statistics", {})
-    for key in ("coefficients_N", "breakpoints_m", "slopes_N_per_m", "intercepts_N", "knots_m"):
+    for key in ("valid_range_m", "coefficients_N", "breakpoints_m", "slopes_N_per_m",
+                "intercepts_N", "knots_m"):
         if key in fields:
+            if not isinstance(fields[key], list | tuple):
+                raise ValueError(f"specimen.{key}: expected a list of numbers, got {fields[key]!r}")
             fields[key] = tuple(fields[key])
+    fields.setdefault("fit_statistics", {})
+    if not isinstance(fields["fit_statistics"], dict):
+        raise ValueError(f"specimen.fit_statistics: expected an object, got {fields['fit_statistics']!r}")
     try:
         return kinds[kind](**fields)
     except TypeError as exc:

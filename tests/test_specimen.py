@@ -13,6 +13,7 @@ from backstep.specimen import (
     LinearSpecimen,
     PiecewiseLinearSpecimen,
     PolynomialSpecimen,
+    ScaledSpecimen,
     paper_case,
     specimen_from_dict,
 )
@@ -146,3 +147,52 @@ def test_generated_c_of_specimen_function(tmp_path):
     for x in np.linspace(-1e-3, 3e-3, 17):
         for a, b in zip(ext(x), f(x), strict=True):
             assert float(a) == pytest.approx(float(b), rel=1e-14, abs=1e-14)
+
+
+def test_evaluate_is_linear_in_the_points_and_exact_for_structural_zeros():
+    # phi'' of a line is structurally zero: CasADi's column-wise call was quadratic in n there.
+    line = LinearSpecimen(valid_range_m=(0.0, 2e-3), coefficients_N=(10.0, 3e5))
+    x = np.linspace(0.0, 2e-3, 50_000)
+    phi, d1, d2 = line.evaluate(x)
+    np.testing.assert_array_equal(phi, 10.0 + 3e5 * x)
+    assert np.all(d1 == 3e5) and np.all(d2 == 0.0) and phi.shape == (50_000,)
+    empty = line.evaluate(np.array([]))
+    assert all(a.shape == (0,) for a in empty)
+    np.testing.assert_array_equal(line.evaluate([[1e-3], [2e-3]])[0], [310.0, 610.0])
+
+
+@pytest.mark.parametrize(("call", "error", "needle"), [
+    (lambda rig, m: m.evaluate("1e-3"), TypeError, "x1: expected numbers"),
+    (lambda rig, m: m.evaluate(["a", "b"]), TypeError, "x1: expected numbers"),
+    (lambda rig, m: paper_case(True, rig), ValueError, "case must be 1, 2 or 3"),
+    (lambda rig, m: paper_case(4, rig), ValueError, "case must be 1, 2 or 3"),
+    (lambda rig, m: paper_case(1, None), TypeError, "rig: expected a backstep.rig.Rig"),
+    (lambda rig, m: paper_case(1, "paper"), TypeError, "rig: expected a backstep.rig.Rig"),
+    (lambda rig, m: PolynomialSpecimen(valid_range_m=(0, 1), coefficients_N="123"), ValueError,
+     "coefficients_N must be a list of numbers"),
+    (lambda rig, m: PolynomialSpecimen(valid_range_m=(0, 1), coefficients_N=(1.0, True)),
+     ValueError, "coefficients_N must be a list of numbers"),
+    (lambda rig, m: PolynomialSpecimen(valid_range_m="01", coefficients_N=(1.0,)), ValueError,
+     "valid_range_m must be a list of numbers"),
+    (lambda rig, m: PolynomialSpecimen(valid_range_m=(0, float("nan")), coefficients_N=(1.0,)),
+     ValueError, "valid_range_m must be finite"),
+    (lambda rig, m: ScaledSpecimen(valid_range_m=(0, 1), base="case1", scale=1.1), TypeError,
+     "ScaledSpecimen.base: expected a SpecimenModel"),
+    (lambda rig, m: ScaledSpecimen(valid_range_m=(0, 1), base=m, scale=float("nan")), ValueError,
+     "ScaledSpecimen.scale"),
+    (lambda rig, m: ScaledSpecimen(valid_range_m=(0, 1), base=m, scale=-1.0), ValueError,
+     "ScaledSpecimen.scale: expected a positive"),
+    (lambda rig, m: specimen_from_dict("polynomial"), ValueError, "expected an object with a 'kind'"),
+    (lambda rig, m: specimen_from_dict({"kind": ["polynomial"]}), ValueError, "specimen.kind"),
+    (lambda rig, m: specimen_from_dict({"kind": "polynomial", "valid_range_m": 1.0}), ValueError,
+     "specimen.valid_range_m: expected a list of numbers"),
+    (lambda rig, m: specimen_from_dict({"kind": "polynomial", "valid_range_m": [0, 1],
+                                        "coefficients_N": {"c0": 1}}), ValueError,
+     "specimen.coefficients_N: expected a list"),
+    (lambda rig, m: specimen_from_dict({"kind": "polynomial", "valid_range_m": [0, 1],
+                                        "coefficients_N": [1], "fit_statistics": 3}), ValueError,
+     "specimen.fit_statistics"),
+])
+def test_misuse_names_the_argument(rig, case1, call, error, needle):
+    with pytest.raises(error, match=needle):
+        call(rig, case1)
