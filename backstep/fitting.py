@@ -32,8 +32,7 @@ True
 
 from __future__ import annotations
 
-import csv
-import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -51,80 +50,73 @@ from backstep.specimen import (
     PolynomialSpecimen,
     SpecimenModel,
 )
+from backstep.tables import ColumnSpec, read_table
 
-__all__ = ["SpecimenData", "load_specimen_csv", "FitReport", "FitResult", "fit_specimen",
-           "compare_models", "MODEL_KINDS"]
+__all__ = ["SpecimenData", "specimen_columns", "load_specimen_csv", "FitReport", "FitResult",
+           "fit_specimen", "compare_models", "report_table", "specimen_file", "MODEL_KINDS"]
 
 ModelKind = Literal["poly", "linear", "pwl", "spline"]
 MODEL_KINDS: tuple[str, ...] = ("poly", "linear", "pwl", "spline")
 
-_DISPLACEMENT_UNITS = {"m": 1.0, "mm": 1e-3, "V": None}
-_FORCE_UNITS = {"N": 1.0, "kN": 1e3, "V": None}
 #: Beyond these the numbers are not a material test on a servo-hydraulic frame.
 MAX_ABS_DISPLACEMENT_m = 1.0
 MAX_ABS_FORCE_N = 1.0e7
+#: Above this many distinct displacements the pwl breakpoints are searched on binned data.
+PWL_SEARCH_BINS = 2000
 
 
 @dataclass(frozen=True)
 class SpecimenData:
-    """Force-displacement samples in SI, as read (unsorted, repeats allowed)."""
+    """Force-displacement samples in SI, as read (unsorted, repeats allowed).
+
+    ``assumptions`` are what the CSV reader assumed (encoding, delimiter, decimal
+    comma, skipped lines, the columns it took); see :func:`backstep.tables.read_table`.
+    """
 
     displacement_m: np.ndarray
     force_N: np.ndarray
     source: str = ""
+    assumptions: tuple[str, ...] = ()
 
     @property
     def range_m(self) -> tuple[float, float]:
         return float(np.min(self.displacement_m)), float(np.max(self.displacement_m))
 
 
+def specimen_columns(rig: Rig) -> tuple[ColumnSpec, ColumnSpec]:
+    """The displacement and force columns of a specimen CSV, volts through ``rig``'s sensors."""
+    return (ColumnSpec("displacement", {"m": 1.0, "mm": 1e-3},
+                       volts_to_si=1.0 / rig.sensors.displacement_V_per_m),
+            ColumnSpec("force", {"N": 1.0, "kN": 1e3}, volts_to_si=1.0 / rig.sensors.force_V_per_N))
+
+
 def load_specimen_csv(path: str | Path, rig: Rig) -> SpecimenData:
-    """Read and validate a specimen CSV. Raises ValueError naming file, field, expectation."""
-    path = Path(path)
-    try:
-        with path.open(newline="") as fh:
-            rows = [r for r in csv.reader(fh) if any(c.strip() for c in r)]
-    except FileNotFoundError:
-        raise ValueError(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read ({exc})") from None
-    expected = "a header like 'displacement_mm,force_N'"
-    if not rows:
-        raise ValueError(f"{path}: empty file, expected {expected}")
-    header = [h.strip() for h in rows[0]]
-    d_cols = [h for h in header if h.startswith("displacement_")]
-    f_cols = [h for h in header if h.startswith("force_")]
-    if len(d_cols) != 1 or len(f_cols) != 1:
-        raise ValueError(f"{path}: header {header}: expected one displacement_<m|mm|V> and one"
-                         f" force_<N|kN|V> column")
-    d_col, f_col = d_cols[0], f_cols[0]
-    d_unit, f_unit = d_col.split("_", 1)[1], f_col.split("_", 1)[1]
-    if d_unit not in _DISPLACEMENT_UNITS:
-        raise ValueError(f"{path}: column {d_col!r}: unit must be m, mm or V")
-    if f_unit not in _FORCE_UNITS:
-        raise ValueError(f"{path}: column {f_col!r}: unit must be N, kN or V")
-    if len(rows) < 2:
-        raise ValueError(f"{path}: header only, expected data rows below {header}")
-    di, fi = header.index(d_col), header.index(f_col)
-    xs: list[float] = []
-    fs: list[float] = []
-    for n, row in enumerate(rows[1:], start=2):
-        for col, idx, out in ((d_col, di, xs), (f_col, fi, fs)):
-            try:
-                v = float(row[idx])
-            except IndexError:
-                raise ValueError(f"{path}: line {n}: missing value in column {col!r}") from None
-            except ValueError:
-                raise ValueError(f"{path}: line {n}: column {col!r}: expected a number, got"
-                                 f" {row[idx]!r}") from None
-            if not math.isfinite(v):
-                raise ValueError(f"{path}: line {n}: column {col!r}: expected a finite number,"
-                                 f" got {row[idx]!r}")
-            out.append(v)
-    x = np.array(xs)
-    f = np.array(fs)
-    x = x / rig.sensors.displacement_V_per_m if d_unit == "V" else x * _DISPLACEMENT_UNITS[d_unit]
-    f = f / rig.sensors.force_V_per_N if f_unit == "V" else f * _FORCE_UNITS[f_unit]
+    """Read and validate a specimen CSV (any dialect :func:`backstep.tables.read_table` reads).
+
+    Raises
+    ------
+    ValueError
+        Naming the file, the line and the column and what was expected; also for
+        magnitudes no servo-hydraulic test has (a wrong unit) and a zero span.
+    TypeError
+        ``rig`` is not a :class:`~backstep.rig.Rig`.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> from backstep.rig import paper_rig
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "d.csv"
+    >>> _ = p.write_text("Displacement (mm);Force (N)\\n0,8;100\\n1,2;300\\n", encoding="utf-8-sig")
+    >>> data = load_specimen_csv(p, paper_rig())
+    >>> data.force_N.tolist(), data.assumptions[0]
+    ([100.0, 300.0], 'encoding: UTF-8 with a byte-order mark')
+    """
+    if not isinstance(rig, Rig):
+        raise TypeError(f"rig: expected a backstep.rig.Rig, got {rig!r}")
+    table = read_table(path, specimen_columns(rig))
+    path = table.path
+    x, f = table.data["displacement"], table.data["force"]
+    d_col, f_col = table.header["displacement"], table.header["force"]
     if np.max(np.abs(x)) > MAX_ABS_DISPLACEMENT_m:
         raise ValueError(f"{path}: column {d_col!r}: |displacement| up to {np.max(np.abs(x)):.3g} m,"
                          f" expected below {MAX_ABS_DISPLACEMENT_m:g} m (wrong unit?)")
@@ -134,7 +126,7 @@ def load_specimen_csv(path: str | Path, rig: Rig) -> SpecimenData:
     if np.ptp(x) <= 0:
         raise ValueError(f"{path}: column {d_col!r}: zero displacement span, expected data over"
                          f" a range of displacements")
-    return SpecimenData(x, f, str(path))
+    return SpecimenData(x, f, str(path), table.assumptions)
 
 
 @dataclass(frozen=True)
@@ -194,22 +186,106 @@ def _pwl_from_spline(spl: scipy.interpolate.BSpline, breaks: np.ndarray, valid: 
                                    slopes_N_per_m=tuple(slopes), intercepts_N=tuple(intercepts))
 
 
+def _samples(x: Any, f: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Validated, flat float arrays of the data (TypeError/ValueError naming x or f)."""
+    out = []
+    for name, v in (("x", x), ("f", f)):
+        if isinstance(v, str | bytes) or v is None:
+            raise TypeError(f"{name}: expected an array of numbers, got {type(v).__name__}")
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            raise TypeError(f"{name}: expected an array of numbers, got {type(v).__name__}") from None
+        if a.ndim == 0 or a.size != max(a.shape):
+            raise ValueError(f"{name}: expected a 1-D array, got shape {a.shape}")
+        a = a.ravel()
+        bad = ~np.isfinite(a)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise ValueError(f"{name}: expected finite numbers, got {a[k]} at index {k}")
+        out.append(a)
+    if out[0].size != out[1].size:
+        raise ValueError(f"x and f: expected arrays of equal length, got {out[0].size} and"
+                         f" {out[1].size}")
+    if out[0].size == 0:
+        raise ValueError("x and f: expected data, got empty arrays")
+    return out[0], out[1]
+
+
+def _count(name: str, value: Any, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise TypeError(f"{name}: expected an integer {lo}..{hi}, got {value!r}")
+    if not lo <= value <= hi:
+        raise ValueError(f"{name}: expected {lo}..{hi}, got {value}")
+    return int(value)
+
+
+def _binned(xs: np.ndarray, fs: np.ndarray, bins: int
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean x and f per equal-width bin of sorted data, and sqrt(count) as LSQ weights.
+
+    Least squares on the means, weighted by the counts, has the normal equations of
+    the raw data up to the spread of x inside a bin (1/bins of the range).
+    """
+    lo, hi = xs[0], xs[-1]
+    idx = np.minimum(((xs - lo) * (bins / (hi - lo))).astype(np.int64), bins - 1)
+    counts = np.bincount(idx, minlength=bins)
+    keep = counts > 0
+    n = counts[keep]
+    return (np.bincount(idx, xs, bins)[keep] / n, np.bincount(idx, fs, bins)[keep] / n,
+            np.sqrt(n.astype(float)))
+
+
 def fit_specimen(x: np.ndarray, f: np.ndarray, kind: ModelKind, *, degree: int = 4,
                  segments: int = 3, optimise_breakpoints: bool = True) -> FitResult:
-    """Fit one model kind. ``degree`` for poly; ``segments`` for pwl (segments) and spline
-    (knot intervals). Raises ValueError for too few points."""
-    x = np.asarray(x, dtype=float).ravel()
-    f = np.asarray(f, dtype=float).ravel()
-    if kind not in MODEL_KINDS:
+    """Fit one model kind to force-displacement data.
+
+    Parameters
+    ----------
+    x, f : array_like
+        Displacements (m) and forces (N), equal length, finite, in any order.
+    kind : {"poly", "linear", "pwl", "spline"}
+    degree : int
+        Polynomial degree (poly), 0..12.
+    segments : int
+        Segments (pwl) or knot intervals (spline), 1..50.
+    optimise_breakpoints : bool
+        pwl: move the interior breakpoints to minimise the squared residual
+        (Nelder-Mead; on the data binned into ``PWL_SEARCH_BINS`` bins when there
+        are more distinct displacements, so the search costs the same for any row
+        count; the final fit uses every point). False: breakpoints at quantiles.
+
+    Returns
+    -------
+    FitResult
+
+    Raises
+    ------
+    TypeError, ValueError
+        Naming the argument: non-numeric, NaN or infinite data, unequal lengths,
+        an unknown kind, degree or segments out of range, too few distinct points.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> x = np.linspace(0.0, 2e-3, 50)
+    >>> fit = fit_specimen(x, 3e5 * x + 10.0, "linear")
+    >>> [round(c, 3) for c in fit.model.coefficients_N]
+    [10.0, 300000.0]
+    """
+    x, f = _samples(x, f)
+    if not isinstance(kind, str) or kind not in MODEL_KINDS:
         raise ValueError(f"model: expected one of {', '.join(MODEL_KINDS)}, got {kind!r}")
+    if kind == "poly":
+        degree = _count("degree", degree, 0, 12)
+    if kind in ("pwl", "spline"):
+        segments = _count("segments", segments, 1, 50)
+    if not isinstance(optimise_breakpoints, bool | np.bool_):
+        raise TypeError(f"optimise_breakpoints: expected True or False, got {optimise_breakpoints!r}")
     n_unique = np.unique(x).size
     lo, hi = float(np.min(x)), float(np.max(x))
     valid = (lo, hi)
     need = {"poly": degree + 1, "linear": 2, "pwl": segments + 1, "spline": segments + 6}[kind]
-    if kind == "poly" and not 0 <= degree <= 12:
-        raise ValueError(f"degree: expected 0..12, got {degree}")
-    if kind in ("pwl", "spline") and not 1 <= segments <= 50:
-        raise ValueError(f"segments: expected 1..50, got {segments}")
     if n_unique < need:
         raise ValueError(f"data: {n_unique} distinct displacements, the {kind} model needs at"
                          f" least {need}")
@@ -223,26 +299,32 @@ def fit_specimen(x: np.ndarray, f: np.ndarray, kind: ModelKind, *, degree: int =
         cls = LinearSpecimen if kind == "linear" else PolynomialSpecimen
         model = cls(valid_range_m=valid, coefficients_N=tuple(coef))
     elif kind == "pwl":
-        def lsq(interior: np.ndarray) -> scipy.interpolate.BSpline:
+        def lsq(interior: np.ndarray, xd: np.ndarray, fd: np.ndarray,
+                w: np.ndarray | None = None) -> scipy.interpolate.BSpline:
             t = np.r_[lo, lo, np.sort(interior), hi, hi]
-            return scipy.interpolate.make_lsq_spline(xs, fs, t, k=1)
+            return scipy.interpolate.make_lsq_spline(xd, fd, t, k=1, w=w)
 
         interior = _knots_at_quantiles(xs, segments - 1)
         if optimise_breakpoints and segments > 1:
+            # The search evaluates hundreds of fits: on bins when the data are many.
+            xb, fb, wb = (_binned(xs, fs, PWL_SEARCH_BINS) if n_unique > PWL_SEARCH_BINS
+                          else (xs, fs, None))
+
             def sse(z: np.ndarray) -> float:
                 zi = np.sort(np.clip(z, lo, hi))
                 if np.any(np.diff(np.r_[lo, zi, hi]) < 1e-3 * (hi - lo)):
                     return 1e300
                 try:
-                    return float(np.sum((lsq(zi)(xs) - fs) ** 2))
+                    r = lsq(zi, xb, fb, wb)(xb) - fb
                 except (ValueError, np.linalg.LinAlgError):
                     return 1e300
+                return float(np.sum((r if wb is None else wb * r) ** 2))
 
             res = scipy.optimize.minimize(sse, interior, method="Nelder-Mead",
                                           options={"xatol": 1e-6 * (hi - lo), "maxiter": 2000})
             if res.fun < sse(interior):
                 interior = np.sort(res.x)
-        spl = lsq(interior)
+        spl = lsq(interior, xs, fs)
         model = _pwl_from_spline(spl, np.r_[lo, interior, hi], valid)
     else:
         k = 5
@@ -253,7 +335,7 @@ def fit_specimen(x: np.ndarray, f: np.ndarray, kind: ModelKind, *, degree: int =
             raise ValueError(f"data: the spline fit failed ({exc}); use fewer segments") from None
         model = BSplineSpecimen(valid_range_m=valid, knots_m=tuple(spl.t),
                                 coefficients_N=tuple(spl.c), degree=k)
-    report, derivs = _report(model, kind, x, f)
+    report, derivs = _report(model, kind, x, f, n_unique)
     model = _with_stats(model, report)
     return FitResult(model, report, derivs)
 
@@ -265,11 +347,13 @@ def _with_stats(model: SpecimenModel, report: FitReport) -> SpecimenModel:
     return dataclasses.replace(model, fit_statistics=stats)
 
 
-def _report(model: SpecimenModel, kind: str, x: np.ndarray, f: np.ndarray
+def _report(model: SpecimenModel, kind: str, x: np.ndarray, f: np.ndarray, n_unique: int
             ) -> tuple[FitReport, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    # Residuals over every point (linear in the row count); the derivative report on
+    # the binned mean curve, at most 60 bins whatever the row count.
     phi = model.evaluate(x)[0]
     resid = f - phi
-    xm, fm, d1_data, d2_data = _mean_curve(x, f, bins=min(60, max(8, np.unique(x).size // 4)))
+    xm, fm, d1_data, d2_data = _mean_curve(x, f, bins=min(60, max(8, n_unique // 4)))
     _, d1, d2 = model.evaluate(xm)
     inner = slice(2, -2) if xm.size > 8 else slice(None)  # the filter's edges are poor
 
@@ -297,20 +381,43 @@ def _report(model: SpecimenModel, kind: str, x: np.ndarray, f: np.ndarray
     return rep, (xm, fm, d1_data, d2_data)
 
 
-def compare_models(x: np.ndarray, f: np.ndarray, *, degree: int = 4, segments: int = 3
-                   ) -> list[FitResult]:
-    """Fit every kind for the model-selection table (kinds the data cannot support skipped)."""
+def compare_models(x: np.ndarray, f: np.ndarray, *, degree: int = 4, segments: int = 3,
+                   progress: Callable[[str], None] | None = None) -> list[FitResult]:
+    """Fit every kind for the model-selection table (kinds the data cannot support skipped).
+
+    ``progress``, if given, is called with one line before each fit. Misuse (non-numeric,
+    NaN or mismatched data, a degree or segment count out of range) raises as in
+    :func:`fit_specimen`; only a kind the data are too few for is skipped.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> x = np.linspace(0.0, 2e-3, 4)
+    >>> [r.report.model for r in compare_models(x, 3e5 * x)]   # 4 points: no poly 4, no spline
+    ['linear', 'pwl']
+    """
+    x, f = _samples(x, f)
+    _count("degree", degree, 0, 12)
+    _count("segments", segments, 1, 50)
+    n_unique = np.unique(x).size
     out = []
-    for kind in MODEL_KINDS:
+    for k, kind in enumerate(MODEL_KINDS, start=1):
+        need = {"poly": degree + 1, "linear": 2, "pwl": segments + 1, "spline": segments + 6}[kind]
+        if n_unique < need:
+            continue
+        if progress is not None:
+            progress(f"  fitting {kind} ({k}/{len(MODEL_KINDS)})")
         try:
             out.append(fit_specimen(x, f, kind, degree=degree, segments=segments))  # type: ignore[arg-type]
-        except ValueError:
+        except ValueError:  # e.g. a spline the knots cannot support
             continue
     return out
 
 
 def report_table(results: list[FitResult], chosen: str | None = None) -> str:
     """Plain-text model-selection table."""
+    if isinstance(results, FitResult) or not all(isinstance(r, FitResult) for r in results):
+        raise TypeError(f"results: expected a list of FitResult, got {results!r:.80}")
     lines = [f"{'model':8s} {'params':>6s} {'RMS resid [N]':>14s} {'max resid [N]':>14s}"
              f" {'phi-prime err':>13s} {'phi-2prime err':>14s}"]
     for r in results:
@@ -326,6 +433,10 @@ def report_table(results: list[FitResult], chosen: str | None = None) -> str:
 
 def specimen_file(model: SpecimenModel, source: str, units_note: str = "") -> dict[str, Any]:
     """The JSON document ``backstep fit`` writes."""
+    if not isinstance(model, SpecimenModel):
+        raise TypeError(f"model: expected a SpecimenModel, got {model!r}")
+    if not isinstance(source, str) or not isinstance(units_note, str):
+        raise TypeError("source, units_note: expected strings")
     from backstep import __version__
     from backstep.io import SPECIMEN_SCHEMA
 
