@@ -21,7 +21,6 @@ Examples
 
 from __future__ import annotations
 
-import csv
 import functools
 import math
 from dataclasses import dataclass
@@ -48,23 +47,58 @@ __all__ = [
 ]
 
 N_DERIVATIVES = 4
+#: A bound on the corners of a generated profile (triangle, trapezoid).
+MAX_CYCLES = 100_000
 
 
 class InfeasibleReference(ValueError):
     """The pure feedforward along the reference exceeds the input limit."""
 
 
+def _is_number(v: Any) -> bool:
+    return not isinstance(v, bool) and isinstance(v, int | float | np.integer | np.floating)
+
+
 def _check_positive(owner: str, **values: float) -> None:
     for name, v in values.items():
-        if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+        if not _is_number(v):
+            raise TypeError(f"{owner}.{name} must be a positive finite number, got {v!r}")
+        if not (math.isfinite(v) and v > 0):
             raise ValueError(f"{owner}.{name} must be a positive finite number, got {v!r}")
 
 
+def _check_finite(owner: str, **values: float) -> None:
+    for name, v in values.items():
+        if not _is_number(v):
+            raise TypeError(f"{owner}.{name} must be a finite number, got {v!r}")
+        if not math.isfinite(v):
+            raise ValueError(f"{owner}.{name} must be a finite number, got {v!r}")
+
+
 def _check_levels(owner: str, low: float, high: float) -> None:
+    for name, v in (("low", low), ("high", high)):
+        if not _is_number(v):
+            raise TypeError(f"{owner}: {name} must be a finite number in m, got {v!r}")
     if not (math.isfinite(low) and math.isfinite(high)):
         raise ValueError(f"{owner}: low and high must be finite")
     if not low < high:
         raise ValueError(f"{owner}: low ({low}) must be below high ({high})")
+
+
+def _check_cycles(owner: str, cycles: Any) -> None:
+    if isinstance(cycles, bool) or not isinstance(cycles, int | np.integer):
+        raise TypeError(f"{owner}.cycles must be a positive integer, got {cycles!r}")
+    if not 1 <= cycles <= MAX_CYCLES:
+        raise ValueError(f"{owner}.cycles must be 1..{MAX_CYCLES}, got {cycles}")
+
+
+def _times(t: Any) -> np.ndarray:
+    if isinstance(t, str | bytes) or (isinstance(t, np.ndarray) and t.dtype.kind not in "biuf"):
+        raise TypeError(f"t: expected times in s (numbers), got {t!r:.60}")
+    try:
+        return np.atleast_1d(np.asarray(t, dtype=float)).ravel()
+    except (TypeError, ValueError):
+        raise TypeError(f"t: expected times in s (numbers), got {t!r:.60}") from None
 
 
 class Reference:
@@ -105,7 +139,7 @@ class _AnalyticReference(Reference):
         return ca.Function(f"reference_{self.kind}", [t], [ca.vertcat(*y)], ["t"], ["yr"])
 
     def evaluate(self, t: np.ndarray) -> np.ndarray:
-        t = np.atleast_1d(np.asarray(t, dtype=float))
+        t = _times(t)
         from backstep.compile import compiled_map
 
         return np.asarray(compiled_map(self.function(), t.size)(t.reshape(1, -1)))
@@ -124,6 +158,7 @@ class SineReference(_AnalyticReference):
     def __post_init__(self) -> None:
         _check_positive("reference", frequency_Hz=self.frequency_Hz)
         _check_levels("reference", self.low_m, self.high_m)
+        _check_finite("reference", phase_rad=self.phase_rad)
 
     def expression(self, t: ca.SX) -> ca.SX:
         mid = 0.5 * (self.low_m + self.high_m)
@@ -207,9 +242,20 @@ class FilteredProfile(Reference):
 
     def __post_init__(self) -> None:
         _check_positive("reference", smoothing_Hz=self.smoothing_Hz)
-        t = np.asarray(self.times_s, dtype=float)
-        v = np.asarray(self.values_m, dtype=float)
-        if t.size < 2 or t.size != v.size:
+        if self.period is not None:
+            _check_positive("reference", period_s=self.period)
+        if self.kind not in ("ramp_hold", "triangle", "trapezoid", "profile"):
+            raise ValueError(f"reference.kind must be ramp_hold, triangle, trapezoid or profile,"
+                             f" got {self.kind!r}")
+        try:
+            if any(isinstance(v, str | bytes | bool) for v in (*self.times_s, *self.values_m)):
+                raise TypeError
+            t = np.asarray(self.times_s, dtype=float)
+            v = np.asarray(self.values_m, dtype=float)
+        except (TypeError, ValueError):
+            raise TypeError("reference: profile times_s and values_m must be sequences of"
+                            " numbers") from None
+        if t.ndim != 1 or v.ndim != 1 or t.size < 2 or t.size != v.size:
             raise ValueError("reference: a profile needs >= 2 (time, value) pairs of equal count")
         if not (np.all(np.isfinite(t)) and np.all(np.isfinite(v))):
             raise ValueError("reference: profile times and values must be finite")
@@ -233,7 +279,9 @@ class FilteredProfile(Reference):
         return np.interp(t, self.times_s, self.values_m)
 
     def evaluate(self, t: np.ndarray) -> np.ndarray:
-        t = np.atleast_1d(np.asarray(t, dtype=float))
+        t = _times(t)
+        if not np.all(np.isfinite(t)):
+            raise ValueError("reference: evaluation times must be finite")
         if t.size and (t[0] < 0 or np.any(np.diff(t) < 0)):
             raise ValueError("reference: evaluation times must be >= 0 and non-decreasing")
         # Exact propagation for an input linear between grid points (the profile's
@@ -285,6 +333,7 @@ def ramp_hold(start_m: float, target_m: float, ramp_s: float, hold_s: float,
               smoothing_Hz: float = 100.0) -> FilteredProfile:
     """Ramp from ``start_m`` to ``target_m`` in ``ramp_s``, then hold for ``hold_s``."""
     _check_positive("reference", ramp_s=ramp_s, hold_s=hold_s)
+    _check_finite("reference", start_m=start_m, target_m=target_m)
     return FilteredProfile((0.0, ramp_s, ramp_s + hold_s), (start_m, target_m, target_m),
                            smoothing_Hz, None, "ramp_hold")
 
@@ -294,6 +343,7 @@ def triangle(low_m: float, high_m: float, frequency_Hz: float, cycles: int,
     """Triangle wave between two levels, starting at the midpoint going up."""
     _check_levels("reference", low_m, high_m)
     _check_positive("reference", frequency_Hz=frequency_Hz)
+    _check_cycles("reference", cycles)
     T = 1.0 / frequency_Hz
     mid = 0.5 * (low_m + high_m)
     times, values = [0.0], [mid]
@@ -309,7 +359,8 @@ def trapezoid(low_m: float, high_m: float, frequency_Hz: float, cycles: int,
               rise_fraction: float = 0.1, smoothing_Hz: float = 200.0) -> FilteredProfile:
     """Block loading: dwell at low, rise, dwell at high, fall (rise = fraction of period)."""
     _check_levels("reference", low_m, high_m)
-    _check_positive("reference", frequency_Hz=frequency_Hz)
+    _check_positive("reference", frequency_Hz=frequency_Hz, rise_fraction=rise_fraction)
+    _check_cycles("reference", cycles)
     if not 0 < rise_fraction < 0.5:
         raise ValueError("reference.rise_fraction must be in (0, 0.5)")
     T = 1.0 / frequency_Hz
@@ -325,54 +376,46 @@ def trapezoid(low_m: float, high_m: float, frequency_Hz: float, cycles: int,
     return FilteredProfile(tuple(times), tuple(values), smoothing_Hz, T, "trapezoid")
 
 
-_LENGTH_UNITS = {"m": 1.0, "mm": 1e-3}
-
-
 def profile_from_csv(path: str | Path, smoothing_Hz: float = 100.0,
                      displacement_V_per_m: float | None = None) -> FilteredProfile:
-    """A user's sampled profile: CSV with columns ``time_s`` and ``displacement_{m,mm,V}``."""
-    path = Path(path)
+    """A user's sampled profile: a CSV with time (s or ms) and displacement (m, mm or V).
+
+    Read by :func:`backstep.tables.read_table` (headers ``time_s`` or ``Time (ms)``,
+    ``displacement_mm`` or ``Displacement [V]``; ``,``/``;``/tab; decimal commas;
+    comments). Volts need ``displacement_V_per_m``, the rig's sensor calibration.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "p.csv"
+    >>> _ = p.write_text("Time (ms);Displacement (mm)\\n0;0,8\\n100;1,8\\n")
+    >>> profile = profile_from_csv(p)
+    >>> profile.times_s, [round(v, 9) for v in profile.values_m]
+    ((0.0, 0.1), [0.0008, 0.0018])
+    """
+    from backstep.tables import ColumnSpec, read_table
+
+    _check_positive("profile_from_csv", smoothing_Hz=smoothing_Hz)
+    if displacement_V_per_m is not None:
+        _check_positive("profile_from_csv", displacement_V_per_m=displacement_V_per_m)
+    volts = None if displacement_V_per_m is None else 1.0 / displacement_V_per_m
+    table = read_table(path, (ColumnSpec("time", {"s": 1.0, "ms": 1e-3}),
+                              ColumnSpec("displacement", {"m": 1.0, "mm": 1e-3}, volts_to_si=volts)))
+    if table.rows < 2:
+        raise ValueError(f"{table.path}: expected at least 2 data rows, got {table.rows}")
     try:
-        with path.open(newline="") as fh:
-            rows = list(csv.reader(fh))
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read ({exc.strerror})") from None
-    if not rows:
-        raise ValueError(f"{path}: empty file, expected a header 'time_s,displacement_mm'")
-    header = [h.strip() for h in rows[0]]
-    if "time_s" not in header:
-        raise ValueError(f"{path}: column 'time_s' missing in header {header}")
-    col = next((h for h in header if h.startswith("displacement_")), None)
-    if col is None:
-        raise ValueError(f"{path}: expected a column displacement_m, displacement_mm or displacement_V")
-    unit = col.split("_", 1)[1]
-    if unit == "V":
-        if displacement_V_per_m is None:
-            raise ValueError(f"{path}: displacement_V needs the rig's displacement calibration")
-        scale = 1.0 / displacement_V_per_m
-    elif unit in _LENGTH_UNITS:
-        scale = _LENGTH_UNITS[unit]
-    else:
-        raise ValueError(f"{path}: column {col!r}: unit must be m, mm or V")
-    it, iv = header.index("time_s"), header.index(col)
-    t, v = [], []
-    for n, row in enumerate(rows[1:], start=2):
-        try:
-            t.append(float(row[it]))
-            v.append(float(row[iv]) * scale)
-        except (ValueError, IndexError):
-            raise ValueError(f"{path}: line {n}: expected numbers in time_s and {col}") from None
-    if len(t) < 2:
-        raise ValueError(f"{path}: expected at least 2 data rows, got {len(t)}")
-    try:
-        return FilteredProfile(tuple(t), tuple(v), smoothing_Hz)
+        return FilteredProfile(tuple(table.data["time"].tolist()),
+                               tuple(table.data["displacement"].tolist()), smoothing_Hz)
     except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+        raise ValueError(f"{table.path}: {exc}") from None
 
 
 def reference_from_dict(data: dict[str, Any]) -> Reference:
     """Rebuild a reference from its ``to_dict`` form (design file). Raises ValueError."""
-    kind = data.get("kind") if isinstance(data, dict) else None
+    if not isinstance(data, dict):
+        raise ValueError(f"reference: expected an object with a 'kind' field, got"
+                         f" {type(data).__name__}")
+    kind = data.get("kind")
     try:
         if kind == "sine":
             return SineReference(float(data["frequency_Hz"]), float(data["low_m"]),

@@ -80,7 +80,7 @@ def test_csv_profile_units_and_errors(tmp_path):
     cases = {
         "": "empty file",
         "t,x\n0,1\n": "time_s",
-        "time_s,displacement_in\n0,1\n1,2\n": "unit must be m, mm or V",
+        "time_s,displacement_in\n0,1\n1,2\n": "unit must be m or mm",  # V only with a calibration
         "time_s,displacement_mm\n0,1\n1,abc\n": "line 3",
         "time_s,displacement_mm\n0,1\n": "at least 2 data rows",
         "time_s,displacement_mm\n0,1\n0,2\n": "increase strictly",
@@ -92,7 +92,7 @@ def test_csv_profile_units_and_errors(tmp_path):
             profile_from_csv(f)
     with pytest.raises(ValueError, match="calibration"):
         profile_from_csv(volts)
-    with pytest.raises(ValueError, match="cannot read"):
+    with pytest.raises(ValueError, match="missing.csv: file not found"):
         profile_from_csv(tmp_path / "missing.csv")
 
 
@@ -134,3 +134,47 @@ def test_feasibility_is_the_plant_inverse(rig, case1):
     bad = check_feasibility(law, SineReference(300.0, 0.0, 8e-3), p, t, 10.0,
                             rig.supply_pressure_Pa)
     assert not bad.feasible and "NOT feasible" in bad.message
+
+
+def test_csv_profile_in_a_lab_dialect(tmp_path):
+    p = tmp_path / "p.csv"
+    p.write_text("# block loading\nTime (ms)\tDisplacement [V]\n0\t0,8\n100\t1,8\n200\t1,8\n")
+    prof = profile_from_csv(p, displacement_V_per_m=1000.0)
+    assert prof.times_s == pytest.approx((0.0, 0.1, 0.2))
+    assert prof.values_m == pytest.approx((0.8e-3, 1.8e-3, 1.8e-3))
+    p.write_text("time_s,displacement_in\n0,1\n1,2\n")
+    with pytest.raises(ValueError, match="unit must be m, mm or V"):  # V with a calibration
+        profile_from_csv(p, displacement_V_per_m=1000.0)
+
+
+@pytest.mark.parametrize(("call", "error", "needle"), [
+    (lambda p: SineReference("30", 0.0, 1e-3), TypeError, "frequency_Hz must be a positive"),
+    (lambda p: SineReference(True, 0.0, 1e-3), TypeError, "frequency_Hz"),
+    (lambda p: SineReference(30.0, "0", 1e-3), TypeError, "low must be a finite number"),
+    (lambda p: SineReference(30.0, 0.0, 1e-3, float("nan")), ValueError, "phase_rad must be a finite"),
+    (lambda p: SweptSineReference(1.0, 10.0, float("inf"), 0.0, 1e-3), ValueError, "sweep_s"),
+    (lambda p: SineReference(30.0, 0.0, 1e-3).evaluate("0.1"), TypeError, "t: expected times"),
+    (lambda p: FilteredProfile(("0", "1"), (0.0, 1.0)), TypeError, "times_s and values_m"),
+    (lambda p: FilteredProfile((0.0, 1.0), (0.0, 1.0), period=-1.0), ValueError, "period_s"),
+    (lambda p: FilteredProfile((0.0, 1.0), (0.0, 1.0), kind="square"), ValueError, "reference.kind"),
+    (lambda p: FilteredProfile(((0.0, 1.0), (2.0, 3.0)), ((0.0, 1.0), (2.0, 3.0))), ValueError,
+     ">= 2 \\(time, value\\) pairs"),
+    (lambda p: ramp_hold(0.0, 1e-3, 0.01, 0.1).evaluate([0.0, float("nan")]), ValueError,
+     "evaluation times must be finite"),
+    (lambda p: ramp_hold(0.0, float("nan"), 0.01, 0.1), ValueError, "target_m must be a finite"),
+    (lambda p: triangle(0.0, 1e-3, 10.0, 0), ValueError, "cycles must be 1..100000"),
+    (lambda p: triangle(0.0, 1e-3, 10.0, 1.5), TypeError, "cycles must be a positive integer"),
+    (lambda p: trapezoid(0.0, 1e-3, 10.0, 10**9), ValueError, "cycles must be 1..100000"),
+    (lambda p: trapezoid(0.0, 1e-3, 10.0, 2, rise_fraction="0.1"), TypeError, "rise_fraction"),
+    (lambda p: profile_from_csv(p, smoothing_Hz=0.0), ValueError, "smoothing_Hz must be a positive"),
+    (lambda p: profile_from_csv(p, displacement_V_per_m=-1.0), ValueError,
+     "displacement_V_per_m must be a positive"),
+    (lambda p: profile_from_csv(None), TypeError, "path: expected a file name"),
+    (lambda p: reference_from_dict(["sine"]), ValueError, "reference: expected an object"),
+    (lambda p: reference_from_dict({"kind": ["sine"]}), ValueError, "reference.kind must be"),
+])
+def test_misuse_names_the_argument(tmp_path, call, error, needle):
+    p = tmp_path / "p.csv"
+    p.write_text("time_s,displacement_mm\n0,0.8\n0.1,1.8\n")
+    with pytest.raises(error, match=needle):
+        call(p)
