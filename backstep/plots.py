@@ -164,9 +164,14 @@ def simulation_figure(res: SimulationResult, u_max_V: float, title: str) -> Any:
 
 def table_figure(rows: Sequence[dict[str, Any]], title: str) -> Any:
     """Bar chart of our steady-state peak error next to the paper's."""
+    import textwrap
+
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(8, 3.6))
-    labels = [r["case"] for r in rows]
+    fig, ax = plt.subplots(figsize=(max(8.0, 1.7 * len(rows)), 4.0))
+    # Wrapped to the width of a bar pair (about 20 characters at 8 pt), so that long
+    # labels such as the PI loop's gains do not run into their neighbours.
+    labels = ["\n".join(textwrap.wrap(str(r["case"]), width=20, break_long_words=False))
+              for r in rows]
     ours = [r["ours_validation_V"] for r in rows]
     paper = [r["paper_V"] if r["paper_V"] is not None else np.nan for r in rows]
     k = np.arange(len(rows))
