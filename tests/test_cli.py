@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import stat
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from backstep.cli import main
@@ -250,3 +254,131 @@ def test_usage_errors_are_one_line_too(capsys, argv):
     err = capsys.readouterr().err
     assert exc.value.code == 2
     assert len(err.strip().splitlines()) == 1 and "error:" in err
+
+
+def test_help_of_every_subcommand_shows_the_defaults():
+    import argparse
+
+    from backstep.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == {"law", "fit", "tune", "simulate", "export-c", "reproduce-paper",
+                                "example-data"}
+    for name, p in sub.choices.items():
+        text = " ".join(p.format_help().split())
+        for a in p._actions:
+            if a.option_strings and a.nargs != 0 and a.default not in (None, argparse.SUPPRESS):
+                assert f"(default: {a.default})" in text or "default" in (a.help or ""), (name, a.dest)
+    fit_help = " ".join(sub.choices["fit"].format_help().split())
+    assert "(default: poly)" in fit_help and "(default: paper)" in fit_help
+    assert "(default: float64)" in sub.choices["export-c"].format_help()
+    assert "--force" in sub.choices["export-c"].format_help()
+
+
+def test_fit_reads_a_lab_export_and_says_what_it_assumed(capsys, tmp_path):
+    rows = "".join(f"{x:.3f}".replace(".", ",") + f";{100 + 300 * x:.2f}".replace(".", ",") + "\n"
+                   for x in np.linspace(0.8, 1.8, 30))
+    data = tmp_path / "lab.csv"
+    data.write_bytes(("\ufeff# specimen 4\nDisplacement (mm);Force (N)\n" + rows).encode())
+    code, out, err = run(capsys, "fit", str(data), "--model", "linear", "-o", str(tmp_path / "s.json"),
+                         "--verbose")
+    assert code == 0, err
+    assert "assumed encoding: UTF-8 with a byte-order mark" in err
+    assert "assumed delimiter: ';'" in err and "assumed decimal comma" in err
+    assert "30 points" in out
+
+
+def test_fit_shows_progress_on_long_inputs_and_not_with_quiet(capsys, tmp_path):
+    x = np.random.default_rng(0).uniform(0.8, 1.8, 100_000)
+    data = tmp_path / "long.csv"
+    np.savetxt(data, np.c_[x, 100 + 300 * x], delimiter=",", header="displacement_mm,force_N",
+               comments="", fmt="%.5f")
+    code, _, err = run(capsys, "fit", str(data), "-o", str(tmp_path / "s.json"))
+    assert code == 0 and "read 100,000 rows" in err and "fitting spline (4/4)" in err
+    code, _, err = run(capsys, "--quiet", "fit", str(data), "-o", str(tmp_path / "s.json"))
+    assert code == 0 and err == ""
+
+
+def test_written_files_honour_the_umask(capsys, tmp_path, data):
+    old = os.umask(0o027)
+    try:
+        code, _, err = run(capsys, "--quiet", "fit", str(data / "case1_volts.csv"), "-o",
+                           str(tmp_path / "s.json"), "--plot", str(tmp_path / "f.png"))
+        code2, _, _ = run(capsys, "--quiet", "example-data", "-o", str(tmp_path / "ex"))
+    finally:
+        os.umask(old)
+    assert code == 0 and code2 == 0, err
+    assert stat.S_IMODE((tmp_path / "s.json").stat().st_mode) == 0o640
+    assert stat.S_IMODE((tmp_path / "f.png").stat().st_mode) == 0o640
+    assert stat.S_IMODE((tmp_path / "ex").stat().st_mode) == 0o750
+    assert stat.S_IMODE((tmp_path / "ex" / "rubber_mm_N.csv").stat().st_mode) == 0o640
+
+
+def test_folders_the_toolkit_wrote_are_rewritten_others_only_with_force(capsys, tmp_path):
+    out = tmp_path / "data"
+    assert run(capsys, "--quiet", "example-data", "-o", str(out))[0] == 0
+    assert run(capsys, "--quiet", "example-data", "-o", str(out))[0] == 0  # its own folder
+    (out / "notes.txt").write_text("mine")
+    code, _, err = run(capsys, "example-data", "-o", str(out))
+    assert_clean_error(code, err, "notes.txt", "--force")
+    assert run(capsys, "--quiet", "example-data", "-o", str(out), "--force")[0] == 0
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize("command", ["fit", "example-data", "reproduce-paper"])
+def test_ctrl_c_mid_command_is_130_and_leaves_nothing(capsys, tmp_path, monkeypatch, data, command):
+    def interrupt(*_args, **_kwargs):  # type: ignore[no-untyped-def]
+        raise KeyboardInterrupt
+
+    def write_then_interrupt(folder, *_args, **_kwargs):  # type: ignore[no-untyped-def]
+        (Path(folder) / "results.md").write_text("half")
+        raise KeyboardInterrupt
+
+    work = tmp_path / "work"
+    work.mkdir()
+    if command == "fit":  # interrupted while the figure is drawn: the JSON is already written
+        monkeypatch.setattr("backstep.plots.save_figure", interrupt)
+        argv = ["fit", str(data / "case1_volts.csv"), "-o", str(work / "s.json"), "--plot",
+                str(work / "f.png")]
+    elif command == "example-data":
+        monkeypatch.setattr("backstep.datasets.write_examples", write_then_interrupt)
+        argv = ["example-data", "-o", str(work / "out")]
+    else:
+        monkeypatch.setattr("backstep.paper.reproduce", write_then_interrupt)
+        argv = ["reproduce-paper", "-o", str(work / "out")]
+    code, _, err = run(capsys, *argv)
+    assert code == 130 and err.strip() == f"backstep {command}: interrupted"
+    assert list(work.iterdir()) == []  # no output, no temporary file or folder
+
+
+def test_warnings_do_not_come_before_the_clean_error(capsys, monkeypatch, tmp_path):
+    def overflow_then_fail(*_args, **_kwargs):  # type: ignore[no-untyped-def]
+        np.float64(1e308) * 10  # numpy: RuntimeWarning, overflow encountered
+        raise ValueError("data.csv: column 'force_N': expected below 1e+07 N (wrong unit?)")
+
+    monkeypatch.setattr("backstep.fitting.load_specimen_csv", overflow_then_fail)
+    code, _, err = run(capsys, "fit", "data.csv", "-o", str(tmp_path / "s.json"))
+    assert_clean_error(code, err, "data.csv", "wrong unit?")
+    assert "RuntimeWarning" not in err
+
+
+def test_sigint_stops_a_long_fit_promptly(tmp_path):
+    x = np.random.default_rng(0).uniform(0.8, 1.8, 400_000)
+    data = tmp_path / "long.csv"
+    np.savetxt(data, np.c_[x, 100 + 300 * x], delimiter=",", header="displacement_mm,force_N",
+               comments="", fmt="%.5f")
+    out = tmp_path / "s.json"
+    proc = subprocess.Popen([sys.executable, "-m", "backstep.cli", "fit", str(data), "-o", str(out)],
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stderr is not None
+    first = proc.stderr.readline()  # "read 400,000 rows ...": the fit has started
+    assert "read 400,000 rows" in first
+    proc.send_signal(signal.SIGINT)
+    try:
+        rest = proc.communicate(timeout=20)[1]
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and "backstep fit: interrupted" in rest
+    assert "Traceback" not in rest
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["long.csv"]

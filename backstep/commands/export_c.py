@@ -9,7 +9,9 @@ from typing import Any
 def cmd_export_c(args: Any) -> int:
     from backstep.design import load_design
     from backstep.export import export_c
+    from backstep.io import guard_outputs
 
+    guard_outputs({}, {"DESIGN.json": args.design}, folders={"-o": args.output}, force=args.force)
     design = load_design(args.design)
     out = Path(args.output)
     if out.exists() and not out.is_dir():

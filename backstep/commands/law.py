@@ -9,6 +9,9 @@ import numpy as np
 
 from backstep.errors import CLIError
 
+#: Beyond this the Eq. 31 coefficients (products of four gains) lose all meaning.
+MAX_GAIN_PER_S = 1e6
+
 
 def _rig(spec: str) -> Any:
     from backstep.io import load_rig
@@ -23,6 +26,9 @@ def _parse_gains(text: str) -> np.ndarray:
         raise CLIError(f"--gains: expected four comma-separated numbers, got {text!r}") from None
     if g.size != 4 or not np.all(np.isfinite(g)) or np.any(g <= 0):
         raise CLIError(f"--gains: expected four positive numbers C1..C4, got {text!r}")
+    if np.any(g > MAX_GAIN_PER_S):
+        raise CLIError(f"--gains: expected gains up to {MAX_GAIN_PER_S:g} 1/s (far beyond what a"
+                       f" sampled loop can use), got {text!r}")
     return g
 
 
@@ -76,7 +82,7 @@ def cmd_law(args: argparse.Namespace) -> int:
 
 def register(sub: Any) -> None:
     p_law = sub.add_parser("law", help="derive and print the backstepping law for a rig")
-    p_law.add_argument("--rig", default="paper", help="'paper' or a RIG.toml (default: paper)")
+    p_law.add_argument("--rig", default="paper", help="'paper' or a RIG.toml")
     p_law.add_argument("--specimen", default="case1",
                        help="case1|case2|case3 (the paper's fits) or a SPECIMEN.json")
     p_law.add_argument("--gains", default="900,1000,1000,1000", help="C1,C2,C3,C4 in 1/s")

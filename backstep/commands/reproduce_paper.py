@@ -3,19 +3,26 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 from typing import Any
 
 from backstep.commands._common import say_for
 
+#: The runs need 5 periods of the 30 Hz sine and the start-up transient.
+MIN_DURATION_S = 0.2
+#: 13 runs of 5,000 samples per second each: a bound on the memory and the wait.
+MAX_DURATION_S = 60.0
+
 
 def cmd_reproduce_paper(args: argparse.Namespace) -> int:
-    from backstep.io import atomic_directory
+    from backstep.io import atomic_directory, guard_outputs
     from backstep.paper import reproduce
 
-    if not args.duration_s > 0.2:
-        raise ValueError(f"--duration-s: expected more than 0.2 s (5 periods and a transient), "
-                         f"got {args.duration_s}")
+    guard_outputs({}, {}, folders={"-o": args.output}, force=args.force)
+    if not (math.isfinite(args.duration_s) and MIN_DURATION_S < args.duration_s <= MAX_DURATION_S):
+        raise ValueError(f"--duration-s: expected more than {MIN_DURATION_S} s (5 periods and a"
+                         f" transient) and at most {MAX_DURATION_S:g} s, got {args.duration_s}")
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise ValueError(f"-o {out}: exists and is not a directory")
@@ -31,7 +38,7 @@ def cmd_reproduce_paper(args: argparse.Namespace) -> int:
 def register(sub: Any) -> None:
     p = sub.add_parser("reproduce-paper",
                        help="reproduce the paper's comparison on the validation plant")
-    p.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--duration-s", type=float, default=0.5,
-                   help="simulated time per run in s (default 0.5)")
+    p.add_argument("-o", "--output", required=True, metavar="DIR",
+                   help="output folder (new, empty, or one backstep wrote)")
+    p.add_argument("--duration-s", type=float, default=0.5, help="simulated time per run in s")
     p.set_defaults(func=cmd_reproduce_paper)

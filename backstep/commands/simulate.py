@@ -17,10 +17,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     from backstep import plots
     from backstep.design import load_design
-    from backstep.io import write_atomic
+    from backstep.io import guard_outputs, write_atomic
     from backstep.simulation import SimulationOptions, simulate
     from backstep.validation import validation_plant
 
+    guard_outputs({"--metrics-json": args.metrics_json, "--plot": args.plot}, {"DESIGN.json": args.design})
     metrics_out = check_output(args.metrics_json, "--metrics-json", (".json",))
     plot = check_output(args.plot, "--plot", (".png",))
     design = load_design(args.design)

@@ -54,10 +54,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     from backstep import plots
     from backstep.design import Design, provenance, save_design
-    from backstep.io import load_rig
+    from backstep.io import guard_outputs, load_rig
     from backstep.simulation import SimulationOptions, simulate
     from tuning import TuningFailed, TuningOptions, robust_scenarios, tune
 
+    guard_outputs({"-o": args.output, "--plot": args.plot}, {"--specimen": args.specimen, "--profile": args.profile,
+                                                             "--rig": None if args.rig == "paper" else args.rig})
     out = check_output(args.output, "-o", (".json",))
     plot = check_output(args.plot, "--plot", (".png",))
     rig = load_rig(args.rig)

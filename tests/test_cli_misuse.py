@@ -1,0 +1,191 @@
+"""Every misuse of the command line, as a table: exit status, one stderr line naming file and
+field, no traceback, no new file, and every file that was there before byte for byte unchanged.
+
+Each case runs ``backstep.cli.main`` in a fresh folder holding only the files the case
+creates. The guard cases of ``tune``, ``simulate`` and ``export-c`` need no valid design:
+the guard refuses before anything is read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backstep.cli import main
+
+GOOD_CSV = "displacement_mm,force_N\n" + "".join(
+    f"{x:.4f},{100 + 300 * x + 50 * x * x:.4f}\n" for x in np.linspace(0.8, 1.8, 21))
+SPEC_JSON = ('{"schema": "backstep.specimen/1", "specimen": {"kind": "linear",'
+             ' "coefficients_N": [10.0, 300000.0], "valid_range_m": [0.0008, 0.0018]}}')
+
+
+@dataclass(frozen=True)
+class Case:
+    """One misuse: the command line, the files made beforehand, what stderr must say."""
+
+    name: str
+    argv: tuple[str, ...]
+    needles: tuple[str, ...]
+    files: dict[str, str | bytes] = field(default_factory=dict)
+    links: dict[str, str] = field(default_factory=dict)  # symlink -> target
+    hard_links: dict[str, str] = field(default_factory=dict)
+    status: int = 2
+
+
+CASES = [
+    # fit: the data file
+    Case("fit missing file", ("fit", "nope.csv", "-o", "s.json"), ("nope.csv: file not found",)),
+    Case("fit data is a folder", ("fit", "d", "-o", "s.json"), ("d: is a folder",), {"d/x": ""}),
+    Case("fit empty file", ("fit", "d.csv", "-o", "s.json"), ("d.csv", "empty file"), {"d.csv": ""}),
+    Case("fit header only", ("fit", "d.csv", "-o", "s.json"), ("d.csv", "header only"),
+         {"d.csv": "displacement_mm,force_N\n"}),
+    Case("fit unknown column", ("fit", "d.csv", "-o", "s.json"),
+         ("d.csv", "expected one displacement_<m|mm|V>"), {"d.csv": "position_mm,force_N\n1,2\n"}),
+    Case("fit unit", ("fit", "d.csv", "-o", "s.json"),
+         ("d.csv", "column 'Force (lbf)'", "unit must be N, kN or V"),
+         {"d.csv": "Displacement (mm);Force (lbf)\n1;2\n2;3\n"}),
+    Case("fit no unit", ("fit", "d.csv", "-o", "s.json"), ("d.csv", "column 'Displacement': no unit"),
+         {"d.csv": "Displacement,force_N\n1,2\n"}),
+    Case("fit text cell", ("fit", "d.csv", "-o", "s.json"),
+         ("d.csv", "line 4", "column 'force_N'", "expected a number, got 'n/a'"),
+         {"d.csv": "# rig 2\ndisplacement_mm,force_N\n1,2\n2,n/a\n"}),
+    Case("fit NaN cell", ("fit", "d.csv", "-o", "s.json"),
+         ("d.csv", "line 3", "column 'force_N'", "expected a finite number, got 'NaN'"),
+         {"d.csv": "displacement_mm,force_N\n1,2\n2,NaN\n"}),
+    Case("fit short row", ("fit", "d.csv", "-o", "s.json"),
+         ("d.csv", "line 3: missing value in column 'force_N'"),
+         {"d.csv": "displacement_mm,force_N\n1,2\n2\n"}),
+    Case("fit beyond float", ("fit", "d.csv", "-o", "s.json"),
+         ("d.csv", "line 3", "column 'force_kN'", "beyond the range"),
+         {"d.csv": "displacement_mm,force_kN\n1,2\n2,1e306\n"}),
+    Case("fit wrong unit", ("fit", "d.csv", "-o", "s.json"),
+         ("d.csv", "column 'force_kN'", "wrong unit?"), {"d.csv": "displacement_mm,force_kN\n1,2\n2,3e9\n"}),
+    Case("fit zero span", ("fit", "d.csv", "-o", "s.json"), ("d.csv", "zero displacement span"),
+         {"d.csv": "displacement_mm,force_N\n1,2\n1,3\n"}),
+    Case("fit too few points", ("fit", "d.csv", "-o", "s.json"), ("d.csv", "needs at least 5"),
+         {"d.csv": "displacement_mm,force_N\n1,2\n2,3\n3,5\n"}),
+    # fit: options and outputs
+    Case("fit degree", ("fit", "d.csv", "--degree", "40", "-o", "s.json"), ("--degree", "0..12"),
+         {"d.csv": GOOD_CSV}),
+    Case("fit segments", ("fit", "d.csv", "--segments", "0", "-o", "s.json"), ("--segments", "1..50"),
+         {"d.csv": GOOD_CSV}),
+    Case("fit output suffix", ("fit", "d.csv", "-o", "s.txt"), ("-o", ".json"), {"d.csv": GOOD_CSV}),
+    Case("fit output folder missing", ("fit", "d.csv", "-o", "out/s.json"), ("-o", "does not exist"),
+         {"d.csv": GOOD_CSV}),
+    Case("fit output is a folder", ("fit", "d.csv", "-o", "s.json"), ("s.json", "is a directory"),
+         {"d.csv": GOOD_CSV, "s.json/keep": "x"}),
+    Case("fit over its input", ("fit", "data.json", "-o", "./data.json"),
+         ("-o ./data.json: is the input DATA.csv (data.json)",), {"data.json": GOOD_CSV}),
+    Case("fit over its input by a symlink", ("fit", "d.json", "-o", "link.json"),
+         ("-o link.json: is the input DATA.csv",), {"d.json": GOOD_CSV}, links={"link.json": "d.json"}),
+    Case("fit plot over the output", ("fit", "d.csv", "-o", "s.json", "--plot", "s.json"),
+         ("--plot s.json: is also the output -o",), {"d.csv": GOOD_CSV}),
+    Case("fit rig missing", ("fit", "d.csv", "--rig", "rig.toml", "-o", "s.json"),
+         ("rig.toml: file not found",), {"d.csv": GOOD_CSV}),
+    Case("fit rig not TOML", ("fit", "d.csv", "--rig", "rig.toml", "-o", "s.json"),
+         ("rig.toml: not valid TOML",), {"d.csv": GOOD_CSV, "rig.toml": "[actuator\n"}),
+    Case("fit over the rig", ("fit", "d.csv", "--rig", "r.json", "-o", "r.json"),
+         ("-o r.json: is the input --rig (r.json)",), {"d.csv": GOOD_CSV, "r.json": "x"}),
+    Case("fit usage", ("fit", "d.csv"), ("required: -o/--output",), {"d.csv": GOOD_CSV}),
+    # example-data
+    Case("example-data onto a file", ("example-data", "-o", "f"), ("-o f", "not a directory"),
+         {"f": "mine"}),
+    Case("example-data into a user's folder", ("example-data", "-o", "data"),
+         ("-o data: holds files the toolkit did not write (notes.txt)", "--force"),
+         {"data/notes.txt": "mine"}),
+    # reproduce-paper
+    Case("reproduce-paper short", ("reproduce-paper", "-o", "r", "--duration-s", "0.1"),
+         ("--duration-s", "more than 0.2 s")),
+    Case("reproduce-paper nan", ("reproduce-paper", "-o", "r", "--duration-s", "nan"), ("--duration-s",)),
+    Case("reproduce-paper unbounded", ("reproduce-paper", "-o", "r", "--duration-s", "1e9"),
+         ("--duration-s", "at most 60 s")),
+    Case("reproduce-paper onto a file", ("reproduce-paper", "-o", "r"), ("not a directory",), {"r": "x"}),
+    Case("reproduce-paper into a user's folder", ("reproduce-paper", "-o", "r"),
+         ("-o r: holds files the toolkit did not write (a/b.png)",), {"r/a/b.png": b"\x89PNG"}),
+    # law
+    Case("law three gains", ("law", "--gains", "1,2,3"), ("--gains", "four positive numbers")),
+    Case("law text gain", ("law", "--gains", "1,2,x,4"), ("--gains", "comma-separated numbers")),
+    Case("law absurd gain", ("law", "--gains", "1e9,1,1,1"), ("--gains", "up to 1e+06 1/s")),
+    Case("law unknown case", ("law", "--specimen", "case9"), ("--specimen", "case1, case2, case3")),
+    Case("law specimen missing", ("law", "--specimen", "s.json"), ("s.json: file not found",)),
+    Case("law specimen NaN", ("law", "--specimen", "s.json"),
+         ("s.json: specimen.coefficients_N[1]: NaN is not a finite number",),
+         {"s.json": SPEC_JSON.replace("300000.0", "NaN")}),
+    Case("law specimen kind", ("law", "--specimen", "s.json"), ("s.json", "specimen.kind"),
+         {"s.json": SPEC_JSON.replace('"linear"', '"cubic"')}),
+    Case("law rig", ("law", "--rig", "r.toml"), ("r.toml", "missing section 'actuator'"),
+         {"r.toml": "name = 'x'\n"}),
+    # tune, simulate, export-c: the guard refuses before any work
+    Case("tune over its specimen", ("tune", "--specimen", "s.json", "-o", "s.json"),
+         ("-o s.json: is the input --specimen (s.json)",), {"s.json": SPEC_JSON}),
+    Case("tune over its specimen by ./", ("tune", "--specimen", "s.json", "-o", "./s.json"),
+         ("-o ./s.json: is the input --specimen",), {"s.json": SPEC_JSON}),
+    Case("tune over its specimen by a hard link", ("tune", "--specimen", "s.json", "-o", "h.json"),
+         ("-o h.json: is the input --specimen",), {"s.json": SPEC_JSON}, hard_links={"h.json": "s.json"}),
+    Case("tune over its profile", ("tune", "--specimen", "s.json", "--profile", "p.json", "-o", "p.json"),
+         ("-o p.json: is the input --profile",), {"s.json": SPEC_JSON, "p.json": "time_s,x\n"}),
+    Case("tune plot over its rig", ("tune", "--specimen", "s.json", "--rig", "r.png", "-o", "d.json",
+                                    "--plot", "r.png"),
+         ("--plot r.png: is the input --rig",), {"s.json": SPEC_JSON, "r.png": "x"}),
+    Case("simulate over its design", ("simulate", "d.json", "--metrics-json", "d.json"),
+         ("--metrics-json d.json: is the input DESIGN.json (d.json)",), {"d.json": "{}"}),
+    Case("simulate over its design by a symlink", ("simulate", "d.json", "--metrics-json", "m.json"),
+         ("--metrics-json m.json: is the input DESIGN.json",), {"d.json": "{}"}, links={"m.json": "d.json"}),
+    Case("simulate plot over its design", ("simulate", "d.png", "--plot", "d.png"),
+         ("--plot d.png: is the input DESIGN.json",), {"d.png": "{}"}),
+    Case("simulate design with NaN", ("simulate", "d.json"), ("d.json: gains.C2: NaN is not a finite",),
+         {"d.json": '{"schema": "backstep.design/1", "gains": {"C1": 1, "C2": NaN}}'}),
+    Case("export-c over its design", ("export-c", "d.json", "-o", "d.json"),
+         ("-o d.json: is the input DESIGN.json",), {"d.json": "{}"}),
+    Case("export-c into a folder with a user's Makefile", ("export-c", "d.json", "-o", "dsp"),
+         ("-o dsp: holds files the toolkit did not write (Makefile)", "--force"),
+         {"d.json": "{}", "dsp/Makefile": "all:\n\techo mine\n"}),
+    Case("export-c into the folder of its design", ("export-c", "dsp/d.json", "-o", "dsp", "--force"),
+         ("-o dsp: holds the input DESIGN.json (dsp/d.json)",), {"dsp/d.json": "{}"}),
+]
+
+
+def snapshot(root: Path) -> dict[str, str]:
+    """Every file and folder under ``root`` (hidden ones too) with its SHA-256."""
+    out = {}
+    for dirpath, dirs, files in os.walk(root):
+        for name in dirs:
+            out[os.path.relpath(os.path.join(dirpath, name), root) + "/"] = "dir"
+        for name in files:
+            p = Path(dirpath) / name
+            out[str(p.relative_to(root))] = (f"link->{os.readlink(p)}" if p.is_symlink()
+                                             else hashlib.sha256(p.read_bytes()).hexdigest())
+    return out
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_misuse_is_one_clean_line_and_touches_nothing(case, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    for name, content in case.files.items():
+        Path(name).parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(content, bytes):
+            Path(name).write_bytes(content)
+        else:
+            Path(name).write_text(content)
+    for link, target in case.links.items():
+        os.symlink(target, link)
+    for link, target in case.hard_links.items():
+        os.link(target, link)
+    before = snapshot(tmp_path)
+    try:
+        status = main(list(case.argv))
+    except SystemExit as exc:  # usage errors leave through argparse
+        status = exc.code  # type: ignore[assignment]
+    captured = capsys.readouterr()
+    lines = [ln for ln in captured.err.splitlines() if ln.strip()]
+    assert status == case.status, captured.err
+    assert len(lines) == 1, captured.err
+    assert "Traceback" not in captured.err and "Warning" not in captured.err
+    for needle in case.needles:
+        assert needle in lines[0], lines[0]
+    assert snapshot(tmp_path) == before  # no new file, no file changed
