@@ -6,7 +6,8 @@ and what was expected, exit status 2, and no output file created or half-written
 exits with status 1 and says so. Ctrl-C ends any command with "interrupted", exit
 status 130, and nothing written. Warnings raised while a command runs (numpy's
 RuntimeWarning about an overflow, say) are held back: shown after a command that
-succeeds, dropped after one that fails with its clean message (shown with --verbose).
+succeeds (one line each), dropped after one that fails with its clean message (shown
+with --verbose).
 """
 
 from __future__ import annotations
@@ -117,8 +118,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"backstep {args.command}: interrupted", file=sys.stderr)
             code = 130
     if not failed or getattr(args, "verbose", False):
-        for w in caught:
-            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+        for text in dict.fromkeys(f"{w.message} ({w.category.__name__})" for w in caught):
+            print(f"backstep {args.command}: warning: {text}", file=sys.stderr)
     return code
 
 

@@ -61,6 +61,8 @@ MODEL_KINDS: tuple[str, ...] = ("poly", "linear", "pwl", "spline")
 #: Beyond these the numbers are not a material test on a servo-hydraulic frame.
 MAX_ABS_DISPLACEMENT_m = 1.0
 MAX_ABS_FORCE_N = 1.0e7
+#: Below this the displacements are one position measured with noise, not a curve.
+MIN_SPAN_m = 1e-9
 #: Above this many distinct displacements the pwl breakpoints are searched on binned data.
 PWL_SEARCH_BINS = 2000
 
@@ -123,9 +125,11 @@ def load_specimen_csv(path: str | Path, rig: Rig) -> SpecimenData:
     if np.max(np.abs(f)) > MAX_ABS_FORCE_N:
         raise ValueError(f"{path}: column {f_col!r}: |force| up to {np.max(np.abs(f)):.3g} N,"
                          f" expected below {MAX_ABS_FORCE_N:g} N (wrong unit?)")
-    if np.ptp(x) <= 0:
-        raise ValueError(f"{path}: column {d_col!r}: zero displacement span, expected data over"
-                         f" a range of displacements")
+    span = float(np.ptp(x))
+    if span < MIN_SPAN_m:
+        what = "zero displacement span" if span == 0 else f"displacement span {span:.3g} m"
+        raise ValueError(f"{path}: column {d_col!r}: {what}, expected data over a range of"
+                         f" displacements (at least {MIN_SPAN_m:g} m)")
     return SpecimenData(x, f, str(path), table.assumptions)
 
 

@@ -67,6 +67,9 @@ CASES = [
          ("d.csv", "column 'force_kN'", "wrong unit?"), {"d.csv": "displacement_mm,force_kN\n1,2\n2,3e9\n"}),
     Case("fit zero span", ("fit", "d.csv", "-o", "s.json"), ("d.csv", "zero displacement span"),
          {"d.csv": "displacement_mm,force_N\n1,2\n1,3\n"}),
+    Case("fit sub-nanometre span", ("fit", "d.csv", "-o", "s.json"),
+         ("d.csv", "displacement span 2e-16 m", "at least 1e-09 m"),
+         {"d.csv": "displacement_mm,force_N\n1,2\n1.0000000000002,3\n"}),
     Case("fit too few points", ("fit", "d.csv", "-o", "s.json"), ("d.csv", "needs at least 5"),
          {"d.csv": "displacement_mm,force_N\n1,2\n2,3\n3,5\n"}),
     # fit: options and outputs
