@@ -9,6 +9,9 @@ import numpy as np
 
 from backstep.errors import CLIError
 
+#: Beyond this the Eq. 31 coefficients (products of four gains) lose all meaning.
+MAX_GAIN_PER_S = 1e6
+
 
 def _rig(spec: str) -> Any:
     from backstep.io import load_rig
@@ -28,6 +31,9 @@ def _parse_gains(text: str | None, names: tuple[str, ...]) -> np.ndarray | None:
     if g.size != n or not np.all(np.isfinite(g)) or np.any(g <= 0):
         raise CLIError(f"--gains: expected {n} positive numbers {','.join(names)} (1/s), got"
                        f" {text!r}")
+    if np.any(g > MAX_GAIN_PER_S):
+        raise CLIError(f"--gains: expected gains up to {MAX_GAIN_PER_S:g} 1/s (far beyond what a"
+                       f" sampled loop can use), got {text!r}")
     return g
 
 
@@ -97,7 +103,7 @@ def register(sub: Any) -> None:
     from backstep.commands._controller_args import add_controller_arguments
 
     p_law = sub.add_parser("law", help="derive and print the backstepping law for a rig")
-    p_law.add_argument("--rig", default="paper", help="'paper' or a RIG.toml (default: paper)")
+    p_law.add_argument("--rig", default="paper", help="'paper' or a RIG.toml")
     p_law.add_argument("--specimen", default="case1",
                        help="case1|case2|case3 (the paper's fits) or a SPECIMEN.json")
     p_law.add_argument("--gains", default=None,
