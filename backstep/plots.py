@@ -33,19 +33,13 @@ def _plt() -> Any:
 
 
 def save_figure(fig: Any, path: str | Path) -> None:
-    """Save atomically (temporary file, then rename) and close."""
-    import os
-    import tempfile
+    """Save atomically (temporary file, then rename, the umask's mode) and close."""
+    from backstep.io import atomic_path
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, bbox_inches="tight")
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, bbox_inches="tight")
     finally:
-        Path(tmp).unlink(missing_ok=True)
         _plt().close(fig)
 
 
@@ -124,8 +118,9 @@ def tracking_error_figure(results: Sequence[tuple[str, SimulationResult, float |
 
 
 def schedule_figure(results: Sequence[tuple[str, SimulationResult]], u_max_V: float,
-                    t_end_s: float = 0.06) -> Any:
-    """Start-up command and tracking error for schedule variants."""
+                    t_end_s: float = 0.06,
+                    title: str = "Start-up: commanded input (limit dashed)") -> Any:
+    """Start-up command and tracking error for schedule variants (``title`` on top)."""
     plt = _plt()
     fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
     for label, res in results:
@@ -135,7 +130,7 @@ def schedule_figure(results: Sequence[tuple[str, SimulationResult]], u_max_V: fl
         axes[2].plot(res.t[sel] * 1e3, res.schedule[0, sel], lw=0.9, label=label)
     for s in (-1, 1):
         axes[0].axhline(s * u_max_V, color="k", ls="--", lw=0.8)
-    axes[0].set(ylabel="commanded u [V]", title="Start-up: commanded input (limit dashed)")
+    axes[0].set(ylabel="commanded u [V]", title=title)
     axes[1].set(ylabel="error [V]", title="tracking error")
     axes[2].set(ylabel="rho_1 [-]", xlabel="time [ms]", title="reduction factor")
     axes[0].legend(fontsize=8)
@@ -170,9 +165,14 @@ def simulation_figure(res: SimulationResult, u_max_V: float, title: str) -> Any:
 
 def table_figure(rows: Sequence[dict[str, Any]], title: str) -> Any:
     """Bar chart of our steady-state peak error next to the paper's."""
+    import textwrap
+
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(8, 3.6))
-    labels = [r["case"] for r in rows]
+    fig, ax = plt.subplots(figsize=(max(8.0, 1.7 * len(rows)), 4.0))
+    # Wrapped to the width of a bar pair (about 20 characters at 8 pt), so that long
+    # labels such as the PI loop's gains do not run into their neighbours.
+    labels = ["\n".join(textwrap.wrap(str(r["case"]), width=20, break_long_words=False))
+              for r in rows]
     ours = [r["ours_validation_V"] for r in rows]
     paper = [r["paper_V"] if r["paper_V"] is not None else np.nan for r in rows]
     k = np.arange(len(rows))

@@ -21,10 +21,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     from backstep import plots
     from backstep.design import load_design
-    from backstep.io import write_atomic
+    from backstep.io import guard_outputs, write_atomic
     from backstep.simulation import SimulationOptions, simulate
-    from backstep.validation import validation_plant
+    from backstep.validation import ValidationSpecimen, validation_plant
 
+    guard_outputs({"--metrics-json": args.metrics_json, "--plot": args.plot}, {"DESIGN.json": args.design})
     metrics_out = check_output(args.metrics_json, "--metrics-json", (".json",))
     plot = check_output(args.plot, "--plot", (".png",))
     design = load_design(args.design)
@@ -34,8 +35,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     ctrl = design.controller
     if args.delay:
         ctrl = dataclasses.replace(ctrl, delay_samples=1)
-    validation = args.plant == "validation"
-    plant = validation_plant(design.rig) if validation else None
+    validation = args.plant != "model"
+    # The truth's static backbone is the design's own specimen model (the best estimate of
+    # the measured curve); the validation plant adds what no static fit has.
+    plant = validation_plant(design.rig, ValidationSpecimen(backbone=design.specimen),
+                             variant="two-chamber" if args.plant == "validation"
+                             else "load-pressure") if validation else None
     noisy = validation if args.noise is None else args.noise
     say = say_for(args)
     res = simulate(design.rig, ctrl, design.reference, plant=plant,
@@ -68,7 +73,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def register(sub: Any) -> None:
     p = sub.add_parser("simulate", help="simulate a design file")
     p.add_argument("design", metavar="DESIGN.json")
-    p.add_argument("--plant", choices=("model", "validation"), default="model")
+    p.add_argument("--plant", choices=("model", "validation", "load-pressure"), default="model",
+                   help="validation: the two-chamber plant (v2); load-pressure: the first one")
     p.add_argument("--duration-s", type=float, default=None)
     p.add_argument("--delay", action="store_true", help="one-sample computation delay")
     noise = p.add_mutually_exclusive_group()
