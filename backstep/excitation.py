@@ -70,10 +70,7 @@ MAX_DURATION_s = 60.0
 
 def load_pressure_plant(rig: Rig) -> PlantModel:
     """The load-pressure validation plant: the structure the identified model shares."""
-    try:
-        return validation_plant(rig, variant="load-pressure")  # type: ignore[call-arg]
-    except TypeError:  # before the two-chamber variant: the load-pressure plant is the only one
-        return validation_plant(rig)
+    return validation_plant(rig, variant="load-pressure")
 
 
 @dataclass(frozen=True)

@@ -79,7 +79,7 @@ def _random_states(rng, n):
 def test_physical_model_is_the_validation_plant_with_measured_force():
     # Oracle: the validation plant itself, its force output fed to the model as F.
     rig = off_preset_rig("B")
-    plant = validation_plant(rig)
+    plant = validation_plant(rig, variant="load-pressure")
     p = np.array([rig.value(n) for n in IDENTIFIED_NAMES])
     Vt = rig.actuator.total_volume_m3
     x = _random_states(np.random.default_rng(3), 40)
@@ -218,7 +218,7 @@ def test_a_good_log_has_no_issue(log_a, preset):
     ("saturated", "command_V", "limit"),
     ("clipped", "pressure_MPa", "clipped"),
     ("full_scale", "force_N", "full scale"),
-    ("constant", "spool", "constant"),
+    ("constant", "spool_1", "constant"),
 ])
 def test_every_log_defect_names_its_column(log_a, preset, case, column, words):
     t, u = log_a.time_s.copy(), log_a.command_V.copy()
@@ -346,9 +346,10 @@ def test_log_csv_round_trip_and_units(log_a, preset, tmp_path):
 
 
 @pytest.mark.parametrize(("text", "words"), [
-    ("time_s,command_V,pressure_MPa\n0,1,2\n", "'position' missing"),
+    ("time_s,command_V,pressure_MPa\n0,1,2\n", "expected one time_<s|ms>"),
     ("time_s,command_V,position_mm,pressure_MPa\n0,1,x,2\n", "line 2: column 'position_mm'"),
-    ("time_s,command_V,position_mm,pressure_psi\n0,1,1,2\n", "'pressure' missing"),
+    ("time_s,command_V,position_mm,pressure_psi\n0,1,1,2\n", "unit must be Pa, kPa, MPa or bar"),
+    ("time_s,command_V,position_mm,pressure_MPa,spool\n0,1,1,2,0\n", "'spool': no unit"),
     ("time_s,command_V,position_mm,pressure_MPa\n0,1,nan,2\n", "finite"),
 ])
 def test_bad_log_files_are_one_clear_error(tmp_path, preset, text, words):
@@ -363,7 +364,7 @@ def test_command_line_excite_simulate_identify(tmp_path, capsys, preset):
                                                         "rig.toml", "id.png"))
     assert main(["--quiet", "excite", "--duration-s", "0.5", "-o", str(exc), "--csv", str(csv)]) == 0
     assert csv.read_text().splitlines()[0] == "time_s,reference_m,dither_V"
-    assert main(["--quiet", "simulate", str(exc), "--plant", "validation", "--log", str(log)]) == 0
+    assert main(["--quiet", "simulate", str(exc), "--plant", "load-pressure", "--log", str(log)]) == 0
     assert read_log(log, preset).n_samples == 2500
     capsys.readouterr()
     assert main(["identify", str(log), "-o", str(out), "--plot", str(plot)]) == 0
@@ -398,7 +399,7 @@ def test_command_line_errors(tmp_path, capsys, log_a, preset):
     rig_in.write_text(rig_toml(preset))
     before = rig_in.read_bytes(), good.read_bytes()
     code = main(["--quiet", "identify", str(good), "--rig", str(rig_in), "-o", str(rig_in)])
-    _one_line_error(code, capsys.readouterr().err, "-o", "is also an input")
+    _one_line_error(code, capsys.readouterr().err, "-o", "refusing to write over an input")
     code = main(["--quiet", "identify", str(good), "-o", str(tmp_path / "x.json")])
     _one_line_error(code, capsys.readouterr().err, "-o", ".toml")
     assert (rig_in.read_bytes(), good.read_bytes()) == before
@@ -429,10 +430,10 @@ def test_ctrl_c_during_the_solve_is_an_interrupt(experiment, preset):
 def test_tune_takes_the_identified_rig(tmp_path, capsys, result_a, preset):
     rig_file = tmp_path / "rig_id.toml"
     rig_file.write_text(rig_toml(result_a.rig(preset)))
-    assert main(["--quiet", "example-data", "-o", str(tmp_path)]) == 0
+    assert main(["--quiet", "example-data", "-o", str(tmp_path / "data")]) == 0
     design = tmp_path / "design.json"
     code = main(["--quiet", "tune", "--rig", str(rig_file), "--specimen",
-                 str(tmp_path / "case1_volts.csv"), "--model", "poly", "--duration-s", "0.1",
+                 str(tmp_path / "data" / "case1_volts.csv"), "--model", "poly", "--duration-s", "0.1",
                  "-o", str(design)])
     assert code == 0, capsys.readouterr().err
     from backstep.design import load_design
@@ -446,7 +447,7 @@ def test_tune_takes_the_identified_rig(tmp_path, capsys, result_a, preset):
 def test_log_length_is_bounded(log_a, preset, tmp_path):
     path = tmp_path / "log.csv"
     write_log(path, log_a)
-    with pytest.raises(ValueError, match="at most 100 allowed"):
+    with pytest.raises(ValueError, match="expected at most 100"):
         read_log(path, preset, max_rows=100)
 
 

@@ -9,42 +9,24 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from backstep.commands._common import check_output, say_for
 
-__all__ = ["register", "cmd_excite", "simulate_if_experiment", "simulate_experiment",
-           "refuse_overwrite"]
-
-
-def refuse_overwrite(outputs: list[tuple[str, Path | None]], inputs: list[Path]) -> None:
-    """ValueError if an output path is one of the inputs or another output (never write over
-    an input)."""
-    seen: dict[Path, str] = {}
-    resolved_inputs = {p.resolve(): p for p in inputs}
-    for flag, out in outputs:
-        if out is None:
-            continue
-        r = out.resolve()
-        if r in resolved_inputs:
-            raise ValueError(f"{flag} {out}: is also an input; choose another output file name")
-        if r in seen:
-            raise ValueError(f"{flag} {out}: the same file as {seen[r]}")
-        seen[r] = flag
+__all__ = ["register", "cmd_excite", "simulate_if_experiment", "simulate_experiment"]
 
 
 def cmd_excite(args: argparse.Namespace) -> int:
     from backstep.excitation import ExcitationOptions, design_experiment
-    from backstep.io import load_rig, load_specimen, write_atomic
+    from backstep.io import guard_outputs, load_rig, load_specimen, write_atomic
 
+    guard_outputs({"-o": args.output, "--csv": args.csv},
+                  {"--rig": args.rig, "--specimen": args.specimen})
     out = check_output(args.output, "-o", (".json",))
     csv_out = check_output(args.csv, "--csv", (".csv",))
     assert out is not None
-    inputs = [Path(p) for p in (args.rig, args.specimen) if p and p != "paper"]
-    refuse_overwrite([("-o", out), ("--csv", csv_out)], inputs)
     rig = load_rig(args.rig)
     specimen = load_specimen(args.specimen, rig) if args.specimen else None
     try:
@@ -116,20 +98,20 @@ def simulate_experiment(args: argparse.Namespace) -> int:
                              f" ({args.design}); use --log")
     if args.delay:
         raise ValueError("--delay: not available for an experiment file")
+    from backstep.io import guard_outputs
+
+    guard_outputs({"--log": args.log}, {"EXC.json": args.design})
     log_out = check_output(args.log, "--log", (".csv",))
     assert log_out is not None
-    refuse_overwrite([("--log", log_out)], [Path(args.design)])
     exp = load_experiment(args.design)
     duration = exp.duration_s if args.duration_s is None else args.duration_s
     if not (np.isfinite(duration) and 0 < duration <= 60):
         raise ValueError(f"--duration-s: expected a duration in (0, 60] s, got {duration:g}")
-    validation = args.plant == "validation"
-    noisy = validation if args.noise is None else args.noise
+    noisy = args.plant != "model" if args.noise is None else args.noise
     say = say_for(args)
     if say:
         say(f"running {args.design} on the {args.plant} plant for {duration:g} s")
-    log = run_experiment(exp, plant="validation" if validation else "model", noise=noisy,
-                         duration_s=duration)
+    log = run_experiment(exp, plant=args.plant, noise=noisy, duration_s=duration)
     write_log(log_out, log)
     if not args.quiet:
         print(f"{args.design} on the {args.plant} plant, {duration:g} s"

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import tomllib
 from pathlib import Path
 from typing import Any
 
 from backstep.commands._common import check_output, say_for
-from backstep.commands.excite import refuse_overwrite
 
 __all__ = ["register", "cmd_identify"]
 
@@ -16,14 +16,15 @@ __all__ = ["register", "cmd_identify"]
 def cmd_identify(args: argparse.Namespace) -> int:
     from backstep.identification import IdentificationOptions, identify, read_log
     from backstep.identification.report import figure, report_lines, rig_toml
-    from backstep.io import load_rig, write_atomic
+    from backstep.io import guard_outputs, load_rig, write_atomic
+    from backstep.rig import Rig
 
+    guard_outputs({"-o": args.output, "--plot": args.plot, "--report": args.report},
+                  {"LOG.csv": args.log, "--rig": args.rig})
     out = check_output(args.output, "-o", (".toml",))
     plot = check_output(args.plot, "--plot", (".png",))
     report = check_output(args.report, "--report", (".json",))
     assert out is not None
-    inputs = [Path(args.log)] + ([Path(args.rig)] if args.rig != "paper" else [])
-    refuse_overwrite([("-o", out), ("--plot", plot), ("--report", report)], inputs)
     if args.max_iter < 1:
         raise ValueError(f"--max-iter: expected a positive count, got {args.max_iter}")
     rig = load_rig(args.rig)
@@ -32,10 +33,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
     result = identify(log, rig, options, progress=say_for(args))
     identified = result.rig(rig)
     text = rig_toml(identified)
-    load_check = __import__("tomllib").loads(text)
-    from backstep.rig import Rig
-
-    Rig.from_dict(load_check)  # what load_rig will read back
+    Rig.from_dict(tomllib.loads(text))  # what load_rig will read back
     if plot is not None:
         from backstep import plots
 

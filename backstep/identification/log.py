@@ -1,11 +1,13 @@
 """The experiment log ``identify`` reads, and its checks.
 
-A log is a CSV with units in the column names, as the specimen CSVs: ``time_s``,
-``command_V`` (the command sent to the servo amplifier, dither included), ``position_m`` /
-``_mm`` / ``_V``, ``pressure_Pa`` / ``_kPa`` / ``_MPa`` / ``_bar`` (the load pressure
-P_L = P_A - P_B), and optionally ``spool`` (dimensionless, +-1 at full opening) or
-``spool_V`` (LVDT, 10 V at full opening) and ``force_N`` / ``_kN`` / ``_V`` (load cell).
-Volts are converted with the rig's calibrations. Other columns are ignored.
+A log is a CSV with units in the column names, as the specimen CSVs (read by
+:func:`backstep.tables.read_table`, so in any of the lab dialects it accepts): ``time_s``
+(or ``_ms``), ``command_V`` (the command sent to the servo amplifier, dither included),
+``position_m`` / ``_mm`` / ``_um`` / ``_V``, ``pressure_Pa`` / ``_kPa`` / ``_MPa`` / ``_bar``
+(the load pressure P_L = P_A - P_B), and optionally ``spool_1`` (dimensionless, +-1 at full
+opening; also ``spool_-`` or ``spool_%``) or ``spool_V`` (LVDT, 10 V at full opening) and
+``force_N`` / ``_kN`` / ``_V`` (load cell). Volts are converted with the rig's calibrations.
+Other columns are ignored.
 
 :func:`check_log` finds what makes a log unusable (``defect``: sampling, gaps, a saturated
 command, clipped sensors) and what it lacks for some parameters (``excitation``: power
@@ -36,8 +38,8 @@ from typing import Any, Literal
 import numpy as np
 import scipy.signal
 
-from backstep.identification._tables import ColumnSpec, read_table  # stand-in: backstep.tables
 from backstep.rig import Rig
+from backstep.tables import ColumnSpec, read_table
 from backstep.validation import measurement_quantisation
 
 __all__ = ["ExperimentLog", "LogIssue", "LogCheck", "LogDefect", "log_columns", "read_log",
@@ -47,7 +49,7 @@ __all__ = ["ExperimentLog", "LogIssue", "LogCheck", "LogDefect", "log_columns", 
 #: identification fits at most ``IdentificationOptions.max_fit_s`` of it).
 MAX_LOG_ROWS = 600_000
 #: Header written by :func:`write_log` (and read back by :func:`read_log`).
-LOG_HEADER = ("time_s", "command_V", "position_mm", "pressure_MPa", "spool", "force_N")
+LOG_HEADER = ("time_s", "command_V", "position_mm", "pressure_MPa", "spool_1", "force_N")
 #: Below this the valve (~250 Hz) and the oil column are not resolved.
 MIN_SAMPLE_RATE_Hz = 2000.0
 MIN_DURATION_s = 0.25
@@ -67,12 +69,12 @@ def log_columns(rig: Rig) -> tuple[ColumnSpec, ...]:
     s = rig.sensors
     return (
         ColumnSpec("time", {"s": 1.0, "ms": 1e-3}),
-        ColumnSpec("command", {"V": 1.0}, aliases=("u",)),
+        ColumnSpec("command", {"mV": 1e-3}, 1.0, aliases=("u",)),
         ColumnSpec("position", {"m": 1.0, "mm": 1e-3, "um": 1e-6}, 1.0 / s.displacement_V_per_m,
                    aliases=("displacement",)),
         ColumnSpec("pressure", {"Pa": 1.0, "kPa": 1e3, "MPa": 1e6, "bar": 1e5},
                    aliases=("load_pressure",)),
-        ColumnSpec("spool", {"": 1.0}, 0.1, required=False),
+        ColumnSpec("spool", {"1": 1.0, "-": 1.0, "%": 0.01}, 0.1, required=False),
         ColumnSpec("force", {"N": 1.0, "kN": 1e3}, 1.0 / s.force_V_per_N, required=False),
     )
 
@@ -158,7 +160,7 @@ class ExperimentLog:
         cols = [("time_s", self.time_s), ("command_V", self.command_V),
                 ("position_mm", self.position_m * 1e3), ("pressure_MPa", self.pressure_Pa * 1e-6)]
         if self.spool is not None:
-            cols.append(("spool", self.spool))
+            cols.append(("spool_1", self.spool))
         if self.force_N is not None:
             cols.append(("force_N", self.force_N))
         buf = io.StringIO()
