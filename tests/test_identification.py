@@ -35,6 +35,8 @@ from backstep.identification.model import (
     hydraulic_model,
     interval_functions,
     physical_model,
+    rig_parameters,
+    spec_of,
 )
 from backstep.identification.report import report_lines, rig_toml
 from backstep.identification.truths import off_preset_rig, truth_values
@@ -80,7 +82,7 @@ def test_physical_model_is_the_validation_plant_with_measured_force():
     # Oracle: the validation plant itself, its force output fed to the model as F.
     rig = off_preset_rig("B")
     plant = validation_plant(rig, variant="load-pressure")
-    p = np.array([rig.value(n) for n in IDENTIFIED_NAMES])
+    p = np.array([v or 0.0 for v in rig_parameters(rig).values()])  # no bias, no asymmetry
     Vt = rig.actuator.total_volume_m3
     x = _random_states(np.random.default_rng(3), 40)
     for k in range(x.shape[1]):
@@ -97,7 +99,7 @@ def test_physical_model_is_the_validation_plant_with_measured_force():
 def test_design_model_is_eq5_with_tau_from_the_valve():
     rig = paper_rig()
     spec = paper_case(1, rig)
-    p = np.array([rig.value(n) for n in IDENTIFIED_NAMES])
+    p = np.array([v or 0.0 for v in rig_parameters(rig).values()])
     x = _random_states(np.random.default_rng(4), 10)[:4]
     for k in range(x.shape[1]):
         force = float(spec.evaluate(np.array([x[0, k]]))[0][0])
@@ -113,7 +115,7 @@ def test_interval_derivatives_against_finite_differences():
     nz = blocks.n_z
     z = np.r_[0.05 * rng.standard_normal(len(PARAMETERS)), rng.standard_normal(5)]
     rig = paper_rig()
-    p_ref = np.array([rig.value(n) for n in IDENTIFIED_NAMES])
+    p_ref = np.array([v or spec_of(n).scale_si for n, v in rig_parameters(rig).items()])
     args = [rng.uniform(-2, 2, 10), rng.uniform(100, 400, 11), rng.standard_normal(30),
             np.array([1 / 2e-6, 1 / 2e4, 1 / 2e-3]), p_ref, np.array([1e-3, 0.05, 1e6, 0.05, 50.0]),
             rig.actuator.total_volume_m3]
@@ -139,6 +141,9 @@ def _check_recovery(result, truth, start, tol):
     assert 0.9 < result.cost_per_residual < 1.1  # residuals at the sensor noise
     for p in result.parameters:
         assert p.status == "identified", (p.name, p.reason)
+        if spec_of(p.name).scaling == "offset":  # null bias, asymmetry: none in this plant
+            assert abs(p.value) < 3.5 * p.standard_error and p.relative_error < 0.1, p.name
+            continue
         err = p.value / expected[p.name] - 1
         if p.name in SMALL_EFFECT:
             assert p.relative_error < 0.1
@@ -187,7 +192,9 @@ def test_identified_rig_file_round_trips(result_a, preset, tmp_path):
     back = load_rig(path)
     assert back == rig
     assert back.standard_errors == pytest.approx(rig.standard_errors)
-    assert set(back.standard_errors) >= set(IDENTIFIED_NAMES) | {"valve_time_constant_s"}
+    in_rig = {n for n in IDENTIFIED_NAMES if spec_of(n).in_rig}
+    assert set(back.standard_errors) == in_rig | {"valve_time_constant_s"}
+    assert "no field of the rig file" in back.notes["spool_null_bias"]
     zeta, fn = back.valve.true_damping_ratio, back.valve.true_natural_frequency_Hz
     assert back.valve.time_constant_s == pytest.approx(2 * zeta / (2 * math.pi * fn))
     assert back.actuator.total_volume_m3 == preset.actuator.total_volume_m3

@@ -39,9 +39,11 @@ import scipy.signal
 
 from backstep.identification.log import ExperimentLog
 from backstep.identification.model import (
+    IDENTIFIED_NAMES,
     ORIFICE_LINEAR_FRACTION,
     SPOOL_SIGN_WIDTH,
     FRICTION_VELOCITY_m_per_s,
+    rig_value,
 )
 from backstep.rig import Rig
 
@@ -138,11 +140,8 @@ def equation_error(log: ExperimentLog, rig: Rig, *, spool: bool = True, force: b
         raise ValueError(f"log of {log.n_samples} samples: too short for the equation-error estimate")
     trim = slice(k_trim, log.n_samples - k_trim)
     start: dict[str, float] = {}
-    for name in ("mass_kg", "damping_N_s_per_m", "area_m2", "bulk_modulus_Pa",
-                 "flow_gain_m3_per_s", "valve_gain_per_V", "valve_natural_frequency_Hz",
-                 "valve_damping_ratio", "supply_pressure_Pa", "leakage_m3_per_s_Pa",
-                 "coulomb_friction_N"):
-        value = rig.value(name)
+    for name in IDENTIFIED_NAMES:  # offsets (null bias, asymmetry) start at zero
+        value = rig_value(rig, name)
         start[name] = 0.0 if value is None else value
     notes: dict[str, str] = {}
     from_data: list[str] = []

@@ -61,6 +61,8 @@ from backstep.identification.model import (
     model_by_name,
     parameter_start,
     physical_model,
+    rig_value,
+    spec_of,
     step_function,
 )
 from backstep.identification.shooting import (
@@ -71,7 +73,7 @@ from backstep.identification.shooting import (
     solve,
     start_cost,
 )
-from backstep.rig import RIG_PARAMETERS, Rig
+from backstep.rig import Rig
 from backstep.validation import measurement_quantisation, sensor_noise_sigma
 
 __all__ = ["IdentificationOptions", "ParameterEstimate", "SignalFit", "HeldOut",
@@ -154,13 +156,17 @@ class ParameterEstimate:
 
     @property
     def unit(self) -> str:
-        return RIG_PARAMETERS[self.name][2]
+        return spec_of(self.name).unit
 
     @property
     def relative_error(self) -> float | None:
-        if self.standard_error is None or not self.value:
+        """Standard error over the value (over the scale for an offset: null bias, asymmetry)."""
+        spec = spec_of(self.name)
+        if self.standard_error is None or self.value is None:
             return None
-        return self.standard_error / abs(self.value)
+        if spec.scaling == "offset":
+            return self.standard_error / spec.scale_si
+        return self.standard_error / abs(self.value) if self.value else None
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "unit": self.unit, "value": self.value,
@@ -262,13 +268,17 @@ class IdentificationResult:
         errors: dict[str, float] = {}
         notes = dict(base.notes)
         for p in self.parameters:
+            in_rig = spec_of(p.name).in_rig
             if p.status == "identified" and p.value is not None:
-                changes[p.name] = p.value
-                if p.standard_error is not None:
-                    errors[p.name] = p.standard_error
+                if in_rig:
+                    changes[p.name] = p.value
+                    if p.standard_error is not None:
+                        errors[p.name] = p.standard_error
                 notes[p.name] = (f"identified from {self.source or 'a log'}: {p.value:.6g}"
                                  f" +- {p.standard_error or 0:.3g} {p.unit} (1 sigma),"
-                                 f" multiple shooting from {p.start:.6g}")
+                                 f" multiple shooting from {p.start:.6g}"
+                                 + ("" if in_rig else f"; {spec_of(p.name).meaning}; no field"
+                                                      f" of the rig file holds it"))
             else:
                 notes[p.name] = f"{p.status}: {p.reason}"
         zeta = self.estimate("valve_damping_ratio")
@@ -487,10 +497,10 @@ def identify(log: ExperimentLog, rig: Rig, options: IdentificationOptions | None
     notes: dict[str, str] = {}
     implausible = []
     for name in start.from_data:
-        rig_value = rig.value(name)
-        if rig_value and not (1 / PLAUSIBLE_FACTOR <= values[name] / rig_value <= PLAUSIBLE_FACTOR):
+        given = rig_value(rig, name)
+        if given and not (1 / PLAUSIBLE_FACTOR <= values[name] / given <= PLAUSIBLE_FACTOR):
             implausible.append(name)
-            values[name] = rig_value
+            values[name] = given
     if implausible:
         notes["start"] = (f"equation error gave {', '.join(implausible)} beyond a factor"
                           f" {PLAUSIBLE_FACTOR:g} of the rig's; the rig's values start the fit")
@@ -508,9 +518,9 @@ def identify(log: ExperimentLog, rig: Rig, options: IdentificationOptions | None
                                                 " the product K K' is identifiable; K' is"
                                                 " identified for this K")
     for name in reasons:
-        rig_value = rig.value(name)
-        values[name] = rig_value if rig_value is not None else values[name]
-    typical = {n: rig.value(n) for n in IDENTIFIED_NAMES}
+        given = rig_value(rig, name)
+        values[name] = given if given is not None else values[name]
+    typical = {n: rig_value(rig, n) for n in IDENTIFIED_NAMES}
     rig_values = {n: (v if v is not None else values[n]) for n, v in typical.items()}
     sigma, noise_notes = noise_levels(rig, log)
     Vt = rig.actuator.total_volume_m3
@@ -544,20 +554,22 @@ def identify(log: ExperimentLog, rig: Rig, options: IdentificationOptions | None
     estimates = []
     for i, spec in enumerate(PARAMETERS):
         name = spec.name
-        rig_value = rig.value(name)
+        given = rig_value(rig, name)
         se = float(math.sqrt(max(fit.covariance[i, i], 0.0)))
         if name in reasons:
             status, why = reasons[name]
-            estimates.append(ParameterEstimate(name, rig_value, None, values[name], rig_value,
-                                               status, why))
+            estimates.append(ParameterEstimate(name, given, None, values[name], given, status,
+                                               why))
         elif rel[i] > options.max_relative_error:
+            of = "of the value" if spec.scaling != "offset" else f"of its scale {spec.scale_si:g}"
+            kept = "the input rig's value is kept" if spec.in_rig else "left out"
             estimates.append(ParameterEstimate(
-                name, rig_value, None, values[name], rig_value, "not identified",
-                f"standard error +-{100 * rel[i]:.3g} % of the value from this log (limit"
-                f" {100 * options.max_relative_error:g} %); the input rig's value is kept"))
+                name, given, None, values[name], given, "not identified",
+                f"standard error +-{100 * rel[i]:.3g} % {of} from this log (limit"
+                f" {100 * options.max_relative_error:g} %); {kept}"))
         else:
             estimates.append(ParameterEstimate(name, float(fit.parameters[i]), se, values[name],
-                                               rig_value, "identified"))
+                                               given, "identified"))
     outputs = _outputs(fit_log, model)[:, :fit.predicted.shape[1]]
     residuals = tuple(_signal_fit(s, outputs[j], fit.predicted[j], sigma[_SIGNALS.index(s)])
                       for j, s in enumerate(model.output_names)

@@ -7,11 +7,15 @@
   linear between samples)::
 
       M x2'   = A P_L - b x2 - F - F_c tanh(x2 / 1e-3)
-      P_L'    = 4 beta_e / V_t (K' x_v sqrt((P_s - sgn(x_v) P_L)/P_s) - A x2 - C_L P_L)
-      x_v''   = w_n^2 (K u - x_v) - 2 zeta w_n x_v'
+      P_L'    = 4 beta_e / V_t (K'(1 + a/2 sgn z) z sqrt((P_s - sgn(z) P_L)/P_s) - A x2 - C_L P_L)
+      x_v''   = w_n^2 (K u - x_v) - 2 zeta w_n x_v'          z = x_v + x_0
 
   with the validation plant's smoothing (sgn as tanh over 0.5 % of the stroke, the root
-  linear within 1 % of P_s). Measured: x1, P_L, x_v.
+  linear within 1 % of P_s). Measured: x1, P_L, x_v. The null bias x_0 and the flow-gain
+  asymmetry a are zero in the load-pressure plant and are part of every real servovalve
+  (and of the two-chamber validation plant): without them a log of that plant could not
+  be fitted at all (IPOPT failed after 122 iterations; with them the fit reaches the
+  sensor noise). They have no field in a rig file.
 * ``hydraulic``: the same pressure and valve equations with the velocity as an input (the
   derivative of the filtered position): what is left without a load cell. Measured: P_L, x_v.
 
@@ -40,9 +44,10 @@ from backstep.rig import RIG_PARAMETERS, Rig
 
 __all__ = ["ParameterSpec", "PARAMETERS", "IDENTIFIED_NAMES", "IdentificationModel",
            "physical_model", "hydraulic_model", "design_model", "model_by_name",
-           "interval_functions", "step_function", "decode_parameters", "parameter_start"]
+           "interval_functions", "step_function", "decode_parameters", "parameter_start",
+           "parameter_bounds", "spec_of", "rig_value", "rig_parameters"]
 
-Scaling = Literal["log", "linear"]
+Scaling = Literal["log", "linear", "offset"]
 ModelName = Literal["physical", "hydraulic", "design"]
 
 #: tanh widths and the orifice's linear zone: the validation plant's (same structure).
@@ -53,22 +58,30 @@ ORIFICE_LINEAR_FRACTION = 0.01
 
 @dataclass(frozen=True)
 class ParameterSpec:
-    """An identified parameter: its :data:`backstep.rig.RIG_PARAMETERS` name and its scaling
-    in the NLP. ``log``: p = p_ref exp(theta), theta in [ln 0.2, ln 5] (a factor 5 either
-    side of the start); ``linear``: p = p_ref theta, theta in [0, 20], for values that may be
-    zero; ``floor_si`` is the smallest p_ref (a typical magnitude when the start is ~0)."""
+    """An identified parameter and its scaling in the NLP.
+
+    ``log``: p = p_ref exp(theta), theta in [ln 0.2, ln 5] (a factor 5 either side of the
+    start); ``linear``: p = p_ref theta, theta in [0, 20], for values that may be zero, with
+    p_ref at least ``scale_si`` (a typical magnitude when the start is ~0); ``offset``:
+    p = scale_si theta, theta in [-20, 20], for values either side of zero (their errors are
+    judged against ``scale_si``). Names of :data:`backstep.rig.RIG_PARAMETERS` take their
+    unit and meaning from it; the others (``in_rig`` False) have no field in a rig file.
+    """
 
     name: str
     scaling: Scaling
-    floor_si: float
+    scale_si: float
+    unit: str = ""
+    meaning: str = ""
+
+    def __post_init__(self) -> None:
+        if self.name in RIG_PARAMETERS and not self.unit:
+            object.__setattr__(self, "unit", RIG_PARAMETERS[self.name][2])
+            object.__setattr__(self, "meaning", RIG_PARAMETERS[self.name][3])
 
     @property
-    def unit(self) -> str:
-        return RIG_PARAMETERS[self.name][2]
-
-    @property
-    def meaning(self) -> str:
-        return RIG_PARAMETERS[self.name][3]
+    def in_rig(self) -> bool:
+        return self.name in RIG_PARAMETERS
 
 
 PARAMETERS: tuple[ParameterSpec, ...] = (
@@ -83,11 +96,29 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("supply_pressure_Pa", "log", 1e4),
     ParameterSpec("leakage_m3_per_s_Pa", "linear", 1e-13),
     ParameterSpec("coulomb_friction_N", "linear", 1.0),
+    ParameterSpec("spool_null_bias", "offset", 1e-3, "1",
+                  "null bias: the opening the metering edges see at a zero spool reading"),
+    ParameterSpec("flow_gain_asymmetry", "offset", 1e-2, "1",
+                  "flow-gain asymmetry a: extending edges pass K'(1 + a/2), retracting K'(1 - a/2)"),
 )
 IDENTIFIED_NAMES: tuple[str, ...] = tuple(p.name for p in PARAMETERS)
 N_PARAMETERS = len(PARAMETERS)
 LOG_BOUNDS = (math.log(0.2), math.log(5.0))
 LINEAR_BOUNDS = (0.0, 20.0)
+OFFSET_BOUNDS = (-20.0, 20.0)
+
+
+def spec_of(name: str) -> ParameterSpec:
+    """The :class:`ParameterSpec` of an identified parameter."""
+    for s in PARAMETERS:
+        if s.name == name:
+            return s
+    raise ValueError(f"no identified parameter {name!r}; known: {', '.join(IDENTIFIED_NAMES)}")
+
+
+def rig_value(rig: Rig, name: str) -> float | None:
+    """The rig's value of an identified parameter (None where the rig has no such field)."""
+    return rig.value(name) if name in RIG_PARAMETERS else None
 
 
 def _unpack(p: ca.SX) -> dict[str, ca.SX]:
@@ -96,12 +127,16 @@ def _unpack(p: ca.SX) -> dict[str, ca.SX]:
 
 def _hydraulics(PL: ca.SX, xv: ca.SX, vv: ca.SX, x2: ca.SX, u: ca.SX, q: dict[str, ca.SX],
                 Vt: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """(P_L', x_v'') of the validation plant's pressure and valve equations."""
+    """(P_L', x_v'') of the validation plant's pressure and valve equations, with a null
+    bias and a flow-gain asymmetry (zero in the load-pressure plant; a real valve has both)."""
     Ps = q["supply_pressure_Pa"]
     wn = 2 * math.pi * q["valve_natural_frequency_Hz"]
-    dp = Ps - ca.tanh(xv / SPOOL_SIGN_WIDTH) * PL
+    z = xv + q["spool_null_bias"]  # the opening the metering edges see
+    sign = ca.tanh(z / SPOOL_SIGN_WIDTH)
+    dp = Ps - sign * PL
     dp_abs = ca.sqrt(dp**2 + (ORIFICE_LINEAR_FRACTION * Ps) ** 2)
-    flow = q["flow_gain_m3_per_s"] * xv * dp / ca.sqrt(dp_abs * Ps)
+    gain = q["flow_gain_m3_per_s"] * (1 + 0.5 * q["flow_gain_asymmetry"] * sign)
+    flow = gain * z * dp / ca.sqrt(dp_abs * Ps)
     PLdot = 4 * q["bulk_modulus_Pa"] / Vt * (flow - q["area_m2"] * x2
                                               - q["leakage_m3_per_s_Pa"] * PL)
     vvdot = wn**2 * (q["valve_gain_per_V"] * u - xv) - 2 * q["valve_damping_ratio"] * wn * vv
@@ -194,7 +229,8 @@ def design_model() -> IdentificationModel:
     rhs = ca.Function("design_model", [x, u, F, p, Vt], [xdot], ["x", "u", "w", "p", "Vt"],
                       ["xdot"])
     uses = tuple(n for n in IDENTIFIED_NAMES if n not in (
-        "supply_pressure_Pa", "leakage_m3_per_s_Pa", "coulomb_friction_N"))
+        "supply_pressure_Pa", "leakage_m3_per_s_Pa", "coulomb_friction_N", "spool_null_bias",
+        "flow_gain_asymmetry"))
     return IdentificationModel("design", rhs, ("position", "velocity", "pressure", "spool"),
                                ("m", "m/s", "Pa", "1"), (0, 2, 3),
                                ("position", "pressure", "spool"), "force", uses)
@@ -217,11 +253,20 @@ def decode_parameters(theta: ca.SX | np.ndarray, p_ref: ca.SX | np.ndarray) -> c
     return np.array(parts, dtype=float) if numeric else ca.vertcat(*parts)
 
 
+def parameter_bounds() -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) bounds of theta (see ParameterSpec)."""
+    bounds = {"log": LOG_BOUNDS, "linear": LINEAR_BOUNDS, "offset": OFFSET_BOUNDS}
+    lb = np.array([bounds[s.scaling][0] for s in PARAMETERS])
+    ub = np.array([bounds[s.scaling][1] for s in PARAMETERS])
+    return lb, ub
+
+
 def parameter_start(values: dict[str, float], typical: dict[str, float | None] | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
     """(p_ref, theta0) for start values in SI: log parameters start at theta = 0, linear
-    ones at start / p_ref with p_ref = max(start, typical value, floor): the bound
-    theta <= 20 then allows 20 times the larger of the start and e.g. the rig's value."""
+    ones at start / p_ref with p_ref = max(start, typical value, scale) (the bound
+    theta <= 20 then allows 20 times the larger of the start and e.g. the rig's value),
+    offsets at start / scale."""
     typical = typical or {}
     p_ref = np.empty(N_PARAMETERS)
     theta0 = np.empty(N_PARAMETERS)
@@ -231,9 +276,12 @@ def parameter_start(values: dict[str, float], typical: dict[str, float | None] |
             if not v > 0:
                 raise ValueError(f"start value of {s.name} must be positive, got {v:g}")
             p_ref[i], theta0[i] = v, 0.0
-        else:
-            p_ref[i] = max(abs(v), abs(typical.get(s.name) or 0.0), s.floor_si)
+        elif s.scaling == "linear":
+            p_ref[i] = max(abs(v), abs(typical.get(s.name) or 0.0), s.scale_si)
             theta0[i] = max(v, 0.0) / p_ref[i]
+        else:
+            p_ref[i] = s.scale_si
+            theta0[i] = v / s.scale_si
     return p_ref, theta0
 
 
@@ -337,5 +385,5 @@ def _interval_functions(name: ModelName, m: int, h: float) -> IntervalFunctions:
 
 
 def rig_parameters(rig: Rig) -> dict[str, float | None]:
-    """The identified parameters as the rig gives them (None where unknown)."""
-    return {name: rig.value(name) for name in IDENTIFIED_NAMES}
+    """The identified parameters as the rig gives them (None where unknown or no field)."""
+    return {name: rig_value(rig, name) for name in IDENTIFIED_NAMES}

@@ -28,6 +28,7 @@ _DISPLAY = {  # unit shown, factor from SI
     "valve_gain_per_V": ("1/V", 1.0), "valve_natural_frequency_Hz": ("Hz", 1.0),
     "valve_damping_ratio": ("1", 1.0), "supply_pressure_Pa": ("MPa", 1e-6),
     "leakage_m3_per_s_Pa": ("m^3/(s Pa)", 1.0), "coulomb_friction_N": ("N", 1.0),
+    "spool_null_bias": ("% opening", 100.0), "flow_gain_asymmetry": ("%", 100.0),
 }
 _SIGNAL_DISPLAY = {"position": ("mm", 1e3), "pressure": ("MPa", 1e-6), "spool": ("1", 1.0)}
 

@@ -26,8 +26,8 @@ Examples
 --------
 >>> from backstep.identification.model import physical_model
 >>> prob = shooting_problem(physical_model(), 10, 2e-4, 50)
->>> prob.n_w, prob.solver.name()                  # 11 parameters + 5 states x 50 intervals
-(261, 'identify_physical_50')
+>>> prob.n_w, prob.solver.name()                  # 13 parameters + 5 states x 50 intervals
+(263, 'identify_physical_50')
 >>> shooting_problem(physical_model(), 10, 2e-4, 50) is prob   # built once per structure
 True
 """
@@ -51,8 +51,6 @@ import scipy.sparse.linalg
 
 from backstep.errors import SolverFailed
 from backstep.identification.model import (
-    LINEAR_BOUNDS,
-    LOG_BOUNDS,
     N_PARAMETERS,
     PARAMETERS,
     IdentificationModel,
@@ -60,6 +58,7 @@ from backstep.identification.model import (
     decode_parameters,
     interval_functions,
     model_by_name,
+    parameter_bounds,
 )
 
 __all__ = ["ShootingProblem", "ShootingData", "ShootingFit", "shooting_problem", "solve",
@@ -310,8 +309,7 @@ def solve(problem: ShootingProblem, data: ShootingData, theta0: np.ndarray, x0: 
     """
     nth = N_PARAMETERS
     model = problem.model
-    lb = np.array([LOG_BOUNDS[0] if s.scaling == "log" else LINEAR_BOUNDS[0] for s in PARAMETERS])
-    ub = np.array([LOG_BOUNDS[1] if s.scaling == "log" else LINEAR_BOUNDS[1] for s in PARAMETERS])
+    lb, ub = parameter_bounds()
     theta0 = np.clip(theta0, lb, ub)
     lb = np.where(fixed, theta0, lb)
     ub = np.where(fixed, theta0, ub)
@@ -340,15 +338,15 @@ def solve(problem: ShootingProblem, data: ShootingData, theta0: np.ndarray, x0: 
     w_opt = np.asarray(sol["x"]).ravel()
     theta = w_opt[:nth]
     free = ~np.asarray(fixed, bool)
-    log_scaled = np.array([s.scaling == "log" for s in PARAMETERS])
+    log_scaled = np.array([s.scaling in ("log", "offset") for s in PARAMETERS])
     margin = 1e-4
     at_low = free & (theta <= lb + margin)
     at_high = free & (theta >= ub - margin)
     if np.any(log_scaled & (at_low | at_high)):
         names = [PARAMETERS[i].name for i in np.nonzero(log_scaled & (at_low | at_high))[0]]
         raise SolverFailed(f"multiple shooting ended on the bound of {', '.join(names)} (a factor"
-                           f" 5 from the start): the log does not determine it or the start is"
-                           f" wrong; IPOPT said {status}")
+                           f" 5 from the start, or 20 times an offset's scale): the log does not"
+                           f" determine it or the start is wrong; IPOPT said {status}")
     at_bound = tuple(PARAMETERS[i].name for i in np.nonzero(at_low | at_high)[0])
     p = decode_parameters(theta, data.p_ref)
     yhat = np.asarray(problem.predict(w_opt, pv))
@@ -361,7 +359,7 @@ def solve(problem: ShootingProblem, data: ShootingData, theta0: np.ndarray, x0: 
     dof = max(n_res - int(estimable.sum()) - model.n_states, 1)
     s2 = 2 * cost / dof
     cov = _covariance(problem, w_opt, pv, estimable) * s2
-    # Back to SI: dp = p dtheta (log) or p_ref dtheta (linear).
+    # Back to SI: dp = p dtheta (log) or p_ref dtheta (linear, offset).
     jac = np.array([p[i] if s.scaling == "log" else data.p_ref[i] for i, s in enumerate(PARAMETERS)])
     cov_si = cov * np.outer(jac, jac)
     states = w_opt[nth:].reshape(model.n_states, N, order="F") * data.x_scale[:, None]
@@ -406,8 +404,11 @@ def _covariance(problem: ShootingProblem, w: np.ndarray, pv: np.ndarray, free: n
 
 
 def relative_errors(fit: ShootingFit) -> np.ndarray:
-    """1-sigma standard errors relative to the values (inf where a value is 0)."""
+    """1-sigma standard errors relative to the values (inf where a value is 0); offsets
+    (null bias, asymmetry) relative to their scale instead (0.1 % and 1 %)."""
     se = np.sqrt(np.clip(np.diag(fit.covariance), 0, None))
+    scale = np.array([s.scale_si if s.scaling == "offset" else math.nan for s in PARAMETERS])
     with np.errstate(divide="ignore", invalid="ignore"):
         rel = np.where(fit.parameters != 0, se / np.abs(fit.parameters), math.inf)
+        rel = np.where(np.isnan(scale), rel, se / scale)
     return np.where(fit.free, rel, 0.0)

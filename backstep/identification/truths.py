@@ -49,14 +49,14 @@ def off_preset_rig(which: Literal["A", "B"]) -> Rig:
 
 
 def truth_values(truth: Rig, start: Rig) -> dict[str, float]:
-    """What identification should find: the truth's values, with beta_e for ``start``'s V_t
-    (beta_e and V_t enter only as beta_e / V_t)."""
-    from backstep.identification.model import IDENTIFIED_NAMES
+    """What identification should find on the truth's load-pressure plant: its values, with
+    beta_e for ``start``'s V_t (beta_e and V_t enter only as beta_e / V_t), and no null bias
+    or flow-gain asymmetry (that plant has neither)."""
+    from backstep.identification.model import IDENTIFIED_NAMES, rig_value
 
     out = {}
     for name in IDENTIFIED_NAMES:
-        value = truth.value(name)
-        assert value is not None
-        out[name] = value
+        value = rig_value(truth, name)
+        out[name] = 0.0 if value is None else value
     out["bulk_modulus_Pa"] *= start.actuator.total_volume_m3 / truth.actuator.total_volume_m3
     return out
