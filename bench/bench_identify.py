@@ -3,9 +3,10 @@
 Truths: the two off-preset rigs of :mod:`backstep.identification.truths` (every hydraulic
 value 3-20 % off the paper preset), logs simulated on their load-pressure validation plant
 (the identified model's structure) with sensor noise and 12-bit quantisation, five noise
-seeds each; identification starts from the paper preset. Then robust tuning on the
-identified rig, on the true values and on the preset, each design judged on the true rig's
-validation plant (noise, quantisation; 30 Hz paper test, Case 1).
+seeds each; identification starts from the paper preset. Then logs of their two-chamber
+validation plant (a structure the identified model does not share). Then robust tuning on
+the identified rigs, on the true values and on the preset, each design judged on the true
+rig's two validation plants (noise, quantisation; 30 Hz paper test, Case 1).
 
     .venv/bin/python bench/bench_identify.py [--quick]
 """
@@ -27,12 +28,15 @@ from backstep.paper import paper_initial_state, paper_reference
 from backstep.rig import Rig, paper_rig
 from backstep.simulation import BacksteppingController, SimulationOptions, simulate
 from backstep.specimen import paper_case
-from backstep.validation import validation_plant
+from backstep.validation import TwoChamberOptions, validation_plant
 
 SHORT = {"mass_kg": "M", "damping_N_s_per_m": "b", "area_m2": "A", "bulk_modulus_Pa": "beta_e",
          "flow_gain_m3_per_s": "K'", "valve_gain_per_V": "K", "valve_natural_frequency_Hz": "f_n",
          "valve_damping_ratio": "zeta", "supply_pressure_Pa": "P_s",
-         "leakage_m3_per_s_Pa": "C_L", "coulomb_friction_N": "F_c"}
+         "leakage_m3_per_s_Pa": "C_L", "coulomb_friction_N": "F_c", "spool_null_bias": "x_0 *",
+         "flow_gain_asymmetry": "a *"}
+#: Zero in the load-pressure plant: reported as values (% of opening, % points), not errors.
+OFFSETS = ("spool_null_bias", "flow_gain_asymmetry")
 
 
 def accuracy(duration: float, seeds: int, slope: float) -> Rig:
@@ -63,8 +67,12 @@ def accuracy(duration: float, seeds: int, slope: float) -> Rig:
             ee_times.append(res.timings_s["equation_error"])
             for p in res.parameters:
                 assert p.value is not None and p.standard_error is not None
-                errors[p.name].append(100 * (p.value / expected[p.name] - 1))
                 zscores[p.name].append((p.value - expected[p.name]) / p.standard_error)
+                if p.name in OFFSETS:  # none in this plant: errors in % of opening / points
+                    errors[p.name].append(100 * p.value)
+                    start_errors[p.name].append(100 * res.start.parameters[p.name])
+                    continue
+                errors[p.name].append(100 * (p.value / expected[p.name] - 1))
                 start_errors[p.name].append(100 * (res.start.parameters[p.name] / expected[p.name] - 1))
             if first_rig is None:
                 first_rig = res.rig(preset)
@@ -83,7 +91,9 @@ def accuracy(duration: float, seeds: int, slope: float) -> Rig:
         print(f"  {SHORT[n]:8s} {e.max():11.2f} {np.sqrt(np.mean(e**2)):10.2f}"
               f" {np.sqrt(np.mean(np.square(zscores[n]))):6.2f} {np.max(np.abs(start_errors[n])):29.1f}")
     target = 2.0 if duration >= 2 else 3.0
-    over = [SHORT[n] for n in IDENTIFIED_NAMES if np.max(np.abs(errors[n])) > target]
+    over = [SHORT[n] for n in IDENTIFIED_NAMES
+            if n not in OFFSETS and np.max(np.abs(errors[n])) > target]
+    print("  (* zero in this plant: max |value| in % of opening / % points)")
     print(f"  target: every parameter within {target:g} % -> "
           + ("met" if not over else f"not met for {', '.join(over)}")
           + f"; equation-error start {np.median(ee_times) * 1e3:.0f} ms")
@@ -91,35 +101,80 @@ def accuracy(duration: float, seeds: int, slope: float) -> Rig:
     return first_rig
 
 
-def validation_peak(rig: Rig, gains: tuple[float, ...], schedule, truth: Rig) -> float:  # type: ignore[no-untyped-def]
+def validation_peak(rig: Rig, gains: tuple[float, ...], schedule, plant) -> float:  # type: ignore[no-untyped-def]
     spec = paper_case(1, rig)
     res = simulate(rig, BacksteppingController(spec, gains, schedule), paper_reference(rig),
-                   plant=validation_plant(truth),
+                   plant=plant,
                    options=SimulationOptions(duration_s=0.5, noise=True, quantise=True,
                                              initial_state=paper_initial_state(rig)))
     return res.metrics.steady_state_peak_error_V
 
 
-def design(identified: Rig) -> None:
+def two_chamber(seeds: int, slope: float) -> Rig:
+    """Logs of the two-chamber validation plant (the default judge): a structure the
+    identified model does not share (two chambers off mid-stroke, four metering edges with a
+    null opening and tank pressure, Stribeck friction, a velocity-limited valve)."""
+    preset = paper_rig()
+    exp = design_experiment(preset, ExcitationOptions(duration_s=2.0, dither_slope=slope))
+    o = TwoChamberOptions()
+    print(f"\n### two-chamber truth (2 s logs), structure not shared; its null bias"
+          f" {100 * o.spool_null_bias:g} %, flow-gain asymmetry {100 * o.flow_gain_asymmetry:g} %")
+    first = None
+    for which in ("A", "B"):
+        truth = off_preset_rig(which)
+        expected = truth_values(truth, preset)
+        for seed in range(seeds):
+            log = run_experiment(exp, rig=truth, plant="validation", seed=seed)
+            t1 = time.perf_counter()
+            res = identify(log, preset)
+            wall = time.perf_counter() - t1
+            err = {p.name: 100 * (p.value / expected[p.name] - 1) for p in res.parameters
+                   if p.name not in ("spool_null_bias", "flow_gain_asymmetry")}
+            fits = {m: {f.signal: f.fit_percent for f in fs} for m, fs in res.held_out.fits.items()}
+            core = max(abs(err[n]) for n in ("mass_kg", "damping_N_s_per_m", "area_m2",
+                                             "bulk_modulus_Pa", "flow_gain_m3_per_s",
+                                             "valve_gain_per_V", "valve_natural_frequency_Hz",
+                                             "valve_damping_ratio"))
+            print(f"  rig {which} seed {seed}: {wall:.2f} s, {res.fit.status}, cost"
+                  f" {res.cost_per_residual:.2f} (held out {res.held_out.cost_per_residual:.2f});"
+                  f" M..zeta within {core:.2f} %; P_s {err['supply_pressure_Pa']:+.1f} %, C_L"
+                  f" {err['leakage_m3_per_s_Pa']:+.0f} %, F_c {err['coulomb_friction_N']:+.0f} %;"
+                  f" bias {100 * res.value('spool_null_bias'):.3f} %, asymmetry"
+                  f" {100 * res.value('flow_gain_asymmetry'):.2f} %; held-out pressure fit"
+                  f" {fits['physical']['pressure']:.1f} % (design model {fits['design']['pressure']:.1f} %)")
+            if first is None:
+                first = res.rig(preset)
+    assert first is not None
+    return first
+
+
+def design(identified: dict[str, Rig]) -> None:
     from tuning import TuningOptions, robust_scenarios, tune
 
     truth = off_preset_rig("A")
-    print("\n### robust designs judged on the true rig's validation plant (rig A; 30 Hz"
+    print("\n### robust designs judged on the true rig's validation plants (rig A; 30 Hz"
           " 0.8-1.8 V, Case 1, noise and quantisation, 0.5 s)")
-    peaks = {}
-    for label, rig in (("true values", truth), ("identified (2 s log, seed 0)", identified),
+    designs = {}
+    for label, rig in (("true values", truth), ("identified, load-pressure log", identified["lp"]),
+                       ("identified, two-chamber log", identified["2c"]),
                        ("paper preset (no identification)", paper_rig())):
         t0 = time.perf_counter()
-        res = tune(rig, paper_case(1, rig), paper_reference(rig),
+        res = tune(rig, BacksteppingController(paper_case(1, rig)), paper_reference(rig),
                    TuningOptions(scenarios=robust_scenarios()),
                    initial_state=paper_initial_state(rig))
-        peak = validation_peak(rig, res.gains, res.schedule, truth)
-        peaks[label] = peak
-        print(f"  tuned on {label:34s}: C = {', '.join(f'{c:.0f}' for c in res.gains)};"
-              f" {res.status}, {time.perf_counter() - t0:.1f} s; validation peak error"
-              f" +-{peak:.4f} V")
-    ratio = peaks["identified (2 s log, seed 0)"] / peaks["true values"]
-    print(f"  identified / true: {ratio:.3f} (target within 10 %: {'met' if abs(ratio - 1) <= 0.1 else 'not met'})")
+        designs[label] = (rig, res)
+        print(f"  tuned on {label:33s}: C = {', '.join(f'{c:.0f}' for c in res.gains)};"
+              f" {res.status}, {time.perf_counter() - t0:.1f} s")
+    for plant_name, plant in (("load-pressure", validation_plant(truth, variant="load-pressure")),
+                              ("two-chamber", validation_plant(truth))):
+        peaks = {label: validation_peak(rig, res.gains, res.schedule, plant)
+                 for label, (rig, res) in designs.items()}
+        print(f"  on the {plant_name} plant: " + "; ".join(f"{k} +-{v:.4f} V" for k, v in peaks.items()))
+        key = "identified, load-pressure log" if plant_name == "load-pressure" else \
+            "identified, two-chamber log"
+        ratio = peaks[key] / peaks["true values"]
+        print(f"    {key} / true values: {ratio:.3f} (target within 10 %:"
+              f" {'met' if abs(ratio - 1) <= 0.1 else 'not met'})")
 
 
 def main() -> None:
@@ -131,8 +186,9 @@ def main() -> None:
     print(f"machine: {platform.machine()}, Python {platform.python_version()}, {os.cpu_count()}"
           f" cores; load average {os.getloadavg()[0]:.2f}; dither slope {args.dither_slope:g}")
     seeds = 2 if args.quick else 5
-    identified = accuracy(2.0, seeds, args.dither_slope)
+    identified = {"lp": accuracy(2.0, seeds, args.dither_slope)}
     accuracy(0.5, seeds, args.dither_slope)
+    identified["2c"] = two_chamber(2, args.dither_slope)
     if not args.quick:
         design(identified)
 
