@@ -125,15 +125,15 @@ def simulate_experiment(args: argparse.Namespace) -> int:
 
 def register(sub: Any) -> None:
     p = sub.add_parser("excite", help="design a safe excitation experiment for identify")
-    p.add_argument("--rig", default="paper", help="'paper' or a RIG.toml (default paper)")
+    p.add_argument("--rig", default="paper", help="'paper' or a RIG.toml")
     p.add_argument("--specimen", metavar="SPECIMEN.json",
                    help="the specimen the rig holds (default: the paper's Case 1 curve)")
-    p.add_argument("--duration-s", type=float, default=2.0, help="experiment length (default 2)")
+    p.add_argument("--duration-s", type=float, default=2.0, help="experiment length")
     p.add_argument("--pressure-fraction", type=float, default=0.3,
-                   help="aim for max |P_L| at this fraction of P_s (default 0.3)")
+                   help="aim for max |P_L| at this fraction of P_s")
     p.add_argument("--command-fraction", type=float, default=0.5,
-                   help="keep |u| below this fraction of u_max (default 0.5)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random phases (default 0)")
+                   help="keep |u| below this fraction of u_max")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random phases")
     p.add_argument("-o", "--output", required=True, metavar="EXC.json")
     p.add_argument("--csv", metavar="EXC.csv", help="the profile: time_s, reference_m, dither_V")
     p.set_defaults(func=cmd_excite)

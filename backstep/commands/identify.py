@@ -53,14 +53,14 @@ def register(sub: Any) -> None:
     p = sub.add_parser("identify", help="identify the rig's parameters from a logged experiment")
     p.add_argument("log", metavar="LOG.csv",
                    help="time_s, command_V, position_{m,mm,V}, pressure_{Pa,kPa,MPa,bar}"
-                        " [, spool or spool_V] [, force_{N,kN,V}]")
+                        " [, spool_1 or spool_V] [, force_{N,kN,V}]")
     p.add_argument("--rig", default="paper",
-                   help="'paper' or a RIG.toml: start values, sensors, V_t (default paper)")
+                   help="'paper' or a RIG.toml: start values, sensors, V_t")
     p.add_argument("-o", "--output", required=True, metavar="RIG_ID.toml")
     p.add_argument("--plot", metavar="ID.png", help="held-out fit of the physical and design models")
     p.add_argument("--report", metavar="ID.json", help="everything identified, as JSON")
     p.add_argument("--partial", action="store_true",
                    help="a log lacking some excitation keeps the rig's values for what it cannot"
                         " show (default: refuse it)")
-    p.add_argument("--max-iter", type=int, default=100, help="IPOPT iteration limit (default 100)")
+    p.add_argument("--max-iter", type=int, default=100, help="IPOPT iteration limit")
     p.set_defaults(func=cmd_identify)
