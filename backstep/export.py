@@ -1,35 +1,67 @@
-"""C export of a design: CasADi-generated law and estimator, a thin hand-written wrapper.
+"""C export of a design: the controller's own Functions as generated C, a thin wrapper.
 
-Order (as acados does it): validate the design -> build the Functions (CSE on) ->
-generate C -> make it clean (unused parameters cast to void; for float32 every literal
-and libm call made single precision) -> write the wrapper, header constants, golden
-vectors, test and Makefile -> static analysis (cppcheck, MISRA add-on where present) ->
-manifest. Compiling and comparing against Python is done by the tests and by
+Order (as acados does it): validate the design -> build the Functions from the
+controller's structure (CSE on) -> generate C -> make it clean (unused parameters cast to
+void; for float32 every literal and libm call made single precision) -> fill the
+hand-written C from the templates in ``backstep/templates`` (wrapper, header, test,
+Makefile) and write the golden vectors -> static analysis (cppcheck, MISRA add-on where
+present) -> manifest. Compiling and comparing against Python is done by the tests and by
 ``make check`` in the exported folder.
+
+What is generated and what is hand-written. Every structure (design model, integral
+action, estimator, force feedback, delay, specimen) reaches C the same way: the
+structure's measured step (:meth:`ControllerStructure.step_function` with saturation
+on: estimator, law with its reduction schedule, integral with anti-windup, saturation,
+delay), its full-state step and its initial state are CasADi Functions, generated as they
+are; the simulator runs the very same step. The hand-written wrapper only keeps the
+state vector (sized from the structure), the sample counters, the schedule time, and the
+guard: a NaN/Inf input or a non-finite *unsaturated* command gives a fault code and
+exactly 0 V, and the controller restarts from the next valid input.
 
 The exported controller needs no heap, writes no globals and uses no variable-length
 arrays: all memory, including CasADi's work vectors, is in ``<prefix>_state``.
 
 Float32 error bound (stated in the manifest and checked by the self-test): for a
-command computed as a sum of terms, the float32 error is bounded by
-``K eps32 S`` with ``eps32 = 2^-24``, ``S`` the sum of the absolute values of the
-first-order contributions to u (|du/dx_i x_i| and |du/dy_j y_j|: the size of the terms
-that cancel) and ``K = 64`` covering the depth of the expression and the rounding of the
-inputs. ``S`` is computed along the golden trajectory, so the bound follows the
-cancellation where it actually happens (at 30 Hz on the paper rig S is ~10 V against
-|u| < 1 V).
+command computed as a sum of terms, the float32 error is bounded by ``K eps32 S`` with
+``eps32 = 2^-24``, ``S`` the sum of the absolute values of the first-order contributions
+to the command of the signals the step reads (|du/dv_i v_i| over the controller state,
+the measurement or plant state and the reference: the size of the terms that cancel)
+plus |u|, and ``K = 64`` covering the depth of the expression and the rounding of the inputs;
+4 K along the measured path, whose estimator carries rounding from sample to sample.
+``S`` is computed along the golden trajectory, so the bound follows the cancellation
+where it actually happens (at 30 Hz on the paper rig S is ~10 V against |u| < 1 V).
+
+Examples
+--------
+>>> import tempfile
+>>> from backstep.design import Design
+>>> from backstep.models import DesignModel
+>>> from backstep.paper import paper_initial_state, paper_reference
+>>> from backstep.rig import paper_rig
+>>> from backstep.controller import BacksteppingController
+>>> from backstep.specimen import paper_case
+>>> rig = paper_rig()
+>>> ctrl = BacksteppingController(paper_case(1, rig), model=DesignModel.parse("orifice"),
+...                               integral=True, estimator="spool")
+>>> design = Design(rig=rig, controller=ctrl, reference=paper_reference(rig),
+...                 initial_state=paper_initial_state(rig))
+>>> out = export_c(design, tempfile.mkdtemp() + "/c", precision="float32", golden_samples=50,
+...                analyse=False)
+>>> out.manifest["structure"]["state_names"]
+['x1_hat', 'x2_hat', 'P_prev', 'F_prev', 'x4_hat', 'xi', 'u_last', 'u_applied']
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import re
 import shutil
+import string
 import subprocess
 from dataclasses import dataclass
 from fractions import Fraction
+from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
@@ -37,26 +69,27 @@ import casadi as ca
 import numpy as np
 
 from backstep import __version__
+from backstep.controller import BacksteppingController, schedule_expression, schedule_parameters
 from backstep.design import Design, design_hash
-from backstep.law import operation_count, scheduled_control
+from backstep.law import operation_count
 from backstep.reference import SineReference, SweptSineReference
-from backstep.simulation import (
-    SimulationOptions,
-    controller_step_function,
-    schedule_expression,
-    schedule_parameters,
-    simulate,
-)
+from backstep.simulation import SimulationOptions, simulate
 
-__all__ = ["ExportedCode", "export_c", "FLOAT32_BOUND_FACTOR"]
+__all__ = ["ExportedCode", "export_c", "controller_functions", "template",
+           "FLOAT32_BOUND_FACTOR", "MEASURED_PATH_FACTOR", "TEMPLATES"]
 
 Precision = Literal["float32", "float64"]
 FLOAT32_BOUND_FACTOR = 64.0
+#: The measured path's tolerance is this multiple of the full-state path's.
+MEASURED_PATH_FACTOR = 4.0
 FLOAT64_REL_TOL = 1e-12
+MAX_GOLDEN_SAMPLES = 100_000
 _EPS32 = 2.0**-24
 _LIBM = ("sqrt", "sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sinh", "cosh", "tanh",
          "exp", "log", "pow", "fabs", "fmin", "fmax", "floor", "ceil", "fmod", "erf", "log1p",
          "expm1", "hypot", "copysign")
+#: Hand-written C (and the Makefile) filled by :func:`template`; packaged with backstep.
+TEMPLATES = ("controller.h.in", "controller.c.in", "test_controller.c.in", "Makefile.in")
 
 
 @dataclass(frozen=True)
@@ -70,46 +103,85 @@ class ExportedCode:
     manifest: dict[str, Any]
 
 
-def _supported(design: Design) -> None:
-    c = design.controller
-    if c.integral or c.estimator != "observer" or c.model.name != "paper":
-        raise ValueError(f"export-c: this exporter handles the paper's design model with the"
-                         f" velocity observer only; the design has {c.describe()}")
+def template(name: str) -> string.Template:
+    """One of :data:`TEMPLATES` as a ``string.Template`` (read from the installed package)."""
+    if name not in TEMPLATES:
+        raise ValueError(f"template: expected one of {', '.join(TEMPLATES)}, got {name!r}")
+    text = resources.files("backstep").joinpath("templates", name).read_text(encoding="utf-8")
+    return string.Template(text)
 
 
-def _functions(design: Design, prefix: str) -> dict[str, ca.Function]:
-    _supported(design)
-    ctrl = design.controller
-    law = ctrl.law
+def _fill(name: str, values: dict[str, Any]) -> str:
+    tpl = template(name)
+    missing = set(tpl.get_identifiers()) - set(values)
+    if missing:  # a template and the exporter out of step: a bug, not user input
+        raise RuntimeError(f"template {name}: no value for {sorted(missing)}")
+    return tpl.substitute({k: str(v) for k, v in values.items()})
+
+
+def _check_design(design: Design) -> BacksteppingController:
+    if not isinstance(design, Design):
+        raise TypeError(f"design: expected a backstep.design.Design, got {type(design).__name__}")
+    return design.controller
+
+
+def controller_functions(design: Design, prefix: str = "bs") -> dict[str, ca.Function]:
+    """The Functions the C export generates, built from the controller's structure.
+
+    ``measured(xc, y, yr, t_sched, C, sched) -> (xc_next, u_cmd, u)`` is the structure's
+    step with saturation on (estimator, law, schedule ``rho(t_sched)``, integral with
+    anti-windup, saturation, delay); ``full_state(xc, x, yr, t_sched, C, sched)`` the same
+    from the plant state; ``init_measured(y, yr)`` and ``init_full(x, yr)`` the state
+    before the first sample; ``reference(t) -> yr`` for analytic references. The plant
+    parameters the controller believes are compiled in; gains and schedule are inputs.
+
+    Raises
+    ------
+    ValueError
+        If the structure needs a signal the rig does not measure (``controller.estimator``
+        ``'true'`` reads the plant's true velocity).
+    """
+    ctrl = _check_design(design)
     rig = design.rig
-    p = ctrl.parameters(rig)
-    x = ca.SX.sym("x", 4)
-    yr = ca.SX.sym("yr", 5)
-    ts = ca.SX.sym("t_sched")
-    C = ca.SX.sym("C", 4)
-    sched = ca.SX.sym("sched", 6)
-    rho = schedule_expression(ts, sched)
-    # Full-state: with force feedback the load cell is not an input here; the specimen
-    # model's force stands in (bs_step_measured uses the load cell).
-    w = design.specimen.force_expr(x[0]) if law.n_w else None
-    u = scheduled_control(law, x, yr, C, rho, p, w, ctrl.schedule.applies_to)
-    f_law = ca.Function(f"{prefix}_law", [x, yr, ts, C, sched], [u],
-                        ["x", "yr", "t_sched", "C", "sched"], ["u"], {"cse": True})
-    xc = ca.SX.sym("xc", 4)
+    st = ctrl.structure
+    p = ca.DM(ctrl.parameters(rig))
+    nx, ng = len(st.state_names), st.n_gains
+    xc = ca.SX.sym("xc", nx)
     y = ca.SX.sym("y", 4)
-    step = controller_step_function(dataclasses.replace(ctrl, delay_samples=0), rig,
-                                    saturate=False)
-    xc_next, u_m, _, v_hat = step(ca.vertcat(xc, 0, 0), y, 0, yr, rho, C, p)
-    f_meas = ca.Function(f"{prefix}_measured", [xc, y, yr, ts, C, sched],
-                         [xc_next[:4], u_m, v_hat],
-                         ["xc", "y", "yr", "t_sched", "C", "sched"], ["xc_next", "u", "v_hat"],
-                         {"cse": True})
-    out = {"law": f_law, "measured": f_meas}
+    x = ca.SX.sym("x", 4)
+    yr = ca.SX.sym("yr", st.n_ref)
+    ts = ca.SX.sym("t_sched")
+    C = ca.SX.sym("C", ng)
+    sched = ca.SX.sym("sched", ng + 2)
+    v_true = ca.SX.sym("v_true")
+    rho = schedule_expression(ts, sched)
+    step = st.step_function(rig, True)
+    xc_next, u_cmd, u, _ = step(xc, y, v_true, yr, rho, C, p)
+    if ca.depends_on(ca.vertcat(xc_next, u_cmd, u), v_true):
+        raise ValueError(f"controller.estimator: {ctrl.estimator!r} reads the plant's true"
+                         f" velocity, which the rig does not measure; export a design with"
+                         f" estimator 'observer' or 'spool'")
+    opts = {"cse": True}
+    out = {"measured": ca.Function(
+        f"{prefix}_measured", [xc, y, yr, ts, C, sched], [xc_next, u_cmd, u],
+        ["xc", "y", "yr", "t_sched", "C", "sched"], ["xc_next", "u_cmd", "u"], opts)}
+    full = st.full_state_step_function(rig, True)
+    xf_next, uf_cmd, uf = full(xc, x, yr, rho, C, p)
+    out["full_state"] = ca.Function(
+        f"{prefix}_full_state", [xc, x, yr, ts, C, sched], [xf_next, uf_cmd, uf],
+        ["xc", "x", "yr", "t_sched", "C", "sched"], ["xc_next", "u_cmd", "u"], opts)
+    init = st.initial_state_function()
+    out["init_measured"] = ca.Function(f"{prefix}_init_measured", [y, yr], [init(y, yr)],
+                                       ["y", "yr"], ["xc"], opts)
+    # The full-state path starts from the measurement the plant state would give.
+    y_of_x = ctrl.model.simulation_function(ctrl.specimen)(x, 0, p)[1]
+    out["init_full"] = ca.Function(f"{prefix}_init_full", [x, yr], [init(y_of_x, yr)],
+                                   ["x", "yr"], ["xc"], opts)
     ref = design.reference
     if isinstance(ref, SineReference | SweptSineReference):
         t = ca.SX.sym("t")
-        out["reference"] = ca.Function(f"{prefix}_reference", [t], [ref.function()(t)],
-                                       ["t"], ["yr"], {"cse": True})
+        out["reference"] = ca.Function(f"{prefix}_reference_casadi", [t], [ref.function()(t)],
+                                       ["t"], ["yr"], opts)
     return out
 
 
@@ -194,345 +266,167 @@ def _lit(v: float, sfx: str) -> str:
     return f"{float(v):.9e}f" if sfx else f"{float(v):.17e}"
 
 
+def _macro(name: str) -> str:
+    return re.sub(r"\W", "_", name).upper()
+
+
+def _structure(design: Design) -> dict[str, Any]:
+    """What the exported controller is (the manifest's ``structure``)."""
+    c = design.controller
+    st = c.structure
+    m = c.model
+    p = c.parameters(design.rig)
+    return {
+        "design_model": m.name,
+        "design_model_options": {"friction_velocity_m_per_s": m.friction_velocity_m_per_s,
+                                 "orifice_linear_fraction": m.orifice_linear_fraction,
+                                 "spool_sign_width": m.spool_sign_width},
+        "integral": c.integral,
+        "anti_windup": c.anti_windup,
+        "estimator": c.estimator,
+        "observer_bandwidth_Hz": c.observer_bandwidth_Hz,
+        "spool_gain": c.spool_gain,
+        "force_feedback": c.force_feedback,
+        "delay_samples": c.delay_samples,
+        "specimen": c.specimen.kind,
+        "schedule": c.schedule.to_dict(),
+        "schedule_variant": st.schedule_variant,
+        "gain_names": list(st.gain_names),
+        "gains": dict(zip(st.gain_names, design.gains, strict=True)),
+        "state_names": list(st.state_names),
+        "parameter_names": list(st.parameter_names),
+        "parameters": {n: float(v) for n, v in zip(st.parameter_names, p, strict=True)},
+        "parameter_units": dict(zip(st.parameter_names, m.parameter_units, strict=True)),
+    }
+
+
 def _header(design: Design, prefix: str, precision: Precision, sizes: dict[str, int],
             has_ref: bool) -> str:
     P = prefix.upper()
-    real = "float" if precision == "float32" else "double"
+    c = design.controller
+    st = c.structure
     sfx = "f" if precision == "float32" else ""
-    sp = schedule_parameters(design.schedule)
-    lines = [
-        f"/* {prefix}_controller.h - backstepping controller exported by backstep {__version__}.",
-        f" * Design {design_hash(design)[:16]}, {precision}. SI units: x = (position m, velocity m/s,",
-        " * differential pressure Pa, spool position -), y = (position m, pressure Pa, spool -,",
-        " * load-cell force N), yr = (y_r m, y_r' m/s, y_r'' m/s^2, y_r''' m/s^3, y_r'''' m/s^4),",
-        " * command u in V. No heap, no writable globals: all memory is in the state struct. */",
-        f"#ifndef {P}_CONTROLLER_H",
-        f"#define {P}_CONTROLLER_H",
-        "",
-        f"typedef {real} {prefix}_real;",
-        "",
-        f"#define {P}_SAMPLE_RATE_HZ {_lit(design.rig.limits.sample_rate_Hz, sfx)}",
-        f"#define {P}_SAMPLE_PERIOD_S {_lit(1.0 / design.rig.limits.sample_rate_Hz, sfx)}",
-        f"#define {P}_U_MAX_V {_lit(design.rig.limits.u_max_V, sfx)}",
-        *[f"#define {P}_C{i + 1} {_lit(g, sfx)}" for i, g in enumerate(design.gains)],
-        *[f"#define {P}_RHO0_{i + 1} {_lit(r, sfx)}" for i, r in enumerate(sp[:4])],
-        f"#define {P}_SCHEDULE_DURATION_S {_lit(sp[4], sfx)}",
-        f"#define {P}_SCHEDULE_SMOOTHSTEP {int(sp[5])}",
-        f"#define {P}_SCHEDULE_FEEDBACK_ONLY {int(design.schedule.applies_to == 'feedback')}",
-        f"#define {P}_SCHEDULE_SAMPLES {_schedule_samples(design)}UL",
-        f"#define {P}_REFERENCE_WRAP_SAMPLES {_wrap_period_samples(design)}UL",
-        f"#define {P}_DELAY_SAMPLES {design.delay_samples}",
-        f"#define {P}_FORCE_FEEDBACK {int(design.force_feedback)}",
-        f"#define {P}_HAS_REFERENCE {int(has_ref)}",
-        "",
-        f"#define {P}_OK 0",
-        f"#define {P}_FAULT_INPUT (-1)   /* an input was NaN or Inf: *u_V = 0 */",
-        f"#define {P}_FAULT_NUMERIC (-2) /* the law produced NaN or Inf: *u_V = 0 */",
-        "",
-        f"#define {P}_SZ_ARG {sizes['arg']}",
-        f"#define {P}_SZ_RES {sizes['res']}",
-        f"#define {P}_SZ_IW {max(sizes['iw'], 1)}",
-        f"#define {P}_SZ_W {max(sizes['w'], 1)}",
-        "",
-        "typedef struct {",
-        "  unsigned long k;          /* samples since init, saturating at the schedule's end */",
-        "  unsigned long k_ref;      /* samples into the reference (wraps at its period) */",
-        "  int started;              /* estimator initialised from the first measurement */",
-        f"  {prefix}_real xc[4];        /* estimator: x1_hat, x2_hat, P_prev, F_prev */",
-        f"  {prefix}_real u_prev;       /* last saturated command (for the delay) */",
-        f"  {prefix}_real v_hat;        /* velocity estimate, m/s */",
-        f"  const {prefix}_real *arg[{P}_SZ_ARG];",
-        f"  {prefix}_real *res[{P}_SZ_RES];",
-        f"  int iw[{P}_SZ_IW];",
-        f"  {prefix}_real w[{P}_SZ_W];",
-        f"}} {prefix}_state;",
-        "",
-        "/* t = 0, estimator reset. */",
-        f"void {prefix}_init({prefix}_state *s);",
-        "/* One control period from the full state x. Applies gains, schedule (advancing t by",
-        f"   1/fs per call), u_max and the delay. Returns {P}_OK or a negative fault code, in",
-        "   which case *u_V is 0. With force feedback the specimen model's force is used. */",
-        f"int {prefix}_step({prefix}_state *s, const {prefix}_real x[4], const {prefix}_real yr[5],"
-        f" {prefix}_real *u_V);",
-        "/* The same from what the rig measures: y = (position m, differential pressure Pa,",
-        "   spool position, load-cell force N); velocity from the exported estimator. */",
-        f"int {prefix}_step_measured({prefix}_state *s, const {prefix}_real y[4],"
-        f" const {prefix}_real yr[5], {prefix}_real *u_V);",
-        "/* The design's reference and its four derivatives at the current sample (zeros if",
-        f"   {P}_HAS_REFERENCE is 0: a sampled profile is not exported). */",
-        f"void {prefix}_reference(const {prefix}_state *s, {prefix}_real yr[5]);",
-        "",
-        f"#endif /* {P}_CONTROLLER_H */",
-    ]
-    return "\n".join(lines) + "\n"
+    sp = schedule_parameters(design.schedule, st.n_gains)
+    units = dict(zip(st.parameter_names, c.model.parameter_units, strict=True))
+    params = c.parameters(design.rig)
+    return _fill("controller.h.in", {
+        "prefix": prefix, "PREFIX": P, "version": __version__,
+        "design_hash": design_hash(design)[:16], "precision": precision,
+        "design_model": c.model.name,
+        "integral_text": "integral action" if c.integral else "no integral action",
+        "estimator": c.estimator,
+        "force_feedback_text": "force feedback" if c.force_feedback else "no force feedback",
+        "parameter_comment": "\n".join(f" *   {n} = {v:.9g} {units[n]}"
+                                       for n, v in zip(st.parameter_names, params, strict=True)),
+        "real": "float" if precision == "float32" else "double",
+        "sample_rate_Hz": _lit(design.rig.limits.sample_rate_Hz, sfx),
+        "sample_period_s": _lit(1.0 / design.rig.limits.sample_rate_Hz, sfx),
+        "u_max_V": _lit(design.rig.limits.u_max_V, sfx),
+        "integral": int(c.integral), "anti_windup": int(c.anti_windup),
+        "force_feedback": int(c.force_feedback), "delay_samples": c.delay_samples,
+        "n_gains": st.n_gains, "gain_names": " ".join(st.gain_names),
+        "gain_defines": "\n".join(f"#define {P}_{g} {_lit(v, sfx)}"
+                                  for g, v in zip(st.gain_names, design.gains, strict=True)),
+        "schedule_variant": st.schedule_variant,
+        "rho_defines": "\n".join(f"#define {P}_RHO0_{g[1:]} {_lit(r, sfx)}"
+                                 for g, r in zip(st.gain_names, sp[:st.n_gains], strict=True)),
+        "schedule_duration_s": _lit(sp[st.n_gains], sfx),
+        "schedule_smoothstep": int(sp[st.n_gains + 1]),
+        "schedule_feedback_only": int(design.schedule.applies_to == "feedback"),
+        "schedule_samples": _schedule_samples(design),
+        "wrap_samples": _wrap_period_samples(design),
+        "has_reference": int(has_ref),
+        "state_comment": "\n".join(f" *   xc[{i}] {n}" for i, n in enumerate(st.state_names)),
+        "n_state": len(st.state_names),
+        "state_defines": "\n".join(f"#define {P}_XC_{_macro(n)} {i}"
+                                   for i, n in enumerate(st.state_names)),
+        "sz_arg": sizes["arg"], "sz_res": sizes["res"], "sz_iw": max(sizes["iw"], 1),
+        "sz_w": max(sizes["w"], 1),
+    })
 
 
-def _wrapper(prefix: str, precision: Precision, has_ref: bool) -> str:
+def _wrapper(design: Design, prefix: str, precision: Precision) -> str:
     P = prefix.upper()
-    r = f"{prefix}_real"
-    zero = "0.0f" if precision == "float32" else "0.0"
-    return f"""/* {prefix}_controller.c - hand-written wrapper around the CasADi-generated code. */
-#include <math.h>
-#include "{prefix}_controller.h"
-#include "{prefix}_casadi.h"
-
-static const {r} {prefix}_gains[4] = {{{P}_C1, {P}_C2, {P}_C3, {P}_C4}};
-static const {r} {prefix}_sched[6] = {{{P}_RHO0_1, {P}_RHO0_2, {P}_RHO0_3, {P}_RHO0_4,
-                                     {P}_SCHEDULE_DURATION_S, ({r}){P}_SCHEDULE_SMOOTHSTEP}};
-
-static int {prefix}_finite(const {r} *v, int n) {{
-  int i;
-  for (i = 0; i < n; ++i) {{
-    if (!isfinite(v[i])) return 0;
-  }}
-  return 1;
-}}
-
-static const unsigned long {prefix}_schedule_samples = {P}_SCHEDULE_SAMPLES;
-static const unsigned long {prefix}_wrap_samples = {P}_REFERENCE_WRAP_SAMPLES;
-
-/* Schedule time t = min(k, K_r)/fs from the sample count (no accumulated rounding). */
-static {r} {prefix}_t_sched(const {prefix}_state *s) {{
-  unsigned long k = s->k < {prefix}_schedule_samples ? s->k : {prefix}_schedule_samples;
-  return ({r})k * {P}_SAMPLE_PERIOD_S;
-}}
-
-static void {prefix}_advance({prefix}_state *s) {{
-  if (s->k < {prefix}_schedule_samples) s->k += 1UL; /* saturates: only the schedule uses it */
-  s->k_ref += 1UL;
-  if ({prefix}_wrap_samples > 0UL && s->k_ref >= {prefix}_wrap_samples) s->k_ref = 0UL;
-}}
-
-/* Guard, saturate, delay: a non-finite command never reaches the valve. */
-static int {prefix}_finish({prefix}_state *s, {r} u, {r} *u_V) {{
-  {r} u_sat;
-  if (!isfinite(u)) {{
-    *u_V = {zero};
-    {prefix}_advance(s);
-    return {P}_FAULT_NUMERIC;
-  }}
-  u_sat = u > {P}_U_MAX_V ? {P}_U_MAX_V : (u < -{P}_U_MAX_V ? -{P}_U_MAX_V : u);
-  if ({P}_DELAY_SAMPLES) {{
-    *u_V = s->u_prev;
-  }} else {{
-    *u_V = u_sat;
-  }}
-  s->u_prev = u_sat;
-  {prefix}_advance(s);
-  return {P}_OK;
-}}
-
-void {prefix}_init({prefix}_state *s) {{
-  int i;
-  s->k = 0UL;
-  s->k_ref = 0UL;
-  s->started = 0;
-  for (i = 0; i < 4; ++i) s->xc[i] = {zero};
-  s->u_prev = {zero};
-  s->v_hat = {zero};
-}}
-
-int {prefix}_step({prefix}_state *s, const {r} x[4], const {r} yr[5], {r} *u_V) {{
-  {r} t, u = {zero};
-  if (!{prefix}_finite(x, 4) || !{prefix}_finite(yr, 5)) {{
-    *u_V = {zero};
-    {prefix}_advance(s);
-    return {P}_FAULT_INPUT;
-  }}
-  t = {prefix}_t_sched(s);
-  s->arg[0] = x;
-  s->arg[1] = yr;
-  s->arg[2] = &t;
-  s->arg[3] = {prefix}_gains;
-  s->arg[4] = {prefix}_sched;
-  s->res[0] = &u;
-  if ({prefix}_law(s->arg, s->res, s->iw, s->w, 0) != 0) u = ({r})NAN;
-  return {prefix}_finish(s, u, u_V);
-}}
-
-int {prefix}_step_measured({prefix}_state *s, const {r} y[4], const {r} yr[5], {r} *u_V) {{
-  {r} t, u = {zero}, xc_next[4];
-  int i;
-  if (!{prefix}_finite(y, 4) || !{prefix}_finite(yr, 5)) {{
-    *u_V = {zero};
-    {prefix}_advance(s);
-    return {P}_FAULT_INPUT;
-  }}
-  if (!s->started) {{
-    s->xc[0] = y[0];
-    s->xc[1] = {zero};
-    s->xc[2] = y[1];
-    s->xc[3] = y[3];
-    s->started = 1;
-  }}
-  t = {prefix}_t_sched(s);
-  s->arg[0] = s->xc;
-  s->arg[1] = y;
-  s->arg[2] = yr;
-  s->arg[3] = &t;
-  s->arg[4] = {prefix}_gains;
-  s->arg[5] = {prefix}_sched;
-  s->res[0] = xc_next;
-  s->res[1] = &u;
-  s->res[2] = &s->v_hat;
-  if ({prefix}_measured(s->arg, s->res, s->iw, s->w, 0) != 0) u = ({r})NAN;
-  if ({prefix}_finite(xc_next, 4)) {{
-    for (i = 0; i < 4; ++i) s->xc[i] = xc_next[i];
-  }} else {{
-    s->started = 0; /* re-initialise the estimator from the next measurement */
-    u = ({r})NAN;
-  }}
-  return {prefix}_finish(s, u, u_V);
-}}
-""" + (f"""
-void {prefix}_reference(const {prefix}_state *s, {r} yr[5]) {{
-  {r} t = ({r})s->k_ref * {P}_SAMPLE_PERIOD_S;
-  const {r} *arg[{P}_SZ_ARG];
-  {r} *res[{P}_SZ_RES];
-  int iw[{P}_SZ_IW];
-  {r} w[{P}_SZ_W];
-  arg[0] = &t;
-  res[0] = yr;
-  (void){prefix}_reference_casadi(arg, res, iw, w, 0);
-}}
-""" if has_ref else f"""
-void {prefix}_reference(const {prefix}_state *s, {r} yr[5]) {{
-  int i;
-  (void)s;
-  for (i = 0; i < 5; ++i) yr[i] = {zero};
-}}
-""")
+    names = design.controller.structure.gain_names
+    return _fill("controller.c.in", {
+        "prefix": prefix, "PREFIX": P,
+        "gain_list": ", ".join(f"{P}_{g}" for g in names),
+        "rho_list": ", ".join(f"{P}_RHO0_{g[1:]}" for g in names),
+        "zero": "0.0f" if precision == "float32" else "0.0",
+    })
 
 
-def _golden(design: Design, funcs: dict[str, ca.Function], n: int) -> dict[str, np.ndarray]:
-    """Replay the wrapper's logic in Python on a design-model run (start-up + steady state)."""
-    rig = design.rig
-    ctrl = design.controller
-    res = simulate(rig, ctrl, design.reference, options=SimulationOptions(
-        duration_s=n / rig.limits.sample_rate_Hz, initial_state=design.initial_state))
-    from backstep.simulation import default_plant
-
-    plant = default_plant(rig, ctrl)
-    y = np.asarray(plant.rhs(res.x, 0, plant.parameters)[1])
-    yr = res.reference
-    C = np.asarray(design.gains)
-    sp = schedule_parameters(design.schedule)
-    T = 1.0 / rig.limits.sample_rate_Hz
-    ks = _schedule_samples(design)
-    u_max = rig.limits.u_max_V
-    u_full = np.zeros(n)
-    u_meas = np.zeros(n)
-    scale = np.zeros(n)
-    xc = np.array([y[0, 0], 0.0, y[1, 0], y[3, 0]])
-    prev_full = prev_meas = 0.0
-    x_sym = ca.SX.sym("x", 4)
-    y_sym = ca.SX.sym("y", 5)
-    t_sym = ca.SX.sym("t")
-    u_sym = funcs["law"](x_sym, y_sym, t_sym, C, sp)
-    contrib = ca.Function("contrib", [x_sym, y_sym, t_sym],
-                          [ca.fabs(ca.jacobian(u_sym, x_sym).T * x_sym),
-                           ca.fabs(ca.jacobian(u_sym, y_sym).T * y_sym)])
-    for k in range(n):
-        t_s = min(k, ks) * T
-        u = float(funcs["law"](res.x[:4, k], yr[:, k], t_s, C, sp))
-        a, b = contrib(res.x[:4, k], yr[:, k], t_s)
-        scale[k] = float(np.sum(np.asarray(a)) + np.sum(np.asarray(b))) + abs(u)
-        us = min(max(u, -u_max), u_max)
-        u_full[k] = prev_full if design.delay_samples else us
-        prev_full = us
-        xn, um, _ = funcs["measured"](xc, y[:, k], yr[:, k], t_s, C, sp)
-        xc = np.asarray(xn).ravel()
-        um = min(max(float(um), -u_max), u_max)
-        u_meas[k] = prev_meas if design.delay_samples else um
-        prev_meas = um
-    return {"x": res.x[:4].T, "y": y.T, "yr": yr.T, "u_full": u_full, "u_measured": u_meas,
-            "scale": scale, "u_applied_sim": res.u_applied}
-
-
-def _test_c(prefix: str, precision: Precision, n: int) -> str:
-    r = f"{prefix}_real"
-    P = prefix.upper()
-    fmt = "%.9g" if precision == "float32" else "%.17g"
-    tol_line = (f"    {r} tol = ({r})({FLOAT32_BOUND_FACTOR!r} * {_EPS32!r}) * golden_scale[k];"
-                if precision == "float32" else
-                f"    {r} tol = {FLOAT64_REL_TOL!r} * golden_scale[k];")
-    return f"""/* test_{prefix}_controller.c - replays golden vectors recorded from the Python
-   simulation (start-up with the schedule active, then steady state) and exits non-zero on
-   a mismatch beyond the stated tolerance; also checks the NaN/Inf fail-safe. */
-#include <math.h>
-#include <stdio.h>
-#include "{prefix}_controller.h"
-#include "golden_{prefix}.h"
-
-int main(void) {{
-  {prefix}_state full, meas, fs;
-  unsigned long k;
-  int failures = 0, rc;
-  {r} u, worst_full = 0, worst_meas = 0, bad[4], yr0[5];
-  {prefix}_init(&full);
-  {prefix}_init(&meas);
-  for (k = 0; k < {n}UL; ++k) {{
-{tol_line}
-    {r} d;
-    rc = {prefix}_step(&full, &golden_x[4 * k], &golden_yr[5 * k], &u);
-    d = ({r})fabs((double)(u - golden_u_full[k]));
-    if (rc != {P}_OK || d > tol) {{
-      if (failures < 5) printf("full-state sample %lu: u = {fmt}, expected {fmt} (tol {fmt})\\n", k, (double)u, (double)golden_u_full[k], (double)tol);
-      ++failures;
-    }}
-    if (d / golden_scale[k] > worst_full) worst_full = d / golden_scale[k];
-    rc = {prefix}_step_measured(&meas, &golden_y[4 * k], &golden_yr[5 * k], &u);
-    d = ({r})fabs((double)(u - golden_u_measured[k]));
-    if (rc != {P}_OK || d > 4 * tol) {{
-      if (failures < 5) printf("measured sample %lu: u = {fmt}, expected {fmt} (tol {fmt})\\n", k, (double)u, (double)golden_u_measured[k], (double)(4 * tol));
-      ++failures;
-    }}
-    if (d / golden_scale[k] > worst_meas) worst_meas = d / golden_scale[k];
-  }}
-  /* Fail-safe: NaN or Inf in any input gives a fault code and exactly 0 V. */
-  {prefix}_init(&fs);
-  for (k = 0; k < 4; ++k) bad[k] = golden_y[k];
-  for (k = 0; k < 5; ++k) yr0[k] = golden_yr[k];
-  bad[2] = ({r})NAN;
-  rc = {prefix}_step_measured(&fs, bad, yr0, &u);
-  if (rc != {P}_FAULT_INPUT || u != 0) {{ printf("NaN input not caught\\n"); ++failures; }}
-  bad[2] = ({r})INFINITY;
-  rc = {prefix}_step(&fs, bad, yr0, &u);
-  if (rc != {P}_FAULT_INPUT || u != 0) {{ printf("Inf input not caught\\n"); ++failures; }}
-  yr0[4] = ({r})-INFINITY;
-  rc = {prefix}_step(&fs, golden_x, yr0, &u);
-  if (rc != {P}_FAULT_INPUT || u != 0) {{ printf("-Inf reference not caught\\n"); ++failures; }}
-  printf("{prefix} self-check ({precision}): {n} samples, worst error / term scale: full-state %.3g,"
-         " measured %.3g; %d failure(s)\\n", (double)worst_full, (double)worst_meas, failures);
-  return failures ? 1 : 0;
-}}
-"""
+def _test_c(prefix: str, precision: Precision) -> str:
+    f32 = precision == "float32"
+    return _fill("test_controller.c.in", {
+        "prefix": prefix, "PREFIX": prefix.upper(), "precision": precision,
+        "zero": "0.0f" if f32 else "0.0", "fmt": "%.9g" if f32 else "%.17g",
+        "huge": "FLT_MAX" if f32 else "DBL_MAX",
+    })
 
 
 def _makefile(prefix: str, precision: Precision) -> str:
-    extra = " -Wdouble-promotion -Wfloat-conversion" if precision == "float32" else ""
-    return f"""# Builds and runs the self-check of the exported controller.
-CC ?= gcc
-CFLAGS ?= -std=c99 -O2 -Wall -Wextra -Werror -pedantic{extra}
-SRC = {prefix}_controller.c {prefix}_casadi.c
+    return _fill("Makefile.in", {
+        "prefix": prefix, "precision": precision,
+        "float_flags": " -Wdouble-promotion -Wfloat-conversion" if precision == "float32" else "",
+    })
 
-all: test_{prefix}_controller
 
-test_{prefix}_controller: $(SRC) test_{prefix}_controller.c {prefix}_controller.h {prefix}_casadi.h golden_{prefix}.h
-\t$(CC) $(CFLAGS) -o $@ $(SRC) test_{prefix}_controller.c -lm
+def _term_scale(f: ca.Function) -> ca.Function:
+    """S = |u_cmd| + sum of |du_cmd/dv v| over the signals a step reads (its first three
+    inputs: controller state, measurement or plant state, reference): the size of the
+    terms that cancel."""
+    ins = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+    u_cmd = f(*ins)[1]
+    terms = [ca.sum1(ca.fabs(ca.jacobian(u_cmd, v).T * v)) for v in ins[:3]]
+    return ca.Function(f"{f.name()}_scale", ins, [sum(terms) + ca.fabs(u_cmd)])
 
-check: test_{prefix}_controller
-\t./test_{prefix}_controller
 
-sanitize:
-\t$(CC) $(CFLAGS) -g -fsanitize=address,undefined -fno-sanitize-recover=all -o test_{prefix}_sanitized $(SRC) test_{prefix}_controller.c -lm
-\t./test_{prefix}_sanitized
+def _golden(design: Design, funcs: dict[str, ca.Function], n: int) -> dict[str, np.ndarray]:
+    """A design-model run of the simulator (start-up with the schedule, then steady state):
+    the measured path's commands are the simulation's own; the full-state path is replayed
+    on the simulated plant states with the generated full-state step."""
+    rig = design.rig
+    ctrl = design.controller
+    fs = rig.limits.sample_rate_Hz
+    res = simulate(rig, ctrl, design.reference, options=SimulationOptions(
+        duration_s=n / fs, initial_state=design.initial_state))
+    assert res.measured is not None and res.controller_state is not None
+    x, y, yr = res.x[:4], res.measured, res.reference
+    C = ctrl.gain_vector()
+    sp = ctrl.schedule_vector()
+    ks = _schedule_samples(design)
+    t_s = np.minimum(np.arange(n), ks) / fs
+    full = funcs["full_state"]
+    xc = np.asarray(funcs["init_full"](x[:, 0], yr[:, 0])).ravel()
+    xc_full = np.zeros((xc.size, n))
+    u_full = np.zeros(n)
+    for k in range(n):
+        xc_full[:, k] = xc
+        xn, _, u = full(xc, x[:, k], yr[:, k], t_s[k], C, sp)
+        u_full[k] = float(u)
+        xc = np.asarray(xn).ravel()
+    scale_full = np.asarray(_term_scale(full).map(n)(xc_full, x, yr, t_s[None, :], C, sp)).ravel()
+    scale_meas = np.asarray(_term_scale(funcs["measured"]).map(n)(
+        res.controller_state, y, yr, t_s[None, :], C, sp)).ravel()
+    return {"x": x.T, "y": y.T, "yr": yr.T, "u_full": u_full, "u_measured": res.u_applied,
+            "scale_full": scale_full, "scale_measured": scale_meas}
 
-clean:
-\trm -f test_{prefix}_controller test_{prefix}_sanitized
 
-.PHONY: all check sanitize clean
-"""
+def _golden_header(gold: dict[str, np.ndarray], prefix: str, precision: Precision, n: int
+                   ) -> str:
+    sfx = "f" if precision == "float32" else ""
+    tol = FLOAT32_BOUND_FACTOR * _EPS32 if precision == "float32" else FLOAT64_REL_TOL
+    lines = [f"/* Golden vectors: {n} samples of the Python simulation of the design on its"
+             f" design model (start-up from the design's initial state with the schedule, then"
+             f" steady state), with the term scale S_k of each path. */",
+             f"#include \"{prefix}_controller.h\"",
+             f"#define GOLDEN_N {n}UL",
+             f"#define GOLDEN_TOL {_lit(tol, sfx)}",
+             f"#define GOLDEN_TOL_MEASURED {_lit(MEASURED_PATH_FACTOR * tol, sfx)}"]
+    for name in ("x", "y", "yr", "u_full", "u_measured", "scale_full", "scale_measured"):
+        lines.append(_c_array(f"golden_{name}", gold[name], f"{prefix}_real", sfx))
+    return "\n".join(lines)
 
 
 def _cppcheck(folder: Path, prefix: str) -> dict[str, Any]:
@@ -567,76 +461,97 @@ def _cppcheck(folder: Path, prefix: str) -> dict[str, Any]:
     return out
 
 
+
+
 def export_c(design: Design, folder: str | Path, *, precision: Precision = "float64",
              prefix: str = "bs", golden_samples: int = 1000, analyse: bool = True
              ) -> ExportedCode:
-    """Write the C99 package for ``design`` into ``folder`` (atomically: all or nothing)."""
+    """Write the C99 package for ``design`` into ``folder`` (atomically: all or nothing).
+
+    Any controller structure exports: every design model, integral action on or off,
+    the ``observer`` and ``spool`` estimators, force feedback, 0 or 1 sample of delay,
+    every specimen kind. Files: ``<prefix>_controller.[ch]`` (the API), ``<prefix>_casadi.[ch]``
+    (generated), ``golden_<prefix>.h`` and ``test_<prefix>_controller.c`` (``make check``,
+    ``make sanitize``), ``Makefile``, ``manifest.json`` and, with ``analyse``, the
+    cppcheck reports.
+
+    Raises
+    ------
+    ValueError
+        Naming the field: ``precision``, ``prefix``, ``golden_samples``, or a design the C
+        API cannot run (``controller.estimator``).
+    """
     from backstep.io import atomic_directory
 
     if precision not in ("float32", "float64"):
-        raise ValueError(f"--precision: expected float32 or float64, got {precision!r}")
-    if not re.fullmatch(r"[a-z][a-z0-9_]{0,15}", prefix):
-        raise ValueError(f"--prefix: expected a C identifier of lower-case letters, digits and _"
+        raise ValueError(f"precision: expected float32 or float64, got {precision!r}")
+    if not isinstance(prefix, str) or not re.fullmatch(r"[a-z][a-z0-9_]{0,15}", prefix):
+        raise ValueError(f"prefix: expected a C identifier of lower-case letters, digits and _"
                          f" (max 16), got {prefix!r}")
-    funcs = _functions(design, prefix)
+    if isinstance(golden_samples, bool) or not isinstance(golden_samples, int) \
+            or not 2 <= golden_samples <= MAX_GOLDEN_SAMPLES:
+        raise ValueError(f"golden_samples: expected an integer in 2..{MAX_GOLDEN_SAMPLES}, got"
+                         f" {golden_samples!r}")
+    funcs = controller_functions(design, prefix)
     has_ref = "reference" in funcs
-    if has_ref:
-        funcs["reference"] = ca.Function(f"{prefix}_reference_casadi",
-                                         funcs["reference"].sx_in(),
-                                         funcs["reference"].call(funcs["reference"].sx_in()),
-                                         ["t"], ["yr"])
     sizes = {"arg": max(f.sz_arg() for f in funcs.values()),
              "res": max(f.sz_res() for f in funcs.values()),
              "iw": max(f.sz_iw() for f in funcs.values()),
              "w": max(f.sz_w() for f in funcs.values())}
     real = "float" if precision == "float32" else "double"
-    sfx = "f" if precision == "float32" else ""
     gold = _golden(design, funcs, golden_samples)
     bound = FLOAT32_BOUND_FACTOR * _EPS32 if precision == "float32" else FLOAT64_REL_TOL
+    structure = _structure(design)
     out_path = Path(folder)
     with atomic_directory(out_path) as tmp:
         _generate(funcs, f"{prefix}_casadi", tmp, real)
         (tmp / f"{prefix}_controller.h").write_text(
             _header(design, prefix, precision, sizes, has_ref))
-        (tmp / f"{prefix}_controller.c").write_text(_wrapper(prefix, precision, has_ref))
-        golden = [f"/* Golden vectors: {golden_samples} samples of the Python simulation of the"
-                  f" design on its model plant (start-up from the design's initial state with the"
-                  f" schedule, then steady state). */", f"#include \"{prefix}_controller.h\""]
-        for name, key in (("golden_x", "x"), ("golden_y", "y"), ("golden_yr", "yr"),
-                          ("golden_u_full", "u_full"), ("golden_u_measured", "u_measured"),
-                          ("golden_scale", "scale")):
-            golden.append(_c_array(name, gold[key], f"{prefix}_real", sfx))
-        (tmp / f"golden_{prefix}.h").write_text("\n".join(golden))
-        (tmp / f"test_{prefix}_controller.c").write_text(_test_c(prefix, precision, golden_samples))
+        (tmp / f"{prefix}_controller.c").write_text(_wrapper(design, prefix, precision))
+        (tmp / f"golden_{prefix}.h").write_text(
+            _golden_header(gold, prefix, precision, golden_samples))
+        (tmp / f"test_{prefix}_controller.c").write_text(_test_c(prefix, precision))
         (tmp / "Makefile").write_text(_makefile(prefix, precision))
         analysis = _cppcheck(tmp, prefix) if analyse else {"available": False, "note": "skipped"}
+        quantities = {"x": ["position m", "velocity m/s", "differential pressure Pa", "spool -"],
+                      "y": ["position m", "differential pressure Pa", "spool -",
+                            "load-cell force N"],
+                      "yr": ["y_r m", "y_r' m/s", "y_r'' m/s^2", "y_r''' m/s^3",
+                             "y_r'''' m/s^4"]}
         manifest = {
-            "schema": "backstep.export/1",
+            "schema": "backstep.export/2",
             "design_sha256": design_hash(design),
             "toolkit": f"backstep {__version__}",
             "casadi": ca.__version__,
             "precision": precision,
             "prefix": prefix,
+            "structure": structure,
             "api": {
-                f"{prefix}_step": {"inputs": {"x": ["position m", "velocity m/s",
-                                                    "differential pressure Pa", "spool -"],
-                                              "yr": ["y_r m", "y_r' m/s", "y_r'' m/s^2",
-                                                     "y_r''' m/s^3", "y_r'''' m/s^4"]},
+                f"{prefix}_step": {"inputs": {"x": quantities["x"], "yr": quantities["yr"]},
                                    "outputs": {"u_V": "servovalve command, V, saturated"}},
-                f"{prefix}_step_measured": {"inputs": {"y": ["position m",
-                                                             "differential pressure Pa",
-                                                             "spool -", "load-cell force N"],
-                                                       "yr": "as above"},
-                                            "outputs": {"u_V": "V"}},
+                f"{prefix}_step_measured": {"inputs": {"y": quantities["y"],
+                                                       "yr": quantities["yr"]},
+                                            "outputs": {"u_V": "servovalve command, V,"
+                                                               " saturated"}},
+                f"{prefix}_state": {"xc": structure["state_names"]},
+                "return_codes": {f"{prefix.upper()}_OK": 0,
+                                 f"{prefix.upper()}_FAULT_INPUT": -1,
+                                 f"{prefix.upper()}_FAULT_NUMERIC": -2},
             },
+            "generated_functions": {name: {"name": f.name(), "inputs": f.name_in(),
+                                           "outputs": f.name_out()}
+                                    for name, f in funcs.items()},
             "operation_counts": {name: operation_count(f) for name, f in funcs.items()},
             "work_sizes": sizes,
             "tolerance": {
-                "rule": "|u_C - u_Python| <= tol * S_k, S_k = sum of |first-order terms| of u"
-                        " at sample k (4 tol for the estimator path)",
+                "rule": "|u_C - u_Python| <= tol * S_k, S_k = |u_cmd| + sum over the signals"
+                        " v the step reads (controller state, measurement or plant state,"
+                        " reference) of |du_cmd/dv v| at sample k; "
+                        f"{MEASURED_PATH_FACTOR:g} tol on the measured path",
                 "tol": bound,
-                "max_S_V": float(np.max(gold["scale"])),
-                "max_abs_u_V": float(np.max(np.abs(gold["u_full"]))),
+                "tol_measured": MEASURED_PATH_FACTOR * bound,
+                "max_S_V": float(max(np.max(gold["scale_full"]), np.max(gold["scale_measured"]))),
+                "max_abs_u_V": float(np.max(np.abs(gold["u_measured"]))),
             },
             "static_analysis": analysis,
             "files": sorted(p.name for p in tmp.iterdir()),
