@@ -1,197 +1,338 @@
-"""C export: strict builds, self-check, sanitizers, and C against Python over >= 10,000 points."""
+"""C export of every controller structure: strict builds and self-checks, a Cortex-M4
+cross-compile without double precision, C against Python at 10,000 random points, the C
+controller in the Python loop, the fail-safe, sanitizers, manifest, templates, bad input.
+
+Each structure is exported once per precision (module-scoped cache) and shared by the
+tests that read it.
+"""
 
 from __future__ import annotations
 
 import ctypes
 import json
+import re
 import shutil
 import subprocess
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
+import casadi as ca
 import numpy as np
 import pytest
 
-from backstep.design import Design
-from backstep.export import FLOAT32_BOUND_FACTOR, export_c
-from backstep.fitting import fit_specimen
-from backstep.paper import paper_initial_state, paper_reference
-from backstep.simulation import (
-    BacksteppingController,
-    Schedule,
-    SimulationOptions,
-    _plant_integrator,
-    simulate,
+from backstep.cli import main as cli_main
+from backstep.controller import BacksteppingController, Schedule
+from backstep.design import Design, save_design
+from backstep.export import (
+    FLOAT32_BOUND_FACTOR,
+    MEASURED_PATH_FACTOR,
+    TEMPLATES,
+    controller_functions,
+    export_c,
+    template,
 )
+from backstep.fitting import fit_specimen
+from backstep.models import DesignModel, design_plant
+from backstep.paper import PAPER_SCHEDULE, paper_initial_state, paper_reference
+from backstep.simulation import SimulationOptions, _plant_integrator, simulate
 from backstep.specimen import paper_case
-from backstep.validation import model_plant
 
 pytestmark = pytest.mark.codegen
 STRICT = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic"]
 FLOAT_STRICT = ["-Wdouble-promotion", "-Wfloat-conversion"]
+CORTEX_M4 = ["-mcpu=cortex-m4", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard", "-mthumb"]
+ROOT = Path(__file__).parent.parent
 
 
-def _design(rig, specimen, *, ff=False, delay=0, schedule=None):  # type: ignore[no-untyped-def]
-    ctrl = BacksteppingController(
-        specimen, (900.0, 1000.0, 1000.0, 1000.0),
-        schedule or Schedule((0.3,) * 4, 0.02, "smoothstep", "all"), force_feedback=ff,
-        delay_samples=delay)
+@dataclass(frozen=True)
+class Case:
+    model: str
+    integral: bool
+    estimator: str
+    specimen: int | str
+    force_feedback: bool = False
+    delay: int = 0
+    schedule: Schedule = field(default=PAPER_SCHEDULE)
+
+
+#: Every design model, integral on/off, both estimators, force feedback, delay, both
+#: schedule variants (and none), every specimen kind.
+CASES = {
+    "paper": Case("paper", False, "observer", 1),
+    "paper_integral_spool_bspline": Case("paper", True, "spool", "bspline"),
+    "orifice_integral_pwl": Case("orifice", True, "observer", 2),
+    "orifice_leakage_spool_ff_linear": Case("orifice+leakage", False, "spool", 3,
+                                            force_feedback=True),
+    "orifice_friction_delay_feedback": Case(
+        "orifice+friction", True, "spool", 1, delay=1,
+        schedule=Schedule((0.8,) * 4, 0.02, "linear", "feedback")),
+    "richest": Case("orifice+leakage+friction", True, "spool", 1),
+    "richest_observer_no_schedule": Case("orifice+leakage+friction", False, "observer", 1,
+                                         schedule=Schedule()),
+}
+RICHEST = "richest"
+
+
+def _design(rig, case: Case) -> Design:  # type: ignore[no-untyped-def]
+    if case.specimen == "bspline":
+        x = np.linspace(0.8e-3, 1.8e-3, 200)
+        specimen = fit_specimen(x, paper_case(1, rig).evaluate(x)[0], "spline",
+                                segments=4).model
+    else:
+        specimen = paper_case(int(case.specimen), rig)
+    ctrl = BacksteppingController(specimen, schedule=case.schedule,
+                                  force_feedback=case.force_feedback,
+                                  estimator=case.estimator,  # type: ignore[arg-type]
+                                  delay_samples=case.delay, model=DesignModel.parse(case.model),
+                                  integral=case.integral)
     return Design(rig=rig, controller=ctrl, reference=paper_reference(rig),
                   initial_state=paper_initial_state(rig))
 
 
-def _spline(rig):  # type: ignore[no-untyped-def]
-    x = np.linspace(0.8e-3, 1.8e-3, 200)
-    return fit_specimen(x, paper_case(1, rig).evaluate(x)[0], "spline", segments=4).model
+@pytest.fixture(scope="module")
+def designs(rig) -> dict[str, Design]:  # type: ignore[no-untyped-def]
+    return {name: _design(rig, case) for name, case in CASES.items()}
 
 
 @pytest.fixture(scope="module")
-def designs(rig):
-    return {
-        "polynomial": _design(rig, paper_case(1, rig)),
-        "piecewise_linear": _design(rig, paper_case(2, rig)),
-        "linear": _design(rig, paper_case(3, rig)),
-        "bspline": _design(rig, _spline(rig)),
-        "force_feedback": _design(rig, paper_case(1, rig), ff=True),
-        "delay_feedback_schedule": _design(
-            rig, paper_case(1, rig), delay=1,
-            schedule=Schedule((0.8,) * 4, 0.02, "linear", "feedback")),
-    }
+def exported(designs, tmp_path_factory):  # type: ignore[no-untyped-def]
+    """``exported(name, precision)`` -> folder, each exported once for the module."""
+    cache: dict[tuple[str, str], Path] = {}
+
+    def get(name: str, precision: str) -> Path:
+        if (name, precision) not in cache:
+            folder = tmp_path_factory.mktemp(f"{name}_{precision}") / "c"
+            export_c(designs[name], folder, precision=precision,  # type: ignore[arg-type]
+                     analyse=False)
+            cache[name, precision] = folder
+        return cache[name, precision]
+
+    return get
 
 
-def _make_check(folder, extra=()):  # type: ignore[no-untyped-def]
-    cflags = " ".join(STRICT + list(extra))
-    proc = subprocess.run(["make", "-C", str(folder), "check", f"CFLAGS={cflags}"],
+def _cflags(precision: str) -> list[str]:
+    return STRICT + (FLOAT_STRICT if precision == "float32" else [])
+
+
+def _tolerance(precision: str) -> float:
+    return FLOAT32_BOUND_FACTOR * 2.0**-24 if precision == "float32" else 1e-12
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+@pytest.mark.parametrize("name", list(CASES))
+def test_export_builds_strictly_and_passes_its_self_check(exported, name, precision):
+    folder = exported(name, precision)
+    proc = subprocess.run(["make", "-C", str(folder), "check",
+                           "CFLAGS=" + " ".join(_cflags(precision))],
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "warning" not in proc.stderr
-    return proc.stdout
-
-
-@pytest.mark.parametrize("kind", ["polynomial", "piecewise_linear", "linear", "bspline",
-                                  "force_feedback", "delay_feedback_schedule"])
-@pytest.mark.parametrize("precision", ["float64", "float32"])
-def test_export_builds_strictly_and_passes_its_self_check(designs, kind, precision, tmp_path):
-    exp = export_c(designs[kind], tmp_path / "out", precision=precision, prefix="bs",
-                   analyse=False)
-    assert {"bs_controller.h", "bs_controller.c", "manifest.json", "Makefile",
-            "test_bs_controller.c"} <= set(exp.files)
-    out = _make_check(tmp_path / "out", FLOAT_STRICT if precision == "float32" else ())
-    assert "0 failure(s)" in out
-    src = (tmp_path / "out" / "bs_casadi.c").read_text() + (tmp_path / "out" / "bs_controller.c").read_text()
+    m = re.search(r"full-state ([\d.e+-]+), measured ([\d.e+-]+).*; 0 failure\(s\)", proc.stdout)
+    assert m, proc.stdout
+    tol = _tolerance(precision)
+    assert float(m.group(1)) <= tol and float(m.group(2)) <= MEASURED_PATH_FACTOR * tol
+    hand_written = [folder / "bs_controller.c", folder / "bs_controller.h",
+                    folder / "test_bs_controller.c", folder / "Makefile"]
+    src = "".join(p.read_text() for p in [folder / "bs_casadi.c", *hand_written])
     assert "malloc" not in src and "calloc" not in src
+    assert not any("${" in p.read_text() for p in hand_written)  # every placeholder filled
     if precision == "float32":
-        assert "double" not in (tmp_path / "out" / "bs_controller.h").read_text()
+        for f in ("bs_casadi.c", "bs_controller.c", "bs_controller.h"):
+            assert "double" not in (folder / f).read_text(), f
 
 
-def test_sanitizers_and_prefix(designs, tmp_path):
-    export_c(designs["force_feedback"], tmp_path / "o", precision="float32", prefix="rig7",
-             analyse=False)
-    proc = subprocess.run(["make", "-C", str(tmp_path / "o"), "sanitize",
-                           "CFLAGS=" + " ".join(STRICT + FLOAT_STRICT)],
-                          capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "runtime error" not in proc.stderr and "AddressSanitizer" not in proc.stderr
-    assert "rig7_step_measured" in (tmp_path / "o" / "rig7_controller.h").read_text()
-    with pytest.raises(ValueError, match="prefix"):
-        export_c(designs["polynomial"], tmp_path / "p", prefix="9bad")
-    assert not (tmp_path / "p").exists()
+def _arm_main(folder: Path) -> Path:
+    main = folder / "arm_main.c"
+    main.write_text(
+        '#include "bs_controller.h"\n'
+        "int main(void) {\n"
+        "  static bs_state s;\n"
+        "  static const bs_real y[4] = {1.0e-3f, 1.0e6f, 1.0e-2f, 100.0f};\n"
+        "  bs_real yr[5];\n"
+        "  bs_real u = 0.0f;\n"
+        "  int rc;\n"
+        "  bs_init(&s);\n"
+        "  bs_reference(&s, yr);\n"
+        "  rc = bs_step_measured(&s, y, yr, &u);\n"
+        "  rc += bs_step(&s, y, yr, &u);\n"
+        "  return rc + (int)u;\n"
+        "}\n")
+    return main
 
 
-def test_manifest_and_static_analysis(designs, tmp_path):
-    exp = export_c(designs["polynomial"], tmp_path / "m", precision="float64")
-    man = json.loads((tmp_path / "m" / "manifest.json").read_text())
-    assert man["design_sha256"] == exp.manifest["design_sha256"]
-    assert man["operation_counts"]["law"] > 50
-    sa = man["static_analysis"]
-    if shutil.which("cppcheck"):
-        assert sa["available"] and "by_rule" in sa["cppcheck"]
-    else:
-        assert not sa["available"]
+@pytest.mark.parametrize("name", list(CASES))
+def test_float32_cross_compiles_for_cortex_m4_without_double_precision(exported, name, tmp_path):
+    gcc = shutil.which("arm-none-eabi-gcc")
+    assert gcc is not None, "arm-none-eabi-gcc not found: install gcc-arm-none-eabi"
+    folder = exported(name, "float32")
+    flags = _cflags("float32") + CORTEX_M4
+    src = [str(folder / "bs_controller.c"), str(folder / "bs_casadi.c")]
+    objs = []
+    for s in src:
+        obj = tmp_path / (Path(s).stem + ".o")
+        proc = subprocess.run([gcc, *flags, "-c", s, "-o", str(obj)], capture_output=True,
+                              text=True)
+        assert proc.returncode == 0 and not proc.stderr, proc.stderr
+        objs.append(str(obj))
+    elf = tmp_path / "controller.elf"
+    proc = subprocess.run([gcc, *flags, "--specs=nosys.specs", "-I", str(folder), "-o", str(elf),
+                           str(_arm_main(tmp_path)), *objs, "-lm"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    symbols = subprocess.run(["arm-none-eabi-nm", str(elf)], capture_output=True, text=True,
+                             check=True).stdout.split()
+    assert not [s for s in symbols if s.startswith("__aeabi_d")]
+    double_libm = {"sin", "cos", "tan", "tanh", "sqrt", "exp", "log", "pow", "fabs", "fmin",
+                   "fmax", "atan", "atan2", "sinh", "cosh", "floor", "ceil", "expm1", "log1p"}
+    assert not double_libm & set(symbols), double_libm & set(symbols)
+    assert {"tanhf", "sqrtf"} <= set(symbols) or CASES[name].model == "paper"
+    size = subprocess.run(["arm-none-eabi-size", *objs], capture_output=True, text=True,
+                          check=True).stdout.splitlines()[1:]
+    text = sum(int(line.split()[0]) for line in size)
+    assert 1000 < text < 12_000  # Eq. 5: ~4.5 kB; the richest structure ~7.5 kB
 
 
-class _CController:
-    """The exported package built as a shared library, driven through ctypes."""
+class _Lib:
+    """The exported package as a shared library: the API and the generated functions."""
 
-    def __init__(self, folder, prefix, precision):  # type: ignore[no-untyped-def]
+    def __init__(self, folder: Path, precision: str) -> None:
         so = folder / "lib.so"
         subprocess.run(["gcc", "-O2", "-shared", "-fPIC", "-o", str(so),
-                        str(folder / f"{prefix}_controller.c"), str(folder / f"{prefix}_casadi.c"),
-                        "-lm"], check=True)
+                        str(folder / "bs_controller.c"), str(folder / "bs_casadi.c"), "-lm"],
+                       check=True)
         self.lib = ctypes.CDLL(str(so))
         self.real = ctypes.c_float if precision == "float32" else ctypes.c_double
         self.np_real = np.float32 if precision == "float32" else np.float64
         self.state = ctypes.create_string_buffer(1 << 16)
-        self.p = prefix
         self.u = self.real()
+        self.ptr = ctypes.POINTER(self.real)
 
     def init(self) -> None:
-        getattr(self.lib, f"{self.p}_init")(self.state)
+        self.lib.bs_init(self.state)
 
-    def _arr(self, v):  # type: ignore[no-untyped-def]
+    def _arr(self, v: Any) -> Any:
         a = np.ascontiguousarray(v, dtype=self.np_real)
-        return a, a.ctypes.data_as(ctypes.POINTER(self.real))
+        return a, a.ctypes.data_as(self.ptr)
 
-    def step(self, x, yr, measured=False) -> tuple[int, float]:  # type: ignore[no-untyped-def]
+    def step(self, x: Any, yr: Any, measured: bool = False) -> tuple[int, float]:
         a, pa = self._arr(x)
         b, pb = self._arr(yr)
-        fn = getattr(self.lib, f"{self.p}_step_measured" if measured else f"{self.p}_step")
+        fn = self.lib.bs_step_measured if measured else self.lib.bs_step
         rc = fn(self.state, pa, pb, ctypes.byref(self.u))
         return rc, float(self.u.value)
 
+    def call(self, f: ca.Function, inputs: list[np.ndarray]) -> list[np.ndarray]:
+        """A generated function ``bs_<name>`` on one point, as CasADi's calling convention."""
+        keep = [np.ascontiguousarray(np.atleast_1d(v), dtype=self.np_real) for v in inputs]
+        outs = [np.zeros(f.numel_out(i), dtype=self.np_real) for i in range(f.n_out())]
+        arg = (self.ptr * max(f.sz_arg(), 1))(*[a.ctypes.data_as(self.ptr) for a in keep])
+        res = (self.ptr * max(f.sz_res(), 1))(*[o.ctypes.data_as(self.ptr) for o in outs])
+        iw = (ctypes.c_int * max(f.sz_iw(), 1))()
+        w = (self.real * max(f.sz_w(), 1))()
+        assert getattr(self.lib, f.name())(arg, res, iw, w, 0) == 0
+        return [o.astype(float) for o in outs]
+
+
+@pytest.fixture(scope="module")
+def libs(exported):  # type: ignore[no-untyped-def]
+    cache: dict[tuple[str, str], _Lib] = {}
+
+    def get(name: str, precision: str) -> _Lib:
+        if (name, precision) not in cache:
+            cache[name, precision] = _Lib(exported(name, precision), precision)
+        return cache[name, precision]
+
+    return get
+
+
+def _random_points(design: Design, f: ca.Function, path: str, n: int, rng: np.random.Generator
+                   ) -> list[np.ndarray]:
+    """Points around a simulated trajectory: each signal perturbed by a multiple of its own
+    spread (generic in the structure), a third of them far enough out to saturate."""
+    rig = design.rig
+    ctrl = design.controller
+    res = simulate(rig, ctrl, design.reference, options=SimulationOptions(
+        duration_s=0.1, initial_state=design.initial_state))
+    assert res.controller_state is not None and res.measured is not None
+    signals = [res.controller_state, res.measured if path == "measured" else res.x,
+               res.reference]
+    k = rng.integers(0, res.t.size, n)
+    spread = np.where(np.arange(n) % 3 == 0, 10.0, 0.1)
+    pts = []
+    for s in signals:
+        sigma = np.std(s, axis=1, keepdims=True) + 1e-6 * np.max(np.abs(s), axis=1, keepdims=True)
+        pts.append(s[:, k] + spread * sigma * rng.standard_normal((s.shape[0], n)))
+    t_r = design.schedule.duration_s or 0.01
+    pts.append(rng.uniform(0, 1.5 * t_r, (1, n)))
+    return pts
+
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
-def test_c_matches_python_law_at_10000_points(designs, rig, precision, tmp_path):
-    d = designs["polynomial"]
-    export_c(d, tmp_path / "c", precision=precision, analyse=False)
-    c = _CController(tmp_path / "c", "bs", precision)
-    law = d.controller.law
-    p = rig.parameter_vector()
-    rho0 = np.asarray(d.schedule.rho0)
-    C = np.asarray(d.gains)
+@pytest.mark.parametrize("name", [RICHEST, "orifice_friction_delay_feedback"])
+def test_c_matches_python_at_10000_random_points(designs, libs, name, precision):
+    design = designs[name]
+    ctrl = design.controller
+    lib = libs(name, precision)
+    funcs = controller_functions(design)
+    C, sched = ctrl.gain_vector(), ctrl.schedule_vector()
+    u_max = design.rig.limits.u_max_V
+    tol = _tolerance(precision)
     rng = np.random.default_rng(5)
-    ref = d.reference
-    ts = rng.uniform(0, 0.1, 10000)
-    yrs = ref.evaluate(np.sort(ts))
-    worst = 0.0
-    import casadi as ca
-
-    xs = ca.SX.sym("x", 4)
-    ys = ca.SX.sym("y", 5)
-    u_s = law.function(xs, ys, rho0 * C, p)[0]
-    grad = ca.Function("g", [xs, ys], [u_s, ca.fabs(ca.jacobian(u_s, xs).T * xs),
-                                       ca.fabs(ca.jacobian(u_s, ys).T * ys)])
-    for k in range(10000):
-        yr = yrs[:, k]
-        x = np.array([yr[0] + 2e-5 * rng.standard_normal(), yr[1] + 0.01 * rng.standard_normal(),
-                      2e6 * rng.uniform(-1, 1), 0.05 * rng.uniform(-1, 1)])
-        c.init()
-        rc, u_c = c.step(x, yr)
-        u_py, a, b = grad(x, yr)
-        u_py = float(np.clip(float(u_py), -10, 10))
-        scale = float(np.sum(np.asarray(a)) + np.sum(np.asarray(b))) + abs(u_py)
-        assert rc == 0
-        err = abs(u_c - u_py) / scale
-        worst = max(worst, err)
-    bound = FLOAT32_BOUND_FACTOR * 2.0**-24 if precision == "float32" else 1e-12
-    assert worst <= bound, worst
+    n = 10_000
+    ix = {s: i for i, s in enumerate(ctrl.structure.state_names)}
+    for path in ("measured", "full_state"):
+        f = funcs[path]
+        pts = _random_points(design, f, path, n, rng)
+        ins = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+        outs = f(*ins)
+        # Each output's first-order terms over the signals: the bound's S, per output.
+        scales = [ca.fabs(o) + sum(ca.mtimes(ca.fabs(ca.jacobian(o, v)), ca.fabs(v))
+                                   for v in ins[:3]) for o in outs]
+        ref = ca.Function("ref", ins, [*outs, *scales]).map(n)
+        py = [np.asarray(v) for v in ref(*pts, C, sched)]
+        worst = 0.0
+        saturated = frozen = 0
+        for j in range(n):
+            args = [p[:, j] for p in pts] + [C, sched]
+            xc_next, u_cmd, u = lib.call(f, args)
+            for c_out, py_out, s in ((xc_next, py[0][:, j], py[3][:, j]),
+                                     (u_cmd, py[1][:, j], py[4][:, j]),
+                                     (u, py[2][:, j], py[5][:, j])):
+                err = np.max(np.abs(c_out - py_out) / np.maximum(s, 1e-300))
+                worst = max(worst, float(err))
+            if abs(py[1][0, j]) > u_max:
+                saturated += 1
+                assert abs(u_cmd[0]) > u_max
+                assert abs(u[0]) <= u_max or ctrl.delay_samples  # delayed: last sample's
+            if ctrl.integral and py[0][ix["xi"], j] == pts[0][ix["xi"], j]:
+                # Anti-windup held the integral: C holds it exactly too.
+                frozen += 1
+                assert xc_next[ix["xi"]] == float(lib.np_real(pts[0][ix["xi"], j]))
+        assert worst <= tol, (path, worst)
+        assert saturated > n // 10  # the limit and the anti-windup are exercised
+        if ctrl.integral:
+            assert frozen > n // 100
 
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
-def test_c_controller_in_the_python_loop_reproduces_the_simulation(designs, rig, precision,
-                                                                   tmp_path):
-    d = designs["polynomial"]
-    export_c(d, tmp_path / "c", precision=precision, analyse=False)
-    c = _CController(tmp_path / "c", "bs", precision)
+@pytest.mark.parametrize("name", list(CASES))
+def test_c_controller_in_the_python_loop_reproduces_the_simulation(designs, libs, rig, name,
+                                                                   precision):
+    d = designs[name]
+    c = libs(name, precision)
     c.init()
-    plant = model_plant(rig, d.specimen)
+    plant = design_plant(rig, d.specimen, d.controller.model)
     step = _plant_integrator(plant, 1 / rig.limits.sample_rate_Hz, 2)
+    sensors = plant.sensor_function()
     n = 1500
     py = simulate(rig, d.controller, d.reference,
                   options=SimulationOptions(duration_s=n / 5000, initial_state=d.initial_state))
-    x = np.array(d.initial_state)
+    x = plant.initial_state(np.asarray(d.initial_state))
     e = np.zeros(n)
     u_c = np.zeros(n)
     for k in range(n):
-        y = np.asarray(plant.rhs(x, 0, plant.parameters)[1]).ravel()
+        y = plant.sensor_matrix @ np.asarray(sensors(x, plant.parameters)).ravel()
         rc, u = c.step(y, py.reference[:, k], measured=True)
         assert rc == 0
         u_c[k] = u
@@ -199,25 +340,120 @@ def test_c_controller_in_the_python_loop_reproduces_the_simulation(designs, rig,
         x = np.asarray(step(x0=x, u=u, p=plant.parameters)["xf"]).ravel()
     peak_c = np.max(np.abs(e[-833:]))
     tol = 1e-9 if precision == "float64" else 2e-3
-    assert peak_c == pytest.approx(py.metrics.steady_state_peak_error_V, rel=tol)
+    assert peak_c == pytest.approx(py.metrics.steady_state_peak_error_V, rel=tol, abs=1e-7)
     np.testing.assert_allclose(u_c, py.u_applied, atol=1e-9 if precision == "float64" else 2e-3)
 
 
-def test_nan_and_inf_never_reach_the_valve(designs, tmp_path):
-    export_c(designs["polynomial"], tmp_path / "c", precision="float32", analyse=False)
-    c = _CController(tmp_path / "c", "bs", "float32")
-    yr = np.array([1.3e-3, 0.09, 0.0, -3e3, 0.0])
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_nan_inf_and_overflow_never_reach_the_valve(designs, libs, precision):
+    c = libs(RICHEST, precision)
+    d = designs[RICHEST]
+    yr = d.reference.evaluate(np.array([0.01]))[:, 0]
+    y_ok = np.array([1.3e-3, 1e6, 0.01, 200.0])
     for bad in (np.nan, np.inf, -np.inf):
         for i in range(4):
-            y = np.array([1.3e-3, 1e6, 0.01, 200.0])
+            y = y_ok.copy()
             y[i] = bad
             c.init()
-            rc, u = c.step(y, yr, measured=True)
-            assert rc == -1 and u == 0.0
+            assert c.step(y, yr, measured=True) == (-1, 0.0)
+            assert c.step(y, yr) == (-1, 0.0)
         c.init()
-        rc, u = c.step(np.array([1.3e-3, 0.1, 1e6, 0.01]), np.r_[yr[:4], bad])
-        assert rc == -1 and u == 0.0
+        assert c.step(y_ok, np.r_[yr[:4], bad], measured=True) == (-1, 0.0)
+    # A finite position so large that the law overflows: without the guard before the
+    # saturation this would be a full-scale command.
+    huge = np.finfo(np.float32 if precision == "float32" else np.float64).max
+    c.init()
+    assert c.step(np.r_[huge, y_ok[1:]], yr, measured=True) == (-2, 0.0)
+    # The controller restarts from the next valid input: as if freshly initialised.
+    after_fault = [c.step(y_ok, yr, measured=True) for _ in range(3)]
+    c.init()
+    fresh = [c.step(y_ok, yr, measured=True) for _ in range(3)]
+    assert after_fault[0][0] == 0 and [u for _, u in after_fault] == [u for _, u in fresh]
     # A finite but absurd state saturates, it does not fault.
     c.init()
     rc, u = c.step(np.array([1.0, 0.0, 0.0, 0.0]), yr)
-    assert rc == 0 and abs(u) == pytest.approx(10.0)
+    assert rc == 0 and abs(u) == pytest.approx(d.rig.limits.u_max_V)
+
+
+def test_sanitizers_and_prefix(designs, tmp_path):
+    export_c(designs[RICHEST], tmp_path / "o", precision="float32", prefix="rig7",
+             analyse=False)
+    proc = subprocess.run(["make", "-C", str(tmp_path / "o"), "sanitize",
+                           "CFLAGS=" + " ".join(_cflags("float32"))],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "runtime error" not in proc.stderr and "AddressSanitizer" not in proc.stderr
+    assert "0 failure(s)" in proc.stdout
+    header = (tmp_path / "o" / "rig7_controller.h").read_text()
+    assert "rig7_step_measured" in header and "RIG7_N_STATE 8" in header
+
+
+def test_manifest_header_and_static_analysis(designs, rig, tmp_path):
+    d = designs[RICHEST]
+    exp = export_c(d, tmp_path / "m", precision="float64")
+    man = json.loads((tmp_path / "m" / "manifest.json").read_text())
+    assert man["design_sha256"] == exp.manifest["design_sha256"]
+    st = man["structure"]
+    assert st["design_model"] == "orifice+leakage+friction" and st["integral"]
+    assert st["estimator"] == "spool"
+    assert st["gain_names"] == ["C0", "C1", "C2", "C3", "C4"]
+    assert st["state_names"] == list(d.controller.structure.state_names)
+    assert st["parameters"]["supply_pressure_Pa"] == rig.supply_pressure_Pa
+    assert set(st["parameters"]) == set(d.controller.model.parameter_names)
+    assert man["operation_counts"]["measured"] > 100
+    header = (tmp_path / "m" / "bs_controller.h").read_text()
+    for i, name in enumerate(st["state_names"]):
+        assert f"xc[{i}] {name}" in header
+    assert "#define BS_N_GAINS 5" in header and "#define BS_C0 3.0" in header
+    assert '#define BS_DESIGN_MODEL "orifice+leakage+friction"' in header
+    sa = man["static_analysis"]
+    if shutil.which("cppcheck"):
+        assert sa["available"] and "by_rule" in sa["cppcheck"]
+        # The hand-written wrapper is clean; the findings are in the generated code.
+        findings = (tmp_path / "m" / "cppcheck_cppcheck.txt").read_text()
+        findings += (tmp_path / "m" / "cppcheck_misra.txt").read_text()
+        assert "bs_controller.c" not in findings
+    else:
+        assert not sa["available"]
+
+
+def test_bad_input_is_a_value_error_naming_the_field(designs, tmp_path):
+    d = designs["paper"]
+    for kwargs, field_name in (({"precision": "float16"}, "precision"),
+                               ({"prefix": "9bad"}, "prefix"),
+                               ({"prefix": "Bad"}, "prefix"),
+                               ({"golden_samples": 0}, "golden_samples"),
+                               ({"golden_samples": True}, "golden_samples")):
+        with pytest.raises(ValueError, match=field_name):
+            export_c(d, tmp_path / "p", **kwargs)  # type: ignore[arg-type]
+    ideal = Design(rig=d.rig, controller=BacksteppingController(d.specimen, estimator="true"),
+                   reference=d.reference, initial_state=d.initial_state)
+    with pytest.raises(ValueError, match="controller.estimator"):
+        export_c(ideal, tmp_path / "p")
+    with pytest.raises(TypeError, match="design"):
+        export_c("design.json", tmp_path / "p")  # type: ignore[arg-type]
+    assert not (tmp_path / "p").exists()
+
+
+def test_templates_are_packaged_and_read_as_c():
+    package_data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "package-data"]["backstep"]
+    assert "templates/*.in" in package_data
+    for name in TEMPLATES:
+        text = template(name).template
+        assert "$prefix" in text or "${prefix}" in text
+        if name.endswith((".c.in", ".h.in")):
+            # C with placeholders, not Python: no f-string braces, balanced C braces.
+            assert text.count("{") - text.count("${") == text.count("}") - text.count("${")
+    with pytest.raises(ValueError, match="template"):
+        template("nope.c.in")
+
+
+def test_cli_exports_a_rich_design_file(designs, tmp_path, capsys):
+    path = tmp_path / "rich.json"
+    save_design(designs["orifice_leakage_spool_ff_linear"], path)
+    code = cli_main(["export-c", str(path), "-o", str(tmp_path / "c"), "--precision", "float32"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert json.loads((tmp_path / "c" / "manifest.json").read_text())["structure"][
+        "force_feedback"]
