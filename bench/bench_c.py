@@ -1,12 +1,16 @@
-"""The exported controller: ns per call in C (float and double, -O2) against the same law
-as a CasADi Function called from Python, and the operation count turned into a DSP budget.
+"""The exported controller for every structure (design model x integral x estimator):
+ns per ``bs_step_measured`` in C (float and double, gcc -O2) against the same step as a
+CasADi Function called from Python (ratio), the Cortex-M4 code size of the float32
+export, and the operation count turned into a DSP budget.
 
-    .venv/bin/python bench/bench_c.py
+    .venv/bin/python bench/bench_c.py [--models paper,orifice] [--repeat 30]
 """
 
 from __future__ import annotations
 
+import argparse
 import platform
+import shutil
 import subprocess
 import tempfile
 import time
@@ -17,28 +21,47 @@ import numpy as np
 
 from backstep.controller import BacksteppingController
 from backstep.design import Design
-from backstep.export import export_c
-from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
+from backstep.export import controller_functions, export_c
+from backstep.models import DesignModel
+from backstep.paper import PAPER_SCHEDULE, paper_initial_state, paper_reference
 from backstep.rig import paper_rig
 from backstep.specimen import paper_case
 
+MODELS = ("paper", "orifice", "orifice+leakage", "orifice+friction", "orifice+leakage+friction")
+
+# The golden trajectory (start-up with the schedule, then steady state) replayed from
+# bs_init, again and again; the best of `repeat` rounds (the machine is shared).
 HARNESS = r"""
 #define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
 #include <time.h>
 #include "bs_controller.h"
 #include "golden_bs.h"
-int main(void) {
-  bs_state s; bs_real u, acc = 0; struct timespec a, b; unsigned long k, n = 2000000UL;
-  const unsigned long m = sizeof(golden_u_full) / sizeof(golden_u_full[0]);
-  bs_init(&s);
-  clock_gettime(CLOCK_MONOTONIC, &a);
-  for (k = 0; k < n; ++k) { bs_step_measured(&s, &golden_y[4 * (k % m)], &golden_yr[5 * (k % m)], &u); acc += u; }
-  clock_gettime(CLOCK_MONOTONIC, &b);
-  printf("%.3f %g\n", ((double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec)) / (double)n, (double)acc);
+int main(int argc, char **argv) {
+  static bs_state s; bs_real u, acc = 0; struct timespec a, b; unsigned long k, j, r, rounds = 30UL, n = 100UL;
+  double best = 1e30, ns; int faults = 0;
+  if (argc > 1) { rounds = (unsigned long)atol(argv[1]); }
+  for (r = 0; r < rounds; ++r) {
+    clock_gettime(CLOCK_MONOTONIC, &a);
+    for (k = 0; k < n; ++k) {
+      bs_init(&s);
+      for (j = 0; j < GOLDEN_N; ++j) {
+        faults += bs_step_measured(&s, &golden_y[4 * j], &golden_yr[5 * j], &u) != BS_OK;
+        acc += u;
+      }
+    }
+    clock_gettime(CLOCK_MONOTONIC, &b);
+    ns = ((double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec)) / (double)(n * GOLDEN_N);
+    if (ns < best) { best = ns; }
+  }
+  printf("%.3f %d %g\n", best, faults, (double)acc);
   return 0;
 }
-"""
+""".replace("#include <time.h>", "#include <time.h>\n#include <stdlib.h>")
+
+CORTEX_M4 = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-Wdouble-promotion",
+             "-Wfloat-conversion", "-mcpu=cortex-m4", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard",
+             "-mthumb"]
 
 # Cycle costs on a 150-200 MHz single-precision DSP with an FPU (TI C28x + FPU class):
 # add/sub/mul ~1 (pipelined), compare/select ~2, divide ~5 (reciprocal + Newton),
@@ -67,51 +90,100 @@ def op_mix(f: ca.Function) -> dict[str, int]:
     return mix
 
 
-def main() -> None:
+def _design(model: str, integral: bool, estimator: str) -> Design:
     rig = paper_rig()
-    design = Design(rig=rig, controller=BacksteppingController(paper_case(1, rig), PAPER_GAINS,
-                                                               PAPER_SCHEDULE),
-                    reference=paper_reference(rig), initial_state=paper_initial_state(rig))
-    results = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for precision in ("float64", "float32"):
-            out = Path(tmp) / precision
-            export_c(design, out, precision=precision, analyse=False)
-            (out / "bench.c").write_text(HARNESS)
-            subprocess.run(["gcc", "-std=c99", "-O2", "-o", str(out / "bench"), str(out / "bench.c"),
-                            str(out / "bs_controller.c"), str(out / "bs_casadi.c"), "-lm"],
-                           check=True)
-            ns = [float(subprocess.run([str(out / "bench")], capture_output=True,
-                                       text=True).stdout.split()[0]) for _ in range(3)]
-            results[precision] = min(ns)
-    ctrl = design.controller
-    law = ctrl.law.function
-    x = np.array([1.3e-3, 0.05, 1e6, 0.02])
-    yr = paper_reference(rig).evaluate(np.array([0.01]))[:, 0]
-    C = np.array(PAPER_GAINS)
-    p = rig.parameter_vector()
-    n = 20000
-    t0 = time.perf_counter()
-    for _ in range(n):
-        law(x, yr, C, p)
-    py_ns = (time.perf_counter() - t0) / n * 1e9
-    from backstep.export import _functions
+    ctrl = BacksteppingController(paper_case(1, rig), schedule=PAPER_SCHEDULE,
+                                  model=DesignModel.parse(model), integral=integral,
+                                  estimator=estimator)  # type: ignore[arg-type]
+    return Design(rig=rig, controller=ctrl, reference=paper_reference(rig),
+                  initial_state=paper_initial_state(rig))
 
-    funcs = _functions(design, "bs")
-    mix = op_mix(funcs["measured"])
-    cycles = 2 * sum(CYCLES[k] * v for k, v in mix.items())
+
+def c_ns_per_call(folder: Path, repeat: int) -> float:
+    (folder / "bench.c").write_text(HARNESS)
+    subprocess.run(["gcc", "-std=c99", "-O2", "-o", str(folder / "bench"), str(folder / "bench.c"),
+                    str(folder / "bs_controller.c"), str(folder / "bs_casadi.c"), "-lm"],
+                   check=True)
+    out = subprocess.run([str(folder / "bench"), str(repeat)], capture_output=True, text=True,
+                         check=True).stdout.split()
+    if int(out[1]) != 0:
+        raise RuntimeError(f"{folder}: {out[1]} faults while timing")
+    return float(out[0])
+
+
+def arm_text_bytes(folder: Path) -> int | None:
+    gcc = shutil.which("arm-none-eabi-gcc")
+    if gcc is None:
+        return None
+    objs = []
+    for src in ("bs_controller.c", "bs_casadi.c"):
+        obj = folder / (src[:-2] + ".arm.o")
+        subprocess.run([gcc, *CORTEX_M4, "-c", str(folder / src), "-o", str(obj)], check=True)
+        objs.append(str(obj))
+    size = subprocess.run(["arm-none-eabi-size", *objs], capture_output=True, text=True,
+                          check=True).stdout.splitlines()[1:]
+    return sum(int(line.split()[0]) for line in size)
+
+
+def python_ns_per_call(design: Design, n: int = 2000) -> float:
+    """The exported measured step as a CasADi Function called from Python, numpy in."""
+    f = controller_functions(design)["measured"]
+    c = design.controller
+    xc = c.structure.initial_state(np.array([1.3e-3, 1e6, 0.01, 200.0]), np.zeros(5))
+    y = np.array([1.3e-3, 1e6, 0.01, 200.0])
+    yr = design.reference.evaluate(np.array([0.01]))[:, 0]
+    C, sched = c.gain_vector(), c.schedule_vector()
+    best = np.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            f(xc, y, yr, 0.001, C, sched)
+        best = min(best, (time.perf_counter() - t0) / n * 1e9)
+    return float(best)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", default=",".join(MODELS))
+    ap.add_argument("--repeat", type=int, default=30, help="timing rounds (best is kept)")
+    args = ap.parse_args()
+    rig = paper_rig()
     print(f"machine: {platform.machine()} {platform.processor() or ''}, gcc -O2, Python "
           f"{platform.python_version()}")
-    print("bs_step_measured (estimator + law + guard + saturation), mean of 2e6 calls:")
-    print(f"  C double : {results['float64']:7.1f} ns/call")
-    print(f"  C float  : {results['float32']:7.1f} ns/call")
-    print(f"  CasADi law Function from Python (law only, numpy in): {py_ns:8.0f} ns/call")
-    print(f"  ratio Python / C double: {py_ns / results['float64']:.0f}x")
-    print(f"operation mix of the measured step: {mix} ({sum(mix.values())} operations)")
-    for mhz in (150, 200):
-        budget = mhz * 1e6 / rig.limits.sample_rate_Hz
-        print(f"  {mhz} MHz single-precision DSP: ~{cycles} cycles (model: {CYCLES}, x2 for"
-              f" loads/stores) of {budget:.0f} per 200 us period = {100 * cycles / budget:.1f} %")
+    print("bs_step_measured (estimator + law + integral/anti-windup + saturation + delay +"
+          " guard), best of the rounds; Python = the same step as a CasADi Function from Python")
+    header = (f"{'design model':26s} {'int':>3s} {'estimator':9s} {'C float':>8s} {'C double':>8s}"
+              f" {'Python':>8s} {'Py/C':>6s} {'M4 code':>8s} {'ops':>4s} {'DSP cycles':>10s}")
+    print(header)
+    print("-" * len(header))
+    worst = 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        for model in args.models.split(","):
+            for integral in (False, True):
+                for estimator in ("observer", "spool"):
+                    design = _design(model, integral, estimator)
+                    ns = {}
+                    arm = None
+                    for precision in ("float32", "float64"):
+                        out = Path(tmp) / f"{model}_{integral}_{estimator}_{precision}"
+                        export_c(design, out, precision=precision, analyse=False)
+                        ns[precision] = c_ns_per_call(out, args.repeat)
+                        if precision == "float32":
+                            arm = arm_text_bytes(out)
+                    worst = max(worst, *ns.values())
+                    py_ns = python_ns_per_call(design)
+                    mix = op_mix(controller_functions(design)["measured"])
+                    cycles = 2 * sum(CYCLES[k] * v for k, v in mix.items())
+                    arm_s = f"{arm / 1024:6.1f}kB" if arm is not None else "     n/a"
+                    print(f"{model:26s} {int(integral):3d} {estimator:9s} {ns['float32']:6.1f}ns"
+                          f" {ns['float64']:6.1f}ns {py_ns / 1e3:6.1f}us"
+                          f" {py_ns / ns['float64']:5.0f}x {arm_s} {sum(mix.values()):4d}"
+                          f" {cycles:10d}", flush=True)
+    budget = {mhz: mhz * 1e6 / rig.limits.sample_rate_Hz for mhz in (150, 200)}
+    print(f"worst C time per call: {worst:.1f} ns (target <= 80 ns)")
+    print(f"DSP budget per 200 us period: {budget[150]:.0f} cycles at 150 MHz, {budget[200]:.0f}"
+          f" at 200 MHz (cycle model {CYCLES}, x2 for loads/stores); M4 code: text of"
+          " bs_controller.o + bs_casadi.o, arm-none-eabi-gcc -O2")
 
 
 if __name__ == "__main__":
