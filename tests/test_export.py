@@ -190,7 +190,8 @@ def test_float32_cross_compiles_for_cortex_m4_without_double_precision(exported,
     size = subprocess.run(["arm-none-eabi-size", *objs], capture_output=True, text=True,
                           check=True).stdout.splitlines()[1:]
     text = sum(int(line.split()[0]) for line in size)
-    assert 1000 < text < 12_000  # Eq. 5: ~4.5 kB; the richest structure ~7.5 kB
+    # Eq. 5: 5.5 kB; the richest structure 7.6 kB; a B-spline specimen's tables add ~5 kB.
+    assert 1000 < text < 16_000
 
 
 class _Lib:
