@@ -8,12 +8,14 @@ per machine; the cache lives in ``$XDG_CACHE_HOME/backstep`` (default
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import os
 import shutil
 import subprocess
 import tempfile
 import warnings
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["compiled", "compiled_map", "cache_dir", "shared_library", "BufferedFunction",
-           "map_columns"]
+           "map_columns", "compile_many"]
 
 
 def cache_dir() -> Path:
@@ -49,12 +51,58 @@ def compiled(f: ca.Function, *, flags: tuple[str, ...] = ("-O2",)) -> ca.Functio
     return out
 
 
-def compiled_map(f: ca.Function, n: int) -> ca.Function:
-    """``f.map(n)`` compiled (cached per Function object and n)."""
-    key = (id(f), ("map", str(n)))
+def compiled_map(f: ca.Function, n: int, *, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
+    """``f.map(n)`` compiled (cached per Function object, n and flags)."""
+    key = (id(f), ("map", str(n), *flags))
     if key not in _LOADED:
-        _LOADED[key] = (f, compiled(f.map(n)))
+        _LOADED[key] = (f, compiled(f.map(n), flags=flags))
     return _LOADED[key][1]
+
+
+def is_compiled(f: ca.Function, n: int | None = None, flags: tuple[str, ...] = ("-O2",)) -> bool:
+    """Whether :func:`compiled` (or :func:`compiled_map` with ``n``) has ``f`` loaded."""
+    key = (id(f), ("map", str(n), *flags)) if n is not None else (id(f), flags)
+    return key in _LOADED
+
+
+def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Function, int]] = (),
+                 *, flags: tuple[str, ...] = ("-O2",), workers: int | None = None,
+                 flags_for: Callable[[ca.Function], tuple[str, ...]] | None = None) -> None:
+    """Compile several Functions (and ``f.map(n)`` of others) at once, gcc in parallel.
+
+    Afterwards :func:`compiled` and :func:`compiled_map` (with the same ``flags``) find
+    them loaded. ``flags_for`` may choose other gcc flags for some of them (the cache
+    then holds them under those). Generating the C is serial (CasADi); the compilers run
+    on every core (``workers``, default all).
+    """
+    jobs: list[tuple[tuple[int, tuple[str, ...]], ca.Function, ca.Function, tuple[str, ...]]] = []
+    for f in functions:
+        if (id(f), flags) not in _LOADED:
+            jobs.append(((id(f), flags), f, f, flags_for(f) if flags_for else flags))
+    for f, n in maps:
+        key = (id(f), ("map", str(n), *flags))
+        if key not in _LOADED:
+            jobs.append((key, f, f.map(n), flags_for(f) if flags_for else flags))
+    if not jobs:
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        sources = []
+        for i, (_, _, g, _) in enumerate(jobs):
+            folder = Path(tmp) / str(i)
+            folder.mkdir()
+            cg = ca.CodeGenerator(f"{g.name()}.c", {"with_header": False})
+            cg.add(g)
+            cg.generate(str(folder) + "/")
+            sources.append(folder / f"{g.name()}.c")
+        with concurrent.futures.ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1
+                                                   ) as pool:
+            libs = list(pool.map(lambda a: shared_library(a[0], a[1][2].name(), a[1][3]),
+                                 zip(sources, jobs, strict=True)))
+    for (key, f, g, _), so in zip(jobs, libs, strict=True):
+        loaded = g if so is None else ca.external(g.name(), str(so))
+        if len(key[1]) > 1 and key[1][0] == "map":
+            _LOADED[(id(g), flags)] = (g, loaded)
+        _LOADED[key] = (f, loaded)
 
 
 def shared_library(source: Path, name: str, flags: tuple[str, ...]) -> Path | None:
@@ -139,10 +187,11 @@ class BufferedFunction:
             raise RuntimeError(f"{f.name()}: evaluation failed (return code {self._buf.ret()})")
 
 
-_BUFFERED: dict[tuple[int, int], BufferedFunction] = {}
+_BUFFERED: dict[tuple[int, int, tuple[str, ...]], BufferedFunction] = {}
 
 
-def map_columns(f: ca.Function, *args: np.ndarray) -> list[np.ndarray]:
+def map_columns(f: ca.Function, *args: np.ndarray, flags: tuple[str, ...] = ("-O2",)
+                ) -> list[np.ndarray]:
     """``f`` evaluated column by column (compiled ``map``, buffered, no DM conversion).
 
     Each argument is a matrix with one column per point (N columns), or a single column
@@ -153,9 +202,9 @@ def map_columns(f: ca.Function, *args: np.ndarray) -> list[np.ndarray]:
     n = max(c.shape[1] for c in cols)
     full = [np.asfortranarray(np.broadcast_to(c, (c.shape[0], n)) if c.shape[1] == 1 else c)
             for c in cols]
-    key = (id(f), n)
+    key = (id(f), n, flags)
     if key not in _BUFFERED:
-        _BUFFERED[key] = BufferedFunction(compiled_map(f, n))
+        _BUFFERED[key] = BufferedFunction(compiled_map(f, n, flags=flags))
     call = _BUFFERED[key]
     mapped = call.function
     outs = [np.zeros((mapped.size1_out(i), mapped.size2_out(i)), order="F")

@@ -245,6 +245,9 @@ class Structure(Protocol):
     @property
     def delay_samples(self) -> int: ...
 
+    @property
+    def state_scale(self) -> np.ndarray: ...
+
     def step_function(self, rig: Rig, saturate: bool = True) -> ca.Function: ...
 
     def initial_state(self, y0: np.ndarray, yr0: np.ndarray) -> np.ndarray: ...
@@ -315,6 +318,13 @@ class ControllerStructure:
             names.append("xi")
         names += [f"u_hist{i + 1}" for i in range(self.delay_samples)]
         return (*names, "u_applied")
+
+    @property
+    def state_scale(self) -> np.ndarray:
+        """Typical magnitudes of the controller's states (SI; volts for commands)."""
+        typical = {"x1_hat": 1e-3, "x2_hat": 0.1, "P_prev": 1e6, "F_prev": 100.0,
+                   "x4_hat": 0.1, "xi": 1e-5, "u_applied": 1.0}
+        return np.array([typical.get(n, 1.0) for n in self.state_names])
 
     def initial_state(self, y0: np.ndarray, yr0: np.ndarray) -> np.ndarray:
         """From the first measurement y0 = (position, pressure, spool, force)."""
@@ -580,6 +590,10 @@ class PIDStructure:
     @property
     def parameter_names(self) -> tuple[str, ...]:
         return ()
+
+    @property
+    def state_scale(self) -> np.ndarray:
+        return np.array([1e-5, 1e-4, 0.1, 1.0])
 
     @property
     def n_ref(self) -> int:

@@ -48,7 +48,7 @@ Examples
 >>> out = export_c(design, tempfile.mkdtemp() + "/c", precision="float32", golden_samples=50,
 ...                analyse=False)
 >>> out.manifest["structure"]["state_names"]
-['x1_hat', 'x2_hat', 'P_prev', 'F_prev', 'x4_hat', 'xi', 'u_last', 'u_applied']
+['x1_hat', 'x2_hat', 'P_prev', 'F_prev', 'x4_hat', 'xi', 'u_applied']
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ if TYPE_CHECKING:
     from backstep.specimen import SpecimenModel
 
 __all__ = ["save_figure", "fit_figure", "fit_report_figure", "tracking_error_figure", "schedule_figure",
-           "simulation_figure", "table_figure"]
+           "simulation_figure", "table_figure", "verification_figure"]
 
 
 def _plt() -> Any:
@@ -182,5 +182,24 @@ def table_figure(rows: Sequence[dict[str, Any]], title: str) -> Any:
     ax.set_yscale("log")
     ax.set(ylabel="steady-state peak error [+-V]", title=title)
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def verification_figure(result: Any, title: str) -> Any:
+    """Histogram of the Monte-Carlo steady-state peak errors, with p50/p95 marked."""
+    plt = _plt()
+    peaks = np.asarray(result.peaks_V)
+    finite = peaks[np.isfinite(peaks)]
+    fig, ax = plt.subplots(figsize=(8, 4))
+    if finite.size:
+        ax.hist(finite, bins=min(40, max(5, finite.size // 10)), color="0.55")
+        for q, ls, name in ((result.p50_peak_error_V, "-", "median"),
+                            (result.p95_peak_error_V, "--", "95th percentile")):
+            ax.axvline(q, color="k", ls=ls, lw=1.0, label=f"{name} {q:.3g} V")
+        ax.legend(fontsize=8)
+    ax.set(xlabel="steady-state peak tracking error [V]", ylabel="draws",
+           title=f"{title}\n{result.samples} draws: {100 * result.fraction_unstable:.2g} %"
+                 f" unstable, {100 * result.fraction_saturated:.2g} % saturated")
     fig.tight_layout()
     return fig

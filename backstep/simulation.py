@@ -441,10 +441,13 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
 def simulate(rig: Rig, controller: Controller, reference: Reference,
              plant: PlantModel | None = None, options: SimulationOptions | None = None,
              progress: Callable[[float], None] | None = None,
-             input_offset: np.ndarray | None = None) -> SimulationResult:
+             input_offset: np.ndarray | None = None,
+             plant_parameters: np.ndarray | None = None) -> SimulationResult:
     """Simulate the sampled-data closed loop with the fixed-step (RK4) integrator.
 
     ``plant`` defaults to the controller's own design model (its prediction).
+    ``plant_parameters`` replaces the plant's parameter values for this run (a
+    Monte-Carlo draw: the compiled rollout is reused; the plant's structure is not).
     ``input_offset`` (V, one value per sample) is added to the controller's command
     before the valve: an excitation or dither for identification experiments.
 
@@ -461,6 +464,11 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
         raise TypeError(f"options: expected SimulationOptions, got {type(options).__name__}")
     prep = _prepare(rig, controller, reference, plant, options)
     plant, t, yr = prep.plant, prep.t, prep.yr
+    pp = np.asarray(plant.parameters if plant_parameters is None else plant_parameters, float)
+    if pp.shape != plant.parameters.shape or not np.isfinite(pp).all():
+        raise ValueError(f"plant_parameters: expected {plant.parameters.size} finite values"
+                         f" ({', '.join(plant.parameter_names) or 'the plant order'}), got"
+                         f" shape {pp.shape}")
     n = t.size
     chunk = min(options.chunk, n)
     structure: Any = controller.structure
@@ -481,7 +489,7 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     du_p = np.asfortranarray(np.pad(du, (0, pad)).reshape(1, -1))
     consts = [np.asarray(controller.gain_vector(), float), np.asarray(controller.schedule_vector(),
                                                                      float),
-              np.asarray(prep.pc, float), np.asarray(plant.parameters, float)]
+              np.asarray(prep.pc, float), pp]
     nx, nxc = plant.n_states, step.size1_in(1)
     X_next = np.zeros((nx, total), order="F")
     XC = np.zeros((nxc, total), order="F")
@@ -490,7 +498,7 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     U = np.zeros((1, total), order="F")
     V = np.zeros((1, total), order="F")
     Y = np.zeros((4, total), order="F")
-    y0 = plant.sensor_matrix @ (np.asarray(plant.sensor_function()(prep.xp0, plant.parameters)
+    y0 = plant.sensor_matrix @ (np.asarray(plant.sensor_function()(prep.xp0, pp)
                                            ).ravel() + prep.noise[:, 0])
     xp = np.asarray(prep.xp0, float).copy()
     xc = np.asarray(structure.initial_state(y0, yr[:, 0]), float)

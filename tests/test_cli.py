@@ -71,7 +71,8 @@ def test_fit_tune_simulate_export_workflow(capsys, data, tmp_path, csv, model, e
     code, out, err = run(capsys, "tune", "--specimen", str(spec), "-o", str(design),
                          "--duration-s", "0.3", *extra)
     assert code == 0, err
-    assert "IPOPT iteration" in err  # progress on stderr
+    assert "  iteration   1: objective" in err and "robust" in out  # progress on stderr
+    assert "stability margin: with gains x 1.25" in out and "validation plant" in out
     d = json.loads(design.read_text())
     assert d["schema"] == "backstep.design/2" and d["specimen"]["kind"] in (
         "polynomial", "piecewise_linear", "bspline", "linear")
@@ -172,7 +173,8 @@ DESIGN_ERRORS = [
     (("controller", "gains", "C0"), 300.0, "controller.gains.C0: unknown gain"),
     (("controller", "design_model"), "orifice+turbulence", "controller.design_model"),
     (("controller", "estimator"), "magic", "controller.estimator"),
-    (("controller", "schedule", "rho0"), [0.5, 0.5], "rho0"),
+    (("controller", "schedule"), {"kind": "ramp", "rho0": [0.5, 0.5], "duration_s": 0.01},
+     "controller.schedule.rho0: expected 4 entries"),
     (("rig", "actuator", "mass_kg"), KeyError, "mass_kg"),
     (("rig", "actuator", "total_volume_m3"), 0.0, "total_volume_m3 must be a positive"),
     (("rig", "sensors"), KeyError, "rig.sensors: missing"),
@@ -268,7 +270,7 @@ def test_help_of_every_subcommand_shows_the_defaults():
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     assert set(sub.choices) == {"law", "fit", "tune", "simulate", "export-c", "reproduce-paper",
-                                "example-data", "excite", "identify"}
+                                "example-data", "excite", "identify", "verify"}
     for name, p in sub.choices.items():
         text = " ".join(p.format_help().split())
         for a in p._actions:
@@ -386,3 +388,35 @@ def test_sigint_stops_a_long_fit_promptly(tmp_path):
     assert proc.returncode == 130 and "backstep fit: interrupted" in rest
     assert "Traceback" not in rest
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["long.csv"]
+
+
+def test_verify_writes_a_verified_copy_never_over_its_input(capsys, tmp_path, good_design):
+    d = tmp_path / "design.json"
+    d.write_text(json.dumps(good_design))
+    before = d.read_bytes()
+    out = tmp_path / "verified.json"
+    code, text, err = run(capsys, "verify", str(d), "--samples", "12", "-o", str(out),
+                          "--plot", str(tmp_path / "h.png"))
+    assert code == 0, err
+    assert "95 %" in text and "unstable" in text
+    v = json.loads(out.read_text())["verification"]
+    assert v["samples"] == 12 and v["fraction_unstable"] == 0.0
+    assert d.read_bytes() == before
+    assert (tmp_path / "h.png").stat().st_size > 1000
+    code, _, err = run(capsys, "verify", str(d), "-o", str(d))
+    assert_clean_error(code, err, "design.json")
+    assert d.read_bytes() == before
+    code, _, err = run(capsys, "verify", str(d), "--samples", "0")
+    assert_clean_error(code, err, "samples")
+
+
+def test_tune_nominal_opt_out_is_labelled(capsys, tmp_path, data):
+    out = tmp_path / "n.json"
+    code, text, err = run(capsys, "tune", "--specimen", str(data / "case1_volts.csv"),
+                          "--model", "poly", "-o", str(out), "--duration-s", "0.2", "--nominal")
+    assert code == 0, err
+    assert "(1 scenario(s))" in text and ", robust" not in text
+    doc = json.loads(out.read_text())
+    assert doc["tuning"]["scenarios"] == ["nominal"]
+    assert doc["stability"]["scenarios"]["nominal"]["meets"] is True
+    assert doc["validation"]["metrics"]["steady_state_peak_error_V"] > 0

@@ -1,121 +1,181 @@
-"""The tuning NLP: gradients, the limit in re-simulation, failure paths, robustness."""
+"""The tuning NLP: exact constraints re-checked, the stability margin kept and active where it
+binds, diverging points, failure paths, solvers, the derivative-free baseline, robustness."""
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
 
+from backstep.controller import BacksteppingController
+from backstep.models import DesignModel
 from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
 from backstep.reference import InfeasibleReference
-from backstep.simulation import BacksteppingController, SimulationOptions, simulate
-from backstep.validation import validation_plant
-from tuning import Scenario, TuningFailed, TuningOptions, build_problem, robust_scenarios, tune
+from backstep.simulation import SimulationOptions, simulate
+from backstep.stability import floquet_margin
+from backstep.validation import ValidationSpecimen, validation_plant
+from tuning import (
+    NOMINAL,
+    MarginOptions,
+    Scenario,
+    TuningFailed,
+    TuningOptions,
+    build_problem,
+    tune,
+)
 from tuning.derivative_free import nelder_mead
+from tuning.nlp import scenario_plant
+from tuning.scenarios import robust_scenarios
+
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def ref(rig):
+def ref(rig):  # type: ignore[no-untyped-def]
     return paper_reference(rig)
 
 
-def test_objective_gradient_matches_finite_differences(rig, case1, ref):
-    import casadi as ca
-
-    opts = TuningOptions(duration_s=0.08, scenarios=(Scenario("nominal"),
-                                                     Scenario("noise", noise=True)))
-    prob = build_problem(rig, BacksteppingController(case1), ref, opts, initial_state=paper_initial_state(rig))
-    th = ca.MX.sym("th", 9)
-    grad = ca.Function("g", [th], [ca.gradient(prob.objective(th), th)])
-    theta = prob.theta0 + np.array([0.05, -0.03, 0.02, 0.04, -0.1, -0.1, -0.1, -0.1, 0.5])
-    g = np.asarray(grad(theta)).ravel()
-    for i in range(9):
-        h = 1e-6
-        e = np.zeros(9)
-        e[i] = h
-        fd = (float(prob.objective(theta + e)) - float(prob.objective(theta - e))) / (2 * h)
-        assert g[i] == pytest.approx(fd, rel=1e-4, abs=1e-9 * np.abs(g).max())
+@pytest.fixture(scope="module")
+def x0(rig):  # type: ignore[no-untyped-def]
+    return paper_initial_state(rig)
 
 
-@pytest.mark.slow
-def test_nominal_tuning_honours_the_limit_in_resimulation(rig, case1, ref):
-    res = tune(rig, BacksteppingController(case1), ref, TuningOptions(duration_s=0.2),
-               initial_state=paper_initial_state(rig))
-    assert res.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
-    assert res.objective < res.objective_start
-    assert np.max(np.abs(res.resimulation.u_cmd)) <= rig.limits.u_max_V
-    assert min(res.u_margin_V.values()) >= 0
-    d = res.to_dict()
-    assert set(d["gains"]) == {"C1", "C2", "C3", "C4"} and d["ipopt_status"] == res.status
+@pytest.fixture(scope="module")
+def robust(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    """The default: robust scenarios, the margin constraint, IPOPT."""
+    return tune(rig, BacksteppingController(case1), ref, TuningOptions(), initial_state=x0)
 
 
-def test_a_tight_limit_binds_and_still_holds(rig, case1, ref):
-    tight = dataclasses.replace(rig, limits=dataclasses.replace(rig.limits, u_max_V=1.0))
-    res = tune(tight, BacksteppingController(case1), ref, TuningOptions(duration_s=0.15),
-               initial_state=paper_initial_state(rig))
-    assert np.max(np.abs(res.resimulation.u_cmd)) <= 1.0
-    assert min(res.u_margin_V.values()) < 0.1  # the constraint is active
+def test_options_are_validated():
+    for bad, field in [({"solver": "bfgs"}, "solver"), ({"duration_s": 0}, "duration_s"),
+                       ({"scenarios": ()}, "scenarios"), ({"u_margin": 2}, "u_margin"),
+                       ({"max_iter": 0}, "max_iter"), ({"C_min": 0}, "C_min")]:
+        with pytest.raises(ValueError, match=field):
+            TuningOptions(**bad)
+    with pytest.raises(ValueError, match="gain_scale"):
+        MarginOptions(gain_scale=0.5)
 
 
-def test_infeasible_limit_is_reported_not_returned(rig, case1, ref):
+def test_robust_default_keeps_the_margin_in_every_scenario(rig, case1, ref, x0, robust):  # type: ignore[no-untyped-def]
+    res = robust
+    assert res.status == "Solve_Succeeded" and res.objective < res.objective_start
+    assert len(res.scenarios) == 6
+    # The target: every scenario stays stable and within u_max with every gain x 1.25 and
+    # one more sample of delay - measured here by the margin's own definition, and by a
+    # plain simulation of each such loop with saturation and noise.
+    ctrl = BacksteppingController(case1, res.gains, res.schedule)
+    for sc in robust_scenarios(rig, ctrl.model):
+        plant = scenario_plant(rig, ctrl, sc)
+        loop = dataclasses.replace(ctrl, delay_samples=sc.delay_samples)
+        m = floquet_margin(rig, loop, ref, plant, gain_scale=1.25, extra_delay=1)
+        assert m.meets(20.0 * 0.999), (sc.name, m)
+        margin = dataclasses.replace(loop.with_gains(np.asarray(res.gains) * 1.25),
+                                     delay_samples=sc.delay_samples + 1)
+        run = simulate(rig, margin, ref, plant=plant, options=SimulationOptions(
+            duration_s=1.0, noise=sc.noise, initial_state=x0))
+        assert run.metrics.max_abs_u_V <= rig.limits.u_max_V
+    assert all(v["meets"] for v in res.margin.values())
+
+
+def test_the_margin_constraint_binds_where_it_should(rig, case1, ref, x0, robust):  # type: ignore[no-untyped-def]
+    # Built for it: the paper's structure (raw LVDT spool) cannot reach its best tracking
+    # without losing the margin of the loop with two samples of delay: the constraint is
+    # active at the optimum, and the same problem without it ends at higher gains.
+    prob = build_problem(rig, BacksteppingController(case1), ref, TuningOptions(),
+                         initial_state=x0)
+    theta = np.r_[np.log(np.asarray(robust.gains) / 1000.0), robust.schedule.rho0, 1.0]
+    if not robust.schedule.active:
+        theta[-1] = prob.theta0[-1]
+    ev = prob.evaluate(theta)
+    decay = [g for g, lab in zip(ev.g, ev.labels, strict=True) if "decay" in lab]
+    assert max(decay) == pytest.approx(0.0, abs=2e-3)
+    free = tune(rig, BacksteppingController(case1), ref,
+                TuningOptions(margin=MarginOptions(enabled=False)), initial_state=x0)
+    assert min(free.gains) > 1.05 * max(robust.gains)
+
+
+def test_the_aggregated_limit_never_hides_a_violation(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    # A limit tight enough to bind: the KS bound holds it in the NLP, and the exact
+    # per-sample re-check over every scenario (the simulator) confirms it.
+    tight = dataclasses.replace(rig, limits=dataclasses.replace(rig.limits, u_max_V=1.2))
+    res = tune(tight, BacksteppingController(case1), ref,
+               TuningOptions(duration_s=0.15, scenarios=NOMINAL), initial_state=x0)
+    assert min(res.u_margin_V.values()) >= 1.2 * (1 - 0.98) - 1e-9
+    assert min(res.u_margin_V.values()) < 0.2  # the limit is active
+    assert np.max(np.abs(res.resimulation.u_cmd)) <= 1.2
+
+
+def test_a_diverging_start_is_lowered_and_diverging_points_are_nan(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    ctrl = BacksteppingController(case1, gains=(4000.0,) * 4)
+    opts = TuningOptions(duration_s=0.15, scenarios=NOMINAL)
+    prob = build_problem(rig, ctrl, ref, opts, initial_state=x0)
+    assert np.all(1000 * np.exp(prob.theta0[:4]) < 4000.0)  # lowered until finite
+    wild = prob.theta0.copy()
+    wild[:4] = math.log(30.0)  # 30,000 1/s: the rollouts blow up
+    ev = prob.evaluate(wild)
+    assert not (np.isfinite(ev.f) and np.all(np.isfinite(ev.g)))
+    res = tune(rig, ctrl, ref, opts, initial_state=x0)
+    assert res.status == "Solve_Succeeded" and all(v["meets"] for v in res.margin.values())
+
+
+def test_infeasible_limit_is_reported_not_returned(rig, case1, ref):  # type: ignore[no-untyped-def]
     impossible = dataclasses.replace(rig, limits=dataclasses.replace(rig.limits, u_max_V=0.1))
     with pytest.raises(InfeasibleReference, match="NOT feasible"):
         tune(impossible, BacksteppingController(case1), ref, TuningOptions(duration_s=0.1))
 
 
-def test_non_convergence_is_a_failure(rig, case1, ref):
+def test_non_convergence_is_a_failure(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
     with pytest.raises(TuningFailed, match="did not converge: Maximum_Iterations_Exceeded") as exc:
-        tune(rig, BacksteppingController(case1), ref, TuningOptions(duration_s=0.1, max_iter=1),
-             initial_state=paper_initial_state(rig))
+        tune(rig, BacksteppingController(case1), ref,
+             TuningOptions(duration_s=0.1, max_iter=1, scenarios=NOMINAL), initial_state=x0)
     assert exc.value.status == "Maximum_Iterations_Exceeded"
 
 
-def test_options_are_validated():
-    for bad, field in [({"objective": "max"}, "objective"), ({"duration_s": 0}, "duration_s"),
-                       ({"scenarios": ()}, "scenarios"), ({"u_margin": 2}, "u_margin")]:
-        with pytest.raises(ValueError, match=field):
-            TuningOptions(**bad)
-    with pytest.raises(ValueError, match="unknown"):
-        Scenario("x", {"mass": 2.0})
+def test_slsqp_reaches_the_same_optimum_as_ipopt(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    opts = TuningOptions(duration_s=0.15, scenarios=NOMINAL)
+    a = tune(rig, BacksteppingController(case1), ref, opts, initial_state=x0)
+    b = tune(rig, BacksteppingController(case1), ref, dataclasses.replace(opts, solver="slsqp"),
+             initial_state=x0)
+    assert b.objective == pytest.approx(a.objective, rel=0.02)
 
 
-@pytest.mark.slow
-def test_robust_tuning_beats_nominal_and_paper_on_validation_plant(rig, case1, ref):
-    x0 = paper_initial_state(rig)
-    nominal = tune(rig, BacksteppingController(case1), ref, TuningOptions(), initial_state=x0)
-    robust = tune(rig, BacksteppingController(case1), ref,
-                  TuningOptions(scenarios=robust_scenarios()), initial_state=x0)
-    vp = validation_plant(rig)
-    opts = SimulationOptions(duration_s=0.5, noise=True, quantise=True, initial_state=x0)
-
-    def peak(gains, schedule):  # type: ignore[no-untyped-def]
-        try:
-            return simulate(rig, BacksteppingController(case1, gains, schedule), ref, plant=vp,
-                            options=opts).metrics.steady_state_peak_error_V
-        except Exception:
-            return np.inf
-
-    p_nom = peak(nominal.gains, nominal.schedule)
-    p_rob = peak(robust.gains, robust.schedule)
-    p_paper = peak(PAPER_GAINS, PAPER_SCHEDULE)
-    assert p_rob < p_nom
-    assert p_rob < p_paper
-
-
-@pytest.mark.slow
-def test_derivative_free_baseline_runs_on_the_same_problem(rig, case1, ref):
-    prob = build_problem(rig, BacksteppingController(case1), ref, TuningOptions(duration_s=0.1),
-                         initial_state=paper_initial_state(rig))
+def test_derivative_free_baseline_solves_the_same_problem(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    prob = build_problem(rig, BacksteppingController(case1), ref,
+                         TuningOptions(duration_s=0.1, scenarios=NOMINAL), initial_state=x0)
+    f0, g0 = prob.value(prob.theta0)
+    ev0 = prob.evaluate(prob.theta0)
+    # The value-only pass is the same problem: equal objective and constraints.
+    assert f0 == pytest.approx(ev0.f, rel=1e-9)
+    np.testing.assert_allclose(g0, ev0.g, rtol=1e-7, atol=1e-9)
     res = nelder_mead(prob, max_evaluations=150)
     assert res.evaluations <= 160
-    assert res.objective <= float(prob.objective(prob.theta0))
+    assert res.objective <= prob.J0
 
 
-def test_compiled_nlp_gives_the_same_optimum(rig, case1, ref):
-    opts = TuningOptions(duration_s=0.06)
-    x0 = paper_initial_state(rig)
-    vm = tune(rig, BacksteppingController(case1), ref, opts, initial_state=x0)
-    comp = tune(rig, BacksteppingController(case1), ref, dataclasses.replace(opts, compile="O0"), initial_state=x0)
-    np.testing.assert_allclose(comp.gains, vm.gains, rtol=1e-6)
-    assert comp.status == vm.status
+def test_scenario_plants_apply_parameters_by_name(rig, case1):  # type: ignore[no-untyped-def]
+    ctrl = BacksteppingController(case1, model=DesignModel.parse("orifice+friction"))
+    sc = Scenario("x", {"supply_pressure_Pa": 0.5, "coulomb_friction_N": 2.0,
+                        "leakage_m3_per_s_Pa": 3.0})  # leakage: not in this model, ignored
+    plant = scenario_plant(rig, ctrl, sc)
+    names = plant.parameter_names
+    assert plant.parameters[names.index("supply_pressure_Pa")] == 0.5 * rig.supply_pressure_Pa
+    assert plant.parameters[names.index("coulomb_friction_N")] == 10.0
+    assert "leakage_m3_per_s_Pa" not in names
+
+
+def test_robust_richer_design_beats_the_paper_on_the_validation_plant(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    rich = BacksteppingController(case1, model=DesignModel.parse("orifice+leakage+friction"),
+                                  integral=True, estimator="spool")
+    res = tune(rig, rich, ref, TuningOptions(), initial_state=x0)
+    vp = validation_plant(rig, ValidationSpecimen(backbone=case1))
+
+    def peak(ctrl):  # type: ignore[no-untyped-def]
+        return np.mean([simulate(rig, ctrl, ref, plant=vp, options=SimulationOptions(
+            duration_s=0.5, noise=True, quantise=True, seed=s, initial_state=x0)
+        ).metrics.steady_state_peak_error_V for s in (0, 1)])
+
+    tuned = peak(rich.with_gains(res.gains, res.schedule))
+    paper = peak(BacksteppingController(case1, PAPER_GAINS, PAPER_SCHEDULE))
+    assert tuned < paper / 2

@@ -1,43 +1,51 @@
-"""Gains C1..C4 and the reduction schedule by an NLP (CasADi nlpsol + IPOPT).
+"""Gains, integral gain and reduction schedule by NLP, with exact gradients and a margin.
 
 The problem, single shooting through the sampled-data closed loop of
-:mod:`backstep.simulation` (the same step Function the simulator compiles):
+:mod:`backstep.simulation` (the same step the simulator compiles, saturation left out so
+that the rollout is smooth), for any controller structure (:mod:`backstep.controller`):
 
-* decision variables ``theta = (log(C_i / 1000), rho0_i, T_r / 10 ms)``, so every
-  variable is O(1) for IPOPT; bounds keep C_i in [C_min, C_max] (C_max defaults to
-  2 pi fs / 20, 1,571 1/s at 5 kHz: the usual rule for emulating a continuous-time design
-  digitally is to sample 20 times faster than the loop; faster gains were seen to make
-  the sampled loop slowly unstable beyond the NLP's horizon), rho0 in [0.05, 1] and T_r
-  in [1, 100] ms;
-* objective: the mean over scenarios of the squared tracking error, in displacement
-  volts, over the steady-state window (the final 5 reference periods), plus a tenth
-  of it over the transient. Squared error rather than the peak: it is smooth, and
-  its minimiser also lowers the peak (the peak is reported and re-simulated). A
-  ``peak`` objective (epigraph variable gamma with -gamma <= e_k <= gamma over the
-  window) is available;
-* constraints: |u(t_k)| <= u_max at every sample of every scenario, on the command
-  *before* the saturation, so the limit holds with the saturation inactive;
-* scenarios (robust tuning): plant parameter perturbations (beta_e, M, tau, b), a
-  specimen-model mismatch, a one-sample computation delay and a fixed sensor-noise
-  realisation, each a rollout of the same graph with other numbers. A gain set that
-  only works without noise or delay does badly in those rollouts.
+* variables ``theta = (ln(C_i / 1000 1/s), rho0_i, T_r / 10 ms)`` for the structure's n
+  gains (C0 first with integral action), all O(1); bounds C_i in [C_min, C_max]
+  (C_max = 2 pi fs / 10 by default: the stability-margin constraint, not the bound,
+  keeps the gains away from instability), rho0 in [0.05, 1], T_r in [1, 100] ms;
+* objective: the scenario-weighted mean squared tracking error (displacement volts)
+  over the steady-state window (the final 5 reference periods) plus a tenth of it over
+  the transient, relative to its value at the start;
+* constraints, each aggregated over the horizon and re-checked exactly afterwards:
+  - every scenario's command stays within ``u_margin`` of the limit at every sample
+    (a Kreisselmeier-Steinhauser bound of ``max_k (u_k/u_max)^2``,
+    :mod:`tuning.sensitivity`);
+  - the **stability margin** (:mod:`backstep.stability`): in the margin loop (every
+    gain x 1.25, one more sample of computation delay) of the scenarios listed in
+    :class:`MarginOptions`, deviations from the steady-state orbit decay at least at
+    sigma_min (20 1/s), and the command stays within the limit. The gradient of the
+    decay rate is exact (:mod:`tuning.margin`);
+* scenarios (robust by default, :func:`tuning.scenarios.robust_scenarios`): plant
+  parameters, a specimen-model mismatch, a second-order valve, a computation delay, a
+  sensor-noise realisation: each a rollout of the same compiled code with other
+  numbers, or of a sibling structure.
 
-Gradients are exact (CasADi AD through the rollout); IPOPT uses a limited-memory
-Hessian by default (``hessian="exact"`` is available).
+Gradients are exact (forward sensitivities carried through the compiled step, one pass
+per scenario). Solvers: IPOPT (default, limited-memory Hessian; NaN from a trial point
+that diverges makes it shorten the step) or SciPy's SLSQP. After the solve the optimum
+is re-checked: the exact per-sample limit in every scenario, the margin of *every*
+scenario (a scenario whose margin fails is added to the NLP and the problem solved
+again, at most ``max_rounds`` times), the re-simulation with the simulator, and four
+horizons (a slowly unstable optimum is a :class:`TuningFailed`, never a design).
 
 Examples
 --------
+>>> from backstep.controller import BacksteppingController
 >>> from backstep.paper import paper_initial_state, paper_reference
 >>> from backstep.rig import paper_rig
 >>> from backstep.specimen import paper_case
 >>> rig = paper_rig()
->>> from backstep.controller import BacksteppingController
 >>> ctrl = BacksteppingController(paper_case(1, rig))
->>> res = tune(rig, ctrl, paper_reference(rig), TuningOptions(duration_s=0.1),
-...            initial_state=paper_initial_state(rig))
+>>> res = tune(rig, ctrl, paper_reference(rig), TuningOptions(duration_s=0.15,
+...            scenarios=NOMINAL), initial_state=paper_initial_state(rig))
 >>> res.status, res.objective < res.objective_start
 ('Solve_Succeeded', True)
->>> bool(max(abs(res.resimulation.u_cmd)) <= rig.limits.u_max_V)
+>>> res.margin["nominal"]["decay_rate_per_s"] >= 20
 True
 """
 
@@ -52,29 +60,51 @@ from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
+import scipy.optimize
 
+from backstep.compile import compile_many, is_compiled
 from backstep.controller import BacksteppingController, Schedule
+from backstep.law import reference_state
 from backstep.models import design_plant, second_order_valve_plant
 from backstep.reference import InfeasibleReference, Reference, check_feasibility
-from backstep.rig import RIG_PARAMETERS, Rig
+from backstep.rig import Rig
 from backstep.simulation import (
     SimulationDiverged,
     SimulationOptions,
     SimulationResult,
-    closed_loop_step_function,
-    rollout_function,
     simulate,
 )
 from backstep.specimen import ScaledSpecimen, SpecimenModel
+from backstep.stability import (
+    EXTRA_DELAY,
+    GAIN_SCALE,
+    SIGMA_MIN_PER_S,
+    floquet_margin,
+    state_scale,
+)
+from backstep.validation import PlantModel
+from tuning.margin import margin_functions, margin_value, propagation_functions
+from tuning.scenarios import NOMINAL, Scenario, robust_scenarios
+from tuning.sensitivity import (
+    FLAGS,
+    RolloutValue,
+    SensitivityRollout,
+    ThetaMap,
+    rollout_for,
+    rollout_graph,
+)
 
-__all__ = ["Scenario", "TuningOptions", "TuningResult", "TuningFailed", "tune",
-           "robust_scenarios", "TuningProblem", "build_problem"]
+__all__ = ["Scenario", "TuningOptions", "MarginOptions", "TuningResult", "TuningFailed", "tune",
+           "robust_scenarios", "TuningProblem", "build_problem", "NOMINAL", "scenario_plant"]
 
-Objective = Literal["ise", "peak"]
+Solver = Literal["ipopt", "slsqp"]
+#: A rollout whose KS input bound exceeds this ((u/u_max)^2, i.e. |u| > 1e10 u_max) has
+#: diverged: the NLP sees it as NaN (IPOPT then shortens its step).
+DIVERGED_KS = 1e20
 
 
 class TuningFailed(RuntimeError):
-    """IPOPT did not converge, or the optimum failed its re-simulation."""
+    """The solver did not converge, or the optimum failed one of its checks."""
 
     def __init__(self, message: str, status: str = "", stats: dict[str, Any] | None = None):
         super().__init__(message)
@@ -83,133 +113,65 @@ class TuningFailed(RuntimeError):
 
 
 @dataclass(frozen=True)
-class Scenario:
-    """One rollout of the robust problem: what the plant is, and what disturbs it.
+class MarginOptions:
+    """The stability-margin constraint (see :mod:`backstep.stability`).
 
-    ``valve_damping_ratio`` set: the valve is second order (unmodelled dynamics), with
-    that damping and the natural frequency that keeps the model's low-frequency lag,
-    ``omega_n = 2 zeta / tau``.
+    ``scenarios``: names of the scenarios whose margin loop is in the NLP from the start;
+    every other scenario's margin is checked at the optimum and added if it fails.
     """
 
-    name: str
-    parameter_scale: dict[str, float] = field(default_factory=dict)
-    specimen_scale: float = 1.0
-    delay_samples: int = 0
-    noise: bool = False
-    valve_damping_ratio: float | None = None
-    weight: float = 1.0
+    enabled: bool = True
+    gain_scale: float = GAIN_SCALE
+    extra_delay: int = EXTRA_DELAY
+    sigma_min_per_s: float = SIGMA_MIN_PER_S
+    scenarios: tuple[str, ...] = ("nominal", "second-order valve, zeta 0.7", "one-sample delay")
 
     def __post_init__(self) -> None:
-        unknown = set(self.parameter_scale) - set(RIG_PARAMETERS)
-        if unknown:
-            raise ValueError(f"Scenario.parameter_scale: unknown {sorted(unknown)}")
-        if self.delay_samples not in (0, 1):
-            raise ValueError("Scenario.delay_samples must be 0 or 1")
-        if self.valve_damping_ratio is not None and not 0 < self.valve_damping_ratio < 2:
-            raise ValueError("Scenario.valve_damping_ratio must be in (0, 2)")
-        if not (self.weight > 0 and self.specimen_scale > 0):
-            raise ValueError("Scenario.weight and specimen_scale must be positive")
-
-
-NOMINAL = (Scenario("nominal"),)
-
-
-def robust_scenarios() -> tuple[Scenario, ...]:
-    """The default robust set: nominal; a second-order valve (unmodelled dynamics,
-    damping 0.7); a one-sample computation delay; sensor noise; softer oil with a
-    heavier mass; a stiffer specimen than its model."""
-    return (
-        Scenario("nominal"),
-        Scenario("second-order valve, zeta 0.7", valve_damping_ratio=0.7),
-        Scenario("one-sample delay", delay_samples=1),
-        Scenario("sensor noise", noise=True),
-        Scenario("beta_e -20 %, M +15 %", {"bulk_modulus_Pa": 0.8, "mass_kg": 1.15}),
-        Scenario("specimen +15 % stiffer", specimen_scale=1.15),
-    )
+        if not (math.isfinite(self.gain_scale) and self.gain_scale >= 1.0):
+            raise ValueError(f"MarginOptions.gain_scale must be >= 1, got {self.gain_scale!r}")
+        if self.extra_delay not in (0, 1):
+            raise ValueError(f"MarginOptions.extra_delay must be 0 or 1, got {self.extra_delay!r}")
+        if not (math.isfinite(self.sigma_min_per_s) and self.sigma_min_per_s > 0):
+            raise ValueError("MarginOptions.sigma_min_per_s must be positive")
 
 
 @dataclass(frozen=True)
 class TuningOptions:
-    """Options of the tuning NLP (SI units)."""
+    """Options of the tuning NLP (SI units). ``scenarios=None``: the robust default."""
 
     duration_s: float = 0.25
-    scenarios: tuple[Scenario, ...] = NOMINAL
-    objective: Objective = "ise"
-    C_min: float = 50.0
+    scenarios: tuple[Scenario, ...] | None = None
+    C_min: float = 10.0
     C_max: float | None = None
-    C_start: tuple[float, ...] | None = None
     tune_schedule: bool = True
     schedule_start: Schedule = Schedule((0.3, 0.3, 0.3, 0.3), 0.02, "smoothstep", "all")
-    max_iter: int = 200
-    hessian: Literal["limited-memory", "exact"] = "limited-memory"
+    max_iter: int = 100
     tol: float = 1e-6
     acceptable_tol: float = 1e-3
-    seed: int = 0
     u_margin: float = 0.98
-    compile: Literal["none", "O0", "O1"] = "none"
+    solver: Solver = "ipopt"
+    margin: MarginOptions = MarginOptions()
+    ks_sharpness: float = 200.0
+    max_rounds: int = 3
+    seed: int = 0
     ipopt_options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if not self.duration_s > 0:
-            raise ValueError("TuningOptions.duration_s must be positive")
-        if not self.scenarios:
+        if not (math.isfinite(self.duration_s) and 0.02 <= self.duration_s <= 2.0):
+            raise ValueError(f"TuningOptions.duration_s must be in [0.02, 2] s, got"
+                             f" {self.duration_s!r}")
+        if self.scenarios is not None and not self.scenarios:
             raise ValueError("TuningOptions.scenarios must not be empty")
-        if self.objective not in ("ise", "peak"):
-            raise ValueError("TuningOptions.objective must be 'ise' or 'peak'")
-        if self.hessian not in ("limited-memory", "exact"):
-            raise ValueError("TuningOptions.hessian must be 'limited-memory' or 'exact'")
         if not 0 < self.u_margin <= 1:
             raise ValueError("TuningOptions.u_margin must be in (0, 1]")
-        if self.compile not in ("none", "O0", "O1"):
-            raise ValueError("TuningOptions.compile must be 'none', 'O0' or 'O1'")
-
-
-@dataclass(frozen=True)
-class TuningProblem:
-    """The NLP's pieces, for inspection and tests (objective and gradient Functions)."""
-
-    objective: ca.Function  # theta -> J
-    constraints: ca.Function  # theta -> u (all samples, all scenarios)
-    theta0: np.ndarray
-    lbx: np.ndarray
-    ubx: np.ndarray
-    u_limit: float
-    n_samples: int
-    window: np.ndarray
-    decode: Callable[[np.ndarray], tuple[np.ndarray, Schedule]]
-    errors: ca.Function  # theta -> e (V), all samples, all scenarios
-
-
-@dataclass(frozen=True)
-class TuningResult:
-    """An optimised design, re-simulated. Never built from a failed solve."""
-
-    gains: tuple[float, ...]
-    schedule: Schedule
-    objective: float
-    objective_start: float
-    u_margin_V: dict[str, float]
-    status: str
-    iterations: int
-    wall_time_s: float
-    resimulation: SimulationResult
-    scenarios: tuple[str, ...]
-    stats: dict[str, Any] = field(repr=False, default_factory=dict)
-    gain_names: tuple[str, ...] = ("C1", "C2", "C3", "C4")
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "gains": dict(zip(self.gain_names, self.gains, strict=True)),
-            "schedule": self.schedule.to_dict(),
-            "objective": self.objective,
-            "objective_start": self.objective_start,
-            "u_margin_V": self.u_margin_V,
-            "ipopt_status": self.status,
-            "iterations": self.iterations,
-            "wall_time_s": self.wall_time_s,
-            "scenarios": list(self.scenarios),
-            "resimulated": self.resimulation.metrics.to_dict(),
-        }
+        if self.solver not in ("ipopt", "slsqp"):
+            raise ValueError(f"TuningOptions.solver must be 'ipopt' or 'slsqp', got {self.solver!r}")
+        if not (isinstance(self.max_iter, int) and 1 <= self.max_iter <= 10_000):
+            raise ValueError("TuningOptions.max_iter must be an integer in 1..10000")
+        if not (0 < self.C_min and (self.C_max is None or self.C_max > self.C_min)):
+            raise ValueError("TuningOptions: expected 0 < C_min < C_max")
+        if not (isinstance(self.max_rounds, int) and self.max_rounds >= 1):
+            raise ValueError("TuningOptions.max_rounds must be a positive integer")
 
 
 def _scaled_specimen(spec: SpecimenModel, scale: float) -> SpecimenModel:
@@ -219,7 +181,8 @@ def _scaled_specimen(spec: SpecimenModel, scale: float) -> SpecimenModel:
                           pivot_m=0.5 * sum(spec.valid_range_m))
 
 
-def _scenario_plant(rig: Rig, controller: BacksteppingController, sc: Scenario) -> Any:
+def scenario_plant(rig: Rig, controller: BacksteppingController, sc: Scenario) -> PlantModel:
+    """The plant a scenario runs: the controller's design model, perturbed by name."""
     model = controller.model
     names = model.parameter_names
     pp = controller.parameters(rig).copy()
@@ -232,253 +195,497 @@ def _scenario_plant(rig: Rig, controller: BacksteppingController, sc: Scenario) 
     return second_order_valve_plant(rig, spec_sc, model, pp, sc.valve_damping_ratio)
 
 
-def build_problem(rig: Rig, controller: BacksteppingController, reference: Reference,
-                  options: TuningOptions, *,
-                  initial_state: tuple[float, ...] | None = None) -> TuningProblem:
-    """Assemble the single-shooting NLP (no solve) for the controller's structure."""
-    if not isinstance(controller, BacksteppingController):
-        raise TypeError(f"controller: expected a BacksteppingController, got"
-                        f" {type(controller).__name__}")
-    st = controller.structure
-    ng = st.n_gains
-    fs = rig.limits.sample_rate_Hz
-    n = int(round(options.duration_s * fs))
-    t = np.arange(n) / fs
-    yr = reference.evaluate(t)
-    period = reference.period_s
-    window = t >= (t[-1] + 1 / fs - (5 * period if period and 5 * period < 0.8 * t[-1]
-                                     else 0.3 * t[-1])) - 1e-12
-    C_max = options.C_max or 2 * math.pi * fs / 20
-    C_start = np.asarray(options.C_start if options.C_start is not None else controller.gains,
-                         dtype=float)
-    if C_start.size != ng:
-        raise ValueError(f"TuningOptions.C_start: expected {ng} gains ({', '.join(st.gain_names)}),"
-                         f" got {C_start.size}")
-    schedule_start = options.schedule_start.resized(ng)
-    th = ca.MX.sym("theta", 2 * ng + 1)
-    C = 1000.0 * ca.exp(th[:ng])
-    sched = ca.vertcat(th[ng:2 * ng], th[2 * ng] * 0.01, 1.0)
-    if not options.tune_schedule:
-        sched = ca.DM(np.r_[schedule_start.rho0, schedule_start.duration_s,
-                            float(schedule_start.shape == "smoothstep")]) \
-            if schedule_start.active else ca.DM(np.r_[np.ones(ng), 0.0, 0.0])
-    sd = rig.sensors.displacement_V_per_m
-    pc = controller.parameters(rig)
-    weights = np.where(window, 1.0, 0.1) / max(window.sum(), 1)
-    rng = np.random.default_rng(options.seed)
-    J: Any = 0
-    us: list[Any] = []
-    es: list[Any] = []
-    total_w = sum(sc.weight for sc in options.scenarios)
-    for sc in options.scenarios:
-        plant = _scenario_plant(rig, controller, sc)
-        ctrl = dataclasses.replace(controller, delay_samples=sc.delay_samples)
-        step = closed_loop_step_function(plant, ctrl, rig, substeps=2, saturate=False)
-        roll = rollout_function(step, n, f"tuning_rollout_{len(us)}")
-        ppl = plant.parameters
-        if initial_state is None:
-            x0 = plant.rest_state(float(yr[0, 0]))
-        else:
-            x0 = plant.initial_state(np.asarray(initial_state, dtype=float))
-        y0 = np.asarray(plant.rhs(x0, 0, ppl)[1]).ravel()
-        xc0 = ctrl.structure.initial_state(y0, yr[:, 0])
-        noise = (plant.sensor_noise[:, None] * rng.standard_normal((plant.n_sensors, n))
-                 if sc.noise else np.zeros((plant.n_sensors, n)))
-        out = roll(x0, xc0, 0.0, yr, noise, np.zeros((1, n)), C, sched, pc, ppl)
-        xs = out[0]
-        x1 = ca.horzcat(x0[0], xs[0, :-1])
-        e = (x1 - yr[0:1, :]) * sd
-        es.append(e.T)
-        us.append(out[3].T)
-        J = J + sc.weight / total_w * ca.dot(ca.DM(weights), (e**2).T)
-    theta0 = np.r_[np.log(C_start / 1000.0),
-                   schedule_start.rho0 if schedule_start.active else [1.0] * ng,
-                   max(schedule_start.duration_s, 0.001) / 0.01]
-    lbx = np.r_[[math.log(options.C_min / 1000.0)] * ng, [0.05] * ng, 0.1]
-    ubx = np.r_[[math.log(C_max / 1000.0)] * ng, [1.0] * ng, 10.0]
-    if not options.tune_schedule:
-        lbx[ng:] = ubx[ng:] = theta0[ng:]
-    theta0 = np.clip(theta0, lbx, ubx)
+@dataclass
+class _Rollout:
+    """One term of the problem: a scenario's rollout, or its margin loop."""
 
-    def decode(theta: np.ndarray) -> tuple[np.ndarray, Schedule]:
-        theta = np.asarray(theta, dtype=float).ravel()
-        gains = 1000.0 * np.exp(theta[:ng])
+    label: str
+    scenario: Scenario
+    plant: PlantModel
+    controller: BacksteppingController
+    z0: np.ndarray
+    noise: np.ndarray
+    rollout: SensitivityRollout
+    gamma: float
+    margin: bool
+    weight: float
+    tmap: ThetaMap
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """The NLP's functions at one theta: objective and constraints (scaled) and gradients."""
+
+    f: float
+    grad_f: np.ndarray
+    g: np.ndarray
+    jac_g: np.ndarray
+    labels: tuple[str, ...]
+    raw: dict[str, Any]
+
+
+class TuningProblem:
+    """The NLP for a controller structure: build once, evaluate at any theta."""
+
+    def __init__(self, rig: Rig, controller: BacksteppingController, reference: Reference,
+                 options: TuningOptions, *, initial_state: tuple[float, ...] | None = None,
+                 progress: Callable[[str], None] | None = None):
+        if not isinstance(controller, BacksteppingController):
+            raise TypeError(f"controller: expected a BacksteppingController, got"
+                            f" {type(controller).__name__}")
+        self.rig, self.controller, self.reference, self.options = rig, controller, reference, options
+        self.initial_state = initial_state
+        say = progress or (lambda _m: None)
+        st = controller.structure
+        ng = st.n_gains
+        fs = rig.limits.sample_rate_Hz
+        n = int(round(options.duration_s * fs))
+        self.n_samples = n
+        t = np.arange(n) / fs
+        self.yr = reference.evaluate(t)
+        period = reference.period_s
+        span = 5 * period if period and 5 * period < 0.8 * options.duration_s \
+            else 0.3 * options.duration_s
+        self.window = t >= t[-1] + 1 / fs - span - 1e-12
+        self.weights = np.where(self.window, 1.0, 0.1) / max(int(self.window.sum()), 1)
+        self.window_samples = np.nonzero(self.window)[0]
+        self.C_max = options.C_max or 2 * math.pi * fs / 10
+        schedule_start = options.schedule_start.resized(ng)
+        self.tmap = ThetaMap(ng, options.tune_schedule,
+                             tuple(float(v) for v in controller.schedule_vector()))
+        # The margin loop is judged at full gains over the steady-state window: its
+        # rollout runs without the reduction schedule, its limit counts in the window.
+        self.margin_tmap = ThetaMap(ng, False, tuple([1.0] * ng + [0.0, 0.0]))
+        self.scenarios = options.scenarios or robust_scenarios(rig, controller.model)
+        self.pc = controller.parameters(rig)
+        C0 = np.clip(np.asarray(controller.gains, float), options.C_min, self.C_max)
+        rho = schedule_start.rho0 if schedule_start.active else (1.0,) * ng
+        self.theta0 = np.r_[np.log(C0 / 1000.0), rho, max(schedule_start.duration_s, 0.001) / 0.01]
+        self.lbx = np.r_[[math.log(options.C_min / 1000.0)] * ng, [0.05] * ng, 0.1]
+        self.ubx = np.r_[[math.log(self.C_max / 1000.0)] * ng, [1.0] * ng, 10.0]
         if not options.tune_schedule:
-            return gains, schedule_start
-        rho0 = tuple(float(min(1.0, max(r, 0.05))) for r in theta[ng:2 * ng])
-        return gains, Schedule(rho0, float(theta[2 * ng] * 0.01), "smoothstep", "all")
+            self.lbx[ng:] = self.ubx[ng:] = self.theta0[ng:]
+        self.theta0 = np.clip(self.theta0, self.lbx, self.ubx)
+        self.terms: list[_Rollout] = []
+        rng = np.random.default_rng(options.seed)
+        total_w = sum(sc.weight for sc in self.scenarios)
+        say(f"building the NLP: {len(self.scenarios)} scenario(s) x {n} samples,"
+            f" {self.tmap.n_theta} variables ({', '.join(st.gain_names)}, schedule)")
+        specs = []
+        for sc in self.scenarios:
+            plant = scenario_plant(rig, controller, sc)
+            ctrl = dataclasses.replace(controller, delay_samples=sc.delay_samples)
+            noise = (plant.sensor_noise[:, None] * rng.standard_normal((plant.n_sensors, n))
+                     if sc.noise else np.zeros((plant.n_sensors, n)))
+            specs.append((sc.name, sc, plant, ctrl, noise, 1.0, False, sc.weight / total_w))
+        if options.margin.enabled:
+            for name in options.margin.scenarios:
+                spec = self._margin_spec(name)
+                if spec is not None:
+                    specs.append(spec)
+        self._precompile(specs, say)
+        for spec in specs:
+            self.terms.append(self._term(*spec))
+        self._cache: tuple[bytes, Evaluation] | None = None
+        self.evaluations = 0
+        self.J0 = 1.0
+        self.theta0 = self._finite_start(self.theta0, say)
+        e0 = self.evaluate(self.theta0)
+        self.J0 = e0.raw["J"] if math.isfinite(e0.raw["J"]) and e0.raw["J"] > 0 else 1.0
+        self._cache = None
 
-    return TuningProblem(
-        objective=ca.Function("tuning_objective", [th], [J], ["theta"], ["J"]),
-        constraints=ca.Function("tuning_u", [th], [ca.vertcat(*us)], ["theta"], ["u"]),
-        errors=ca.Function("tuning_errors", [th], [ca.vertcat(*es)], ["theta"], ["e"]),
-        theta0=theta0, lbx=lbx, ubx=ubx, u_limit=options.u_margin * rig.limits.u_max_V,
-        n_samples=n, window=window, decode=decode,
-    )
+    def _finite_start(self, theta: np.ndarray, say: Callable[[str], None]) -> np.ndarray:
+        """A starting point where every rollout stays finite (the solver needs one).
+
+        A margin loop that diverges needs lower gains; a scenario that diverges during the
+        start-up needs a deeper reduction schedule (rho0 lowered, where it is tuned), then
+        lower gains too."""
+        ng = self.tmap.n_gains
+        theta = theta.copy()
+        for attempt in range(24):
+            ev = self.evaluate(theta)
+            bad = [lab for lab, g, row in zip(ev.labels, ev.g, ev.jac_g, strict=True)
+                   if not (np.isfinite(g) and np.all(np.isfinite(row)))]
+            if np.isfinite(ev.f) and not bad:
+                if attempt:
+                    C = 1000.0 * np.exp(theta[:ng])
+                    rho = (f", reduction schedule rho0 {theta[ng]:.2g}"
+                           if self.options.tune_schedule else "")
+                    say(f"  starting point moved to gains {', '.join(f'{c:.0f}' for c in C)}"
+                        f" 1/s{rho}: the given one diverges in a margin loop or scenario")
+                return theta
+            margin_bad = any(lab.startswith("margin:") for lab in bad)
+            start_bad = not np.isfinite(ev.f) or any(not lab.startswith("margin:") for lab in bad)
+            can_lower_rho = self.options.tune_schedule and theta[ng] > self.lbx[ng] + 1e-12
+            if start_bad and can_lower_rho:
+                theta[ng:2 * ng] = np.maximum(theta[ng:2 * ng] * 0.5, self.lbx[ng:2 * ng])
+            if margin_bad or (start_bad and not can_lower_rho):
+                theta[:ng] = np.maximum(theta[:ng] + math.log(0.8), self.lbx[:ng])
+        raise TuningFailed(f"no starting point: with lower gains and a deeper reduction"
+                           f" schedule these rollouts still diverge: {', '.join(bad)}")
+
+    # ----------------------------------------------------------------- building
+    def _term(self, label: str, sc: Scenario, plant: PlantModel, ctrl: BacksteppingController,
+              noise: np.ndarray, gamma: float, margin: bool, weight: float) -> _Rollout:
+        if margin:
+            # The margin concerns deviations from the orbit: start on it (the design
+            # model's reference state at t = 0), not from rest far from it.
+            xr, _ = reference_state(self.controller.law, self.yr[:, :1], self.pc)
+            xp0 = plant.initial_state(xr[int(self.controller.integral):, 0])
+        elif self.initial_state is None:
+            xp0 = plant.rest_state(float(self.yr[0, 0]))
+        else:
+            xp0 = plant.initial_state(np.asarray(self.initial_state, dtype=float))
+        y0 = plant.sensor_matrix @ np.asarray(plant.sensor_function()(xp0, plant.parameters)
+                                              ).ravel()
+        z0 = np.r_[xp0, ctrl.structure.initial_state(y0, self.yr[:, 0])]
+        tmap = self.margin_tmap if margin else self.tmap
+        roll = rollout_for(plant, ctrl.structure, self.rig, tmap, store=margin)
+        return _Rollout(label, sc, plant, ctrl, z0, noise, roll, gamma, margin, weight, tmap)
+
+    def margin_names(self) -> tuple[str, ...]:
+        return tuple(t.scenario.name for t in self.terms if t.margin)
+
+    def _margin_spec(self, scenario_name: str) -> tuple[Any, ...] | None:
+        sc = next((s for s in self.scenarios if s.name == scenario_name), None)
+        if sc is None:
+            return None
+        mo = self.options.margin
+        plant = scenario_plant(self.rig, self.controller, sc)
+        ctrl = dataclasses.replace(self.controller,
+                                   delay_samples=sc.delay_samples + mo.extra_delay)
+        noise = np.zeros((plant.n_sensors, self.n_samples))
+        return (f"margin: {sc.name}", sc, plant, ctrl, noise, mo.gain_scale, True, 0.0)
+
+    def _precompile(self, specs: list[tuple[Any, ...]], say: Callable[[str], None]) -> None:
+        """Build every rollout's graph, then compile them all at once (gcc in parallel)."""
+        functions, maps = [], []
+        n_w = self.window_samples.size
+        for _, _, plant, ctrl, _, _, margin, _ in specs:
+            tmap = self.margin_tmap if margin else self.tmap
+            functions.append(rollout_graph(plant, ctrl.structure, self.rig, tmap, margin, 250)[1])
+            if margin:
+                jac, bil = margin_functions(plant, ctrl.structure, self.rig, tmap)
+                maps += [(jac, n_w), (bil, n_w)]
+                nz = plant.n_states + len(ctrl.structure.state_names)
+                functions += list(propagation_functions(nz, n_w))
+        todo = [f for f in functions if not is_compiled(f, flags=FLAGS)] + \
+            [f for f, n in maps if not is_compiled(f, n, flags=FLAGS)]
+        if todo:
+            say(f"  compiling {len(todo)} function(s) with gcc (cached for the next run)")
+        # The margin's trace form and window sweeps: gcc -O0 compiles them 3-5x faster
+        # and they run about as fast (measured; bench/bench_tuning.py).
+        fast = {id(bil) for f, _ in maps for bil in [f] if f.name() == "margin_trace_form"}
+        fast |= {id(f) for f in functions if f.name() in ("window_forward", "window_backward")}
+        compile_many(functions, maps, flags=FLAGS,
+                     flags_for=lambda f: ("-O0",) if id(f) in fast else FLAGS)
+
+    def add_margin(self, scenario_name: str) -> bool:
+        """Put a scenario's margin loop into the NLP (False if already there or unknown)."""
+        if scenario_name in self.margin_names():
+            return False
+        spec = self._margin_spec(scenario_name)
+        if spec is None:
+            return False
+        self._precompile([spec], lambda _m: None)
+        self.terms.append(self._term(*spec))
+        self._cache = None
+        return True
+
+    # ----------------------------------------------------------------- evaluation
+    def _run(self, term: _Rollout, theta: np.ndarray) -> RolloutValue:
+        return term.rollout(theta, term.z0, self.yr, term.noise, self.weights, self.pc,
+                            ks_mask=self.window.astype(float) if term.margin else None,
+                            gamma=term.gamma, u_lim=self.rig.limits.u_max_V,
+                            rho_ks=self.options.ks_sharpness,
+                            volts_per_m=self.rig.sensors.displacement_V_per_m)
+
+    def evaluate(self, theta: np.ndarray) -> Evaluation:
+        """Objective (relative to the start), constraints g <= 0, and their gradients."""
+        theta = np.asarray(theta, dtype=float).ravel()
+        key = theta.tobytes()
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        self.evaluations += 1
+        nth = self.tmap.n_theta
+        f, gf = 0.0, np.zeros(nth)
+        g: list[float] = []
+        jg: list[np.ndarray] = []
+        labels: list[str] = []
+        raw: dict[str, Any] = {"J": 0.0, "terms": {}}
+        mo = self.options.margin
+        lim2 = self.options.u_margin**2
+        for term in self.terms:
+            v = self._run(term, theta)
+            if v.ks > DIVERGED_KS:
+                # |u| beyond 1e10 u_max somewhere: the loop has left any physical state.
+                v = dataclasses.replace(v, J=math.nan, ks=math.nan)
+            info: dict[str, Any] = {"J": v.J, "ks": v.ks}
+            if not term.margin:
+                f += term.weight * v.J / self.J0
+                gf += term.weight * v.grad_J / self.J0
+                raw["J"] += term.weight * v.J
+                g.append(v.ks / lim2 - 1.0)
+                jg.append(v.grad_ks / lim2)
+                labels.append(f"{term.label}: |u| <= {self.options.u_margin:g} u_max")
+            else:
+                g.append(v.ks - 1.0)
+                jg.append(v.grad_ks.copy())
+                labels.append(f"{term.label}: |u| <= u_max")
+                if v.finite and v.z is not None and v.S is not None:
+                    scale = state_scale(term.plant, term.controller)
+                    m = margin_value(term.plant, term.controller.structure, self.rig, term.tmap,
+                                     theta, term.gamma, self.pc, v.z, v.S, self.yr,
+                                     self.window_samples, scale)
+                    bound = mo.sigma_min_per_s * m.window_s
+                    g.append((m.log_bound + bound) / bound)
+                    jg.append(m.grad_log_bound / bound)
+                    info["decay_rate_per_s"] = m.decay_rate_per_s
+                    info["guaranteed_decay_rate_per_s"] = m.guaranteed_decay_rate_per_s
+                else:
+                    g.append(math.nan)
+                    jg.append(np.full(nth, math.nan))
+                labels.append(f"{term.label}: decay >= {mo.sigma_min_per_s:g} 1/s")
+            raw["terms"][term.label] = info
+        ev = Evaluation(float(f), gf, np.asarray(g, float), np.vstack(jg), tuple(labels), raw)
+        self._cache = (key, ev)
+        return ev
+
+    def value(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
+        """Objective and constraints only, from rollouts without sensitivities (a separate,
+        cheaper compiled pass: what a derivative-free method can use)."""
+        theta = np.asarray(theta, dtype=float).ravel()
+        if not hasattr(self, "_value_rollouts"):
+            self._value_rollouts = [rollout_for(t.plant, t.controller.structure, self.rig,
+                                                t.tmap, store=t.margin, gradient=False)
+                                    for t in self.terms]
+        mo = self.options.margin
+        lim2 = self.options.u_margin**2
+        f = 0.0
+        g: list[float] = []
+        for term, roll in zip(self.terms, self._value_rollouts, strict=True):
+            v = roll(theta, term.z0, self.yr, term.noise, self.weights, self.pc,
+                     ks_mask=self.window.astype(float) if term.margin else None,
+                     gamma=term.gamma, u_lim=self.rig.limits.u_max_V,
+                     rho_ks=self.options.ks_sharpness,
+                     volts_per_m=self.rig.sensors.displacement_V_per_m)
+            if not term.margin:
+                f += term.weight * v.J / self.J0
+                g.append(v.ks / lim2 - 1.0)
+                continue
+            g.append(v.ks - 1.0)
+            if np.isfinite(v.J) and v.z is not None and np.all(np.isfinite(v.z)):
+                m = margin_value(term.plant, term.controller.structure, self.rig, term.tmap,
+                                 theta, term.gamma, self.pc, v.z, None, self.yr,
+                                 self.window_samples, state_scale(term.plant, term.controller))
+                bound = mo.sigma_min_per_s * m.window_s
+                g.append((m.log_bound + bound) / bound)
+            else:
+                g.append(math.nan)
+        self.value_evaluations = getattr(self, "value_evaluations", 0) + 1
+        return float(f), np.asarray(g, float)
+
+    def decode(self, theta: np.ndarray) -> tuple[np.ndarray, Schedule]:
+        C, sched = self.tmap.numeric(theta)
+        ng = self.tmap.n_gains
+        if not self.options.tune_schedule:
+            return C, self.options.schedule_start.resized(ng)
+        rho0 = tuple(float(min(1.0, max(r, 0.05))) for r in sched[:ng])
+        if min(rho0) > 0.995:  # the solver left the gains unreduced: no schedule
+            return C, Schedule((1.0,) * ng)
+        return C, Schedule(rho0, float(sched[ng]), "smoothstep", "all")
 
 
-def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
-         options: TuningOptions | None = None, *,
-         initial_state: tuple[float, ...] | None = None,
-         progress: Callable[[str], None] | None = None) -> TuningResult:
-    """Tune gains and schedule; re-simulate the optimum with :func:`backstep.simulation.simulate`.
+def build_problem(rig: Rig, controller: BacksteppingController, reference: Reference,
+                  options: TuningOptions, *, initial_state: tuple[float, ...] | None = None
+                  ) -> TuningProblem:
+    """Assemble the NLP (no solve): its rollouts are compiled and evaluated once."""
+    return TuningProblem(rig, controller, reference, options, initial_state=initial_state)
 
-    ``controller`` fixes the structure (design model, integral action, estimator, force
-    feedback) and the starting gains.
 
-    Raises
-    ------
-    InfeasibleReference
-        If the pure feedforward along the reference already violates the limit.
-    TuningFailed
-        If IPOPT does not converge, or the re-simulation violates the limit.
-    """
-    options = options or TuningOptions()
-    say = progress or (lambda _m: None)
-    t_start = time.perf_counter()
-    fs = rig.limits.sample_rate_Hz
-    st = controller.structure
-    ng = st.n_gains
-    t_chk = np.arange(int(round(options.duration_s * fs))) / fs
-    report = check_feasibility(controller.law, reference, controller.parameters(rig), t_chk,
-                               options.u_margin * rig.limits.u_max_V, rig.supply_pressure_Pa)
-    if not report.feasible:
-        raise InfeasibleReference(report.message)
-    say(f"building the NLP: {len(options.scenarios)} scenario(s),"
-        f" {int(round(options.duration_s * fs))} samples each")
-    prob = build_problem(rig, controller, reference, options, initial_state=initial_state)
-    th = ca.MX.sym("theta", 2 * ng + 1)
-    J0 = float(prob.objective(prob.theta0))
-    # Scaling: objective relative to the starting design, inputs relative to the limit,
-    # so that IPOPT sees O(1) numbers (the raw objective is ~1e-3 V^2).
-    g = prob.constraints(th) / rig.limits.u_max_V
-    objective = prob.objective(th) / J0
-    x = th
-    lim = prob.u_limit / rig.limits.u_max_V
-    n_u = g.shape[0]
-    lbg = -lim * np.ones(g.shape[0])
-    ubg = lim * np.ones(g.shape[0])
-    if options.objective == "peak":
-        gamma = ca.MX.sym("gamma")
-        e = prob.errors(th)
-        win = np.tile(prob.window, len(options.scenarios))
-        e_w = e[np.nonzero(win)[0].tolist()] / math.sqrt(J0)
-        g = ca.vertcat(g, e_w - gamma, e_w + gamma)
-        lbg = np.r_[lbg, -np.inf * np.ones(e_w.shape[0]), np.zeros(e_w.shape[0])]
-        ubg = np.r_[ubg, np.zeros(e_w.shape[0]), np.inf * np.ones(e_w.shape[0])]
-        objective = gamma**2 + 1e-3 * objective
-        x = ca.vertcat(th, gamma)
-    ipopt = {
-        "max_iter": options.max_iter,
-        "tol": options.tol,
-        # The schedule moves only the transient, so the objective is flat in some
-        # directions: accept a point whose optimality error stalls near 1e-3.
-        "acceptable_tol": options.acceptable_tol,
-        "acceptable_iter": 5,
-        "hessian_approximation": options.hessian,
-        "print_level": 0,
-        "sb": "yes",
-        **options.ipopt_options,
-    }
-    # No jit: compiling this graph took ~40 s here against ~5 s of solving in the VM.
-    # Trial steps into unstable gains give NaN rollouts; IPOPT backtracks from them, so
-    # CasADi's per-evaluation warnings are noise here.
-    nlp_opts: dict[str, Any] = {"ipopt": ipopt, "print_time": False, "show_eval_warnings": False}
-    if progress is not None and not options.ipopt_options.get("print_level"):
-        ipopt["print_level"] = 0
-        printer = _IterationPrinter(x.shape[0], g.shape[0], say, n_u=n_u)
-        nlp_opts["iteration_callback"] = printer
-    solver = ca.nlpsol("tuning", "ipopt", {"x": x, "f": objective, "g": g}, nlp_opts)
-    if options.compile != "none":
-        solver = _compiled_solver(solver, nlp_opts, options.compile, say)
-    x0 = prob.theta0
-    lbx, ubx = prob.lbx, prob.ubx
-    if options.objective == "peak":
-        e0 = np.asarray(prob.errors(prob.theta0)).ravel() / math.sqrt(J0)
-        x0 = np.r_[x0, np.max(np.abs(e0)) + 1e-6]
-        lbx, ubx = np.r_[lbx, 0.0], np.r_[ubx, np.inf]
-    say("solving with IPOPT")
-    sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+@dataclass(frozen=True)
+class TuningResult:
+    """An optimised design, re-checked and re-simulated. Never built from a failed solve."""
+
+    gains: tuple[float, ...]
+    gain_names: tuple[str, ...]
+    schedule: Schedule
+    objective: float
+    objective_start: float
+    u_margin_V: dict[str, float]
+    margin: dict[str, dict[str, Any]]
+    status: str
+    iterations: int
+    evaluations: int
+    rounds: int
+    wall_time_s: float
+    resimulation: SimulationResult
+    scenarios: tuple[str, ...]
+    solver: str
+    stats: dict[str, Any] = field(repr=False, default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "gains": dict(zip(self.gain_names, self.gains, strict=True)),
+            "schedule": self.schedule.to_dict(),
+            "objective_V2": self.objective,
+            "objective_start_V2": self.objective_start,
+            "u_margin_V": self.u_margin_V,
+            "solver": self.solver,
+            "status": self.status,
+            "iterations": self.iterations,
+            "evaluations": self.evaluations,
+            "rounds": self.rounds,
+            "wall_time_s": self.wall_time_s,
+            "scenarios": list(self.scenarios),
+            "stability_margin": self.margin,
+            "resimulated": self.resimulation.metrics.to_dict(),
+        }
+
+
+class _NLPFunction(ca.Callback):
+    """theta -> (f, g) for IPOPT, with the exact Jacobian from the same evaluation."""
+
+    def __init__(self, problem: TuningProblem, ng: int, name: str = "tuning_nlp"):
+        ca.Callback.__init__(self)
+        self.problem, self.nth, self.ng = problem, problem.tmap.n_theta, ng
+        self._jac: _NLPJacobian | None = None
+        self.construct(name, {"enable_fd": False})
+
+    def get_n_in(self) -> int:
+        return 1
+
+    def get_n_out(self) -> int:
+        return 2
+
+    def get_name_in(self, i: int) -> str:
+        return "theta"
+
+    def get_name_out(self, i: int) -> str:
+        return ("f", "g")[i]
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(self.nth)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(1) if i == 0 else ca.Sparsity.dense(self.ng)
+
+    def eval(self, arg: list[Any]) -> list[Any]:
+        ev = self.problem.evaluate(np.asarray(arg[0]).ravel())
+        return [ev.f, ev.g]
+
+    def has_jacobian(self) -> bool:
+        return True
+
+    def get_jacobian(self, name: str, inames: list[str], onames: list[str], opts: dict[str, Any]
+                     ) -> ca.Function:
+        self._jac = _NLPJacobian(self.problem, self.ng, name, inames, onames)
+        return self._jac
+
+
+class _NLPJacobian(ca.Callback):
+    def __init__(self, problem: TuningProblem, ng: int, name: str, inames: list[str],
+                 onames: list[str]):
+        ca.Callback.__init__(self)
+        self.problem, self.nth, self.ng = problem, problem.tmap.n_theta, ng
+        self.inames, self.onames = inames, onames
+        self.construct(name, {"enable_fd": False})
+
+    def get_n_in(self) -> int:
+        return 3
+
+    def get_n_out(self) -> int:
+        return 2
+
+    def get_name_in(self, i: int) -> str:
+        return self.inames[i]
+
+    def get_name_out(self, i: int) -> str:
+        return self.onames[i]
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return [ca.Sparsity.dense(self.nth), ca.Sparsity.dense(1), ca.Sparsity.dense(self.ng)][i]
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(1, self.nth) if i == 0 else ca.Sparsity.dense(self.ng, self.nth)
+
+    def eval(self, arg: list[Any]) -> list[Any]:
+        ev = self.problem.evaluate(np.asarray(arg[0]).ravel())
+        return [ev.grad_f.reshape(1, -1), ev.jac_g]
+
+
+def _solve_ipopt(problem: TuningProblem, theta0: np.ndarray, options: TuningOptions,
+                 say: Callable[[str], None]) -> tuple[np.ndarray, str, bool, int, dict[str, Any]]:
+    ng = problem.evaluate(theta0).g.size
+    fun = _NLPFunction(problem, ng)
+    th = ca.MX.sym("theta", problem.tmap.n_theta)
+    f, g = fun(th)
+    ipopt = {"max_iter": options.max_iter, "tol": options.tol,
+             "acceptable_tol": options.acceptable_tol, "acceptable_iter": 5,
+             "hessian_approximation": "limited-memory", "print_level": 0, "sb": "yes",
+             "theta_max_fact": 0.05,
+             **options.ipopt_options}
+    iters: list[int] = []
+
+    def report(k: int, fk: float, gk: np.ndarray) -> None:
+        iters.append(k)
+        say(f"  iteration {k:3d}: objective {fk:.4g} (relative to the start), "
+            + _worst(problem, gk))
+
+    printer = _IterationPrinter(problem.tmap.n_theta, ng, report)
+    solver = ca.nlpsol("tuning", "ipopt", {"x": th, "f": f, "g": g},
+                       {"ipopt": ipopt, "print_time": False, "iteration_callback": printer,
+                        "show_eval_warnings": False})
+    sol = solver(x0=theta0, lbx=problem.lbx, ubx=problem.ubx, lbg=-np.inf, ubg=0.0)
     stats = solver.stats()
     status = str(stats.get("return_status", "unknown"))
-    if not stats.get("success", False):
-        raise TuningFailed(f"IPOPT did not converge: {status} after {stats.get('iter_count')}"
-                           f" iterations", status, _plain(stats))
-    theta = np.asarray(sol["x"]).ravel()[:2 * ng + 1]
-    gains, schedule = prob.decode(theta)
-    u_all = np.asarray(prob.constraints(theta)).ravel().reshape(len(options.scenarios), -1)
-    margins = {sc.name: float(rig.limits.u_max_V - np.max(np.abs(u_all[i])))
-               for i, sc in enumerate(options.scenarios)}
-    say("re-simulating the optimum with the simulator")
-    ctrl = controller.with_gains(gains, schedule)
-    res = simulate(rig, ctrl, reference, options=SimulationOptions(
-        duration_s=options.duration_s, initial_state=initial_state))
-    if np.max(np.abs(res.u_cmd)) > rig.limits.u_max_V:
-        raise TuningFailed(f"re-simulation violates the limit: max |u| = "
-                           f"{np.max(np.abs(res.u_cmd)):.4g} V > {rig.limits.u_max_V:g} V",
-                           status, _plain(stats))
-    # Beyond the horizon: a slowly growing mode does not show within it. Four horizons
-    # must keep the limit and not grow the steady-state error.
-    try:
-        long = simulate(rig, ctrl, reference, options=SimulationOptions(
-            duration_s=4 * options.duration_s, initial_state=initial_state))
-    except SimulationDiverged as exc:
-        raise TuningFailed(f"the optimum diverges beyond the NLP horizon: {exc}", status,
-                           _plain(stats)) from None
-    if (np.max(np.abs(long.u_cmd)) > rig.limits.u_max_V
-            or long.metrics.steady_state_peak_error_V > 2 * res.metrics.steady_state_peak_error_V
-            + 1e-6):
-        raise TuningFailed(
-            f"the optimum is not stable beyond the NLP horizon: over {4 * options.duration_s:g} s"
-            f" max |u| = {np.max(np.abs(long.u_cmd)):.4g} V, steady-state peak"
-            f" {long.metrics.steady_state_peak_error_V:.3g} V (within the horizon"
-            f" {res.metrics.steady_state_peak_error_V:.3g} V); lower C_max or tune robustly",
-            status, _plain(stats))
-    return TuningResult(
-        gains=tuple(float(g) for g in gains),  # type: ignore[arg-type]
-        schedule=schedule,
-        objective=float(prob.objective(theta)),
-        objective_start=J0,
-        u_margin_V=margins,
-        status=status,
-        iterations=int(stats.get("iter_count", -1)),
-        wall_time_s=time.perf_counter() - t_start,
-        resimulation=res,
-        scenarios=tuple(sc.name for sc in options.scenarios),
-        stats=_plain(stats),
-        gain_names=st.gain_names,
-    )
-def _compiled_solver(solver: ca.Function, nlp_opts: dict[str, Any], level: str,
-                     say: Callable[[str], None]) -> ca.Function:
-    """The same NLP with its functions as compiled C, cached by the generated source.
+    if status == "User_Requested_Stop" or printer.interrupted:
+        raise KeyboardInterrupt
+    ok = bool(stats.get("success", False))
+    return (np.asarray(sol["x"]).ravel(), status, ok, int(stats.get("iter_count", -1)),
+            _plain(stats))
 
-    Measured on the paper rig (6 scenarios): the generated C is 7 MB; gcc -O0 takes ~10 s
-    and solves in ~4 s, -O1 ~45 s and ~2 s, against ~8.5 s in the VM. Worth it when the
-    same problem is solved again (the library is reused from the cache).
-    """
-    import contextlib
-    import tempfile
-    from pathlib import Path
 
-    from backstep.compile import shared_library
+def _solve_slsqp(problem: TuningProblem, theta0: np.ndarray, options: TuningOptions,
+                 say: Callable[[str], None]) -> tuple[np.ndarray, str, bool, int, dict[str, Any]]:
+    def fun(th: np.ndarray) -> tuple[float, np.ndarray]:
+        ev = problem.evaluate(th)
+        if not np.isfinite(ev.f):
+            return 1e6, np.zeros_like(th)  # a diverged trial: far worse than any design
+        return ev.f, ev.grad_f
 
-    with tempfile.TemporaryDirectory() as tmp:
-        src = Path(tmp) / "tuning_nlp.c"
-        with contextlib.chdir(tmp):  # generate_dependencies writes to the working folder
-            solver.generate_dependencies(src.name)
-        say(f"compiling the NLP with gcc -{level} (cached once built)")
-        so = shared_library(src, "tuning_nlp", (f"-{level}",))
-    if so is None:
-        return solver
-    return ca.nlpsol("tuning", "ipopt", str(so), nlp_opts)
+    def cons(th: np.ndarray) -> np.ndarray:
+        g = problem.evaluate(th).g
+        return -np.where(np.isfinite(g), g, 1e3)
+
+    def cons_jac(th: np.ndarray) -> np.ndarray:
+        jg = problem.evaluate(th).jac_g
+        return -np.where(np.isfinite(jg), jg, 0.0)
+
+    k = [0]
+
+    def callback(th: np.ndarray) -> None:
+        k[0] += 1
+        ev = problem.evaluate(th)
+        say(f"  iteration {k[0]:3d}: objective {ev.f:.4g} (relative to the start), "
+            + _worst(problem, ev.g))
+
+    res = scipy.optimize.minimize(fun, theta0, jac=True, method="SLSQP",
+                                  bounds=list(zip(problem.lbx, problem.ubx, strict=True)),
+                                  constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
+                                  callback=callback,
+                                  options={"maxiter": options.max_iter, "ftol": options.tol})
+    status = f"SLSQP: {res.message}"
+    return np.asarray(res.x), status, bool(res.success), int(res.nit), {"message": res.message}
 
 
 class _IterationPrinter(ca.Callback):
-    """IPOPT iteration callback: one progress line per iteration."""
+    """IPOPT iteration callback: one progress line per iteration; Ctrl-C stops the solve."""
 
-    def __init__(self, nx: int, ng: int, say: Callable[[str], None], n_u: int):
+    def __init__(self, nx: int, ng: int, report: Callable[[int, float, np.ndarray], None]):
         ca.Callback.__init__(self)
-        self.nx, self.ng, self.say, self.k, self.n_u = nx, ng, say, 0, n_u
+        self.nx, self.ng, self.report, self.k = nx, ng, report, 0
+        self.interrupted = False
         self.construct("tuning_progress", {})
 
     def get_n_in(self) -> int:
@@ -505,17 +712,170 @@ class _IterationPrinter(ca.Callback):
 
     def eval(self, arg: list[Any]) -> list[Any]:
         names = [ca.nlpsol_out(i) for i in range(ca.nlpsol_n_out())]
-        f = float(arg[names.index("f")])
-        g = np.asarray(arg[names.index("g")]).ravel()
-        self.say(f"  IPOPT iteration {self.k:3d}: objective {f:.4g} (relative to the start),"
-                 f" max |u|/u_max {np.max(np.abs(g[: self.n_u])) if g.size else 0:.3f}")
+        try:
+            self.report(self.k, float(arg[names.index("f")]),
+                        np.asarray(arg[names.index("g")]).ravel())
+        except KeyboardInterrupt:
+            self.interrupted = True
+            return [1]  # non-zero: IPOPT stops with User_Requested_Stop
         self.k += 1
         return [0]
 
 
+def _worst(problem: TuningProblem, g: np.ndarray) -> str:
+    if not g.size:
+        return "no constraints"
+    labels = problem.evaluate(problem.theta0).labels if problem._cache is None else \
+        problem._cache[1].labels
+    gg = np.where(np.isfinite(g), g, np.inf)
+    i = int(np.argmax(gg))
+    state = "holds" if gg[i] <= 1e-6 else "violated"
+    return f"tightest constraint {gg[i]:+.3g} ({labels[i] if i < len(labels) else i}, {state})"
+
+
 def _plain(stats: dict[str, Any]) -> dict[str, Any]:
-    out = {}
-    for k, v in stats.items():
-        if isinstance(v, bool | int | float | str):
-            out[k] = v
-    return out
+    return {k: v for k, v in stats.items() if isinstance(v, bool | int | float | str)}
+
+
+def _check_scenarios(problem: TuningProblem, controller: BacksteppingController,
+                     options: TuningOptions) -> tuple[dict[str, float], dict[str, dict[str, Any]]]:
+    """Exact per-sample limit and the margin of every scenario, at the optimum."""
+    rig = problem.rig
+    u_margins: dict[str, float] = {}
+    margins: dict[str, dict[str, Any]] = {}
+    mo = options.margin
+    for sc in problem.scenarios:
+        plant = scenario_plant(rig, controller, sc)
+        ctrl = dataclasses.replace(controller, delay_samples=sc.delay_samples)
+        # One-off runs: CasADi's VM costs less here than compiling each structure.
+        opts = SimulationOptions(duration_s=options.duration_s, noise=sc.noise,
+                                 seed=options.seed, initial_state=problem.initial_state,
+                                 check_feasibility=False, compiled=False)
+        try:
+            res = simulate(rig, ctrl, problem.reference, plant=plant, options=opts)
+            u_margins[sc.name] = float(rig.limits.u_max_V - np.max(np.abs(res.u_cmd)))
+        except SimulationDiverged:
+            u_margins[sc.name] = -math.inf
+        if sc.noise:
+            continue  # noise does not change the loop's stability
+        m = floquet_margin(rig, ctrl, problem.reference, plant, gain_scale=mo.gain_scale,
+                           extra_delay=mo.extra_delay, duration_s=options.duration_s,
+                           compiled=False)
+        # The NLP holds the bound to its tolerance; the check allows the same.
+        margins[sc.name] = m.to_dict() | {
+            "meets": m.meets(mo.sigma_min_per_s * (1 - 10 * options.tol) - 1e-3)}
+    return u_margins, margins
+
+
+def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
+         options: TuningOptions | None = None, *,
+         initial_state: tuple[float, ...] | None = None,
+         progress: Callable[[str], None] | None = None) -> TuningResult:
+    """Tune gains and schedule; check and re-simulate the optimum.
+
+    ``controller`` fixes the structure (design model, integral action, estimator, force
+    feedback) and the starting gains.
+
+    Raises
+    ------
+    InfeasibleReference
+        If the pure feedforward along the reference already violates the limit.
+    TuningFailed
+        If the solver does not converge, or the optimum fails a check (limit, margin,
+        re-simulation, four horizons).
+    """
+    options = options or TuningOptions()
+    say = progress or (lambda _m: None)
+    t_start = time.perf_counter()
+    fs = rig.limits.sample_rate_Hz
+    t_chk = np.arange(int(round(options.duration_s * fs))) / fs
+    report = check_feasibility(controller.law, reference, controller.parameters(rig), t_chk,
+                               options.u_margin * rig.limits.u_max_V, rig.supply_pressure_Pa)
+    if not report.feasible:
+        raise InfeasibleReference(report.message)
+    prob = TuningProblem(rig, controller, reference, options, initial_state=initial_state,
+                         progress=say)
+    theta = prob.theta0
+    rounds = 0
+    iterations = 0
+    status, stats = "", dict[str, Any]()
+    u_margins: dict[str, float] = {}
+    margins: dict[str, dict[str, Any]] = {}
+    tuned = controller
+    while True:
+        rounds += 1
+        say(f"solving with {options.solver.upper()} (round {rounds}; margin loops in the NLP:"
+            f" {', '.join(prob.margin_names()) or 'none'})")
+        solve = _solve_ipopt if options.solver == "ipopt" else _solve_slsqp
+        theta, status, ok, it, stats = solve(prob, theta, options, say)
+        iterations += it
+        if not ok:
+            raise TuningFailed(f"{options.solver.upper()} did not converge: {status} after {it}"
+                               f" iterations", status, stats)
+        ev = prob.evaluate(theta)
+        if not np.all(np.isfinite(ev.g)) or np.max(ev.g) > 1e-6:
+            worst = ev.labels[int(np.nanargmax(np.where(np.isfinite(ev.g), ev.g, np.inf)))]
+            raise TuningFailed(f"the solver's point violates a constraint: {worst}", status,
+                               stats)
+        gains, schedule = prob.decode(theta)
+        tuned = controller.with_gains(gains, schedule)
+        say("checking the optimum: exact limit and stability margin in every scenario")
+        u_margins, margins = _check_scenarios(prob, tuned, options)
+        failing = [n for n, m in margins.items() if options.margin.enabled and not m["meets"]]
+        added = [n for n in failing if prob.add_margin(n)]
+        if not failing:
+            break
+        if not added or rounds >= options.max_rounds:
+            raise TuningFailed(f"the optimum misses the stability margin in: {', '.join(failing)}"
+                               f" (decay with gains x {options.margin.gain_scale:g} and"
+                               f" {options.margin.extra_delay} more sample(s) of delay must be"
+                               f" >= {options.margin.sigma_min_per_s:g} 1/s)", status, stats)
+        say(f"  margin missed in {', '.join(added)}: adding it to the NLP")
+        theta = prob._finite_start(theta, say)
+    # Exact per-sample re-check; the solver holds the bound to its tolerance.
+    allowed = options.u_margin * rig.limits.u_max_V * (1 + 10 * options.tol)
+    bad = {n: v for n, v in u_margins.items() if rig.limits.u_max_V - v > allowed}
+    if bad:
+        raise TuningFailed(f"the optimum exceeds the input limit in: {', '.join(bad)}", status, stats)
+    say("re-simulating the optimum with the simulator")
+    sim = SimulationOptions(duration_s=options.duration_s, initial_state=initial_state)
+    res = simulate(rig, tuned, reference, options=sim)
+    if np.max(np.abs(res.u_cmd)) > rig.limits.u_max_V:
+        raise TuningFailed(f"re-simulation violates the limit: max |u| = "
+                           f"{np.max(np.abs(res.u_cmd)):.4g} V > {rig.limits.u_max_V:g} V",
+                           status, stats)
+    # Beyond the horizon: a slowly growing mode does not show within it.
+    try:
+        long = simulate(rig, tuned, reference, options=dataclasses.replace(
+            sim, duration_s=4 * options.duration_s))
+    except SimulationDiverged as exc:
+        raise TuningFailed(f"the optimum diverges beyond the NLP horizon: {exc}", status,
+                           stats) from None
+    if (np.max(np.abs(long.u_cmd)) > rig.limits.u_max_V
+            or long.metrics.steady_state_peak_error_V > 2 * res.metrics.steady_state_peak_error_V
+            + 1e-6):
+        raise TuningFailed(
+            f"the optimum is not stable beyond the NLP horizon: over {4 * options.duration_s:g} s"
+            f" max |u| = {np.max(np.abs(long.u_cmd)):.4g} V, steady-state peak"
+            f" {long.metrics.steady_state_peak_error_V:.3g} V (within the horizon"
+            f" {res.metrics.steady_state_peak_error_V:.3g} V)", status, stats)
+    J = prob.evaluate(theta).raw["J"]
+    return TuningResult(
+        gains=tuple(float(g) for g in tuned.gains or ()),
+        gain_names=controller.structure.gain_names,
+        schedule=tuned.schedule,
+        objective=float(J),
+        objective_start=float(prob.J0),
+        u_margin_V=u_margins,
+        margin=margins,
+        status=status,
+        iterations=iterations,
+        evaluations=prob.evaluations,
+        rounds=rounds,
+        wall_time_s=time.perf_counter() - t_start,
+        resimulation=res,
+        scenarios=tuple(sc.name for sc in prob.scenarios),
+        solver=options.solver,
+        stats=stats,
+    )
+

@@ -19,11 +19,13 @@ from backstep.commands import (
     reproduce_paper,
     simulate,
     tune,
+    verify,
 )
 
 __all__ = ["MODULES", "register"]
 
-MODULES = (law, fit, tune, simulate, export_c, reproduce_paper, example_data, excite, identify)
+MODULES = (law, fit, tune, simulate, verify, export_c, reproduce_paper, example_data, excite,
+           identify)
 
 
 def register(sub: Any) -> None:

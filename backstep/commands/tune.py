@@ -49,17 +49,47 @@ def _specimen_from_arg(path: str, rig: Any, model: str) -> tuple[Any, list[Path]
     return load_specimen(p, rig), [p]
 
 
+def _error_units(args: argparse.Namespace, rig: Any) -> tuple[str, float]:
+    """Errors as the user gave the reference: (unit, factor from displacement volts)."""
+    per_V = 1.0 / rig.sensors.displacement_V_per_m
+    return {"V": ("V", 1.0), "mm": ("mm", 1e3 * per_V), "m": ("m", per_V)}[args.units]
+
+
+def predictions(rig: Any, controller: Any, reference: Any, x0: Any, duration_s: float,
+                progress: Any = None) -> tuple[Any, Any]:
+    """The design's run on its own design model and on the validation plant (noise on)."""
+    from backstep.simulation import SimulationDiverged, SimulationOptions, simulate
+    from backstep.validation import ValidationSpecimen, validation_plant
+
+    model = simulate(rig, controller, reference,
+                     options=SimulationOptions(duration_s=duration_s, initial_state=x0))
+    if progress:
+        progress("simulating the design on the validation plant (two chambers, noise)")
+    vp = validation_plant(rig, ValidationSpecimen(backbone=controller.specimen))
+    validation: Any
+    try:
+        validation = simulate(rig, controller, reference, plant=vp, options=SimulationOptions(
+            duration_s=duration_s, noise=True, quantise=True, seed=0, initial_state=x0))
+    except SimulationDiverged as exc:
+        validation = exc
+    return model, validation
+
+
 def cmd_tune(args: argparse.Namespace) -> int:
     import dataclasses
 
     from backstep import plots
+    from backstep.commands._controller_args import controller_from_args
     from backstep.design import Design, provenance, save_design
+    from backstep.errors import SolverFailed
     from backstep.io import guard_outputs, load_rig
-    from backstep.simulation import SimulationOptions, simulate
-    from tuning import TuningFailed, TuningOptions, robust_scenarios, tune
+    from backstep.simulation import SimulationDiverged, rest_state
+    from tuning import MarginOptions, TuningFailed, TuningOptions, tune
+    from tuning.scenarios import NOMINAL
 
-    guard_outputs({"-o": args.output, "--plot": args.plot}, {"--specimen": args.specimen, "--profile": args.profile,
-                                                             "--rig": None if args.rig == "paper" else args.rig})
+    guard_outputs({"-o": args.output, "--plot": args.plot},
+                  {"--specimen": args.specimen, "--profile": args.profile,
+                   "--rig": None if args.rig == "paper" else args.rig})
     out = check_output(args.output, "-o", (".json",))
     plot = check_output(args.plot, "--plot", (".png",))
     rig = load_rig(args.rig)
@@ -67,61 +97,114 @@ def cmd_tune(args: argparse.Namespace) -> int:
         if not (np.isfinite(args.u_max_v) and args.u_max_v > 0):
             raise ValueError(f"--u-max-v: expected a positive limit in V, got {args.u_max_v:g}")
         rig = dataclasses.replace(rig, limits=dataclasses.replace(rig.limits, u_max_V=args.u_max_v))
-    if not (np.isfinite(args.duration_s) and args.duration_s >= 0.05):
-        raise ValueError(f"--duration-s: expected at least 0.05 s, got {args.duration_s:g}")
+    if not (np.isfinite(args.duration_s) and 0.05 <= args.duration_s <= 60):
+        raise ValueError(f"--duration-s: expected 0.05 .. 60 s, got {args.duration_s:g}")
+    if not 1 <= args.max_iter <= 10_000:
+        raise ValueError(f"--max-iter: expected 1 .. 10000, got {args.max_iter}")
+    if not (np.isfinite(args.margin_gain) and 1.0 <= args.margin_gain <= 4.0):
+        raise ValueError(f"--margin-gain: expected a factor in [1, 4], got {args.margin_gain:g}")
+    if not (np.isfinite(args.sigma_min) and args.sigma_min > 0):
+        raise ValueError(f"--sigma-min: expected a positive decay rate in 1/s, got"
+                         f" {args.sigma_min:g}")
     specimen, inputs = _specimen_from_arg(args.specimen, rig, args.model)
     reference = _reference_from_args(args, rig)
     if args.profile:
         inputs.append(Path(args.profile))
     say = say_for(args)
-    from backstep.commands._controller_args import controller_from_args
-    from backstep.simulation import rest_state
-
     controller = controller_from_args(args, rig, specimen)
     x0 = rest_state(rig, specimen, float(reference.evaluate(np.array([0.0]))[0, 0]))
-    horizon = min(args.duration_s, 0.25)
-    if args.max_iter < 1:
-        raise ValueError(f"--max-iter: expected a positive count, got {args.max_iter}")
-    options = TuningOptions(duration_s=horizon, max_iter=args.max_iter,
-                            scenarios=robust_scenarios() if args.robust else TuningOptions().scenarios,
+    if say:
+        say(f"tuning {controller.describe()}")
+        say(f"reference: {_describe_reference(args, reference)}")
+    margin = MarginOptions(enabled=not args.no_margin, gain_scale=args.margin_gain,
+                           extra_delay=args.margin_delay, sigma_min_per_s=args.sigma_min)
+    options = TuningOptions(duration_s=min(args.duration_s, 0.25), max_iter=args.max_iter,
+                            scenarios=NOMINAL if args.nominal else None, solver=args.solver,
+                            margin=margin,
                             ipopt_options={"print_level": 5} if args.verbose else {})
     try:
         result = tune(rig, controller, reference, options, initial_state=x0, progress=say)
     except TuningFailed as exc:
-        from backstep.errors import SolverFailed
-
         raise SolverFailed(str(exc)) from None
-    if say:
-        say(f"simulating the design for {args.duration_s:g} s")
+    except SimulationDiverged as exc:
+        raise SolverFailed(f"a run diverged while tuning: {exc}") from None
     tuned = controller.with_gains(result.gains, result.schedule)
-    ctrl_res = simulate(rig, tuned, reference,
-                        options=SimulationOptions(duration_s=args.duration_s, initial_state=x0))
+    if say:
+        say(f"simulating the design for {args.duration_s:g} s on its design model")
+    model_run, val_run = predictions(rig, tuned, reference, x0, args.duration_s, say)
+    stability = {
+        "definition": (f"decay rate (1/s) of deviations from the steady-state orbit, from the"
+                       f" closed-loop transition matrix over the final 5 reference periods,"
+                       f" with every gain x {margin.gain_scale:g} and {margin.extra_delay} more"
+                       f" sample(s) of computation delay; required >= {margin.sigma_min_per_s:g}"
+                       " 1/s in every scenario (backstep.stability)"),
+        "gain_scale": margin.gain_scale, "extra_delay_samples": margin.extra_delay,
+        "sigma_min_per_s": margin.sigma_min_per_s, "enabled": margin.enabled,
+        "scenarios": result.margin,
+    }
+    validation = ({"plant": "two-chamber validation plant, noise and quantisation, seed 0",
+                   "metrics": val_run.metrics.to_dict()}
+                  if not isinstance(val_run, Exception) else
+                  {"plant": "two-chamber validation plant", "diverged": str(val_run)})
     design = Design(
         rig=rig, controller=tuned, reference=reference, initial_state=x0,
         simulation_duration_s=args.duration_s,
-        predicted=ctrl_res.metrics.to_dict(),
+        predicted=model_run.metrics.to_dict(), validation=validation, stability=stability,
         tuning=result.to_dict(),
         provenance=provenance(["backstep", *sys.argv[1:]] if args.argv is None else args.argv,
                               inputs),
     )
     if plot is not None:
-        plots.save_figure(plots.simulation_figure(ctrl_res, rig.limits.u_max_V,
+        plots.save_figure(plots.simulation_figure(model_run, rig.limits.u_max_V,
                                                   "Tuned design on the design model"), plot)
     assert out is not None
     save_design(design, out)
     if not args.quiet:
-        m = ctrl_res.metrics
-        g = ", ".join(f"{c:.1f}" for c in result.gains)
-        print(f"IPOPT: {result.status}, {result.iterations} iterations,"
-              f" {result.wall_time_s:.1f} s ({len(options.scenarios)} scenario(s))")
+        unit, k = _error_units(args, rig)
+        print(f"{result.solver.upper()}: {result.status}, {result.iterations} iterations,"
+              f" {result.evaluations} evaluations, {result.wall_time_s:.1f} s"
+              f" ({len(result.scenarios)} scenario(s){', robust' if not args.nominal else ''})")
         print(f"{tuned.describe()}")
-        print(f"gains {', '.join(result.gain_names)} = {g} 1/s; schedule"
+        g = ", ".join(f"{c:.1f}" for c in result.gains)
+        print(f"gains {', '.join(result.gain_names)} = {g} 1/s; reduction schedule"
               f" {result.schedule.describe()}")
-        print(f"predicted on the design model: steady-state peak +-{m.steady_state_peak_error_V:.4g} V,"
-              f" RMS {m.rms_error_V:.4g} V, max |u| {m.max_abs_u_V:.3g} V"
-              f" (limit {rig.limits.u_max_V:g} V), saturated {100 * m.saturated_fraction:.2g} %")
+        if margin.enabled and result.margin:
+            worst = min(result.margin.items(), key=lambda kv: kv[1]["decay_rate_per_s"] or -1e9)
+            print(f"stability margin: with gains x {margin.gain_scale:g} and"
+                  f" {margin.extra_delay} more sample(s) of delay, slowest decay"
+                  f" {worst[1]['decay_rate_per_s']:.0f} 1/s ({worst[0]}; required"
+                  f" >= {margin.sigma_min_per_s:g} 1/s in every scenario)")
+        else:
+            print("stability margin: not constrained (--no-margin)")
+        m = model_run.metrics
+        print(f"prediction, steady-state peak error (final {m.window_s:.3g} s), in {unit}:")
+        print(f"  design model                 +-{k * m.steady_state_peak_error_V:.4g}"
+              f" (offset {k * m.static_offset_V:+.2g}), max |u| {m.max_abs_u_V:.3g} V"
+              f" (limit {rig.limits.u_max_V:g} V)")
+        if isinstance(val_run, Exception):
+            print(f"  validation plant             diverged: {val_run}")
+        else:
+            v = val_run.metrics
+            print(f"  validation plant (noise)     +-{k * v.steady_state_peak_error_V:.4g}"
+                  f" (offset {k * v.static_offset_V:+.2g}), max |u| {v.max_abs_u_V:.3g} V,"
+                  f" saturated {100 * v.saturated_fraction:.2g} %")
+            ratio = v.steady_state_peak_error_V / max(m.steady_state_peak_error_V, 1e-12)
+            if ratio > 2:
+                print(f"  warning: the validation plant's error is {ratio:.1f}x the design"
+                      f" model's: trust the validation figure, not the model's (try a richer"
+                      f" --design-model, --integral, or identify the rig)")
         print(f"wrote {out}" + (f" and {plot}" if plot else ""))
     return 0
+
+
+def _describe_reference(args: argparse.Namespace, reference: Any) -> str:
+    if args.profile:
+        return f"profile {args.profile}"
+    defaults = {"freq_hz": 30.0, "low": 0.8, "high": 1.8, "units": "V", "reference": "sine"}
+    given = [k for k, v in defaults.items() if getattr(args, k) != v]
+    note = "" if given else " (the defaults: the paper's test)"
+    return (f"{args.reference} {args.freq_hz:g} Hz between {args.low:g} and {args.high:g}"
+            f" {args.units}{note}")
 
 
 def register(sub: Any) -> None:
@@ -144,10 +227,24 @@ def register(sub: Any) -> None:
     p.add_argument("--u-max-v", type=float, default=None, help="input limit in V (rig's if unset)")
     p.add_argument("--duration-s", type=float, default=0.5,
                    help="simulated time for the prediction (the NLP uses min(this, 0.25 s))")
-    p.add_argument("--robust", action="store_true",
-                   help="tune over robust scenarios (valve, delay, noise, parameters, specimen)")
+    robust = p.add_mutually_exclusive_group()
+    robust.add_argument("--robust", action="store_true", default=True,
+                        help="tune over robust scenarios: valve, delay, noise, parameters (from"
+                             " the rig's standard errors when it has them), specimen (default)")
+    robust.add_argument("--nominal", action="store_true",
+                        help="tune on the nominal design model only (not for a real rig)")
     add_controller_arguments(p, integral_default=False, estimator_default="observer")
-    p.add_argument("--max-iter", type=int, default=200, help="IPOPT iteration limit")
+    p.add_argument("--solver", choices=("ipopt", "slsqp"), default="ipopt",
+                   help="NLP solver (exact gradients either way)")
+    p.add_argument("--margin-gain", type=float, default=1.25,
+                   help="stability margin: every gain times this ...")
+    p.add_argument("--margin-delay", type=int, choices=(0, 1), default=1,
+                   help="... and this many more samples of delay ...")
+    p.add_argument("--sigma-min", type=float, default=20.0,
+                   help="... must still decay at this rate, 1/s")
+    p.add_argument("--no-margin", action="store_true",
+                   help="do not constrain the stability margin (not for a real rig)")
+    p.add_argument("--max-iter", type=int, default=100, help="solver iteration limit")
     p.add_argument("-o", "--output", required=True, metavar="DESIGN.json")
     p.add_argument("--plot", metavar="TUNE.png")
     p.set_defaults(func=cmd_tune, argv=None)

@@ -1,0 +1,216 @@
+"""The stability margin of a sampled-data design, from its closed-loop transition matrix.
+
+Along the steady-state orbit of the 5 kHz loop (plant, estimator, integral and command
+history: the state z of one ``closed_loop_step``), a small deviation evolves as
+``dz_(k+1) = J_k dz_k`` with ``J_k = d(step)/dz`` at sample k (CasADi AD). Over the
+steady-state window (the final 5 reference periods, as the metrics use) the product
+``Phi = J_(N-1) ... J_0`` is the window's transition matrix: for a periodic orbit its
+eigenvalues are the loop's Floquet multipliers (to the window's length), and its
+spectral radius ``r`` says how fast the slowest deviation dies out: the **decay rate**
+``sigma = -ln(r) / (N T)`` (1/s). ``sigma > 0``: locally asymptotically stable along
+the reference; ``sigma <= 0``: not. The product is formed in scaled coordinates (each
+state over its typical magnitude) so that metres, pascals and volts stay comparable.
+
+The **stability margin** of a design is that decay rate for the *margin loop*: every
+gain times ``gain_scale`` (1.25) and ``extra_delay`` (1) more sample of computation
+delay, started on the reference orbit (the design model's reference state at t = 0)
+with its gains at full value (the reduction schedule shapes the start-up, not the
+steady state the margin is about). A design that keeps ``sigma >= sigma_min`` there has at least 25 % gain margin
+and one sample of phase (at the loop's crossover) in hand: the two things a test
+engineer changes first (a stiffer specimen raises the loop gain; a slower DSP adds
+delay). It is a local, trajectory-based margin: it holds along the reference it was
+computed for.
+
+Examples
+--------
+>>> from backstep.controller import BacksteppingController
+>>> from backstep.paper import paper_reference
+>>> from backstep.rig import paper_rig
+>>> from backstep.specimen import paper_case
+>>> rig = paper_rig()
+>>> m = floquet_margin(rig, BacksteppingController(paper_case(1, rig)), paper_reference(rig))
+>>> m.stable, m.decay_rate_per_s > 100
+(True, True)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from backstep.compile import map_columns
+from backstep.controller import BacksteppingController, Controller, Schedule
+from backstep.reference import Reference
+from backstep.rig import Rig
+from backstep.simulation import (
+    SimulationDiverged,
+    SimulationOptions,
+    closed_loop_step_function,
+    default_plant,
+    simulate,
+)
+from backstep.validation import PlantModel
+
+__all__ = ["StabilityMargin", "floquet_margin", "transition_spectrum", "loop_jacobian_function",
+           "state_scale", "margin_controller", "GAIN_SCALE", "EXTRA_DELAY", "SIGMA_MIN_PER_S"]
+
+#: The margin loop: gains times this ...
+GAIN_SCALE = 1.25
+#: ... and this many more samples of computation delay.
+EXTRA_DELAY = 1
+#: The decay rate the margin loop must keep (1/s): a deviation shrinks by e in 50 ms.
+SIGMA_MIN_PER_S = 20.0
+
+
+@dataclass(frozen=True)
+class StabilityMargin:
+    """Decay rate of deviations from the steady-state orbit (see the module docstring)."""
+
+    decay_rate_per_s: float
+    spectral_radius: float
+    window_s: float
+    gain_scale: float
+    extra_delay_samples: int
+    plant: str
+    max_abs_u_V: float = math.nan
+    saturated_fraction: float = 0.0
+    diverged: bool = False
+    note: str = ""
+
+    @property
+    def stable(self) -> bool:
+        """Deviations decay, and the loop does not live on the valve limit."""
+        return not self.diverged and self.decay_rate_per_s > 0 and self.saturated_fraction == 0
+
+    def meets(self, sigma_min_per_s: float) -> bool:
+        return self.stable and self.decay_rate_per_s >= sigma_min_per_s
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["stable"] = self.stable
+        if not math.isfinite(d["decay_rate_per_s"]):
+            d["decay_rate_per_s"] = None
+        if not math.isfinite(d["spectral_radius"]):
+            d["spectral_radius"] = None
+        return d
+
+
+def state_scale(plant: PlantModel, controller: Controller) -> np.ndarray:
+    """Typical magnitudes of the closed loop's state (plant, then controller)."""
+    return np.r_[plant.state_scale, controller.structure.state_scale]
+
+
+@functools.lru_cache(maxsize=64)
+def loop_jacobian_function(plant: PlantModel, structure: Any, rig: Rig, saturate: bool = True
+                           ) -> ca.Function:
+    """``loop_jacobian(xp, xc, k, yr, C, sched, pc, pp) -> J``: d(step)/d(xp, xc)."""
+    step = closed_loop_step_function(plant, structure, rig, saturate=saturate)
+    names = ["xp", "xc", "k", "yr", "C", "sched", "pc", "pp"]
+    xp = ca.SX.sym("xp", step.size1_in(0))
+    xc = ca.SX.sym("xc", step.size1_in(1))
+    k = ca.SX.sym("k")
+    yr = ca.SX.sym("yr", step.size1_in(3))
+    C = ca.SX.sym("C", step.size1_in(6))
+    sched = ca.SX.sym("sched", step.size1_in(7))
+    pc = ca.SX.sym("pc", step.size1_in(8))
+    pp = ca.SX.sym("pp", step.size1_in(9))
+    out = step(xp, xc, k, yr, ca.DM.zeros(step.size1_in(4)), 0, C, sched, pc, pp)
+    z = ca.vertcat(xp, xc)
+    J = ca.densify(ca.jacobian(ca.vertcat(out[0], out[1]), z))
+    return ca.Function("loop_jacobian", [xp, xc, k, yr, C, sched, pc, pp], [J], names, ["J"])
+
+
+def transition_spectrum(jacobians: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Eigenvalues of the product of the (nz, nz, N) Jacobians, in scaled coordinates.
+
+    The product is renormalised as it grows or shrinks; the eigenvalues returned are of
+    the true product (their moduli may be far below 1e-300 only if the loop is that
+    stable: then they underflow to 0, which is stable too).
+    """
+    nz, _, n = jacobians.shape
+    D = np.asarray(scale, dtype=float)
+    P = np.eye(nz)
+    log_scale = 0.0
+    for k in range(n):
+        Jk = jacobians[:, :, k] * (D[None, :] / D[:, None])  # D^-1 J D
+        P = Jk @ P
+        s = np.max(np.abs(P))
+        if not np.isfinite(s):
+            return np.full(nz, np.inf)
+        if s > 0:
+            P /= s
+            log_scale += math.log(s)
+    ev = np.linalg.eigvals(P)
+    with np.errstate(under="ignore"):
+        return ev * math.exp(min(log_scale, 700.0)) if log_scale < 700 else ev * np.inf
+
+
+def margin_controller(controller: BacksteppingController, gain_scale: float = GAIN_SCALE,
+                      extra_delay: int = EXTRA_DELAY) -> BacksteppingController:
+    """The margin loop's controller: every gain scaled, more computation delay."""
+    return dataclasses.replace(controller.with_gains(np.asarray(controller.gains) * gain_scale),
+                               delay_samples=controller.delay_samples + extra_delay)
+
+
+def floquet_margin(rig: Rig, controller: BacksteppingController, reference: Reference,
+                   plant: PlantModel | None = None, *, gain_scale: float = 1.0,
+                   extra_delay: int = 0, duration_s: float = 0.5,
+                   initial_state: tuple[float, ...] | None = None,
+                   compiled: bool = True) -> StabilityMargin:
+    """Decay rate of the loop along ``reference`` (with scaled gains and extra delay).
+
+    ``initial_state`` None: the margin loop's definition (start on the orbit, no
+    reduction schedule); a state (x1..x4): start there with the design's schedule.
+    Simulates the loop (noise off) for ``duration_s``, forms the transition matrix of
+    the final 5 reference periods (or the final 20 % of an aperiodic reference) and
+    returns its decay rate. The Jacobians are those of the unsaturated loop (the valve
+    limit would cut the feedback it linearises); a loop that saturates in the window is
+    reported so (``saturated_fraction``, not ``stable``), one that diverges as such.
+    ``compiled=False`` evaluates in CasADi's VM (for one-off checks: no gcc run).
+    """
+    if not isinstance(controller, BacksteppingController):
+        raise TypeError("controller: expected a BacksteppingController")
+    ctrl = margin_controller(controller, gain_scale, extra_delay) \
+        if (gain_scale != 1.0 or extra_delay) else controller
+    plant = plant or default_plant(rig, ctrl)
+    if initial_state is None:
+        from backstep.law import reference_state
+
+        ctrl = ctrl.with_gains(ctrl.gain_vector(), Schedule())
+        yr0 = reference.evaluate(np.array([0.0]))
+        xr, _ = reference_state(ctrl.law, yr0, ctrl.parameters(rig))
+        initial_state = tuple(float(v) for v in xr[int(ctrl.integral):, 0])
+    opts = SimulationOptions(duration_s=duration_s, initial_state=initial_state,
+                             check_feasibility=False, compiled=compiled)
+    try:
+        res = simulate(rig, ctrl, reference, plant=plant, options=opts)
+    except SimulationDiverged as exc:
+        return StabilityMargin(-math.inf, math.inf, 0.0, gain_scale, extra_delay, plant.name,
+                               diverged=True, note=str(exc))
+    fs = rig.limits.sample_rate_Hz
+    window = res.metrics.window_s
+    sel = np.nonzero(res.t >= res.t[-1] + 1 / fs - window - 1e-12)[0]
+    n = sel.size
+    assert res.controller_state is not None
+    jac = loop_jacobian_function(plant, ctrl.structure, rig, False)
+    k = sel.astype(float).reshape(1, -1)
+    args = (res.x[:, sel], res.controller_state[:, sel], k, res.reference[:, sel],
+            ctrl.gain_vector(), ctrl.schedule_vector(), ctrl.parameters(rig), plant.parameters)
+    J = map_columns(jac, *args)[0] if compiled else np.asarray(jac.map(n)(*args))
+    nz = res.x.shape[0] + res.controller_state.shape[0]
+    jacobians = np.asarray(J).reshape(nz, n, nz).transpose(0, 2, 1)
+    ev = transition_spectrum(jacobians, state_scale(plant, ctrl))
+    r = float(np.max(np.abs(ev)))
+    sigma = -math.log(r) / (n / fs) if r > 0 else math.inf
+    if not math.isfinite(r):
+        sigma = -math.inf
+    u_w = res.u_cmd[sel]
+    return StabilityMargin(sigma, r, n / fs, gain_scale, extra_delay, plant.name,
+                           max_abs_u_V=float(np.max(np.abs(u_w))),
+                           saturated_fraction=float(np.mean(np.abs(u_w) > rig.limits.u_max_V)))

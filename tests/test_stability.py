@@ -1,0 +1,71 @@
+"""The stability margin: the transition matrix of a known LTI loop, unstable and saturating
+margin loops reported as such."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from backstep.controller import BacksteppingController, Schedule
+from backstep.law import reference_state
+from backstep.models import design_plant
+from backstep.paper import paper_reference
+from backstep.reference import SineReference
+from backstep.specimen import LinearSpecimen
+from backstep.stability import (
+    floquet_margin,
+    loop_jacobian_function,
+    state_scale,
+    transition_spectrum,
+)
+
+
+@pytest.fixture(scope="module")
+def linear(rig):  # type: ignore[no-untyped-def]
+    return LinearSpecimen(valid_range_m=(0.5e-3, 2e-3), coefficients_N=(-600.0, 7.0e5))
+
+
+def test_an_lti_loop_decays_at_its_one_step_rate(rig, linear):  # type: ignore[no-untyped-def]
+    # Paper model, linear specimen, observer, no saturation in steady state: the sampled
+    # loop is time-invariant, so the window's product is J^N and its decay rate is
+    # -fs ln rho(J) of the one-step Jacobian.
+    ctrl = BacksteppingController(linear)
+    ref = SineReference(30.0, 0.9e-3, 1.5e-3)
+    m = floquet_margin(rig, ctrl, ref, duration_s=0.4)
+    plant = design_plant(rig, linear, ctrl.model)
+    jac = loop_jacobian_function(plant, ctrl.structure, rig, False)
+    xr, _ = reference_state(ctrl.law, ref.evaluate(np.array([0.0])), ctrl.parameters(rig))
+    xc = ctrl.structure.initial_state(np.array([xr[0, 0], xr[2, 0], xr[3, 0], 0.0]),
+                                      np.zeros(5))
+    J = np.asarray(jac(xr[:, 0], xc, 0.0, ref.evaluate(np.array([0.0]))[:, 0],
+                       ctrl.gain_vector(), ctrl.schedule_vector(), ctrl.parameters(rig),
+                       plant.parameters))
+    one_step = -rig.limits.sample_rate_Hz * math.log(np.max(np.abs(np.linalg.eigvals(J))))
+    assert m.stable
+    assert m.decay_rate_per_s == pytest.approx(one_step, rel=1e-6)
+    ev = transition_spectrum(np.repeat(J[:, :, None], 7, axis=2), state_scale(plant, ctrl))
+    expected = np.sort(np.abs(np.linalg.eigvals(J)) ** 7)
+    # Eigenvalues of a product are accurate relative to its largest one.
+    np.testing.assert_allclose(np.sort(np.abs(ev)), expected, rtol=1e-9,
+                               atol=1e-12 * expected[-1])
+
+
+def test_an_unstable_margin_loop_is_reported(rig, case1):  # type: ignore[no-untyped-def]
+    ctrl = BacksteppingController(case1)
+    ok = floquet_margin(rig, ctrl, paper_reference(rig), gain_scale=1.25, extra_delay=1)
+    bad = floquet_margin(rig, ctrl, paper_reference(rig), gain_scale=2.0, extra_delay=1)
+    assert ok.stable and ok.meets(20.0)
+    assert not bad.stable and not bad.meets(20.0)
+    d = bad.to_dict()
+    assert d["stable"] is False and d["gain_scale"] == 2.0
+
+
+def test_a_loop_on_the_valve_limit_is_not_stable(rig, case1):  # type: ignore[no-untyped-def]
+    import dataclasses
+
+    tight = dataclasses.replace(rig, limits=dataclasses.replace(rig.limits, u_max_V=0.3))
+    m = floquet_margin(tight, BacksteppingController(case1, schedule=Schedule()),
+                       paper_reference(tight))
+    assert m.saturated_fraction > 0 and not m.stable

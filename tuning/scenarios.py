@@ -1,0 +1,122 @@
+"""Robustness scenarios: what the plant may be, and what disturbs it.
+
+Each :class:`Scenario` is a rollout of the same closed loop with other numbers (plant
+parameters by name, a specimen stiffer than its model, a computation delay, a sensor
+noise realisation) or a slightly different structure (a second-order valve instead of
+the model's first-order lag). :func:`robust_scenarios` is the default set; where the rig
+file carries identified standard errors, its parameter scenarios are drawn from them
+instead of fixed percentages.
+
+Examples
+--------
+>>> from backstep.rig import paper_rig
+>>> [s.name for s in robust_scenarios(paper_rig())][:3]
+['nominal', 'second-order valve, zeta 0.7', 'one-sample delay']
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from backstep.controller import MAX_DELAY_SAMPLES
+from backstep.models import DesignModel
+from backstep.rig import RIG_PARAMETERS, Rig
+
+__all__ = ["Scenario", "robust_scenarios", "NOMINAL", "identified_scenarios"]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One rollout of the robust problem.
+
+    ``parameter_scale`` multiplies plant parameters named as in
+    :data:`backstep.rig.RIG_PARAMETERS` (those the plant has). ``valve_damping_ratio``
+    set: the valve is second order (unmodelled dynamics) with that damping and the
+    natural frequency that keeps the model's low-frequency lag, ``omega_n = 2 zeta/tau``.
+    """
+
+    name: str
+    parameter_scale: dict[str, float] = field(default_factory=dict)
+    specimen_scale: float = 1.0
+    delay_samples: int = 0
+    noise: bool = False
+    valve_damping_ratio: float | None = None
+    weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        unknown = set(self.parameter_scale) - set(RIG_PARAMETERS)
+        if unknown:
+            raise ValueError(f"Scenario.parameter_scale: unknown {sorted(unknown)}; allowed:"
+                             f" {', '.join(RIG_PARAMETERS)}")
+        for k, v in self.parameter_scale.items():
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"Scenario.parameter_scale.{k} must be a positive factor,"
+                                 f" got {v!r}")
+        if self.delay_samples not in range(MAX_DELAY_SAMPLES):
+            raise ValueError(f"Scenario.delay_samples must be 0..{MAX_DELAY_SAMPLES - 1} (the"
+                             f" stability margin adds one more), got {self.delay_samples!r}")
+        if self.valve_damping_ratio is not None and not 0 < self.valve_damping_ratio < 2:
+            raise ValueError("Scenario.valve_damping_ratio must be in (0, 2)")
+        if not (self.weight > 0 and self.specimen_scale > 0):
+            raise ValueError("Scenario.weight and specimen_scale must be positive")
+
+    @property
+    def structural(self) -> bool:
+        """Changes the loop's structure (not only its numbers)."""
+        return self.valve_damping_ratio is not None or self.delay_samples > 0
+
+
+NOMINAL = (Scenario("nominal"),)
+
+
+def identified_scenarios(rig: Rig, names: tuple[str, ...], *, sigmas: float = 2.0,
+                         seed: int = 0) -> tuple[Scenario, ...]:
+    """Two scenarios from the rig's identified standard errors: every parameter moved by
+    ``sigmas`` standard errors with a fixed pseudo-random sign pattern, and its mirror
+    (the corners of the uncertainty box that a test of two cannot leave out)."""
+    rel = {n: rig.standard_errors[n] / abs(v) for n in names
+           if n in rig.standard_errors and (v := rig.value(n))}
+    if not rel:
+        return ()
+    signs = np.where(np.random.default_rng(seed).random(len(rel)) < 0.5, -1.0, 1.0)
+    out = []
+    for mirror in (1.0, -1.0):
+        scale = {n: float(max(0.05, 1.0 + mirror * s * sigmas * r))
+                 for (n, r), s in zip(rel.items(), signs, strict=True)}
+        out.append(Scenario(f"identified uncertainty, {sigmas:g} sigma {'+' if mirror > 0 else '-'}"
+                            "pattern", scale))
+    return tuple(out)
+
+
+def robust_scenarios(rig: Rig | None = None, model: DesignModel | None = None
+                     ) -> tuple[Scenario, ...]:
+    """The default robust set.
+
+    Nominal; a second-order valve (unmodelled dynamics, damping 0.7); a one-sample
+    computation delay; sensor noise; and the parameters: with identified standard errors
+    in the rig, two 2-sigma corners of them; otherwise softer oil with a heavier mass
+    (beta_e -20 %, M +15 %) and, for the orifice models, the flow path as identification
+    leaves it (K' -5 %, P_s -30 %, F_c +30 %, C_L +30 %); and a 15 % stiffer specimen
+    than its model.
+    """
+    base = [
+        Scenario("nominal"),
+        Scenario("second-order valve, zeta 0.7", valve_damping_ratio=0.7),
+        Scenario("one-sample delay", delay_samples=1),
+        Scenario("sensor noise", noise=True),
+    ]
+    names = (model or DesignModel()).parameter_names
+    identified = identified_scenarios(rig, names) if rig is not None else ()
+    if identified:
+        base += list(identified)
+    else:
+        base.append(Scenario("beta_e -20 %, M +15 %", {"bulk_modulus_Pa": 0.8, "mass_kg": 1.15}))
+        if model is not None and model.flow == "orifice":
+            base.append(Scenario("K' -5 %, P_s -30 %, F_c and C_L +30 %",
+                                 {"flow_gain_m3_per_s": 0.95, "supply_pressure_Pa": 0.7,
+                                  "coulomb_friction_N": 1.3, "leakage_m3_per_s_Pa": 1.3}))
+    base.append(Scenario("specimen +15 % stiffer", specimen_scale=1.15))
+    return tuple(base)

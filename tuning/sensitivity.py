@@ -1,0 +1,240 @@
+"""The tuning rollout with its exact gradient, compiled once per structure.
+
+One closed-loop sample (the simulator's ``closed_loop_step``, saturation left out so
+that it is smooth) is augmented with its forward sensitivities ``S = dz/dtheta`` (z:
+plant and controller state; theta: the NLP's variables) and with running
+accumulators, so that one pass over the horizon returns
+
+* the objective ``J = sum_k w_k e_k^2`` (e_k the tracking error in displacement volts)
+  and its gradient;
+* the input constraint as a Kreisselmeier-Steinhauser aggregate of ``s_k = (u_k /
+  u_lim)^2`` over every sample, ``KS = max s + ln(sum exp(rho (s_k - max s))) / rho``,
+  an upper bound of the largest ``s_k`` by at most ``ln(N)/rho`` (the NLP re-checks the
+  exact per-sample limit afterwards), and its gradient;
+* optionally the state and its sensitivities at every sample (for the stability
+  margin's transition matrix, :mod:`tuning.margin`).
+
+The augmented step is an SX Function (forward mode with one direction per variable,
+``jtimes``), unrolled with ``mapaccum`` over chunks of samples (the accumulators carry
+over; nothing per sample is kept unless asked), compiled with gcc once per structure
+(content-hashed cache, :mod:`backstep.compile`) and called through ``Function.buffer``.
+Scenarios that differ only in numbers (plant parameters, noise, gain scale) share the
+compiled code.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from backstep.compile import BufferedFunction, compiled
+from backstep.rig import Rig
+from backstep.simulation import closed_loop_step_function
+from backstep.validation import PlantModel
+
+__all__ = ["ThetaMap", "SensitivityRollout", "RolloutValue", "rollout_for", "rollout_graph",
+           "FLAGS"]
+
+#: gcc flags of the tuning's compiled functions: -O1 measured here as fast as -O2 for these
+#: graphs at about half the compile time (bench/bench_tuning.py measures cold and warm).
+FLAGS = ("-O1",)
+
+
+@dataclass(frozen=True)
+class ThetaMap:
+    """How the NLP's variables become gains and schedule parameters.
+
+    ``theta = (ln(C_i / C_ref) for the n gains, rho0_i for the n gains, T_r / 10 ms)``;
+    with ``tune_schedule`` off the schedule is the constant ``schedule_vector``.
+    """
+
+    n_gains: int
+    tune_schedule: bool
+    schedule_vector: tuple[float, ...]
+    C_ref: float = 1000.0
+
+    @property
+    def n_theta(self) -> int:
+        return 2 * self.n_gains + 1
+
+    def symbolic(self, theta: ca.SX) -> tuple[ca.SX, ca.SX]:
+        n = self.n_gains
+        C = self.C_ref * ca.exp(theta[:n])
+        if self.tune_schedule:
+            sched = ca.vertcat(theta[n:2 * n], theta[2 * n] * 0.01, 1.0)
+        else:
+            sched = ca.DM(list(self.schedule_vector)) + 0 * theta[0]
+        return C, sched
+
+    def numeric(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        theta = np.asarray(theta, dtype=float).ravel()
+        n = self.n_gains
+        C = self.C_ref * np.exp(theta[:n])
+        if self.tune_schedule:
+            sched = np.r_[theta[n:2 * n], theta[2 * n] * 0.01, 1.0]
+        else:
+            sched = np.asarray(self.schedule_vector, dtype=float)
+        return C, sched
+
+
+@dataclass(frozen=True)
+class RolloutValue:
+    """One pass: objective, KS input aggregate, their gradients, optional trajectory."""
+
+    J: float
+    grad_J: np.ndarray
+    ks: float
+    grad_ks: np.ndarray
+    z: np.ndarray | None = None  # (nz, N): state at the start of every sample
+    S: np.ndarray | None = None  # (nz, n_theta, N): its sensitivities
+    u: np.ndarray | None = None  # (N,): unsaturated command
+
+    @property
+    def finite(self) -> bool:
+        return bool(np.isfinite(self.J) and np.isfinite(self.ks)
+                    and np.all(np.isfinite(self.grad_J)) and np.all(np.isfinite(self.grad_ks)))
+
+
+def _augmented_step(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, store: bool,
+                    gradient: bool = True) -> ca.Function:
+    step = closed_loop_step_function(plant, structure, rig, substeps=2, saturate=False)
+    nxp, nxc = step.size1_in(0), step.size1_in(1)
+    nz, nth_all = nxp + nxc, tmap.n_theta
+    nth = nth_all if gradient else 0  # sensitivity directions
+    z = ca.SX.sym("z", nz)
+    S = ca.SX.sym("S", nz, nth)
+    acc = ca.SX.sym("acc", 2 * nth + 3)  # J, grad J, KS max, KS sum, KS weighted gradient
+    k = ca.SX.sym("k")
+    yr = ca.SX.sym("yr", step.size1_in(3))
+    noise = ca.SX.sym("noise", step.size1_in(4))
+    w = ca.SX.sym("w", 2)  # objective weight, and 1/0: this sample counts in the KS bound
+    theta = ca.SX.sym("theta", nth_all)
+    gamma = ca.SX.sym("gamma")  # gain scale (the stability margin's 1.25)
+    pc = ca.SX.sym("pc", step.size1_in(8))
+    pp = ca.SX.sym("pp", step.size1_in(9))
+    consts = ca.SX.sym("consts", 3)  # u_lim, KS sharpness rho, volts per metre
+    u_lim, rho_ks, sd = consts[0], consts[1], consts[2]
+    C, sched = tmap.symbolic(theta)
+    out = step(z[:nxp], z[nxp:], k, yr, noise, 0, gamma * C, sched, pc, pp)
+    z_next = ca.vertcat(out[0], out[1])
+    u = out[3]
+    if gradient:
+        zt = ca.vertcat(z, theta)
+        seeds = ca.vertcat(S, ca.SX.eye(nth))
+        S_next = ca.jtimes(z_next, zt, seeds)
+        du = ca.jtimes(u, zt, seeds)  # 1 x n_theta
+    else:
+        S_next, du = S, ca.SX(1, 0)
+    e = (z[0] - yr[0]) * sd
+    de = sd * S[0, :]
+    J, gJ = acc[0], acc[1:1 + nth]
+    m, A, B = acc[1 + nth], acc[2 + nth], acc[3 + nth:]
+    s = w[1] * (u / u_lim) ** 2
+    ds = w[1] * 2 * u / u_lim**2 * du
+    m_next = ca.fmax(m, s)
+    shrink = ca.exp(rho_ks * (m - m_next))
+    grow = ca.exp(rho_ks * (s - m_next))
+    acc_next = ca.vertcat(J + w[0] * e**2, gJ + 2 * w[0] * e * de.T, m_next, A * shrink + grow,
+                          B * shrink + grow * ds.T)
+    ins = [z, S, acc, k, yr, noise, w, theta, gamma, pc, pp, consts]
+    names = ["z", "S", "acc", "k", "yr", "noise", "w", "theta", "gamma", "pc", "pp", "consts"]
+    outs = [z_next, S_next, acc_next, k + 1]
+    out_names = ["z_next", "S_next", "acc_next", "k_next"]
+    if store:
+        outs += [z, ca.reshape(S, nz * nth, 1), u]
+        out_names += ["z_k", "S_k", "u_k"]
+    return ca.Function("tuning_step", ins, outs, names, out_names)
+
+
+@functools.lru_cache(maxsize=64)
+def rollout_graph(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, store: bool,
+                  chunk: int, gradient: bool = True) -> tuple[ca.Function, ca.Function]:
+    """(augmented step, chunk rollout) as Functions, not compiled yet (built once)."""
+    step = _augmented_step(plant, structure, rig, tmap, store, gradient)
+    acc = step.mapaccum("tuning_rollout_acc", chunk, 4)
+    ins = [ca.MX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(4)]
+    ins += [ca.MX.sym(step.name_in(i), step.size1_in(i), chunk) for i in range(4, 7)]
+    ins += [ca.MX.sym(step.name_in(i), step.sparsity_in(i)) for i in range(7, step.n_in())]
+    args = ins[:7] + [ca.repmat(v, 1, chunk) for v in ins[7:]]
+    roll = ca.Function("tuning_rollout", ins, acc(*args), step.name_in(), step.name_out())
+    return step, roll
+
+
+class SensitivityRollout:
+    """A scenario's rollout with exact gradients (see the module docstring)."""
+
+    def __init__(self, plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap,
+                 *, store: bool = False, chunk: int = 250, gradient: bool = True):
+        self.plant, self.structure, self.rig, self.tmap = plant, structure, rig, tmap
+        self.store, self.chunk, self.gradient = store, chunk, gradient
+        self.step, roll = rollout_graph(plant, structure, rig, tmap, store, chunk, gradient)
+        self._call = BufferedFunction(compiled(roll, flags=FLAGS))
+        self.nz = self.step.size1_in(0)
+
+    def __call__(self, theta: np.ndarray, z0: np.ndarray, yr: np.ndarray, noise: np.ndarray,
+                 weights: np.ndarray, pc: np.ndarray, *, ks_mask: np.ndarray | None = None,
+                 gamma: float = 1.0, u_lim: float,
+                 rho_ks: float, volts_per_m: float,
+                 progress: Callable[[], None] | None = None) -> RolloutValue:
+        n = yr.shape[1]
+        c = self.chunk
+        pad = (-n) % c
+        nth = self.tmap.n_theta if self.gradient else 0
+        yr_p = np.asfortranarray(np.pad(yr, ((0, 0), (0, pad)), mode="edge"))
+        nz_p = np.asfortranarray(np.pad(noise, ((0, 0), (0, pad))))
+        mask = np.ones(n) if ks_mask is None else np.asarray(ks_mask, dtype=float)
+        # Padding weighs 0 in both (its KS term exp(rho (0 - max)) only loosens the bound).
+        w_p = np.asfortranarray(np.vstack([np.pad(weights, (0, pad)), np.pad(mask, (0, pad))]))
+        z = np.asarray(z0, dtype=float).copy()
+        S = np.zeros((self.nz, nth), order="F")
+        acc = np.zeros(2 * nth + 3)
+        k = np.zeros(1)
+        consts = [np.asarray(theta, float).ravel().copy(), np.array([gamma], float),
+                  np.asarray(pc, float), np.asarray(self.plant.parameters, float),
+                  np.array([u_lim, rho_ks, volts_per_m])]
+        Zn = np.zeros((self.nz, c), order="F")
+        Sn = np.zeros((self.nz, nth * c), order="F")
+        An = np.zeros((acc.size, c), order="F")
+        Kn = np.zeros((1, c), order="F")
+        total = n + pad
+        if self.store:
+            Zk = np.zeros((self.nz, total), order="F")
+            Sk = np.zeros((self.nz * nth, total), order="F")
+            Uk = np.zeros((1, total), order="F")
+        for k0 in range(0, total, c):
+            sl = slice(k0, k0 + c)
+            k[0] = float(k0)
+            outs = [Zn, Sn, An, Kn]
+            if self.store:
+                outs += [Zk[:, sl], Sk[:, sl], Uk[:, sl]]
+            self._call([z, S, acc, k, yr_p[:, sl], nz_p[:, sl], w_p[:, sl], *consts], outs)
+            z = Zn[:, -1].copy()
+            S = np.asfortranarray(Sn[:, -nth:])
+            acc = An[:, -1].copy()
+            if not np.isfinite(acc[0]):
+                break  # diverged: the caller sees a non-finite value
+            if progress is not None:
+                progress()
+        J, gJ = acc[0], acc[1:1 + nth]
+        m, A, B = acc[1 + nth], acc[2 + nth], acc[3 + nth:]
+        with np.errstate(all="ignore"):
+            ks = m + np.log(A) / rho_ks
+            gks = B / A
+        if not self.store:
+            return RolloutValue(float(J), gJ.copy(), float(ks), gks.copy())
+        return RolloutValue(float(J), gJ.copy(), float(ks), gks.copy(), Zk[:, :n].copy(),
+                            Sk[:, :n].reshape(self.nz, nth, n, order="F").copy(),
+                            Uk[0, :n].copy())
+
+
+def rollout_for(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, *,
+                store: bool = False, chunk: int = 250, gradient: bool = True
+                ) -> SensitivityRollout:
+    """The compiled rollout for a structure (built once per process and structure)."""
+    return SensitivityRollout(plant, structure, rig, tmap, store=store, chunk=chunk,
+                              gradient=gradient)
