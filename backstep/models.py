@@ -9,7 +9,7 @@ or re-identifying a rig never rebuilds the symbolic graph. States are always
 * ``orifice``: the flow through the valve depends on the pressure drop across it,
   ``Q = K' x4 sqrt((P_s - sgn(x4) P_L)/P_s)`` (K' is the no-load flow at full opening).
   Smoothed so that every derivative the law takes is finite: sgn(x4) is
-  ``tanh(x4/w)`` with ``w = spool_sign_width`` (0.5 % of full opening) and the square
+  ``x4 / sqrt(x4^2 + w^2)`` with ``w = spool_sign_width`` (0.5 % of full opening) and the square
   root is made linear within ``orifice_linear_fraction`` (1 %) of P_s,
   ``sign(d) sqrt(|d|/P_s) ~ d / sqrt(P_s sqrt(d^2 + (eps P_s)^2))``. Valid while the
   drop across the metering edge stays well above eps P_s, i.e. for
@@ -17,10 +17,15 @@ or re-identifying a rig never rebuilds the symbolic graph. States are always
   ``dQ/dx4`` goes to 0, the chain loses its input and the law's ``1/gamma`` grows
   without bound (:func:`input_gain_report` finds where).
 * ``+leakage``: cross-piston leakage ``- C_L P_L`` in x3'.
-* ``+friction``: Coulomb seal friction ``F_c tanh(x2/v_c)`` in x2'. The law's v_c
-  (``friction_velocity_m_per_s``, 1 cm/s) is deliberately wider than a real seal's
-  stick-slip transition: a narrower tanh would put its steep derivative at every
+* ``+friction``: Coulomb seal friction ``F_c v / sqrt(v^2 + v_c^2)`` in x2'. The law's
+  v_c (``friction_velocity_m_per_s``, 1 cm/s) is deliberately wider than a real seal's
+  stick-slip transition: a narrower one would put its steep derivative at every
   velocity reversal into the law's phi-like terms.
+
+Both smoothings are the algebraic sigmoid ``s / sqrt(s^2 + 1)`` rather than tanh: the same
+shape near zero (slope 1/w), finite derivatives of every order, and no exponential in
+the exported C (measured on the DSP export: tanhf was ~28 % of a 110 ns step; with the
+algebraic form 78 ns, bench/bench_c.py).
 
 The chain stays strict-feedback (x_i' depends on x_1..x_(i+1)); with the orifice it is
 no longer affine in x4, which the AD recursion of :mod:`backstep.law` does not need.
@@ -150,7 +155,7 @@ class DesignModel:
         x1, x2, x3, x4 = x[0], x[1], x[2], x[3]
         force = b * x2 + phi(x1)
         if self.friction:
-            force = force + par["coulomb_friction_N"] * ca.tanh(x2 / self.friction_velocity_m_per_s)
+            force = force + par["coulomb_friction_N"] * _sigmoid(x2, self.friction_velocity_m_per_s)
         Q = Kq * x4 * self.orifice_factor(x4, x3, par["supply_pressure_Pa"]) \
             if self.flow == "orifice" else Kq * x4
         if self.leakage:
@@ -165,7 +170,7 @@ class DesignModel:
     def orifice_factor(self, x4: ca.SX | ca.MX, PL: ca.SX | ca.MX, Ps: ca.SX | ca.MX
                        ) -> ca.SX | ca.MX:
         """sqrt((P_s - sgn(x4) P_L)/P_s), smoothed (see the module docstring)."""
-        d = Ps - ca.tanh(x4 / self.spool_sign_width) * PL
+        d = Ps - _sigmoid(x4, self.spool_sign_width) * PL
         d_abs = ca.sqrt(d**2 + (self.orifice_linear_fraction * Ps) ** 2)
         return d / ca.sqrt(d_abs * Ps)
 
@@ -201,6 +206,11 @@ class DesignModel:
         return ca.Function(f"{self.identifier}_model", [x, u, p],
                            [self.rhs(x, u, p, specimen.force_expr), y, x[1]],
                            ["x", "u", "p"], ["xdot", "y", "velocity"])
+
+
+def _sigmoid(x: ca.SX | ca.MX, width: float) -> ca.SX | ca.MX:
+    """sgn(x), smoothed over ``width``: ``x / sqrt(x^2 + width^2)``."""
+    return x / ca.sqrt(x**2 + width**2)
 
 
 @dataclass(frozen=True)

@@ -1,110 +1,174 @@
-"""Tuning the paper rig: our NLP (IPOPT, exact gradients) against Nelder-Mead on the same
-objective, limit and scenarios. Also evaluates every design on the validation plant, on
-the paper's 30 Hz test and on a second profile (a 5 Hz trapezoid, block loading). The
-validation plant here is the load-pressure variant, the one the numbers in bench/README.md
-and the README come from (``validation_plant(rig)``, the two-chamber v2, is the default
-judge elsewhere).
+"""Tuning: the exact-gradient NLP against a fair Nelder-Mead, cold and warm, and what the
+designs do on the validation plants.
 
-    .venv/bin/python bench/bench_tuning.py
+Paper rig, 30 Hz 0.8-1.8 V sine, the robust default (6 scenarios for the paper's law, 7
+for the orifice models) with the stability-margin constraint. The baseline is SciPy's
+Nelder-Mead on the *same* compiled problem (value-only rollouts through
+Function.buffer: as fast as this problem can be evaluated), with the constraints as an
+exact penalty. "Cold" runs in a fresh process with an empty compile cache; "warm" reuses
+it. Then every tuned design is checked against the target (stable and within u_max in
+every scenario with every gain x 1.25 and one more sample of delay) and judged on the
+two-chamber and load-pressure validation plants (noise, quantisation, mean of 3 seeds).
+
+    .venv/bin/python bench/bench_tuning.py [--quick]
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 
 import numpy as np
 
+from backstep.controller import BacksteppingController
+from backstep.models import DesignModel
 from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
 from backstep.reference import trapezoid
 from backstep.rig import paper_rig
-from backstep.simulation import (
-    BacksteppingController,
-    Schedule,
-    SimulationDiverged,
-    SimulationOptions,
-    simulate,
-)
+from backstep.simulation import SimulationDiverged, SimulationOptions, simulate
 from backstep.specimen import paper_case
-from backstep.validation import validation_plant
-from tuning import TuningOptions, build_problem, robust_scenarios, tune
+from backstep.stability import floquet_margin
+from backstep.validation import ValidationSpecimen, validation_plant
+from tuning import TuningOptions, build_problem, tune
 from tuning.derivative_free import nelder_mead
+from tuning.nlp import scenario_plant
+from tuning.scenarios import robust_scenarios
+
+STRUCTURES = {
+    "paper law (Eq. 5, observer)": {},
+    "orifice+leakage+friction, integral, spool": {
+        "model": DesignModel.parse("orifice+leakage+friction"), "integral": True,
+        "estimator": "spool"},
+}
+
+COLD = """
+import sys, time
+from backstep.controller import BacksteppingController
+from backstep.models import DesignModel
+from backstep.paper import paper_initial_state, paper_reference
+from backstep.rig import paper_rig
+from backstep.specimen import paper_case
+from tuning import TuningOptions, tune
+rig = paper_rig()
+kw = {kw}
+t0 = time.perf_counter()
+tune(rig, BacksteppingController(paper_case(1, rig), **kw), paper_reference(rig), TuningOptions(),
+     initial_state=paper_initial_state(rig))
+print(time.perf_counter() - t0)
+"""
 
 
-def validation_peak(rig, spec, gains, schedule, ref, x0) -> float:  # type: ignore[no-untyped-def]
-    opts = SimulationOptions(duration_s=0.5, noise=True, quantise=True, initial_state=x0)
-    try:
-        res = simulate(rig, BacksteppingController(spec, tuple(gains), schedule), ref,
-                       plant=validation_plant(rig, variant="load-pressure"), options=opts)
-        return res.metrics.steady_state_peak_error_V
-    except SimulationDiverged:
-        return float("inf")
+def cold_seconds(kw_source: str) -> float:
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, XDG_CACHE_HOME=cache)
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-c", COLD.format(kw=kw_source)], env=env,
+                              capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise SystemExit(proc.stderr[-2000:])
+        return wall
+
+
+def validation_peak(rig, ctrl, ref, x0, variant: str, seeds=(0, 1, 2)) -> float:  # type: ignore[no-untyped-def]
+    vp = validation_plant(rig, ValidationSpecimen(backbone=ctrl.specimen), variant=variant)  # type: ignore[arg-type]
+    peaks = []
+    for s in seeds:
+        try:
+            peaks.append(simulate(rig, ctrl, ref, plant=vp, options=SimulationOptions(
+                duration_s=0.5, noise=True, quantise=True, seed=s, initial_state=x0)
+            ).metrics.steady_state_peak_error_V)
+        except SimulationDiverged:
+            return float("inf")
+    return float(np.mean(peaks))
+
+
+def margin_target(rig, ctrl, ref, x0) -> tuple[bool, float, float]:  # type: ignore[no-untyped-def]
+    """Every scenario, gains x 1.25, one more sample of delay: (ok, slowest decay, max |u|)."""
+    ok, slowest, umax = True, float("inf"), 0.0
+    for sc in robust_scenarios(rig, ctrl.model):
+        plant = scenario_plant(rig, ctrl, sc)
+        loop = dataclasses.replace(ctrl, delay_samples=sc.delay_samples)
+        m = floquet_margin(rig, loop, ref, plant, gain_scale=1.25, extra_delay=1)
+        margin = dataclasses.replace(loop.with_gains(np.asarray(ctrl.gains) * 1.25),
+                                     delay_samples=sc.delay_samples + 1)
+        try:
+            run = simulate(rig, margin, ref, plant=plant, options=SimulationOptions(
+                duration_s=1.0, noise=sc.noise, initial_state=x0))
+            u = run.metrics.max_abs_u_V
+        except SimulationDiverged:
+            u = float("inf")
+        ok &= m.stable and u <= rig.limits.u_max_V
+        if not sc.noise:
+            slowest = min(slowest, m.decay_rate_per_s)
+        umax = max(umax, u)
+    return ok, slowest, umax
 
 
 def main() -> None:
+    quick = "--quick" in sys.argv
     rig = paper_rig()
     spec = paper_case(1, rig)
     ref = paper_reference(rig)
     x0 = paper_initial_state(rig)
-    robust = TuningOptions(scenarios=robust_scenarios())
-
-    t0 = time.perf_counter()
-    nlp = tune(rig, BacksteppingController(spec), ref, robust, initial_state=x0)
-    t_nlp = time.perf_counter() - t0
-    compiled_times = []
-    for _ in range(2):  # cold (gcc -O0 of the NLP), then warm (the library from the cache)
+    print(f"machine: {platform.machine()}, Python {platform.python_version()},"
+          f" {os.cpu_count()} cores; load average {os.getloadavg()[0]:.1f}")
+    print("tuning the paper rig, 30 Hz 0.8-1.8 V sine, robust default + stability margin")
+    designs: list[tuple[str, BacksteppingController]] = [
+        ("paper law, paper gains", BacksteppingController(spec, PAPER_GAINS, PAPER_SCHEDULE))]
+    for name, kw in STRUCTURES.items():
+        ctrl = BacksteppingController(spec, **kw)  # type: ignore[arg-type]
+        kw_src = "{}" if not kw else ('{"model": DesignModel.parse("orifice+leakage+friction"),'
+                                      ' "integral": True, "estimator": "spool"}')
+        cold = None if quick else cold_seconds(kw_src)
+        tune(rig, ctrl, ref, TuningOptions(), initial_state=x0)  # compile in this process
         t0 = time.perf_counter()
-        comp = tune(rig, BacksteppingController(spec), ref, dataclasses.replace(robust, compile="O0"), initial_state=x0)
-        compiled_times.append(time.perf_counter() - t0)
-    nominal = tune(rig, BacksteppingController(spec), ref, TuningOptions(), initial_state=x0)
-    prob = build_problem(rig, BacksteppingController(spec), ref, robust, initial_state=x0)
-    nm = nelder_mead(prob, max_evaluations=1500)
-    _, nm_schedule = prob.decode(nm.theta)
-
-    print(f"machine: {platform.machine()}, Python {platform.python_version()}, 2 cores")
-    print("tuning the paper rig, 30 Hz 0.8-1.8 V sine, 6 robust scenarios x 1,250 samples")
-    print(f"  IPOPT (this NLP)   : {t_nlp:6.1f} s wall (build + solve + re-simulation),"
-          f" {nlp.iterations} iterations, objective {nlp.objective:.4e} V^2, {nlp.status}")
-    print(f"  IPOPT, NLP compiled: {compiled_times[0]:6.1f} s cold (gcc -O0 of the NLP),"
-          f" {compiled_times[1]:.1f} s warm (cached library), objective {comp.objective:.4e} V^2")
-    print(f"  Nelder-Mead (scipy): {nm.wall_time_s:6.1f} s wall, {nm.evaluations} evaluations,"
-          f" objective {nm.objective:.4e} V^2, converged={nm.converged}")
-    print(f"  ratio NM/IPOPT: time {nm.wall_time_s / t_nlp:.2f}x (VM),"
-          f" {nm.wall_time_s / compiled_times[1]:.2f}x (compiled, warm); objective"
-          f" {nm.objective / nlp.objective:.3f}x")
-    designs = [
-        ("paper (hand-picked)", PAPER_GAINS, PAPER_SCHEDULE),
-        ("NLP nominal", nominal.gains, nominal.schedule),
-        ("NLP robust", nlp.gains, nlp.schedule),
-        ("Nelder-Mead robust", nm.gains, nm_schedule),
-    ]
-    profiles = [("30 Hz sine", ref),
-                ("5 Hz trapezoid", trapezoid(0.8e-3, 1.8e-3, 5.0, 3, 0.1, 100.0))]
-    print("\nvalidation plant (noise, quantisation), steady-state peak error [+-V]:")
-    print(f"  {'design':22s} {'gains C1..C4':34s} " + " ".join(f"{n:>15s}" for n, _ in profiles))
-    for name, gains, sched in designs:
-        peaks = [validation_peak(rig, spec, gains, sched if pr is ref else Schedule(), pr, x0)
-                 for _, pr in profiles]
-        g = ", ".join(f"{c:.0f}" for c in gains)
-        print(f"  {name:22s} {g:34s} " + " ".join(f"{p:15.4f}" for p in peaks))
-    # An oracle no rig allows: Nelder-Mead on the noisy validation-plant metric itself. It
-    # shows what a direct search over the four gains reaches on this plant (a local search:
-    # an estimate of the ceiling, not a proof).
-    import scipy.optimize
-
-    z0 = np.log(np.asarray(PAPER_GAINS) / 1000.0)
-    oracle = scipy.optimize.minimize(
-        lambda z: validation_peak(rig, spec, 1000.0 * np.exp(z), PAPER_SCHEDULE, ref, x0),
-        z0, method="Nelder-Mead",
-        options={"maxfev": 200, "xatol": 1e-2, "fatol": 1e-4,
-                 "initial_simplex": np.vstack([z0, z0 + 0.35 * np.eye(4)])})
-    print(f"  {'oracle (NM on validation)':22s} "
-          f"{', '.join(f'{c:.0f}' for c in 1000.0 * np.exp(oracle.x)):34s} {oracle.fun:15.4f}")
-    paper = validation_peak(rig, spec, PAPER_GAINS, PAPER_SCHEDULE, ref, x0)
-    ours = validation_peak(rig, spec, nlp.gains, nlp.schedule, ref, x0)
-    print(f"\nrobust NLP gains vs paper on the 30 Hz test: {paper / ours:.2f}x lower peak error"
-          f" (target 2x; the oracle reaches {paper / oracle.fun:.2f}x)")
+        res = tune(rig, ctrl, ref, TuningOptions(), initial_state=x0)
+        warm = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        sl = tune(rig, ctrl, ref, TuningOptions(solver="slsqp"), initial_state=x0)
+        t_sl = time.perf_counter() - t0
+        prob = build_problem(rig, ctrl, ref, TuningOptions(), initial_state=x0)
+        prob.value(prob.theta0)  # compile the value-only rollouts before timing
+        nm = nelder_mead(prob, max_evaluations=300 if quick else 1500)
+        print(f"\n{name}: {len(res.scenarios)} scenarios x {prob.n_samples} samples,"
+              f" {prob.tmap.n_theta} variables, margin loops {', '.join(prob.margin_names())}")
+        print(f"  IPOPT : {warm:6.2f} s warm" + (f", {cold:6.1f} s cold (fresh process, empty"
+                                                 f" cache)" if cold else "")
+              + f"; {res.iterations} iterations, {res.evaluations} evaluations, {res.rounds}"
+                f" round(s), objective {res.objective:.4e} V^2, {res.status}")
+        print(f"  SLSQP : {t_sl:6.2f} s warm; {sl.iterations} iterations, objective"
+              f" {sl.objective:.4e} V^2, {sl.status}")
+        print(f"  Nelder-Mead (same compiled problem, value-only): {nm.wall_time_s:6.2f} s,"
+              f" {nm.evaluations} evaluations, objective {nm.objective:.4e} V^2, worst constraint"
+              f" {nm.worst_constraint:+.3g}, converged={nm.converged}")
+        print(f"  ratio NM/IPOPT: time {nm.wall_time_s / warm:.1f}x, objective"
+              f" {nm.objective / res.objective:.3f}x; NM/SLSQP time {nm.wall_time_s / t_sl:.1f}x")
+        designs.append((f"{name}, tuned", ctrl.with_gains(res.gains, res.schedule)))
+    print("\ntarget: stable and within u_max in every scenario with every gain x 1.25 and one"
+          " more sample of delay")
+    for name, ctrl in designs:
+        ok, slowest, umax = margin_target(rig, ctrl, ref, x0)
+        print(f"  {name:55s} {'meets' if ok else 'FAILS'}: slowest decay {slowest:7.1f} 1/s,"
+              f" max |u| {umax:.2f} V")
+    trap = trapezoid(0.8e-3, 1.8e-3, 5.0, 3, 0.1, 100.0)
+    print("\nvalidation plants (noise, quantisation, mean of 3 seeds), steady-state peak error [+-V]:")
+    print(f"  {'design':55s} {'gains':>32s} {'two-chamber':>12s} {'load-pressure':>14s}"
+          f" {'5 Hz trapezoid':>15s}")
+    base = None
+    for name, ctrl in designs:
+        v2 = validation_peak(rig, ctrl, ref, x0, "two-chamber")
+        lp = validation_peak(rig, ctrl, ref, x0, "load-pressure")
+        tr = validation_peak(rig, dataclasses.replace(ctrl, schedule=ctrl.schedule), trap, x0,
+                             "two-chamber", seeds=(0,))
+        base = base or v2
+        g = ", ".join(f"{c:.0f}" for c in ctrl.gains or ())
+        print(f"  {name:55s} {g:>32s} {v2:12.4f} {lp:14.4f} {tr:15.4f}   ({base / v2:.2f}x)")
 
 
 if __name__ == "__main__":

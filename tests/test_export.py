@@ -186,7 +186,10 @@ def test_float32_cross_compiles_for_cortex_m4_without_double_precision(exported,
     double_libm = {"sin", "cos", "tan", "tanh", "sqrt", "exp", "log", "pow", "fabs", "fmin",
                    "fmax", "atan", "atan2", "sinh", "cosh", "floor", "ceil", "expm1", "log1p"}
     assert not double_libm & set(symbols), double_libm & set(symbols)
-    assert {"tanhf", "sqrtf"} <= set(symbols) or CASES[name].model == "paper"
+    # The orifice models need square roots (the orifice, the algebraic sign smoothing),
+    # in single precision; nothing needs an exponential.
+    assert "sqrtf" in symbols or CASES[name].model == "paper"
+    assert "tanhf" not in symbols and "expf" not in symbols
     size = subprocess.run(["arm-none-eabi-size", *objs], capture_output=True, text=True,
                           check=True).stdout.splitlines()[1:]
     text = sum(int(line.split()[0]) for line in size)

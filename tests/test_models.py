@@ -1,0 +1,217 @@
+"""Design models: names and parameters, the equations against a hand derivation, AD against
+finite differences, Eq. 29 and V' for every model with and without integral action,
+the input-gain report, the generated-C round trip."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import subprocess
+
+import casadi as ca
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from backstep.law import error_matrix, hydraulic_law, reference_state
+from backstep.models import DesignModel, design_plant, input_gain_report
+from backstep.rig import paper_rig
+from backstep.specimen import PolynomialSpecimen
+
+RIG = paper_rig()
+MODELS = ("paper", "orifice", "orifice+leakage", "orifice+friction", "orifice+leakage+friction")
+SPEC = PolynomialSpecimen(valid_range_m=(0.5e-3, 2e-3), coefficients_N=(50.0, 2e5, 1e8))
+
+x_st = st.tuples(st.floats(0.6e-3, 1.9e-3), st.floats(-0.3, 0.3), st.floats(-1.2e7, 1.2e7),
+                 st.floats(-0.6, 0.6))
+yr_st = st.tuples(st.floats(0.8e-3, 1.8e-3), st.floats(-0.1, 0.1), st.floats(-300.0, 300.0),
+                  st.floats(-5e4, 5e4), st.floats(-1e7, 1e7))
+C_st = st.tuples(*[st.floats(50.0, 3000.0)] * 5)
+
+
+def test_names_parameters_and_the_richest_model():
+    for name in MODELS:
+        assert DesignModel.parse(name).name == name
+    m = DesignModel.parse("orifice+friction+leakage")  # any order
+    assert m.name == "orifice+leakage+friction" and m.identifier == "orifice_leakage_friction"
+    assert m.parameter_names[-3:] == ("supply_pressure_Pa", "leakage_m3_per_s_Pa",
+                                      "coulomb_friction_N")
+    assert m.parameter_units[-1] == "N"
+    np.testing.assert_array_equal(m.parameters(RIG), RIG.values(m.parameter_names))
+    for bad in ("", "magic", "orifice+turbulence", "orifice+leakage+leakage"):
+        with pytest.raises(ValueError, match="design model"):
+            DesignModel.parse(bad)
+    with pytest.raises(ValueError, match="friction_velocity_m_per_s"):
+        DesignModel(friction_velocity_m_per_s=0.0)
+    no_friction = dataclasses.replace(RIG, actuator=dataclasses.replace(
+        RIG.actuator, coulomb_friction_N=None))
+    assert DesignModel.richest(no_friction).name == "orifice+leakage"
+    assert not DesignModel.parse("orifice+friction").available(no_friction)
+
+
+def _hand_rhs(x: np.ndarray, u: float, r: dict[str, float], phi: float, m: DesignModel
+              ) -> np.ndarray:
+    """The orifice model written out by hand from its docstring (test oracle)."""
+    x1, x2, PL, xv = x
+    Ps, eps, w, vc = r["Ps"], m.orifice_linear_fraction, m.spool_sign_width, m.friction_velocity_m_per_s
+    sgn = xv / math.sqrt(xv**2 + w**2)
+    d = Ps - sgn * PL
+    Q = r["Kq"] * xv * d / math.sqrt(math.sqrt(d**2 + (eps * Ps) ** 2) * Ps)
+    if m.leakage:
+        Q -= r["CL"] * PL
+    friction = r["Fc"] * x2 / math.sqrt(x2**2 + vc**2) if m.friction else 0.0
+    return np.array([x2, (r["A"] * PL - r["b"] * x2 - phi - friction) / r["M"],
+                     4 * r["beta"] / r["Vt"] * (Q - r["A"] * x2), (r["K"] * u - xv) / r["tau"]])
+
+
+def test_orifice_step_matches_a_hand_derivation():
+    m = DesignModel.parse("orifice+leakage+friction")
+    f = m.plant_function(SPEC)
+    a, v, fl = RIG.actuator, RIG.valve, RIG.fluid
+    r = {"M": a.mass_kg, "b": a.damping_N_s_per_m, "A": a.area_m2, "Vt": a.total_volume_m3,
+         "beta": fl.bulk_modulus_Pa, "Kq": v.flow_gain_m3_per_s, "tau": v.time_constant_s,
+         "K": v.amplifier_gain_per_V, "Ps": fl.supply_pressure_Pa,
+         "CL": a.leakage_m3_per_s_Pa, "Fc": a.coulomb_friction_N}
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        x = np.array([rng.uniform(0.6e-3, 1.9e-3), rng.uniform(-0.3, 0.3),
+                      rng.uniform(-0.95, 0.95) * r["Ps"], rng.uniform(-1, 1)])
+        u = rng.uniform(-10, 10)
+        phi = float(SPEC.evaluate(np.array([x[0]]))[0][0])
+        got = np.asarray(f(x, u, m.parameters(RIG))).ravel()
+        np.testing.assert_allclose(got, _hand_rhs(x, u, r, phi, m), rtol=1e-12, atol=1e-12)
+    # Away from the smoothing the orifice is the square-root law, flow reverses beyond P_s.
+    fac = ca.Function("o", [], [m.orifice_factor(ca.DM(0.5), ca.DM(0.5 * r["Ps"]), ca.DM(r["Ps"]))])
+    assert float(fac()["o0"]) == pytest.approx(math.sqrt(0.5), rel=1e-3)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_ad_derivatives_match_finite_differences(name):
+    m = DesignModel.parse(name)
+    f = m.plant_function(SPEC)
+    x = ca.SX.sym("x", 4)
+    u = ca.SX.sym("u")
+    p = m.parameters(RIG)
+    J = ca.Function("J", [x, u], [ca.jacobian(f(x, u, p), ca.vertcat(x, u))])
+    scale = np.array([1e-3, 0.1, 1e6, 0.1, 1.0])
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        z = np.array([1.2e-3, 0.05, 3e6, 0.02, 0.5]) + scale * 0.3 * rng.standard_normal(5)
+        Jad = np.asarray(J(z[:4], z[4]))
+        for j in range(5):
+            h = 1e-6 * scale[j]
+            e = np.zeros(5)
+            e[j] = h
+            fp = np.asarray(f(z[:4] + e[:4], z[4] + e[4], p)).ravel()
+            fm = np.asarray(f(z[:4] - e[:4], z[4] - e[4], p)).ravel()
+            np.testing.assert_allclose(Jad[:, j], (fp - fm) / (2 * h), rtol=1e-5,
+                                       atol=1e-7 * np.abs(Jad).max())
+
+
+_LAWS = {(name, integral, ff): hydraulic_law(SPEC, model=DesignModel.parse(name), integral=integral,
+                                             force_feedback=ff)
+         for name in MODELS for integral in (False, True) for ff in (False, True)}
+_CHECKS: dict[tuple[str, bool, bool], ca.Function] = {}
+
+
+def _check(name: str, integral: bool, ff: bool) -> ca.Function:
+    """(x, yr, C) -> (zdot, Az, size): zdot by the chain rule along the model's own plant
+    (the load cell reading the model's force), and the size of the terms it sums."""
+    key = (name, integral, ff)
+    if key not in _CHECKS:
+        law = _LAWS[key]
+        m = DesignModel.parse(name)
+        plant = m.plant_function(SPEC)
+        n = law.n
+        xs = ca.SX.sym("x", n)
+        ys = ca.SX.sym("yr", 5)
+        Cs = ca.SX.sym("C", n)
+        xp = xs[1:] if integral else xs
+        extra = [SPEC.force_expr(xp[0])] if ff else []
+        out = law.function(xs, ys, Cs, m.parameters(RIG), *extra)
+        u, z = out[0], out[1]
+        fp = plant(xp, u, m.parameters(RIG))
+        f = ca.vertcat(xp[0] - ys[0], fp) if integral else fp
+        zdot = ca.jtimes(z, xs, f) + ca.jtimes(z, ys[:4], ys[1:])
+        K = RIG.valve.amplifier_gain_per_V / RIG.valve.time_constant_s
+        f_size = ca.vertcat(ca.fabs(f[:-1]), ca.fabs(xp[3] / RIG.valve.time_constant_s)
+                            + ca.fabs(K * u))
+        size = (ca.mtimes(ca.fabs(ca.jacobian(z, xs)), f_size)
+                + ca.mtimes(ca.fabs(ca.jacobian(z, ys[:4])), ca.fabs(ys[1:])))
+        Az = ca.mtimes(ca.diag(-Cs) + ca.DM(error_matrix(np.zeros(n))), z)
+        _CHECKS[key] = ca.Function("check", [xs, ys, Cs], [zdot, Az, size, z])
+    return _CHECKS[key]
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(x=x_st, yr=yr_st, C=C_st, name=st.sampled_from(MODELS), integral=st.booleans(),
+       ff=st.booleans(), xi=st.floats(-1e-5, 1e-5))
+def test_closed_loop_obeys_eq29_and_lyapunov_for_every_model(x, yr, C, name, integral, ff, xi):
+    n = 4 + int(integral)
+    xs = np.r_[xi, x] if integral else np.array(x)
+    Cn = np.asarray(C[:n])
+    zdot, Az, size, z = (np.asarray(v).ravel() for v in _check(name, integral, ff)(xs, yr, Cn))
+    scale = size + np.abs(error_matrix(Cn)) @ np.abs(z) + 1e-300
+    assert np.max(np.abs(zdot - Az) / scale) <= 1e-11
+    # Eq. 30: V' = z . zdot = -sum C z^2, to the same rounding.
+    assert float(z @ zdot) == pytest.approx(-float(np.sum(Cn * z**2)),
+                                            abs=1e-11 * float(np.abs(z) @ scale) + 1e-300)
+
+
+def law_p(name: str) -> np.ndarray:
+    return DesignModel.parse(name).parameters(RIG)
+
+
+@pytest.mark.parametrize("name", ["orifice+leakage+friction", "paper"])
+def test_integral_feedforward_is_the_characteristic_polynomial(name):
+    law = _LAWS[(name, True, False)]
+    C = np.array([300.0, 900.0, 1000.0, 1100.0, 1200.0])
+    beta = law.feedforward_coefficients(C, law_p(name))
+    charpoly = np.poly(error_matrix(C))[::-1]  # ascending, 6 coefficients
+    np.testing.assert_allclose(beta, charpoly[1:] / charpoly[-1], rtol=1e-9)
+
+
+def test_reference_state_iterates_to_convergence_for_the_orifice():
+    law = _LAWS[("orifice+leakage+friction", True, False)]
+    p = law_p("orifice+leakage+friction")
+    t = np.linspace(0, 0.05, 200)
+    w = 2 * np.pi * 30
+    yr = np.vstack([1.3e-3 + 5e-4 * np.sin(w * t), 5e-4 * w * np.cos(w * t),
+                    -5e-4 * w**2 * np.sin(w * t), -5e-4 * w**3 * np.cos(w * t),
+                    5e-4 * w**4 * np.sin(w * t)])
+    xr, u = reference_state(law, yr, p)
+    z = np.asarray(law.function.map(200)(xr, yr, np.ones((5, 1)), p)[1])
+    assert np.max(np.abs(z), axis=1) @ np.array([1.0, 1e3, 10.0, 1e-5, 1e-8]) < 1e-6
+    # Not affine in the spool: the affine estimate alone would leave z4 far from zero.
+    assert np.max(np.abs(xr[4])) > 0.01
+
+
+def test_input_gain_report_finds_the_envelope_edge():
+    law = _LAWS[("orifice+leakage+friction", False, False)]
+    report = input_gain_report(law, RIG, law_p("orifice+leakage+friction"), pressure_fraction=0.9)
+    assert report.ok and "keeps its input" in report.message
+    # As the load pressure nears the supply, the valve opening against it loses its gain.
+    edge = input_gain_report(law, RIG, law_p("orifice+leakage+friction"),
+                             pressure_fraction=0.999, threshold=0.2)
+    assert not edge.ok and "singular" in edge.message and "pressure" in edge.message
+    paper = input_gain_report(_LAWS[("paper", False, False)], RIG, law_p("paper"))
+    assert min(paper.ratio) == pytest.approx(1.0)
+
+
+def test_design_plant_is_the_model_and_its_c_round_trip(tmp_path):
+    m = DesignModel.parse("orifice+leakage+friction")
+    plant = design_plant(RIG, SPEC, m)
+    assert plant.parameter_names == m.parameter_names and plant.n_states == 4
+    assert design_plant(RIG, SPEC, m) is plant  # cached: compiled rollouts are reused
+    f = m.plant_function(SPEC)
+    src = tmp_path / "model.c"
+    cg = ca.CodeGenerator(src.name, {"with_header": False})
+    cg.add(f)
+    cg.generate(str(tmp_path) + "/")
+    so = tmp_path / "model.so"
+    subprocess.run(["gcc", "-O2", "-shared", "-fPIC", str(src), "-o", str(so), "-lm"], check=True)
+    ext = ca.external(f.name(), str(so))
+    x = np.array([1.1e-3, 0.02, 5e6, 0.1])
+    np.testing.assert_allclose(np.asarray(ext(x, 1.0, m.parameters(RIG))),
+                               np.asarray(f(x, 1.0, m.parameters(RIG))), rtol=1e-14)
