@@ -18,7 +18,7 @@ if TYPE_CHECKING:
     from backstep.specimen import SpecimenModel
 
 __all__ = ["save_figure", "fit_figure", "fit_report_figure", "tracking_error_figure", "schedule_figure",
-           "simulation_figure", "table_figure"]
+           "simulation_figure", "table_figure", "grouped_bar_figure"]
 
 
 def _plt() -> Any:
@@ -181,6 +181,33 @@ def table_figure(rows: Sequence[dict[str, Any]], title: str) -> Any:
     ax.set_xticks(k, labels, fontsize=8)
     ax.set_yscale("log")
     ax.set(ylabel="steady-state peak error [+-V]", title=title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def grouped_bar_figure(labels: Sequence[str],
+                       series: dict[str, tuple[Sequence[float | None], Sequence[float | None]]],
+                       title: str, ylabel: str) -> Any:
+    """Bars per label, one colour per series ``name: (values, error bars)``; log scale.
+
+    A missing value (None: a diverged run or a failed tune) leaves its bar out.
+    """
+    import textwrap
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(8.0, 1.7 * len(labels)), 4.2))
+    k = np.arange(len(labels))
+    width = 0.8 / max(len(series), 1)
+    for i, (name, (values, errors)) in enumerate(series.items()):
+        v = np.array([np.nan if x is None else x for x in values], dtype=float)
+        e = np.array([0.0 if x is None else x for x in errors], dtype=float)
+        ax.bar(k + (i - (len(series) - 1) / 2) * width, v, width, yerr=e, capsize=2, label=name,
+               color=f"C{i}")
+    ax.set_xticks(k, ["\n".join(textwrap.wrap(str(lb), width=20, break_long_words=False))
+                      for lb in labels], fontsize=8)
+    ax.set_yscale("log")
+    ax.set(ylabel=ylabel, title=title)
     ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
