@@ -8,6 +8,12 @@ table as it stood). The same runs on the design model (no noise) separate what t
 sampled-data law itself leaves from what the unmodelled dynamics add. Also, on each
 plant: the two reduction-schedule variants, and the cost of the velocity observer
 against ideal full-state feedback.
+
+Then "beyond the paper" (:data:`BEYOND_STEPS`): the same test with the richer design
+models of :mod:`backstep.models`, one piece added per row (orifice flow; leakage and
+Coulomb friction; integral action; the spool estimate), the paper's gains throughout,
+mean over :data:`BEYOND_SEEDS` noise seeds on both plants; and, when a ``tuner`` is
+given, the best structure with robust-tuned gains.
 """
 
 from __future__ import annotations
@@ -23,7 +29,8 @@ import numpy as np
 
 from backstep.baseline import PITuning, tune_pi
 from backstep.controller import EstimatorKind
-from backstep.reference import SineReference
+from backstep.models import DesignModel
+from backstep.reference import Reference, SineReference
 from backstep.rig import Rig, paper_rig
 from backstep.simulation import (
     BacksteppingController,
@@ -38,7 +45,8 @@ from backstep.specimen import SpecimenModel, paper_case
 from backstep.validation import PlantModel, ValidationSpecimen, Variant, model_plant, validation_plant
 
 __all__ = ["PAPER_RESULTS_V", "PAPER_GAINS", "PAPER_PLANTS", "paper_reference", "PaperRun",
-           "reproduce"]
+           "reproduce", "BeyondStep", "BEYOND_STEPS", "BEST_STRUCTURE", "BEYOND_SEEDS", "Tuner",
+           "beyond_the_paper"]
 
 PAPER_GAINS = (900.0, 1000.0, 1000.0, 1000.0)
 #: The paper's steady-state tracking errors (Figures 5-8), +-V.
@@ -53,6 +61,42 @@ PAPER_PLANTS: dict[str, tuple[Variant, str]] = {
     "validation_load_pressure": ("load-pressure", "load-pressure plant"),
     "validation_two_chamber": ("two-chamber", "two-chamber plant (v2)"),
 }
+
+
+@dataclass(frozen=True)
+class BeyondStep:
+    """One row of the "beyond the paper" table: a controller structure (values apart)."""
+
+    label: str
+    model: str
+    integral: bool
+    estimator: EstimatorKind
+
+    def controller(self, specimen: SpecimenModel, gains: tuple[float, ...] | None = None,
+                   schedule: Schedule = PAPER_SCHEDULE) -> BacksteppingController:
+        """With the paper's gains (C0 = ``DEFAULT_C0`` first with integral action)."""
+        return BacksteppingController(specimen, gains, schedule, model=DesignModel.parse(self.model),
+                                      integral=self.integral, estimator=self.estimator)
+
+
+#: Each row adds one piece to the row above; the paper's gains throughout.
+BEYOND_STEPS = (
+    BeyondStep("the paper's law (Eq. 5)", "paper", False, "observer"),
+    BeyondStep("+ orifice flow (P_s)", "orifice", False, "observer"),
+    BeyondStep("+ leakage and Coulomb friction", "orifice+leakage+friction", False, "observer"),
+    BeyondStep("+ integral action (C0 = 300)", "orifice+leakage+friction", True, "observer"),
+    BeyondStep("+ spool estimate", "orifice+leakage+friction", True, "spool"),
+)
+#: The structure of the tuned row: the last step (``bench/bench_design_models.py`` measures
+#: every structure; this one is within the seeds' spread of the best on both plants).
+BEST_STRUCTURE = BEYOND_STEPS[-1]
+#: Noise seeds of the "beyond the paper" table (0..n-1).
+BEYOND_SEEDS = 5
+#: ``tuner(rig, controller, reference, initial_state) -> tuned controller`` for the tuned
+#: row (e.g. ``tuning.tune`` with the robust scenarios; ``backstep`` does not import
+#: ``tuning``). A ``RuntimeError`` or ``ValueError`` it raises is reported as a failed tune.
+Tuner = Callable[[Rig, BacksteppingController, Reference, tuple[float, ...]],
+                 BacksteppingController]
 
 
 def paper_reference(rig: Rig) -> SineReference:
@@ -142,14 +186,107 @@ def _plant_runs(rig: Rig, vplant: PlantModel, configs: list[tuple[str, SpecimenM
     return {"runs": runs, "schedule": schedule_runs, "observer": observer_runs}
 
 
+def _beyond_row(label: str, ctrl: BacksteppingController | None, results: list[SimulationResult],
+                diverged: int, prediction: SimulationResult | None, note: str = "") -> dict[str, Any]:
+    row: dict[str, Any] = {"design": label, "note": note, "diverged": diverged,
+                           "seeds": len(results) + diverged}
+    if ctrl is not None:
+        row.update(structure=ctrl.describe(), gains=ctrl.gain_vector().tolist(),
+                   gain_names=list(ctrl.structure.gain_names), schedule=ctrl.schedule.to_dict())
+    row["design_model_V"] = None if prediction is None else \
+        prediction.metrics.steady_state_peak_error_V
+    if not results or diverged:
+        row["peak_V"] = None
+        return row
+    m = [r.metrics for r in results]
+    peaks = np.array([x.steady_state_peak_error_V for x in m])
+    row.update(peak_V=float(peaks.mean()), peak_std_V=float(peaks.std()),
+               peaks_V=peaks.tolist(),
+               static_offset_V=float(np.mean([x.static_offset_V for x in m])),
+               rms_V=float(np.mean([x.rms_error_V for x in m])),
+               max_abs_u_V=float(max(x.max_abs_u_V for x in m)),
+               saturated_fraction=float(np.mean([x.saturated_fraction for x in m])))
+    return row
+
+
+def _seeded_runs(rig: Rig, ctrl: BacksteppingController, plant: PlantModel, seeds: int,
+                 duration_s: float) -> tuple[list[SimulationResult], int]:
+    results, diverged = [], 0
+    for seed in range(seeds):
+        opts = SimulationOptions(duration_s=duration_s, noise=True, quantise=True, seed=seed,
+                                 initial_state=paper_initial_state(rig))
+        try:
+            results.append(simulate(rig, ctrl, paper_reference(rig), plant=plant, options=opts))
+        except SimulationDiverged:
+            diverged += 1
+    return results, diverged
+
+
+def beyond_the_paper(rig: Rig, plants: dict[str, PlantModel], *, seeds: int = BEYOND_SEEDS,
+                     duration_s: float = 0.5, tuner: Tuner | None = None,
+                     progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """The "beyond the paper" rows (:data:`BEYOND_STEPS`) on each plant, mean over seeds.
+
+    Each row: mean (and standard deviation) of the steady-state peak error, the static
+    offset, RMS, max |u| and the saturated fraction over seeds 0..``seeds``-1, the ratio
+    of the paper's law's peak error to the row's on the same plant, and the prediction
+    (the design's own model, no noise). With ``tuner``, a last row: :data:`BEST_STRUCTURE`
+    with the gains it returns (a failed tune is a row that says so).
+    """
+    say = progress or (lambda _msg: None)
+    case1 = paper_case(1, rig)
+    designs: list[tuple[str, BacksteppingController | None, str]] = [
+        (step.label, step.controller(case1), "") for step in BEYOND_STEPS]
+    if tuner is not None:
+        label = (f"{BEST_STRUCTURE.model}, {'integral, ' if BEST_STRUCTURE.integral else ''}"
+                 f"{BEST_STRUCTURE.estimator} estimate: robust-tuned gains")
+        t0 = time.perf_counter()
+        say("  tuning the best structure (robust scenarios)")
+        try:
+            tuned = tuner(rig, BEST_STRUCTURE.controller(case1), paper_reference(rig),
+                          paper_initial_state(rig))
+            designs.append((label, tuned, f"tuned in {time.perf_counter() - t0:.0f} s"))
+        except (RuntimeError, ValueError) as exc:
+            designs.append((label, None, f"tune failed after {time.perf_counter() - t0:.0f} s:"
+                                         f" {str(exc).splitlines()[0]}"))
+    predictions: list[SimulationResult | None] = []
+    for _, ctrl, _ in designs:
+        if ctrl is None:
+            predictions.append(None)
+            continue
+        opts = SimulationOptions(duration_s=duration_s, initial_state=paper_initial_state(rig))
+        try:
+            predictions.append(simulate(rig, ctrl, paper_reference(rig), options=opts))
+        except SimulationDiverged:
+            predictions.append(None)
+    out: dict[str, list[dict[str, Any]]] = {}
+    for key, plant in plants.items():
+        rows = []
+        for (label, ctrl, note), pred in zip(designs, predictions, strict=True):
+            results, diverged = ([], 0) if ctrl is None else _seeded_runs(rig, ctrl, plant, seeds,
+                                                                          duration_s)
+            rows.append(_beyond_row(label, ctrl, results, diverged, pred, note))
+        base = rows[0]["peak_V"]
+        for r in rows:
+            r["ratio"] = None if base is None or not r["peak_V"] else base / r["peak_V"]
+        out[key] = rows
+    return {"seeds": list(range(seeds)), "gains": "paper's (C0 = 300 with integral action)",
+            "steps": [{"label": s.label, "model": s.model, "integral": s.integral,
+                       "estimator": s.estimator} for s in BEYOND_STEPS],
+            "tuned_row": tuner is not None, "plants": out}
+
+
 def reproduce(out_dir: Path, *, duration_s: float = 0.5,
-              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+              progress: Callable[[str], None] | None = None,
+              beyond_seeds: int = BEYOND_SEEDS, tuner: Tuner | None = None) -> dict[str, Any]:
     """Run everything, write ``results.md``, ``results.json`` and the figures to ``out_dir``.
 
     ``results.json`` holds, under ``plants``, the paper's table, the schedule variants and
     the velocity-estimation runs on each validation plant (:data:`PAPER_PLANTS`); the
     top-level ``results``, ``schedule_variants`` and ``velocity_estimation`` repeat those
-    of the default judge (``judge``, the two-chamber plant).
+    of the default judge (``judge``, the two-chamber plant). ``beyond`` holds the "beyond
+    the paper" table (:func:`beyond_the_paper`, ``beyond_seeds`` seeds; the tuned row
+    only with a ``tuner``).
     """
     from backstep import plots
 
@@ -164,7 +301,7 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
         ("Case 3", cases[3], False),
         ("Case 1 + force feedback", cases[1], True),
     ]
-    steps = len(PAPER_PLANTS) + 3
+    steps = len(PAPER_PLANTS) + 4
     say(f"[1/{steps}] the design model (Case 1, 2, 3, force feedback) and the PI baseline")
     model_runs: dict[str, tuple[SimulationResult | None, str]] = {}
     for label, spec, ff in configs:
@@ -178,6 +315,12 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
         say(f"[{k}/{steps}] {title}: the paper's table, schedule variants, velocity estimate")
         per_plant[key] = _plant_runs(rig, validation_plant(rig, truth, variant=variant), configs,
                                      model_runs, pi, duration_s)
+
+    say(f"[{steps - 2}/{steps}] beyond the paper: richer design models, {beyond_seeds} seeds")
+    beyond = beyond_the_paper(
+        rig, {key: validation_plant(rig, truth, variant=variant)
+              for key, (variant, _) in PAPER_PLANTS.items()},
+        seeds=beyond_seeds, duration_s=duration_s, tuner=tuner, progress=say)
 
     say(f"[{steps - 1}/{steps}] figures")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -216,6 +359,14 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
                                              f"Steady-state peak tracking error, {title}"),
                           out_dir / f"fig_table{suffix}.png")
 
+    plots.save_figure(plots.grouped_bar_figure(
+        [r["design"] for r in beyond["plants"][judge]],
+        {PAPER_PLANTS[key][1]: ([r["peak_V"] for r in beyond["plants"][key]],
+                                [r.get("peak_std_V") for r in beyond["plants"][key]])
+         for key in (judge, other)},
+        f"Beyond the paper: Case 1, paper's gains, mean of {beyond_seeds} seeds",
+        "steady-state peak error [+-V]"), out_dir / "fig_beyond.png")
+
     say(f"[{steps}/{steps}] tables")
 
     def sched_row(label: str, res: SimulationResult | None, note: str) -> dict[str, Any]:
@@ -242,6 +393,7 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
         "schedule_variants": plants[judge]["schedule_variants"],
         "velocity_estimation": plants[judge]["velocity_estimation"],
         "plants": plants,
+        "beyond": beyond,
         "wall_time_s": time.perf_counter() - t_start,
     }
     (out_dir / "results.json").write_text(json.dumps(summary, indent=2, default=float))
@@ -269,6 +421,9 @@ def results_markdown(summary: dict[str, Any]) -> str:
     order = sorted(plants, key=lambda k: k != summary.get("judge"))
     for key in order:
         lines += _plant_markdown(plants[key], default=key == summary.get("judge"))
+    if summary.get("beyond"):
+        lines += _beyond_markdown(summary["beyond"], order, {k: plants[k]["title"] for k in order},
+                                  summary.get("judge"))
     lines += ["", f"Wall time {summary['wall_time_s']:.1f} s."]
     return "\n".join(lines) + "\n"
 
@@ -315,4 +470,40 @@ def _plant_markdown(plant: dict[str, Any], default: bool) -> list[str]:
     notes = [r for r in plant["results"] if r.get("note")]
     if notes:
         lines += ["", "Notes:"] + [f"- {r['case']}: {r['note']}" for r in notes]
+    return lines
+
+
+def _beyond_markdown(beyond: dict[str, Any], order: list[str], titles: dict[str, str],
+                     judge: str | None) -> list[str]:
+    n = len(beyond["seeds"])
+    lines = [
+        "",
+        "## Beyond the paper: what each piece of a richer design model buys",
+        "",
+        "The same test (Case 1, 30 Hz 0.8-1.8 V) and the paper's gains (C0 = 300 with integral"
+        " action), each row adding one piece to the row above; noise and quantisation, mean"
+        f" (standard deviation) over seeds 0..{n - 1}. Ratio: the paper's law's peak error over"
+        " the row's, on the same plant. Prediction: the row's own design model, no noise."
+        + ("" if beyond["tuned_row"] else " (The robust-tuned row is off: `reproduce-paper"
+                                          " --beyond-tuned`.)"),
+    ]
+    for key in order:
+        default = ", the default judge" if key == judge else ""
+        lines += ["", f"### Beyond the paper, on the {titles[key]}{default}", "",
+                  "| design | peak [V] (std) | static offset [V] | RMS [V] | max abs u | saturated"
+                  " | ratio | prediction [V] |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for r in beyond["plants"][key]:
+            pred = "-" if r["design_model_V"] is None else f"+-{r['design_model_V']:.3g}"
+            if r["peak_V"] is None:
+                what = f"diverged ({r['diverged']}/{r['seeds']} seeds)" if r["diverged"] else "-"
+                lines.append(f"| {r['design']} | {what} | | | | | | {pred} |")
+            else:
+                lines.append(
+                    f"| {r['design']} | +-{r['peak_V']:.3g} ({r['peak_std_V']:.2g}) |"
+                    f" {r['static_offset_V']:+.3g} | {r['rms_V']:.3g} | {r['max_abs_u_V']:.3g} V |"
+                    f" {100 * r['saturated_fraction']:.2g} % | {r['ratio']:.2f}x | {pred} |")
+        notes = [r for r in beyond["plants"][key] if r.get("note")]
+        if notes and key == order[0]:
+            lines += [""] + [f"- {r['design']}: {r['note']}" for r in notes]
     return lines

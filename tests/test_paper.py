@@ -1,4 +1,4 @@
-"""The main job: the paper's comparison, its table and figures."""
+"""The main job: the paper's comparison, its table and figures, and "beyond the paper"."""
 
 from __future__ import annotations
 
@@ -6,15 +6,23 @@ import json
 
 import pytest
 
-from backstep.paper import PAPER_PLANTS, PAPER_RESULTS_V, reproduce
+from backstep.paper import (
+    BEST_STRUCTURE,
+    BEYOND_STEPS,
+    PAPER_PLANTS,
+    PAPER_RESULTS_V,
+    beyond_the_paper,
+    reproduce,
+)
+from backstep.validation import ValidationSpecimen, validation_plant
 
 
 @pytest.mark.slow
 def test_reproduce_writes_table_and_figures(tmp_path):
-    summary = reproduce(tmp_path, duration_s=0.3)
+    summary = reproduce(tmp_path, duration_s=0.3, beyond_seeds=3)
     names = {p.name for p in tmp_path.iterdir()}
     assert {"results.md", "results.json", "fig2_case1_fit.png", "fig5_error.png",
-            "fig8_error.png", "fig_schedule.png"} <= names
+            "fig8_error.png", "fig_schedule.png", "fig_beyond.png"} <= names
     data = json.loads((tmp_path / "results.json").read_text())
     assert set(data["plants"]) == set(PAPER_PLANTS) and data["judge"] == "validation_two_chamber"
     assert data["results"] == data["plants"]["validation_two_chamber"]["results"]
@@ -34,3 +42,49 @@ def test_reproduce_writes_table_and_figures(tmp_path):
     assert "### On the two-chamber plant (v2), the default judge" in md
     assert "### On the load-pressure plant" in md
     assert summary["wall_time_s"] > 0
+
+    beyond = data["beyond"]
+    assert beyond["seeds"] == [0, 1, 2] and not beyond["tuned_row"]
+    assert set(beyond["plants"]) == set(PAPER_PLANTS)
+    for key, rows in beyond["plants"].items():
+        assert [r["design"] for r in rows] == [s.label for s in BEYOND_STEPS], key
+        assert all(r["peak_V"] is not None and r["saturated_fraction"] == 0 for r in rows), key
+        paper_law = rows[0]
+        assert paper_law["ratio"] == 1.0
+        # The paper's law leaves a static offset (bias, asymmetry, orifice, leakage,
+        # friction: ~0.013 V on both plants); integral action removes it.
+        assert abs(paper_law["static_offset_V"]) > 5e-3, key
+        for r, step in zip(rows, BEYOND_STEPS, strict=True):
+            if step.integral:
+                assert abs(r["static_offset_V"]) < 0.1 * abs(paper_law["static_offset_V"]), key
+        # The full structure beats the paper's law with the paper's gains: measured 4.9x
+        # (v2) and 6.6x (load-pressure) over 5 seeds at 0.5 s.
+        assert rows[-1]["ratio"] > 3, key
+        # The spool estimate pays on top of integral action (the LVDT's noise: ~2x).
+        assert rows[-1]["peak_V"] < 0.8 * rows[-2]["peak_V"], key
+    # On v2 the richer model without integral action buys nothing: the v2 offsets (null
+    # bias, asymmetry) are not in any design model (ratio ~1.0, the issue's 0.81x).
+    v2 = beyond["plants"]["validation_two_chamber"]
+    assert v2[2]["ratio"] < 1.5 < v2[3]["ratio"]
+    assert "## Beyond the paper" in md
+    assert "### Beyond the paper, on the two-chamber plant (v2), the default judge" in md
+    assert "### Beyond the paper, on the load-pressure plant" in md
+
+
+@pytest.mark.slow
+def test_beyond_the_paper_reports_a_failed_tune(rig, case1):
+    calls = []
+
+    def failing_tuner(rig_, controller, reference, x0):
+        calls.append(controller.describe())
+        raise RuntimeError("IPOPT did not converge: Maximum_Iterations_Exceeded after 200 iterations")
+
+    plant = validation_plant(rig, ValidationSpecimen(backbone=case1))
+    out = beyond_the_paper(rig, {"v2": plant}, seeds=1, duration_s=0.3, tuner=failing_tuner)
+    assert calls == [BEST_STRUCTURE.controller(case1).describe()]
+    rows = out["plants"]["v2"]
+    assert out["tuned_row"] and len(rows) == len(BEYOND_STEPS) + 1
+    assert rows[-1]["peak_V"] is None and rows[-1]["ratio"] is None
+    assert rows[-1]["note"].startswith("tune failed")
+    assert "Maximum_Iterations_Exceeded" in rows[-1]["note"]
+    assert rows[-2]["ratio"] > 3  # the rows before it are measured as without a tuner

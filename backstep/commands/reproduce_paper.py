@@ -13,6 +13,20 @@ from backstep.commands._common import say_for
 MIN_DURATION_S = 0.2
 #: 13 runs of 5,000 samples per second each: a bound on the memory and the wait.
 MAX_DURATION_S = 60.0
+#: Noise seeds of the "beyond the paper" table: a bound on the wait.
+MAX_BEYOND_SEEDS = 20
+
+
+def robust_tuner() -> Any:
+    """``tuning.tune`` with the robust scenarios, as ``backstep.paper.Tuner`` wants it."""
+    from tuning import TuningOptions, robust_scenarios, tune
+
+    def tuner(rig: Any, controller: Any, reference: Any, initial_state: tuple[float, ...]) -> Any:
+        res = tune(rig, controller, reference, TuningOptions(scenarios=robust_scenarios()),
+                   initial_state=initial_state)
+        return controller.with_gains(res.gains, res.schedule)
+
+    return tuner
 
 
 def cmd_reproduce_paper(args: argparse.Namespace) -> int:
@@ -26,8 +40,12 @@ def cmd_reproduce_paper(args: argparse.Namespace) -> int:
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise ValueError(f"-o {out}: exists and is not a directory")
+    if not 1 <= args.beyond_seeds <= MAX_BEYOND_SEEDS:
+        raise ValueError(f"--beyond-seeds: expected 1..{MAX_BEYOND_SEEDS}, got {args.beyond_seeds}")
     with atomic_directory(out) as tmp:
-        summary = reproduce(tmp, duration_s=args.duration_s, progress=say_for(args))
+        summary = reproduce(tmp, duration_s=args.duration_s, progress=say_for(args),
+                            beyond_seeds=args.beyond_seeds,
+                            tuner=robust_tuner() if args.beyond_tuned else None)
     if not args.quiet:
         print((out / "results.md").read_text())
         print(f"wrote {out}/results.md, results.json and {len(list(out.glob('*.png')))} figures"
@@ -41,4 +59,9 @@ def register(sub: Any) -> None:
     p.add_argument("-o", "--output", required=True, metavar="DIR",
                    help="output folder (new, empty, or one backstep wrote)")
     p.add_argument("--duration-s", type=float, default=0.5, help="simulated time per run in s")
+    p.add_argument("--beyond-seeds", type=int, default=5,
+                   help="noise seeds of the 'beyond the paper' table (mean and spread)")
+    p.add_argument("--beyond-tuned", action="store_true",
+                   help="add the best structure with robust-tuned gains to the 'beyond the paper'"
+                        " table (tunes inside the job: minutes with today's tuner)")
     p.set_defaults(func=cmd_reproduce_paper)
