@@ -107,6 +107,8 @@ CASES = [
     Case("reproduce-paper nan", ("reproduce-paper", "-o", "r", "--duration-s", "nan"), ("--duration-s",)),
     Case("reproduce-paper unbounded", ("reproduce-paper", "-o", "r", "--duration-s", "1e9"),
          ("--duration-s", "at most 60 s")),
+    Case("reproduce-paper no seeds", ("reproduce-paper", "-o", "r", "--beyond-seeds", "0"),
+         ("--beyond-seeds", "expected 1..20")),
     Case("reproduce-paper onto a file", ("reproduce-paper", "-o", "r"), ("not a directory",), {"r": "x"}),
     Case("reproduce-paper into a user's folder", ("reproduce-paper", "-o", "r"),
          ("-o r: holds files the toolkit did not write (a/b.png)",), {"r/a/b.png": b"\x89PNG"}),
