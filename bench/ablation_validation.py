@@ -10,9 +10,12 @@ the static Case 1 specimen, exact sensors), and switched off alone from the full
 periods, in displacement volts, mean over the noise seeds where the run is noisy.
 
     .venv/bin/python bench/ablation_validation.py [--seeds 3] [--duration-s 0.5]
+        [--controllers paper,best]
 
 Other designs are added by passing more controller factories to :func:`ablation`
-(``rig -> controller``), e.g. the best design model's law once it exists.
+(``rig -> controller``); ``best`` is the best structure of ``bench_design_models.py``
+(orifice+leakage+friction design model, integral action, spool estimate, the paper's
+gains with C0 = 300).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from backstep.models import DesignModel
 from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
 from backstep.rig import Rig, paper_rig
 from backstep.simulation import (
@@ -154,6 +158,19 @@ def paper_controller(rig: Rig) -> Controller:
     return BacksteppingController(paper_case(1, rig), PAPER_GAINS, PAPER_SCHEDULE)
 
 
+def best_controller(rig: Rig) -> Controller:
+    """The best structure measured (``bench_design_models.py``), the paper's gains, C0 = 300."""
+    return BacksteppingController(paper_case(1, rig), None, PAPER_SCHEDULE,
+                                  model=DesignModel.parse("orifice+leakage+friction"),
+                                  integral=True, estimator="spool")
+
+
+FACTORIES: dict[str, tuple[str, ControllerFactory]] = {
+    "paper": ("paper law", paper_controller),
+    "best": ("orifice+leakage+friction, integral, spool", best_controller),
+}
+
+
 def ablation(rig: Rig, controllers: dict[str, ControllerFactory], seeds: Sequence[int] = (0, 1, 2),
              duration_s: float = 0.5) -> list[dict[str, object]]:
     """Rows: ideal, each effect alone (and all but it), everything; per controller."""
@@ -202,10 +219,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=3, help="noise seeds (0..n-1) per noisy run")
     ap.add_argument("--duration-s", type=float, default=0.5)
+    ap.add_argument("--controllers", default="paper", help=f"comma-separated: {', '.join(FACTORIES)}")
     args = ap.parse_args()
     rig = paper_rig()
     t0 = time.perf_counter()
-    controllers = {"paper law": paper_controller}
+    controllers = dict(FACTORIES[k.strip()] for k in args.controllers.split(","))
     rows = ablation(rig, controllers, tuple(range(args.seeds)), args.duration_s)
     print(f"{datetime.date.today()}, {platform.machine()} {platform.system()} {platform.release()},"
           f" {os.cpu_count()} CPUs, Python {platform.python_version()}, CasADi {ca.__version__};"
