@@ -10,12 +10,14 @@ the static Case 1 specimen, exact sensors), and switched off alone from the full
 periods, in displacement volts, mean over the noise seeds where the run is noisy.
 
     .venv/bin/python bench/ablation_validation.py [--seeds 3] [--duration-s 0.5]
-        [--controllers paper,best]
+        [--controllers paper,best] [--experiment paper|rubber]
 
 Other designs are added by passing more controller factories to :func:`ablation`
-(``rig -> controller``); ``best`` is the best structure of ``bench_design_models.py``
-(orifice+leakage+friction design model, integral action, spool estimate, the paper's
-gains with C0 = 300).
+(``(rig, specimen) -> controller``); ``best`` is the best structure of
+``bench_design_models.py`` (orifice+leakage+friction design model, integral action, spool
+estimate, the paper's gains with C0 = 300). ``--experiment rubber`` runs the README's
+rubber pad instead (``backstep example-data``, spline fit, 20 Hz 0.8-2.2 mm, start at rest
+at 0.8 mm), its fitted curve the truth's static backbone.
 """
 
 from __future__ import annotations
@@ -34,18 +36,53 @@ import numpy as np
 
 from backstep.models import DesignModel
 from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
+from backstep.reference import Reference, SineReference
 from backstep.rig import Rig, paper_rig
 from backstep.simulation import (
     BacksteppingController,
     Controller,
     SimulationDiverged,
     SimulationOptions,
+    rest_state,
     simulate,
 )
-from backstep.specimen import paper_case
+from backstep.specimen import SpecimenModel, paper_case
 from backstep.validation import TwoChamberOptions, ValidationSpecimen, validation_plant
 
-ControllerFactory = Callable[[Rig], Controller]
+ControllerFactory = Callable[[Rig, SpecimenModel], Controller]
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """The test the ablation runs: specimen (the truth's backbone and the law's model),
+    reference and the rest state it starts from."""
+
+    name: str
+    specimen: SpecimenModel
+    reference: Reference
+    initial_state: tuple[float, ...]
+
+
+def paper_experiment(rig: Rig) -> Experiment:
+    """The paper's test: Case 1, 30 Hz 0.8-1.8 V, at rest at 0.8 V."""
+    return Experiment("Case 1, 30 Hz 0.8-1.8 V", paper_case(1, rig), paper_reference(rig),
+                      paper_initial_state(rig))
+
+
+def rubber_experiment(rig: Rig) -> Experiment:
+    """The README's rubber pad: the spline fit of ``rubber_mm_N.csv``, 20 Hz 0.8-2.2 mm."""
+    import tempfile
+    from pathlib import Path
+
+    from backstep.datasets import write_examples
+    from backstep.fitting import fit_specimen, load_specimen_csv
+
+    with tempfile.TemporaryDirectory() as tmp:
+        write_examples(tmp)
+        data = load_specimen_csv(Path(tmp) / "rubber_mm_N.csv", rig)
+    spec = fit_specimen(data.displacement_m, data.force_N, "spline").model
+    return Experiment("rubber pad, 20 Hz 0.8-2.2 mm", spec, SineReference(20.0, 0.8e-3, 2.2e-3),
+                      rest_state(rig, spec, 0.8e-3))
 
 
 @dataclass(frozen=True)
@@ -65,11 +102,14 @@ def full_truth(rig: Rig) -> Truth:
                  float(rig.actuator.coulomb_friction_N or 0.0), True, True)
 
 
-def ideal_truth(rig: Rig) -> Truth:
-    """The two-chamber structure with every effect at its neutral value."""
-    ref = paper_reference(rig)
+def ideal_truth(rig: Rig, experiment: Experiment | None = None) -> Truth:
+    """The two-chamber structure with every effect at its neutral value (mid-stroke at
+    the centre of the experiment's reference, the paper's by default)."""
+    ref = (experiment or paper_experiment(rig)).reference
+    low, high = float(np.min(ref.evaluate(np.linspace(0, 1, 2001))[0])), \
+        float(np.max(ref.evaluate(np.linspace(0, 1, 2001))[0]))
     ideal = TwoChamberOptions(
-        chamber_A_volume_share=0.5, mid_stroke_position_m=0.5 * (ref.low_m + ref.high_m),
+        chamber_A_volume_share=0.5, mid_stroke_position_m=0.5 * (low + high),
         tank_pressure_Pa=0.0, flow_gain_asymmetry=0.0, spool_null_bias=0.0,
         breakaway_to_coulomb_ratio=1.0, supply_pressure_Pa=1e3 * rig.supply_pressure_Pa,
         valve="first-order")
@@ -125,14 +165,15 @@ class Outcome:
 
 
 def run(rig: Rig, truth: Truth | None, controller: Controller, seeds: Sequence[int],
-        duration_s: float) -> Outcome:
+        duration_s: float, experiment: Experiment | None = None) -> Outcome:
     """Mean steady-state peak error and static offset over the seeds (one run if noise-free).
 
     ``truth=None`` is the load-pressure validation plant with noise, for comparison.
     """
-    case1 = paper_case(1, rig)
+    exp = experiment or paper_experiment(rig)
+    case1 = exp.specimen
     if truth is None:
-        plant, noisy = validation_plant(rig, variant="load-pressure"), True
+        plant, noisy = validation_plant(rig, ValidationSpecimen(case1), variant="load-pressure"), True
     else:
         spec = ValidationSpecimen(case1) if truth.viscoelastic else \
             ValidationSpecimen(case1, 0.0, 0.0, ValidationSpecimen(case1).maxwell_time_constant_s)
@@ -142,9 +183,9 @@ def run(rig: Rig, truth: Truth | None, controller: Controller, seeds: Sequence[i
     peaks, offsets = [], []
     for seed in (seeds if noisy else seeds[:1]):
         opts = SimulationOptions(duration_s=duration_s, noise=noisy, quantise=noisy,
-                                 seed=seed, initial_state=paper_initial_state(rig))
+                                 seed=seed, initial_state=exp.initial_state)
         try:
-            res = simulate(rig, controller, paper_reference(rig), plant=plant, options=opts)
+            res = simulate(rig, controller, exp.reference, plant=plant, options=opts)
         except SimulationDiverged:
             return Outcome(float("inf"), float("nan"), True)
         window = res.t >= res.t[-1] + res.t[1] - res.metrics.window_s - 1e-12
@@ -153,14 +194,14 @@ def run(rig: Rig, truth: Truth | None, controller: Controller, seeds: Sequence[i
     return Outcome(float(np.mean(peaks)), float(np.mean(offsets)))
 
 
-def paper_controller(rig: Rig) -> Controller:
-    """The paper's law: Case 1 model, C = (900, 1000, 1000, 1000), the reproduction's schedule."""
-    return BacksteppingController(paper_case(1, rig), PAPER_GAINS, PAPER_SCHEDULE)
+def paper_controller(rig: Rig, specimen: SpecimenModel) -> Controller:
+    """The paper's law: C = (900, 1000, 1000, 1000), the reproduction's schedule."""
+    return BacksteppingController(specimen, PAPER_GAINS, PAPER_SCHEDULE)
 
 
-def best_controller(rig: Rig) -> Controller:
+def best_controller(rig: Rig, specimen: SpecimenModel) -> Controller:
     """The best structure measured (``bench_design_models.py``), the paper's gains, C0 = 300."""
-    return BacksteppingController(paper_case(1, rig), None, PAPER_SCHEDULE,
+    return BacksteppingController(specimen, None, PAPER_SCHEDULE,
                                   model=DesignModel.parse("orifice+leakage+friction"),
                                   integral=True, estimator="spool")
 
@@ -172,14 +213,16 @@ FACTORIES: dict[str, tuple[str, ControllerFactory]] = {
 
 
 def ablation(rig: Rig, controllers: dict[str, ControllerFactory], seeds: Sequence[int] = (0, 1, 2),
-             duration_s: float = 0.5) -> list[dict[str, object]]:
+             duration_s: float = 0.5, experiment: Experiment | None = None
+             ) -> list[dict[str, object]]:
     """Rows: ideal, each effect alone (and all but it), everything; per controller."""
-    ideal, full = ideal_truth(rig), full_truth(rig)
-    ctrls = {name: make(rig) for name, make in controllers.items()}
+    exp = experiment or paper_experiment(rig)
+    ideal, full = ideal_truth(rig, exp), full_truth(rig)
+    ctrls = {name: make(rig, exp.specimen) for name, make in controllers.items()}
     rows: list[dict[str, object]] = []
 
     def outcomes(truth: Truth | None) -> dict[str, Outcome]:
-        return {name: run(rig, truth, c, seeds, duration_s) for name, c in ctrls.items()}
+        return {name: run(rig, truth, c, seeds, duration_s, exp) for name, c in ctrls.items()}
 
     rows.append({"effect": "none (ideal plant)", "alone": outcomes(ideal), "all_but": None})
     for name, alone, remove in effects(rig):
@@ -220,14 +263,17 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3, help="noise seeds (0..n-1) per noisy run")
     ap.add_argument("--duration-s", type=float, default=0.5)
     ap.add_argument("--controllers", default="paper", help=f"comma-separated: {', '.join(FACTORIES)}")
+    ap.add_argument("--experiment", choices=("paper", "rubber"), default="paper")
     args = ap.parse_args()
     rig = paper_rig()
     t0 = time.perf_counter()
     controllers = dict(FACTORIES[k.strip()] for k in args.controllers.split(","))
-    rows = ablation(rig, controllers, tuple(range(args.seeds)), args.duration_s)
+    exp = paper_experiment(rig) if args.experiment == "paper" else rubber_experiment(rig)
+    rows = ablation(rig, controllers, tuple(range(args.seeds)), args.duration_s, exp)
     print(f"{datetime.date.today()}, {platform.machine()} {platform.system()} {platform.release()},"
           f" {os.cpu_count()} CPUs, Python {platform.python_version()}, CasADi {ca.__version__};"
-          f" {args.seeds} seeds, {args.duration_s:g} s per run, {time.perf_counter() - t0:.0f} s wall")
+          f" {exp.name}; {args.seeds} seeds, {args.duration_s:g} s per run,"
+          f" {time.perf_counter() - t0:.0f} s wall")
     print(markdown(rows, list(controllers)))
 
 
