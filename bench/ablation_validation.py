@@ -17,7 +17,7 @@ Other designs are added by passing more controller factories to :func:`ablation`
 ``bench_design_models.py`` (orifice+leakage+friction design model, integral action, spool
 estimate, the paper's gains with C0 = 300). ``--experiment rubber`` runs the README's
 rubber pad instead (``backstep example-data``, spline fit, 20 Hz 0.8-2.2 mm, start at rest
-at 0.8 mm), its fitted curve the truth's static backbone.
+where the sine starts, as ``backstep tune`` does), its fitted curve the truth's static backbone.
 """
 
 from __future__ import annotations
@@ -70,7 +70,8 @@ def paper_experiment(rig: Rig) -> Experiment:
 
 
 def rubber_experiment(rig: Rig) -> Experiment:
-    """The README's rubber pad: the spline fit of ``rubber_mm_N.csv``, 20 Hz 0.8-2.2 mm."""
+    """The README's rubber pad: the spline fit of ``rubber_mm_N.csv``, 20 Hz 0.8-2.2 mm,
+    starting as ``backstep tune`` does: at rest where the sine starts (its mean, 1.5 mm)."""
     import tempfile
     from pathlib import Path
 
@@ -81,8 +82,9 @@ def rubber_experiment(rig: Rig) -> Experiment:
         write_examples(tmp)
         data = load_specimen_csv(Path(tmp) / "rubber_mm_N.csv", rig)
     spec = fit_specimen(data.displacement_m, data.force_N, "spline").model
-    return Experiment("rubber pad, 20 Hz 0.8-2.2 mm", spec, SineReference(20.0, 0.8e-3, 2.2e-3),
-                      rest_state(rig, spec, 0.8e-3))
+    ref = SineReference(20.0, 0.8e-3, 2.2e-3)
+    return Experiment("rubber pad, 20 Hz 0.8-2.2 mm", spec, ref,
+                      rest_state(rig, spec, float(ref.evaluate(np.zeros(1))[0, 0])))
 
 
 @dataclass(frozen=True)
