@@ -88,3 +88,41 @@ def test_beyond_the_paper_reports_a_failed_tune(rig, case1):
     assert rows[-1]["note"].startswith("tune failed")
     assert "Maximum_Iterations_Exceeded" in rows[-1]["note"]
     assert rows[-2]["ratio"] > 3  # the rows before it are measured as without a tuner
+
+
+def test_cli_beyond_tuned_passes_the_robust_tuner(monkeypatch, tmp_path, case1):
+    import tuning
+    from backstep.cli import main
+    from backstep.commands.reproduce_paper import robust_tuner
+    from backstep.paper import paper_initial_state, paper_reference
+    from backstep.rig import paper_rig
+
+    seen = {}
+
+    def fake_reproduce(folder, **kwargs):  # type: ignore[no-untyped-def]
+        seen.update(kwargs)
+        (folder / "results.md").write_text("table\n")
+        return {"wall_time_s": 0.0}
+
+    monkeypatch.setattr("backstep.paper.reproduce", fake_reproduce)
+    assert main(["--quiet", "reproduce-paper", "-o", str(tmp_path / "a"), "--beyond-seeds", "2"]) == 0
+    assert seen["beyond_seeds"] == 2 and seen["tuner"] is None  # off unless asked for
+    assert main(["--quiet", "reproduce-paper", "-o", str(tmp_path / "b"), "--beyond-tuned"]) == 0
+    assert seen["beyond_seeds"] == 5 and callable(seen["tuner"])
+
+    class Result:
+        gains = (300.0, 1100.0, 1100.0, 1100.0, 1100.0)
+        schedule = BEST_STRUCTURE.controller(case1).schedule
+
+    def fake_tune(rig, controller, reference, options, *, initial_state):  # type: ignore[no-untyped-def]
+        seen["scenarios"] = options.scenarios
+        seen["initial_state"] = initial_state
+        return Result()
+
+    monkeypatch.setattr(tuning, "tune", fake_tune)
+    rig = paper_rig()
+    ctrl = BEST_STRUCTURE.controller(case1)
+    tuned = robust_tuner()(rig, ctrl, paper_reference(rig), paper_initial_state(rig))
+    assert seen["scenarios"] == tuning.robust_scenarios()
+    assert seen["initial_state"] == paper_initial_state(rig)
+    assert tuned.gains == Result.gains and tuned.structure == ctrl.structure
