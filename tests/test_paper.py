@@ -116,7 +116,7 @@ def test_cli_beyond_tuned_passes_the_robust_tuner(monkeypatch, tmp_path, case1):
         schedule = BEST_STRUCTURE.controller(case1).schedule
 
     def fake_tune(rig, controller, reference, options, *, initial_state):  # type: ignore[no-untyped-def]
-        seen["scenarios"] = options.scenarios
+        seen["options"] = options
         seen["initial_state"] = initial_state
         return Result()
 
@@ -124,6 +124,7 @@ def test_cli_beyond_tuned_passes_the_robust_tuner(monkeypatch, tmp_path, case1):
     rig = paper_rig()
     ctrl = BEST_STRUCTURE.controller(case1)
     tuned = robust_tuner()(rig, ctrl, paper_reference(rig), paper_initial_state(rig))
-    assert seen["scenarios"] == tuning.robust_scenarios()
+    # The robust default with the stability margin (scenarios=None: the model's robust set).
+    assert seen["options"] == tuning.TuningOptions() and seen["options"].margin.enabled
     assert seen["initial_state"] == paper_initial_state(rig)
     assert tuned.gains == Result.gains and tuned.structure == ctrl.structure

@@ -27,6 +27,8 @@ def test_default_set_and_the_orifice_models_flow_path(rig):
     assert paper[:4] == ["nominal", "second-order valve, zeta 0.7", "one-sample delay",
                          "sensor noise"]
     assert len(orifice) == len(paper) + 1 and any("P_s -30 %" in n for n in orifice)
+    bias = next(s for s in robust_scenarios(rig) if s.input_bias_V)
+    assert bias.input_bias_V == pytest.approx(0.002 / rig.valve.amplifier_gain_per_V)
 
 
 def test_identified_standard_errors_replace_the_fixed_percentages(rig):

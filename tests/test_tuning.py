@@ -26,7 +26,7 @@ from tuning import (
     tune,
 )
 from tuning.derivative_free import nelder_mead
-from tuning.nlp import scenario_plant
+from tuning.nlp import margin_delay, scenario_plant
 from tuning.scenarios import robust_scenarios
 
 pytestmark = pytest.mark.slow
@@ -61,28 +61,31 @@ def test_options_are_validated():
 def test_robust_default_keeps_the_margin_in_every_scenario(rig, case1, ref, x0, robust):  # type: ignore[no-untyped-def]
     res = robust
     assert res.status == "Solve_Succeeded" and res.objective < res.objective_start
-    assert len(res.scenarios) == 6
+    assert len(res.scenarios) == 7
     # The target: every scenario stays stable and within u_max with every gain x 1.25 and
-    # one more sample of delay - measured here by the margin's own definition, and by a
-    # plain simulation of each such loop with saturation and noise.
+    # one more sample of delay than the design assumes - measured here by the margin's own
+    # definition, and by a plain simulation of each such loop with saturation and noise.
     ctrl = BacksteppingController(case1, res.gains, res.schedule)
     for sc in robust_scenarios(rig, ctrl.model):
         plant = scenario_plant(rig, ctrl, sc)
-        loop = dataclasses.replace(ctrl, delay_samples=sc.delay_samples)
-        m = floquet_margin(rig, loop, ref, plant, gain_scale=1.25, extra_delay=1)
+        d = margin_delay(ctrl, sc, MarginOptions())
+        m = floquet_margin(rig, dataclasses.replace(ctrl, delay_samples=sc.delay_samples), ref,
+                           plant, gain_scale=1.25, extra_delay=d - sc.delay_samples)
         assert m.meets(20.0 * 0.999), (sc.name, m)
-        margin = dataclasses.replace(loop.with_gains(np.asarray(res.gains) * 1.25),
-                                     delay_samples=sc.delay_samples + 1)
+        margin = dataclasses.replace(ctrl.with_gains(np.asarray(res.gains) * 1.25),
+                                     delay_samples=d)
         run = simulate(rig, margin, ref, plant=plant, options=SimulationOptions(
-            duration_s=1.0, noise=sc.noise, initial_state=x0))
+            duration_s=1.0, noise=sc.noise, initial_state=x0),
+            input_offset=np.full(5000, sc.input_bias_V) if sc.input_bias_V else None)
         assert run.metrics.max_abs_u_V <= rig.limits.u_max_V
     assert all(v["meets"] for v in res.margin.values())
 
 
 def test_the_margin_constraint_binds_where_it_should(rig, case1, ref, x0, robust):  # type: ignore[no-untyped-def]
     # Built for it: the paper's structure (raw LVDT spool) cannot reach its best tracking
-    # without losing the margin of the loop with two samples of delay: the constraint is
-    # active at the optimum, and the same problem without it ends at higher gains.
+    # without losing the margin (gains x 1.25 and one more sample of delay): the
+    # constraint is active at the optimum, and the same problem without it ends at higher
+    # gains.
     prob = build_problem(rig, BacksteppingController(case1), ref, TuningOptions(),
                          initial_state=x0)
     theta = np.r_[np.log(np.asarray(robust.gains) / 1000.0), robust.schedule.rho0, 1.0]

@@ -95,7 +95,8 @@ from tuning.sensitivity import (
 )
 
 __all__ = ["Scenario", "TuningOptions", "MarginOptions", "TuningResult", "TuningFailed", "tune",
-           "robust_scenarios", "TuningProblem", "build_problem", "NOMINAL", "scenario_plant"]
+           "robust_scenarios", "TuningProblem", "build_problem", "NOMINAL", "scenario_plant",
+           "margin_delay"]
 
 Solver = Literal["ipopt", "slsqp"]
 #: A rollout whose KS input bound exceeds this ((u/u_max)^2, i.e. |u| > 1e10 u_max) has
@@ -116,15 +117,18 @@ class TuningFailed(RuntimeError):
 class MarginOptions:
     """The stability-margin constraint (see :mod:`backstep.stability`).
 
-    ``scenarios``: names of the scenarios whose margin loop is in the NLP from the start;
-    every other scenario's margin is checked at the optimum and added if it fails.
+    In every scenario, the loop with every gain times ``gain_scale`` and ``extra_delay``
+    more samples of computation delay than the controller is designed for
+    (:func:`margin_delay`) must keep a decay rate of ``sigma_min_per_s``. ``scenarios``:
+    names of the scenarios whose margin loop is in the NLP from the start; every other
+    scenario's margin is checked at the optimum and added if it fails.
     """
 
     enabled: bool = True
     gain_scale: float = GAIN_SCALE
     extra_delay: int = EXTRA_DELAY
     sigma_min_per_s: float = SIGMA_MIN_PER_S
-    scenarios: tuple[str, ...] = ("nominal", "second-order valve, zeta 0.7", "one-sample delay")
+    scenarios: tuple[str, ...] = ("nominal", "second-order valve, zeta 0.7")
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.gain_scale) and self.gain_scale >= 1.0):
@@ -352,8 +356,11 @@ class TuningProblem:
             return None
         mo = self.options.margin
         plant = scenario_plant(self.rig, self.controller, sc)
-        ctrl = dataclasses.replace(self.controller,
-                                   delay_samples=sc.delay_samples + mo.extra_delay)
+        ctrl = dataclasses.replace(self.controller, delay_samples=margin_delay(
+            self.controller, sc, mo))
+        for t in self.terms:
+            if t.margin and t.plant is plant and t.controller == ctrl:
+                return None  # the same loop as a margin loop already in the problem
         noise = np.zeros((plant.n_sensors, self.n_samples))
         return (f"margin: {sc.name}", sc, plant, ctrl, noise, mo.gain_scale, True, 0.0)
 
@@ -398,7 +405,8 @@ class TuningProblem:
                             ks_mask=self.window.astype(float) if term.margin else None,
                             gamma=term.gamma, u_lim=self.rig.limits.u_max_V,
                             rho_ks=self.options.ks_sharpness,
-                            volts_per_m=self.rig.sensors.displacement_V_per_m)
+                            volts_per_m=self.rig.sensors.displacement_V_per_m,
+                            input_bias_V=0.0 if term.margin else term.scenario.input_bias_V)
 
     def evaluate(self, theta: np.ndarray) -> Evaluation:
         """Objective (relative to the start), constraints g <= 0, and their gradients."""
@@ -468,7 +476,8 @@ class TuningProblem:
                      ks_mask=self.window.astype(float) if term.margin else None,
                      gamma=term.gamma, u_lim=self.rig.limits.u_max_V,
                      rho_ks=self.options.ks_sharpness,
-                     volts_per_m=self.rig.sensors.displacement_V_per_m)
+                     volts_per_m=self.rig.sensors.displacement_V_per_m,
+                     input_bias_V=0.0 if term.margin else term.scenario.input_bias_V)
             if not term.margin:
                 f += term.weight * v.J / self.J0
                 g.append(v.ks / lim2 - 1.0)
@@ -733,6 +742,13 @@ def _worst(problem: TuningProblem, g: np.ndarray) -> str:
     return f"tightest constraint {gg[i]:+.3g} ({labels[i] if i < len(labels) else i}, {state})"
 
 
+def margin_delay(controller: BacksteppingController, sc: Scenario, mo: MarginOptions) -> int:
+    """The margin loop's delay: ``extra_delay`` more samples than the controller is designed
+    for. A scenario that models an unexpected delay already is that loop (its margin loop
+    keeps the scenario's delay)."""
+    return max(sc.delay_samples, controller.delay_samples + mo.extra_delay)
+
+
 def _plain(stats: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in stats.items() if isinstance(v, bool | int | float | str)}
 
@@ -752,15 +768,17 @@ def _check_scenarios(problem: TuningProblem, controller: BacksteppingController,
                                  seed=options.seed, initial_state=problem.initial_state,
                                  check_feasibility=False, compiled=False)
         try:
-            res = simulate(rig, ctrl, problem.reference, plant=plant, options=opts)
+            res = simulate(rig, ctrl, problem.reference, plant=plant, options=opts,
+                           input_offset=np.full(problem.n_samples, sc.input_bias_V)
+                           if sc.input_bias_V else None)
             u_margins[sc.name] = float(rig.limits.u_max_V - np.max(np.abs(res.u_cmd)))
         except SimulationDiverged:
             u_margins[sc.name] = -math.inf
         if sc.noise:
             continue  # noise does not change the loop's stability
         m = floquet_margin(rig, ctrl, problem.reference, plant, gain_scale=mo.gain_scale,
-                           extra_delay=mo.extra_delay, duration_s=options.duration_s,
-                           compiled=False)
+                           extra_delay=margin_delay(controller, sc, mo) - sc.delay_samples,
+                           duration_s=options.duration_s, compiled=False)
         # The NLP holds the bound to its tolerance; the check allows the same.
         margins[sc.name] = m.to_dict() | {
             "meets": m.meets(mo.sigma_min_per_s * (1 - 10 * options.tol) - 1e-3)}

@@ -36,6 +36,8 @@ class Scenario:
     :data:`backstep.rig.RIG_PARAMETERS` (those the plant has). ``valve_damping_ratio``
     set: the valve is second order (unmodelled dynamics) with that damping and the
     natural frequency that keeps the model's low-frequency lag, ``omega_n = 2 zeta/tau``.
+    ``input_bias_V`` is a constant error added to the command at the valve (a spool null
+    bias, in volts of command): the static offset integral action is there to remove.
     """
 
     name: str
@@ -44,6 +46,7 @@ class Scenario:
     delay_samples: int = 0
     noise: bool = False
     valve_damping_ratio: float | None = None
+    input_bias_V: float = 0.0
     weight: float = 1.0
 
     def __post_init__(self) -> None:
@@ -60,6 +63,8 @@ class Scenario:
                              f" stability margin adds one more), got {self.delay_samples!r}")
         if self.valve_damping_ratio is not None and not 0 < self.valve_damping_ratio < 2:
             raise ValueError("Scenario.valve_damping_ratio must be in (0, 2)")
+        if not (isinstance(self.input_bias_V, int | float) and math.isfinite(self.input_bias_V)):
+            raise ValueError("Scenario.input_bias_V must be a finite number of volts")
         if not (self.weight > 0 and self.specimen_scale > 0):
             raise ValueError("Scenario.weight and specimen_scale must be positive")
 
@@ -96,7 +101,9 @@ def robust_scenarios(rig: Rig | None = None, model: DesignModel | None = None
     """The default robust set.
 
     Nominal; a second-order valve (unmodelled dynamics, damping 0.7); a one-sample
-    computation delay; sensor noise; and the parameters: with identified standard errors
+    computation delay; sensor noise; a valve null bias of 0.2 % of full opening (the
+    static offset a real valve has, that the design model does not); and the parameters:
+    with identified standard errors
     in the rig, two 2-sigma corners of them; otherwise softer oil with a heavier mass
     (beta_e -20 %, M +15 %) and, for the orifice models, the flow path as identification
     leaves it (K' -5 %, P_s -30 %, F_c +30 %, C_L +30 %); and a 15 % stiffer specimen
@@ -108,6 +115,8 @@ def robust_scenarios(rig: Rig | None = None, model: DesignModel | None = None
         Scenario("one-sample delay", delay_samples=1),
         Scenario("sensor noise", noise=True),
     ]
+    K = rig.valve.amplifier_gain_per_V if rig is not None else 0.1
+    base.append(Scenario("valve null bias 0.2 %", input_bias_V=0.002 / K))
     names = (model or DesignModel()).parameter_names
     identified = identified_scenarios(rig, names) if rig is not None else ()
     if identified:

@@ -117,10 +117,10 @@ def _augmented_step(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap,
     gamma = ca.SX.sym("gamma")  # gain scale (the stability margin's 1.25)
     pc = ca.SX.sym("pc", step.size1_in(8))
     pp = ca.SX.sym("pp", step.size1_in(9))
-    consts = ca.SX.sym("consts", 3)  # u_lim, KS sharpness rho, volts per metre
-    u_lim, rho_ks, sd = consts[0], consts[1], consts[2]
+    consts = ca.SX.sym("consts", 4)  # u_lim, KS sharpness rho, volts per metre, input bias V
+    u_lim, rho_ks, sd, bias = consts[0], consts[1], consts[2], consts[3]
     C, sched = tmap.symbolic(theta)
-    out = step(z[:nxp], z[nxp:], k, yr, noise, 0, gamma * C, sched, pc, pp)
+    out = step(z[:nxp], z[nxp:], k, yr, noise, bias, gamma * C, sched, pc, pp)
     z_next = ca.vertcat(out[0], out[1])
     u = out[3]
     if gradient:
@@ -179,7 +179,7 @@ class SensitivityRollout:
     def __call__(self, theta: np.ndarray, z0: np.ndarray, yr: np.ndarray, noise: np.ndarray,
                  weights: np.ndarray, pc: np.ndarray, *, ks_mask: np.ndarray | None = None,
                  gamma: float = 1.0, u_lim: float,
-                 rho_ks: float, volts_per_m: float,
+                 rho_ks: float, volts_per_m: float, input_bias_V: float = 0.0,
                  progress: Callable[[], None] | None = None) -> RolloutValue:
         n = yr.shape[1]
         c = self.chunk
@@ -196,7 +196,7 @@ class SensitivityRollout:
         k = np.zeros(1)
         consts = [np.asarray(theta, float).ravel().copy(), np.array([gamma], float),
                   np.asarray(pc, float), np.asarray(self.plant.parameters, float),
-                  np.array([u_lim, rho_ks, volts_per_m])]
+                  np.array([u_lim, rho_ks, volts_per_m, input_bias_V])]
         Zn = np.zeros((self.nz, c), order="F")
         Sn = np.zeros((self.nz, nth * c), order="F")
         An = np.zeros((acc.size, c), order="F")
