@@ -228,7 +228,7 @@ def test_tune_impossible_options(capsys, tmp_path, data, argv, needle):
 def test_tune_solver_failure_exits_nonzero_and_says_so(capsys, tmp_path, data):
     out = tmp_path / "d.json"
     code, _, err = run(capsys, "--quiet", "tune", "--specimen", str(data / "case1_volts.csv"),
-                       "--model", "poly", "-o", str(out), "--max-iter", "1",
+                       "--model", "poly", "-o", str(out), "--max-iter", "1", "--solver", "ipopt",
                        "--duration-s", "0.1")
     assert code == 1
     assert "solver failed" in err and "Maximum_Iterations_Exceeded" in err

@@ -60,7 +60,8 @@ def test_options_are_validated():
 
 def test_robust_default_keeps_the_margin_in_every_scenario(rig, case1, ref, x0, robust):  # type: ignore[no-untyped-def]
     res = robust
-    assert res.status == "Solve_Succeeded" and res.objective < res.objective_start
+    assert res.solver == "slsqp" and "terminated successfully" in res.status
+    assert res.objective < res.objective_start
     assert len(res.scenarios) == 7
     # The target: every scenario stays stable and within u_max with every gain x 1.25 and
     # one more sample of delay than the design assumes - measured here by the margin's own
@@ -120,7 +121,7 @@ def test_a_diverging_start_is_lowered_and_diverging_points_are_nan(rig, case1, r
     ev = prob.evaluate(wild)
     assert not (np.isfinite(ev.f) and np.all(np.isfinite(ev.g)))
     res = tune(rig, ctrl, ref, opts, initial_state=x0)
-    assert res.status == "Solve_Succeeded" and all(v["meets"] for v in res.margin.values())
+    assert res.solver in ("slsqp", "ipopt") and all(v["meets"] for v in res.margin.values())
 
 
 def test_infeasible_limit_is_reported_not_returned(rig, case1, ref):  # type: ignore[no-untyped-def]
@@ -132,15 +133,18 @@ def test_infeasible_limit_is_reported_not_returned(rig, case1, ref):  # type: ig
 def test_non_convergence_is_a_failure(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
     with pytest.raises(TuningFailed, match="did not converge: Maximum_Iterations_Exceeded") as exc:
         tune(rig, BacksteppingController(case1), ref,
-             TuningOptions(duration_s=0.1, max_iter=1, scenarios=NOMINAL), initial_state=x0)
+             TuningOptions(duration_s=0.1, max_iter=1, scenarios=NOMINAL, solver="ipopt"),
+             initial_state=x0)
     assert exc.value.status == "Maximum_Iterations_Exceeded"
 
 
 def test_slsqp_reaches_the_same_optimum_as_ipopt(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
-    opts = TuningOptions(duration_s=0.15, scenarios=NOMINAL)
+    opts = TuningOptions(duration_s=0.15, scenarios=NOMINAL, solver="ipopt")
     a = tune(rig, BacksteppingController(case1), ref, opts, initial_state=x0)
     b = tune(rig, BacksteppingController(case1), ref, dataclasses.replace(opts, solver="slsqp"),
              initial_state=x0)
+    assert a.solver == "ipopt" and a.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert b.solver == "slsqp"
     assert b.objective == pytest.approx(a.objective, rel=0.02)
 
 

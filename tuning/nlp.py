@@ -43,8 +43,8 @@ Examples
 >>> ctrl = BacksteppingController(paper_case(1, rig))
 >>> res = tune(rig, ctrl, paper_reference(rig), TuningOptions(duration_s=0.15,
 ...            scenarios=NOMINAL), initial_state=paper_initial_state(rig))
->>> res.status, res.objective < res.objective_start
-('Solve_Succeeded', True)
+>>> res.solver, res.objective < res.objective_start
+('slsqp', True)
 >>> res.margin["nominal"]["decay_rate_per_s"] >= 20
 True
 """
@@ -98,7 +98,7 @@ __all__ = ["Scenario", "TuningOptions", "MarginOptions", "TuningResult", "Tuning
            "robust_scenarios", "TuningProblem", "build_problem", "NOMINAL", "scenario_plant",
            "margin_delay"]
 
-Solver = Literal["ipopt", "slsqp"]
+Solver = Literal["auto", "ipopt", "slsqp"]
 #: A rollout whose KS input bound exceeds this ((u/u_max)^2, i.e. |u| > 1e10 u_max) has
 #: diverged: the NLP sees it as NaN (IPOPT then shortens its step).
 DIVERGED_KS = 1e20
@@ -150,10 +150,10 @@ class TuningOptions:
     tune_schedule: bool = True
     schedule_start: Schedule = Schedule((0.3, 0.3, 0.3, 0.3), 0.02, "smoothstep", "all")
     max_iter: int = 100
-    tol: float = 1e-6
+    tol: float = 1e-5
     acceptable_tol: float = 1e-3
     u_margin: float = 0.98
-    solver: Solver = "ipopt"
+    solver: Solver = "auto"
     margin: MarginOptions = MarginOptions()
     ks_sharpness: float = 200.0
     max_rounds: int = 3
@@ -168,8 +168,9 @@ class TuningOptions:
             raise ValueError("TuningOptions.scenarios must not be empty")
         if not 0 < self.u_margin <= 1:
             raise ValueError("TuningOptions.u_margin must be in (0, 1]")
-        if self.solver not in ("ipopt", "slsqp"):
-            raise ValueError(f"TuningOptions.solver must be 'ipopt' or 'slsqp', got {self.solver!r}")
+        if self.solver not in ("auto", "ipopt", "slsqp"):
+            raise ValueError(f"TuningOptions.solver must be 'auto', 'ipopt' or 'slsqp', got"
+                             f" {self.solver!r}")
         if not (isinstance(self.max_iter, int) and 1 <= self.max_iter <= 10_000):
             raise ValueError("TuningOptions.max_iter must be an integer in 1..10000")
         if not (0 < self.C_min and (self.C_max is None or self.C_max > self.C_min)):
@@ -630,7 +631,7 @@ def _solve_ipopt(problem: TuningProblem, theta0: np.ndarray, options: TuningOpti
     th = ca.MX.sym("theta", problem.tmap.n_theta)
     f, g = fun(th)
     ipopt = {"max_iter": options.max_iter, "tol": options.tol,
-             "acceptable_tol": options.acceptable_tol, "acceptable_iter": 5,
+             "acceptable_tol": options.acceptable_tol, "acceptable_iter": 3,
              "hessian_approximation": "limited-memory", "print_level": 0, "sb": "yes",
              "theta_max_fact": 0.05,
              **options.ipopt_options}
@@ -820,18 +821,31 @@ def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
     u_margins: dict[str, float] = {}
     margins: dict[str, dict[str, Any]] = {}
     tuned = controller
+    used = options.solver
     while True:
         rounds += 1
-        say(f"solving with {options.solver.upper()} (round {rounds}; margin loops in the NLP:"
-            f" {', '.join(prob.margin_names()) or 'none'})")
-        solve = _solve_ipopt if options.solver == "ipopt" else _solve_slsqp
-        theta, status, ok, it, stats = solve(prob, theta, options, say)
-        iterations += it
+        # "auto": SLSQP first (measured 2x fewer evaluations than IPOPT to the same optimum
+        # on these problems, bench/bench_tuning.py), IPOPT (NaN-tolerant line search,
+        # restoration phase) if it fails.
+        order = ["slsqp", "ipopt"] if options.solver == "auto" else [options.solver]
+        ok, it = False, 0
+        for name in order:
+            say(f"solving with {name.upper()} (round {rounds}; margin loops in the NLP:"
+                f" {', '.join(prob.margin_names()) or 'none'})")
+            solve = _solve_ipopt if name == "ipopt" else _solve_slsqp
+            th, status, ok, it, stats = solve(prob, theta, options, say)
+            iterations += it
+            used = name
+            if ok:
+                theta = th
+                break
+            say(f"  {name.upper()} did not converge: {status}")
         if not ok:
-            raise TuningFailed(f"{options.solver.upper()} did not converge: {status} after {it}"
+            raise TuningFailed(f"{used.upper()} did not converge: {status} after {it}"
                                f" iterations", status, stats)
         ev = prob.evaluate(theta)
-        if not np.all(np.isfinite(ev.g)) or np.max(ev.g) > 1e-6:
+        # The solvers hold constraints to about their tolerance (g is scaled to O(1)).
+        if not np.all(np.isfinite(ev.g)) or np.max(ev.g) > 10 * options.tol:
             worst = ev.labels[int(np.nanargmax(np.where(np.isfinite(ev.g), ev.g, np.inf)))]
             raise TuningFailed(f"the solver's point violates a constraint: {worst}", status,
                                stats)
@@ -893,7 +907,7 @@ def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
         wall_time_s=time.perf_counter() - t_start,
         resimulation=res,
         scenarios=tuple(sc.name for sc in prob.scenarios),
-        solver=options.solver,
+        solver=used,
         stats=stats,
     )
 

@@ -234,8 +234,9 @@ def register(sub: Any) -> None:
     robust.add_argument("--nominal", action="store_true",
                         help="tune on the nominal design model only (not for a real rig)")
     add_controller_arguments(p, integral_default=False, estimator_default="observer")
-    p.add_argument("--solver", choices=("ipopt", "slsqp"), default="ipopt",
-                   help="NLP solver (exact gradients either way)")
+    p.add_argument("--solver", choices=("auto", "ipopt", "slsqp"), default="auto",
+                   help="NLP solver, exact gradients either way (auto: SLSQP, then IPOPT if it"
+                        " fails)")
     p.add_argument("--margin-gain", type=float, default=1.25,
                    help="stability margin: every gain times this ...")
     p.add_argument("--margin-delay", type=int, choices=(0, 1), default=1,
