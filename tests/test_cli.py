@@ -47,10 +47,15 @@ def test_help_for_every_subcommand():
 
 
 def test_law_prints_the_derived_law(capsys):
-    code, out, _ = run(capsys, "law", "--rig", "paper")
+    code, out, _ = run(capsys, "law", "--rig", "paper", "--design-model", "paper",
+                       "--no-integral", "--estimator", "observer")
     assert code == 0
-    assert "beta1 = 9.00003e+11" in out and "Eq. 29 eigenvalues" in out
+    assert "beta1 = 9.00003e+11" in out and "Eq. 29 eigenvalues (4 x 4)" in out
     assert "operation count of u" in out
+    # The default: the richest model the rig provides, integral action, spool estimate.
+    code, out, _ = run(capsys, "law")
+    assert code == 0 and "orifice+leakage+friction, integral action, estimator spool" in out
+    assert "Eq. 29 eigenvalues (5 x 5)" in out and "keeps its input" in out
 
 
 @pytest.mark.slow
@@ -170,11 +175,11 @@ def _mutate(doc, path, value):  # type: ignore[no-untyped-def]
 DESIGN_ERRORS = [
     (("controller", "gains", "C2"), -3.0, "controller.gains.C2: expected a positive number"),
     (("controller", "gains", "C4"), KeyError, "controller.gains.C4: missing"),
-    (("controller", "gains", "C0"), 300.0, "controller.gains.C0: unknown gain"),
+    (("controller", "gains", "C9"), 300.0, "controller.gains.C9: unknown gain"),
     (("controller", "design_model"), "orifice+turbulence", "controller.design_model"),
     (("controller", "estimator"), "magic", "controller.estimator"),
     (("controller", "schedule"), {"kind": "ramp", "rho0": [0.5, 0.5], "duration_s": 0.01},
-     "controller.schedule.rho0: expected 4 entries"),
+     "controller.schedule.rho0: expected 5 entries"),
     (("rig", "actuator", "mass_kg"), KeyError, "mass_kg"),
     (("rig", "actuator", "total_volume_m3"), 0.0, "total_volume_m3 must be a positive"),
     (("rig", "sensors"), KeyError, "rig.sensors: missing"),

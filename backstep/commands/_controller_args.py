@@ -17,8 +17,11 @@ from backstep.specimen import SpecimenModel
 __all__ = ["add_controller_arguments", "controller_from_args", "design_model_from_arg",
            "DEFAULT_DESIGN_MODEL"]
 
-#: The default of ``--design-model``.
-DEFAULT_DESIGN_MODEL = "paper"
+#: The default of ``--design-model``: the richest model the rig file provides. Measured
+#: (bench/bench_design_models.py): with integral action and the spool estimate it is the
+#: best structure on both validation plants; without integral action it buys nothing on
+#: the two-chamber plant.
+DEFAULT_DESIGN_MODEL = "auto"
 
 
 def add_controller_arguments(p: argparse.ArgumentParser, *, integral_default: bool,

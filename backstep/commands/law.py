@@ -109,5 +109,5 @@ def register(sub: Any) -> None:
     p_law.add_argument("--gains", default=None,
                        help="C1,C2,C3,C4 in 1/s (C0 first with --integral); default the"
                             " paper's 900,1000,1000,1000 (and C0 300)")
-    add_controller_arguments(p_law, integral_default=False, estimator_default="observer")
+    add_controller_arguments(p_law, integral_default=True, estimator_default="spool")
     p_law.set_defaults(func=cmd_law)

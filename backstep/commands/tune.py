@@ -233,7 +233,7 @@ def register(sub: Any) -> None:
                              " the rig's standard errors when it has them), specimen (default)")
     robust.add_argument("--nominal", action="store_true",
                         help="tune on the nominal design model only (not for a real rig)")
-    add_controller_arguments(p, integral_default=False, estimator_default="observer")
+    add_controller_arguments(p, integral_default=True, estimator_default="spool")
     p.add_argument("--solver", choices=("auto", "ipopt", "slsqp"), default="auto",
                    help="NLP solver, exact gradients either way (auto: SLSQP, then IPOPT if it"
                         " fails)")
