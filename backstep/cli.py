@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from typing import Any, NoReturn
 
 from backstep import __version__, commands
-from backstep.errors import CLIError, SolverFailed
+from backstep.errors import CLIError, RunFailed, SolverFailed
 
 __all__ = ["main", "build_parser", "FOLDER_COMMANDS"]
 
@@ -112,7 +112,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"backstep {args.command}: error: {_one_line(exc)}", file=sys.stderr)
             code = 2
         except SolverFailed as exc:
-            print(f"backstep {args.command}: solver failed: {exc}", file=sys.stderr)
+            print(f"backstep {args.command}: solver failed: {_one_line(exc)}", file=sys.stderr)
+            code = 1
+        except RunFailed as exc:  # a run that diverged or an integrator that failed
+            print(f"backstep {args.command}: run failed: {_one_line(exc)}", file=sys.stderr)
             code = 1
         except KeyboardInterrupt:
             print(f"backstep {args.command}: interrupted", file=sys.stderr)

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
-__all__ = ["CLIError", "SolverFailed"]
+__all__ = ["CLIError", "RunFailed", "SolverFailed"]
 
 
 class CLIError(ValueError):
     """A user error: printed as one line, exit status 2."""
 
 
-class SolverFailed(RuntimeError):
-    """A solver or a run did not succeed: printed as one line, exit status 1."""
+class RunFailed(RuntimeError):
+    """A run did not succeed (a loop diverged, an integrator or a solver failed): one line,
+    exit status 1. Never returned as a result."""
+
+
+class SolverFailed(RunFailed):
+    """A solver did not converge, or its result failed a check."""

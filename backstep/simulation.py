@@ -49,6 +49,7 @@ from backstep.controller import (
     schedule_parameters,
     velocity_observer,
 )
+from backstep.errors import RunFailed
 from backstep.models import design_plant
 from backstep.reference import InfeasibleReference, Reference, check_feasibility
 from backstep.rig import Rig
@@ -89,11 +90,11 @@ __all__ = [
 MAX_SIMULATION_BYTES = 2 * 1024**3
 
 
-class SimulationDiverged(RuntimeError):
+class SimulationDiverged(RunFailed):
     """The closed loop left the physical envelope (or produced NaN/Inf)."""
 
 
-class IntegratorFailure(RuntimeError):
+class IntegratorFailure(RunFailed):
     """An integrator reported failure."""
 
 

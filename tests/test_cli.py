@@ -425,3 +425,34 @@ def test_tune_nominal_opt_out_is_labelled(capsys, tmp_path, data):
     assert doc["tuning"]["scenarios"] == ["nominal"]
     assert doc["stability"]["scenarios"]["nominal"]["meets"] is True
     assert doc["validation"]["metrics"]["steady_state_peak_error_V"] > 0
+
+
+def test_a_diverging_design_is_a_run_failure_not_a_traceback(capsys, tmp_path, good_design):
+    # Gains far too low for this sampled loop: on the load-pressure plant it diverges.
+    bad = _mutate(good_design, ("controller", "gains"), {k: 5.0 for k in
+                                                         good_design["controller"]["gains"]})
+    f = tmp_path / "wild.json"
+    f.write_text(json.dumps(bad))
+    code, _, err = run(capsys, "--quiet", "simulate", str(f), "--plant", "load-pressure",
+                       "--metrics-json", str(tmp_path / "m.json"))
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert code == 1 and len(lines) == 1 and "Traceback" not in err, err
+    assert "run failed" in lines[0] and "diverged at t =" in lines[0]
+    assert not (tmp_path / "m.json").exists()
+    # Gains far too high: on its own model the design rides the valve limit: a result,
+    # said plainly.
+    wild = _mutate(good_design, ("controller", "gains"), {k: 1e9 for k in
+                                                          good_design["controller"]["gains"]})
+    f.write_text(json.dumps(wild))
+    code, out, _ = run(capsys, "simulate", str(f))
+    assert code == 0 and "warning: the command sits on the valve limit" in out
+
+
+def test_simulate_says_which_plant_and_units(capsys, tmp_path, good_design):
+    f = tmp_path / "d.json"
+    f.write_text(json.dumps(good_design))
+    code, out, _ = run(capsys, "simulate", str(f), "--units", "mm")
+    assert code == 0 and "on its design model" in out and "prediction" in out
+    assert " mm (final" in out and "static offset" in out
+    code, out, _ = run(capsys, "simulate", str(f), "--plant", "validation", "--seed", "3")
+    assert code == 0 and "two-chamber validation plant" in out and "(seed 3)" in out

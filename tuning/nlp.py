@@ -64,6 +64,7 @@ import scipy.optimize
 
 from backstep.compile import compile_many, is_compiled
 from backstep.controller import BacksteppingController, Schedule
+from backstep.errors import RunFailed
 from backstep.law import reference_state
 from backstep.models import design_plant, second_order_valve_plant
 from backstep.reference import InfeasibleReference, Reference, check_feasibility
@@ -104,7 +105,7 @@ Solver = Literal["auto", "ipopt", "slsqp"]
 DIVERGED_KS = 1e20
 
 
-class TuningFailed(RuntimeError):
+class TuningFailed(RunFailed):
     """The solver did not converge, or the optimum failed one of its checks."""
 
     def __init__(self, message: str, status: str = "", stats: dict[str, Any] | None = None):
@@ -821,7 +822,7 @@ def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
     u_margins: dict[str, float] = {}
     margins: dict[str, dict[str, Any]] = {}
     tuned = controller
-    used = options.solver
+    used: str = options.solver
     while True:
         rounds += 1
         # "auto": SLSQP first (measured 2x fewer evaluations than IPOPT to the same optimum

@@ -27,6 +27,9 @@ def cmd_export_c(args: Any) -> int:
             misra = sa.get("misra", {})
             print(f"cppcheck: {sa['cppcheck']['findings']} finding(s); MISRA add-on:"
                   f" {misra.get('findings', 'n/a')} finding(s) (reported, not claimed compliant)")
+        else:
+            print(f"static analysis skipped: {sa.get('note', 'cppcheck not available')}"
+                  f" (install cppcheck for the cppcheck_*.txt reports)")
         print(f"build and self-check: make -C {out} check")
     return 0
 

@@ -34,7 +34,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise ValueError(f"--duration-s: expected a positive duration, got {duration:g}")
     ctrl = design.controller
     if args.delay:
-        ctrl = dataclasses.replace(ctrl, delay_samples=1)
+        ctrl = dataclasses.replace(ctrl, delay_samples=min(ctrl.delay_samples + 1, 2))
     validation = args.plant != "model"
     # The truth's static backbone is the design's own specimen model (the best estimate of
     # the measured curve); the validation plant adds what no static fit has.
@@ -45,28 +45,43 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     say = say_for(args)
     res = simulate(design.rig, ctrl, design.reference, plant=plant,
                    options=SimulationOptions(duration_s=duration, noise=noisy, quantise=noisy,
-                                             initial_state=design.initial_state),
+                                             seed=args.seed, initial_state=design.initial_state),
                    progress=(lambda f: say(f"  simulated {100 * f:.0f} %")) if say else None)
     m = res.metrics
-    doc = {"design": str(args.design), "plant": args.plant, "duration_s": duration,
-           "delay_samples": ctrl.delay_samples, "noise": noisy, "metrics": m.to_dict()}
+    where = {"model": f"its design model ({ctrl.model.name}: the design's own prediction)",
+             "validation": "the two-chamber validation plant (the default judge)",
+             "load-pressure": "the load-pressure validation plant"}[args.plant]
+    doc = {"design": str(args.design), "plant": args.plant, "plant_description": where,
+           "duration_s": duration, "delay_samples": ctrl.delay_samples, "noise": noisy,
+           "seed": args.seed, "metrics": m.to_dict()}
     if plot is not None:
         plots.save_figure(plots.simulation_figure(res, design.rig.limits.u_max_V,
-                                                  f"{Path(args.design).name} on the {args.plant}"
-                                                  " plant"), plot)
+                                                  f"{Path(args.design).name} on {where}"), plot)
     if metrics_out is not None:
         write_atomic(metrics_out, json.dumps(doc, indent=2) + "\n")
     if not args.quiet:
-        print(f"{args.design} on the {args.plant} plant, {duration:g} s"
-              f"{', one-sample delay' if ctrl.delay_samples else ''}"
-              f"{', noise and quantisation' if noisy else ''}:")
-        print(f"  steady-state peak error +-{m.steady_state_peak_error_V:.4g} V (final"
-              f" {m.window_s:.3g} s), RMS {m.rms_error_V:.4g} V")
+        per_V = 1.0 / design.rig.sensors.displacement_V_per_m
+        unit, k = {"V": ("V", 1.0), "mm": ("mm", 1e3 * per_V), "m": ("m", per_V)}[args.units]
+        print(f"{args.design} on {where}, {duration:g} s"
+              f"{f', {ctrl.delay_samples}-sample delay' if ctrl.delay_samples else ''}"
+              f"{f', noise and quantisation (seed {args.seed})' if noisy else ', no noise'}:")
+        print(f"  steady-state peak error +-{k * m.steady_state_peak_error_V:.4g} {unit} (final"
+              f" {m.window_s:.3g} s), RMS {k * m.rms_error_V:.4g} {unit}, static offset"
+              f" {k * m.static_offset_V:+.3g} {unit}")
+        settling = (f"settling {1e3 * m.settling_time_s:.1f} ms" if m.settling_time_s > 0 else
+                    "no start-up error beyond twice the steady-state peak")
         print(f"  max |u| {m.max_abs_u_V:.4g} V (limit {design.rig.limits.u_max_V:g} V),"
-              f" saturated {100 * m.saturated_fraction:.2g} %, settling {1e3 * m.settling_time_s:.1f} ms")
-        if design.predicted and args.plant == "model" and not args.delay:
+              f" saturated {100 * m.saturated_fraction:.2g} %, {settling}")
+        if m.saturated_fraction > 0.05:
+            print(f"  warning: the command sits on the valve limit in"
+                  f" {100 * m.saturated_fraction:.0f} % of the samples: not a usable design")
+        if args.plant == "model" and not args.delay and design.predicted:
             predicted = design.predicted.get("steady_state_peak_error_V", float("nan"))
-            print(f"  design file predicted +-{predicted:.4g} V")
+            print(f"  design file predicted +-{k * predicted:.4g} {unit}")
+        if args.plant == "model" and design.validation.get("metrics"):
+            v = design.validation["metrics"]["steady_state_peak_error_V"]
+            print(f"  (on the validation plant the design file records +-{k * v:.4g} {unit}:"
+                  f" simulate --plant validation)")
     return 0
 
 
@@ -76,7 +91,11 @@ def register(sub: Any) -> None:
     p.add_argument("--plant", choices=("model", "validation", "load-pressure"), default="model",
                    help="validation: the two-chamber plant (v2); load-pressure: the first one")
     p.add_argument("--duration-s", type=float, default=None)
-    p.add_argument("--delay", action="store_true", help="one-sample computation delay")
+    p.add_argument("--delay", action="store_true",
+                   help="one more sample of computation delay than the design assumes")
+    p.add_argument("--seed", type=int, default=0, help="noise seed")
+    p.add_argument("--units", choices=("V", "mm", "m"), default="V",
+                   help="units of the errors printed (V: displacement-sensor volts)")
     noise = p.add_mutually_exclusive_group()
     noise.add_argument("--noise", dest="noise", action="store_true", default=None,
                        help="sensor noise and quantisation (default: on for validation)")
