@@ -3,12 +3,14 @@
 CasADi's virtual machine runs the closed-loop rollout about 4x slower than compiled
 code (see ``bench/``). The generated C is hashed, so an unchanged graph compiles once
 per machine; the cache lives in ``$XDG_CACHE_HOME/backstep`` (default
-``~/.cache/backstep``) and can be deleted at any time.
+``~/.cache/backstep``) and can be deleted at any time. :func:`compiled_loop` loops a step Function over
+samples in C (the simulator's inner loop), without the copies ``mapaccum`` makes.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import ctypes
 import hashlib
 import os
 import shutil
@@ -23,7 +25,7 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["compiled", "compiled_map", "cache_dir", "shared_library", "BufferedFunction",
-           "map_columns", "compile_many"]
+           "map_columns", "compile_many", "CompiledLoop", "compiled_loop"]
 
 
 def cache_dir() -> Path:
@@ -154,6 +156,8 @@ class BufferedFunction:
         self._buf, self._eval = f.buffer()
         self._shapes_in = [(f.size1_in(i), f.size2_in(i)) for i in range(f.n_in())]
         self._shapes_out = [(f.size1_out(i), f.size2_out(i)) for i in range(f.n_out())]
+        self._labels_in = [f"{f.name()} {f.name_in(i)}" for i in range(f.n_in())]
+        self._labels_out = [f"{f.name()} {f.name_out(i)}" for i in range(f.n_out())]
         for i in range(f.n_in()):
             if not f.sparsity_in(i).is_dense():
                 raise ValueError(f"{f.name()}: input {f.name_in(i)} is sparse")
@@ -175,16 +179,17 @@ class BufferedFunction:
         return memoryview(flat)
 
     def __call__(self, args: list[np.ndarray], outs: list[np.ndarray]) -> None:
-        f = self.function
-        if len(args) != f.n_in() or len(outs) != f.n_out():
+        if len(args) != len(self._shapes_in) or len(outs) != len(self._shapes_out):
+            f = self.function
             raise ValueError(f"{f.name()}: expected {f.n_in()} inputs and {f.n_out()} outputs")
         for i, a in enumerate(args):
-            self._buf.set_arg(i, self._view(a, self._shapes_in[i], f"{f.name()} {f.name_in(i)}"))
+            self._buf.set_arg(i, self._view(a, self._shapes_in[i], self._labels_in[i]))
         for i, r in enumerate(outs):
-            self._buf.set_res(i, self._view(r, self._shapes_out[i], f"{f.name()} {f.name_out(i)}"))
+            self._buf.set_res(i, self._view(r, self._shapes_out[i], self._labels_out[i]))
         self._eval()
         if self._buf.ret() != 0:
-            raise RuntimeError(f"{f.name()}: evaluation failed (return code {self._buf.ret()})")
+            raise RuntimeError(f"{self.function.name()}: evaluation failed (return code"
+                               f" {self._buf.ret()})")
 
 
 _BUFFERED: dict[tuple[int, int, tuple[str, ...]], BufferedFunction] = {}
@@ -211,3 +216,135 @@ def map_columns(f: ca.Function, *args: np.ndarray, flags: tuple[str, ...] = ("-O
             for i in range(mapped.n_out())]
     call(full, outs)
     return outs
+
+
+_LOOP_C = r"""
+/* backstep: the step above iterated over n samples, in place (no copies). */
+static const int bs_loop_in_size[%(n_in)d] = {%(in_sizes)s};
+static const int bs_loop_out_size[%(n_out)d] = {%(out_sizes)s};
+
+CASADI_SYMBOL_EXPORT int bs_loop(int n, const casadi_real** seq, casadi_real** out) {
+  const casadi_real* arg[%(sz_arg)d];
+  casadi_real* res[%(sz_res)d];
+  casadi_int iw[%(sz_iw)d + 1];
+  casadi_real w[%(sz_w)d + 1];
+  int i, k;
+  for (i = 0; i < %(sz_arg)d; ++i) arg[i] = 0;
+  for (i = 0; i < %(sz_res)d; ++i) res[i] = 0;
+  for (k = 0; k < n; ++k) {
+    for (i = 0; i < %(n_carry)d; ++i)
+      arg[i] = k == 0 ? seq[i] : out[i] + (k - 1) * bs_loop_out_size[i];
+    for (i = %(n_carry)d; i < %(seq_end)d; ++i) arg[i] = seq[i] + k * bs_loop_in_size[i];
+    for (i = %(seq_end)d; i < %(n_in)d; ++i) arg[i] = seq[i];
+    for (i = 0; i < %(n_out)d; ++i) res[i] = out[i] + k * bs_loop_out_size[i];
+    if (%(name)s(arg, res, iw, w, 0)) return k + 1;
+  }
+  return 0;
+}
+"""
+
+
+class CompiledLoop:
+    """A step Function iterated over samples in compiled C, writing in place.
+
+    The step's first ``n_carry`` outputs are its next carried inputs (the state); its
+    next ``n_sequences`` inputs take one column per sample; the remaining inputs are
+    constants. Calling it with the initial carried values, the per-sample matrices and
+    the constants fills the output matrices (one column per sample), as
+    ``step.mapaccum`` would, but without the copies its generated code makes at every
+    level (measured: half the cost of a 5 kHz closed loop, ``bench/bench_simulation.py``).
+    Arrays are checked as by :class:`BufferedFunction`; a failed step raises
+    ``RuntimeError`` naming the sample.
+    """
+
+    def __init__(self, step: ca.Function, n_carry: int, n_sequences: int, library: Path):
+        self.step = step
+        self.n_carry, self.n_sequences = n_carry, n_sequences
+        self._lib = ctypes.CDLL(str(library))
+        self._fn = self._lib.bs_loop
+        self._fn.restype = ctypes.c_int
+        self._fn.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]
+        self._size_in = [step.size1_in(i) for i in range(step.n_in())]
+        self._size_out = [step.size1_out(i) for i in range(step.n_out())]
+        self._labels_in = [f"{step.name()} {step.name_in(i)}" for i in range(step.n_in())]
+        self._labels_out = [f"{step.name()} {step.name_out(i)}" for i in range(step.n_out())]
+        self._argv = (ctypes.c_void_p * step.n_in())()
+        self._resv = (ctypes.c_void_p * step.n_out())()
+
+    @staticmethod
+    def _pointer(a: np.ndarray, rows: int, cols: int | None, what: str) -> int:
+        if a.dtype != np.float64:
+            raise TypeError(f"{what}: expected float64, got {a.dtype}")
+        if cols is None:
+            if a.size != rows or not a.flags.c_contiguous:
+                raise ValueError(f"{what}: expected a contiguous vector of {rows}, got"
+                                 f" shape {a.shape}")
+        elif a.shape != (rows, cols) or not a.flags.f_contiguous:
+            raise ValueError(f"{what}: expected a column-major ({rows}, {cols}) array, got"
+                             f" shape {a.shape}")
+        return int(a.ctypes.data)
+
+    def __call__(self, args: Sequence[np.ndarray], outs: Sequence[np.ndarray], n: int) -> None:
+        """Run ``n`` samples: ``args`` as the step's inputs (sequences with n columns),
+        ``outs`` the step's outputs (n columns each)."""
+        if len(args) != len(self._size_in) or len(outs) != len(self._size_out):
+            raise ValueError(f"{self.step.name()}: expected {len(self._size_in)} inputs and"
+                             f" {len(self._size_out)} outputs")
+        if n < 1:
+            raise ValueError(f"{self.step.name()}: expected at least one sample, got {n}")
+        seq = range(self.n_carry, self.n_carry + self.n_sequences)
+        for i, a in enumerate(args):
+            self._argv[i] = self._pointer(a, self._size_in[i], n if i in seq else None,
+                                          self._labels_in[i])
+        for i, r in enumerate(outs):
+            self._resv[i] = self._pointer(r, self._size_out[i], n, self._labels_out[i])
+        failed = self._fn(n, self._argv, self._resv)
+        if failed:
+            raise RuntimeError(f"{self.step.name()}: evaluation failed at sample {failed - 1}")
+
+
+_LOOPS: dict[tuple[int, int, int, tuple[str, ...]], tuple[ca.Function, CompiledLoop | None]] = {}
+
+
+def compiled_loop(step: ca.Function, n_carry: int, n_sequences: int, *,
+                  flags: tuple[str, ...] = ("-O2",)) -> CompiledLoop | None:
+    """:class:`CompiledLoop` of ``step`` (cached), or None without a working gcc.
+
+    ``step`` must have dense column inputs and outputs, its first ``n_carry`` outputs
+    shaped as its first ``n_carry`` inputs.
+    """
+    key = (id(step), n_carry, n_sequences, flags)
+    if key in _LOOPS:
+        return _LOOPS[key][1]
+    for i in range(step.n_in()):
+        if not step.sparsity_in(i).is_dense() or step.size2_in(i) != 1:
+            raise ValueError(f"{step.name()}: input {step.name_in(i)} must be a dense column")
+    for i in range(step.n_out()):
+        if not step.sparsity_out(i).is_dense() or step.size2_out(i) != 1:
+            raise ValueError(f"{step.name()}: output {step.name_out(i)} must be a dense column")
+    if not 0 <= n_carry <= min(step.n_in(), step.n_out()) or not (
+            0 <= n_sequences <= step.n_in() - n_carry):
+        raise ValueError(f"{step.name()}: n_carry = {n_carry}, n_sequences = {n_sequences} do"
+                         f" not fit {step.n_in()} inputs and {step.n_out()} outputs")
+    for i in range(n_carry):
+        if step.size1_in(i) != step.size1_out(i):
+            raise ValueError(f"{step.name()}: carried input {step.name_in(i)} and output"
+                             f" {step.name_out(i)} differ in size")
+    loop = None
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator(f"{step.name()}_loop.c", {"with_header": False})
+        cg.add(step)
+        cg.generate(tmp + "/")
+        source = Path(tmp) / f"{step.name()}_loop.c"
+        with source.open("a") as fh:
+            fh.write(_LOOP_C % {
+                "name": step.name(), "n_in": step.n_in(), "n_out": step.n_out(),
+                "in_sizes": ", ".join(str(step.size1_in(i)) for i in range(step.n_in())),
+                "out_sizes": ", ".join(str(step.size1_out(i)) for i in range(step.n_out())),
+                "sz_arg": step.sz_arg(), "sz_res": step.sz_res(), "sz_iw": step.sz_iw(),
+                "sz_w": step.sz_w(), "n_carry": n_carry, "seq_end": n_carry + n_sequences})
+        so = shared_library(source, f"{step.name()}_loop", flags)
+        if so is not None:
+            loop = CompiledLoop(step, n_carry, n_sequences, so)
+    _LOOPS[key] = (step, loop)
+    return loop

@@ -4,11 +4,12 @@ One control period is one SX ``Function`` (``closed_loop_step``): measure (raw
 transducers with noise, each rounded to its ADC step), run the controller's own step
 (estimator, law with its reduction schedule, saturation, delay: built by the
 controller's :attr:`structure`), hold, and integrate the plant over the period with
-CasADi's fixed-step ``rk`` integrator (RK4, ``substeps`` steps). ``mapaccum`` unrolls it
-over a chunk of samples, compiled once to C (:mod:`backstep.compile`) and called through
-``Function.buffer()`` on preallocated arrays (no DM conversion per call); the same closed
-loop with cvodes per sample interval (:func:`simulate_cvodes`) is the accuracy
-reference the tests hold it against.
+CasADi's fixed-step ``rk`` integrator (RK4, ``substeps`` steps). The step's generated
+C is looped over a chunk of samples in C (:func:`backstep.compile.compiled_loop`,
+compiled once, writing the preallocated result arrays in place: 2.8x a bare C loop over
+the same step, ``bench/bench_simulation.py``); without a compiler, ``mapaccum`` runs it
+in CasADi's virtual machine. The same closed loop with cvodes per sample interval
+(:func:`simulate_cvodes`) is the accuracy reference the tests hold it against.
 
 Examples
 --------
@@ -38,7 +39,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from backstep.compile import BufferedFunction, compiled
+from backstep.compile import BufferedFunction, CompiledLoop, compiled_loop
 from backstep.controller import (
     BacksteppingController,
     Controller,
@@ -358,17 +359,32 @@ def compute_metrics(t: np.ndarray, error_m: np.ndarray, u_cmd: np.ndarray, refer
 
 @functools.lru_cache(maxsize=64)
 def _rollout(plant: PlantModel, structure: Any, rig: Rig, substeps: int, quantise: bool,
-             chunk: int, use_compiled: bool) -> tuple[ca.Function, ca.Function]:
+             chunk: int, use_compiled: bool
+             ) -> tuple[ca.Function, CompiledLoop | None, BufferedFunction | None]:
+    """The closed-loop step and how to run it: the step looped in compiled C, or (no
+    compiler, or ``compiled`` off) its ``mapaccum`` rollout of ``chunk`` samples in
+    CasADi's virtual machine."""
     step = closed_loop_step_function(plant, structure, rig, substeps, quantise)
-    roll = rollout_function(step, chunk)
-    return step, (compiled(roll) if use_compiled else roll)
+    loop = compiled_loop(step, _N_STATE_INPUTS, _N_SEQUENCES) if use_compiled else None
+    if loop is not None:
+        return step, loop, None
+    return step, None, BufferedFunction(rollout_function(step, chunk))
 
 
 def _check_envelope(plant: PlantModel, xp: np.ndarray, t: np.ndarray) -> None:
+    """Raise SimulationDiverged at the first column of ``xp`` (time ``t``) that is
+    non-finite or outside the plant's divergence bounds."""
+    bounds = plant.divergence_bounds
+    if bounds.size:
+        ok = bool((np.abs(xp) <= bounds[:, None]).all())  # NaN compares False: caught
+    else:
+        ok = bool(np.isfinite(xp).all())
+    if ok:
+        return
     bad = ~np.isfinite(xp).all(axis=0)
-    if plant.divergence_bounds.size:
+    if bounds.size:
         with np.errstate(invalid="ignore"):
-            bad |= (np.abs(xp) > plant.divergence_bounds[:, None]).any(axis=0)
+            bad |= (np.abs(xp) > bounds[:, None]).any(axis=0)
     if bad.any():
         k = int(np.argmax(bad))
         col = xp[:, k]
@@ -473,21 +489,21 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     n = t.size
     chunk = min(options.chunk, n)
     structure: Any = controller.structure
-    step, roll = _rollout(plant, structure, rig, options.substeps, options.quantise, chunk,
-                          options.compiled)
+    step, loop, call = _rollout(plant, structure, rig, options.substeps, options.quantise, chunk,
+                                options.compiled)
     du = np.zeros(n)
     if input_offset is not None:
         du = np.asarray(input_offset, dtype=float).ravel()
         if du.shape != (n,) or not np.isfinite(du).all():
             raise ValueError(f"input_offset: expected {n} finite values (one per sample), got"
                              f" shape {du.shape}")
-    pad = (-n) % chunk
+    pad = 0 if loop is not None else (-n) % chunk  # the VM rollout runs whole chunks
     total = n + pad
     # Inputs and outputs as Fortran-ordered arrays: a chunk's columns are contiguous, so
-    # the compiled rollout reads and writes them in place.
-    yr_p = np.asfortranarray(np.pad(yr, ((0, 0), (0, pad)), mode="edge"))
-    noise_p = np.asfortranarray(np.pad(prep.noise, ((0, 0), (0, pad))))
-    du_p = np.asfortranarray(np.pad(du, (0, pad)).reshape(1, -1))
+    # the compiled loop reads and writes them in place.
+    yr_p = np.asfortranarray(np.pad(yr, ((0, 0), (0, pad)), mode="edge") if pad else yr)
+    noise_p = np.asfortranarray(np.pad(prep.noise, ((0, 0), (0, pad))) if pad else prep.noise)
+    du_p = np.asfortranarray(np.pad(du, (0, pad)).reshape(1, -1) if pad else du.reshape(1, -1))
     consts = [np.asarray(controller.gain_vector(), float), np.asarray(controller.schedule_vector(),
                                                                      float),
               np.asarray(prep.pc, float), pp]
@@ -506,20 +522,25 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     if xc.size != nxc:
         raise ValueError(f"controller state: expected {nxc} entries, got {xc.size}")
     k = np.zeros(1)
-    call = BufferedFunction(roll)
-    for k0 in range(0, total, chunk):
-        sl = slice(k0, k0 + chunk)
+    _check_envelope(plant, xp.reshape(-1, 1), t)
+    for k0 in range(0, n if loop is not None else total, chunk):
+        # The compiled loop runs exactly the samples left; the VM rollout a whole chunk.
+        m = min(chunk, n - k0) if loop is not None else chunk
+        sl = slice(k0, k0 + m)
         k[0] = float(k0)
-        call([xp, xc, k, yr_p[:, sl], noise_p[:, sl], du_p[:, sl], *consts],
-             [X_next[:, sl], XC[:, sl], K[:, sl], U_cmd[:, sl], U[:, sl], V[:, sl], Y[:, sl]])
-        start = np.asarray(xp).reshape(-1, 1)
-        traj = np.hstack([start, X_next[:, k0:k0 + chunk - 1]])
-        _check_envelope(plant, traj[:, : max(0, min(chunk, n - k0))],
-                        (k0 + np.arange(chunk)) / rig.limits.sample_rate_Hz)
-        xp = X_next[:, k0 + chunk - 1].copy()
-        xc = XC[:, k0 + chunk - 1].copy()
+        args = [xp, xc, k, yr_p[:, sl], noise_p[:, sl], du_p[:, sl], *consts]
+        outs = [X_next[:, sl], XC[:, sl], K[:, sl], U_cmd[:, sl], U[:, sl], V[:, sl], Y[:, sl]]
+        if loop is not None:
+            loop(args, outs, m)
+        else:
+            assert call is not None
+            call(args, outs)
+        # X_next[:, j] is the state at sample j + 1; only the states inside the run count.
+        _check_envelope(plant, X_next[:, k0:min(k0 + m, n - 1)], t[k0 + 1:])
+        xp = X_next[:, k0 + m - 1].copy()
+        xc = XC[:, k0 + m - 1].copy()
         if progress is not None:
-            progress(min(1.0, (k0 + chunk) / n))
+            progress(min(1.0, (k0 + m) / n))
     x = np.hstack([prep.xp0.reshape(-1, 1), X_next[:, : n - 1]])
     u_cmd, u, v_hat = U_cmd[0, :n].copy(), U[0, :n].copy(), V[0, :n].copy()
     for arr, name in ((u_cmd, "commanded input"), (v_hat, "velocity estimate")):

@@ -146,6 +146,10 @@ class PlantModel:
         """(x, p) -> raw transducer readings (``y`` itself when the plant gives none)."""
         if self.sensors is not None:
             return self.sensors
+        return self._y_as_sensors
+
+    @functools.cached_property
+    def _y_as_sensors(self) -> ca.Function:
         x = ca.SX.sym("x", self.n_states)
         p = ca.SX.sym("p", self.rhs.size1_in(2))
         return ca.Function(f"{self.identifier}_sensors", [x, p], [self.rhs(x, 0, p)[1]], ["x", "p"],

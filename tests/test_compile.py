@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
+import pytest
 
-from backstep.compile import cache_dir, compiled, compiled_map
+from backstep.compile import cache_dir, compiled, compiled_loop, compiled_map
 
 
 def test_compiled_function_matches_vm_and_is_cached(tmp_path, monkeypatch):
@@ -24,3 +25,53 @@ def test_compiled_function_matches_vm_and_is_cached(tmp_path, monkeypatch):
     m = compiled_map(f, 5)
     V = np.random.default_rng(0).standard_normal((2, 5))
     np.testing.assert_allclose(np.asarray(m(V)), np.asarray(f(V)), rtol=1e-15)
+
+
+def _probe_step() -> ca.Function:
+    """x+ = A x + b u + c (carried x, per-sample u, constant c); also y = x0 * u."""
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u")
+    c = ca.SX.sym("c", 2)
+    A = ca.DM([[0.9, 0.1], [-0.2, 0.95]])
+    xn = ca.mtimes(A, x) + ca.vertcat(0.0, 1.0) * u + c
+    return ca.Function("loop_probe", [x, u, c], [xn, x[0] * u], ["x", "u", "c"], ["xn", "y"])
+
+
+def test_compiled_loop_matches_mapaccum_and_checks_its_arrays(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    step = _probe_step()
+    loop = compiled_loop(step, 1, 1)
+    assert loop is not None and compiled_loop(step, 1, 1) is loop  # cached
+    n = 7
+    x0 = np.array([0.5, -0.25])
+    U = np.asfortranarray(np.random.default_rng(1).standard_normal((1, n)))
+    c = np.array([0.01, -0.02])
+    X = np.zeros((2, n), order="F")
+    Y = np.zeros((1, n), order="F")
+    loop([x0, U, c], [X, Y], n)
+    acc = step.mapaccum("acc", n, 1)
+    Xr, Yr = acc(x0, U, ca.repmat(c, 1, n))
+    np.testing.assert_allclose(X, np.asarray(Xr), rtol=1e-15, atol=1e-15)
+    np.testing.assert_allclose(Y, np.asarray(Yr), rtol=1e-15, atol=1e-15)
+    # A run over the first columns of Fortran arrays (as simulate's chunks) is in place.
+    X2 = np.zeros((2, n), order="F")
+    loop([x0, U[:, :3], c], [X2[:, :3], np.zeros((1, 3), order="F")], 3)
+    np.testing.assert_allclose(X2[:, :3], X[:, :3], rtol=1e-15)
+    assert not X2[:, 3:].any()
+    with pytest.raises(ValueError, match="column-major"):
+        loop([x0, U, c], [np.zeros((2, n)), Y], n)  # C-ordered output
+    with pytest.raises(TypeError, match="float64"):
+        loop([x0.astype(np.float32), U, c], [X, Y], n)
+    with pytest.raises(ValueError, match="loop_probe x"):
+        loop([np.zeros(3), U, c], [X, Y], n)
+    with pytest.raises(ValueError, match="at least one sample"):
+        loop([x0, U, c], [X, Y], 0)
+
+
+def test_compiled_loop_rejects_a_step_it_cannot_carry():
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("bad_carry", [x], [x[0]])
+    with pytest.raises(ValueError, match="differ in size"):
+        compiled_loop(f, 1, 0)
+    with pytest.raises(ValueError, match="do not fit"):
+        compiled_loop(f, 2, 0)
