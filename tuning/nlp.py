@@ -640,8 +640,7 @@ def _solve_ipopt(problem: TuningProblem, theta0: np.ndarray, options: TuningOpti
 
     def report(k: int, fk: float, gk: np.ndarray) -> None:
         iters.append(k)
-        say(f"  iteration {k:3d}: objective {fk:.4g} (relative to the start), "
-            + _worst(problem, gk))
+        say(f"  iteration {k:3d}: {_objective_text(fk)}, " + _worst(problem, gk))
 
     printer = _IterationPrinter(problem.tmap.n_theta, ng, report)
     solver = ca.nlpsol("tuning", "ipopt", {"x": th, "f": f, "g": g},
@@ -678,15 +677,14 @@ def _solve_slsqp(problem: TuningProblem, theta0: np.ndarray, options: TuningOpti
     def callback(th: np.ndarray) -> None:
         k[0] += 1
         ev = problem.evaluate(th)
-        say(f"  iteration {k[0]:3d}: objective {ev.f:.4g} (relative to the start), "
-            + _worst(problem, ev.g))
+        say(f"  iteration {k[0]:3d}: {_objective_text(ev.f)}, " + _worst(problem, ev.g))
 
     res = scipy.optimize.minimize(fun, theta0, jac=True, method="SLSQP",
                                   bounds=list(zip(problem.lbx, problem.ubx, strict=True)),
                                   constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
                                   callback=callback,
                                   options={"maxiter": options.max_iter, "ftol": options.tol})
-    status = f"SLSQP: {res.message}"
+    status = str(res.message)
     return np.asarray(res.x), status, bool(res.success), int(res.nit), {"message": res.message}
 
 
@@ -731,6 +729,12 @@ class _IterationPrinter(ca.Callback):
             return [1]  # non-zero: IPOPT stops with User_Requested_Stop
         self.k += 1
         return [0]
+
+
+def _objective_text(f: float) -> str:
+    if not np.isfinite(f):
+        return "objective not finite (a scenario diverged at this point; the solver backs off)"
+    return f"objective {f:.4g} (relative to the start)"
 
 
 def _worst(problem: TuningProblem, g: np.ndarray) -> str:

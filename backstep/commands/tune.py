@@ -190,9 +190,20 @@ def cmd_tune(args: argparse.Namespace) -> int:
                   f" saturated {100 * v.saturated_fraction:.2g} %")
             ratio = v.steady_state_peak_error_V / max(m.steady_state_peak_error_V, 1e-12)
             if ratio > 2:
+                from backstep.models import DesignModel
+
+                hints = []
+                if controller.model != DesignModel.richest(rig):
+                    hints.append(f"--design-model {DesignModel.richest(rig).name}")
+                if not controller.integral:
+                    hints.append("--integral")
+                if not rig.standard_errors:
+                    hints.append("identify the rig (backstep excite / identify)")
+                what = (f"try {', '.join(hints)}" if hints else
+                        "the richest design model with integral action on an identified rig"
+                        " still misses what the validation plant has: see docs/validation.md")
                 print(f"  warning: the validation plant's error is {ratio:.1f}x the design"
-                      f" model's: trust the validation figure, not the model's (try a richer"
-                      f" --design-model, --integral, or identify the rig)")
+                      f" model's: trust the validation figure, not the model's ({what})")
         print(f"wrote {out}" + (f" and {plot}" if plot else ""))
     return 0
 
