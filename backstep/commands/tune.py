@@ -222,7 +222,8 @@ def register(sub: Any) -> None:
     from backstep.commands._controller_args import add_controller_arguments
     from backstep.fitting import MODEL_KINDS
 
-    p = sub.add_parser("tune", help="tune gains and schedule by NLP (IPOPT) and write a design")
+    p = sub.add_parser("tune", help="tune gains and schedule by NLP (exact gradients, robust,"
+                       " with a stability margin) and write a design")
     p.add_argument("--specimen", required=True, metavar="SPECIMEN.json|DATA.csv")
     p.add_argument("--model", choices=MODEL_KINDS, default="spline",
                    help="model fitted when --specimen is a CSV (default spline)")
