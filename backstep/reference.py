@@ -203,11 +203,13 @@ class SweptSineReference(_AnalyticReference):
         mid = 0.5 * (self.low_m + self.high_m)
         amp = 0.5 * (self.high_m - self.low_m)
         k = (self.f1_Hz - self.f0_Hz) / self.sweep_s
-        # Beyond the sweep the phase continues at f1 (C-infinity only inside; the
-        # held part is analytic too, and the junction is C1 - smoothed by the
-        # loop's own bandwidth; keep sweeps longer than the test to avoid it).
-        theta = 2 * math.pi * (self.f0_Hz * t + 0.5 * k * t**2)
-        return mid + amp * ca.sin(theta)
+        # Beyond the sweep the phase continues at f1. Both parts are analytic; at the
+        # junction the phase is C1 (its second derivative jumps from 2 pi k to 0), so
+        # y_r'' and the feedforward jump there: keep sweeps longer than the test.
+        T = self.sweep_s
+        sweep = 2 * math.pi * (self.f0_Hz * t + 0.5 * k * t**2)
+        held = 2 * math.pi * (self.f0_Hz * T + 0.5 * k * T**2 + self.f1_Hz * (t - T))
+        return mid + amp * ca.sin(ca.if_else(t <= T, sweep, held))
 
     @property
     def span_m(self) -> float:
@@ -472,8 +474,9 @@ def check_feasibility(law: Any, reference: Reference, p: np.ndarray, t: np.ndarr
                       yr: np.ndarray | None = None) -> FeasibilityReport:
     """Feedforward along the reference against the limits.
 
-    The reference state is where every error coordinate vanishes; since z_i is affine
-    in x_i, it is found exactly by one Newton step per state on the law's own ``z``.
+    The reference state is where every error coordinate vanishes; where z_i is affine
+    in x_i (Eq. 5) it is found exactly by one Newton step per state on the law's own
+    ``z``, elsewhere (the orifice models) by Newton steps to convergence.
     The feedforward input is the law at that state (independent of the gains).
     ``yr`` may pass ``reference.evaluate(t)`` when the caller has it already.
     """

@@ -75,6 +75,7 @@ __all__ = [
     "controller_step_function",
     "closed_loop_step_function",
     "rollout_function",
+    "steady_state_window_s",
     "schedule_expression",
     "schedule_parameters",
     "velocity_observer",
@@ -330,13 +331,20 @@ class SimulationResult:
         np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
 
 
+def steady_state_window_s(reference: Reference, duration_s: float) -> float:
+    """The steady-state window the metrics, the margin and the tuning use: the final 5
+    reference periods, or the final 20 % of the run if they do not fit in 80 % of it
+    (or the reference is aperiodic)."""
+    period = reference.period_s
+    return 5 * period if period and 5 * period <= 0.8 * duration_s else 0.2 * duration_s
+
+
 def compute_metrics(t: np.ndarray, error_m: np.ndarray, u_cmd: np.ndarray, reference: Reference,
                     rig: Rig) -> Metrics:
-    """Metrics over the final 5 reference periods (or the final 20 % if aperiodic)."""
+    """Metrics over :func:`steady_state_window_s` (final 5 periods, or final 20 %)."""
     T = t[1] - t[0]
     duration = t[-1] + T
-    period = reference.period_s
-    window = 5 * period if period and 5 * period <= 0.8 * duration else 0.2 * duration
+    window = steady_state_window_s(reference, duration)
     sel = t >= duration - window - 1e-12
     e_V = error_m * rig.sensors.displacement_V_per_m
     peak = float(np.max(np.abs(e_V[sel])))

@@ -41,6 +41,19 @@ def test_swept_sine_derivatives_against_differences():
                                    atol=1e-6 * np.abs(y[k + 1]).max())
 
 
+def test_swept_sine_holds_f1_after_the_sweep():
+    ref = SweptSineReference(5.0, 50.0, 1.0, 0.8e-3, 1.8e-3)
+    t = np.linspace(1.0, 1.2, 2001)
+    y = ref.evaluate(t)
+    amp, mid = 0.5e-3, 1.3e-3
+    # y = mid + amp sin(theta): the phase rate is 2 pi f1 everywhere after the sweep.
+    rate = np.hypot(y[1], 2 * np.pi * 50.0 * (y[0] - mid))
+    np.testing.assert_allclose(rate, 2 * np.pi * 50.0 * amp, rtol=1e-9)
+    # Continuous across the junction (value and first derivative).
+    a, b = ref.evaluate(np.array([1.0 - 1e-9])), ref.evaluate(np.array([1.0 + 1e-9]))
+    np.testing.assert_allclose(a[:2], b[:2], rtol=1e-6, atol=1e-9)
+
+
 @pytest.mark.parametrize("profile", [
     ramp_hold(0.8e-3, 1.8e-3, 0.05, 0.1),
     triangle(0.8e-3, 1.8e-3, 10.0, 2),

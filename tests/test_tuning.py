@@ -44,7 +44,7 @@ def x0(rig):  # type: ignore[no-untyped-def]
 
 @pytest.fixture(scope="module")
 def robust(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
-    """The default: robust scenarios, the margin constraint, IPOPT."""
+    """The default: robust scenarios, the margin constraint, solver "auto" (SLSQP first)."""
     return tune(rig, BacksteppingController(case1), ref, TuningOptions(), initial_state=x0)
 
 
@@ -98,6 +98,21 @@ def test_the_margin_constraint_binds_where_it_should(rig, case1, ref, x0, robust
     free = tune(rig, BacksteppingController(case1), ref,
                 TuningOptions(margin=MarginOptions(enabled=False)), initial_state=x0)
     assert min(free.gains) > 1.05 * max(robust.gains)
+
+
+def test_a_delay_the_margin_loop_cannot_model_is_refused(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    ctrl = BacksteppingController(case1, delay_samples=2)
+    with pytest.raises(ValueError, match="delay_samples = 2"):
+        tune(rig, ctrl, ref, TuningOptions(duration_s=0.1, scenarios=NOMINAL), initial_state=x0)
+
+
+def test_a_fixed_schedule_is_the_controller_s_own(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    sched = dataclasses.replace(PAPER_SCHEDULE, applies_to="all", duration_s=0.025)
+    ctrl = BacksteppingController(case1, schedule=sched)
+    prob = build_problem(rig, ctrl, ref, TuningOptions(duration_s=0.1, scenarios=NOMINAL,
+                                                       tune_schedule=False), initial_state=x0)
+    _, decoded = prob.decode(prob.theta0)
+    assert decoded == sched.resized(4)
 
 
 def test_the_aggregated_limit_never_hides_a_violation(rig, case1, ref, x0):  # type: ignore[no-untyped-def]

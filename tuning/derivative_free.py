@@ -3,9 +3,9 @@
 Same scenarios, same objective and constraints as the NLP, evaluated by the same
 compiled rollouts without their sensitivities (:meth:`TuningProblem.value`, called
 through ``Function.buffer``: as fast as this problem can be evaluated). The constraints
-enter as an exact penalty (squared excess, weighted so that a violation always costs
-more than any objective gain); a point that diverges costs more than any other; the
-bounds are enforced by clipping.
+enter as a quadratic penalty on their excess (weight 1e3 on the O(1)-scaled
+constraints: not exact, so the result's worst constraint is reported with it); a point
+that diverges costs more than any other; the bounds are enforced by clipping.
 """
 
 from __future__ import annotations

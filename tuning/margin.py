@@ -18,7 +18,7 @@ with ``B_k = J_(k-1) ... J_0`` and ``A_k = (J_(N-1) ... J_(k+1))^T Phi`` (every 
 denominator equals ``||Phi||_F^2``, so the matrices may be rescaled freely as they are
 propagated). ``dJ_k`` is the total derivative of the step's Jacobian along the
 trajectory, ``d/dtheta + (d/dz) S_k`` with S_k the rollout's forward sensitivities: the
-form ``tr(A^T J B)`` is differentiated by AD (``jtimes`` inside ``jacobian``), mapped
+form ``tr(A^T J B)`` is differentiated by AD (``jtimes`` inside ``ca.gradient``), mapped
 over the window, compiled.
 """
 

@@ -22,12 +22,13 @@ that the rollout is smooth), for any controller structure (:mod:`backstep.contro
     decay rate is exact (:mod:`tuning.margin`);
 * scenarios (robust by default, :func:`tuning.scenarios.robust_scenarios`): plant
   parameters, a specimen-model mismatch, a second-order valve, a computation delay, a
-  sensor-noise realisation: each a rollout of the same compiled code with other
-  numbers, or of a sibling structure.
+  sensor-noise realisation, a valve null bias, the orifice flow path: each a rollout of
+  the same compiled code with other numbers, or of a sibling structure.
 
 Gradients are exact (forward sensitivities carried through the compiled step, one pass
-per scenario). Solvers: IPOPT (default, limited-memory Hessian; NaN from a trial point
-that diverges makes it shorten the step) or SciPy's SLSQP. After the solve the optimum
+per scenario). Solvers: ``"auto"`` (default) runs SciPy's SLSQP and, if it fails, IPOPT
+(limited-memory Hessian; NaN from a trial point that diverges makes it shorten the
+step); either can be chosen alone. After the solve the optimum
 is re-checked: the exact per-sample limit in every scenario, the margin of *every*
 scenario (a scenario whose margin fails is added to the NLP and the problem solved
 again, at most ``max_rounds`` times), the re-simulation with the simulator, and four
@@ -63,7 +64,7 @@ import numpy as np
 import scipy.optimize
 
 from backstep.compile import compile_many, is_compiled
-from backstep.controller import BacksteppingController, Schedule
+from backstep.controller import MAX_DELAY_SAMPLES, BacksteppingController, Schedule
 from backstep.errors import RunFailed
 from backstep.law import reference_state
 from backstep.models import design_plant, second_order_valve_plant
@@ -74,6 +75,7 @@ from backstep.simulation import (
     SimulationOptions,
     SimulationResult,
     simulate,
+    steady_state_window_s,
 )
 from backstep.specimen import ScaledSpecimen, SpecimenModel
 from backstep.stability import (
@@ -249,9 +251,12 @@ class TuningProblem:
         self.n_samples = n
         t = np.arange(n) / fs
         self.yr = reference.evaluate(t)
+        # The metrics' window (final 5 periods) when it fits; for short horizons the final
+        # 30 %, not the metrics' 20 %: at least a period of the paper's test at 0.15 s,
+        # which the margin's decay estimate needs (20 % measured to stall the solvers).
         period = reference.period_s
-        span = 5 * period if period and 5 * period < 0.8 * options.duration_s \
-            else 0.3 * options.duration_s
+        span = steady_state_window_s(reference, n / fs) if period and 5 * period <= 0.8 * n / fs \
+            else 0.3 * n / fs
         self.window = t >= t[-1] + 1 / fs - span - 1e-12
         self.weights = np.where(self.window, 1.0, 0.1) / max(int(self.window.sum()), 1)
         self.window_samples = np.nonzero(self.window)[0]
@@ -499,12 +504,14 @@ class TuningProblem:
     def decode(self, theta: np.ndarray) -> tuple[np.ndarray, Schedule]:
         C, sched = self.tmap.numeric(theta)
         ng = self.tmap.n_gains
-        if not self.options.tune_schedule:
-            return C, self.options.schedule_start.resized(ng)
+        if not self.options.tune_schedule:  # the rollouts ran the controller's own schedule
+            return C, self.controller.schedule.resized(ng)
         rho0 = tuple(float(min(1.0, max(r, 0.05))) for r in sched[:ng])
         if min(rho0) > 0.995:  # the solver left the gains unreduced: no schedule
             return C, Schedule((1.0,) * ng)
-        return C, Schedule(rho0, float(sched[ng]), "smoothstep", "all")
+        # The tuned schedule is smoothstep (ThetaMap); how it applies is the structure's.
+        return C, Schedule(rho0, float(sched[ng]), "smoothstep",
+                           self.controller.schedule.applies_to)
 
 
 def build_problem(rig: Rig, controller: BacksteppingController, reference: Reference,
@@ -810,6 +817,13 @@ def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
     """
     options = options or TuningOptions()
     say = progress or (lambda _m: None)
+    if options.margin.enabled and (controller.delay_samples + options.margin.extra_delay
+                                   > MAX_DELAY_SAMPLES):
+        raise ValueError(
+            f"controller.delay_samples = {controller.delay_samples}: the stability margin's loop"
+            f" needs {controller.delay_samples + options.margin.extra_delay} samples of delay,"
+            f" at most {MAX_DELAY_SAMPLES} are modelled; expected delay_samples <="
+            f" {MAX_DELAY_SAMPLES - options.margin.extra_delay} (or MarginOptions(extra_delay=0))")
     t_start = time.perf_counter()
     fs = rig.limits.sample_rate_Hz
     t_chk = np.arange(int(round(options.duration_s * fs))) / fs
@@ -876,7 +890,11 @@ def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
         raise TuningFailed(f"the optimum exceeds the input limit in: {', '.join(bad)}", status, stats)
     say("re-simulating the optimum with the simulator")
     sim = SimulationOptions(duration_s=options.duration_s, initial_state=initial_state)
-    res = simulate(rig, tuned, reference, options=sim)
+    try:
+        res = simulate(rig, tuned, reference, options=sim)
+    except SimulationDiverged as exc:
+        raise TuningFailed(f"the optimum diverges in the simulator: {exc}", status,
+                           stats) from None
     if np.max(np.abs(res.u_cmd)) > rig.limits.u_max_V:
         raise TuningFailed(f"re-simulation violates the limit: max |u| = "
                            f"{np.max(np.abs(res.u_cmd)):.4g} V > {rig.limits.u_max_V:g} V",
