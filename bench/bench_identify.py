@@ -24,6 +24,7 @@ from backstep.excitation import ExcitationOptions, design_experiment, run_experi
 from backstep.identification import identify
 from backstep.identification.model import IDENTIFIED_NAMES
 from backstep.identification.truths import off_preset_rig, truth_values
+from backstep.models import DesignModel
 from backstep.paper import paper_initial_state, paper_reference
 from backstep.rig import Rig, paper_rig
 from backstep.simulation import BacksteppingController, SimulationOptions, simulate
@@ -101,9 +102,18 @@ def accuracy(duration: float, seeds: int, slope: float) -> Rig:
     return first_rig
 
 
+def default_structure(rig: Rig, gains=None, schedule=None) -> BacksteppingController:  # type: ignore[no-untyped-def]
+    """The CLI's default controller on this rig: the richest design model the rig file
+    provides, integral action, the spool estimate."""
+    kw: dict = {} if schedule is None else {"schedule": schedule}
+    if gains is not None:
+        kw["gains"] = gains
+    return BacksteppingController(paper_case(1, rig), model=DesignModel.richest(rig),
+                                  integral=True, estimator="spool", **kw)
+
+
 def validation_peak(rig: Rig, gains: tuple[float, ...], schedule, plant) -> float:  # type: ignore[no-untyped-def]
-    spec = paper_case(1, rig)
-    res = simulate(rig, BacksteppingController(spec, gains, schedule), paper_reference(rig),
+    res = simulate(rig, default_structure(rig, gains, schedule), paper_reference(rig),
                    plant=plant,
                    options=SimulationOptions(duration_s=0.5, noise=True, quantise=True,
                                              initial_state=paper_initial_state(rig)))
@@ -149,18 +159,19 @@ def two_chamber(seeds: int, slope: float) -> Rig:
 
 
 def design(identified: dict[str, Rig]) -> None:
-    from tuning import TuningOptions, robust_scenarios, tune
+    from tuning import TuningOptions, tune
 
     truth = off_preset_rig("A")
-    print("\n### robust designs judged on the true rig's validation plants (rig A; 30 Hz"
-          " 0.8-1.8 V, Case 1, noise and quantisation, 0.5 s)")
+    print("\n### robust designs (the default: richest design model, integral action, spool"
+          " estimate; scenarios from the rig's standard errors where it has them) judged on"
+          " the true rig's validation plants (rig A; 30 Hz 0.8-1.8 V, Case 1, noise and"
+          " quantisation, 0.5 s)")
     designs = {}
     for label, rig in (("true values", truth), ("identified, load-pressure log", identified["lp"]),
                        ("identified, two-chamber log", identified["2c"]),
                        ("paper preset (no identification)", paper_rig())):
         t0 = time.perf_counter()
-        res = tune(rig, BacksteppingController(paper_case(1, rig)), paper_reference(rig),
-                   TuningOptions(scenarios=robust_scenarios()),
+        res = tune(rig, default_structure(rig), paper_reference(rig), TuningOptions(),
                    initial_state=paper_initial_state(rig))
         designs[label] = (rig, res)
         print(f"  tuned on {label:33s}: C = {', '.join(f'{c:.0f}' for c in res.gains)};"
