@@ -160,7 +160,7 @@ def controller_functions(design: Design, prefix: str = "bs") -> dict[str, ca.Fun
     if ca.depends_on(ca.vertcat(xc_next, u_cmd, u), v_true):
         raise ValueError(f"controller.estimator: {ctrl.estimator!r} reads the plant's true"
                          f" velocity, which the rig does not measure; export a design with"
-                         f" estimator 'observer' or 'spool'")
+                         f" estimator 'observer', 'spool' or 'kalman'")
     opts = {"cse": True}
     out = {"measured": ca.Function(
         f"{prefix}_measured", [xc, y, yr, ts, C, sched], [xc_next, u_cmd, u],
@@ -469,7 +469,7 @@ def export_c(design: Design, folder: str | Path, *, precision: Precision = "floa
     """Write the C99 package for ``design`` into ``folder`` (atomically: all or nothing).
 
     Any controller structure exports: every design model, integral action on or off,
-    the ``observer`` and ``spool`` estimators, force feedback, 0 or 1 sample of delay,
+    the ``observer``, ``spool`` and ``kalman`` estimators, force feedback, 0 or 1 sample of delay,
     every specimen kind. Files: ``<prefix>_controller.[ch]`` (the API), ``<prefix>_casadi.[ch]``
     (generated), ``golden_<prefix>.h`` and ``test_<prefix>_controller.c`` (``make check``,
     ``make sanitize``), ``Makefile``, ``manifest.json`` and, with ``analyse``, the

@@ -32,7 +32,7 @@ def test_round_trip_through_a_file(design, tmp_path):
 def test_every_structure_round_trips(rig, case1):
     for model in ("paper", "orifice", "orifice+leakage+friction"):
         for integral in (False, True):
-            for estimator in ("observer", "spool"):
+            for estimator in ("observer", "spool", "kalman"):
                 ctrl = BacksteppingController(case1, model=DesignModel.parse(model),
                                               integral=integral, estimator=estimator,
                                               schedule=Schedule((0.4,) * (4 + integral), 0.01))

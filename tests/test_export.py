@@ -57,8 +57,9 @@ class Case:
     schedule: Schedule = field(default=PAPER_SCHEDULE)
 
 
-#: Every design model, integral on/off, both estimators, force feedback, delay, both
-#: schedule variants (and none), every specimen kind.
+#: Every design model, integral on/off, every estimator (the Kalman filter with either
+#: force model: the specimen's, or the load cell's with force feedback), force feedback,
+#: delay, both schedule variants (and none), every specimen kind.
 CASES = {
     "paper": Case("paper", False, "observer", 1),
     "paper_integral_spool_bspline": Case("paper", True, "spool", "bspline"),
@@ -71,6 +72,8 @@ CASES = {
     "richest": Case("orifice+leakage+friction", True, "spool", 1),
     "richest_observer_no_schedule": Case("orifice+leakage+friction", False, "observer", 1,
                                          schedule=Schedule()),
+    "richest_kalman": Case("orifice+leakage+friction", True, "kalman", 1),
+    "richest_kalman_ff": Case("orifice+leakage+friction", True, "kalman", 1, force_feedback=True),
 }
 RICHEST = "richest"
 
@@ -273,7 +276,7 @@ def _random_points(design: Design, f: ca.Function, path: str, n: int, rng: np.ra
 
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
-@pytest.mark.parametrize("name", [RICHEST, "orifice_friction_delay_feedback"])
+@pytest.mark.parametrize("name", [RICHEST, "orifice_friction_delay_feedback", "richest_kalman"])
 def test_c_matches_python_at_10000_random_points(designs, libs, name, precision):
     design = designs[name]
     ctrl = design.controller

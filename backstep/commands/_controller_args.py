@@ -35,7 +35,8 @@ def add_controller_arguments(p: argparse.ArgumentParser, *, integral_default: bo
                    help="integral action (a fifth gain C0, anti-windup)")
     p.add_argument("--estimator", choices=ESTIMATORS, default=estimator_default,
                    help="state estimator: observer (velocity), spool (velocity and spool),"
-                        " true (ideal velocity; studies only)")
+                        " kalman (steady-state Kalman filter on the design model: velocity,"
+                        " pressure, spool), true (ideal velocity; studies only)")
     p.add_argument("--force-feedback", action="store_true",
                    help="replace phi(x1) in the law by the measured load-cell force")
 
