@@ -1,4 +1,5 @@
-"""The exported controller for every structure (design model x integral x estimator):
+"""The exported controller for every structure (design model x integral x estimator
+{observer, spool, kalman}):
 ns per ``bs_step_measured`` in C (float and double, gcc -O2) against the same step as a
 CasADi Function called from Python (ratio), the Cortex-M4 code size of the float32
 export, and the operation count turned into a DSP budget.
@@ -160,7 +161,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for model in args.models.split(","):
             for integral in (False, True):
-                for estimator in ("observer", "spool"):
+                for estimator in ("observer", "spool", "kalman"):
                     design = _design(model, integral, estimator)
                     ns = {}
                     arm = None
