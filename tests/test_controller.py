@@ -288,7 +288,7 @@ def _estimate_errors(ctrl: BacksteppingController, res, two_chamber: bool
 def test_kalman_estimates_beat_the_raw_signals_under_noise(rig, case1):
     # The two-chamber plant, noise and quantisation on (its differential pressure has
     # twice the variance the filter assumes). Measured (bench/bench_estimators.py, 5 seeds):
-    # pressure 0.79 of the raw error, spool 0.22; with the load cell as the filter's input
+    # pressure 0.8 of the raw error, spool 0.22; with the load cell as the filter's input
     # the velocity error is 0.59 of the observer's.
     vp = validation_plant(rig, ValidationSpecimen(backbone=case1))
     opts = SimulationOptions(duration_s=0.3, noise=True, quantise=True, seed=3,
