@@ -78,6 +78,7 @@ __all__ = [
     "MAX_DELAY_SAMPLES",
     "velocity_observer",
     "KalmanOptions",
+    "KalmanForce",
     "KalmanFilter",
     "kalman_filter",
     "kalman_model",
