@@ -172,9 +172,12 @@ def test_scenario_plants_apply_parameters_by_name(rig, case1):  # type: ignore[n
     assert "leakage_m3_per_s_Pa" not in names
 
 
-def test_robust_richer_design_beats_the_paper_on_the_validation_plant(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("estimator", ["spool", "kalman"])
+def test_robust_richer_design_beats_the_paper_on_the_validation_plant(rig, case1, ref, x0,  # type: ignore[no-untyped-def]
+                                                                      estimator):
+    # The NLP differentiates through the estimator too (the Kalman filter's RK4 prediction).
     rich = BacksteppingController(case1, model=DesignModel.parse("orifice+leakage+friction"),
-                                  integral=True, estimator="spool")
+                                  integral=True, estimator=estimator)
     res = tune(rig, rich, ref, TuningOptions(), initial_state=x0)
     vp = validation_plant(rig, ValidationSpecimen(backbone=case1))
 
