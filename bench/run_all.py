@@ -8,10 +8,14 @@ from __future__ import annotations
 import platform
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 HERE = Path(__file__).parent
-SCRIPTS = ["bench_simulation.py", "bench_tuning.py", "bench_c.py", "ablation_validation.py"]
+# bench_design_models.py (35 min) and bench_estimators.py (tunes 6 structures) are run
+# on their own; their tables are in bench/README.md.
+SCRIPTS = ["bench_simulation.py", "bench_tuning.py", "bench_c.py", "bench_fit.py",
+           "bench_identify.py", "ablation_validation.py"]
 
 
 def main() -> int:
@@ -25,8 +29,10 @@ def main() -> int:
         pass
     status = 0
     for name in SCRIPTS:
-        print(f"\n## {name}\n")
+        print(f"\n## {name}\n", flush=True)
+        t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, str(HERE / name)], capture_output=True, text=True)
+        print(f"({time.perf_counter() - t0:.0f} s)")
         print(proc.stdout.rstrip())
         if proc.returncode != 0:
             print(proc.stderr.rstrip()[-2000:])
