@@ -112,12 +112,17 @@ def default_structure(rig: Rig, gains=None, schedule=None) -> BacksteppingContro
                                   integral=True, estimator="spool", **kw)
 
 
-def validation_peak(rig: Rig, gains: tuple[float, ...], schedule, plant) -> float:  # type: ignore[no-untyped-def]
-    res = simulate(rig, default_structure(rig, gains, schedule), paper_reference(rig),
-                   plant=plant,
-                   options=SimulationOptions(duration_s=0.5, noise=True, quantise=True,
-                                             initial_state=paper_initial_state(rig)))
-    return res.metrics.steady_state_peak_error_V
+SEEDS = range(5)
+
+
+def validation_peak(rig: Rig, gains: tuple[float, ...], schedule, plant) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """Mean and standard deviation over 5 noise seeds of the steady-state peak error."""
+    peaks = [simulate(rig, default_structure(rig, gains, schedule), paper_reference(rig),
+                      plant=plant,
+                      options=SimulationOptions(duration_s=0.5, noise=True, quantise=True,
+                                                seed=seed, initial_state=paper_initial_state(rig))
+                      ).metrics.steady_state_peak_error_V for seed in SEEDS]
+    return float(np.mean(peaks)), float(np.std(peaks))
 
 
 def two_chamber(seeds: int, slope: float) -> Rig:
@@ -178,24 +183,32 @@ def design(identified: dict[str, Rig]) -> None:
               f" {res.status}, {time.perf_counter() - t0:.1f} s")
     for plant_name, plant in (("load-pressure", validation_plant(truth, variant="load-pressure")),
                               ("two-chamber", validation_plant(truth))):
-        peaks = {label: validation_peak(rig, res.gains, res.schedule, plant)
+        stats = {label: validation_peak(rig, res.gains, res.schedule, plant)
                  for label, (rig, res) in designs.items()}
-        print(f"  on the {plant_name} plant: " + "; ".join(f"{k} +-{v:.4f} V" for k, v in peaks.items()))
+        peaks = {k: v[0] for k, v in stats.items()}
+        print(f"  on the {plant_name} plant (mean (std) of {len(SEEDS)} noise seeds): "
+              + "; ".join(f"{k} +-{m:.4f} ({sd:.4f}) V" for k, (m, sd) in stats.items()))
         key = "identified, load-pressure log" if plant_name == "load-pressure" else \
             "identified, two-chamber log"
         ratio = peaks[key] / peaks["true values"]
-        print(f"    {key} / true values: {ratio:.3f} (target within 10 %:"
-              f" {'met' if abs(ratio - 1) <= 0.1 else 'not met'})")
+        print(f"    {key} / true values: {ratio:.3f} (target: at most 10 % worse ->"
+              f" {'met' if ratio <= 1.1 else 'not met'}); preset / true values:"
+              f" {peaks['paper preset (no identification)'] / peaks['true values']:.2f}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="two seeds, no design")
+    parser.add_argument("--design-only", action="store_true",
+                        help="one identification per log kind, then the designs")
     parser.add_argument("--dither-slope", type=float, default=ExcitationOptions().dither_slope,
                         help="dither amplitudes as (f / 50 Hz)^slope")
     args = parser.parse_args()
     print(f"machine: {platform.machine()}, Python {platform.python_version()}, {os.cpu_count()}"
           f" cores; load average {os.getloadavg()[0]:.2f}; dither slope {args.dither_slope:g}")
+    if args.design_only:
+        design({"lp": accuracy(2.0, 1, args.dither_slope), "2c": two_chamber(1, args.dither_slope)})
+        return
     seeds = 2 if args.quick else 5
     identified = {"lp": accuracy(2.0, seeds, args.dither_slope)}
     accuracy(0.5, seeds, args.dither_slope)

@@ -36,7 +36,7 @@ from backstep.stability import floquet_margin
 from backstep.validation import ValidationSpecimen, validation_plant
 from tuning import TuningOptions, build_problem, tune
 from tuning.derivative_free import nelder_mead
-from tuning.nlp import scenario_plant
+from tuning.nlp import MarginOptions, margin_delay, scenario_plant
 from tuning.scenarios import robust_scenarios
 
 STRUCTURES = {
@@ -88,15 +88,19 @@ def validation_peak(rig, ctrl, ref, x0, variant: str, seeds=(0, 1, 2)) -> float:
     return float(np.mean(peaks))
 
 
-def margin_target(rig, ctrl, ref, x0) -> tuple[bool, float, float]:  # type: ignore[no-untyped-def]
-    """Every scenario, gains x 1.25, one more sample of delay: (ok, slowest decay, max |u|)."""
+def margin_target(rig, ctrl, ref, x0, strict: bool = False) -> tuple[bool, float, float]:  # type: ignore[no-untyped-def]
+    """Every scenario, gains x 1.25, one more sample of delay than the controller is
+    designed for: (ok, slowest decay, max |u|). The one-sample-delay scenario is that
+    loop already (the tuner's definition, tuning.nlp.margin_delay); ``strict`` gives it a
+    second sample."""
     ok, slowest, umax = True, float("inf"), 0.0
     for sc in robust_scenarios(rig, ctrl.model):
         plant = scenario_plant(rig, ctrl, sc)
-        loop = dataclasses.replace(ctrl, delay_samples=sc.delay_samples)
+        delay = sc.delay_samples + 1 if strict else margin_delay(ctrl, sc, MarginOptions())
+        loop = dataclasses.replace(ctrl, delay_samples=delay - 1)
         m = floquet_margin(rig, loop, ref, plant, gain_scale=1.25, extra_delay=1)
         margin = dataclasses.replace(loop.with_gains(np.asarray(ctrl.gains) * 1.25),
-                                     delay_samples=sc.delay_samples + 1)
+                                     delay_samples=delay)
         try:
             run = simulate(rig, margin, ref, plant=plant, options=SimulationOptions(
                 duration_s=1.0, noise=sc.noise, initial_state=x0))
@@ -151,11 +155,14 @@ def main() -> None:
               f" {nm.objective / res.objective:.3f}x; NM/SLSQP time {nm.wall_time_s / t_sl:.1f}x")
         designs.append((f"{name}, tuned", ctrl.with_gains(res.gains, res.schedule)))
     print("\ntarget: stable and within u_max in every scenario with every gain x 1.25 and one"
-          " more sample of delay")
+          " more sample of delay than designed for (the delay scenario is that loop already);"
+          " strict: the delay scenario with a second sample")
     for name, ctrl in designs:
         ok, slowest, umax = margin_target(rig, ctrl, ref, x0)
+        ok2, slowest2, umax2 = margin_target(rig, ctrl, ref, x0, strict=True)
         print(f"  {name:55s} {'meets' if ok else 'FAILS'}: slowest decay {slowest:7.1f} 1/s,"
-              f" max |u| {umax:.2f} V")
+              f" max |u| {umax:.2f} V; strict: {'meets' if ok2 else 'FAILS'}, {slowest2:7.1f}"
+              f" 1/s, {umax2:.3g} V")
     trap = trapezoid(0.8e-3, 1.8e-3, 5.0, 3, 0.1, 100.0)
     print("\nvalidation plants (noise, quantisation, mean of 3 seeds), steady-state peak error [+-V]:")
     print(f"  {'design':55s} {'gains':>32s} {'two-chamber':>12s} {'load-pressure':>14s}"
