@@ -135,24 +135,25 @@ def main() -> None:
         res = tune(rig, ctrl, ref, TuningOptions(), initial_state=x0)
         warm = time.perf_counter() - t0
         t0 = time.perf_counter()
-        sl = tune(rig, ctrl, ref, TuningOptions(solver="slsqp"), initial_state=x0)
+        sl = tune(rig, ctrl, ref, TuningOptions(solver="ipopt"), initial_state=x0)
         t_sl = time.perf_counter() - t0
         prob = build_problem(rig, ctrl, ref, TuningOptions(), initial_state=x0)
         prob.value(prob.theta0)  # compile the value-only rollouts before timing
         nm = nelder_mead(prob, max_evaluations=300 if quick else 1500)
         print(f"\n{name}: {len(res.scenarios)} scenarios x {prob.n_samples} samples,"
               f" {prob.tmap.n_theta} variables, margin loops {', '.join(prob.margin_names())}")
-        print(f"  IPOPT : {warm:6.2f} s warm" + (f", {cold:6.1f} s cold (fresh process, empty"
-                                                 f" cache)" if cold else "")
+        print(f"  default (solver auto: {res.solver.upper()}): {warm:6.2f} s warm"
+              + (f", {cold:6.1f} s cold (fresh process, empty cache)" if cold else "")
               + f"; {res.iterations} iterations, {res.evaluations} evaluations, {res.rounds}"
                 f" round(s), objective {res.objective:.4e} V^2, {res.status}")
-        print(f"  SLSQP : {t_sl:6.2f} s warm; {sl.iterations} iterations, objective"
+        print(f"  IPOPT : {t_sl:6.2f} s warm; {sl.iterations} iterations, objective"
               f" {sl.objective:.4e} V^2, {sl.status}")
         print(f"  Nelder-Mead (same compiled problem, value-only): {nm.wall_time_s:6.2f} s,"
               f" {nm.evaluations} evaluations, objective {nm.objective:.4e} V^2, worst constraint"
               f" {nm.worst_constraint:+.3g}, converged={nm.converged}")
-        print(f"  ratio NM/IPOPT: time {nm.wall_time_s / warm:.1f}x, objective"
-              f" {nm.objective / res.objective:.3f}x; NM/SLSQP time {nm.wall_time_s / t_sl:.1f}x")
+        print(f"  ratio NM/default: time {nm.wall_time_s / warm:.1f}x, objective"
+              f" {nm.objective / res.objective:.3f}x; NM/IPOPT time {nm.wall_time_s / t_sl:.1f}x,"
+              f" objective {nm.objective / sl.objective:.3f}x")
         designs.append((f"{name}, tuned", ctrl.with_gains(res.gains, res.schedule)))
     print("\ntarget: stable and within u_max in every scenario with every gain x 1.25 and one"
           " more sample of delay than designed for (the delay scenario is that loop already);"

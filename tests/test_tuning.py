@@ -122,8 +122,12 @@ def test_the_aggregated_limit_never_hides_a_violation(rig, case1, ref, x0):  # t
     res = tune(tight, BacksteppingController(case1), ref,
                TuningOptions(duration_s=0.15, scenarios=NOMINAL), initial_state=x0)
     assert min(res.u_margin_V.values()) >= 1.2 * (1 - 0.98) - 1e-9
-    assert min(res.u_margin_V.values()) < 0.2  # the limit is active
     assert np.max(np.abs(res.resimulation.u_cmd)) <= 1.2
+    # The margin loop's start-up (gains x 1.25, one more sample of delay) is held too,
+    # re-checked by the simulator; one of the two limits is active.
+    start = res.margin["nominal"]["startup_max_abs_u_V"]
+    assert start <= 0.98 * 1.2 * (1 + 1e-4)
+    assert max(1.2 - min(res.u_margin_V.values()), start) > 0.98 * 1.2 - 0.05
 
 
 def test_a_diverging_start_is_lowered_and_diverging_points_are_nan(rig, case1, ref, x0):  # type: ignore[no-untyped-def]

@@ -63,7 +63,7 @@ import casadi as ca
 import numpy as np
 import scipy.optimize
 
-from backstep.compile import compile_many, is_compiled
+from backstep.compile import cache_dir, compile_many, is_compiled
 from backstep.controller import MAX_DELAY_SAMPLES, BacksteppingController, Schedule
 from backstep.errors import RunFailed
 from backstep.law import reference_state
@@ -105,6 +105,10 @@ Solver = Literal["auto", "ipopt", "slsqp"]
 #: A rollout whose KS input bound exceeds this ((u/u_max)^2, i.e. |u| > 1e10 u_max) has
 #: diverged: the NLP sees it as NaN (IPOPT then shortens its step).
 DIVERGED_KS = 1e20
+
+
+#: Label prefix of the margin's start-up terms (limit only, no objective).
+STARTUP = "margin start-up:"
 
 
 class TuningFailed(RunFailed):
@@ -218,6 +222,8 @@ class _Rollout:
     margin: bool
     weight: float
     tmap: ThetaMap
+    n: int  # samples this term runs (a start-up term: the transient only)
+    key: tuple[Any, ...] | None = None  # a start-up term's loop (terms are not duplicated)
 
 
 @dataclass(frozen=True)
@@ -291,9 +297,8 @@ class TuningProblem:
             specs.append((sc.name, sc, plant, ctrl, noise, 1.0, False, sc.weight / total_w))
         if options.margin.enabled:
             for name in options.margin.scenarios:
-                spec = self._margin_spec(name)
-                if spec is not None:
-                    specs.append(spec)
+                specs += self._margin_specs(name)
+            specs += self._startup_specs()
         self._precompile(specs, say)
         for spec in specs:
             self.terms.append(self._term(*spec))
@@ -326,7 +331,11 @@ class TuningProblem:
                         f" 1/s{rho}: the given one diverges in a margin loop or scenario")
                 return theta
             margin_bad = any(lab.startswith("margin:") for lab in bad)
-            start_bad = not np.isfinite(ev.f) or any(not lab.startswith("margin:") for lab in bad)
+            # A margin loop's start-up diverging with its loop is the loop's (lower gains);
+            # alone, it is the start-up's (a deeper schedule).
+            start_bad = not np.isfinite(ev.f) or any(
+                not lab.startswith(("margin:", STARTUP)) or not margin_bad for lab in bad
+                if not lab.startswith("margin:"))
             can_lower_rho = self.options.tune_schedule and theta[ng] > self.lbx[ng] + 1e-12
             if start_bad and can_lower_rho:
                 theta[ng:2 * ng] = np.maximum(theta[ng:2 * ng] * 0.5, self.lbx[ng:2 * ng])
@@ -337,7 +346,8 @@ class TuningProblem:
 
     # ----------------------------------------------------------------- building
     def _term(self, label: str, sc: Scenario, plant: PlantModel, ctrl: BacksteppingController,
-              noise: np.ndarray, gamma: float, margin: bool, weight: float) -> _Rollout:
+              noise: np.ndarray, gamma: float, margin: bool, weight: float,
+              key: tuple[Any, ...] | None = None) -> _Rollout:
         if margin:
             # The margin concerns deviations from the orbit: start on it (the design
             # model's reference state at t = 0), not from rest far from it.
@@ -352,30 +362,76 @@ class TuningProblem:
         z0 = np.r_[xp0, ctrl.structure.initial_state(y0, self.yr[:, 0])]
         tmap = self.margin_tmap if margin else self.tmap
         roll = rollout_for(plant, ctrl.structure, self.rig, tmap, store=margin)
-        return _Rollout(label, sc, plant, ctrl, z0, noise, roll, gamma, margin, weight, tmap)
+        n = self.n_samples
+        if label.startswith(STARTUP):
+            # The start-up: up to the steady-state window (where the margin loop's own term
+            # holds the limit), and at least the longest reduction schedule the NLP allows
+            # plus 20 ms; the exact re-check (_check_scenarios) runs the whole horizon.
+            fs = self.rig.limits.sample_rate_Hz
+            n = min(n, max(int(self.window_samples[0]),
+                           int(round((self.ubx[-1] * 0.01 + 0.02) * fs))))
+        return _Rollout(label, sc, plant, ctrl, z0, noise[:, :n], roll, gamma, margin, weight,
+                        tmap, n, key)
 
     def margin_names(self) -> tuple[str, ...]:
         return tuple(t.scenario.name for t in self.terms if t.margin)
 
-    def _margin_spec(self, scenario_name: str) -> tuple[Any, ...] | None:
+    def _margin_specs(self, scenario_name: str) -> list[tuple[Any, ...]]:
+        """A scenario's margin loop: its decay on the orbit and its limit there."""
         sc = next((s for s in self.scenarios if s.name == scenario_name), None)
         if sc is None:
-            return None
+            return []
         mo = self.options.margin
         plant = scenario_plant(self.rig, self.controller, sc)
         ctrl = dataclasses.replace(self.controller, delay_samples=margin_delay(
             self.controller, sc, mo))
         for t in self.terms:
             if t.margin and t.plant is plant and t.controller == ctrl:
-                return None  # the same loop as a margin loop already in the problem
+                return []  # the same loop as a margin loop already in the problem
         noise = np.zeros((plant.n_sensors, self.n_samples))
-        return (f"margin: {sc.name}", sc, plant, ctrl, noise, mo.gain_scale, True, 0.0)
+        return [(f"margin: {sc.name}", sc, plant, ctrl, noise, mo.gain_scale, True, 0.0)]
+
+    def _startup_specs(self, only: str | None = None) -> list[tuple[Any, ...]]:
+        """The margin loop's start-up: the limit from the initial state under the reduction
+        schedule, gains x ``gain_scale``, the margin's delay (the margin is a property of the
+        whole run, start-up included). A limit only, over the transient (see :meth:`_term`);
+        scenarios that run the same loop share one term.
+
+        At the start: the margin scenarios' and every noise-free scenario whose loop needs no
+        rollout the NLP does not compile anyway (same plant structure, specimen and delay as
+        a scenario's); the others join with their margin loop (:meth:`add_margin`, ``only``).
+        """
+        mo = self.options.margin
+
+        def compiled_key(sc: Scenario, delay: int) -> tuple[Any, ...]:
+            return (sc.specimen_scale, sc.valve_damping_ratio, delay)
+
+        have = {compiled_key(sc, sc.delay_samples) for sc in self.scenarios}
+        specs, seen = [], {t.key for t in self.terms if t.key is not None}
+        for sc in self.scenarios:
+            if sc.noise or (only is not None and sc.name != only):
+                continue
+            delay = margin_delay(self.controller, sc, mo)
+            if only is None and sc.name not in mo.scenarios and compiled_key(sc, delay) not in have:
+                continue
+            key = (tuple(sorted(sc.parameter_scale.items())), sc.specimen_scale,
+                   sc.valve_damping_ratio, sc.input_bias_V, delay)
+            if key in seen:
+                continue
+            seen.add(key)
+            plant = scenario_plant(self.rig, self.controller, sc)
+            ctrl = dataclasses.replace(self.controller, delay_samples=delay)
+            noise = np.zeros((plant.n_sensors, self.n_samples))
+            specs.append((f"{STARTUP} {sc.name}", sc, plant, ctrl, noise, mo.gain_scale, False,
+                          0.0, key))
+        return specs
 
     def _precompile(self, specs: list[tuple[Any, ...]], say: Callable[[str], None]) -> None:
         """Build every rollout's graph, then compile them all at once (gcc in parallel)."""
         functions, maps = [], []
         n_w = self.window_samples.size
-        for _, _, plant, ctrl, _, _, margin, _ in specs:
+        for spec in specs:
+            plant, ctrl, margin = spec[2], spec[3], spec[6]
             tmap = self.margin_tmap if margin else self.tmap
             functions.append(rollout_graph(plant, ctrl.structure, self.rig, tmap, margin, 250)[1])
             if margin:
@@ -386,7 +442,8 @@ class TuningProblem:
         todo = [f for f in functions if not is_compiled(f, flags=FLAGS)] + \
             [f for f, n in maps if not is_compiled(f, n, flags=FLAGS)]
         if todo:
-            say(f"  compiling {len(todo)} function(s) with gcc (cached for the next run)")
+            say(f"  loading {len(todo)} compiled function(s); gcc builds those not yet in the"
+                f" cache ({cache_dir()})")
         # The margin's trace form and window sweeps: gcc -O0 compiles them 3-5x faster
         # and they run about as fast (measured; bench/bench_tuning.py).
         fast = {id(bil) for f, _ in maps for bil in [f] if f.name() == "margin_trace_form"}
@@ -395,20 +452,21 @@ class TuningProblem:
                      flags_for=lambda f: ("-O0",) if id(f) in fast else FLAGS)
 
     def add_margin(self, scenario_name: str) -> bool:
-        """Put a scenario's margin loop into the NLP (False if already there or unknown)."""
-        if scenario_name in self.margin_names():
+        """Put a scenario's margin loop and its start-up into the NLP (False if both are
+        there already, or the scenario is unknown)."""
+        specs = [] if scenario_name in self.margin_names() else self._margin_specs(scenario_name)
+        specs += self._startup_specs(only=scenario_name)
+        if not specs:
             return False
-        spec = self._margin_spec(scenario_name)
-        if spec is None:
-            return False
-        self._precompile([spec], lambda _m: None)
-        self.terms.append(self._term(*spec))
+        self._precompile(specs, lambda _m: None)
+        self.terms += [self._term(*spec) for spec in specs]
         self._cache = None
         return True
 
     # ----------------------------------------------------------------- evaluation
     def _run(self, term: _Rollout, theta: np.ndarray) -> RolloutValue:
-        return term.rollout(theta, term.z0, self.yr, term.noise, self.weights, self.pc,
+        n = term.n
+        return term.rollout(theta, term.z0, self.yr[:, :n], term.noise, self.weights[:n], self.pc,
                             ks_mask=self.window.astype(float) if term.margin else None,
                             gamma=term.gamma, u_lim=self.rig.limits.u_max_V,
                             rho_ks=self.options.ks_sharpness,
@@ -437,9 +495,10 @@ class TuningProblem:
                 v = dataclasses.replace(v, J=math.nan, ks=math.nan)
             info: dict[str, Any] = {"J": v.J, "ks": v.ks}
             if not term.margin:
-                f += term.weight * v.J / self.J0
-                gf += term.weight * v.grad_J / self.J0
-                raw["J"] += term.weight * v.J
+                if term.weight:  # a start-up term is a limit only (and its J may be NaN)
+                    f += term.weight * v.J / self.J0
+                    gf += term.weight * v.grad_J / self.J0
+                    raw["J"] += term.weight * v.J
                 g.append(v.ks / lim2 - 1.0)
                 jg.append(v.grad_ks / lim2)
                 labels.append(f"{term.label}: |u| <= {self.options.u_margin:g} u_max")
@@ -479,14 +538,16 @@ class TuningProblem:
         f = 0.0
         g: list[float] = []
         for term, roll in zip(self.terms, self._value_rollouts, strict=True):
-            v = roll(theta, term.z0, self.yr, term.noise, self.weights, self.pc,
+            v = roll(theta, term.z0, self.yr[:, :term.n], term.noise, self.weights[:term.n],
+                     self.pc,
                      ks_mask=self.window.astype(float) if term.margin else None,
                      gamma=term.gamma, u_lim=self.rig.limits.u_max_V,
                      rho_ks=self.options.ks_sharpness,
                      volts_per_m=self.rig.sensors.displacement_V_per_m,
                      input_bias_V=0.0 if term.margin else term.scenario.input_bias_V)
             if not term.margin:
-                f += term.weight * v.J / self.J0
+                if term.weight:
+                    f += term.weight * v.J / self.J0
                 g.append(v.ks / lim2 - 1.0)
                 continue
             g.append(v.ks - 1.0)
@@ -792,9 +853,22 @@ def _check_scenarios(problem: TuningProblem, controller: BacksteppingController,
         m = floquet_margin(rig, ctrl, problem.reference, plant, gain_scale=mo.gain_scale,
                            extra_delay=margin_delay(controller, sc, mo) - sc.delay_samples,
                            duration_s=options.duration_s, compiled=False)
-        # The NLP holds the bound to its tolerance; the check allows the same.
+        # The start-up of the margin's loop: from the initial state, under the schedule.
+        loop = dataclasses.replace(controller.with_gains(np.asarray(controller.gains) *
+                                                         mo.gain_scale),
+                                   delay_samples=margin_delay(controller, sc, mo))
+        try:
+            run = simulate(rig, loop, problem.reference, plant=plant, options=dataclasses.replace(
+                opts, noise=False))
+            u_start = float(np.max(np.abs(run.u_cmd)))
+        except SimulationDiverged:
+            u_start = math.inf
+        # The NLP holds the bounds to its tolerance; the check allows the same.
+        allowed = options.u_margin * rig.limits.u_max_V * (1 + 10 * options.tol)
         margins[sc.name] = m.to_dict() | {
-            "meets": m.meets(mo.sigma_min_per_s * (1 - 10 * options.tol) - 1e-3)}
+            "startup_max_abs_u_V": u_start if math.isfinite(u_start) else None,
+            "meets": bool(m.meets(mo.sigma_min_per_s * (1 - 10 * options.tol) - 1e-3)
+                          and u_start <= allowed)}
     return u_margins, margins
 
 
@@ -878,9 +952,10 @@ def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
             break
         if not added or rounds >= options.max_rounds:
             raise TuningFailed(f"the optimum misses the stability margin in: {', '.join(failing)}"
-                               f" (decay with gains x {options.margin.gain_scale:g} and"
-                               f" {options.margin.extra_delay} more sample(s) of delay must be"
-                               f" >= {options.margin.sigma_min_per_s:g} 1/s)", status, stats)
+                               f" (with gains x {options.margin.gain_scale:g} and"
+                               f" {options.margin.extra_delay} more sample(s) of delay the decay"
+                               f" must be >= {options.margin.sigma_min_per_s:g} 1/s and the"
+                               f" start-up within {options.u_margin:g} u_max)", status, stats)
         say(f"  margin missed in {', '.join(added)}: adding it to the NLP")
         theta = prob._finite_start(theta, say)
     # Exact per-sample re-check; the solver holds the bound to its tolerance.

@@ -137,7 +137,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
                        f" closed-loop transition matrix over the final 5 reference periods,"
                        f" with every gain x {margin.gain_scale:g} and {margin.extra_delay} more"
                        f" sample(s) of computation delay; required >= {margin.sigma_min_per_s:g}"
-                       " 1/s in every scenario (backstep.stability)"),
+                       " 1/s in every scenario (backstep.stability); the same loop started"
+                       " from the initial state under the schedule keeps |u| <= u_margin"
+                       " u_max (startup_max_abs_u_V)"),
         "gain_scale": margin.gain_scale, "extra_delay_samples": margin.extra_delay,
         "sigma_min_per_s": margin.sigma_min_per_s, "enabled": margin.enabled,
         "scenarios": result.margin,
@@ -174,6 +176,11 @@ def cmd_tune(args: argparse.Namespace) -> int:
                   f" {margin.extra_delay} more sample(s) of delay, slowest decay"
                   f" {worst[1]['decay_rate_per_s']:.0f} 1/s ({worst[0]}; required"
                   f" >= {margin.sigma_min_per_s:g} 1/s in every scenario)")
+            ups = [m.get("startup_max_abs_u_V") for m in result.margin.values()]
+            vals = [float(u) for u in ups if isinstance(u, float)]
+            if vals and len(vals) == len(ups):
+                print(f"  start-up in that loop: max |u| {max(vals):.3g} V"
+                      f" (limit {rig.limits.u_max_V:g} V)")
         else:
             print("stability margin: not constrained (--no-margin)")
         m = model_run.metrics
