@@ -365,6 +365,11 @@ def compute_metrics(t: np.ndarray, error_m: np.ndarray, u_cmd: np.ndarray, refer
     )
 
 
+#: Samples per call of the compiled loop (1 s at 5 kHz): a diverged run is stopped and
+#: reported after at most this many samples.
+LOOP_CHUNK = 5000
+
+
 @functools.lru_cache(maxsize=64)
 def _rollout(plant: PlantModel, structure: Any, rig: Rig, substeps: int, quantise: bool,
              chunk: int, use_compiled: bool
@@ -499,6 +504,10 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     structure: Any = controller.structure
     step, loop, call = _rollout(plant, structure, rig, options.substeps, options.quantise, chunk,
                                 options.compiled)
+    if loop is not None:
+        # The compiled loop has no per-chunk graph: only the envelope check and the
+        # progress report run between its calls (every LOOP_CHUNK samples at least).
+        chunk = min(max(chunk, LOOP_CHUNK), n)
     du = np.zeros(n)
     if input_offset is not None:
         du = np.asarray(input_offset, dtype=float).ravel()
@@ -526,7 +535,8 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     y0 = plant.sensor_matrix @ (np.asarray(plant.sensor_function()(prep.xp0, pp)
                                            ).ravel() + prep.noise[:, 0])
     xp = np.asarray(prep.xp0, float).copy()
-    xc = np.asarray(structure.initial_state(y0, yr[:, 0]), float)
+    xc0 = np.asarray(structure.initial_state(y0, yr[:, 0]), float).ravel()
+    xc = xc0.copy()
     if xc.size != nxc:
         raise ValueError(f"controller state: expected {nxc} entries, got {xc.size}")
     k = np.zeros(1)
@@ -563,8 +573,7 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
         metrics=compute_metrics(t, error, u_cmd, reference, rig),
         plant=plant.name, displacement_V_per_m=rig.sensors.displacement_V_per_m,
         state_names=plant.state_names,
-        controller_state=np.hstack([structure.initial_state(y0, yr[:, 0]).reshape(-1, 1),
-                                    XC[:, : n - 1]]),
+        controller_state=np.hstack([xc0.reshape(-1, 1), XC[:, : n - 1]]),
     )
 
 

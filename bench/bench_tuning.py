@@ -34,7 +34,7 @@ from backstep.simulation import SimulationDiverged, SimulationOptions, simulate
 from backstep.specimen import paper_case
 from backstep.stability import floquet_margin
 from backstep.validation import ValidationSpecimen, validation_plant
-from tuning import TuningOptions, build_problem, tune
+from tuning import TuningFailed, TuningOptions, TuningResult, build_problem, tune
 from tuning.derivative_free import nelder_mead
 from tuning.nlp import MarginOptions, margin_delay, scenario_plant
 from tuning.scenarios import robust_scenarios
@@ -135,7 +135,12 @@ def main() -> None:
         res = tune(rig, ctrl, ref, TuningOptions(), initial_state=x0)
         warm = time.perf_counter() - t0
         t0 = time.perf_counter()
-        sl = tune(rig, ctrl, ref, TuningOptions(solver="ipopt"), initial_state=x0)
+        try:
+            sl: TuningResult | None = tune(rig, ctrl, ref, TuningOptions(solver="ipopt"),
+                                           initial_state=x0)
+            ipopt_failed = ""
+        except TuningFailed as exc:  # reported, not hidden: the default falls back the other way
+            sl, ipopt_failed = None, str(exc)
         t_sl = time.perf_counter() - t0
         prob = build_problem(rig, ctrl, ref, TuningOptions(), initial_state=x0)
         prob.value(prob.theta0)  # compile the value-only rollouts before timing
@@ -146,14 +151,18 @@ def main() -> None:
               + (f", {cold:6.1f} s cold (fresh process, empty cache)" if cold else "")
               + f"; {res.iterations} iterations, {res.evaluations} evaluations, {res.rounds}"
                 f" round(s), objective {res.objective:.4e} V^2, {res.status}")
-        print(f"  IPOPT : {t_sl:6.2f} s warm; {sl.iterations} iterations, objective"
-              f" {sl.objective:.4e} V^2, {sl.status}")
+        if sl is None:
+            print(f"  IPOPT : {t_sl:6.2f} s warm; FAILED: {ipopt_failed}")
+        else:
+            print(f"  IPOPT : {t_sl:6.2f} s warm; {sl.iterations} iterations, objective"
+                  f" {sl.objective:.4e} V^2, {sl.status}")
         print(f"  Nelder-Mead (same compiled problem, value-only): {nm.wall_time_s:6.2f} s,"
               f" {nm.evaluations} evaluations, objective {nm.objective:.4e} V^2, worst constraint"
               f" {nm.worst_constraint:+.3g}, converged={nm.converged}")
         print(f"  ratio NM/default: time {nm.wall_time_s / warm:.1f}x, objective"
-              f" {nm.objective / res.objective:.3f}x; NM/IPOPT time {nm.wall_time_s / t_sl:.1f}x,"
-              f" objective {nm.objective / sl.objective:.3f}x")
+              f" {nm.objective / res.objective:.3f}x" + (
+                  "" if sl is None else f"; NM/IPOPT time {nm.wall_time_s / t_sl:.1f}x,"
+                  f" objective {nm.objective / sl.objective:.3f}x"))
         designs.append((f"{name}, tuned", ctrl.with_gains(res.gains, res.schedule)))
     print("\ntarget: stable and within u_max in every scenario with every gain x 1.25 and one"
           " more sample of delay than designed for (the delay scenario is that loop already);"
