@@ -20,7 +20,7 @@ import warnings
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
-from backstep import __version__, commands
+from backstep import __version__
 from backstep.errors import CLIError, RunFailed, SolverFailed
 
 __all__ = ["main", "build_parser", "FOLDER_COMMANDS"]
@@ -84,12 +84,15 @@ def build_parser() -> argparse.ArgumentParser:
     add_parser = sub.add_parser
     sub.add_parser = functools.partial(add_parser, parents=[common])  # type: ignore[method-assign]
 
+    from backstep import commands  # numpy, CasADi: imported where Ctrl-C is handled
+
     commands.register(sub)
     for name in FOLDER_COMMANDS:
         sub.choices[name].add_argument(
             "--force", action="store_true",
-            help="write into an output folder that holds files backstep did not write (they"
-                 " are left alone; inputs are never overwritten)")
+            help="write into an output folder that holds files backstep did not write (files"
+                 " named like its outputs are replaced, others left alone; inputs are never"
+                 " overwritten)")
     return parser
 
 
@@ -100,16 +103,32 @@ def _one_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
+def _reference_source(args: argparse.Namespace) -> str:
+    """Where a command's reference came from, for an error about the reference."""
+    if getattr(args, "design", None):
+        return f"{args.design}: reference (with the file's rig and controller)"
+    if getattr(args, "profile", None):
+        return f"--profile {args.profile}"
+    return "the reference (--reference, --low, --high, --freq-hz) with --rig and --specimen"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:  # while the command's modules load
+        print("backstep: interrupted", file=sys.stderr)
+        return 130
     failed = True
     with warnings.catch_warnings(record=True) as caught:
         try:
             code = int(args.func(args))
             failed = False
         except (CLIError, ValueError, OSError) as exc:
-            print(f"backstep {args.command}: error: {_one_line(exc)}", file=sys.stderr)
+            msg = _one_line(exc)
+            if type(exc).__name__ in ("InfeasibleReference", "ReferenceStateNotConverged"):
+                msg = f"{_reference_source(args)}: {msg}"
+            print(f"backstep {args.command}: error: {msg}", file=sys.stderr)
             code = 2
         except SolverFailed as exc:
             print(f"backstep {args.command}: solver failed: {_one_line(exc)}", file=sys.stderr)

@@ -158,6 +158,9 @@ class Design:
         }
 
 
+#: The largest gain a design file may hold (1/s): 2 pi fs / 10 is ~3,100 at 5 kHz.
+MAX_GAIN_PER_S = 1e6
+
 def provenance(argv: list[str] | None = None, inputs: list[Path] | None = None) -> dict[str, Any]:
     hashes = {}
     for p in inputs or []:
@@ -283,7 +286,11 @@ def _gains(g: dict[str, Any], names: tuple[str, ...], where: str) -> tuple[float
     for k in names:
         if k not in g:
             raise ValueError(f"{where}.{k}: missing")
-        out.append(_num(f"{where}.{k}", g[k], positive=True))
+        v = _num(f"{where}.{k}", g[k], positive=True)
+        if v > MAX_GAIN_PER_S:
+            raise ValueError(f"{where}.{k}: expected a gain up to {MAX_GAIN_PER_S:g} 1/s (far"
+                             f" beyond what a 5 kHz loop can use), got {v:g}")
+        out.append(v)
     return tuple(out)
 
 

@@ -37,6 +37,7 @@ from typing import Any
 
 from backstep.rig import Rig, paper_rig
 from backstep.specimen import SpecimenModel, specimen_from_dict
+from backstep.tables import require_regular_file
 
 __all__ = ["load_rig", "load_specimen", "load_json", "write_atomic", "atomic_path",
            "atomic_directory", "guard_outputs", "plain_mode", "SPECIMEN_SCHEMA", "FOLDER_MARKER"]
@@ -208,13 +209,20 @@ def atomic_directory(path: PathLike) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _resolved(p: Path) -> Path:
+    try:
+        return p.resolve()
+    except (OSError, RuntimeError):  # a symlink loop
+        raise ValueError(f"{p}: cannot resolve the path (a symbolic link loop?)") from None
+
+
 def _same_file(a: Path, b: Path) -> bool:
     try:
         if os.path.samefile(a, b):  # hard links, symlinks, ./x against x
             return True
     except OSError:
         pass
-    return a.resolve() == b.resolve()
+    return _resolved(a) == _resolved(b)
 
 
 def _foreign_files(folder: Path, limit: int = 4) -> list[str]:
@@ -247,8 +255,9 @@ def guard_outputs(outputs: Mapping[str, PathLike | None], inputs: Mapping[str, P
     folders : mapping flag -> folder or None
         Folders it will write files into.
     force : bool
-        Allow writing into a folder that holds files the toolkit did not write (they
-        are left alone). Inputs are protected whatever ``force`` says.
+        Allow writing into a folder that holds files the toolkit did not write (files
+        with the names of its outputs are replaced, the others left alone). Inputs are
+        protected whatever ``force`` says.
 
     Raises
     ------
@@ -275,7 +284,7 @@ def guard_outputs(outputs: Mapping[str, PathLike | None], inputs: Mapping[str, P
             if _same_file(out, inp):
                 raise ValueError(f"{flag} {shown}: is the input {name} ({given}); refusing to write"
                                  f" over an input")
-        key = out.resolve()
+        key = _resolved(out)
         if key in seen:
             raise ValueError(f"{flag} {shown}: is also the output {seen[key]}; expected different"
                              f" output files")
@@ -286,9 +295,9 @@ def guard_outputs(outputs: Mapping[str, PathLike | None], inputs: Mapping[str, P
         folder = Path(p)
         if not folder.is_dir():
             continue
-        root = folder.resolve()
+        root = _resolved(folder)
         for name, (given, inp) in ins.items():
-            if root in inp.resolve().parents:
+            if root in _resolved(inp).parents:
                 raise ValueError(f"{flag} {p}: holds the input {name} ({given}); write the"
                                  f" output to another folder")
         if not force:
@@ -332,6 +341,7 @@ def _find_not_finite(node: Any, where: str) -> tuple[str, str] | None:
 
 
 def _read_text(path: Path, what: str) -> str:
+    require_regular_file(path, "a file")
     try:
         return path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:

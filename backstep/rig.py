@@ -78,10 +78,31 @@ RIG_PARAMETERS: dict[str, tuple[str, str, str, str]] = {
 }
 
 
+#: Plausible ranges (SI) of the named parameters, for any servo-hydraulic test rig from a
+#: bench-top actuator to a large frame, with room either side: a value outside is a typo or
+#: a unit slip (mm for m, bar for Pa), refused with the range, never simulated.
+PLAUSIBLE_RANGES: dict[str, tuple[float, float]] = {
+    "mass_kg": (1e-3, 1e5),
+    "damping_N_s_per_m": (0.0, 1e9),
+    "area_m2": (1e-7, 1.0),
+    "total_volume_m3": (1e-9, 1.0),
+    "bulk_modulus_Pa": (1e6, 1e11),
+    "flow_gain_m3_per_s": (1e-9, 1.0),
+    "valve_time_constant_s": (1e-6, 1.0),
+    "valve_gain_per_V": (1e-4, 1e3),
+    "supply_pressure_Pa": (1e5, 1e9),
+    "leakage_m3_per_s_Pa": (0.0, 1e-8),
+    "coulomb_friction_N": (0.0, 1e7),
+    "valve_natural_frequency_Hz": (1.0, 1e5),
+    "valve_damping_ratio": (1e-3, 10.0),
+}
+
+
 def _positive(obj: Any, *names: str) -> None:
     for name in names:
         value = getattr(obj, name)
-        if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+        if isinstance(value, bool) or not isinstance(value, int | float) \
+                or not math.isfinite(value) or value <= 0:
             raise ValueError(
                 f"{type(obj).__name__}.{name} must be a positive finite number, got {value!r}"
             )
@@ -90,7 +111,8 @@ def _positive(obj: Any, *names: str) -> None:
 def _non_negative(obj: Any, *names: str) -> None:
     for name in names:
         value = getattr(obj, name)
-        if not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
+        if isinstance(value, bool) or not isinstance(value, int | float) \
+                or not math.isfinite(value) or value < 0:
             raise ValueError(
                 f"{type(obj).__name__}.{name} must be a non-negative finite number, got {value!r}"
             )
@@ -217,6 +239,12 @@ class Rig:
     standard_errors: dict[str, float] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
+        for key, (lo, hi) in PLAUSIBLE_RANGES.items():
+            section, attr, unit, _ = RIG_PARAMETERS[key]
+            v = getattr(getattr(self, section), attr)
+            if v is not None and not lo <= v <= hi:
+                raise ValueError(f"rig.{section}.{attr} = {v:g} {unit} is outside the plausible"
+                                 f" range {lo:g}..{hi:g} {unit} (a unit slip?)")
         for key, value in self.standard_errors.items():
             if key not in RIG_PARAMETERS:
                 raise ValueError(f"rig.standard_errors: unknown parameter {key!r}; allowed:"
@@ -317,6 +345,10 @@ class Rig:
         sections = {"actuator": Actuator, "valve": Servovalve, "fluid": Fluid,
                     "sensors": Sensors, "limits": Limits}
         built: dict[str, Any] = {}
+        known = set(sections) | {"name", "notes", "standard_errors"}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"rig: {unknown[0]}: unknown section; allowed: {', '.join(sorted(known))}")
         for key, klass in sections.items():
             if key not in data:
                 raise ValueError(f"rig: missing section {key!r}")

@@ -37,7 +37,9 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 import re
+import stat
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -220,23 +222,44 @@ def _delimiter(header_line: str, declared: str | None) -> tuple[str, str]:
     return ",", "delimiter: none in the header line (one column)"
 
 
+def require_regular_file(path: Path, what: str) -> None:
+    """ValueError unless ``path`` is missing (the reader says so) or a regular file: a FIFO
+    or a device (``/dev/zero``) would block or never end."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return
+    if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+        raise ValueError(f"{path}: not a regular file (a pipe or a device), expected {what}")
+
+
+def _shown(cell: str, limit: int = 40) -> str:
+    """A cell for an error message: quoted, at most ``limit`` characters."""
+    return repr(cell) if len(cell) <= limit else f"{cell[:limit]!r}... ({len(cell):,} characters)"
+
+
 def _convert(path: Path, name: str, cells: list[str], line_numbers: np.ndarray, factor: float,
              unit: str) -> np.ndarray:
+    bad_cell = next((k for k, c in enumerate(cells) if "_" in c), None)  # 3_40 is no number
     try:
+        if bad_cell is not None:
+            raise ValueError(cells[bad_cell])
         values = np.array(cells, dtype=np.float64)
     except ValueError:
         for k, cell in enumerate(cells):  # the error path only: find the first bad cell
             try:
+                if "_" in cell:
+                    raise ValueError(cell)
                 float(cell)
             except ValueError:
                 raise ValueError(f"{path}: line {line_numbers[k]}: column {name!r}: expected a"
-                                 f" number, got {cell!r}") from None
+                                 f" number, got {_shown(cell)}") from None
         raise
     bad = ~np.isfinite(values)
     if bad.any():
         k = int(np.argmax(bad))
         raise ValueError(f"{path}: line {line_numbers[k]}: column {name!r}: expected a finite"
-                         f" number, got {cells[k]!r}")
+                         f" number, got {_shown(cells[k])}")
     if factor != 1.0:
         with np.errstate(over="ignore", under="ignore"):
             values = values * factor
@@ -374,6 +397,7 @@ def read_table(path: str | Path, columns: Sequence[ColumnSpec], *,
                                  or max_rows < 1):
         raise ValueError(f"max_rows: expected a positive integer or None, got {max_rows!r}")
     path = Path(path)
+    require_regular_file(path, "a CSV file")
     try:
         raw = path.read_bytes()
     except FileNotFoundError:

@@ -439,13 +439,17 @@ def test_a_diverging_design_is_a_run_failure_not_a_traceback(capsys, tmp_path, g
     assert code == 1 and len(lines) == 1 and "Traceback" not in err, err
     assert "run failed" in lines[0] and "diverged at t =" in lines[0]
     assert not (tmp_path / "m.json").exists()
-    # Gains far too high: on its own model the design rides the valve limit: a result,
-    # said plainly.
-    wild = _mutate(good_design, ("controller", "gains"), {k: 1e9 for k in
+    # Gains far too high (the most a design file may hold): on its own model the design
+    # rides the valve limit: a result, said plainly. Beyond that bound: refused.
+    wild = _mutate(good_design, ("controller", "gains"), {k: 1e6 for k in
                                                           good_design["controller"]["gains"]})
     f.write_text(json.dumps(wild))
     code, out, _ = run(capsys, "simulate", str(f))
     assert code == 0 and "warning: the command sits on the valve limit" in out
+    f.write_text(json.dumps(_mutate(good_design, ("controller", "gains"), {
+        k: 1e9 for k in good_design["controller"]["gains"]})))
+    code, _, err = run(capsys, "simulate", str(f))
+    assert code == 2 and "up to 1e+06 1/s" in err
 
 
 def test_simulate_says_which_plant_and_units(capsys, tmp_path, good_design):

@@ -9,6 +9,7 @@ the guard refuses before anything is read.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,11 +18,43 @@ import numpy as np
 import pytest
 
 from backstep.cli import main
+from backstep.controller import BacksteppingController
+from backstep.design import Design
+from backstep.identification.report import rig_toml
+from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
+from backstep.rig import paper_rig
+from backstep.specimen import paper_case
 
 GOOD_CSV = "displacement_mm,force_N\n" + "".join(
     f"{x:.4f},{100 + 300 * x + 50 * x * x:.4f}\n" for x in np.linspace(0.8, 1.8, 21))
 SPEC_JSON = ('{"schema": "backstep.specimen/1", "specimen": {"kind": "linear",'
              ' "coefficients_N": [10.0, 300000.0], "valid_range_m": [0.0008, 0.0018]}}')
+
+
+RIG = paper_rig()
+RIG_TOML = rig_toml(RIG)
+DESIGN = Design(RIG, BacksteppingController(paper_case(1, RIG), PAPER_GAINS, PAPER_SCHEDULE),
+                paper_reference(RIG), paper_initial_state(RIG)).to_dict()
+
+
+def _design_json(**gains: float) -> str:
+    d = json.loads(json.dumps(DESIGN))
+    d["controller"]["gains"].update(gains)
+    return json.dumps(d)
+
+
+def _design_json_reference(**values: float) -> str:
+    d = json.loads(json.dumps(DESIGN))
+    d["reference"].update(values)
+    return json.dumps(d)
+
+
+def _rig_line(key: str, value: str) -> str:
+    """RIG_TOML with the line ``key = ...`` set to ``value``."""
+    lines = [f"{key} = {value}" if ln.split(" = ")[0] == key else ln
+             for ln in RIG_TOML.splitlines()]
+    assert lines != RIG_TOML.splitlines(), key
+    return "\n".join(lines) + "\n"
 
 
 @dataclass(frozen=True)
@@ -154,6 +187,33 @@ CASES = [
     Case("export-c into a folder with a user's Makefile", ("export-c", "d.json", "-o", "dsp"),
          ("-o dsp: holds files the toolkit did not write (Makefile)", "--force"),
          {"d.json": "{}", "dsp/Makefile": "all:\n\techo mine\n"}),
+    # found by an adversarial pass (2026-12-13)
+    Case("fit output is a symlink loop", ("fit", "d.csv", "-o", "loop.json"),
+         ("loop.json", "symbolic link loop"), {"d.csv": GOOD_CSV}, links={"loop.json": "loop.json"}),
+    Case("fit data is a device", ("fit", "/dev/zero", "-o", "s.json"),
+         ("/dev/zero: not a regular file",)),
+    Case("fit underscore number", ("fit", "d.csv", "-o", "s.json"),
+         ("d.csv", "line 3", "expected a number, got '3_40'"),
+         {"d.csv": "displacement_mm,force_N\n1,2\n2,3_40\n"}),
+    Case("fit huge cell shortened", ("fit", "d.csv", "-o", "s.json"),
+         ("d.csv", "line 3", "(100,000 characters)"),
+         {"d.csv": "displacement_mm,force_N\n1,2\n2," + "7" * 99_999 + "x\n"}),
+    Case("law rig boolean", ("law", "--rig", "r.toml"),
+         ("r.toml", "actuator.mass_kg must be a positive finite number, got True"),
+         {"r.toml": _rig_line("mass_kg", "true")}),
+    Case("law rig implausible", ("law", "--rig", "r.toml"),
+         ("r.toml", "rig.actuator.area_m2 = 1e-300", "plausible range"),
+         {"r.toml": _rig_line("area_m2", "1e-300")}),
+    Case("law rig unknown section", ("law", "--rig", "r.toml"),
+         ("r.toml", "pump: unknown section"), {"r.toml": RIG_TOML + "[pump]\nflow = 1\n"}),
+    Case("simulate design gain beyond", ("simulate", "d.json"),
+         ("d.json", "controller.gains.C3", "up to 1e+06 1/s"), {"d.json": _design_json(C3=1e300)}),
+    Case("tune frequency beyond the sampling", ("tune", "--specimen", "s.json", "--freq-hz", "1e6",
+                                                "-o", "t.json"),
+         ("--freq-hz", "at most 250 Hz"), {"s.json": SPEC_JSON}),
+    Case("simulate design reference the model cannot follow", ("simulate", "d.json"),
+         ("d.json: reference (with the file's rig and controller)",),
+         {"d.json": _design_json_reference(low_m=0.04, high_m=0.045)}),
     Case("export-c into the folder of its design", ("export-c", "dsp/d.json", "-o", "dsp", "--force"),
          ("-o dsp: holds the input DESIGN.json (dsp/d.json)",), {"dsp/d.json": "{}"}),
 ]

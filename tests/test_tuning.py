@@ -89,14 +89,18 @@ def test_the_margin_constraint_binds_where_it_should(rig, case1, ref, x0, robust
     # gains.
     prob = build_problem(rig, BacksteppingController(case1), ref, TuningOptions(),
                          initial_state=x0)
-    theta = np.r_[np.log(np.asarray(robust.gains) / 1000.0), robust.schedule.rho0, 1.0]
+    theta = np.r_[np.log(np.asarray(robust.gains) / 1000.0), robust.schedule.rho0,
+                  robust.schedule.duration_s / 0.01]
     if not robust.schedule.active:
         theta[-1] = prob.theta0[-1]
     ev = prob.evaluate(theta)
     decay = [g for g, lab in zip(ev.g, ev.labels, strict=True) if "decay" in lab]
     assert max(decay) == pytest.approx(0.0, abs=2e-3)
+    # Without the margin nothing holds the start-up: a transient weight makes the
+    # schedule's problem well posed (with none, the solvers wander along the flat rho0).
     free = tune(rig, BacksteppingController(case1), ref,
-                TuningOptions(margin=MarginOptions(enabled=False)), initial_state=x0)
+                TuningOptions(margin=MarginOptions(enabled=False), transient_weight=0.1),
+                initial_state=x0)
     assert min(free.gains) > 1.05 * max(robust.gains)
 
 
@@ -119,8 +123,10 @@ def test_the_aggregated_limit_never_hides_a_violation(rig, case1, ref, x0):  # t
     # A limit tight enough to bind: the KS bound holds it in the NLP, and the exact
     # per-sample re-check over every scenario (the simulator) confirms it.
     tight = dataclasses.replace(rig, limits=dataclasses.replace(rig.limits, u_max_V=1.2))
+    # A transient weight lets the start-up trade against the limit, so that it binds.
     res = tune(tight, BacksteppingController(case1), ref,
-               TuningOptions(duration_s=0.15, scenarios=NOMINAL), initial_state=x0)
+               TuningOptions(duration_s=0.15, scenarios=NOMINAL, transient_weight=0.1),
+               initial_state=x0)
     assert min(res.u_margin_V.values()) >= 1.2 * (1 - 0.98) - 1e-9
     assert np.max(np.abs(res.resimulation.u_cmd)) <= 1.2
     # The margin loop's start-up (gains x 1.25, one more sample of delay) is held too,
@@ -158,7 +164,9 @@ def test_non_convergence_is_a_failure(rig, case1, ref, x0):  # type: ignore[no-u
 
 
 def test_slsqp_reaches_the_same_optimum_as_ipopt(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
-    opts = TuningOptions(duration_s=0.15, scenarios=NOMINAL, solver="ipopt")
+    # With a transient weight: without one, the nominal design-model problem's optimum is
+    # nearly flat (J ~ 3e-6 V^2) and IPOPT needs 80 iterations to an acceptable point.
+    opts = TuningOptions(duration_s=0.15, scenarios=NOMINAL, solver="ipopt", transient_weight=0.1)
     a = tune(rig, BacksteppingController(case1), ref, opts, initial_state=x0)
     b = tune(rig, BacksteppingController(case1), ref, dataclasses.replace(opts, solver="slsqp"),
              initial_state=x0)

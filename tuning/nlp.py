@@ -148,7 +148,14 @@ class MarginOptions:
 
 @dataclass(frozen=True)
 class TuningOptions:
-    """Options of the tuning NLP (SI units). ``scenarios=None``: the robust default."""
+    """Options of the tuning NLP (SI units). ``scenarios=None``: the robust default.
+
+    ``transient_weight``: the weight of the samples before the steady-state window in the
+    objective, relative to the window's (0: only the error the test measures; the start-up
+    is then held by the limits alone, docs/tuning.md measures both). ``schedule_anchor``: a
+    quadratic pull of the schedule's variables towards ``schedule_start`` (for
+    ``transient_weight=0``, where the objective hardly depends on the schedule).
+    """
 
     duration_s: float = 0.25
     scenarios: tuple[Scenario, ...] | None = None
@@ -163,6 +170,8 @@ class TuningOptions:
     solver: Solver = "auto"
     margin: MarginOptions = MarginOptions()
     ks_sharpness: float = 200.0
+    transient_weight: float = 0.1
+    schedule_anchor: float = 0.0
     max_rounds: int = 3
     seed: int = 0
     ipopt_options: dict[str, Any] = field(default_factory=dict)
@@ -182,6 +191,12 @@ class TuningOptions:
             raise ValueError("TuningOptions.max_iter must be an integer in 1..10000")
         if not (0 < self.C_min and (self.C_max is None or self.C_max > self.C_min)):
             raise ValueError("TuningOptions: expected 0 < C_min < C_max")
+        if not (math.isfinite(self.transient_weight) and 0 <= self.transient_weight <= 1):
+            raise ValueError(f"TuningOptions.transient_weight must be in [0, 1], got"
+                             f" {self.transient_weight!r}")
+        if not (math.isfinite(self.schedule_anchor) and self.schedule_anchor >= 0):
+            raise ValueError(f"TuningOptions.schedule_anchor must be >= 0, got"
+                             f" {self.schedule_anchor!r}")
         if not (isinstance(self.max_rounds, int) and self.max_rounds >= 1):
             raise ValueError("TuningOptions.max_rounds must be a positive integer")
 
@@ -264,7 +279,8 @@ class TuningProblem:
         span = steady_state_window_s(reference, n / fs) if period and 5 * period <= 0.8 * n / fs \
             else 0.3 * n / fs
         self.window = t >= t[-1] + 1 / fs - span - 1e-12
-        self.weights = np.where(self.window, 1.0, 0.1) / max(int(self.window.sum()), 1)
+        self.weights = np.where(self.window, 1.0, options.transient_weight) / max(
+            int(self.window.sum()), 1)
         self.window_samples = np.nonzero(self.window)[0]
         self.C_max = options.C_max or 2 * math.pi * fs / 10
         schedule_start = options.schedule_start.resized(ng)
@@ -283,6 +299,8 @@ class TuningProblem:
         if not options.tune_schedule:
             self.lbx[ng:] = self.ubx[ng:] = self.theta0[ng:]
         self.theta0 = np.clip(self.theta0, self.lbx, self.ubx)
+        # The schedule's anchor (see TuningOptions.schedule_anchor): its start, fixed here.
+        self.anchor = self.theta0[ng:].copy()
         self.terms: list[_Rollout] = []
         rng = np.random.default_rng(options.seed)
         total_w = sum(sc.weight for sc in self.scenarios)
@@ -521,6 +539,9 @@ class TuningProblem:
                     jg.append(np.full(nth, math.nan))
                 labels.append(f"{term.label}: decay >= {mo.sigma_min_per_s:g} 1/s")
             raw["terms"][term.label] = info
+        fa, ga = self._anchor_term(theta)
+        f += fa
+        gf += ga
         ev = Evaluation(float(f), gf, np.asarray(g, float), np.vstack(jg), tuple(labels), raw)
         self._cache = (key, ev)
         return ev
@@ -559,8 +580,21 @@ class TuningProblem:
                 g.append((m.log_bound + bound) / bound)
             else:
                 g.append(math.nan)
+        f += self._anchor_term(theta)[0]
         self.value_evaluations = getattr(self, "value_evaluations", 0) + 1
         return float(f), np.asarray(g, float)
+
+    def _anchor_term(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
+        """``schedule_anchor`` times the squared distance of the schedule's variables from
+        their start, and its gradient (zero without a tuned schedule)."""
+        ng = self.tmap.n_gains
+        grad = np.zeros(self.tmap.n_theta)
+        mu = self.options.schedule_anchor
+        if not (self.options.tune_schedule and mu):
+            return 0.0, grad
+        d = np.asarray(theta, float)[ng:] - self.anchor
+        grad[ng:] = 2.0 * mu * d
+        return float(mu * d @ d), grad
 
     def decode(self, theta: np.ndarray) -> tuple[np.ndarray, Schedule]:
         C, sched = self.tmap.numeric(theta)

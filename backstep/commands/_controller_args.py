@@ -32,7 +32,8 @@ def add_controller_arguments(p: argparse.ArgumentParser, *, integral_default: bo
                         " orifice+leakage, orifice+friction, orifice+leakage+friction, or auto"
                         " (the richest the rig file provides)")
     p.add_argument("--integral", action=argparse.BooleanOptionalAction, default=integral_default,
-                   help="integral action (a fifth gain C0, anti-windup)")
+                   help="integral action (a fifth gain C0, anti-windup; default:"
+                        f" {'on' if integral_default else 'off'})")
     p.add_argument("--estimator", choices=ESTIMATORS, default=estimator_default,
                    help="state estimator: observer (velocity), spool (velocity and spool),"
                         " kalman (steady-state Kalman filter on the design model: velocity,"

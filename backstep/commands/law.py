@@ -7,10 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from backstep.design import MAX_GAIN_PER_S
 from backstep.errors import CLIError
-
-#: Beyond this the Eq. 31 coefficients (products of four gains) lose all meaning.
-MAX_GAIN_PER_S = 1e6
 
 
 def _rig(spec: str) -> Any:

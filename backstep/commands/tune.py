@@ -20,6 +20,10 @@ def _reference_from_args(args: argparse.Namespace, rig: Any) -> Any:
         return profile_from_csv(args.profile, displacement_V_per_m=rig.sensors.displacement_V_per_m)
     if not (np.isfinite(args.freq_hz) and args.freq_hz > 0):
         raise ValueError(f"--freq-hz: expected a positive frequency, got {args.freq_hz:g}")
+    f_max = rig.limits.sample_rate_Hz / 20  # 10 samples per half period at least
+    if args.freq_hz > f_max:
+        raise ValueError(f"--freq-hz: expected at most {f_max:g} Hz (fs/20 at the rig's"
+                         f" {rig.limits.sample_rate_Hz:g} Hz sampling), got {args.freq_hz:g}")
     if not args.low < args.high:
         raise ValueError(f"--low {args.low:g} / --high {args.high:g}: expected low < high")
     lo, hi = args.low * scale, args.high * scale
