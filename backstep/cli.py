@@ -125,8 +125,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             code = int(args.func(args))
             failed = False
         except (CLIError, ValueError, OSError) as exc:
+            from backstep.law import ReferenceStateNotConverged  # loaded by the command
+            from backstep.reference import InfeasibleReference
+
             msg = _one_line(exc)
-            if type(exc).__name__ in ("InfeasibleReference", "ReferenceStateNotConverged"):
+            if isinstance(exc, InfeasibleReference | ReferenceStateNotConverged):
                 msg = f"{_reference_source(args)}: {msg}"
             print(f"backstep {args.command}: error: {msg}", file=sys.stderr)
             code = 2

@@ -240,10 +240,9 @@ def _shown(cell: str, limit: int = 40) -> str:
 
 def _convert(path: Path, name: str, cells: list[str], line_numbers: np.ndarray, factor: float,
              unit: str) -> np.ndarray:
-    bad_cell = next((k for k, c in enumerate(cells) if "_" in c), None)  # 3_40 is no number
     try:
-        if bad_cell is not None:
-            raise ValueError(cells[bad_cell])
+        if "_" in "".join(cells):  # float() reads 3_40 as 340; no lab CSV means that
+            raise ValueError("underscore")
         values = np.array(cells, dtype=np.float64)
     except ValueError:
         for k, cell in enumerate(cells):  # the error path only: find the first bad cell

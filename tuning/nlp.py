@@ -351,9 +351,9 @@ class TuningProblem:
             margin_bad = any(lab.startswith("margin:") for lab in bad)
             # A margin loop's start-up diverging with its loop is the loop's (lower gains);
             # alone, it is the start-up's (a deeper schedule).
-            start_bad = not np.isfinite(ev.f) or any(
-                not lab.startswith(("margin:", STARTUP)) or not margin_bad for lab in bad
-                if not lab.startswith("margin:"))
+            startup_bad = any(lab.startswith(STARTUP) for lab in bad)
+            start_bad = (not np.isfinite(ev.f) or (startup_bad and not margin_bad)
+                         or any(not lab.startswith(("margin:", STARTUP)) for lab in bad))
             can_lower_rho = self.options.tune_schedule and theta[ng] > self.lbx[ng] + 1e-12
             if start_bad and can_lower_rho:
                 theta[ng:2 * ng] = np.maximum(theta[ng:2 * ng] * 0.5, self.lbx[ng:2 * ng])
@@ -482,14 +482,16 @@ class TuningProblem:
         return True
 
     # ----------------------------------------------------------------- evaluation
-    def _run(self, term: _Rollout, theta: np.ndarray) -> RolloutValue:
+    def _run(self, term: _Rollout, theta: np.ndarray,
+             rollout: SensitivityRollout | None = None) -> RolloutValue:
+        """A term's rollout at ``theta`` (``rollout``: another compilation of it)."""
         n = term.n
-        return term.rollout(theta, term.z0, self.yr[:, :n], term.noise, self.weights[:n], self.pc,
-                            ks_mask=self.window.astype(float) if term.margin else None,
-                            gamma=term.gamma, u_lim=self.rig.limits.u_max_V,
-                            rho_ks=self.options.ks_sharpness,
-                            volts_per_m=self.rig.sensors.displacement_V_per_m,
-                            input_bias_V=0.0 if term.margin else term.scenario.input_bias_V)
+        return (rollout or term.rollout)(
+            theta, term.z0, self.yr[:, :n], term.noise, self.weights[:n], self.pc,
+            ks_mask=self.window.astype(float) if term.margin else None,
+            gamma=term.gamma, u_lim=self.rig.limits.u_max_V, rho_ks=self.options.ks_sharpness,
+            volts_per_m=self.rig.sensors.displacement_V_per_m,
+            input_bias_V=0.0 if term.margin else term.scenario.input_bias_V)
 
     def evaluate(self, theta: np.ndarray) -> Evaluation:
         """Objective (relative to the start), constraints g <= 0, and their gradients."""
@@ -559,13 +561,7 @@ class TuningProblem:
         f = 0.0
         g: list[float] = []
         for term, roll in zip(self.terms, self._value_rollouts, strict=True):
-            v = roll(theta, term.z0, self.yr[:, :term.n], term.noise, self.weights[:term.n],
-                     self.pc,
-                     ks_mask=self.window.astype(float) if term.margin else None,
-                     gamma=term.gamma, u_lim=self.rig.limits.u_max_V,
-                     rho_ks=self.options.ks_sharpness,
-                     volts_per_m=self.rig.sensors.displacement_V_per_m,
-                     input_bias_V=0.0 if term.margin else term.scenario.input_bias_V)
+            v = self._run(term, theta, roll)
             if not term.margin:
                 if term.weight:
                     f += term.weight * v.J / self.J0
@@ -861,6 +857,12 @@ def _plain(stats: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in stats.items() if isinstance(v, bool | int | float | str)}
 
 
+def _u_allowed(rig: Rig, options: TuningOptions) -> float:
+    """The command bound the exact re-checks allow: u_margin u_max, and the tolerance the
+    NLP holds its constraints to."""
+    return options.u_margin * rig.limits.u_max_V * (1 + 10 * options.tol)
+
+
 def _check_scenarios(problem: TuningProblem, controller: BacksteppingController,
                      options: TuningOptions) -> tuple[dict[str, float], dict[str, dict[str, Any]]]:
     """Exact per-sample limit and the margin of every scenario, at the optimum."""
@@ -897,8 +899,7 @@ def _check_scenarios(problem: TuningProblem, controller: BacksteppingController,
             u_start = float(np.max(np.abs(run.u_cmd)))
         except SimulationDiverged:
             u_start = math.inf
-        # The NLP holds the bounds to its tolerance; the check allows the same.
-        allowed = options.u_margin * rig.limits.u_max_V * (1 + 10 * options.tol)
+        allowed = _u_allowed(rig, options)
         margins[sc.name] = m.to_dict() | {
             "startup_max_abs_u_V": u_start if math.isfinite(u_start) else None,
             "meets": bool(m.meets(mo.sigma_min_per_s * (1 - 10 * options.tol) - 1e-3)
@@ -993,7 +994,7 @@ def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
         say(f"  margin missed in {', '.join(added)}: adding it to the NLP")
         theta = prob._finite_start(theta, say)
     # Exact per-sample re-check; the solver holds the bound to its tolerance.
-    allowed = options.u_margin * rig.limits.u_max_V * (1 + 10 * options.tol)
+    allowed = _u_allowed(rig, options)
     bad = {n: v for n, v in u_margins.items() if rig.limits.u_max_V - v > allowed}
     if bad:
         raise TuningFailed(f"the optimum exceeds the input limit in: {', '.join(bad)}", status, stats)
