@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 from backstep.commands import (
+    accuracy,
     example_data,
     excite,
     export_c,
@@ -25,7 +26,7 @@ from backstep.commands import (
 __all__ = ["MODULES", "register"]
 
 MODULES = (law, fit, tune, simulate, verify, export_c, reproduce_paper, example_data, excite,
-           identify)
+           identify, accuracy)
 
 
 def register(sub: Any) -> None:

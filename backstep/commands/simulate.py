@@ -54,6 +54,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     doc = {"design": str(args.design), "plant": args.plant, "plant_description": where,
            "duration_s": duration, "delay_samples": ctrl.delay_samples, "noise": noisy,
            "seed": args.seed, "metrics": m.to_dict()}
+    acc = _cyclic_accuracy(res, design.reference)
+    if acc is not None:
+        doc["cyclic_accuracy"] = acc.to_dict()
     if plot is not None:
         plots.save_figure(plots.simulation_figure(res, design.rig.limits.u_max_V,
                                                   f"{Path(args.design).name} on {where}"), plot)
@@ -75,6 +78,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if m.saturated_fraction > 0.05:
             print(f"  warning: the command sits on the valve limit in"
                   f" {100 * m.saturated_fraction:.0f} % of the samples: not a usable design")
+        if acc is not None:
+            print(acc.summary(k / per_V, unit))  # SI -> the units printed
         if args.plant == "model" and not args.delay and design.predicted:
             predicted = design.predicted.get("steady_state_peak_error_V", float("nan"))
             print(f"  design file predicted +-{k * predicted:.4g} {unit}")
@@ -83,6 +88,17 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             print(f"  (on the validation plant the design file records +-{k * v:.4g} {unit}:"
                   f" simulate --plant validation)")
     return 0
+
+
+def _cyclic_accuracy(res: Any, reference: Any) -> Any:
+    """Per-cycle accuracy of a run of a periodic reference (None: aperiodic, or too short
+    for one cycle after the first)."""
+    from backstep.accuracy import accuracy_from_result
+
+    period = reference.period_s
+    if period is None or res.t[-1] < 2 * period:
+        return None
+    return accuracy_from_result(res, reference)
 
 
 def register(sub: Any) -> None:
