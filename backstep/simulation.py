@@ -308,6 +308,10 @@ class SimulationResult:
     displacement_V_per_m: float
     state_names: tuple[str, ...] = field(default=())
     controller_state: np.ndarray | None = field(default=None, repr=False)
+    #: With a cyclic pre-compensator: the reference the law was given (5, N), and the
+    #: compensator's per-cycle record (``reference`` and ``error_m`` stay the test's).
+    commanded_reference: np.ndarray | None = field(default=None, repr=False)
+    cyclic: dict[str, Any] | None = field(default=None, repr=False)
 
     @property
     def error_V(self) -> np.ndarray:
@@ -472,7 +476,8 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
              plant: PlantModel | None = None, options: SimulationOptions | None = None,
              progress: Callable[[float], None] | None = None,
              input_offset: np.ndarray | None = None,
-             plant_parameters: np.ndarray | None = None) -> SimulationResult:
+             plant_parameters: np.ndarray | None = None,
+             cyclic: Any = None) -> SimulationResult:
     """Simulate the sampled-data closed loop with the fixed-step (RK4) integrator.
 
     ``plant`` defaults to the controller's own design model (its prediction).
@@ -480,6 +485,10 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     Monte-Carlo draw: the compiled rollout is reused; the plant's structure is not).
     ``input_offset`` (V, one value per sample) is added to the controller's command
     before the valve: an excitation or dither for identification experiments.
+    ``cyclic`` (a :class:`backstep.cyclic.CyclicCompensator`, or its ``CyclicOff``)
+    corrects the reference the law gets once per cycle from the measured output (the
+    run is cut at the cycle boundaries; needs the compiled loop); the errors and
+    metrics stay against ``reference``.
 
     Raises
     ------
@@ -519,6 +528,14 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     # Inputs and outputs as Fortran-ordered arrays: a chunk's columns are contiguous, so
     # the compiled loop reads and writes them in place.
     yr_p = np.asfortranarray(np.pad(yr, ((0, 0), (0, pad)), mode="edge") if pad else yr)
+    run = cyclic.runner() if cyclic is not None else None
+    starts = list(range(0, n if loop is not None else total, chunk))
+    if run is not None:
+        if loop is None:
+            raise ValueError("cyclic: the per-cycle compensation needs the compiled loop"
+                             " (a C compiler; options.compiled on)")
+        yr_p = np.array(yr, order="F", copy=True)  # the commanded reference, per cycle
+        starts = sorted(set(starts) | {int(b) for b in run.bounds(n)})
     noise_p = np.asfortranarray(np.pad(prep.noise, ((0, 0), (0, pad))) if pad else prep.noise)
     du_p = np.asfortranarray(np.pad(du, (0, pad)).reshape(1, -1) if pad else du.reshape(1, -1))
     consts = [np.asarray(controller.gain_vector(), float), np.asarray(controller.schedule_vector(),
@@ -541,9 +558,12 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
         raise ValueError(f"controller state: expected {nxc} entries, got {xc.size}")
     k = np.zeros(1)
     _check_envelope(plant, xp.reshape(-1, 1), t)
-    for k0 in range(0, n if loop is not None else total, chunk):
+    for i_seg, k0 in enumerate(starts):
         # The compiled loop runs exactly the samples left; the VM rollout a whole chunk.
         m = min(chunk, n - k0) if loop is not None else chunk
+        if run is not None:
+            m = (starts[i_seg + 1] if i_seg + 1 < len(starts) else n) - k0
+            yr_p[:, k0:k0 + m] = run.command(k0, k0 + m)
         sl = slice(k0, k0 + m)
         k[0] = float(k0)
         args = [xp, xc, k, yr_p[:, sl], noise_p[:, sl], du_p[:, sl], *consts]
@@ -557,6 +577,8 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
         _check_envelope(plant, X_next[:, k0:min(k0 + m, n - 1)], t[k0 + 1:])
         xp = X_next[:, k0 + m - 1].copy()
         xc = XC[:, k0 + m - 1].copy()
+        if run is not None:
+            run.observe(k0, k0 + m, Y[0, sl], yr[0, sl])  # the controlled output, measured
         if progress is not None:
             progress(min(1.0, (k0 + m) / n))
     x = np.hstack([prep.xp0.reshape(-1, 1), X_next[:, : n - 1]])
@@ -574,6 +596,9 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
         plant=plant.name, displacement_V_per_m=rig.sensors.displacement_V_per_m,
         state_names=plant.state_names,
         controller_state=np.hstack([xc0.reshape(-1, 1), XC[:, : n - 1]]),
+        commanded_reference=None if run is None else np.ascontiguousarray(yr_p[:, :n]),
+        cyclic=None if cyclic is None else {**cyclic.to_dict(),
+                                            **({} if run is None else run.record())},
     )
 
 
