@@ -1,0 +1,174 @@
+"""Cyclic compensation: the commanded waveform's derivatives, the cycle grid, convergence on
+a repeatable disturbance, no drift on a non-periodic one, off for aperiodic references,
+the learning's stability condition, bounded memory."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from backstep.accuracy import accuracy_from_result
+from backstep.cyclic import (
+    CyclicOff,
+    CyclicOptions,
+    LearningUnstable,
+    cycle_starts,
+    cyclic_compensator,
+    wrap_samples,
+)
+from backstep.paper import BEST_STRUCTURE, paper_initial_state, paper_reference
+from backstep.reference import SineReference, SweptSineReference
+from backstep.simulation import SimulationOptions, simulate
+from backstep.specimen import paper_case
+
+FS = 5000.0
+
+
+@pytest.fixture(scope="module")
+def ctrl(rig):
+    return BEST_STRUCTURE.controller(paper_case(1, rig), gains=(444.0, 1024.0, 1024.0, 1024.0,
+                                                                  1024.0))
+
+
+@pytest.fixture(scope="module")
+def both(rig, ctrl):
+    return cyclic_compensator(rig, ctrl, paper_reference(rig), CyclicOptions(method="both"))
+
+
+def test_cycle_grid_integer_and_float_agree():
+    for f in (30.0, 7.0, 33.0):
+        ref = SineReference(f, 1e-3, 2e-3)
+        w = wrap_samples(ref, FS)
+        assert w > 0 and (w * f / FS) == round(w * f / FS)
+        a = cycle_starts(20000, FS / f, w)
+        b = cycle_starts(20000, FS / f, 0)
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, np.ceil(np.arange(a.size) * FS / f - 1e-9))
+    assert wrap_samples(SineReference(math.pi, 1e-3, 2e-3), FS) == 0
+
+
+def test_commanded_derivatives_are_consistent(both):
+    """Each derivative of the commanded reference is the time derivative of the one below
+    (central differences), inside the blend and after it, with every correction active."""
+    run = both.runner()
+    run.g0, run.g = 1.0, 1.03
+    run.m0, run.m = 0.0, 2e-6
+    run.tau0, run.tau = 0.0, 1.2e-4
+    rng = np.random.default_rng(0)
+    run.coef0 = 1e-6 * rng.standard_normal(both.n_coefficients)
+    run.coef = run.coef0 + 1e-6 * rng.standard_normal(both.n_coefficients)
+    F = run.command(0, 167)
+    dt = 1.0 / FS
+    nb = both.blend_samples
+    for d in range(1, 5):
+        fd = (F[d - 1, 2:] - F[d - 1, :-2]) / (2 * dt)
+        centre = F[d, 1:-1]
+        keep = np.abs(np.arange(1, 166) - nb) > 1  # the blend's end: a kink in d >= 1
+        scale = np.max(np.abs(F[d]))
+        # central differences at 5 kHz on harmonics up to 180 Hz: ~1 % of the scale
+        assert np.max(np.abs(fd - centre)[keep]) < 0.02 * scale, d
+    # no step in the value at the cycle start: there it is the previous cycle's waveform
+    # (the derivatives step by d * ds * (W_new - W_old)^(d-1): the linear blend's slope)
+    held = both.runner()
+    held.coef0 = held.coef = run.coef0
+    assert F[0, 0] == pytest.approx(held.command(0, 1)[0, 0], rel=1e-12)
+    # after the blend, the new cycle's waveform
+    new = both.runner()
+    new.g0, new.g, new.m0, new.m, new.tau0, new.tau = 1.03, 1.03, 2e-6, 2e-6, 1.2e-4, 1.2e-4
+    new.coef0 = new.coef = run.coef
+    np.testing.assert_allclose(F[:, nb + 1:], new.command(0, 167)[:, nb + 1:], rtol=1e-12,
+                               atol=1e-15)
+
+
+def test_aperiodic_reference_is_off_and_harmless(rig, ctrl):
+    ref = SweptSineReference(5.0, 20.0, 1.0, 1.0e-3, 1.6e-3)
+    comp = cyclic_compensator(rig, ctrl, ref, CyclicOptions(method="both"))
+    assert isinstance(comp, CyclicOff) and "no period" in comp.reason
+    opts = SimulationOptions(duration_s=0.1)
+    a = simulate(rig, ctrl, ref, options=opts)
+    b = simulate(rig, ctrl, ref, options=opts, cyclic=comp)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert b.cyclic == {"active": False, "reason": comp.reason}
+
+
+def _disturbance(t):
+    """A repeatable pressure-rate disturbance as a valve-command offset (V): harmonics of
+    30 Hz, like friction reversals and null-opening mismatch."""
+    w = 2 * math.pi * 30
+    return 0.02 * np.sign(np.cos(w * t)) * np.abs(np.cos(w * t)) ** 0.3 + 0.01 * np.sin(3 * w * t)
+
+
+def test_learning_converges_on_a_repeatable_disturbance(rig, ctrl, both):
+    ref = paper_reference(rig)
+    opts = SimulationOptions(duration_s=0.8, initial_state=paper_initial_state(rig))
+    t = np.arange(int(0.8 * FS)) / FS
+    du = _disturbance(t)
+    base = simulate(rig, ctrl, ref, options=opts, input_offset=du)
+    ap = cyclic_compensator(rig, ctrl, ref, CyclicOptions(method="amplitude_phase"))
+    res_ap = simulate(rig, ctrl, ref, options=opts, input_offset=du, cyclic=ap)
+    res = simulate(rig, ctrl, ref, options=opts, input_offset=du, cyclic=both)
+    acc0 = accuracy_from_result(base, ref)
+    acc_ap = accuracy_from_result(res_ap, ref)
+    acc = accuracy_from_result(res, ref)
+    # amplitude/phase: the fundamental's error goes; learning: the harmonics too
+    assert acc_ap.steady()["phase_error_deg"] < 0.2 * acc0.steady()["phase_error_deg"]
+    assert res.metrics.steady_state_peak_error_V < 0.25 * base.metrics.steady_state_peak_error_V
+    assert acc.steady()["peak_valley_error_pct"] < 0.25 * acc0.steady()["peak_valley_error_pct"]
+    assert acc.cycles_to_converge is not None and acc.cycles_to_converge <= 20
+    # the law got the corrected waveform; the errors are against the test's reference
+    assert res.commanded_reference is not None
+    assert not np.allclose(res.commanded_reference[0], res.reference[0])
+    np.testing.assert_array_equal(res.reference, base.reference)
+    assert len(res.cyclic["amplitude_gain"]) == 24  # one entry per completed cycle (0.8 s)
+
+
+def test_no_drift_with_a_non_periodic_disturbance(rig, ctrl, both):
+    """Incommensurate tones and noise on the command: nothing periodic to learn; the
+    learned term stays at the level of the disturbance's leakage and does not grow."""
+    ref = paper_reference(rig)
+    opts = SimulationOptions(duration_s=0.6, initial_state=paper_initial_state(rig))
+    t = np.arange(int(0.6 * FS)) / FS
+    du = 0.02 * np.sin(2 * math.pi * 7.31 * t) + 0.01 * np.sin(2 * math.pi * 101.7 * t) \
+        + 0.005 * np.random.default_rng(3).standard_normal(t.size)
+    base = simulate(rig, ctrl, ref, options=opts, input_offset=du)
+    res = simulate(rig, ctrl, ref, options=opts, input_offset=du, cyclic=both)
+    norms = np.array(res.cyclic["learned_norm_m"])
+    assert norms.max() < 0.01 * both.range_m  # < 1 % of the range
+    assert norms[-6:].mean() < 2.0 * norms[4:10].mean() + 1e-9  # no growth
+    # what changes from cycle to cycle is, at worst (alternating each cycle), amplified by
+    # the iteration's sensitivity 2 / (2 - gamma) = 1.33 (gamma = 0.5): the stated bound
+    assert res.metrics.rms_error_V < 2 / (2 - 0.5) * base.metrics.rms_error_V
+
+
+def test_stability_condition_is_checked(rig, ctrl, both):
+    assert both.stability is not None and both.stability.stable
+    assert both.stability.spectral_radius_model == pytest.approx(0.5, abs=1e-6)  # |1 - gamma|
+    with pytest.raises(LearningUnstable, match="margin loop.*lower cutoff_Hz or learning_gain"):
+        cyclic_compensator(rig, ctrl, paper_reference(rig),
+                           CyclicOptions(method="learning", cutoff_Hz=600.0, learning_gain=1.0))
+
+
+def test_memory_is_bounded_and_stated(both):
+    # mean and fundamental by amplitude/phase; harmonics 2..6 (up to 200 Hz) learned
+    assert [h for h, _ in both.learn_index] == [2, 2, 3, 3, 4, 4, 5, 5, 6, 6]
+    assert both.memory_bytes_float32 == 4 * 3 * 10
+    d = both.to_dict()
+    assert d["memory_bytes_float32"] == 120 and d["stability"]["stable"]
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("method", "ilc"), ("amplitude_from", "peaks"), ("gain", 0.0), ("gain", 1.5),
+    ("learning_gain", float("nan")), ("cutoff_Hz", -1.0), ("forgetting", 0.0),
+    ("blend_fraction", 2.0), ("start_cycles", -1), ("max_phase_deg", 120.0),
+])
+def test_options_are_validated(field, value):
+    with pytest.raises(ValueError, match=field):
+        CyclicOptions(**{field: value})
+
+
+def test_cutoff_below_the_fundamental_is_refused(rig, ctrl):
+    with pytest.raises(ValueError, match="cutoff_Hz"):
+        cyclic_compensator(rig, ctrl, paper_reference(rig),
+                           CyclicOptions(method="learning", cutoff_Hz=10.0))
