@@ -464,8 +464,8 @@ def _cppcheck(folder: Path, prefix: str) -> dict[str, Any]:
 
 
 def export_c(design: Design, folder: str | Path, *, precision: Precision = "float64",
-             prefix: str = "bs", golden_samples: int = 1000, analyse: bool = True
-             ) -> ExportedCode:
+             prefix: str = "bs", golden_samples: int = 1000, analyse: bool = True,
+             cyclic: Any = None) -> ExportedCode:
     """Write the C99 package for ``design`` into ``folder`` (atomically: all or nothing).
 
     Any controller structure exports: every design model, integral action on or off,
@@ -473,7 +473,9 @@ def export_c(design: Design, folder: str | Path, *, precision: Precision = "floa
     every specimen kind. Files: ``<prefix>_controller.[ch]`` (the API), ``<prefix>_casadi.[ch]``
     (generated), ``golden_<prefix>.h`` and ``test_<prefix>_controller.c`` (``make check``,
     ``make sanitize``), ``Makefile``, ``manifest.json`` and, with ``analyse``, the
-    cppcheck reports.
+    cppcheck reports. With ``cyclic`` (:class:`backstep.cyclic.CyclicOptions`), also the
+    cyclic pre-compensator (``<prefix>_cyclic.[ch]``, its golden vectors and test, in
+    ``make check``; :mod:`backstep.cyclic_export`).
 
     Raises
     ------
@@ -513,6 +515,14 @@ def export_c(design: Design, folder: str | Path, *, precision: Precision = "floa
         (tmp / f"test_{prefix}_controller.c").write_text(_test_c(prefix, precision))
         (tmp / "Makefile").write_text(_makefile(prefix, precision))
         analysis = _cppcheck(tmp, prefix) if analyse else {"available": False, "note": "skipped"}
+        cyclic_manifest = None
+        if cyclic is not None:
+            from backstep.cyclic_export import write_cyclic_c
+
+            _, rules, cyclic_manifest = write_cyclic_c(tmp, design, cyclic, prefix, precision,
+                                                       has_ref)
+            with (tmp / "Makefile").open("a") as mk:
+                mk.write("\n" + rules)
         quantities = {"x": ["position m", "velocity m/s", "differential pressure Pa", "spool -"],
                       "y": ["position m", "differential pressure Pa", "spool -",
                             "load-cell force N"],
@@ -554,6 +564,7 @@ def export_c(design: Design, folder: str | Path, *, precision: Precision = "floa
                 "max_abs_u_V": float(np.max(np.abs(gold["u_measured"]))),
             },
             "static_analysis": analysis,
+            **({} if cyclic_manifest is None else {"cyclic": cyclic_manifest}),
             "files": sorted(p.name for p in tmp.iterdir()),
         }
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")

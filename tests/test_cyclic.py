@@ -172,3 +172,39 @@ def test_cutoff_below_the_fundamental_is_refused(rig, ctrl):
     with pytest.raises(ValueError, match="cutoff_Hz"):
         cyclic_compensator(rig, ctrl, paper_reference(rig),
                            CyclicOptions(method="learning", cutoff_Hz=10.0))
+
+
+@pytest.mark.codegen
+@pytest.mark.slow
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_c_export_matches_the_python_mirror(rig, ctrl, tmp_path, precision):
+    import json
+    import subprocess
+
+    from backstep.design import Design
+    from backstep.export import export_c
+
+    design = Design(rig, ctrl, paper_reference(rig), paper_initial_state(rig))
+    out = tmp_path / "c"
+    exp = export_c(design, out, precision=precision, cyclic=CyclicOptions(method="both"),
+                   analyse=False)
+    assert {"bs_cyclic.c", "bs_cyclic.h", "golden_bs_cyclic.h", "test_bs_cyclic.c"} <= set(
+        exp.files)
+    cy = json.loads((out / "manifest.json").read_text())["cyclic"]
+    assert cy["stability"]["stable"] and cy["state_reals"] == 3 * 10 + 16
+    # the controller's API is untouched: its header does not know the compensator
+    assert "cyclic" not in (out / "bs_controller.h").read_text()
+    proc = subprocess.run(["make", "-s", "check"], cwd=out, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "cyclic self-check passed" in proc.stdout and "15 cycles" in proc.stdout
+
+
+def test_c_export_refuses_what_it_cannot_run(rig, ctrl, tmp_path):
+    from backstep.design import Design
+    from backstep.export import export_c
+
+    ref = SweptSineReference(5.0, 20.0, 1.0, 1.0e-3, 1.6e-3)
+    design = Design(rig, ctrl, ref, paper_initial_state(rig))
+    with pytest.raises(ValueError, match="--cyclic: the swept_sine reference has no period"):
+        export_c(design, tmp_path / "c", cyclic=CyclicOptions(), analyse=False)
+    assert not (tmp_path / "c").exists()

@@ -16,13 +16,27 @@ def cmd_export_c(args: Any) -> int:
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise ValueError(f"-o {out}: exists and is not a directory")
-    exp = export_c(design, out, precision=args.precision, prefix=args.prefix)
+    cyclic = None
+    if args.cyclic is not None:
+        from backstep.cyclic import CyclicOptions
+
+        cyclic = CyclicOptions(method=args.cyclic.replace("-", "_"))
+    exp = export_c(design, out, precision=args.precision, prefix=args.prefix, cyclic=cyclic)
     if not args.quiet:
         m = exp.manifest
         sa = m["static_analysis"]
         print(f"wrote {len(exp.files)} files to {out} ({args.precision}, prefix {args.prefix}):"
               f" {', '.join(exp.files)}")
         print(f"operation counts: {m['operation_counts']}")
+        if "cyclic" in m:
+            cy = m["cyclic"]
+            stab = cy["stability"]
+            print(f"cyclic compensation ({args.cyclic}): {args.prefix}_cyclic.[ch], learning memory"
+                  f" {len(cy['learned'])} coefficients, state {cy['state_real_bytes']} bytes of"
+                  f" reals" + ("" if stab is None else
+                               f"; learning stability rho = {stab['spectral_radius_model']:.3g}"
+                               f" (design model), {stab['spectral_radius_margin']:.3g} (margin"
+                               f" loop), must be < 1"))
         if sa.get("available"):
             misra = sa.get("misra", {})
             print(f"cppcheck: {sa['cppcheck']['findings']} finding(s); MISRA add-on:"
@@ -40,4 +54,7 @@ def register(sub: Any) -> None:
     p.add_argument("-o", "--output", required=True, metavar="DIR")
     p.add_argument("--precision", choices=("float32", "float64"), default="float64")
     p.add_argument("--prefix", default="bs", help="C identifier prefix (default bs)")
+    p.add_argument("--cyclic", choices=("amplitude-phase", "learning", "both"), default=None,
+                   help="also export the cyclic pre-compensator (<prefix>_cyclic.[ch], checked"
+                        " by make check; docs/cyclic.md)")
     p.set_defaults(func=cmd_export_c)
