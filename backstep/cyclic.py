@@ -343,8 +343,9 @@ class CyclicCompensator:
 
     @property
     def memory_bytes_float32(self) -> int:
-        """The learning's memory in the C state (coefficients, previous ones, sums)."""
-        return 4 * 3 * self.n_coefficients
+        """The learning's memory proper: its coefficients and the previous cycle's, float32
+        (the C state adds per-harmonic caches: ``state_reals`` in the export manifest)."""
+        return 4 * 2 * self.n_coefficients
 
     def runner(self) -> CyclicRun:
         return CyclicRun(self)

@@ -27,6 +27,8 @@ __all__ = ["write_cyclic_c", "CYCLIC_TEMPLATES", "CYCLIC_TOL"]
 CYCLIC_TEMPLATES = ("cyclic.h.in", "cyclic.c.in", "test_cyclic.c.in", "cyclic.mk.in")
 #: |C - Python| / max |Python| per derivative allowed by the self-check.
 CYCLIC_TOL = {"float64": 1e-9, "float32": 2e-4}
+#: The fundamental's cos/sin over one wrap as a table up to this many samples (else libm).
+MAX_TABLE_SAMPLES = 5000
 #: Golden vectors: this long a run (s).
 GOLDEN_S = 0.5
 
@@ -64,16 +66,23 @@ def _tables(comp: CyclicCompensator, real: str, f32: bool) -> str:
     w = 2 * math.pi / comp.period_s
     h = np.array([i[0] for i in idx] or [0])
     kind = np.array([i[1] for i in idx] or [0])
-    hw = np.array([[(hh * w) ** d if hh > 0 else 0.0 for d in range(5)] for hh in h])
+    h_max = max(1, int(h.max()))
+    hw = np.array([[(hh * w) ** d if hh > 0 else 0.0 for d in range(5)]
+                   for hh in range(h_max + 1)])  # by harmonic, 0..H
     L = comp.learning_matrix if idx else np.zeros((1, 1))
     q = comp.q if idx else np.zeros(1)
-    h_max = max(1, int(h.max()))
+    table = 0 < comp.wrap <= MAX_TABLE_SAMPLES
+    k = np.arange(comp.wrap if table else 1)
+    tk = k / comp.sample_rate_Hz
     return "\n".join([
         f"#define CYC_H_MAX {h_max}",
+        f"#define CYC_TABLE {int(table)}",
+        _array("cyc_cos_table", np.cos(w * tk), real, f32, f"[{k.size}]") if table else "",
+        _array("cyc_sin_table", np.sin(w * tk), real, f32, f"[{k.size}]") if table else "",
         f"#define HUGE_VAL_REAL {'HUGE_VALF' if f32 else 'HUGE_VAL'}",
         _array("cyc_h", h, "int", f32, f"[{n}]"),
         _array("cyc_kind", kind, "int", f32, f"[{n}]"),
-        _array("cyc_hw", hw, real, f32, f"[{n}][5]"),
+        _array("cyc_hw", hw, real, f32, f"[{h_max + 1}][5]"),
         _array("cyc_q", q, real, f32, f"[{n}]"),
         _array("cyc_learning", L, real, f32, f"[{n}][{n}]"),
     ])
@@ -91,7 +100,8 @@ def _golden(design: Design, comp: CyclicCompensator) -> dict[str, np.ndarray]:
                    cyclic=comp)
     assert res.measured is not None and res.commanded_reference is not None
     assert res.cyclic is not None
-    return {"y": res.measured[0], "r": res.reference[0], "cmd": res.commanded_reference.T,
+    return {"y": res.measured[0], "r": res.reference[0], "nominal": res.reference.T,
+            "cmd": res.commanded_reference.T,
             "scale": np.max(np.abs(res.commanded_reference), axis=1),
             "cycles": np.array(len(res.cyclic["amplitude_gain"]))}
 
@@ -121,7 +131,10 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
     o = comp.options
     P = prefix.upper()
     cycles_per_wrap = int(round(comp.wrap / comp.period_samples))
-    state_reals = 3 * comp.n_coefficients + 16  # the struct's reals (work arrays apart)
+    n_harm = 1 + max([1] + [h for h, _ in comp.learn_index])
+    # the struct's reals (work arrays apart): coefficients and previous; per harmonic 4 x 5
+    # weights, 2 sums, cached cos/sin; amplitude/phase state, its sums and the peaks
+    state_reals = 2 * comp.n_coefficients + 24 * n_harm + 16
     mem = (4 if f32 else 8) * state_reals
     method_text = {"amplitude_phase": "amplitude/phase correction per cycle",
                    "learning": "harmonic learning (repetitive control) per cycle",
@@ -134,7 +147,8 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
         "period_s": _lit(comp.period_s, f32), "period_samples": _lit(comp.period_samples, f32),
         "wrap": comp.wrap, "cycles_per_wrap": cycles_per_wrap,
         "blend_samples": comp.blend_samples, "start_cycles": o.start_cycles,
-        "n_coef": comp.n_coefficients, "n_coef_array": max(1, comp.n_coefficients)})
+        "n_coef": comp.n_coefficients, "n_coef_array": max(1, comp.n_coefficients),
+        "n_harmonic_array": 1 + max([1] + [h for h, _ in comp.learn_index])})
     w = 2 * math.pi / comp.period_s
     src = _fill("cyclic.c.in", {
         "prefix": prefix, "PREFIX": P,
@@ -160,6 +174,7 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
         f"#define CYC_GOLDEN_TOL {_lit(tol, f32)}",
         _array("cyc_golden_y", gold["y"], f"{prefix}_real", f32, f"[{n}]"),
         _array("cyc_golden_r", gold["r"], f"{prefix}_real", f32, f"[{n}]"),
+        _array("cyc_golden_nominal", gold["nominal"].ravel(), f"{prefix}_real", f32, f"[{5 * n}]"),
         _array("cyc_golden_cmd", gold["cmd"].ravel(), f"{prefix}_real", f32, f"[{5 * n}]"),
         _array("cyc_golden_scale", gold["scale"], f"{prefix}_real", f32, "[5]"),
     ])

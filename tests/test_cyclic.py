@@ -153,9 +153,9 @@ def test_stability_condition_is_checked(rig, ctrl, both):
 def test_memory_is_bounded_and_stated(both):
     # mean and fundamental by amplitude/phase; harmonics 2..6 (up to 200 Hz) learned
     assert [h for h, _ in both.learn_index] == [2, 2, 3, 3, 4, 4, 5, 5, 6, 6]
-    assert both.memory_bytes_float32 == 4 * 3 * 10
+    assert both.memory_bytes_float32 == 4 * 2 * 10
     d = both.to_dict()
-    assert d["memory_bytes_float32"] == 120 and d["stability"]["stable"]
+    assert d["memory_bytes_float32"] == 80 and d["stability"]["stable"]
 
 
 @pytest.mark.parametrize(("field", "value"), [
@@ -191,7 +191,8 @@ def test_c_export_matches_the_python_mirror(rig, ctrl, tmp_path, precision):
     assert {"bs_cyclic.c", "bs_cyclic.h", "golden_bs_cyclic.h", "test_bs_cyclic.c"} <= set(
         exp.files)
     cy = json.loads((out / "manifest.json").read_text())["cyclic"]
-    assert cy["stability"]["stable"] and cy["state_reals"] == 3 * 10 + 16
+    # 10 coefficients (and the previous cycle's); harmonics 0..6: weights, sums, cos/sin
+    assert cy["stability"]["stable"] and cy["state_reals"] == 2 * 10 + 24 * 7 + 16
     # the controller's API is untouched: its header does not know the compensator
     assert "cyclic" not in (out / "bs_controller.h").read_text()
     proc = subprocess.run(["make", "-s", "check"], cwd=out, capture_output=True, text=True)

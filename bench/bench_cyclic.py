@@ -1,0 +1,228 @@
+"""Cyclic accuracy with and without compensation (issue 20), Case 1 at 30 Hz, displacement.
+
+The robust-tuned best structure (orifice+leakage+friction, integral action, spool
+estimate, C = 444, 1024 x 4: the README's +-0.0092 V row) on both validation plants with
+noise and quantisation, seeds 0..4, 1 s (30 cycles) per run:
+
+* per method (none, amplitude/phase, learning, both): steady-state peak/valley error in
+  % of range and phase error of the fundamental (final 5 cycles, from the measured
+  position as a lab reads it, and from the true position), the cycles until peak/valley
+  stay within 0.2 % of range and the phase within 1 deg, and the pointwise steady-state
+  peak error (V, true position: the metric of the README);
+* the plant's K' off by +-5 % and the specimen's stiffness by +-7.5 % (4 corners);
+* the margin loop: gains x 1.25 and one more sample of delay, the compensator designed
+  for the nominal loop;
+* the C cost per sample (method of bench_c.py: gcc -O2, golden trajectory replayed, best
+  of ``--repeat`` rounds) of step + reference with and without the compensator.
+
+    .venv/bin/python bench/bench_cyclic.py [--seeds 5] [--duration-s 1.0] [--repeat 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from backstep.accuracy import AccuracyOptions, accuracy_from_result
+from backstep.cyclic import CyclicOptions, cyclic_compensator
+from backstep.design import Design
+from backstep.export import export_c
+from backstep.paper import BEST_STRUCTURE, paper_initial_state, paper_reference
+from backstep.rig import paper_rig
+from backstep.simulation import SimulationDiverged, SimulationOptions, simulate
+from backstep.specimen import ScaledSpecimen, paper_case
+from backstep.stability import margin_controller
+from backstep.validation import ValidationSpecimen, validation_plant
+
+TUNED_GAINS = (444.0, 1024.0, 1024.0, 1024.0, 1024.0)
+METHODS = ("none", "amplitude_phase", "learning", "both")
+PLANTS = ("two-chamber", "load-pressure")
+TARGET = AccuracyOptions(converge_percent=0.2, phase_limit_deg=1.0)
+
+HARNESS = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "bs_controller.h"
+#include "bs_cyclic.h"
+#include "golden_bs.h"
+/* mode 0: bs_reference + bs_step_measured; 1: the same with the cyclic compensator between
+   them (bs_cyclic_reference, bs_cyclic_update). The modes alternate within each round (the
+   machine is shared); the best round of each is printed. */
+static double run(int mode, bs_real *acc, int *faults) {
+  static bs_state s; static bs_cyclic c; bs_real u, yr[5], yc[5];
+  struct timespec a, b; unsigned long k, j, n = 50UL;
+  clock_gettime(CLOCK_MONOTONIC, &a);
+  for (k = 0; k < n; ++k) {
+    bs_init(&s); bs_cyclic_init(&c);
+    for (j = 0; j < GOLDEN_N; ++j) {
+      bs_reference(&s, yr);
+      if (mode == 1) {
+        bs_cyclic_reference(&c, yr, yc);
+        *faults += bs_step_measured(&s, &golden_y[4 * j], yc, &u) != BS_OK;
+        (void)bs_cyclic_update(&c, golden_y[4 * j], yr[0]);
+      } else {
+        *faults += bs_step_measured(&s, &golden_y[4 * j], yr, &u) != BS_OK;
+      }
+      *acc += u;
+    }
+  }
+  clock_gettime(CLOCK_MONOTONIC, &b);
+  return ((double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec)) / (double)(n * GOLDEN_N);
+}
+int main(int argc, char **argv) {
+  unsigned long r, rounds = 30UL; int faults = 0, mode; bs_real acc = 0;
+  double best[2] = {1e30, 1e30}, ns;
+  if (argc > 1) { rounds = (unsigned long)atol(argv[1]); }
+  for (r = 0; r < rounds; ++r) {
+    for (mode = 0; mode < 2; ++mode) {
+      ns = run(mode, &acc, &faults);
+      if (ns < best[mode]) { best[mode] = ns; }
+    }
+  }
+  printf("%.3f %.3f %d %g\n", best[0], best[1], faults, (double)acc);
+  return 0;
+}
+"""
+
+
+def _plant(rig: Any, specimen: Any, variant: str) -> Any:
+    return validation_plant(rig, ValidationSpecimen(backbone=specimen), variant=variant)
+
+
+def _run(rig: Any, ctrl: Any, plant: Any, comp: Any, seed: int, duration: float,
+         pp: np.ndarray | None = None) -> dict[str, float] | None:
+    ref = paper_reference(rig)
+    opts = SimulationOptions(duration_s=duration, noise=True, quantise=True, seed=seed,
+                             initial_state=paper_initial_state(rig))
+    try:
+        res = simulate(rig, ctrl, ref, plant=plant, options=opts, cyclic=comp,
+                       plant_parameters=pp)
+    except SimulationDiverged:
+        return None
+    meas = accuracy_from_result(res, ref, TARGET)
+    true = accuracy_from_result(res, ref, TARGET, signal="true")
+    s, st = meas.steady(), true.steady()
+    return {"pv_meas_pct": s["peak_valley_error_pct"], "pv_true_pct": st["peak_valley_error_pct"],
+            "phase_deg": st["phase_error_deg"],
+            "cycles": np.nan if true.cycles_to_converge is None else true.cycles_to_converge,
+            "peak_V": res.metrics.steady_state_peak_error_V}
+
+
+def _summary(rows: list[dict[str, float] | None]) -> str:
+    ok = [r for r in rows if r is not None]
+    if not ok:
+        return "diverged"
+    m = {k: np.array([r[k] for r in ok]) for k in ok[0]}
+    cyc = m["cycles"]
+    conv = (f"{int(np.nanmax(cyc))}" if np.all(np.isfinite(cyc)) else
+            f"{int(np.sum(~np.isfinite(cyc)))}/{cyc.size} never")
+    return (f"{m['pv_meas_pct'].mean():6.3f} {m['pv_true_pct'].mean():6.3f} +-{m['pv_true_pct'].std():.3f}"
+            f" {m['phase_deg'].mean():6.3f} {conv:>9} {m['peak_V'].mean():8.4f} +-{m['peak_V'].std():.4f}"
+            + (f"  ({len(rows) - len(ok)} diverged)" if len(ok) < len(rows) else ""))
+
+
+HEAD = ("  method              pv_meas%  pv_true%  (std)  phase_deg  cycles<=0.2%/1deg"
+        "  peak_V (std)")
+
+
+def accuracy_tables(seeds: int, duration: float) -> dict[str, Any]:
+    rig = paper_rig()
+    case1 = paper_case(1, rig)
+    ctrl = BEST_STRUCTURE.controller(case1, gains=TUNED_GAINS)
+    ref = paper_reference(rig)
+    comps: dict[str, Any] = {"none": None}
+    for method in METHODS[1:]:
+        t0 = time.perf_counter()
+        comps[method] = cyclic_compensator(rig, ctrl, ref, CyclicOptions(method=method))
+        stab = comps[method].stability
+        print(f"  built {method} in {time.perf_counter() - t0:.2f} s" + (
+            "" if stab is None else f": learning rho {stab.spectral_radius_model:.3g} (model),"
+                                    f" {stab.spectral_radius_margin:.3g} (margin loop),"
+                                    f" harmonics {stab.harmonics[0]}..{stab.harmonics[-1]}"))
+    out: dict[str, Any] = {}
+    for variant in PLANTS:
+        plant = _plant(rig, case1, variant)
+        print(f"\n{variant} plant, Case 1 at 30 Hz, seeds 0..{seeds - 1}, {duration:g} s"
+              f" (final 5 cycles; pv = max |peak|, |valley| error, % of range)")
+        print(HEAD)
+        for method in METHODS:
+            rows = [_run(rig, ctrl, plant, comps[method], s, duration) for s in range(seeds)]
+            out[f"{variant}/{method}"] = rows
+            print(f"  {method:18s} {_summary(rows)}")
+        # K' +-5 % and stiffness +-7.5 % in the plant (the controller keeps its values)
+        print(f"  K' +-5 %, stiffness +-7.5 % (4 corners x seeds 0..{min(seeds, 2) - 1}):")
+        pivot = 0.5 * sum(case1.valid_range_m)
+        for method in ("none", "amplitude_phase", "both"):
+            rows = []
+            for ks in (0.925, 1.075):
+                spec = ScaledSpecimen(valid_range_m=case1.valid_range_m, base=case1,
+                                      pivot_m=pivot, scale=ks)
+                p = _plant(rig, spec, variant)
+                for kf in (0.95, 1.05):
+                    pp = p.parameters.copy()
+                    pp[p.parameter_names.index("flow_gain_m3_per_s")] *= kf
+                    rows += [_run(rig, ctrl, p, comps[method], s, duration, pp)
+                             for s in range(min(seeds, 2))]
+            out[f"{variant}/perturbed/{method}"] = rows
+            print(f"  {method:18s} {_summary(rows)}")
+        print("  margin loop (gains x 1.25, one more sample of delay; compensator of the"
+              " nominal loop):")
+        mctrl = margin_controller(ctrl)
+        for method in ("none", "amplitude_phase", "both"):
+            rows = [_run(rig, mctrl, plant, comps[method], s, duration)
+                    for s in range(min(seeds, 2))]
+            out[f"{variant}/margin/{method}"] = rows
+            print(f"  {method:18s} {_summary(rows)}")
+    return out
+
+
+def c_cost(repeat: int) -> None:
+    rig = paper_rig()
+    ctrl = BEST_STRUCTURE.controller(paper_case(1, rig), gains=TUNED_GAINS)
+    design = Design(rig, ctrl, paper_reference(rig), paper_initial_state(rig))
+    print("\nC per sample (gcc -O2, bs_reference + bs_step_measured, with: + bs_cyclic_reference"
+          " + bs_cyclic_update; best of rounds)")
+    for method in ("amplitude_phase", "learning", "both"):
+        for precision in ("float64", "float32"):
+            with tempfile.TemporaryDirectory() as tmp:
+                folder = Path(tmp) / "c"
+                export_c(design, folder, precision=precision, analyse=False,
+                         cyclic=CyclicOptions(method=method))
+                (folder / "bench.c").write_text(HARNESS)
+                srcs = [str(folder / f) for f in ("bs_controller.c", "bs_casadi.c", "bs_cyclic.c",
+                                                  "bench.c")]
+                subprocess.run(["gcc", "-std=c99", "-O2", "-o", str(folder / "bench"), *srcs,
+                                "-lm"], check=True)
+                out = subprocess.run([str(folder / "bench"), str(repeat)],
+                                     capture_output=True, text=True, check=True).stdout
+                ns = [float(v) for v in out.split()[:2]]
+                print(f"  {method:16s} {precision}: without {ns[0]:7.1f} ns, with {ns[1]:7.1f} ns,"
+                      f" ratio {ns[1] / ns[0]:.2f}x")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--duration-s", type=float, default=1.0)
+    ap.add_argument("--repeat", type=int, default=30)
+    ap.add_argument("--skip-c", action="store_true")
+    ap.add_argument("--c-only", action="store_true")
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    if not args.c_only:
+        accuracy_tables(args.seeds, args.duration_s)
+    if not args.skip_c:
+        c_cost(args.repeat)
+    print(f"\nwall time {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
