@@ -111,7 +111,7 @@ class CyclicOptions:
     amplitude_from: AmplitudeFrom = "fundamental"
     gain: float = 0.5
     learning_gain: float = 0.5
-    cutoff_Hz: float = 200.0
+    cutoff_Hz: float = 300.0
     forgetting: float = 1.0
     blend_fraction: float = 0.25
     start_cycles: int = 1
@@ -184,10 +184,14 @@ class LearningStability:
     harmonics: tuple[int, ...]
     condition_number: float
     margin_loop: str = "gains x 1.25, one more sample of delay"
+    #: Other plants checked (``check_plants``): name -> (nominal, margin loop) radius.
+    checked_plants: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     @property
     def stable(self) -> bool:
-        return max(self.spectral_radius_model, self.spectral_radius_margin) < 1.0
+        radii = [self.spectral_radius_model, self.spectral_radius_margin]
+        radii += [r for pair in self.checked_plants.values() for r in pair]
+        return max(radii) < 1.0
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -369,8 +373,15 @@ def _reference_levels(reference: Reference, fs: float) -> tuple[float, float]:
 
 
 def cyclic_compensator(rig: Rig, controller: BacksteppingController, reference: Reference,
-                       options: CyclicOptions | None = None) -> CyclicCompensator | CyclicOff:
+                       options: CyclicOptions | None = None, *,
+                       check_plants: tuple[Any, ...] = ()) -> CyclicCompensator | CyclicOff:
     """The pre-compensator of ``controller`` for ``reference``; its learning checked.
+
+    The learning matrix comes from the design model's lifted loop; the stability
+    condition is checked on it, on its margin loop and (``check_plants``: plant models,
+    e.g. the validation plants) on each plant's loop and margin loop as well. The design
+    model alone cannot see a valve that rolls off faster than it models: keep
+    ``cutoff_Hz`` below the valve's bandwidth (docs/cyclic.md measures where it breaks).
 
     Raises
     ------
@@ -411,12 +422,27 @@ def cyclic_compensator(rig: Rig, controller: BacksteppingController, reference: 
         L = options.learning_gain * np.linalg.inv(G)
         q = np.full(len(idx), options.forgetting)
         eye = np.eye(len(idx))
-        rho = [float(np.max(np.abs(np.linalg.eigvals(q[:, None] * (eye - L @ g))))) for g in (G, Gm)]
-        stability = LearningStability(rho[0], rho[1], harmonics, float(np.linalg.cond(G)))
+        def radius(g: np.ndarray) -> float:
+            return float(np.max(np.abs(np.linalg.eigvals(q[:, None] * (eye - L @ g)))))
+
+        rho = [radius(G), radius(Gm)]
+        checked = {}
+        for plant in check_plants:
+            checked[plant.name] = (
+                radius(lifted_loop(rig, controller, reference, idx, plant=plant)),
+                radius(lifted_loop(rig, margin_controller(controller), reference, idx,
+                                   plant=plant)))
+        stability = LearningStability(rho[0], rho[1], harmonics, float(np.linalg.cond(G)),
+                                      checked_plants=checked)
         if not stability.stable:
-            which = "design model" if rho[0] >= 1 else "margin loop (gains x 1.25, one more delay)"
+            worst = {"design model": rho[0],
+                     "margin loop (gains x 1.25, one more delay)": rho[1],
+                     **{f"{k}": max(v) for k, v in checked.items()}}
+            which = max(worst, key=lambda k: worst[k])
+            rho = [worst[which]]
             raise LearningUnstable(
-                f"learning: the stability condition rho(Q (I - L G)) < 1 fails on the {which}:"
+                f"learning: the stability condition rho(Q (I - L G)) < 1 fails on the {which}"
+                f"{' plant' if which in checked else ''}:"
                 f" rho = {max(rho):.3g} with harmonics {harmonics[0]}..{harmonics[-1]} (cut-off"
                 f" {options.cutoff_Hz:g} Hz) and learning_gain {options.learning_gain:g}; lower"
                 f" cutoff_Hz or learning_gain")

@@ -139,13 +139,18 @@ def accuracy_tables(seeds: int, duration: float) -> dict[str, Any]:
     ctrl = BEST_STRUCTURE.controller(case1, gains=TUNED_GAINS)
     ref = paper_reference(rig)
     comps: dict[str, Any] = {"none": None}
+    vplants = tuple(_plant(rig, case1, v) for v in PLANTS)
     for method in METHODS[1:]:
         t0 = time.perf_counter()
-        comps[method] = cyclic_compensator(rig, ctrl, ref, CyclicOptions(method=method))
+        comps[method] = cyclic_compensator(rig, ctrl, ref, CyclicOptions(method=method),
+                                           check_plants=vplants)
         stab = comps[method].stability
+        checked = "" if stab is None else ", ".join(
+            f"{k} {a:.3g}/{b:.3g}" for k, (a, b) in stab.checked_plants.items())
         print(f"  built {method} in {time.perf_counter() - t0:.2f} s" + (
             "" if stab is None else f": learning rho {stab.spectral_radius_model:.3g} (model),"
-                                    f" {stab.spectral_radius_margin:.3g} (margin loop),"
+                                    f" {stab.spectral_radius_margin:.3g} (margin loop);"
+                                    f" nominal/margin loop on {checked};"
                                     f" harmonics {stab.harmonics[0]}..{stab.harmonics[-1]}"))
     out: dict[str, Any] = {}
     for variant in PLANTS:
@@ -190,12 +195,13 @@ def c_cost(repeat: int) -> None:
     design = Design(rig, ctrl, paper_reference(rig), paper_initial_state(rig))
     print("\nC per sample (gcc -O2, bs_reference + bs_step_measured, with: + bs_cyclic_reference"
           " + bs_cyclic_update; best of rounds)")
-    for method in ("amplitude_phase", "learning", "both"):
+    for method, cutoff in (("amplitude_phase", 300.0), ("learning", 300.0), ("both", 300.0),
+                           ("both", 200.0)):
         for precision in ("float64", "float32"):
             with tempfile.TemporaryDirectory() as tmp:
                 folder = Path(tmp) / "c"
                 export_c(design, folder, precision=precision, analyse=False,
-                         cyclic=CyclicOptions(method=method))
+                         cyclic=CyclicOptions(method=method, cutoff_Hz=cutoff))
                 (folder / "bench.c").write_text(HARNESS)
                 srcs = [str(folder / f) for f in ("bs_controller.c", "bs_casadi.c", "bs_cyclic.c",
                                                   "bench.c")]
@@ -204,7 +210,8 @@ def c_cost(repeat: int) -> None:
                 out = subprocess.run([str(folder / "bench"), str(repeat)],
                                      capture_output=True, text=True, check=True).stdout
                 ns = [float(v) for v in out.split()[:2]]
-                print(f"  {method:16s} {precision}: without {ns[0]:7.1f} ns, with {ns[1]:7.1f} ns,"
+                label = method if method == "amplitude_phase" else f"{method} {cutoff:g} Hz"
+                print(f"  {label:16s} {precision}: without {ns[0]:7.1f} ns, with {ns[1]:7.1f} ns,"
                       f" ratio {ns[1] / ns[0]:.2f}x")
 
 

@@ -150,12 +150,31 @@ def test_stability_condition_is_checked(rig, ctrl, both):
                            CyclicOptions(method="learning", cutoff_Hz=600.0, learning_gain=1.0))
 
 
+@pytest.mark.slow
+def test_stability_is_checked_on_other_plants(rig, ctrl):
+    """At a 400 Hz cut-off the design model's check passes, but the two-chamber plant's
+    second-order valve (which the design model does not have) breaks it on the margin
+    loop: ``check_plants`` catches that; 300 Hz passes there too."""
+    from backstep.validation import ValidationSpecimen, validation_plant
+
+    plant = validation_plant(rig, ValidationSpecimen(backbone=ctrl.specimen),
+                             variant="two-chamber")
+    ref = paper_reference(rig)
+    ok = cyclic_compensator(rig, ctrl, ref, CyclicOptions(method="both", cutoff_Hz=400.0))
+    assert ok.stability.stable
+    with pytest.raises(LearningUnstable, match="fails on the validation_two_chamber plant: rho = 1.8"):
+        cyclic_compensator(rig, ctrl, ref, CyclicOptions(method="both", cutoff_Hz=400.0),
+                           check_plants=(plant,))
+    good = cyclic_compensator(rig, ctrl, ref, CyclicOptions(method="both"), check_plants=(plant,))
+    assert max(good.stability.checked_plants[plant.name]) < 0.6
+
+
 def test_memory_is_bounded_and_stated(both):
-    # mean and fundamental by amplitude/phase; harmonics 2..6 (up to 200 Hz) learned
-    assert [h for h, _ in both.learn_index] == [2, 2, 3, 3, 4, 4, 5, 5, 6, 6]
-    assert both.memory_bytes_float32 == 4 * 2 * 10
+    # mean and fundamental by amplitude/phase; harmonics 2..10 (up to 300 Hz) learned
+    assert [h for h, _ in both.learn_index] == [h for h in range(2, 11) for _ in (0, 1)]
+    assert both.memory_bytes_float32 == 4 * 2 * 18
     d = both.to_dict()
-    assert d["memory_bytes_float32"] == 80 and d["stability"]["stable"]
+    assert d["memory_bytes_float32"] == 144 and d["stability"]["stable"]
 
 
 @pytest.mark.parametrize(("field", "value"), [
@@ -191,8 +210,8 @@ def test_c_export_matches_the_python_mirror(rig, ctrl, tmp_path, precision):
     assert {"bs_cyclic.c", "bs_cyclic.h", "golden_bs_cyclic.h", "test_bs_cyclic.c"} <= set(
         exp.files)
     cy = json.loads((out / "manifest.json").read_text())["cyclic"]
-    # 10 coefficients (and the previous cycle's); harmonics 0..6: weights, sums, cos/sin
-    assert cy["stability"]["stable"] and cy["state_reals"] == 2 * 10 + 24 * 7 + 16
+    # 18 coefficients (and the previous cycle's); harmonics 0..10: weights, sums, cos/sin
+    assert cy["stability"]["stable"] and cy["state_reals"] == 2 * 18 + 24 * 11 + 16
     # the controller's API is untouched: its header does not know the compensator
     assert "cyclic" not in (out / "bs_controller.h").read_text()
     proc = subprocess.run(["make", "-s", "check"], cwd=out, capture_output=True, text=True)
