@@ -228,3 +228,22 @@ def test_c_export_refuses_what_it_cannot_run(rig, ctrl, tmp_path):
     with pytest.raises(ValueError, match="--cyclic: the swept_sine reference has no period"):
         export_c(design, tmp_path / "c", cyclic=CyclicOptions(), analyse=False)
     assert not (tmp_path / "c").exists()
+
+
+def test_cli_simulate_with_cyclic_compensation(capsys, rig, ctrl, tmp_path):
+    import json
+
+    from backstep.cli import main
+    from backstep.design import Design, save_design
+
+    dfile = tmp_path / "d.json"
+    save_design(Design(rig, ctrl, paper_reference(rig), paper_initial_state(rig)), dfile)
+    mj = tmp_path / "m.json"
+    assert main(["simulate", str(dfile), "--duration-s", "0.3", "--cyclic", "amplitude-phase",
+                 "--metrics-json", str(mj)]) == 0
+    out = capsys.readouterr().out
+    assert "cyclic compensation (amplitude-phase): final amplitude gain" in out
+    assert "cyclic accuracy (9 cycles" in out
+    doc = json.loads(mj.read_text())
+    assert doc["cyclic"]["active"] and len(doc["cyclic"]["amplitude_gain"]) == 9
+    assert doc["cyclic_accuracy"]["n_cycles"] == 9

@@ -43,7 +43,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                              else "load-pressure") if validation else None
     noisy = validation if args.noise is None else args.noise
     say = say_for(args)
-    res = simulate(design.rig, ctrl, design.reference, plant=plant,
+    cyclic = None
+    if args.cyclic is not None:
+        from backstep.cyclic import CyclicOptions, cyclic_compensator
+
+        cyclic = cyclic_compensator(design.rig, design.controller, design.reference,
+                                    CyclicOptions(method=args.cyclic.replace("-", "_")))
+    res = simulate(design.rig, ctrl, design.reference, plant=plant, cyclic=cyclic,
                    options=SimulationOptions(duration_s=duration, noise=noisy, quantise=noisy,
                                              seed=args.seed, initial_state=design.initial_state),
                    progress=(lambda f: say(f"  simulated {100 * f:.0f} %")) if say else None)
@@ -53,7 +59,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
              "load-pressure": "the load-pressure validation plant"}[args.plant]
     doc = {"design": str(args.design), "plant": args.plant, "plant_description": where,
            "duration_s": duration, "delay_samples": ctrl.delay_samples, "noise": noisy,
-           "seed": args.seed, "metrics": m.to_dict()}
+           "seed": args.seed, "metrics": m.to_dict(),
+           **({} if res.cyclic is None else {"cyclic": res.cyclic})}
     acc = _cyclic_accuracy(res, design.reference)
     if acc is not None:
         doc["cyclic_accuracy"] = acc.to_dict()
@@ -78,6 +85,16 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if m.saturated_fraction > 0.05:
             print(f"  warning: the command sits on the valve limit in"
                   f" {100 * m.saturated_fraction:.0f} % of the samples: not a usable design")
+        if res.cyclic is not None:
+            info = res.cyclic
+            stab = info.get("stability")
+            print(f"  cyclic compensation ({args.cyclic}): "
+                  + (info["reason"] if not info["active"] else
+                     f"final amplitude gain {info['amplitude_gain'][-1]:.4g}, time advance"
+                     f" {1e6 * info['time_advance_s'][-1]:.3g} us"
+                     + ("" if stab is None else
+                        f", learning rho {stab['spectral_radius_model']:.3g} (design model),"
+                        f" {stab['spectral_radius_margin']:.3g} (margin loop)")))
         if acc is not None:
             print(acc.summary(k / per_V, unit))  # SI -> the units printed
         if args.plant == "model" and not args.delay and design.predicted:
@@ -116,6 +133,8 @@ def register(sub: Any) -> None:
     noise.add_argument("--noise", dest="noise", action="store_true", default=None,
                        help="sensor noise and quantisation (default: on for validation)")
     noise.add_argument("--no-noise", dest="noise", action="store_false")
+    p.add_argument("--cyclic", choices=("amplitude-phase", "learning", "both"), default=None,
+                   help="per-cycle compensation of a periodic reference (docs/cyclic.md)")
     p.add_argument("--metrics-json", metavar="M.json")
     p.add_argument("--plot", metavar="SIM.png")
     p.add_argument("--log", metavar="LOG.csv", help="experiment files: write the log for identify")
