@@ -13,7 +13,8 @@ noise and quantisation, seeds 0..4, 1 s (30 cycles) per run:
 * the margin loop: gains x 1.25 and one more sample of delay, the compensator designed
   for the nominal loop;
 * the C cost per sample (method of bench_c.py: gcc -O2, golden trajectory replayed, best
-  of ``--repeat`` rounds) of step + reference with and without the compensator.
+  of ``--repeat`` rounds) of step + reference with and without the compensator, and its
+  instruction count (valgrind's callgrind, if installed: not disturbed by a shared machine).
 
     .venv/bin/python bench/bench_cyclic.py [--seeds 5] [--duration-s 1.0] [--repeat 30]
 """
@@ -21,6 +22,7 @@ noise and quantisation, seeds 0..4, 1 s (30 cycles) per run:
 from __future__ import annotations
 
 import argparse
+import shutil
 import subprocess
 import tempfile
 import time
@@ -91,6 +93,49 @@ int main(int argc, char **argv) {
   return 0;
 }
 """
+
+
+# Instructions per sample (valgrind's callgrind: independent of the machine's load):
+# mode 2 is the empty replay loop, subtracted from modes 0 and 1.
+COUNT_HARNESS = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "bs_controller.h"
+#include "bs_cyclic.h"
+#include "golden_bs.h"
+int main(int argc, char **argv) {
+  static bs_state s; static bs_cyclic c; bs_real u, yr[5], yc[5], acc = 0;
+  unsigned long k, j, n = 20UL; int mode = argc > 1 ? atoi(argv[1]) : 0;
+  for (k = 0; k < n; ++k) {
+    bs_init(&s); bs_cyclic_init(&c);
+    for (j = 0; j < GOLDEN_N; ++j) {
+      if (mode == 2) { acc += golden_y[4 * j]; continue; }
+      bs_reference(&s, yr);
+      if (mode == 1) {
+        bs_cyclic_reference(&c, yr, yc);
+        (void)bs_step_measured(&s, &golden_y[4 * j], yc, &u);
+        (void)bs_cyclic_update(&c, golden_y[4 * j], yr[0]);
+      } else {
+        (void)bs_step_measured(&s, &golden_y[4 * j], yr, &u);
+      }
+      acc += u;
+    }
+  }
+  printf("%g\n", (double)acc);
+  return 0;
+}
+"""
+
+
+def _instructions(folder: Path, mode: int) -> int | None:
+    exe = shutil.which("valgrind")
+    if exe is None:
+        return None
+    out = subprocess.run([exe, "--tool=callgrind", "--callgrind-out-file=/dev/null",
+                          str(folder / "count"), str(mode)], capture_output=True, text=True,
+                         check=True).stderr
+    line = next(ln for ln in out.splitlines() if "Collected" in ln)
+    return int(line.split()[-1])
 
 
 def _plant(rig: Any, specimen: Any, variant: str) -> Any:
@@ -210,9 +255,17 @@ def c_cost(repeat: int) -> None:
                 out = subprocess.run([str(folder / "bench"), str(repeat)],
                                      capture_output=True, text=True, check=True).stdout
                 ns = [float(v) for v in out.split()[:2]]
+                (folder / "count.c").write_text(COUNT_HARNESS)
+                subprocess.run(["gcc", "-std=c99", "-O2", "-o", str(folder / "count"),
+                                *srcs[:-1], str(folder / "count.c"), "-lm"], check=True)
+                counts = [_instructions(folder, m) for m in (2, 0, 1)]
+                per = None if None in counts else [
+                    (c - counts[0]) / (20 * 1000) for c in counts[1:]]  # type: ignore[operator]
                 label = method if method == "amplitude_phase" else f"{method} {cutoff:g} Hz"
                 print(f"  {label:16s} {precision}: without {ns[0]:7.1f} ns, with {ns[1]:7.1f} ns,"
-                      f" ratio {ns[1] / ns[0]:.2f}x")
+                      f" ratio {ns[1] / ns[0]:.2f}x" + ("" if per is None else
+                      f"; instructions/sample {per[0]:.0f} -> {per[1]:.0f},"
+                      f" ratio {per[1] / per[0]:.2f}x"))
 
 
 def main() -> None:
