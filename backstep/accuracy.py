@@ -23,7 +23,8 @@ and its reference ``r``:
 
 The cycles to converge are the cycles before the first one from which every later cycle
 has its peak and valley errors within ``converge_percent`` (default the class, and the
-phase within ``phase_limit_deg`` if one is given). The run passes when its final
+phase within ``phase_limit_deg`` if one is given), each cycle by itself or, with
+``converge_window`` w > 1, as the mean of the w cycles from it on. The run passes when its final
 ``steady_cycles`` cycles are all within the class.
 
 Examples
@@ -90,6 +91,10 @@ class AccuracyOptions:
         If given, convergence also needs |phase error| of the fundamental within it.
     steady_cycles : int
         The final cycles that must be within the class for a pass.
+    converge_window : int
+        Convergence judged on the mean over this many cycles from each cycle on (1: each
+        cycle by itself, the strict count; with noise, single cycles cross the band long
+        after the mean has settled).
     harmonics : int
         Harmonics of the per-cycle fit (peaks, valleys and the fundamental).
     peak_detection : {"harmonic_fit", "raw"}
@@ -103,6 +108,7 @@ class AccuracyOptions:
     converge_percent: float | None = None
     phase_limit_deg: float | None = None
     steady_cycles: int = 5
+    converge_window: int = 1
     harmonics: int = 10
     peak_detection: PeakDetection = "harmonic_fit"
     range_si: float | None = None
@@ -112,7 +118,8 @@ class AccuracyOptions:
         _positive("converge_percent", self.converge_percent, allow_none=True)
         _positive("phase_limit_deg", self.phase_limit_deg, allow_none=True)
         _positive("range_si", self.range_si, allow_none=True)
-        for name, lo, hi in (("steady_cycles", 1, 10_000), ("harmonics", 1, 50)):
+        for name, lo, hi in (("steady_cycles", 1, 10_000), ("converge_window", 1, 1000),
+                             ("harmonics", 1, 50)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
                 raise ValueError(f"AccuracyOptions.{name}: expected an integer in {lo}..{hi},"
@@ -300,9 +307,19 @@ def cycle_accuracy(t: np.ndarray, y: np.ndarray, r: np.ndarray, period_s: float,
     pct = 100.0
     peak, valley, ph = pct * m[2], pct * m[3], m[7]
     pv = np.maximum(np.abs(peak), np.abs(valley))
-    inside = pv <= options.band_percent
+    w = options.converge_window
+    if w > 1:  # the mean over the next w cycles (fewer at the end)
+        csum = np.r_[0.0, np.cumsum(pv)]
+        csum_ph = np.r_[0.0, np.cumsum(np.abs(ph))]
+        stop = np.minimum(np.arange(pv.size) + w, pv.size)
+        cnt = stop - np.arange(pv.size)
+        pv_c = (csum[stop] - csum[:-1]) / cnt
+        ph_c = (csum_ph[stop] - csum_ph[:-1]) / cnt
+    else:
+        pv_c, ph_c = pv, np.abs(ph)
+    inside = pv_c <= options.band_percent
     if options.phase_limit_deg is not None:
-        inside &= np.abs(ph) <= options.phase_limit_deg
+        inside &= ph_c <= options.phase_limit_deg
     outside = np.nonzero(~inside)[0]
     converge = 0 if outside.size == 0 else (None if outside[-1] == inside.size - 1
                                             else int(outside[-1] + 1))

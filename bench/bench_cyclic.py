@@ -7,8 +7,9 @@ noise and quantisation, seeds 0..4, 1 s (30 cycles) per run:
 * per method (none, amplitude/phase, learning, both): steady-state peak/valley error in
   % of range and phase error of the fundamental (final 5 cycles, from the measured
   position as a lab reads it, and from the true position), the cycles until peak/valley
-  stay within 0.2 % of range and the phase within 1 deg, and the pointwise steady-state
-  peak error (V, true position: the metric of the README);
+  stay within 0.2 % of range and the phase within 1 deg (each cycle, and the mean of 5
+  cycles: the worst seed), and the pointwise steady-state peak error (V, true position:
+  the metric of the README);
 * the plant's K' off by +-5 % and the specimen's stiffness by +-7.5 % (4 corners);
 * the margin loop: gains x 1.25 and one more sample of delay, the compensator designed
   for the nominal loop;
@@ -46,6 +47,7 @@ TUNED_GAINS = (444.0, 1024.0, 1024.0, 1024.0, 1024.0)
 METHODS = ("none", "amplitude_phase", "learning", "both")
 PLANTS = ("two-chamber", "load-pressure")
 TARGET = AccuracyOptions(converge_percent=0.2, phase_limit_deg=1.0)
+TARGET_MEAN5 = AccuracyOptions(converge_percent=0.2, phase_limit_deg=1.0, converge_window=5)
 
 HARNESS = r"""
 #define _POSIX_C_SOURCE 199309L
@@ -154,10 +156,12 @@ def _run(rig: Any, ctrl: Any, plant: Any, comp: Any, seed: int, duration: float,
         return None
     meas = accuracy_from_result(res, ref, TARGET)
     true = accuracy_from_result(res, ref, TARGET, signal="true")
+    mean5 = accuracy_from_result(res, ref, TARGET_MEAN5, signal="true")
     s, st = meas.steady(), true.steady()
     return {"pv_meas_pct": s["peak_valley_error_pct"], "pv_true_pct": st["peak_valley_error_pct"],
             "phase_deg": st["phase_error_deg"],
             "cycles": np.nan if true.cycles_to_converge is None else true.cycles_to_converge,
+            "cycles5": np.nan if mean5.cycles_to_converge is None else mean5.cycles_to_converge,
             "peak_V": res.metrics.steady_state_peak_error_V}
 
 
@@ -166,16 +170,18 @@ def _summary(rows: list[dict[str, float] | None]) -> str:
     if not ok:
         return "diverged"
     m = {k: np.array([r[k] for r in ok]) for k in ok[0]}
-    cyc = m["cycles"]
-    conv = (f"{int(np.nanmax(cyc))}" if np.all(np.isfinite(cyc)) else
-            f"{int(np.sum(~np.isfinite(cyc)))}/{cyc.size} never")
+    def conv(cyc: np.ndarray) -> str:
+        return (f"{int(np.nanmax(cyc))}" if np.all(np.isfinite(cyc)) else
+                f"{int(np.sum(~np.isfinite(cyc)))}/{cyc.size} never")
+
     return (f"{m['pv_meas_pct'].mean():6.3f} {m['pv_true_pct'].mean():6.3f} +-{m['pv_true_pct'].std():.3f}"
-            f" {m['phase_deg'].mean():6.3f} {conv:>9} {m['peak_V'].mean():8.4f} +-{m['peak_V'].std():.4f}"
+            f" {m['phase_deg'].mean():6.3f} {conv(m['cycles']):>9} {conv(m['cycles5']):>9}"
+            f" {m['peak_V'].mean():8.4f} +-{m['peak_V'].std():.4f}"
             + (f"  ({len(rows) - len(ok)} diverged)" if len(ok) < len(rows) else ""))
 
 
 HEAD = ("  method              pv_meas%  pv_true%  (std)  phase_deg  cycles<=0.2%/1deg"
-        "  peak_V (std)")
+        " (each, 5-cycle mean)  peak_V (std)")
 
 
 def accuracy_tables(seeds: int, duration: float) -> dict[str, Any]:

@@ -92,6 +92,19 @@ def test_cycles_to_converge_and_class_verdict():
     assert lagged.cycles_to_converge is None and lagged.passed  # peaks fine, phase not
 
 
+def test_converge_window_smooths_single_cycle_crossings():
+    t = np.arange(int(2 * FS)) / FS
+    r = _sine(t)
+    # peak/valley errors of 0.05 % of range, and one late cycle at 0.25 %
+    bump = np.where((t * F >= 40) & (t * F < 41), 2.5e-6, 0.5e-6)
+    y = r + bump * np.sin(2 * np.pi * F * t)
+    strict = cycle_accuracy(t, y, r, 1 / F, AccuracyOptions(converge_percent=0.2))
+    assert strict.cycles_to_converge == 41
+    mean5 = cycle_accuracy(t, y, r, 1 / F, AccuracyOptions(converge_percent=0.2,
+                                                           converge_window=5))
+    assert mean5.cycles_to_converge == 0  # (4 x 0.05 + 0.25) / 5 = 0.09 % <= 0.2 %
+
+
 def test_fixed_range_scales_errors():
     t = np.arange(2000) / FS
     r = _sine(t)
@@ -103,6 +116,7 @@ def test_fixed_range_scales_errors():
 
 @pytest.mark.parametrize(("field", "value"), [
     ("class_percent", 0.0), ("class_percent", float("nan")), ("steady_cycles", 0),
+    ("converge_window", 0),
     ("harmonics", 100), ("peak_detection", "max"), ("range_si", -1.0), ("phase_limit_deg", True),
 ])
 def test_options_are_validated(field, value):

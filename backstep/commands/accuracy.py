@@ -21,6 +21,7 @@ def cmd_accuracy(args: argparse.Namespace) -> int:
     plot = check_output(args.plot, "--plot", (".png",))
     options = AccuracyOptions(class_percent=args.class_percent, phase_limit_deg=args.phase_limit_deg,
                               steady_cycles=args.steady_cycles, harmonics=args.harmonics,
+                              converge_window=args.converge_window,
                               peak_detection=args.peak_detection)
     design = load_design(args.design)
     period = design.reference.period_s
@@ -59,6 +60,8 @@ def register(sub: Any) -> None:
                    help="convergence also needs the fundamental's phase error within this")
     p.add_argument("--steady-cycles", type=int, default=5,
                    help="final cycles that must be within the class to pass")
+    p.add_argument("--converge-window", type=int, default=1,
+                   help="judge convergence on the mean over this many cycles (1: each cycle)")
     p.add_argument("--harmonics", type=int, default=10, help="harmonics of the per-cycle fit")
     p.add_argument("--peak-detection", choices=("harmonic_fit", "raw"), default="harmonic_fit")
     p.add_argument("--fail-exit", action="store_true",
