@@ -157,8 +157,13 @@ def _plant(design: Design, kind: PlantKind, specimen: SpecimenModel) -> PlantMod
 
 
 def verify(design: Design, options: VerificationOptions | None = None, *,
-           progress: Callable[[int, int], None] | None = None) -> VerificationResult:
-    """Monte-Carlo over the parameter uncertainty and noise seeds (see the module doc)."""
+           progress: Callable[[int, int], None] | None = None,
+           cyclic: Any = None) -> VerificationResult:
+    """Monte-Carlo over the parameter uncertainty and noise seeds (see the module doc).
+
+    ``cyclic``: a :func:`backstep.cyclic.cyclic_compensator` for the design, run in every
+    draw (the parameter errors drawn while it corrects the reference).
+    """
     if not isinstance(design, Design):
         raise TypeError(f"design: expected a Design, got {type(design).__name__}")
     options = options or VerificationOptions()
@@ -198,7 +203,7 @@ def verify(design: Design, options: VerificationOptions | None = None, *,
         check = False  # the reference and the controller do not change between draws
         try:
             res = simulate(rig, ctrl, design.reference, plant=plant, options=opts,
-                           plant_parameters=pp)
+                           plant_parameters=pp, cyclic=cyclic)
             m = res.metrics
             span_V = design.reference.span_m * rig.sensors.displacement_V_per_m
             # A loop that no longer tracks (a bounded limit cycle) counts as unstable too.

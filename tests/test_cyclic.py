@@ -247,3 +247,16 @@ def test_cli_simulate_with_cyclic_compensation(capsys, rig, ctrl, tmp_path):
     doc = json.loads(mj.read_text())
     assert doc["cyclic"]["active"] and len(doc["cyclic"]["amplitude_gain"]) == 9
     assert doc["cyclic_accuracy"]["n_cycles"] == 9
+
+
+def test_verify_draws_parameter_errors_while_the_compensator_runs(rig, ctrl, both):
+    from backstep.design import Design
+    from backstep.verification import VerificationOptions, verify
+
+    design = Design(rig, ctrl, paper_reference(rig), paper_initial_state(rig),
+                    simulation_duration_s=0.4)
+    opts = VerificationOptions(samples=3, plant="model", seed=1)
+    plain = verify(design, opts)
+    comp = verify(design, opts, cyclic=both)
+    assert comp.fraction_unstable == 0.0
+    assert comp.p95_peak_error_V < 0.5 * plain.p95_peak_error_V

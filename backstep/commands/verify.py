@@ -34,7 +34,13 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
     if say:
         say(f"verifying {args.design}: {args.samples} draws on the {args.plant} plant")
-    result = verify(design, options, progress=progress)
+    cyclic = None
+    if args.cyclic is not None:
+        from backstep.cyclic import CyclicOptions, cyclic_compensator
+
+        cyclic = cyclic_compensator(design.rig, design.controller, design.reference,
+                                    CyclicOptions(method=args.cyclic.replace("-", "_")))
+    result = verify(design, options, progress=progress, cyclic=cyclic)
     summary = result.to_dict()
     if plot is not None:
         plots.save_figure(plots.verification_figure(result, f"{args.design}: Monte-Carlo on the"
@@ -46,7 +52,8 @@ def cmd_verify(args: argparse.Namespace) -> int:
             **summary, "command_line": " ".join(["backstep", *sys.argv[1:]])}), out)
     if not args.quiet:
         print(f"{args.design}: {result.samples} draws on the {result.plant} plant"
-              f" ({result.wall_time_s:.1f} s); {result.uncertainty}")
+              f" ({result.wall_time_s:.1f} s); {result.uncertainty}"
+              + ("" if cyclic is None else f"; cyclic compensation ({args.cyclic}) in every draw"))
         print(f"  steady-state peak error: median +-{result.p50_peak_error_V:.4g} V, 95 %"
               f" +-{result.p95_peak_error_V:.4g} V, worst +-{result.worst_peak_error_V:.4g} V")
         print(f"  static offset, 95 %: {result.p95_abs_offset_V:.3g} V")
@@ -67,6 +74,8 @@ def register(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed of the draws")
     p.add_argument("--specimen-sigma", type=float, default=0.075,
                    help="1-sigma relative uncertainty of the specimen's stiffness")
+    p.add_argument("--cyclic", choices=("amplitude-phase", "learning", "both"), default=None,
+                   help="run the cyclic compensator in every draw (docs/cyclic.md)")
     p.add_argument("-o", "--output", metavar="VERIFIED.json",
                    help="write a copy of the design with the verification summary in it")
     p.add_argument("--json", metavar="SUMMARY.json", help="write the summary alone")
