@@ -260,3 +260,10 @@ def test_verify_draws_parameter_errors_while_the_compensator_runs(rig, ctrl, bot
     comp = verify(design, opts, cyclic=both)
     assert comp.fraction_unstable == 0.0
     assert comp.p95_peak_error_V < 0.5 * plain.p95_peak_error_V
+
+
+def test_needs_the_compiled_loop(rig, ctrl):
+    comp = cyclic_compensator(rig, ctrl, paper_reference(rig), CyclicOptions())
+    with pytest.raises(ValueError, match="compiled loop"):
+        simulate(rig, ctrl, paper_reference(rig), cyclic=comp,
+                 options=SimulationOptions(duration_s=0.05, compiled=False))
