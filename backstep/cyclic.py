@@ -390,6 +390,21 @@ def cyclic_compensator(rig: Rig, controller: BacksteppingController, reference: 
         (naming the spectral radius and what to lower).
     ValueError
         ``both`` with no harmonic above the fundamental below ``cutoff_Hz``.
+
+    Examples
+    --------
+    >>> from backstep.paper import BEST_STRUCTURE, paper_reference
+    >>> from backstep.rig import paper_rig
+    >>> from backstep.specimen import paper_case
+    >>> rig = paper_rig()
+    >>> ctrl = BEST_STRUCTURE.controller(paper_case(1, rig))
+    >>> comp = cyclic_compensator(rig, ctrl, paper_reference(rig),
+    ...                           CyclicOptions(method="amplitude_phase"))
+    >>> round(comp.period_samples, 2), comp.blend_samples, comp.wrap   # 30 Hz at 5 kHz
+    (166.67, 42, 500)
+    >>> from backstep.reference import ramp_hold
+    >>> cyclic_compensator(rig, ctrl, ramp_hold(1.0e-3, 1.5e-3, 0.1, 0.2)).reason
+    'the ramp_hold reference has no period: cyclic compensation off'
     """
     from backstep.stability import margin_controller
 
