@@ -186,7 +186,9 @@ def closed_loop_step_function(plant: PlantModel, controller: Controller | Struct
     v_true = plant.rhs(xp, 0, pp)[2]
     y = _measure(plant, xp, pp, nz, quantise)
     rho = schedule_expression(k / fs, sched)
-    xc_next, u_cmd, u, v_hat = ctrl(xc, y, v_true, yr, rho, C, pc)
+    # A controller reads the first entries of y it was built for (4, or 5 with strain).
+    y_ctrl = y[:ctrl.size1_in(1)]
+    xc_next, u_cmd, u, v_hat = ctrl(xc, y_ctrl, v_true, yr, rho, C, pc)
     u = u + du
     if saturate:
         u_max = rig.limits.u_max_V
@@ -531,11 +533,12 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     U_cmd = np.zeros((1, total), order="F")
     U = np.zeros((1, total), order="F")
     V = np.zeros((1, total), order="F")
-    Y = np.zeros((4, total), order="F")
+    Y = np.zeros((plant.n_measured, total), order="F")
     y0 = plant.sensor_matrix @ (np.asarray(plant.sensor_function()(prep.xp0, pp)
                                            ).ravel() + prep.noise[:, 0])
     xp = np.asarray(prep.xp0, float).copy()
-    xc0 = np.asarray(structure.initial_state(y0, yr[:, 0]), float).ravel()
+    n_read = structure.step_function(rig).size1_in(1)  # the controller's own y (cached)
+    xc0 = np.asarray(structure.initial_state(y0[:n_read], yr[:, 0]), float).ravel()
     xc = xc0.copy()
     if xc.size != nxc:
         raise ValueError(f"controller state: expected {nxc} entries, got {xc.size}")
@@ -608,7 +611,8 @@ def simulate_cvodes(rig: Rig, controller: Controller, reference: Reference,
     n = t.size
     X = np.zeros((plant.n_states, n))
     U = np.zeros((3, n))
-    Y = np.zeros((4, n))
+    Y = np.zeros((plant.n_measured, n))
+    n_read = ctrl.size1_in(1)
     xp = prep.xp0.copy()
     xc = None
     for k in range(n):
@@ -616,8 +620,8 @@ def simulate_cvodes(rig: Rig, controller: Controller, reference: Reference,
         y_m, v_true = meas(xp, plant.parameters, noise[:, k])
         y = np.asarray(y_m).ravel()
         if xc is None:
-            xc = structure.initial_state(y, yr[:, 0])
-        xc_next, u_cmd, u_k, v_hat = ctrl(xc, y, v_true, yr[:, k], rho[:, k], C, pc)
+            xc = structure.initial_state(y[:n_read], yr[:, 0])
+        xc_next, u_cmd, u_k, v_hat = ctrl(xc, y[:n_read], v_true, yr[:, k], rho[:, k], C, pc)
         try:
             xf = integ(x0=xp / plant.state_scale, u=u_k, p=plant.parameters)["xf"]
         except RuntimeError as exc:

@@ -69,6 +69,7 @@ from backstep.rig import PARAMETER_NAMES, Rig
 from backstep.specimen import SpecimenModel, paper_case
 
 __all__ = ["PlantModel", "ValidationSpecimen", "TwoChamberOptions", "model_plant",
+           "extensometer_transducer",
            "validation_plant", "two_chamber_flows", "VALIDATION_PARAMETER_NAMES",
            "TWO_CHAMBER_PARAMETER_NAMES", "sensor_noise_sigma", "measurement_quantisation"]
 
@@ -117,11 +118,13 @@ class PlantModel:
     sensor_quantum: np.ndarray = field(default_factory=lambda: np.zeros(4), repr=False)
     rest: Callable[[float], np.ndarray] | None = field(default=None, repr=False)
     from_design_state: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
+    load_train: ca.Function | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         n_raw = len(self.sensor_names)
-        if self.sensor_matrix.shape != (4, n_raw):
-            raise ValueError(f"PlantModel {self.name}: sensor_matrix must be 4 x {n_raw}")
+        if self.sensor_matrix.shape not in ((4, n_raw), (5, n_raw)):
+            raise ValueError(f"PlantModel {self.name}: sensor_matrix must be 4 x {n_raw} or"
+                             f" 5 x {n_raw} (with the extensometer)")
         for name in ("sensor_noise", "sensor_quantum"):
             if np.shape(getattr(self, name)) != (n_raw,):
                 raise ValueError(f"PlantModel {self.name}: {name} must have {n_raw} entries")
@@ -136,6 +139,12 @@ class PlantModel:
     @property
     def n_sensors(self) -> int:
         return len(self.sensor_names)
+
+    @property
+    def n_measured(self) -> int:
+        """Entries of ``y``: 4 (position m, load pressure Pa, spool, force N), 5 with the
+        extensometer's strain (m/m) at ``y[4]``."""
+        return int(self.sensor_matrix.shape[0])
 
     @property
     def identifier(self) -> str:
@@ -175,6 +184,22 @@ class PlantModel:
         area = float(self.parameters[2])
         x[2] = force / area
         return x
+
+
+#: The extensometer where the rig does not describe one: a clip-on extensometer of
+#: +-1 mm travel over the ADC's +-10 V (so one 12-bit step is 0.49 um) with 0.1 um of
+#: noise (1 sigma), the class-0.5 instruments of ISO 9513 on a 25 mm gauge length.
+EXTENSOMETER_TRAVEL_m = 1.0e-3
+EXTENSOMETER_NOISE_m = 1.0e-7
+
+
+def extensometer_transducer(rig: Rig, specimen: ValidationSpecimen) -> tuple[float, float]:
+    """1-sigma noise and ADC step of the extensometer, in strain (m/m) on ``specimen``."""
+    if specimen.gauge_length_m is None:
+        raise ValueError("extensometer_transducer: the specimen has no gauge_length_m")
+    per_V = EXTENSOMETER_TRAVEL_m / 10.0
+    return (EXTENSOMETER_NOISE_m / specimen.gauge_length_m,
+            rig.sensors.adc_step_V * per_V / specimen.gauge_length_m)
 
 
 def sensor_noise_sigma(rig: Rig) -> np.ndarray:
@@ -235,12 +260,107 @@ def _model_plant(rig: Rig, specimen: SpecimenModel, parameters: tuple[float, ...
 
 @dataclass(frozen=True)
 class ValidationSpecimen:
-    """The true elastomer: static backbone plus viscous and Maxwell (relaxing) branches."""
+    """The true specimen: static backbone plus viscous and Maxwell (relaxing) branches.
+
+    The force through the specimen at its deformation ``d`` (its extension between the
+    grips; ``d = x1`` on a rigid frame) is ``phi(g(d)) + c d' + F_m``, with
+    ``F_m' = k_m d' - F_m / tau_m`` (the Maxwell branch) and ``g`` the grips' clearance:
+
+    * **Clearance (backlash) at the grips**, ``clearance_m`` wide (total free play)
+      about ``clearance_position_m``: ``g(d) = x_c + dz(d - x_c)``, ``dz`` a dead zone
+      smoothed over ``clearance_smoothing_m`` (``dz(z) = (z - h + sqrt((z - h)^2 +
+      e^2))/2 + (z + h - sqrt((z + h)^2 + e^2))/2``, h half the clearance): inside the
+      clearance the specimen carries ``phi(x_c)``, outside it the backbone shifted by h,
+      and every derivative stays finite so the integrator stays well-posed. 0: none.
+    * **Fracture**: a damage state D (0 intact, 1 broken) starts to grow when the intact
+      force ``phi(g(d))`` first reaches ``fracture_force_N`` or when the fatigue count
+      reaches 1 (``fracture_cycles`` cycles of the force range
+      ``fracture_force_range_N``, counted by Miner's rule on the intact force's path:
+      ``N' = |F_i'| / (2 range cycles)``, a cycle of that range adds 1 / cycles), and
+      then runs to 1 by itself (a crack does not heal when the force drops) with time
+      constant ``fracture_time_constant_s``. The force becomes ``(1 - D) F_intact +
+      D F_r tanh(d' / v_r)``: the broken halves' ``residual_friction_N`` (sliding in
+      the grips' alignment) with v_r = 1 mm/s.
+    * **Extensometer**: on a gauge length ``gauge_length_m`` over which the share
+      ``gauge_deformation_share`` of the specimen's deformation takes place (from the
+      section geometry: a coupon's reduced section stretches more than its shoulders),
+      zeroed at ``extensometer_zero_m``: strain ``share (d - zero) / L_g``. None: the
+      plant has no extensometer (its ``y`` has 4 entries).
+
+    Defaults are the elastomer of the paper's Case 1 (viscoelastic, no clearance, does
+    not break, no extensometer); :mod:`backstep.specimens` holds the documented set.
+    """
 
     backbone: SpecimenModel
     damping_N_s_per_m: float = 100.0
     maxwell_stiffness_N_per_m: float = 5.0e4
     maxwell_time_constant_s: float = 3.0e-3
+    clearance_m: float = field(default=0.0, kw_only=True)
+    clearance_position_m: float = field(default=0.0, kw_only=True)
+    clearance_smoothing_m: float = field(default=1.0e-7, kw_only=True)
+    fracture_force_N: float | None = field(default=None, kw_only=True)
+    fracture_cycles: float | None = field(default=None, kw_only=True)
+    fracture_force_range_N: float | None = field(default=None, kw_only=True)
+    fracture_time_constant_s: float = field(default=2.0e-4, kw_only=True)
+    residual_friction_N: float = field(default=0.0, kw_only=True)
+    gauge_length_m: float | None = field(default=None, kw_only=True)
+    gauge_deformation_share: float = field(default=1.0, kw_only=True)
+    extensometer_zero_m: float = field(default=0.0, kw_only=True)
+
+    def __post_init__(self) -> None:
+        def bad(name: str, allowed: str) -> ValueError:
+            return ValueError(f"ValidationSpecimen.{name} = {getattr(self, name)!r}: expected"
+                              f" {allowed}")
+
+        if not isinstance(self.backbone, SpecimenModel):
+            raise bad("backbone", "a backstep.specimen.SpecimenModel")
+        optional = ("fracture_force_N", "fracture_cycles", "fracture_force_range_N",
+                    "gauge_length_m")
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name == "backbone" or (f.name in optional and v is None):
+                continue
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise bad(f.name, "a finite number" + (" or None" if f.name in optional else ""))
+        for name in ("damping_N_s_per_m", "maxwell_stiffness_N_per_m", "clearance_m",
+                     "residual_friction_N"):
+            if getattr(self, name) < 0:
+                raise bad(name, "a number >= 0")
+        for name in ("maxwell_time_constant_s", "clearance_smoothing_m",
+                     "fracture_time_constant_s", *optional):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise bad(name, "a positive number" + (" or None" if name in optional else ""))
+        if (self.fracture_cycles is None) != (self.fracture_force_range_N is None):
+            raise bad("fracture_cycles", "given together with fracture_force_range_N (the"
+                      " force range those cycles are counted at), or both None")
+        if not 0 < self.gauge_deformation_share <= 1:
+            raise bad("gauge_deformation_share", "a share in (0, 1]")
+
+    @property
+    def breaks(self) -> bool:
+        """True if the specimen has a fracture force or a fatigue life."""
+        return self.fracture_force_N is not None or self.fracture_cycles is not None
+
+    @property
+    def has_extensometer(self) -> bool:
+        return self.gauge_length_m is not None
+
+    def intact_force_expr(self, d: ca.SX) -> ca.SX:
+        """phi(g(d)): the backbone seen through the grips' clearance (N)."""
+        if self.clearance_m == 0.0:
+            return self.backbone.force_expr(d)
+        xc, h, e = self.clearance_position_m, 0.5 * self.clearance_m, self.clearance_smoothing_m
+        z = d - xc
+        dz = 0.5 * (z - h + ca.sqrt((z - h) ** 2 + e**2)) + 0.5 * (z + h - ca.sqrt((z + h) ** 2
+                                                                              + e**2))
+        return self.backbone.force_expr(xc + dz)
+
+    def strain_expr(self, d: ca.SX) -> ca.SX:
+        """The extensometer's strain (m/m) at specimen deformation ``d``."""
+        if self.gauge_length_m is None:
+            raise ValueError("ValidationSpecimen: no extensometer (gauge_length_m is None)")
+        return self.gauge_deformation_share * (d - self.extensometer_zero_m) / self.gauge_length_m
 
     def cyclic_test(self, low_m: float, high_m: float, frequency_Hz: float, cycles: int = 2,
                     samples_per_cycle: int = 400) -> tuple[np.ndarray, np.ndarray]:
@@ -350,6 +470,9 @@ TWO_CHAMBER_PARAMETER_NAMES: tuple[str, ...] = PARAMETER_NAMES + (
     "specimen_damping_N_s_per_m",
     "maxwell_stiffness_N_per_m",
     "maxwell_time_constant_s",
+    "frame_stiffness_N_per_m",
+    "load_cell_natural_frequency_Hz",
+    "load_cell_damping_ratio",
 )
 
 
@@ -387,6 +510,9 @@ class TwoChamberOptions:
     friction_smoothing_velocity_m_per_s: float = 1.0e-3
     supply_pressure_Pa: float | None = None
     valve: ValveModel = "second-order"
+    frame_stiffness_N_per_m: float | None = None
+    load_cell_natural_frequency_Hz: float | None = None
+    load_cell_damping_ratio: float = 0.7
 
     NOTES: ClassVar[dict[str, str]] = {
         "chamber_A_volume_share": (
@@ -453,6 +579,21 @@ class TwoChamberOptions:
             "second-order (250 Hz, zeta 0.8 on the paper rig) with the spool velocity limit;"
             " 'first-order' is the design model's lag, for consistency checks and the ablation"
         ),
+        "frame_stiffness_N_per_m": (
+            "None: a rigid frame (the plant without compliance; x1 is the specimen's"
+            " deformation). A value: the load frame, crosshead and grips as one spring k_f in"
+            " series with the specimen (massless junction, solved by Newton steps), so the"
+            " piston travel is the specimen's deformation plus F / k_f"
+        ),
+        "load_cell_natural_frequency_Hz": (
+            "None: an ideal load cell. A value: the load cell and its conditioning as a"
+            " second-order low-pass of the load-train force (a strain-gauge cell under its grip"
+            " mass rings at a few kHz; conditioning amplifiers filter at 1-5 kHz)"
+        ),
+        "load_cell_damping_ratio": (
+            "chosen: 0.7, a conditioning filter's (Butterworth); used with"
+            " load_cell_natural_frequency_Hz only"
+        ),
     }
 
     def __post_init__(self) -> None:
@@ -461,7 +602,8 @@ class TwoChamberOptions:
                               f" {allowed}")
 
         finite = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                  if f.name not in ("valve", "supply_pressure_Pa")}
+                  if f.name not in ("valve", "supply_pressure_Pa", "frame_stiffness_N_per_m",
+                                    "load_cell_natural_frequency_Hz")}
         for name, value in finite.items():
             if isinstance(value, bool) or not isinstance(value, int | float) \
                     or not math.isfinite(value):
@@ -486,6 +628,13 @@ class TwoChamberOptions:
             raise bad("supply_pressure_Pa", "None (the rig's) or a positive pressure")
         if self.valve not in ("second-order", "first-order"):
             raise bad("valve", "'second-order' or 'first-order'")
+        for name in ("frame_stiffness_N_per_m", "load_cell_natural_frequency_Hz"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int | float) and not isinstance(v, bool)
+                                      and math.isfinite(v) and v > 0):
+                raise bad(name, "None (off) or a positive number")
+        if not self.load_cell_damping_ratio > 0:
+            raise bad("load_cell_damping_ratio", "a positive number")
 
 
 def _edge_flows(P: dict[str, ca.SX], PA: ca.SX, PB: ca.SX, xv: ca.SX) -> dict[str, ca.SX]:
@@ -521,16 +670,83 @@ def _chamber_volumes(P: dict[str, ca.SX], x1: ca.SX) -> tuple[ca.SX, ca.SX]:
     return s * v_mid + P["area_m2"] * dx, (1 - s) * v_mid - P["area_m2"] * dx
 
 
-def _two_chamber_state_names(valve: ValveModel) -> tuple[str, ...]:
+@dataclass(frozen=True)
+class _Extras:
+    """Which of the optional effects a two-chamber plant's structure has."""
+
+    compliant: bool = False  # the frame + grips in series with the specimen
+    load_cell: bool = False  # the load cell's own (second-order) dynamics
+    breaks: bool = False  # damage and fatigue states
+    extensometer: bool = False  # strain sensor, y[4]
+
+
+def _two_chamber_state_names(valve: ValveModel, extras: _Extras = _Extras()) -> tuple[str, ...]:
     spool = ("spool", "spool_velocity") if valve == "second-order" else ("spool",)
-    return ("position", "velocity", "pressure_A", "pressure_B", *spool, "maxwell_force")
+    names = ("position", "velocity", "pressure_A", "pressure_B", *spool, "maxwell_force")
+    if extras.load_cell:
+        names += ("load_cell_force", "load_cell_rate")
+    if extras.breaks:
+        names += ("damage", "fatigue")
+    return names
+
+
+#: Newton steps that solve the frame/specimen junction (quadratic convergence from the
+#: rigid-frame guess; the tests check the residual at 1e-9 of the force).
+_JUNCTION_NEWTON_STEPS = 6
+#: Velocity scale of the broken halves' residual friction (tanh smoothing), m/s.
+_RESIDUAL_FRICTION_VELOCITY_m_per_s = 1.0e-3
+
+
+def _load_train(spec: ValidationSpecimen, P: dict[str, ca.SX], x1: ca.SX, x2: ca.SX, Fm: ca.SX,
+                D: ca.SX | None, compliant: bool) -> dict[str, ca.SX]:
+    """The force through the load train and the specimen's deformation and its rate.
+
+    Rigid frame: ``d = x1``. With the frame + grips stiffness ``k_f`` in series (massless
+    junction): ``k_f (x1 - d) = F_s(d, d', F_m)``, solved by Newton steps in d from
+    ``d = x1`` with the rate taken quasi-statically, ``d' = x2 k_f / (k_f + dF_s/dd)``
+    (the frame's share of a slow stretch; exact for a static specimen).
+    """
+    cs = P["specimen_damping_N_s_per_m"]
+    intact_static = spec.intact_force_expr
+    plain = spec.clearance_m == 0.0 and D is None
+
+    def force(d: ca.SX, rate: ca.SX) -> tuple[ca.SX, ca.SX]:
+        intact = intact_static(d)
+        if plain:  # the expression of the plant before the extras (same numbers)
+            return spec.backbone.force_expr(d) + cs * rate + Fm, intact
+        f = intact + cs * rate + Fm
+        if D is not None:
+            f = (1 - D) * f + D * spec.residual_friction_N * ca.tanh(
+                rate / _RESIDUAL_FRICTION_VELOCITY_m_per_s)
+        return f, intact
+
+    if not compliant:
+        f, intact = force(x1, x2)
+        return {"force": f, "deformation": x1, "rate": x2, "intact_force": intact}
+    kf = P["frame_stiffness_N_per_m"]
+    ds = ca.SX.sym("d")
+    stiff_expr = ca.jacobian(intact_static(ds), ds)
+    if D is not None:
+        stiff_expr = (1 - D) * stiff_expr
+    d = x1
+    for _ in range(_JUNCTION_NEWTON_STEPS):
+        stiff = ca.substitute(stiff_expr, ds, d)
+        rate = x2 * kf / (kf + stiff)
+        f, _ = force(d, rate)
+        d = d + (kf * (x1 - d) - f) / (kf + stiff)
+    stiff = ca.substitute(stiff_expr, ds, d)
+    rate = x2 * kf / (kf + stiff)
+    f, intact = force(d, rate)
+    # The load-cell force is the frame's spring force; at the solution it equals f.
+    return {"force": kf * (x1 - d), "deformation": d, "rate": rate, "intact_force": intact,
+            "junction_residual": kf * (x1 - d) - f}
 
 
 @functools.lru_cache(maxsize=32)
-def _two_chamber_structure(spec: ValidationSpecimen, valve: ValveModel
-                           ) -> tuple[ca.Function, ca.Function, ca.Function]:
-    """The symbolic plant (rhs, sensors, rest residual); values enter through ``p``."""
-    names = _two_chamber_state_names(valve)
+def _two_chamber_structure(spec: ValidationSpecimen, valve: ValveModel, extras: _Extras = _Extras()
+                           ) -> tuple[ca.Function, ca.Function, ca.Function, ca.Function]:
+    """The symbolic plant (rhs, sensors, rest residual, load train); values enter through ``p``."""
+    names = _two_chamber_state_names(valve, extras)
     x = ca.SX.sym("x", len(names))
     u = ca.SX.sym("u")
     p = ca.SX.sym("p", len(TWO_CHAMBER_PARAMETER_NAMES))
@@ -541,7 +757,8 @@ def _two_chamber_structure(spec: ValidationSpecimen, valve: ValveModel
     A, beta = P["area_m2"], P["bulk_modulus_Pa"]
     q = _edge_flows(P, PA, PB, xv)
     VA, VB = _chamber_volumes(P, x1)
-    force = spec.backbone.force_expr(x1) + P["specimen_damping_N_s_per_m"] * x2 + Fm
+    train = _load_train(spec, P, x1, x2, Fm, s.get("damage"), extras.compliant)
+    force = train["force"]
     Fc, Fs = P["coulomb_friction_N"], P["breakaway_friction_N"]
     friction = (Fc + (Fs - Fc) * ca.exp(-(x2 / P["stribeck_velocity_m_per_s"]) ** 2)) \
         * ca.tanh(x2 / P["friction_smoothing_velocity_m_per_s"])
@@ -551,7 +768,8 @@ def _two_chamber_structure(spec: ValidationSpecimen, valve: ValveModel
         / P["mass_kg"],
         "pressure_A": beta / VA * (q["supply_to_A"] - q["A_to_tank"] - A * x2 - q["A_to_B"]),
         "pressure_B": beta / VB * (q["supply_to_B"] - q["B_to_tank"] + A * x2 + q["A_to_B"]),
-        "maxwell_force": P["maxwell_stiffness_N_per_m"] * x2 - Fm / P["maxwell_time_constant_s"],
+        "maxwell_force": P["maxwell_stiffness_N_per_m"] * train["rate"]
+        - Fm / P["maxwell_time_constant_s"],
     }
     command = P["valve_gain_per_V"] * u
     if valve == "second-order":
@@ -561,26 +779,72 @@ def _two_chamber_structure(spec: ValidationSpecimen, valve: ValveModel
         rates["spool_velocity"] = wn**2 * (command - xv) - 2 * P["valve_damping_ratio"] * wn * w
     else:
         rates["spool"] = (command - xv) / P["valve_time_constant_s"]
+    read = force
+    if extras.load_cell:
+        wl = 2 * math.pi * P["load_cell_natural_frequency_Hz"]
+        Fl, Fl_rate = s["load_cell_force"], s["load_cell_rate"]
+        rates["load_cell_force"] = Fl_rate
+        rates["load_cell_rate"] = wl**2 * (force - Fl) - 2 * P["load_cell_damping_ratio"] * wl \
+            * Fl_rate
+        read = Fl
+    if extras.breaks:
+        D, N = s["damage"], s["fatigue"]
+        start = ca.DM(0.0)
+        if spec.fracture_force_N is not None:  # over the first 1 % above the fracture force
+            start = ca.fmax(start, ca.fmin(1.0, ca.fmax(0.0, (train["intact_force"]
+                                                               - spec.fracture_force_N)
+                                                              / (0.01 * spec.fracture_force_N))))
+        if spec.fracture_cycles is not None:
+            assert spec.fracture_force_range_N is not None
+            start = ca.fmax(start, ca.fmin(1.0, ca.fmax(0.0, (N - 1.0) / 0.01)))
+            di = ca.SX.sym("di")
+            k_i = ca.substitute(ca.jacobian(spec.intact_force_expr(di), di), di,
+                                train["deformation"])
+            f_rate = k_i * train["rate"]
+            eps = 1e-3 * spec.fracture_force_range_N  # |.| smoothed below 0.1 % of the range per s
+            rates["fatigue"] = (ca.sqrt(f_rate**2 + eps**2) - eps) / (
+                2 * spec.fracture_force_range_N * spec.fracture_cycles)
+        else:
+            rates["fatigue"] = ca.DM(0.0)
+        # Once started the crack runs by itself (the D / 1 % term): it does not heal.
+        rates["damage"] = (1 - D) * ca.fmax(start, ca.fmin(1.0, D / 0.01)) \
+            / spec.fracture_time_constant_s
     xdot = ca.vertcat(*(rates[n] for n in names))
-    y = ca.vertcat(x1, PA - PB, xv, force)
+    y_list = [x1, PA - PB, xv, read]
+    sensor_list = [x1, PA, PB, xv, read]
+    if extras.extensometer:
+        strain = spec.strain_expr(train["deformation"])
+        y_list.append(strain)
+        sensor_list.append(strain)
+    y = ca.vertcat(*y_list)
     rhs = ca.Function("validation_two_chamber", [x, u, p], [xdot, y, x2], ["x", "u", "p"],
                       ["xdot", "y", "velocity"])
     sensors = ca.Function("validation_two_chamber_sensors", [x, p],
-                          [ca.vertcat(x1, PA, PB, xv, force)], ["x", "p"], ["s"])
+                          [ca.vertcat(*sensor_list)], ["x", "p"], ["s"])
+    train_f = ca.Function("validation_two_chamber_load_train", [x, p],
+                          [force, train["deformation"], train["rate"], train["intact_force"],
+                           train.get("junction_residual", ca.DM(0.0))],
+                          ["x", "p"], ["force", "deformation", "rate", "intact_force",
+                                       "junction_residual"])
     # At rest (x2 = 0, F_m = 0, the valve settled): the valve's net flow into each chamber
     # is the cross-port leakage, and the pressure difference holds the specimen.
     v = ca.SX.sym("v", 3)  # P_A / P_s, P_B / P_s, x_v
     Ps = P["supply_pressure_Pa"]
     qr = _edge_flows(P, v[0] * Ps, v[1] * Ps, v[2])
     Kq = P["flow_gain_m3_per_s"]
+    if extras == _Extras() or not (extras.compliant or spec.clearance_m):
+        static = spec.backbone.force_expr(x1)
+    else:
+        at_rest = _load_train(spec, P, x1, ca.DM(0.0), ca.DM(0.0), None, extras.compliant)
+        static = at_rest["force"]
     residual = ca.vertcat(
         (qr["supply_to_A"] - qr["A_to_tank"] - qr["A_to_B"]) / Kq,
         (qr["supply_to_B"] - qr["B_to_tank"] + qr["A_to_B"]) / Kq,
-        (A * (v[0] - v[1]) * Ps - spec.backbone.force_expr(x1)) / (A * Ps),
+        (A * (v[0] - v[1]) * Ps - static) / (A * Ps),
     )
     rest = ca.Function("validation_two_chamber_rest_residual", [v, x1, p], [residual],
                        ["v", "position", "p"], ["residual"])
-    return rhs, sensors, rest
+    return rhs, sensors, rest, train_f
 
 
 def two_chamber_flows(plant: PlantModel) -> ca.Function:
@@ -616,7 +880,10 @@ def two_chamber_flows(plant: PlantModel) -> ca.Function:
 @functools.lru_cache(maxsize=64)
 def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: float,
                        coulomb_friction_N: float, options: TwoChamberOptions) -> PlantModel:
-    rhs, sensors, rest_residual = _two_chamber_structure(spec, options.valve)
+    extras = _Extras(compliant=options.frame_stiffness_N_per_m is not None,
+                     load_cell=options.load_cell_natural_frequency_Hz is not None,
+                     breaks=spec.breaks, extensometer=spec.has_extensometer)
+    rhs, sensors, rest_residual, load_train = _two_chamber_structure(spec, options.valve, extras)
     supply = rig.supply_pressure_Pa if options.supply_pressure_Pa is None \
         else float(options.supply_pressure_Pa)
     if not options.tank_pressure_Pa < supply:
@@ -643,9 +910,13 @@ def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: 
         specimen_damping_N_s_per_m=spec.damping_N_s_per_m,
         maxwell_stiffness_N_per_m=spec.maxwell_stiffness_N_per_m,
         maxwell_time_constant_s=spec.maxwell_time_constant_s,
+        # 0: the effect is off (the structure then does not read the value)
+        frame_stiffness_N_per_m=options.frame_stiffness_N_per_m or 0.0,
+        load_cell_natural_frequency_Hz=options.load_cell_natural_frequency_Hz or 0.0,
+        load_cell_damping_ratio=options.load_cell_damping_ratio,
     )
     params = np.array([values[n] for n in TWO_CHAMBER_PARAMETER_NAMES], dtype=float)
-    names = _two_chamber_state_names(options.valve)
+    names = _two_chamber_state_names(options.valve, extras)
     # The piston's travel is mid-stroke +- half the stroke; both chambers keep oil there.
     # The envelope (``divergence_bounds``) is |x1| up to the nearer end stop: the model
     # has no end stops, so a run that reaches one has left what it describes.
@@ -661,8 +932,15 @@ def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: 
     rootfinder = ca.rootfinder("validation_two_chamber_rest", "newton", rest_residual,
                                {"abstol": 1e-13, "max_iter": 60, "error_on_fail": False})
 
+    def static_force(position_m: float) -> float:
+        if not (extras.compliant or spec.clearance_m):
+            return float(spec.backbone.evaluate(np.array([position_m]))[0][0])
+        state = dict.fromkeys(names, 0.0)
+        state["position"] = position_m
+        return float(load_train(np.array([state[n] for n in names]), params)[0])
+
     def rest(position_m: float) -> np.ndarray:
-        force = float(spec.backbone.evaluate(np.array([position_m]))[0][0])
+        force = static_force(position_m)
         dp = force / area
         if not abs(dp) < supply - options.tank_pressure_Pa:
             raise ValueError(f"validation plant: no rest state at x1 = {position_m:g} m: the"
@@ -678,6 +956,8 @@ def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: 
         state = dict.fromkeys(names, 0.0)
         state.update(position=position_m, pressure_A=v[0] * supply, pressure_B=v[1] * supply,
                      spool=v[2])
+        if extras.load_cell:
+            state["load_cell_force"] = force
         return np.array([state[n] for n in names])
 
     def from_design_state(x0: np.ndarray) -> np.ndarray:
@@ -685,14 +965,29 @@ def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: 
         state = dict.fromkeys(names, 0.0)
         state.update(position=x0[0], velocity=x0[1], pressure_A=common + 0.5 * x0[2],
                      pressure_B=common - 0.5 * x0[2], spool=x0[3])
+        if extras.load_cell:
+            state["load_cell_force"] = static_force(float(x0[0]))
         return np.array([state[n] for n in names])
 
     scale = {"position": 1e-3, "velocity": 0.1, "pressure_A": 1e7, "pressure_B": 1e7,
-             "spool": 0.1, "spool_velocity": 100.0, "maxwell_force": 100.0}
+             "spool": 0.1, "spool_velocity": 100.0, "maxwell_force": 100.0,
+             "load_cell_force": 100.0, "load_cell_rate": 1e5, "damage": 1.0, "fatigue": 1.0}
     bounds = {"position": end_stop, "velocity": 100.0, "pressure_A": 10 * supply,
               "pressure_B": 10 * supply, "spool": 100.0, "spool_velocity": 1e7,
-              "maxwell_force": 1e7}
+              "maxwell_force": 1e7, "load_cell_force": 1e9, "load_cell_rate": 1e15,
+              "damage": 2.0, "fatigue": 1e9}
     noise, quantum = sensor_noise_sigma(rig), measurement_quantisation(rig)
+    raw = [0, 1, 1, 2, 3]
+    # Raw transducers (position, P_A, P_B, spool, force[, strain]) -> y: the controller
+    # gets P_A - P_B; y[4] is the extensometer's strain when the specimen has one.
+    matrix = np.array([[1.0, 0, 0, 0, 0], [0, 1, -1, 0, 0], [0, 0, 0, 1, 0], [0, 0, 0, 0, 1]])
+    sensor_names: tuple[str, ...] = ("position", "pressure_A", "pressure_B", "spool", "force")
+    noise_v, quantum_v = noise[raw], quantum[raw]
+    if extras.extensometer:
+        e_noise, e_quantum = extensometer_transducer(rig, spec)
+        matrix = np.block([[matrix, np.zeros((4, 1))], [np.zeros((1, 5)), np.ones((1, 1))]])
+        sensor_names += ("strain",)
+        noise_v, quantum_v = np.r_[noise_v, e_noise], np.r_[quantum_v, e_quantum]
     return PlantModel(
         name="validation_two_chamber",
         rhs=rhs,
@@ -702,15 +997,15 @@ def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: 
         divergence_bounds=np.array([bounds[n] for n in names]),
         parameter_names=TWO_CHAMBER_PARAMETER_NAMES,
         sensors=sensors,
-        sensor_names=("position", "pressure_A", "pressure_B", "spool", "force"),
-        sensor_matrix=np.array([[1.0, 0, 0, 0, 0], [0, 1, -1, 0, 0], [0, 0, 0, 1, 0],
-                                [0, 0, 0, 0, 1]]),
+        sensor_names=sensor_names,
+        sensor_matrix=matrix,
         # Each chamber has its own transducer of the rig's pressure noise and ADC step
         # (10 V at the rig's supply): the difference has twice the variance of either.
-        sensor_noise=noise[[0, 1, 1, 2, 3]],
-        sensor_quantum=quantum[[0, 1, 1, 2, 3]],
+        sensor_noise=noise_v,
+        sensor_quantum=quantum_v,
         rest=rest,
         from_design_state=from_design_state,
+        load_train=load_train,
     )
 
 
