@@ -75,6 +75,11 @@ RIG_PARAMETERS: dict[str, tuple[str, str, str, str]] = {
     "valve_natural_frequency_Hz": ("valve", "true_natural_frequency_Hz", "Hz",
                                    "second-order valve natural frequency"),
     "valve_damping_ratio": ("valve", "true_damping_ratio", "1", "second-order valve damping"),
+    "frame_stiffness_N_per_m": ("actuator", "frame_stiffness_N_per_m", "N/m",
+                                "load frame + grips + load cell stiffness k_f, in series with"
+                                " the specimen"),
+    "extensometer_gauge_length_m": ("sensors", "extensometer_gauge_length_m", "m",
+                                    "extensometer gauge length L_g (strain = deformation / L_g)"),
 }
 
 
@@ -95,6 +100,10 @@ PLAUSIBLE_RANGES: dict[str, tuple[float, float]] = {
     "coulomb_friction_N": (0.0, 1e7),
     "valve_natural_frequency_Hz": (1.0, 1e5),
     "valve_damping_ratio": (1e-3, 10.0),
+    # A 1 kN bench-top frame with soft grips to a 10 MN frame: 0.1..1e4 MN/m, with room.
+    "frame_stiffness_N_per_m": (1e5, 1e11),
+    # Clip-on extensometers: 5..100 mm gauge lengths; video extensometers up to a metre.
+    "extensometer_gauge_length_m": (1e-3, 1.0),
 }
 
 
@@ -130,6 +139,9 @@ class Actuator:
 
     ``coulomb_friction_N`` and ``leakage_m3_per_s_Pa`` are None when unknown (a rig file
     that does not give them): the design models that need them are then not available.
+    ``frame_stiffness_N_per_m`` (k_f) is the load frame, grips and load cell in series with
+    the specimen: the piston position x1 is the frame's deflection plus the specimen's
+    deformation, so strain control needs it (None when unknown: no strain design then).
     """
 
     mass_kg: float
@@ -139,11 +151,14 @@ class Actuator:
     stroke_m: float
     coulomb_friction_N: float | None = None
     leakage_m3_per_s_Pa: float | None = None
+    frame_stiffness_N_per_m: float | None = None
 
     def __post_init__(self) -> None:
         _positive(self, "mass_kg", "area_m2", "total_volume_m3", "stroke_m")
         _non_negative(self, "damping_N_s_per_m")
         _optional_non_negative(self, "coulomb_friction_N", "leakage_m3_per_s_Pa")
+        if self.frame_stiffness_N_per_m is not None:
+            _positive(self, "frame_stiffness_N_per_m")
 
 
 @dataclass(frozen=True)
@@ -186,7 +201,14 @@ class Fluid:
 
 @dataclass(frozen=True)
 class Sensors:
-    """Sensor calibrations, noise (1 sigma) and ADC quantisation steps."""
+    """Sensor calibrations, noise (1 sigma) and ADC quantisation steps.
+
+    The extensometer (measured channel y[4], strain in m/m) is optional: it is given by
+    its gauge length ``extensometer_gauge_length_m`` and its range
+    ``extensometer_range_m_per_m`` (the strain at 10 V, so +-range is full scale), with
+    noise ``strain_noise_m_per_m`` and its own ADC of ``extensometer_adc_bits`` over
+    +-range (None: the rig's common ``adc_step_V`` over +-10 V, like the other transducers).
+    """
 
     displacement_V_per_m: float
     force_V_per_N: float
@@ -195,6 +217,10 @@ class Sensors:
     spool_noise: float = 0.0
     force_noise_N: float = 0.0
     adc_step_V: float = 0.0
+    extensometer_gauge_length_m: float | None = None
+    extensometer_range_m_per_m: float | None = None
+    strain_noise_m_per_m: float = 0.0
+    extensometer_adc_bits: int | None = None
 
     def __post_init__(self) -> None:
         _positive(self, "displacement_V_per_m", "force_V_per_N")
@@ -205,7 +231,41 @@ class Sensors:
             "spool_noise",
             "force_noise_N",
             "adc_step_V",
+            "strain_noise_m_per_m",
         )
+        for name in ("extensometer_gauge_length_m", "extensometer_range_m_per_m"):
+            if getattr(self, name) is not None:
+                _positive(self, name)
+        if (self.extensometer_gauge_length_m is None) != (self.extensometer_range_m_per_m is None):
+            raise ValueError("Sensors.extensometer_range_m_per_m and extensometer_gauge_length_m"
+                             " must be given together (an extensometer has both)")
+        r = self.extensometer_range_m_per_m
+        if r is not None and not 1e-4 <= r <= 1.0:
+            raise ValueError(f"Sensors.extensometer_range_m_per_m = {r:g} m/m is outside the"
+                             f" plausible range 0.0001..1 m/m (0.01 % to 100 % strain; % for m/m?)")
+        bits = self.extensometer_adc_bits
+        if bits is not None:
+            if isinstance(bits, bool) or not isinstance(bits, int | float) \
+                    or not math.isfinite(bits) or bits != int(bits) or not 8 <= bits <= 32:
+                raise ValueError(f"Sensors.extensometer_adc_bits must be a whole number of bits"
+                                 f" 8..32, got {bits!r}")
+            object.__setattr__(self, "extensometer_adc_bits", int(bits))
+
+    @property
+    def has_extensometer(self) -> bool:
+        """Whether the rig gives an extensometer (gauge length and range)."""
+        return self.extensometer_gauge_length_m is not None
+
+    @property
+    def strain_quantum_m_per_m(self) -> float:
+        """The extensometer's ADC step in m/m (0: no quantisation); ValueError without one."""
+        r = self.extensometer_range_m_per_m
+        if r is None:
+            raise ValueError("sensors: no extensometer (give extensometer_gauge_length_m and"
+                             " extensometer_range_m_per_m)")
+        if self.extensometer_adc_bits is None:
+            return self.adc_step_V * r / 10.0
+        return 2.0 * r / 2.0**self.extensometer_adc_bits
 
 
 @dataclass(frozen=True)
@@ -459,6 +519,18 @@ def paper_rig() -> Rig:
         "leakage_m3_per_s_Pa": (
             "chosen: 2e-13 m^3/(s Pa) across the piston, 4 cm^3/s at 20 MPa (0.5 % of K')"
         ),
+        "frame_stiffness_N_per_m": (
+            "chosen: 50 MN/m for the frame, grips and load cell in series - a table-top frame"
+            " for this 7.5 kN actuator (columns and crosshead ~150 MN/m, wedge grips and a 5 kN"
+            " load cell ~100 MN/m each); 5x the 10 MN/m oil column, so a steel bar (300 MN/m)"
+            " deforms 1/7 of the piston travel and an elastomer (0.5 MN/m) 99 %; 0.15 mm"
+            " deflection at the 7.5 kN capacity"
+        ),
+        "extensometer": (
+            "chosen: a 25 mm clip-on extensometer, +-2 % strain full scale (+-0.5 mm) at 10 V,"
+            " 2 ue (0.05 um) noise 1 sigma, its own 16-bit ADC (0.61 ue steps) as"
+            " strain-conditioning cards have"
+        ),
     }
     return Rig(
         actuator=Actuator(
@@ -469,6 +541,7 @@ def paper_rig() -> Rig:
             stroke_m=2.0 * INCH_m,
             coulomb_friction_N=5.0,
             leakage_m3_per_s_Pa=2.0e-13,
+            frame_stiffness_N_per_m=50.0e6,
         ),
         valve=Servovalve(
             flow_gain_m3_per_s=area * v_max,
@@ -486,6 +559,10 @@ def paper_rig() -> Rig:
             spool_noise=2.0e-3,
             force_noise_N=1.0,
             adc_step_V=20.0 / 4096,
+            extensometer_gauge_length_m=0.025,
+            extensometer_range_m_per_m=0.02,
+            strain_noise_m_per_m=2.0e-6,
+            extensometer_adc_bits=16,
         ),
         limits=Limits(u_max_V=10.0, sample_rate_Hz=5000.0),
         name="paper",

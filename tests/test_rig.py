@@ -113,3 +113,50 @@ def test_named_parameters_friction_leakage_and_standard_errors(rig):
     with pytest.raises(ValueError, match="coulomb_friction_N"):
         dataclasses.replace(rig.actuator, coulomb_friction_N=-1.0)
     assert set(PARAMETER_NAMES) < set(RIG_PARAMETERS)
+
+
+def test_frame_stiffness_and_extensometer(rig):
+    import tomllib
+
+    import tomli_w
+
+    # The preset's frame is stiffer than the oil column (~10 MN/m) and given with a reason.
+    k_h = 4 * rig.fluid.bulk_modulus_Pa * rig.actuator.area_m2**2 / rig.actuator.total_volume_m3
+    assert rig.value("frame_stiffness_N_per_m") == 50e6 > 4 * k_h
+    assert "frame_stiffness_N_per_m" in rig.notes and "extensometer" in rig.notes
+    s = rig.sensors
+    assert s.has_extensometer and rig.value("extensometer_gauge_length_m") == 0.025
+    assert s.strain_quantum_m_per_m == pytest.approx(2 * 0.02 / 2**16)
+    common = dataclasses.replace(s, extensometer_adc_bits=None)
+    assert common.strain_quantum_m_per_m == pytest.approx(s.adc_step_V * 0.02 / 10)
+    # TOML round trip, and an old rig file without them loads with both unknown.
+    again = Rig.from_dict(tomllib.loads(tomli_w.dumps(rig.to_dict())))
+    assert again == dataclasses.replace(rig, notes={})
+    old = rig.to_dict()
+    del old["actuator"]["frame_stiffness_N_per_m"]
+    for k in ("extensometer_gauge_length_m", "extensometer_range_m_per_m",
+              "strain_noise_m_per_m", "extensometer_adc_bits"):
+        del old["sensors"][k]
+    loaded = Rig.from_dict(old)
+    assert loaded.value("frame_stiffness_N_per_m") is None
+    assert not loaded.sensors.has_extensometer
+    with pytest.raises(ValueError, match="frame_stiffness_N_per_m .* is not given"):
+        loaded.values(("frame_stiffness_N_per_m",))
+    with pytest.raises(ValueError, match="no extensometer"):
+        loaded.sensors.strain_quantum_m_per_m
+    # A unit slip (N/mm for N/m) is refused with the range; so is a non-positive value.
+    with pytest.raises(ValueError, match="frame_stiffness_N_per_m = 50 N/m is outside"):
+        rig.with_parameters(frame_stiffness_N_per_m=50.0)
+    with pytest.raises(ValueError, match="actuator.frame_stiffness_N_per_m must be a positive"):
+        Rig.from_dict({**old, "actuator": {**old["actuator"], "frame_stiffness_N_per_m": 0.0}})
+    with pytest.raises(ValueError, match="extensometer_gauge_length_m = 25 m is outside"):
+        rig.with_parameters(extensometer_gauge_length_m=25.0)
+    with pytest.raises(ValueError, match="extensometer_range_m_per_m = 2 m/m is outside"):
+        dataclasses.replace(s, extensometer_range_m_per_m=2.0)
+    with pytest.raises(ValueError, match="given together"):
+        dataclasses.replace(s, extensometer_range_m_per_m=None)
+    with pytest.raises(ValueError, match="extensometer_adc_bits"):
+        dataclasses.replace(s, extensometer_adc_bits=12.5)
+    with pytest.raises(ValueError, match="strain_noise_m_per_m"):
+        dataclasses.replace(s, strain_noise_m_per_m=-1e-6)
+    assert dataclasses.replace(s, extensometer_adc_bits=12.0).extensometer_adc_bits == 12
