@@ -76,6 +76,28 @@ class SpecimenSetEntry:
     def range_m(self) -> tuple[float, float]:
         return self.design.valid_range_m
 
+    def gauge_model(self, frame_stiffness_N_per_m: float) -> tuple[SpecimenModel, float]:
+        """The design for a strain loop whose strain is ``d_g / L_g`` (d_g inside the gauge).
+
+        The extensometer sees the share s = ``truth.gauge_deformation_share`` of the
+        specimen's deformation. A linear specimen ``c0 + c1 d`` is then, for the gauge's
+        deformation, ``c0 + (c1 / s) d_g``, and the rest of it (stiffness ``c1 / (1 - s)``)
+        joins the frame in series: returns (that model, the combined frame stiffness).
+        s = 1 returns the design model and ``frame_stiffness_N_per_m`` unchanged.
+        """
+        s = self.truth.gauge_deformation_share
+        if s == 1.0:
+            return self.design, float(frame_stiffness_N_per_m)
+        if not isinstance(self.design, LinearSpecimen):
+            raise ValueError(f"{self.name}: a gauge model needs a linear design model"
+                             f" (the share {s:g} of a nonlinear specimen's deformation is not"
+                             f" a constant)")
+        c0, c1 = self.design.coefficients_N
+        lo, hi = self.design.valid_range_m
+        gauge = LinearSpecimen(valid_range_m=(lo * s, hi * s), coefficients_N=(c0, c1 / s))
+        rest = c1 / (1.0 - s)
+        return gauge, 1.0 / (1.0 / frame_stiffness_N_per_m + 1.0 / rest)
+
     def deformation_at(self, force_N: float) -> float:
         """The design model's deformation (m) carrying ``force_N`` (Newton from nominal)."""
         d = self.nominal_m
@@ -105,16 +127,14 @@ def elastomer_pad() -> SpecimenSetEntry:
     # Progressive: the pad stiffens as it bulges, +48 % of tangent stiffness at 11 mm
     # (28 % strain, 90 % of the paper rig's 7.5 kN): phi = k0 d + k2 d^2.
     k2 = 1.0e7
-    design = PolynomialSpecimen(valid_range_m=(0.0, 0.014), coefficients_N=(0.0, k0, k2))
+    design = PolynomialSpecimen(valid_range_m=(0.0, 0.0115), coefficients_N=(0.0, k0, k2))
     # Loss factor ~0.08 at 10 Hz (natural rubber 0.05-0.15): viscous 400 N s/m (0.05) and a
     # Maxwell branch of 10 % of the stiffness relaxing in 5 ms (0.03).
     truth = ValidationSpecimen(design, damping_N_s_per_m=400.0,
-                               maxwell_stiffness_N_per_m=0.1 * k0, maxwell_time_constant_s=5.0e-3,
-                               gauge_length_m=thickness, gauge_deformation_share=1.0)
+                               maxwell_stiffness_N_per_m=0.1 * k0, maxwell_time_constant_s=5.0e-3)
     notes = (f"60 Shore A rubber pad D 60 mm x h 40 mm: E 6 MPa, shape factor 0.375, E_c"
              f" {e_c / 1e6:.2f} MPa, k0 = E_c A / h = {k0 / 1e6:.3f} MN/m; progressive k2 = 1e7 N/m^2;"
-             f" viscous 400 N s/m + Maxwell 0.1 k0 / 5 ms (loss factor ~0.08 at 10 Hz);"
-             f" 'strain' = compression over the whole 40 mm thickness")
+             f" viscous 400 N s/m + Maxwell 0.1 k0 / 5 ms (loss factor ~0.08 at 10 Hz)")
     return SpecimenSetEntry("elastomer_pad", truth, design, 6.0e-3, notes)
 
 
@@ -140,7 +160,7 @@ def aluminium_coupon() -> SpecimenSetEntry:
     # Elastic and nearly loss-free (aluminium's loss factor ~1e-4: 1e-4 k / omega at 10 Hz).
     truth = ValidationSpecimen(design, damping_N_s_per_m=1e-4 * k / (2 * math.pi * 10.0),
                                maxwell_stiffness_N_per_m=0.0, maxwell_time_constant_s=1e-3,
-                               gauge_length_m=gauge, gauge_deformation_share=share)
+                               gauge_deformation_share=share)
     notes = (f"6061-T6 (E 68.9 GPa), D 6.25 mm x 32 mm reduced section + D 12 mm x 40 mm"
              f" shoulders: k = {k / 1e6:.1f} MN/m; 25 mm extensometer sees {share:.3f} of the"
              f" deformation (0.1 % strain = {1e-3 * gauge / share * 1e6:.1f} um,"
@@ -162,8 +182,7 @@ def steel_bar() -> SpecimenSetEntry:
     truth = ValidationSpecimen(backbone, damping_N_s_per_m=2e-4 * k / (2 * math.pi * 10.0),
                                maxwell_stiffness_N_per_m=0.0, maxwell_time_constant_s=1e-3,
                                clearance_m=clearance, clearance_position_m=0.0,
-                               clearance_smoothing_m=1.0e-7,
-                               gauge_length_m=25e-3, gauge_deformation_share=25.0 / 75.0)
+                               clearance_smoothing_m=1.0e-7, gauge_deformation_share=25.0 / 75.0)
     notes = (f"steel (E 200 GPa) D 12 mm x 75 mm between the grips: k = EA/L = {k / 1e6:.0f} MN/m;"
              f" 90 % of a 7.5 kN rig is 22 um; 2 um axial play in the threaded grips"
              f" (smoothed dead zone, 0.1 um); loss factor 2e-4; 25 mm extensometer (1/3 of L)")

@@ -69,7 +69,7 @@ from backstep.rig import PARAMETER_NAMES, Rig
 from backstep.specimen import SpecimenModel, paper_case
 
 __all__ = ["PlantModel", "ValidationSpecimen", "TwoChamberOptions", "model_plant",
-           "extensometer_transducer",
+           "rig_options",
            "validation_plant", "two_chamber_flows", "VALIDATION_PARAMETER_NAMES",
            "TWO_CHAMBER_PARAMETER_NAMES", "sensor_noise_sigma", "measurement_quantisation"]
 
@@ -186,22 +186,6 @@ class PlantModel:
         return x
 
 
-#: The extensometer where the rig does not describe one: a clip-on extensometer of
-#: +-1 mm travel over the ADC's +-10 V (so one 12-bit step is 0.49 um) with 0.1 um of
-#: noise (1 sigma), the class-0.5 instruments of ISO 9513 on a 25 mm gauge length.
-EXTENSOMETER_TRAVEL_m = 1.0e-3
-EXTENSOMETER_NOISE_m = 1.0e-7
-
-
-def extensometer_transducer(rig: Rig, specimen: ValidationSpecimen) -> tuple[float, float]:
-    """1-sigma noise and ADC step of the extensometer, in strain (m/m) on ``specimen``."""
-    if specimen.gauge_length_m is None:
-        raise ValueError("extensometer_transducer: the specimen has no gauge_length_m")
-    per_V = EXTENSOMETER_TRAVEL_m / 10.0
-    return (EXTENSOMETER_NOISE_m / specimen.gauge_length_m,
-            rig.sensors.adc_step_V * per_V / specimen.gauge_length_m)
-
-
 def sensor_noise_sigma(rig: Rig) -> np.ndarray:
     """1-sigma noise of (position m, pressure Pa, spool, force N) from the rig's sensors."""
     s = rig.sensors
@@ -281,14 +265,14 @@ class ValidationSpecimen:
       constant ``fracture_time_constant_s``. The force becomes ``(1 - D) F_intact +
       D F_r tanh(d' / v_r)``: the broken halves' ``residual_friction_N`` (sliding in
       the grips' alignment) with v_r = 1 mm/s.
-    * **Extensometer**: on a gauge length ``gauge_length_m`` over which the share
-      ``gauge_deformation_share`` of the specimen's deformation takes place (from the
-      section geometry: a coupon's reduced section stretches more than its shoulders),
-      zeroed at ``extensometer_zero_m``: strain ``share (d - zero) / L_g``. None: the
-      plant has no extensometer (its ``y`` has 4 entries).
+    * **Extensometer** (the rig's, gauge length L_g, when the plant has one): the share
+      ``gauge_deformation_share`` of the specimen's deformation takes place inside the
+      gauge length (from the section geometry: a coupon's reduced section stretches more
+      than its shoulders), zeroed at ``extensometer_zero_m``: strain
+      ``share (d - zero) / L_g``.
 
     Defaults are the elastomer of the paper's Case 1 (viscoelastic, no clearance, does
-    not break, no extensometer); :mod:`backstep.specimens` holds the documented set.
+    not break, a uniform strain); :mod:`backstep.specimens` holds the documented set.
     """
 
     backbone: SpecimenModel
@@ -303,7 +287,6 @@ class ValidationSpecimen:
     fracture_force_range_N: float | None = field(default=None, kw_only=True)
     fracture_time_constant_s: float = field(default=2.0e-4, kw_only=True)
     residual_friction_N: float = field(default=0.0, kw_only=True)
-    gauge_length_m: float | None = field(default=None, kw_only=True)
     gauge_deformation_share: float = field(default=1.0, kw_only=True)
     extensometer_zero_m: float = field(default=0.0, kw_only=True)
 
@@ -314,8 +297,7 @@ class ValidationSpecimen:
 
         if not isinstance(self.backbone, SpecimenModel):
             raise bad("backbone", "a backstep.specimen.SpecimenModel")
-        optional = ("fracture_force_N", "fracture_cycles", "fracture_force_range_N",
-                    "gauge_length_m")
+        optional = ("fracture_force_N", "fracture_cycles", "fracture_force_range_N")
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if f.name == "backbone" or (f.name in optional and v is None):
@@ -342,10 +324,6 @@ class ValidationSpecimen:
         """True if the specimen has a fracture force or a fatigue life."""
         return self.fracture_force_N is not None or self.fracture_cycles is not None
 
-    @property
-    def has_extensometer(self) -> bool:
-        return self.gauge_length_m is not None
-
     def intact_force_expr(self, d: ca.SX) -> ca.SX:
         """phi(g(d)): the backbone seen through the grips' clearance (N)."""
         if self.clearance_m == 0.0:
@@ -356,11 +334,9 @@ class ValidationSpecimen:
                                                                               + e**2))
         return self.backbone.force_expr(xc + dz)
 
-    def strain_expr(self, d: ca.SX) -> ca.SX:
+    def strain_expr(self, d: ca.SX, gauge_length_m: float | ca.SX) -> ca.SX:
         """The extensometer's strain (m/m) at specimen deformation ``d``."""
-        if self.gauge_length_m is None:
-            raise ValueError("ValidationSpecimen: no extensometer (gauge_length_m is None)")
-        return self.gauge_deformation_share * (d - self.extensometer_zero_m) / self.gauge_length_m
+        return self.gauge_deformation_share * (d - self.extensometer_zero_m) / gauge_length_m
 
     def cyclic_test(self, low_m: float, high_m: float, frequency_Hz: float, cycles: int = 2,
                     samples_per_cycle: int = 400) -> tuple[np.ndarray, np.ndarray]:
@@ -473,6 +449,7 @@ TWO_CHAMBER_PARAMETER_NAMES: tuple[str, ...] = PARAMETER_NAMES + (
     "frame_stiffness_N_per_m",
     "load_cell_natural_frequency_Hz",
     "load_cell_damping_ratio",
+    "extensometer_gauge_length_m",
 )
 
 
@@ -513,6 +490,7 @@ class TwoChamberOptions:
     frame_stiffness_N_per_m: float | None = None
     load_cell_natural_frequency_Hz: float | None = None
     load_cell_damping_ratio: float = 0.7
+    extensometer: bool = False
 
     NOTES: ClassVar[dict[str, str]] = {
         "chamber_A_volume_share": (
@@ -594,6 +572,10 @@ class TwoChamberOptions:
             "chosen: 0.7, a conditioning filter's (Butterworth); used with"
             " load_cell_natural_frequency_Hz only"
         ),
+        "extensometer": (
+            "False: y has 4 entries. True: the rig's extensometer (its gauge length, noise and"
+            " ADC step) reads the specimen's strain at y[4]"
+        ),
     }
 
     def __post_init__(self) -> None:
@@ -603,7 +585,7 @@ class TwoChamberOptions:
 
         finite = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                   if f.name not in ("valve", "supply_pressure_Pa", "frame_stiffness_N_per_m",
-                                    "load_cell_natural_frequency_Hz")}
+                                    "load_cell_natural_frequency_Hz", "extensometer")}
         for name, value in finite.items():
             if isinstance(value, bool) or not isinstance(value, int | float) \
                     or not math.isfinite(value):
@@ -635,6 +617,8 @@ class TwoChamberOptions:
                 raise bad(name, "None (off) or a positive number")
         if not self.load_cell_damping_ratio > 0:
             raise bad("load_cell_damping_ratio", "a positive number")
+        if not isinstance(self.extensometer, bool):
+            raise bad("extensometer", "True or False")
 
 
 def _edge_flows(P: dict[str, ca.SX], PA: ca.SX, PB: ca.SX, xv: ca.SX) -> dict[str, ca.SX]:
@@ -813,7 +797,7 @@ def _two_chamber_structure(spec: ValidationSpecimen, valve: ValveModel, extras: 
     y_list = [x1, PA - PB, xv, read]
     sensor_list = [x1, PA, PB, xv, read]
     if extras.extensometer:
-        strain = spec.strain_expr(train["deformation"])
+        strain = spec.strain_expr(train["deformation"], P["extensometer_gauge_length_m"])
         y_list.append(strain)
         sensor_list.append(strain)
     y = ca.vertcat(*y_list)
@@ -882,7 +866,11 @@ def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: 
                        coulomb_friction_N: float, options: TwoChamberOptions) -> PlantModel:
     extras = _Extras(compliant=options.frame_stiffness_N_per_m is not None,
                      load_cell=options.load_cell_natural_frequency_Hz is not None,
-                     breaks=spec.breaks, extensometer=spec.has_extensometer)
+                     breaks=spec.breaks, extensometer=options.extensometer)
+    if options.extensometer and not rig.sensors.has_extensometer:
+        raise ValueError(f"TwoChamberOptions.extensometer = True: rig '{rig.name}' has no"
+                         f" extensometer (sensors.extensometer_gauge_length_m and"
+                         f" extensometer_range_m_per_m)")
     rhs, sensors, rest_residual, load_train = _two_chamber_structure(spec, options.valve, extras)
     supply = rig.supply_pressure_Pa if options.supply_pressure_Pa is None \
         else float(options.supply_pressure_Pa)
@@ -914,6 +902,7 @@ def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: 
         frame_stiffness_N_per_m=options.frame_stiffness_N_per_m or 0.0,
         load_cell_natural_frequency_Hz=options.load_cell_natural_frequency_Hz or 0.0,
         load_cell_damping_ratio=options.load_cell_damping_ratio,
+        extensometer_gauge_length_m=rig.sensors.extensometer_gauge_length_m or 0.0,
     )
     params = np.array([values[n] for n in TWO_CHAMBER_PARAMETER_NAMES], dtype=float)
     names = _two_chamber_state_names(options.valve, extras)
@@ -984,7 +973,7 @@ def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: 
     sensor_names: tuple[str, ...] = ("position", "pressure_A", "pressure_B", "spool", "force")
     noise_v, quantum_v = noise[raw], quantum[raw]
     if extras.extensometer:
-        e_noise, e_quantum = extensometer_transducer(rig, spec)
+        e_noise, e_quantum = rig.sensors.strain_noise_m_per_m, rig.sensors.strain_quantum_m_per_m
         matrix = np.block([[matrix, np.zeros((4, 1))], [np.zeros((1, 5)), np.ones((1, 1))]])
         sensor_names += ("strain",)
         noise_v, quantum_v = np.r_[noise_v, e_noise], np.r_[quantum_v, e_quantum]
@@ -1007,6 +996,36 @@ def _two_chamber_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa: 
         from_design_state=from_design_state,
         load_train=load_train,
     )
+
+
+def rig_options(rig: Rig, **changes: object) -> TwoChamberOptions:
+    """The two-chamber options with every effect the rig describes switched on.
+
+    The rig's frame stiffness (``rig.actuator.frame_stiffness_N_per_m``) in series with
+    the specimen, the load cell's dynamics (2 kHz, damping 0.7: a strain-gauge cell and
+    its conditioning), and the rig's extensometer at ``y[4]`` if it has one; ``changes``
+    override any field (``rig_options(rig, frame_stiffness_N_per_m=None)``: a rigid frame).
+
+    Examples
+    --------
+    >>> from backstep.rig import paper_rig
+    >>> o = rig_options(paper_rig())
+    >>> o.frame_stiffness_N_per_m, o.load_cell_natural_frequency_Hz, o.extensometer
+    (50000000.0, 2000.0, True)
+    """
+    values: dict[str, object] = {
+        "frame_stiffness_N_per_m": rig.actuator.frame_stiffness_N_per_m,
+        "load_cell_natural_frequency_Hz": LOAD_CELL_NATURAL_FREQUENCY_Hz,
+        "extensometer": rig.sensors.has_extensometer,
+    }
+    values.update(changes)
+    return TwoChamberOptions(**values)  # type: ignore[arg-type]
+
+
+#: The load cell with its conditioning when :func:`rig_options` switches it on: a
+#: second-order low-pass at 2 kHz (a strain-gauge cell under a grip rings at 3-10 kHz;
+#: conditioning amplifiers filter at 1-5 kHz), 0.7 damping.
+LOAD_CELL_NATURAL_FREQUENCY_Hz = 2000.0
 
 
 def validation_plant(rig: Rig, specimen: ValidationSpecimen | None = None,

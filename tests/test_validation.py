@@ -391,3 +391,205 @@ def test_v2_pressure_difference_comes_from_two_transducers(rig, v2, case1):
     # ... which is not the rounding of the difference itself on a good share of samples.
     of_difference = q[1] * np.floor((PA - PB) / q[1] + 0.5)
     assert np.mean(np.abs(res_q.measured[1] - of_difference) > 0.5 * q[1]) > 0.2
+
+
+# --- the specimen set, frame compliance, load cell, extensometer, fracture (issue 18/19) ---
+
+from backstep.reference import SineReference  # noqa: E402
+from backstep.specimens import breaking_case1, specimen_set  # noqa: E402
+from backstep.validation import rig_options  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def specimens(rig):  # type: ignore[no-untyped-def]
+    return specimen_set(rig)
+
+
+def _train(plant, x):  # type: ignore[no-untyped-def]
+    out = plant.load_train(x, plant.parameters)
+    return {n: float(out[i]) for i, n in enumerate(plant.load_train.name_out())}
+
+
+def test_extras_off_are_the_plant_as_before(rig, v2, case1):
+    # Every new effect is off by default: the same structure (7 states, 5 raw sensors,
+    # 4 measured) and the same rates as the specimen's own force law gives.
+    assert v2.n_states == 7 and v2.n_sensors == 5 and v2.n_measured == 4
+    assert v2.parameter_names[-4:] == ("frame_stiffness_N_per_m", "load_cell_natural_frequency_Hz",
+                                       "load_cell_damping_ratio", "extensometer_gauge_length_m")
+    x = v2.rest_state(1.3e-3)
+    train = _train(v2, x)
+    assert train["force"] == float(case1.evaluate(np.array([1.3e-3]))[0][0])
+    assert train["deformation"] == 1.3e-3
+    with pytest.raises(ValueError, match="TwoChamberOptions.frame_stiffness_N_per_m"):
+        TwoChamberOptions(frame_stiffness_N_per_m=0.0)
+    with pytest.raises(ValueError, match="TwoChamberOptions.extensometer"):
+        TwoChamberOptions(extensometer=1)  # type: ignore[arg-type]
+    no_ext = dataclasses.replace(rig, sensors=dataclasses.replace(
+        rig.sensors, extensometer_gauge_length_m=None, extensometer_range_m_per_m=None))
+    with pytest.raises(ValueError, match="has no extensometer"):
+        validation_plant(no_ext, options=TwoChamberOptions(extensometer=True))
+
+
+def test_each_specimen_force_law(rig, specimens):
+    """The truth's static force against each design model and the stated stiffnesses."""
+    pad, c1, al, steel = (specimens[n] for n in ("elastomer_pad", "paper_case1", "aluminium_coupon",
+                                                 "steel_bar"))
+    # The pad: 0.50 MN/m at small strain, progressive (+48 % tangent stiffness at 11 mm).
+    _, k_small, _ = pad.design.evaluate(np.array([0.0]))
+    _, k_11, _ = pad.design.evaluate(np.array([11e-3]))
+    assert k_small[0] == pytest.approx(0.496e6, rel=5e-3)
+    assert k_11[0] / k_small[0] == pytest.approx(1.44, rel=0.02)
+    # Case 1 is the paper's Eq. 2 (226.7 N at 1.3 mm, as in backstep.specimen).
+    assert float(c1.design.evaluate(np.array([1.3e-3]))[0][0]) == pytest.approx(226.7, abs=0.05)
+    # Aluminium: E A / L of the two sections in series, by hand.
+    E = 68.9e9
+    k_al = 1 / (0.032 / (E * np.pi * 6.25e-3**2 / 4) + 0.040 / (E * np.pi * 12e-3**2 / 4))
+    assert al.stiffness_N_per_m == pytest.approx(k_al, rel=1e-12)
+    assert al.stiffness_N_per_m == pytest.approx(49.3e6, rel=1e-3)
+    # The steel bar: 200 GPa x 113 mm^2 / 75 mm.
+    assert steel.stiffness_N_per_m == pytest.approx(200e9 * np.pi * 0.006**2 / 0.075, rel=1e-12)
+    # On a rigid frame the plant's load train carries the truth's static force.
+    for e in (pad, c1, al):
+        plant = validation_plant(rig, e.truth)
+        for d in np.linspace(*e.range_m, 4)[1:]:
+            x = plant.rest_state(d)
+            assert _train(plant, x)["force"] == pytest.approx(
+                float(e.design.evaluate(np.array([d]))[0][0]), rel=1e-12)
+    # The steel bar beyond its clearance follows the fitted (loaded) branch, but for the
+    # smoothing's tail k e^2 / 4 (1 / (d - h) - 1 / (d + h)) (0.19 N at 3 um, 1e-3 N at 22 um).
+    plant = validation_plant(rig, steel.truth)
+    k, h, e = steel.stiffness_N_per_m, 0.5 * steel.truth.clearance_m, steel.truth.clearance_smoothing_m
+    for d in (3e-6, 10e-6, 22e-6):
+        f_true = _train(plant, plant.rest_state(d))["force"]
+        tail = k * e**2 / 4 * (1 / (d - h) - 1 / (d + h))
+        assert f_true - float(steel.design.evaluate(np.array([d]))[0][0]) == pytest.approx(tail, rel=5e-3)  # next term (e / (d - h))^2
+
+
+def test_backlash_is_a_smoothed_dead_zone(rig, specimens):
+    steel = specimens["steel_bar"].truth
+    k = steel.backbone.coefficients_N[1]
+    h, e = 0.5 * steel.clearance_m, steel.clearance_smoothing_m
+    d = ca.SX.sym("d")
+    f = steel.intact_force_expr(d)
+    F = ca.Function("F", [d], [f, ca.jacobian(f, d), ca.hessian(f, d)[0]])
+    # Inside the clearance the bar carries (almost) nothing; outside it, k (|d| - h).
+    assert abs(float(F(0.0)[0])) < 1e-12
+    assert abs(float(F(0.5 * h)[0])) < k * e**2 / h  # the smoothing's tail, e^2 / (4 h) per side
+    for dd in (3 * h, -3 * h, 20e-6):
+        assert float(F(dd)[0]) == pytest.approx(k * (dd - np.sign(dd) * h), rel=1e-3)
+    # Smooth: the stiffness rises from 0 to k over a few smoothing widths, with finite
+    # curvature (k / e at most) everywhere, and AD agrees with central differences.
+    grid = np.linspace(-4 * h, 4 * h, 801)
+    vals = np.array([[float(v) for v in F(g)] for g in grid])
+    assert np.all(np.isfinite(vals))
+    assert np.all(np.diff(vals[:, 0]) > 0) or np.all(np.diff(vals[:, 0]) >= -1e-18)
+    assert vals[:, 1].min() >= 0 and vals[:, 1].max() <= k * (1 + 1e-12)
+    assert np.max(np.abs(vals[:, 2])) <= k / e
+    step = 1e-10
+    for g in (h, -h, 0.0, 1.05 * h):
+        fd = (float(F(g + step)[0]) - float(F(g - step)[0])) / (2 * step)
+        assert float(F(g)[1]) == pytest.approx(fd, rel=1e-5, abs=1e-6 * k)
+
+
+def test_frame_compliance_static_equilibrium(rig, specimens):
+    """With k_f in series: k_f (x1 - d) = F_s(d) at rest, the springs in series for a
+    linear specimen, every rate zero at the rest state, the strain from d."""
+    kf = rig.actuator.frame_stiffness_N_per_m
+    opts = rig_options(rig)
+    al = specimens["aluminium_coupon"]
+    plant = validation_plant(rig, al.truth, options=opts)
+    assert plant.n_measured == 5 and plant.sensor_names[-1] == "strain"
+    k = al.stiffness_N_per_m
+    series = k * kf / (k + kf)
+    for x1 in (-60e-6, 20e-6, 120e-6):
+        x = plant.rest_state(x1)
+        t = _train(plant, x)
+        assert t["force"] == pytest.approx(series * x1, rel=1e-9)
+        assert t["deformation"] == pytest.approx(x1 * kf / (k + kf), rel=1e-9)
+        assert abs(t["junction_residual"]) < 1e-9 * abs(t["force"])
+        u = x[plant.state_names.index("spool")] / rig.valve.amplifier_gain_per_V
+        xdot, y, _ = (np.asarray(v).ravel() for v in plant.rhs(x, u, plant.parameters))
+        assert np.max(np.abs(xdot / plant.state_scale)) < 1e-6
+        assert y[3] == pytest.approx(t["force"], rel=1e-12)  # the load cell at rest reads F
+        strain = al.truth.gauge_deformation_share * t["deformation"] / rig.sensors.extensometer_gauge_length_m
+        assert y[4] == pytest.approx(strain, rel=1e-12)
+    # A nonlinear specimen (the pad): the Newton junction converges (residual < 1e-9 of F).
+    pad = specimens["elastomer_pad"]
+    plant = validation_plant(rig, pad.truth, options=opts)
+    for x1 in (2e-3, 8e-3, 12e-3):
+        t = _train(plant, plant.rest_state(x1))
+        assert abs(t["junction_residual"]) < 1e-9 * t["force"]
+        assert t["force"] == pytest.approx(float(pad.design.evaluate(np.array([t["deformation"]]))[0][0]),
+                                           rel=1e-9)
+        assert x1 - t["deformation"] == pytest.approx(t["force"] / kf, rel=1e-9)
+    # The noise and ADC step of the extensometer are the rig's.
+    assert plant.sensor_noise[-1] == rig.sensors.strain_noise_m_per_m
+    assert plant.sensor_quantum[-1] == rig.sensors.strain_quantum_m_per_m
+    # The coupon's gauge model: strain = d_g / L_g with the rest of the coupon in the frame.
+    gauge, kf_eff = al.gauge_model(kf)
+    s = al.truth.gauge_deformation_share
+    F = 1000.0
+    d = F / k
+    assert float(gauge.evaluate(np.array([s * d]))[0][0]) == pytest.approx(F, rel=1e-12)
+    assert s * d + F / kf_eff == pytest.approx(d + F / kf, rel=1e-12)
+
+
+def test_load_cell_dynamics_lag_the_force(rig, specimens):
+    """The load cell reading is a 2 kHz, 0.7-damped low-pass of the load-train force."""
+    plant = validation_plant(rig, specimens["paper_case1"].truth, options=rig_options(rig))
+    names = plant.state_names
+    x = ca.SX.sym("x", plant.n_states)
+    jac = ca.Function("J", [x], [ca.jacobian(plant.rhs(x, 0.0, plant.parameters)[0], x)])
+    J = np.asarray(jac(plant.rest_state(1.3e-3)))
+    i, j = names.index("load_cell_force"), names.index("load_cell_rate")
+    block = J[np.ix_([i, j], [i, j])]
+    wn = 2 * np.pi * 2000.0
+    np.testing.assert_allclose(block, [[0, 1], [-wn**2, -2 * 0.7 * wn]], rtol=1e-12)
+
+
+def _run(rig, plant, duration=0.2):  # type: ignore[no-untyped-def]
+    from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE
+
+    ctrl = BacksteppingController(LinearSpecimen(valid_range_m=(0.8e-3, 1.8e-3),
+                                                 coefficients_N=(-640.0, 8.0e5)),
+                                  PAPER_GAINS, PAPER_SCHEDULE)
+    ref = SineReference(30.0, 0.8e-3, 1.8e-3)
+    return simulate(rig, ctrl, ref, plant=plant,
+                    options=SimulationOptions(duration_s=duration, check_feasibility=False))
+
+
+def test_breaking_specimen_fractures_at_its_force(rig, specimens):
+    """Up to the fracture force the run is the intact specimen's sample for sample; then
+    the damage runs to 1 within a millisecond and the force falls to the residual friction."""
+    whole = validation_plant(rig, specimens["paper_case1"].truth)
+    broken = validation_plant(rig, specimens["breaking_case1"].truth)
+    assert broken.state_names[-2:] == ("damage", "fatigue")
+    a, b = _run(rig, whole), _run(rig, broken)
+    force = np.asarray(whole.rhs.map(a.t.size)(a.x, 0.0, whole.parameters)[1])[3]
+    first = int(np.argmax(force >= 780.0))
+    assert 0 < first < a.t.size - 100
+    np.testing.assert_array_equal(b.x[:7, : first + 1], a.x[:, : first + 1])
+    D = b.x[broken.state_names.index("damage")]
+    assert D[first] == 0.0 and D[first + 10] > 0.999  # 2 ms after the crossing
+    assert np.all(np.diff(D) >= 0)  # a crack does not heal
+    f_b = np.asarray(broken.rhs.map(b.t.size)(b.x, 0.0, broken.parameters)[1])[3]
+    assert np.max(np.abs(f_b[first + 20:])) <= 5.0 + 1e-6 * 800  # the residual friction
+
+
+def test_breaking_specimen_counts_its_fatigue_cycles(rig, specimens):
+    """The fatigue state is Miner's count of the intact force's path: sum |dF| / (2 R N)."""
+    R, N = 700.0, 4.0
+    entry = breaking_case1(rig, fracture_force_N=None, fracture_cycles=N, fracture_force_range_N=R)
+    plant = validation_plant(rig, entry.truth)
+    res = _run(rig, plant, duration=0.3)
+    train = plant.load_train.map(res.t.size)(res.x, plant.parameters)
+    intact = np.asarray(train[3]).ravel()
+    fat = res.x[plant.state_names.index("fatigue")]
+    D = res.x[plant.state_names.index("damage")]
+    k = int(np.argmax(fat >= 1.0))
+    assert k > 0 and D[k - 1] < 1e-9 and D[-1] > 0.999
+    count = np.cumsum(np.r_[0.0, np.abs(np.diff(intact))]) / (2 * R * N)
+    # RK4 substeps vs the sampled path: agreement to 1 % of a cycle's count.
+    assert np.max(np.abs(fat[:k] - count[:k])) < 0.01 / N
+    # About N cycles of 30 Hz at the 700 N range the paper's sine imposes (+- one cycle).
+    assert abs(res.t[k] * 30.0 - N * R / np.ptp(intact[: k])) < 1.0
