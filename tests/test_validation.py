@@ -462,7 +462,8 @@ def test_each_specimen_force_law(rig, specimens):
     for d in (3e-6, 10e-6, 22e-6):
         f_true = _train(plant, plant.rest_state(d))["force"]
         tail = k * e**2 / 4 * (1 / (d - h) - 1 / (d + h))
-        assert f_true - float(steel.design.evaluate(np.array([d]))[0][0]) == pytest.approx(tail, rel=5e-3)  # next term (e / (d - h))^2
+        fitted = float(steel.design.evaluate(np.array([d]))[0][0])
+        assert f_true - fitted == pytest.approx(tail, rel=5e-3)  # next term: (e / (d - h))^2
 
 
 def test_backlash_is_a_smoothed_dead_zone(rig, specimens):
