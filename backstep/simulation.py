@@ -424,8 +424,11 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
              options: SimulationOptions) -> _Prepared:
     if not isinstance(rig, Rig):
         raise TypeError(f"rig: expected a Rig (backstep.rig), got {type(rig).__name__}")
-    if not isinstance(controller, BacksteppingController | PIDController):
-        raise TypeError(f"controller: expected a BacksteppingController or PIDController, got"
+    if not isinstance(controller, BacksteppingController | PIDController) and not all(
+            hasattr(controller, a) for a in ("structure", "gain_vector", "schedule_vector",
+                                             "parameters", "schedule")):
+        raise TypeError(f"controller: expected a BacksteppingController, a PIDController or"
+                        f" another Controller (backstep.controller), got"
                         f" {type(controller).__name__}")
     if not isinstance(reference, Reference):
         raise TypeError(f"reference: expected a Reference (backstep.reference), got"
