@@ -31,9 +31,9 @@ import casadi as ca
 import control
 import numpy as np
 
+from backstep.controller import Schedule
 from backstep.plant import plant_function
 from backstep.rig import Rig
-from backstep.controller import Schedule
 from backstep.simulation import PIDController, rest_state
 from backstep.specimen import SpecimenModel
 
