@@ -44,7 +44,8 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from backstep.models import STATE_SCALE, DesignModel
+from backstep.models import STATE_SCALE, DesignModel, stiffness_check
+from backstep.modes import ControlMode
 from backstep.specimen import SpecimenModel
 
 __all__ = [
@@ -56,6 +57,7 @@ __all__ = [
     "scheduled_control",
     "reference_state",
     "reference_state_function",
+    "zero_dynamics_function",
     "ReferenceStateNotConverged",
 ]
 
@@ -80,16 +82,25 @@ def operation_count(f: ca.Function) -> int:
 class BacksteppingLaw:
     """A derived law: the named Function and what it was derived for.
 
-    ``function`` has inputs ``x`` (the chain's n states: with integral action the
+    ``function`` has inputs ``x`` (``n_state`` entries: with integral action the
     integral state first, then the plant's), ``yr`` (y_r and its derivatives, ``n_ref``
     entries), ``C`` (n gains), ``p`` (plant parameters), plus ``w``, the frozen measured
-    signals (the load-cell force for force feedback). Outputs: ``u`` (V), ``z`` (n),
+    signals named by ``w_names`` (the load-cell force for force feedback or force
+    control, the extensometer strain for strain control). Outputs: ``u`` (V), ``z`` (n),
     ``alpha`` (n-1: ``gamma_i x_(i+1) - z_(i+1)``, the paper's stabilising functions where
     the chain is affine), ``u_ff`` (the part linear in yr, Eq. 31) and ``u_fb = u - u_ff``.
     ``error_rates`` has the same inputs and outputs ``zdot`` (by the chain rule along the
     plant with u applied) and ``Az`` (Eq. 29's right-hand side). ``input_gains`` gives
-    ``gamma_i = dz_(i+1)/dx_(i+1)`` (i < n) and ``dz_n'/du``: where one is near zero the
-    law divides by it (see :func:`backstep.models.input_gain_report`).
+    ``gamma_i = dz_(i+1)/dx_(chain i+1)`` (i < n) and ``dz_n'/du``: where one is near zero
+    the law divides by it (see :func:`backstep.models.input_gain_report`).
+
+    The output ``y = h(x)`` starts the chain at plant state ``chain_start`` (0-based: the
+    highest state h depends on): n = (4 - chain_start) + integral error coordinates, the
+    relative degree plus the integral. The plant states before it are the zero dynamics
+    (:func:`zero_dynamics_function`; ``internal_rates`` gives their rates).
+    ``sensors`` maps (x_plant, p) to the model's value of each measured signal in w;
+    ``reference_guess`` (plant states, SI) starts the reference state's Newton iterations
+    (the middle of the specimen's valid range for x1 when the output is a force or strain).
     """
 
     n: int
@@ -102,6 +113,18 @@ class BacksteppingLaw:
     force_feedback: bool = False
     force_model: SpecimenModel | None = field(default=None, compare=False)
     state_scale: tuple[float, ...] = field(default=(), compare=False)
+    n_state: int = 0
+    chain_start: int = 0
+    w_names: tuple[str, ...] = ()
+    mode: ControlMode = ControlMode()
+    zero_dynamics: ca.Function | None = field(default=None, compare=False)
+    internal_rates: ca.Function | None = field(default=None, compare=False)
+    sensors: ca.Function | None = field(default=None, compare=False)
+    reference_guess: tuple[float, ...] = field(default=(), compare=False)
+
+    def __post_init__(self) -> None:
+        if not self.n_state:
+            object.__setattr__(self, "n_state", self.n)
 
     @property
     def n_ref(self) -> int:
@@ -110,8 +133,13 @@ class BacksteppingLaw:
 
     @property
     def n_plant(self) -> int:
-        """Plant states (n without the integral state)."""
-        return self.n - int(self.integral)
+        """Plant states (n_state without the integral state)."""
+        return self.n_state - int(self.integral)
+
+    @property
+    def relative_degree(self) -> int:
+        """Derivatives of y until u appears (plant states from the chain's start)."""
+        return self.n_plant - self.chain_start
 
     def control(self, x, yr, C, p, w=None) -> float:  # type: ignore[no-untyped-def]
         """u in V at one point (numpy in, float out)."""
@@ -125,11 +153,11 @@ class BacksteppingLaw:
         (ascending powers; the paper's Eq. 31 omits the scale ``1/(a3 a5 a7)`` that this
         removes). With it, they are that polynomial's coefficients beta_1 .. beta_n of
         the (n)-state error matrix: beta_0 multiplies the integral of y_r, which the
-        integral state absorbs.
+        integral state absorbs. (For an output other than x1: at x = 0.)
         """
         yr = ca.SX.sym("yr", self.n_ref)
         extra = [np.zeros(self.n_w)] if self.n_w else []
-        u_ff = self.function(np.zeros(self.n), yr, C, p, *extra)[3]
+        u_ff = self.function(np.zeros(self.n_state), yr, C, p, *extra)[3]
         grad = np.asarray(ca.evalf(ca.jacobian(u_ff, yr))).ravel()
         return grad / grad[-1]  # the y_r^(n) coefficient is 1/g: normalise it to 1
 
@@ -152,6 +180,7 @@ def derive_backstepping(
     frozen_to_state: dict[int, int] | None = None,
     integral: bool = False,
     state_scale: tuple[float, ...] = (),
+    output: ca.Function | None = None,
 ) -> BacksteppingLaw:
     """Derive the backstepping law of a strict-feedback plant by recursive AD.
 
@@ -169,16 +198,23 @@ def derive_backstepping(
         state ``x[j]`` and is no longer an input (the force-feedback variant uses it to
         evaluate the model's phi' and phi'' at x1 while phi itself is the measured force).
     integral
-        Extend the chain at its front by ``xi' = x_1 - y_r`` (integral action): n + 1
-        states (xi first) and gains, the same Eq. 29 structure, one more order of y_r's
-        derivatives absorbed (yr keeps n + 1 entries).
+        Extend the chain at its front by ``xi' = y - y_r`` (integral action): one more
+        state (xi first) and gain, the same Eq. 29 structure, one more order of y_r's
+        derivatives absorbed (yr keeps r + 1 entries).
     state_scale
         Typical magnitudes of the plant states (Newton tolerances of the reference state).
+    output
+        The controlled output ``y = h(x)``, a ``Function`` with the inputs of ``rhs``
+        (default ``x1``): ``z1 = h(x) - y_r``. The chain starts at the highest state h
+        depends on (found on the AD graph), so the relative degree r is the number of
+        states from there to the end (checked: u appears in the r-th derivative of y and
+        not before); the states before it are zero dynamics.
 
     Raises
     ------
     ValueError
-        If the plant is not of strict-feedback form (checked structurally by AD).
+        If the plant is not of strict-feedback form, or the output depends on no state or
+        on u (checked structurally by AD).
     """
     n_plant = rhs.size1_in(0)
     n_p = rhs.size1_in(2)
@@ -187,19 +223,30 @@ def derive_backstepping(
     u = ca.SX.sym("u")
     p = ca.SX.sym("p", n_p)
     w = ca.SX.sym("w", n_w)
-    n_ref = n_plant + 1
-    yr = ca.SX.sym("yr", n_ref)
-    fp = rhs(*([xp, u, p] + ([w] if n_w else [])))
+    args = [xp, u, p] + ([w] if n_w else [])
+    fp = rhs(*args)
     _check_strict_feedback(fp, xp, u)
+    h = xp[0] if output is None else output(*args)
+    if ca.depends_on(h, u):
+        raise ValueError("output: y = h(x) must not depend on u")
+    depends = [k for k in range(n_plant) if ca.depends_on(h, xp[k])]
+    if not depends:
+        raise ValueError("output: y = h(x) depends on no plant state")
+    j = max(depends)  # the chain starts here; x_1 .. x_j are zero dynamics
+    r = n_plant - j
+    n_ref = r + 1
+    yr = ca.SX.sym("yr", n_ref)
     if integral:
         xi = ca.SX.sym("xi")
         x = ca.vertcat(xi, xp)
-        f = ca.vertcat(xp[0] - yr[0], fp)
+        f = ca.vertcat(h - yr[0], fp)
         z: list[ca.SX] = [xi]
+        chain = [0] + [1 + j + k for k in range(r)]
     else:
         x, f = xp, fp
-        z = [xp[0] - yr[0]]
-    n = x.numel()
+        z = [h - yr[0]]
+        chain = [j + k for k in range(r)]
+    n = len(chain)
     C = ca.SX.sym("C", n)
     alpha: list[ca.SX] = []
     gammas: list[ca.SX] = []
@@ -209,10 +256,14 @@ def derive_backstepping(
         zdot = ca.jtimes(z[i], x, f) + ca.jtimes(z[i], yr[:-1], yr[1:])
         target = -C[i] * z[i] - (z[i - 1] if i > 0 else 0)  # Eq. 29, row i
         if i < n - 1:
+            if ca.depends_on(zdot, u):
+                raise ValueError(f"output: u appears in a derivative of y before the end of"
+                                 f" the chain (relative degree below {r})")
             z_next = zdot - target
-            gamma = ca.jacobian(z_next, x[i + 1])
+            nxt = x[chain[i + 1]]
+            gamma = ca.jacobian(z_next, nxt)
             gammas.append(gamma)
-            alpha.append(gamma * x[i + 1] - z_next)
+            alpha.append(gamma * nxt - z_next)
             z.append(z_next)
         else:
             b = ca.jacobian(zdot, u)
@@ -231,16 +282,18 @@ def derive_backstepping(
     f_cl = ca.substitute(f, u, u_law)
     zdot_cl = ca.jtimes(z_vec, x, f_cl) + ca.jtimes(z_vec, yr[:-1], yr[1:])
     Az = ca.mtimes(_error_matrix_sx(C), z_vec)
+    internal = fp[:j]  # the zero-dynamics states' rates (u-free: strict feedback)
 
     outs = [u_law, z_vec, alpha_vec, u_ff, u_fb]
     rates = [zdot_cl, Az]
     gains_out = [gamma_vec]
     if frozen_to_state:
         replaced = ca.vertcat(*[w[k] for k in frozen_to_state])
-        by = ca.vertcat(*[xp[j] for j in frozen_to_state.values()])
+        by = ca.vertcat(*[xp[jj] for jj in frozen_to_state.values()])
         outs = [ca.substitute(e, replaced, by) for e in outs]
         rates = [ca.substitute(e, replaced, by) for e in rates]
         gains_out = [ca.substitute(e, replaced, by) for e in gains_out]
+        internal = ca.substitute(internal, replaced, by)
         w = ca.vertcat(*[w[k] for k in range(n_w) if k not in frozen_to_state])
         n_w = w.numel()
     ins = [x, yr, C, p] + ([w] if n_w else [])
@@ -250,9 +303,49 @@ def derive_backstepping(
     )
     rates_f = ca.Function(f"{name}_error_rates", ins, rates, in_names, ["zdot", "Az"])
     gains_f = ca.Function(f"{name}_input_gains", ins, gains_out, in_names, ["gamma"])
+    internal_f = ca.Function(f"{name}_internal", [x, p] + ([w] if n_w else []),
+                             [internal], ["x", "p"] + (["w"] if n_w else []), ["xdot_zero"])
     scale = ((1.0,) if integral else ()) + tuple(state_scale or (1.0,) * n_plant)
     return BacksteppingLaw(n=n, n_p=n_p, n_w=n_w, function=law_f, error_rates=rates_f,
-                           input_gains=gains_f, integral=integral, state_scale=scale)
+                           input_gains=gains_f, integral=integral, state_scale=scale,
+                           n_state=x.numel(), chain_start=j, internal_rates=internal_f)
+
+
+def zero_dynamics_function(law: BacksteppingLaw, *, newton_steps: int = 12) -> ca.Function:
+    """``Function`` (x_zero, yr, p) -> (xdot_zero, jacobian): the zero dynamics on z1 = 0.
+
+    The chain's first state is solved from ``h(x) = y_r`` (Newton from 0; one step when
+    h is affine in it) as a function of the zero-dynamics states; their rates there and
+    the Jacobian by AD (the chain rule through the solve included). For force from the
+    chamber pressures this is ``M x1'' = F_r - b x1' - phi(x1)``, whose Jacobian
+    ``[[0, 1], [-phi'/M, -b/M]]`` is Hurwitz for phi' > 0 (and b >= 0, phi' > 0 gives
+    real parts -b/2M < 0 or, at b = 0, a lossless oscillator). The model's values stand
+    in for the measured signals (:attr:`BacksteppingLaw.sensors`).
+    """
+    j = law.chain_start
+    if j == 0:
+        raise ValueError("the law has no zero dynamics: its output's chain starts at x1")
+    assert law.internal_rates is not None
+    pos = int(law.integral)
+    xz = ca.SX.sym("x_zero", j)
+    yr = ca.SX.sym("yr", law.n_ref)
+    p = ca.SX.sym("p", law.n_p)
+    t = ca.SX.sym("x_chain")
+    x = ca.vertcat(*([ca.SX(0)] * pos), xz, t, ca.SX.zeros(law.n_plant - j - 1))
+    extra = [law.sensors(x[pos:], p)] if law.n_w and law.sensors is not None else []
+    # z1 (the output's error) is z[0] without integral action, z[1] (at xi = 0) with it.
+    z1 = law.function(x, yr, ca.DM.ones(law.n), p, *extra)[1][pos]
+    dz = ca.jacobian(z1, t)
+    zfun = ca.Function("z1", [t, xz, yr, p], [z1, dz])
+    val = ca.SX(0)
+    for _ in range(newton_steps if ca.depends_on(dz, t) else 1):
+        zk, dk = zfun(val, xz, yr, p)
+        val = val - zk / dk
+    xs = ca.substitute(x, t, val)
+    extra_s = [ca.substitute(e, t, val) for e in extra]
+    rate = law.internal_rates(xs, p, *extra_s)
+    return ca.Function("zero_dynamics", [xz, yr, p], [rate, ca.jacobian(rate, xz)],
+                       ["x_zero", "yr", "p"], ["xdot_zero", "jacobian"])
 
 
 def _error_matrix_sx(C: ca.SX) -> ca.SX:
@@ -278,31 +371,70 @@ def _check_strict_feedback(f: ca.SX, x: ca.SX, u: ca.SX) -> None:
 
 
 def hydraulic_law(specimen: SpecimenModel, *, force_feedback: bool = False,
-                  model: DesignModel | None = None, integral: bool = False) -> BacksteppingLaw:
+                  model: DesignModel | None = None, integral: bool = False,
+                  mode: ControlMode | None = None) -> BacksteppingLaw:
     """The backstepping law for a design model (default the paper's Eq. 5) and specimen.
 
     With ``force_feedback`` the specimen force phi(x1) in the law is replaced by the
     measured load-cell force ``w = F`` (N), while phi' and phi'' stay those of the model
     (paper Section 4): inputs become ``x, yr, C, p, w``. ``integral`` adds the integral
-    state in front of the chain (:func:`derive_backstepping`). Parameters ``p`` are the
-    model's (:attr:`backstep.models.DesignModel.parameter_names`).
+    state in front of the chain (:func:`derive_backstepping`). ``mode`` chooses the
+    controlled output (:class:`backstep.modes.ControlMode`; default displacement): for
+    load-cell force and strain the value of the output comes from the sensor (in w,
+    named by ``law.w_names``) and its derivatives from the model. Parameters ``p`` are
+    the model's (:attr:`backstep.models.DesignModel.parameter_names`) then the mode's.
+
+    Raises
+    ------
+    ValueError
+        For force control of a specimen whose stiffness phi'(x1) is zero or negative
+        somewhere in its valid range: the load-cell law divides by it, and the
+        pressure variant's zero dynamics are unstable there.
     """
-    return _hydraulic_law(specimen, force_feedback, model or DesignModel(), integral)
+    mode = mode or ControlMode()
+    if not isinstance(mode, ControlMode):
+        raise TypeError(f"mode: expected a ControlMode, got {type(mode).__name__}")
+    if mode.kind == "force":
+        check = stiffness_check(specimen)
+        reason = ("the law divides by it" if mode.force_sensor == "load_cell" else
+                  "the zero dynamics M x1'' + b x1' + phi(x1) = F_r are unstable there")
+        if not check.ok:
+            lo, hi = specimen.valid_range_m
+            raise ValueError(
+                f"force control needs a positive specimen stiffness: phi'(x1) ="
+                f" {check.min_stiffness_N_per_m:.4g} N/m at x1 = {1e3 * check.at_position_m:.4g}"
+                f" mm, inside the specimen's valid range {1e3 * lo:.4g}..{1e3 * hi:.4g} mm"
+                f" ({reason}); use displacement or strain control for this specimen")
+    return _hydraulic_law(specimen, force_feedback, model or DesignModel(), integral, mode)
 
 
 @functools.lru_cache(maxsize=64)
 def _hydraulic_law(specimen: SpecimenModel, force_feedback: bool, model: DesignModel,
-                   integral: bool) -> BacksteppingLaw:
+                   integral: bool, mode: ControlMode) -> BacksteppingLaw:
     scale = tuple(float(v) for v in STATE_SCALE)
-    rhs = model.plant_function(specimen, force_feedback=force_feedback)
-    name = "backstepping_law"
-    if not force_feedback:
-        return derive_backstepping(rhs, name=name, integral=integral, state_scale=scale)
-    # phi_eff(x1) = F + phi(x1) - phi(s): value F, derivatives of the model in x1.
-    # s (w[1]) is frozen during the derivation and set to x1 afterwards.
-    law = derive_backstepping(rhs, name=name, frozen_to_state={1: 0}, integral=integral,
-                              state_scale=scale)
-    return dataclasses.replace(law, force_feedback=True, force_model=specimen)
+    lp = model.law_plant(specimen, mode, force_feedback=force_feedback)
+    law = derive_backstepping(lp.rhs, name="backstepping_law",
+                              frozen_to_state=lp.frozen_to_state or None, integral=integral,
+                              state_scale=scale,
+                              output=None if mode.kind == "displacement" else lp.output)
+    # The model's value of each measured signal (reference state, zero dynamics, studies).
+    x = ca.SX.sym("x", 4)
+    p = ca.SX.sym("p", len(lp.parameter_names))
+    values = {"force": model.piston_force(specimen, p)(x[0])}
+    if mode.kind == "strain":
+        values["strain"] = model.specimen_deformation(x[0], p, specimen) \
+            / p[lp.parameter_names.index("extensometer_gauge_length_m")]
+    sensors = ca.Function("law_sensors", [x, p], [ca.vertcat(*[values[k] for k in lp.w_names])],
+                          ["x", "p"], ["w"])
+    guess = (0.5 * sum(specimen.valid_range_m), 0.0, 0.0, 0.0) if mode.kind != "displacement" \
+        else ()
+    law = dataclasses.replace(law, force_feedback=force_feedback,
+                              force_model=specimen if lp.w_names else None,
+                              w_names=lp.w_names, mode=mode, sensors=sensors,
+                              reference_guess=guess)
+    if law.chain_start:
+        law = dataclasses.replace(law, zero_dynamics=zero_dynamics_function(law))
+    return law
 
 
 def scheduled_control(
@@ -334,36 +466,78 @@ def reference_state_function(law: BacksteppingLaw, force_model: SpecimenModel | 
                              *, newton_steps: int = 12) -> ca.Function:
     """``Function`` (yr, p) -> (x_ref, u_ref, step): the state where z = 0, and u there.
 
-    State by state, z_i = 0 is solved for x_i (z_i depends on x_1..x_i only). Where the
-    chain is affine in x_i one Newton step is exact; where it is not (the orifice flow
-    in x4) ``newton_steps`` steps from the affine estimate; ``step`` is each state's last
-    Newton correction, so the caller can check convergence (:func:`reference_state`).
-    There the gains drop out: ``u_ref`` is the pure feedforward (plant inversion). For
-    force feedback, ``force_model`` supplies the load-cell force phi(x1) along the
-    reference.
+    State by state along the chain, z_i = 0 is solved for its state (z_i depends on the
+    chain's states up to its own). Where the chain is affine in that state one Newton step
+    is exact; where it is not (the orifice flow in x4, the frame's compliance in x1)
+    ``newton_steps`` steps from the affine estimate; ``step`` is each state's last Newton
+    correction, so the caller can check convergence (:func:`reference_state`). There the
+    gains drop out: ``u_ref`` is the pure feedforward (plant inversion). Zero-dynamics
+    states (an output whose chain starts after x1) take their equilibrium with the
+    chain's first state, solved jointly by Newton: quasi-static, exact for a reference at
+    rest. The measured signals in w take the design model's values (:attr:`BacksteppingLaw.sensors`;
+    ``force_model`` is kept for callers of the earlier signature and not needed).
     """
-    n = law.n
+    n = law.n_state
     x = ca.SX.sym("x", n)
     yr = ca.SX.sym("yr", law.n_ref)
     p = ca.SX.sym("p", law.n_p)
-    C = ca.DM.ones(n)
+    C = ca.DM.ones(law.n)
     pos = int(law.integral)
     if law.n_w:
-        if force_model is None:
-            raise ValueError("a force-feedback law needs force_model for its reference state")
-        extra = [force_model.force_expr(x[pos])]
+        if law.sensors is not None:
+            extra = [law.sensors(x[pos:], p)]
+        elif force_model is not None:
+            extra = [force_model.force_expr(x[pos])]
+        else:
+            raise ValueError("a law with measured signals needs their model for its reference"
+                             " state")
     else:
         extra = []
     z = law.function(x, yr, C, p, *extra)[1]
     xr = ca.SX.zeros(n)
     steps = ca.SX.zeros(n)
-    for i in range(n):
-        zi = ca.substitute(z[i], x[:i], xr[:i]) if i else z[i]
-        zi = ca.substitute(zi, x[i + 1:], ca.DM.zeros(n - i - 1)) if i < n - 1 else zi
+    j = law.chain_start
+    guess = tuple(law.reference_guess) or (0.0,) * law.n_plant
+    # Which state each z_i is solved for: xi, then the chain from x_(j+1).
+    order = ([0] if law.integral else []) + [pos + j + k for k in range(law.n_plant - j)]
+    if j and law.internal_rates is not None:
+        # Zero dynamics and the chain's first state together: xdot_zero = 0 and z1 = 0.
+        k1 = order.index(pos + j)
+        idx = list(range(pos, pos + j + 1))
+        v = ca.SX.sym("v", j + 1)
+        xv = ca.vertcat(*([xr[0]] if pos else []), v, ca.SX.zeros(n - pos - j - 1))
+        extra_v = [ca.substitute(e, x, xv) for e in extra]
+        rate = law.internal_rates(xv, p, *extra_v)
+        eq = ca.vertcat(rate, ca.substitute(z[k1], x, xv))
+        efun = ca.Function("zero_eq", [v, yr, p], [eq, ca.jacobian(eq, v)])
+        vk = ca.DM([guess[m - pos] for m in idx])
+        step = ca.SX.zeros(j + 1)
+        for _ in range(newton_steps):
+            e, J = efun(vk, yr, p)
+            step = ca.solve(J, e)
+            vk = vk - step
+        for m, i in enumerate(idx):
+            xr[i] = vk[m]
+            steps[i] = step[m]
+        solved = set(idx)
+    else:
+        solved = set()
+    for k, i in enumerate(order):
+        if i in solved:
+            continue
+        rest = [m for m in range(n) if m not in solved and m != i]
+        zi = z[k]
+        known = sorted(solved)
+        if known:
+            zi = ca.substitute(zi, ca.vertcat(*[x[m] for m in known]),
+                               ca.vertcat(*[xr[m] for m in known]))
+        if rest:
+            zi = ca.substitute(zi, ca.vertcat(*[x[m] for m in rest]), ca.DM.zeros(len(rest)))
         dzi = ca.jacobian(zi, x[i])
         zfun = ca.Function("zi", [x[i], yr, p], [zi, dzi])
-        z0, d0 = zfun(0, yr, p)
-        xi = -z0 / d0
+        g = guess[i - pos] if i >= pos else 0.0
+        z0, d0 = zfun(g, yr, p)
+        xi = g - z0 / d0
         affine = not ca.depends_on(dzi, x[i])
         step = ca.SX(0)
         for _ in range(0 if affine else newton_steps):
@@ -372,6 +546,7 @@ def reference_state_function(law: BacksteppingLaw, force_model: SpecimenModel | 
             xi = xi - step
         xr[i] = xi
         steps[i] = step
+        solved.add(i)
     u = law.function(xr, yr, C, p, *[ca.substitute(e, x, xr) for e in extra])[0]
     return ca.Function("reference_state", [yr, p], [xr, u, ca.fabs(steps)], ["yr", "p"],
                        ["x_ref", "u_ref", "step"])

@@ -17,6 +17,15 @@ or re-identifying a rig never rebuilds the symbolic graph. States are always
   ``dQ/dx4`` goes to 0, the chain loses its input and the law's ``1/gamma`` grows
   without bound (:func:`input_gain_report` finds where).
 * ``+leakage``: cross-piston leakage ``- C_L P_L`` in x3'.
+* ``+frame``: the load frame's compliance (frame, grips and load cell of stiffness k_f,
+  ``frame_stiffness_N_per_m``) in series with the specimen. The piston position x1 is the
+  frame's deflection plus the specimen's deformation delta, ``k_f (x1 - delta) =
+  phi(delta)``; the piston feels ``phi_s(x1) = phi(delta(x1))``. delta(x1) is
+  ``frame_newton_steps`` (3) unrolled Newton steps from the series split
+  ``x1 k_f / (k_f + phi'(x1))`` (SX: AD and the C export see plain arithmetic); measured
+  relative error of delta after 3 steps: below 2e-8 for Case 1, a stiffening 300 MN/m bar
+  and a strongly progressive elastomer on the 50 MN/m frame. Needed for strain
+  control; a stiff specimen on a compliant frame also changes the force loop's gain.
 * ``+friction``: Coulomb seal friction ``F_c v / sqrt(v^2 + v_c^2)`` in x2'. The law's
   v_c (``friction_velocity_m_per_s``, 1 cm/s) is deliberately wider than a real seal's
   stick-slip transition: a narrower one would put its steep derivative at every
@@ -48,7 +57,7 @@ import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import casadi as ca
 import numpy as np
@@ -57,7 +66,11 @@ from backstep.rig import PARAMETER_NAMES, RIG_PARAMETERS, Rig
 from backstep.specimen import SpecimenModel
 from backstep.validation import PlantModel, measurement_quantisation, sensor_noise_sigma
 
-__all__ = ["DesignModel", "FlowModel", "STATE_NAMES", "STATE_UNITS", "STATE_SCALE",
+if TYPE_CHECKING:
+    from backstep.modes import ControlMode
+
+__all__ = ["DesignModel", "LawPlant", "FlowModel", "stiffness_check", "StiffnessCheck",
+           "STATE_NAMES", "STATE_UNITS", "STATE_SCALE",
            "input_gain_report", "InputGainReport", "design_plant", "second_order_valve_plant"]
 
 FlowModel = Literal["linear", "orifice"]
@@ -77,11 +90,17 @@ class DesignModel:
     friction_velocity_m_per_s: float = 1e-2
     orifice_linear_fraction: float = 0.01
     spool_sign_width: float = 5e-3
+    frame: bool = False
+    frame_newton_steps: int = 3
 
     def __post_init__(self) -> None:
         if self.flow not in ("linear", "orifice"):
             raise ValueError(f"DesignModel.flow must be 'linear' or 'orifice', got {self.flow!r}")
-        for name in ("leakage", "friction"):
+        steps = self.frame_newton_steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= 20:
+            raise ValueError(f"DesignModel.frame_newton_steps must be an integer 1..20, got"
+                             f" {steps!r}")
+        for name in ("leakage", "friction", "frame"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"DesignModel.{name} must be True or False")
         for name in ("friction_velocity_m_per_s", "orifice_linear_fraction", "spool_sign_width"):
@@ -93,9 +112,9 @@ class DesignModel:
     # ------------------------------------------------------------------ naming
     @property
     def name(self) -> str:
-        """``paper``, ``orifice``, with ``+leakage``/``+friction`` appended as switched on."""
+        """``paper``, ``orifice``, with ``+leakage``/``+friction``/``+frame`` as switched on."""
         parts = ["paper" if self.flow == "linear" else "orifice"]
-        parts += [n for n in ("leakage", "friction") if getattr(self, n)]
+        parts += [n for n in ("leakage", "friction", "frame") if getattr(self, n)]
         return "+".join(parts)
 
     @classmethod
@@ -104,20 +123,29 @@ class DesignModel:
         tokens = [t.strip().lower() for t in str(text).split("+") if t.strip()]
         if not tokens or tokens[0] not in ("paper", "orifice"):
             raise ValueError(f"design model: expected 'paper' or 'orifice', optionally with"
-                             f" '+leakage' and/or '+friction', got {text!r}")
+                             f" '+leakage', '+friction' and/or '+frame', got {text!r}")
         extra = set(tokens[1:])
-        unknown = extra - {"leakage", "friction"}
+        unknown = extra - {"leakage", "friction", "frame"}
         if unknown or len(extra) != len(tokens) - 1:
             raise ValueError(f"design model {text!r}: unknown or repeated part(s)"
-                             f" {sorted(unknown) or tokens[1:]}; allowed: leakage, friction")
+                             f" {sorted(unknown) or tokens[1:]}; allowed: leakage, friction,"
+                             f" frame")
         return cls("linear" if tokens[0] == "paper" else "orifice",
-                   leakage="leakage" in extra, friction="friction" in extra)
+                   leakage="leakage" in extra, friction="friction" in extra,
+                   frame="frame" in extra)
 
     @classmethod
-    def richest(cls, rig: Rig) -> DesignModel:
-        """The richest model whose parameters the rig provides (orifice always: P_s is)."""
+    def richest(cls, rig: Rig, mode: ControlMode | None = None) -> DesignModel:
+        """The richest model whose parameters the rig provides (orifice always: P_s is).
+
+        The frame's compliance is included for force and strain control when the rig gives
+        k_f; displacement control keeps the rigid frame of the paper (the piston position
+        it controls does not depend on where the compliance sits).
+        """
+        frame = mode is not None and mode.kind != "displacement" \
+            and rig.value("frame_stiffness_N_per_m") is not None
         return cls("orifice", leakage=rig.value("leakage_m3_per_s_Pa") is not None,
-                   friction=rig.value("coulomb_friction_N") is not None)
+                   friction=rig.value("coulomb_friction_N") is not None, frame=frame)
 
     @property
     def identifier(self) -> str:
@@ -129,7 +157,8 @@ class DesignModel:
         """Names (keys of :data:`RIG_PARAMETERS`) of the parameter vector ``p``."""
         extra = (("supply_pressure_Pa",) if self.flow == "orifice" else ()) \
             + (("leakage_m3_per_s_Pa",) if self.leakage else ()) \
-            + (("coulomb_friction_N",) if self.friction else ())
+            + (("coulomb_friction_N",) if self.friction else ()) \
+            + (("frame_stiffness_N_per_m",) if self.frame else ())
         return PARAMETER_NAMES + extra
 
     @property
@@ -146,7 +175,7 @@ class DesignModel:
     # ------------------------------------------------------------------ equations
     def rhs(self, x: ca.SX | ca.MX, u: ca.SX | ca.MX, p: ca.SX | ca.MX,
             phi: Callable[[ca.SX | ca.MX], ca.SX | ca.MX]) -> ca.SX | ca.MX:
-        """xdot with the specimen force ``phi(x1)`` (N)."""
+        """xdot with the force on the piston ``phi(x1)`` (N; see :meth:`piston_force`)."""
         names = self.parameter_names
         par = {n: p[i] for i, n in enumerate(names)}
         M, b, A = par["mass_kg"], par["damping_N_s_per_m"], par["area_m2"]
@@ -167,6 +196,31 @@ class DesignModel:
             (K * u - x4) / tau,
         )
 
+    def specimen_deformation(self, x1: ca.SX | ca.MX, p: ca.SX | ca.MX,
+                             specimen: SpecimenModel) -> ca.SX | ca.MX:
+        """delta(x1), the specimen's deformation (m): x1 without the frame, else the root of
+        ``k_f (x1 - delta) = phi(delta)`` by unrolled Newton from delta = x1."""
+        if not self.frame:
+            return x1
+        kf = p[self.parameter_names.index("frame_stiffness_N_per_m")]
+        s = ca.SX.sym("s") if isinstance(x1, ca.SX) else ca.MX.sym("s")
+        phi_s = specimen.force_expr(s)
+        residual = ca.Function("frame_residual", [s], [phi_s, ca.jacobian(phi_s, s)])
+        # Start from the series-spring split at the stiffness at x1: within 1-4 % of the
+        # root from an elastomer to a steel bar, where delta = x1 or 0 are 40-140 % off.
+        delta = x1 * kf / (kf + residual(x1)[1])
+        for _ in range(self.frame_newton_steps):
+            f, df = residual(delta)
+            delta = delta + (kf * (x1 - delta) - f) / (kf + df)
+        return delta
+
+    def piston_force(self, specimen: SpecimenModel, p: ca.SX | ca.MX
+                     ) -> Callable[[ca.SX | ca.MX], ca.SX | ca.MX]:
+        """x1 -> the force the specimen (and the frame in series) puts on the piston, N."""
+        if not self.frame:
+            return specimen.force_expr
+        return lambda x1: specimen.force_expr(self.specimen_deformation(x1, p, specimen))
+
     def orifice_factor(self, x4: ca.SX | ca.MX, PL: ca.SX | ca.MX, Ps: ca.SX | ca.MX
                        ) -> ca.SX | ca.MX:
         """sqrt((P_s - sgn(x4) P_L)/P_s), smoothed (see the module docstring)."""
@@ -185,27 +239,123 @@ class DesignModel:
         x = ca.SX.sym("x", 4)
         u = ca.SX.sym("u")
         p = ca.SX.sym("p", len(self.parameter_names))
+        phi = self.piston_force(specimen, p)
         if not force_feedback:
             return ca.Function(f"{self.identifier}_plant", [x, u, p],
-                               [self.rhs(x, u, p, specimen.force_expr)],
+                               [self.rhs(x, u, p, phi)],
                                ["x", "u", "p"], ["xdot"])
         w = ca.SX.sym("w", 2)
 
         def phi_eff(x1: ca.SX) -> ca.SX:
-            return w[0] + specimen.force_expr(x1) - specimen.force_expr(w[1])
+            return w[0] + phi(x1) - phi(w[1])
 
         return ca.Function(f"{self.identifier}_plant_ff", [x, u, p, w], [self.rhs(x, u, p, phi_eff)],
                            ["x", "u", "p", "w"], ["xdot"])
 
-    def simulation_function(self, specimen: SpecimenModel) -> ca.Function:
-        """``Function`` (x, u, p) -> (xdot, y, velocity): this model as a plant to simulate."""
+    def law_plant(self, specimen: SpecimenModel, mode: ControlMode | None = None, *,
+                  force_feedback: bool = False) -> LawPlant:
+        """The plant and the output ``y = h(x)`` the law of ``mode`` is derived for.
+
+        ``p`` is the model's parameters followed by the mode's
+        (:attr:`backstep.modes.ControlMode.parameter_names`). Measured signals ``w``:
+        ``force`` (the load cell, with force feedback or in load-cell force control),
+        ``strain`` (the extensometer, strain control), then the frozen copy ``s`` of x1
+        (derivatives of the model, value of the sensor; set to x1 after the derivation).
+        """
+        from backstep.modes import ControlMode
+
+        mode = mode or ControlMode()
+        names = self.parameter_names + mode.parameter_names
         x = ca.SX.sym("x", 4)
         u = ca.SX.sym("u")
-        p = ca.SX.sym("p", len(self.parameter_names))
-        y = ca.vertcat(x[0], x[2], x[3], specimen.force_expr(x[0]))
+        p = ca.SX.sym("p", len(names))
+        phi = self.piston_force(specimen, p)
+        use_force = force_feedback or (mode.kind == "force" and mode.measured_output)
+        w_names = (("force",) if use_force else ()) + (("strain",) if mode.kind == "strain"
+                                                       else ())
+        measured = dict(zip(w_names, ca.vertsplit(ca.SX.sym("w", len(w_names))), strict=True))
+        s = ca.SX.sym("s")
+        force = (lambda x1: measured["force"] + phi(x1) - phi(s)) if force_feedback else phi
+        xdot = self.rhs(x, u, p, force)
+        if mode.kind == "displacement":
+            y = x[0]
+        elif mode.kind == "force" and mode.force_sensor == "pressure":
+            y = p[names.index("area_m2")] * x[2]
+        elif mode.kind == "force":
+            y = measured["force"] + phi(x[0]) - phi(s)
+        else:
+            gauge = p[names.index("extensometer_gauge_length_m")]
+            h = self.specimen_deformation(x[0], p, specimen) / gauge
+            y = measured["strain"] + h - ca.substitute(h, x[0], s)
+        uses_s = ca.depends_on(ca.vertcat(xdot, y), s)
+        w = ca.vertcat(*measured.values(), *([s] if uses_s else []))
+        ins, in_names = [x, u, p] + ([w] if w.numel() else []), ["x", "u", "p"] + (
+            ["w"] if w.numel() else [])
+        tag = f"{self.identifier}_{mode.identifier}"
+        return LawPlant(
+            rhs=ca.Function(f"{tag}_plant", ins, [xdot], in_names, ["xdot"]),
+            output=ca.Function(f"{tag}_output", ins, [y], in_names, ["y"]),
+            w_names=w_names,
+            frozen_to_state={len(w_names): 0} if uses_s else {},
+            parameter_names=names,
+        )
+
+    def simulation_function(self, specimen: SpecimenModel, extensometer: bool = False
+                            ) -> ca.Function:
+        """``Function`` (x, u, p) -> (xdot, y, velocity): this model as a plant to simulate.
+
+        y = (position, load pressure, spool, load-cell force phi_s(x1)); with
+        ``extensometer`` also the strain delta(x1)/L_g, and ``p`` then ends with the
+        gauge length.
+        """
+        names = self.parameter_names + (("extensometer_gauge_length_m",) if extensometer else ())
+        x = ca.SX.sym("x", 4)
+        u = ca.SX.sym("u")
+        p = ca.SX.sym("p", len(names))
+        phi = self.piston_force(specimen, p)
+        y = [x[0], x[2], x[3], phi(x[0])]
+        if extensometer:
+            y.append(self.specimen_deformation(x[0], p, specimen) / p[len(names) - 1])
         return ca.Function(f"{self.identifier}_model", [x, u, p],
-                           [self.rhs(x, u, p, specimen.force_expr), y, x[1]],
+                           [self.rhs(x, u, p, phi), ca.vertcat(*y), x[1]],
                            ["x", "u", "p"], ["xdot", "y", "velocity"])
+
+
+@dataclass(frozen=True)
+class LawPlant:
+    """What a law is derived from (:meth:`DesignModel.law_plant`).
+
+    ``rhs`` and ``output`` are Functions of (x, u, p[, w]); ``w_names`` name the measured
+    signals among w; ``frozen_to_state`` maps the frozen copy of x1 in w to state 0.
+    """
+
+    rhs: ca.Function
+    output: ca.Function
+    w_names: tuple[str, ...]
+    frozen_to_state: dict[int, int]
+    parameter_names: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class StiffnessCheck:
+    """The smallest specimen stiffness phi'(x1) over the specimen's valid range."""
+
+    min_stiffness_N_per_m: float
+    at_position_m: float
+    points: int
+
+    @property
+    def ok(self) -> bool:
+        return self.min_stiffness_N_per_m > 0
+
+
+def stiffness_check(specimen: SpecimenModel, points: int = 201) -> StiffnessCheck:
+    """phi'(x1) by AD on a grid over ``specimen.valid_range_m`` (force control divides by it)."""
+    lo, hi = specimen.valid_range_m
+    grid = np.linspace(lo, hi, points)
+    _, dphi, _ = specimen.evaluate(grid)
+    k = int(np.argmin(dphi))
+    return StiffnessCheck(float(dphi[k]), float(grid[k]), points)
 
 
 def _sigmoid(x: ca.SX | ca.MX, width: float) -> ca.SX | ca.MX:
@@ -339,10 +489,11 @@ def second_order_valve_plant(rig: Rig, specimen: SpecimenModel, model: DesignMod
     p = ca.SX.sym("p", len(model.parameter_names))
     tau = p[model.parameter_names.index("valve_time_constant_s")]
     K = p[model.parameter_names.index("valve_gain_per_V")]
-    xdot4 = model.rhs(x[:4], u, p, specimen.force_expr)
+    phi = model.piston_force(specimen, p)
+    xdot4 = model.rhs(x[:4], u, p, phi)
     wn = 2 * damping_ratio / tau
     xdot = ca.vertcat(xdot4[:3], x[4], wn**2 * (K * u - x[3]) - 2 * damping_ratio * wn * x[4])
-    y = ca.vertcat(x[0], x[2], x[3], specimen.force_expr(x[0]))
+    y = ca.vertcat(x[0], x[2], x[3], phi(x[0]))
     f = ca.Function("second_order_valve_model", [x, u, p], [xdot, y, x[1]], ["x", "u", "p"],
                     ["xdot", "y", "velocity"])
     return PlantModel(

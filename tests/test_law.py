@@ -298,3 +298,217 @@ def test_operation_count_and_generated_c_roundtrip(case1, tmp_path):
         yr = [1.3e-3, 0.09, -10.0, -1e3, 1e5]
         assert float(ext(x, yr, C, P)[0]) == pytest.approx(float(law.function(x, yr, C, P)[0]),
                                                            rel=1e-12, abs=1e-12)
+
+
+# --------------------------------------------------------------------- control modes
+from backstep.models import DesignModel  # noqa: E402
+from backstep.modes import ControlMode  # noqa: E402
+
+_KF = RIG.value("frame_stiffness_N_per_m")
+_LG = RIG.value("extensometer_gauge_length_m")
+_SPRINGS = {"elastomer": 0.7e6, "case1-like": 2e6, "steel": 3e8}
+
+
+def _mode_law(mode: str, model: str, k_s: float, integral: bool, ff: bool = False):
+    spec = LinearSpecimen(valid_range_m=(0, 2e-3), coefficients_N=(20.0, k_s))
+    m = ControlMode.parse(mode)
+    dm = DesignModel.parse(model)
+    law = hydraulic_law(spec, model=dm, mode=m, integral=integral, force_feedback=ff)
+    p = np.r_[dm.parameters(RIG), [RIG.value(n) for n in m.parameter_names]]
+    return spec, dm, law, p
+
+
+def _independent_plant(dm: DesignModel, k_s: float, c0: float):
+    """Eq. 5 (plus the frame as a closed-form series spring) written out again: the force
+    on the piston is k_eff x1 + c0 k_f/(k_f + k_s), the deformation (k_f x1 - c0)/(k_f + k_s)."""
+    x = ca.SX.sym("x", 4)
+    u = ca.SX.sym("u")
+    M, b, A, Vt, beta, Kq, tau, K = P
+    if dm.frame:
+        delta = (_KF * x[0] - c0) / (_KF + k_s)
+    else:
+        delta = x[0]
+    force = c0 + k_s * delta
+    xdot = ca.vertcat(x[1], (A * x[2] - b * x[1] - force) / M,
+                      4 * beta / Vt * (Kq * x[3] - A * x[1]), (K * u - x[3]) / tau)
+    return ca.Function("independent", [x, u], [xdot, force, delta / _LG])
+
+
+_MODE_CASES = [(mode, model, k, integral)
+               for mode, model in [("force", "paper"), ("force", "paper+frame"),
+                                   ("force-pressure", "paper"), ("strain", "paper+frame"),
+                                   ("strain", "paper")]
+               for k in _SPRINGS.values() for integral in (False, True)]
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(case=st.sampled_from(_MODE_CASES), x=x_strategy, seed=st.integers(0, 2**32 - 1),
+       C=st.tuples(*[st.floats(10.0, 5000.0)] * 5))
+def test_each_mode_obeys_eq29_along_an_independent_plant(case, x, seed, C):
+    mode, model, k_s, integral = case
+    spec, dm, law, p = _mode_law(mode, model, k_s, integral)
+    plant = _independent_plant(dm, k_s, 20.0)
+    rng = np.random.default_rng(seed)
+    unit = {"force": 1e2, "force-pressure": 1e2, "strain": 1e-3}[mode]
+    yr = unit * rng.uniform(-1, 1, law.n_ref) * 200.0 ** np.arange(law.n_ref)
+    Cv = np.asarray(C[-law.n:])
+    xs = ca.SX.sym("x", law.n_state)
+    ys = ca.SX.sym("y", law.n_ref)
+    xp = xs[int(integral):]
+    _, force, strain = plant(xp, 0)
+    # The sensors read the independent plant's force and strain along the motion.
+    meas = {"force": force, "strain": strain}
+    extra = [ca.vertcat(*[meas[n] for n in law.w_names])] if law.n_w else []
+    out = law.function(xs, ys, Cv, p, *extra)
+    u, z = out[0], out[1]
+    y_true = {"force": force, "force-pressure": P[2] * xp[2], "strain": strain}[mode]
+    xdot_p = plant(xp, u)[0]
+    xdot = ca.vertcat(*([y_true - ys[0]] if integral else []), xdot_p)
+    zdot = ca.jtimes(z, xs, xdot) + ca.jtimes(z, ys[:-1], ys[1:])
+    size = ca.mtimes(ca.fabs(ca.jacobian(z, xs)), ca.fabs(xdot)) \
+        + ca.mtimes(ca.fabs(ca.jacobian(z, ys[:-1])), ca.fabs(ys[1:]))
+    f = ca.Function("f", [xs, ys], [zdot, z, size, y_true])
+    xv = np.r_[[1e-6] * integral, x]
+    zdot_v, z_v, size_v, y_v = (np.asarray(v).ravel() for v in f(xv, yr))
+    # z1 is the measured tracking error, the recursion's front is the integral of it.
+    assert z_v[int(integral)] == pytest.approx(float(y_v[0]) - yr[0] + (
+        Cv[0] * xv[0] if integral else 0.0), rel=1e-9, abs=1e-12 * unit)
+    Az = error_matrix(Cv) @ z_v
+    scale = np.maximum(size_v + np.abs(error_matrix(Cv)) @ np.abs(z_v), 1e-300)
+    assert _rel_err(zdot_v, Az, scale) <= 1e-10
+
+
+def test_relative_degree_and_chain_start_come_from_the_output():
+    for mode, model, rd, j, w in [("displacement", "paper", 4, 0, ()),
+                                  ("force", "paper", 4, 0, ("force",)),
+                                  ("force-pressure", "paper", 2, 2, ()),
+                                  ("strain", "paper+frame", 4, 0, ("strain",))]:
+        _, _, law, _ = _mode_law(mode, model, 2e6, integral=True)
+        assert (law.relative_degree, law.chain_start, law.w_names) == (rd, j, w)
+        assert law.n == rd + 1 and law.n_state == 5 and law.n_ref == rd + 1
+    _, _, law, _ = _mode_law("strain", "paper+frame", 2e6, integral=False, ff=True)
+    assert law.w_names == ("force", "strain") and law.n == 4
+    # An output that depends on u, or on nothing, is refused.
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u")
+    q = ca.SX.sym("p", 1)
+    rhs = ca.Function("r", [x, u, q], [ca.vertcat(x[1], u)])
+    with pytest.raises(ValueError, match="must not depend on u"):
+        derive_backstepping(rhs, output=ca.Function("h", [x, u, q], [x[0] + u]))
+    with pytest.raises(ValueError, match="depends on no plant state"):
+        derive_backstepping(rhs, output=ca.Function("h", [x, u, q], [q[0]]))
+
+
+def test_strain_with_the_frame_is_not_displacement_times_a_gain():
+    # Without the frame, strain is x1 / L_g; with it, (k_f x1 - c0)/(k_f + k_s) / L_g: the
+    # law's own output (its z1 at w = the model's strain) says so, for a steel bar.
+    for model, expect in [("paper", lambda x1: x1 / _LG),
+                          ("paper+frame", lambda x1: (_KF * x1 - 20.0) / (_KF + 3e8) / _LG)]:
+        _, dm, law, p = _mode_law("strain", model, 3e8, integral=False)
+        for x1 in (2e-5, 1e-4, 3e-4):
+            w = np.asarray(law.sensors([x1, 0, 0, 0], p)).ravel()
+            assert w[0] == pytest.approx(expect(x1), rel=1e-12)
+
+
+def test_frame_deformation_ad_matches_finite_differences_and_implicit_derivative(case1):
+    dm = DesignModel.parse("orifice+frame")
+    x = ca.SX.sym("x")
+    p = ca.SX.sym("p", len(dm.parameter_names))
+    d = dm.specimen_deformation(x, p, case1)
+    d1 = ca.jacobian(d, x)
+    d2 = ca.jacobian(d1, x)
+    f = ca.Function("d", [x, p], [d, d1, d2])
+    pv = dm.parameters(RIG)
+    for x1 in np.linspace(0.8e-3, 1.8e-3, 6):
+        dv, d1v, d2v = (float(v) for v in f(x1, pv))
+        phi, dphi, ddphi = (float(v[0]) for v in case1.evaluate(np.array([dv])))
+        assert _KF * (x1 - dv) == pytest.approx(phi, rel=1e-12)
+        # Implicit function theorem: delta' = k_f/(k_f + phi'), delta'' = -phi'' delta'^3/k_f.
+        assert d1v == pytest.approx(_KF / (_KF + dphi), rel=1e-10)
+        assert d2v == pytest.approx(-ddphi * d1v**3 / _KF, rel=1e-6)
+        h = 1e-7
+        fd = (float(f(x1 + h, pv)[0]) - float(f(x1 - h, pv)[0])) / (2 * h)
+        assert d1v == pytest.approx(fd, rel=1e-7)
+
+
+@pytest.mark.parametrize("mode,model", [("force", "orifice+frame"), ("strain", "orifice+frame"),
+                                        ("force-pressure", "orifice")])
+def test_mode_law_gradient_ad_matches_finite_differences(case1, mode, model):
+    m, dm = ControlMode.parse(mode), DesignModel.parse(model)
+    law = hydraulic_law(case1, model=dm, mode=m, integral=True)
+    p = np.r_[dm.parameters(RIG), [RIG.value(n) for n in m.parameter_names]]
+    xs = ca.SX.sym("x", law.n_state)
+    w = [np.asarray(law.sensors([1.3e-3, 0, 0, 0], p)).ravel()] if law.n_w else []
+    yr = np.r_[{"force": 300.0, "force-pressure": 300.0, "strain": 1e-3}[mode],
+               np.zeros(law.n_ref - 1)]
+    C = np.r_[300.0, 900.0, 1000.0, 1000.0, 1000.0][-law.n:]
+    u = law.function(xs, yr, C, p, *w)[0]
+    g = ca.Function("g", [xs], [u, ca.jacobian(u, xs)])
+    x0 = np.array([1e-6, 1.3e-3, 0.02, 1.5e6, 0.05])
+    grad = np.asarray(g(x0)[1]).ravel()
+    step = 1e-6 * np.array([1e-5, 1e-3, 0.1, 1e6, 0.1])
+    for i in range(law.n_state):
+        e = np.zeros(law.n_state)
+        e[i] = step[i]
+        fd = (float(g(x0 + e)[0]) - float(g(x0 - e)[0])) / (2 * step[i])
+        assert grad[i] == pytest.approx(fd, rel=1e-5, abs=1e-9 * abs(grad).max() * 1e3)
+
+
+def test_force_from_pressures_zero_dynamics_are_the_loaded_mass_and_stable(case1):
+    dm = DesignModel.parse("orifice+leakage+friction")
+    law = hydraulic_law(case1, model=dm, mode=ControlMode("force", "pressure"))
+    p = dm.parameters(RIG)
+    M = RIG.actuator.mass_kg
+    zd = law.zero_dynamics
+    for x1 in np.linspace(*case1.valid_range_m, 5):
+        rate, J = (np.asarray(v) for v in zd([x1, 0.0], [300.0, 0, 0], p))
+        # M x1'' = F_r - b x1' - phi(x1) - F_c sgn(x1') (the friction's slope at v = 0).
+        phi, dphi, _ = (float(v[0]) for v in case1.evaluate(np.array([x1])))
+        assert rate.ravel()[1] == pytest.approx((300.0 - phi) / M, rel=1e-9)
+        assert J[1, 0] == pytest.approx(-dphi / M, rel=1e-9)
+        assert np.all(np.linalg.eigvals(J).real < 0)
+    # Integrated from rest away from equilibrium, x1 settles where phi(x1) = F_r.
+    import scipy.integrate
+
+    sol = scipy.integrate.solve_ivp(
+        lambda t, s: np.asarray(zd(s, [300.0, 0, 0], p)[0]).ravel(), (0, 0.2),
+        [0.9e-3, 0.0], rtol=1e-9, atol=1e-12, method="LSODA")
+    assert float(case1.evaluate(sol.y[0, -1:])[0][0]) == pytest.approx(300.0, rel=1e-4)
+    assert abs(sol.y[1, -1]) < 1e-6
+    # A negative stiffness would make them unstable: the law refuses it, naming why.
+    soft = LinearSpecimen(valid_range_m=(0, 2e-3), coefficients_N=(500.0, -1e5))
+    with pytest.raises(ValueError, match="positive specimen stiffness.*zero dynamics"):
+        hydraulic_law(soft, mode=ControlMode("force", "pressure"))
+
+
+def test_force_control_refuses_zero_or_negative_stiffness():
+    for k in (0.0, -2e5):
+        spec = LinearSpecimen(valid_range_m=(0, 2e-3), coefficients_N=(100.0, k))
+        with pytest.raises(ValueError, match=r"positive specimen stiffness: phi'\(x1\) = .*"
+                                             r"N/m at x1 = .* mm.*divides by it"):
+            hydraulic_law(spec, mode=ControlMode("force"))
+        # Displacement and strain control do not divide by it.
+        hydraulic_law(spec)
+        hydraulic_law(spec, mode=ControlMode("strain"), model=DesignModel.parse("paper+frame"))
+    # A stiffening curve whose slope turns negative inside the valid range is found too.
+    bump = PolynomialSpecimen(valid_range_m=(0, 2e-3), coefficients_N=(0.0, 4e5, -3e8))
+    with pytest.raises(ValueError, match="at x1 = 2 mm"):
+        hydraulic_law(bump, mode=ControlMode("force"))
+
+
+def test_mode_reference_state_inverts_the_output(case1):
+    for mode, model, yr0 in [("force", "orifice+leakage+friction+frame", 300.0),
+                             ("force-pressure", "orifice+leakage+friction", 300.0),
+                             ("strain", "orifice+leakage+friction+frame", 1e-3)]:
+        m, dm = ControlMode.parse(mode), DesignModel.parse(model)
+        law = hydraulic_law(case1, model=dm, mode=m, integral=True)
+        p = np.r_[dm.parameters(RIG), [RIG.value(n) for n in m.parameter_names]]
+        xr, u, step = (np.asarray(v).ravel() for v in law.reference_state_function(
+            np.r_[yr0, np.zeros(law.n_ref - 1)], p))
+        assert np.all(step < 1e-9 * np.r_[1, 1e-3, 0.1, 1e6, 0.1])
+        w = np.asarray(law.sensors(xr[1:], p)).ravel()
+        y = P[2] * xr[3] if mode == "force-pressure" else w[0]
+        assert y == pytest.approx(yr0, rel=1e-9)
+        # At rest: the pressure holds the force the specimen and frame put on the piston.
+        force = float(dm.piston_force(case1, p)(xr[1]))
+        assert P[2] * xr[3] == pytest.approx(force, rel=1e-3)

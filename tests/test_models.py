@@ -215,3 +215,32 @@ def test_design_plant_is_the_model_and_its_c_round_trip(tmp_path):
     x = np.array([1.1e-3, 0.02, 5e6, 0.1])
     np.testing.assert_allclose(np.asarray(ext(x, 1.0, m.parameters(RIG))),
                                np.asarray(f(x, 1.0, m.parameters(RIG))), rtol=1e-14)
+
+
+def test_frame_part_of_the_design_model(rig, case1):
+    from backstep.modes import ControlMode
+
+    m = DesignModel.parse("orifice+leakage+friction+frame")
+    assert m.frame and m.name == "orifice+leakage+friction+frame"
+    assert m.parameter_names[-1] == "frame_stiffness_N_per_m"
+    assert m.parameters(rig)[-1] == 50e6
+    assert not DesignModel.richest(rig).frame  # displacement keeps the paper's rigid frame
+    assert DesignModel.richest(rig, ControlMode("force")).frame
+    assert DesignModel.richest(rig, ControlMode("strain")).frame
+    with pytest.raises(ValueError, match="allowed: leakage, friction, frame"):
+        DesignModel.parse("paper+frames")
+    with pytest.raises(ValueError, match="frame_newton_steps must be an integer 1..20"):
+        DesignModel(frame=True, frame_newton_steps=0)
+    # The rigid model's piston force is phi itself; with the frame it is softer.
+    import casadi as ca
+
+    x = ca.SX.sym("x")
+    for model, ratio in [(DesignModel(), 1.0), (DesignModel(frame=True), None)]:
+        p = model.parameters(rig)
+        f = ca.Function("f", [x], [ca.jacobian(model.piston_force(case1, ca.DM(p))(x), x)])
+        k_piston = float(f(1.3e-3))
+        k_spec = float(case1.evaluate(np.array([1.3e-3]))[1][0])
+        if ratio:
+            assert k_piston == pytest.approx(k_spec)
+        else:
+            assert k_piston < k_spec

@@ -143,7 +143,7 @@ def test_frame_stiffness_and_extensometer(rig):
     with pytest.raises(ValueError, match="frame_stiffness_N_per_m .* is not given"):
         loaded.values(("frame_stiffness_N_per_m",))
     with pytest.raises(ValueError, match="no extensometer"):
-        loaded.sensors.strain_quantum_m_per_m
+        _ = loaded.sensors.strain_quantum_m_per_m
     # A unit slip (N/mm for N/m) is refused with the range; so is a non-positive value.
     with pytest.raises(ValueError, match="frame_stiffness_N_per_m = 50 N/m is outside"):
         rig.with_parameters(frame_stiffness_N_per_m=50.0)
