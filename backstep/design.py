@@ -45,9 +45,13 @@ import casadi as ca
 import numpy as np
 
 from backstep import __version__
-from backstep.controller import ESTIMATORS, MAX_DELAY_SAMPLES, BacksteppingController, Schedule
+from backstep.controller import BacksteppingController, Schedule
+from backstep.controller.backstepping import parse_gains as _gains
+from backstep.controller.backstepping import parse_schedule as _schedule
+from backstep.fields import boolean as _bool
+from backstep.fields import number as _num
+from backstep.fields import section as _section
 from backstep.io import load_json, write_atomic
-from backstep.models import DesignModel
 from backstep.reference import Reference, reference_from_dict
 from backstep.rig import RIG_PARAMETERS, Actuator, Fluid, Limits, Rig, Sensors, Servovalve
 from backstep.specimen import SpecimenModel, specimen_from_dict
@@ -122,29 +126,10 @@ class Design:
 
     def to_dict(self) -> dict[str, Any]:
         c = self.controller
-        st = c.structure
-        m = c.model
         return {
             "schema": SCHEMA,
             "rig": self.rig.to_dict(),
-            "controller": {
-                "design_model": m.name,
-                "design_model_options": {
-                    "friction_velocity_m_per_s": m.friction_velocity_m_per_s,
-                    "orifice_linear_fraction": m.orifice_linear_fraction,
-                    "spool_sign_width": m.spool_sign_width,
-                },
-                "integral": c.integral,
-                "force_feedback": c.force_feedback,
-                "estimator": c.estimator,
-                "observer_bandwidth_Hz": c.observer_bandwidth_Hz,
-                "spool_gain": c.spool_gain,
-                "anti_windup": c.anti_windup,
-                "delay_samples": c.delay_samples,
-                "gains": dict(zip(st.gain_names, self.gains, strict=True)),
-                "schedule": c.schedule.to_dict(),
-                "parameter_names": list(st.parameter_names),
-            },
+            "controller": c.to_dict(),
             "specimen": c.specimen.to_dict(),
             "reference": self.reference.to_dict(),
             "initial_state": list(self.initial_state),
@@ -157,9 +142,6 @@ class Design:
             "provenance": dict(self.provenance),
         }
 
-
-#: The largest gain a design file may hold (1/s): 2 pi fs / 10 is ~3,100 at 5 kHz.
-MAX_GAIN_PER_S = 1e6
 
 def provenance(argv: list[str] | None = None, inputs: list[Path] | None = None) -> dict[str, Any]:
     hashes = {}
@@ -194,24 +176,6 @@ def design_hash(design: Design) -> str:
     for key in ("provenance", "predicted", "validation", "stability", "verification", "tuning"):
         d.pop(key, None)
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
-
-
-def _num(where: str, value: Any, *, positive: bool = False, nonneg: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"{where}: expected a finite number, got {value!r}")
-    if positive and value <= 0:
-        raise ValueError(f"{where}: expected a positive number, got {value!r}")
-    if nonneg and value < 0:
-        raise ValueError(f"{where}: expected a non-negative number, got {value!r}")
-    return float(value)
-
-
-def _section(data: dict[str, Any], key: str, where: str = "") -> dict[str, Any]:
-    if key not in data:
-        raise ValueError(f"{where}{key}: missing")
-    if not isinstance(data[key], dict):
-        raise ValueError(f"{where}{key}: expected an object")
-    return data[key]
 
 
 def _rig_v2(data: dict[str, Any]) -> Rig:
@@ -277,78 +241,8 @@ def _rig_v1(data: dict[str, Any]) -> Rig:
                name="design")
 
 
-def _gains(g: dict[str, Any], names: tuple[str, ...], where: str) -> tuple[float, ...]:
-    unknown = set(g) - set(names)
-    if unknown:
-        raise ValueError(f"{where}.{sorted(unknown)[0]}: unknown gain; this controller has"
-                         f" {', '.join(names)}")
-    out = []
-    for k in names:
-        if k not in g:
-            raise ValueError(f"{where}.{k}: missing")
-        v = _num(f"{where}.{k}", g[k], positive=True)
-        if v > MAX_GAIN_PER_S:
-            raise ValueError(f"{where}.{k}: expected a gain up to {MAX_GAIN_PER_S:g} 1/s (far"
-                             f" beyond what a 5 kHz loop can use), got {v:g}")
-        out.append(v)
-    return tuple(out)
-
-
-def _schedule(d: dict[str, Any], n: int, where: str) -> Schedule:
-    try:
-        s = Schedule.from_dict(d)
-    except (ValueError, TypeError) as exc:
-        raise ValueError(f"{where}: {exc}") from None
-    if s.active and len(s.rho0) != n:
-        raise ValueError(f"{where}.rho0: expected {n} entries (one per gain), got {len(s.rho0)}")
-    return s.resized(n)
-
-
-def _bool(where: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise ValueError(f"{where}: expected true or false, got {value!r}")
-    return value
-
-
 def _controller_v2(data: dict[str, Any], specimen: SpecimenModel) -> BacksteppingController:
-    c = _section(data, "controller")
-    try:
-        model = DesignModel.parse(str(c.get("design_model", "paper")))
-    except ValueError as exc:
-        raise ValueError(f"controller.design_model: {exc}") from None
-    opts = c.get("design_model_options", {})
-    if not isinstance(opts, dict):
-        raise ValueError("controller.design_model_options: expected an object")
-    allowed = ("friction_velocity_m_per_s", "orifice_linear_fraction", "spool_sign_width")
-    for k, v in opts.items():
-        if k not in allowed:
-            raise ValueError(f"controller.design_model_options.{k}: unknown; allowed:"
-                             f" {', '.join(allowed)}")
-        value: Any = _num(f"controller.design_model_options.{k}", v, positive=True)
-        model = dataclasses.replace(model, **{k: value})
-    integral = _bool("controller.integral", c.get("integral", False))
-    estimator = c.get("estimator", "observer")
-    if estimator not in ESTIMATORS:
-        raise ValueError(f"controller.estimator: expected one of {', '.join(ESTIMATORS)}, got"
-                         f" {estimator!r}")
-    delay = c.get("delay_samples", 0)
-    if delay not in range(MAX_DELAY_SAMPLES + 1) or isinstance(delay, bool):
-        raise ValueError(f"controller.delay_samples: expected an integer 0..{MAX_DELAY_SAMPLES},"
-                         f" got {delay!r}")
-    names = (("C0",) if integral else ()) + ("C1", "C2", "C3", "C4")
-    gains = _gains(_section(c, "gains", "controller."), names, "controller.gains")
-    schedule = _schedule(_section(c, "schedule", "controller."), len(names), "controller.schedule")
-    spool_gain = _num("controller.spool_gain", c.get("spool_gain", 0.02), positive=True)
-    if spool_gain > 1:
-        raise ValueError(f"controller.spool_gain: expected a value in (0, 1], got {spool_gain}")
-    return BacksteppingController(
-        specimen, gains, schedule,
-        force_feedback=_bool("controller.force_feedback", c.get("force_feedback", False)),
-        estimator=estimator,
-        observer_bandwidth_Hz=_num("controller.observer_bandwidth_Hz",
-                                   c.get("observer_bandwidth_Hz", 200.0), positive=True),
-        delay_samples=int(delay), model=model, integral=integral, spool_gain=spool_gain,
-        anti_windup=_bool("controller.anti_windup", c.get("anti_windup", True)))
+    return BacksteppingController.from_dict(_section(data, "controller"), specimen, "controller")
 
 
 def _controller_v1(data: dict[str, Any], specimen: SpecimenModel) -> BacksteppingController:

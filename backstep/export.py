@@ -274,30 +274,24 @@ def _structure(design: Design) -> dict[str, Any]:
     """What the exported controller is (the manifest's ``structure``)."""
     c = design.controller
     st = c.structure
-    m = c.model
     p = c.parameters(design.rig)
-    return {
-        "design_model": m.name,
-        "design_model_options": {"friction_velocity_m_per_s": m.friction_velocity_m_per_s,
-                                 "orifice_linear_fraction": m.orifice_linear_fraction,
-                                 "spool_sign_width": m.spool_sign_width},
-        "integral": c.integral,
-        "anti_windup": c.anti_windup,
-        "estimator": c.estimator,
-        "observer_bandwidth_Hz": c.observer_bandwidth_Hz,
-        "spool_gain": c.spool_gain,
-        "force_feedback": c.force_feedback,
-        "delay_samples": c.delay_samples,
+    d = c.to_dict()
+    order = ("design_model", "design_model_options", "integral", "anti_windup", "estimator",
+             "observer_bandwidth_Hz", "spool_gain", "force_feedback", "delay_samples")
+    out: dict[str, Any] = {k: d.pop(k) for k in order}
+    out.update({
         "specimen": c.specimen.kind,
-        "schedule": c.schedule.to_dict(),
+        "schedule": d.pop("schedule"),
         "schedule_variant": st.schedule_variant,
         "gain_names": list(st.gain_names),
-        "gains": dict(zip(st.gain_names, design.gains, strict=True)),
+        "gains": d.pop("gains"),
         "state_names": list(st.state_names),
-        "parameter_names": list(st.parameter_names),
+        "parameter_names": d.pop("parameter_names"),
         "parameters": {n: float(v) for n, v in zip(st.parameter_names, p, strict=True)},
-        "parameter_units": dict(zip(st.parameter_names, m.parameter_units, strict=True)),
-    }
+        "parameter_units": dict(zip(st.parameter_names, c.model.parameter_units, strict=True)),
+    })
+    out.update(d)  # what the controller adds beyond these (Kalman options)
+    return out
 
 
 def _header(design: Design, prefix: str, precision: Precision, sizes: dict[str, int],

@@ -49,7 +49,6 @@ import numpy as np
 
 from backstep.controller import (
     BacksteppingController,
-    ControllerStructure,
     EstimatorKind,
     KalmanForce,
     KalmanOptions,
@@ -84,17 +83,6 @@ ESTIMATE_WINDOW_START_s = 0.1
 
 
 @dataclass(frozen=True)
-class StudyController(BacksteppingController):
-    """A controller whose Kalman filter is built with other options (a study variant)."""
-
-    kalman: KalmanOptions = KalmanOptions()
-
-    @property
-    def structure(self) -> ControllerStructure:
-        return dataclasses.replace(super().structure, kalman=self.kalman)
-
-
-@dataclass(frozen=True)
 class Row:
     """An estimator (or a variant of the Kalman filter) of the study."""
 
@@ -110,7 +98,7 @@ class Row:
         kw: dict[str, Any] = {"model": DesignModel.parse(model), "integral": integral,
                               "estimator": self.estimator, "force_feedback": force_feedback}
         if self.kalman is not None:
-            return StudyController(paper_case(1, rig), gains, schedule, kalman=self.kalman, **kw)
+            kw["kalman"] = self.kalman
         return BacksteppingController(paper_case(1, rig), gains, schedule, **kw)
 
 

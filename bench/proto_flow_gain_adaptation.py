@@ -35,7 +35,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from backstep.controller import (
+from backstep.controller.backstepping import (
     BacksteppingController,
     ControllerStructure,
     _law_and_history,

@@ -14,7 +14,10 @@ import scipy.signal
 
 from backstep.controller import (
     DEFAULT_C0,
+    MEASUREMENT_NAMES,
     PAPER_GAINS,
+    Y_FORCE,
+    Y_POSITION,
     BacksteppingController,
     KalmanOptions,
     PIDController,
@@ -377,3 +380,38 @@ def test_the_kalman_step_is_smooth_for_the_tuning_nlp(rig, case1):
             # In scaled units (output scale over input scale) the entries are O(1)..O(1e3).
             np.testing.assert_allclose(col * scale[j] / out_scale, J[:, j] * scale[j] / out_scale,
                                        rtol=1e-5, atol=1e-6, err_msg=f"input {i}, entry {j}")
+
+
+def test_the_controller_round_trips_through_its_dict_with_kalman_options(case1):
+    c = BacksteppingController(case1, integral=True, estimator="kalman",
+                               model=DesignModel.parse("orifice+friction"),
+                               kalman=KalmanOptions(disturbance="flow", process_noise_scale=0.5))
+    d = c.to_dict()
+    assert d["kalman"]["disturbance"] == "flow" and list(d["gains"]) == list(c.structure.gain_names)
+    back = BacksteppingController.from_dict(d, case1)
+    assert back == c and back.structure == c.structure
+    assert "dQ_hat" in back.structure.state_names  # the options reach the structure
+    # Default options are not written: files from before they could be set read the same.
+    assert "kalman" not in dataclasses.replace(c, kalman=KalmanOptions()).to_dict()
+
+
+@pytest.mark.parametrize(("patch", "match"), [
+    ({"kalman": {"disturbance": "heat"}}, r"ctl\.kalman: KalmanOptions\.disturbance"),
+    ({"kalman": {"colour": 1}}, r"ctl\.kalman\.colour: unknown"),
+    ({"kalman": 3}, r"ctl\.kalman: expected an object"),
+    ({"gains": {"C1": 1.0}}, r"ctl\.gains\.C2: missing"),
+    ({"integral": "yes"}, r"ctl\.integral: expected true or false"),
+])
+def test_from_dict_names_the_field_it_refuses(case1, patch, match):
+    d = {**BacksteppingController(case1).to_dict(), **patch}
+    with pytest.raises(ValueError, match=match):
+        BacksteppingController.from_dict(d, case1, "ctl")
+
+
+def test_the_step_reads_the_measurement_by_its_named_layout(rig, case1):
+    st = BacksteppingController(case1, estimator="spool").structure
+    f = st.step_function(rig)
+    assert f.size1_in("y") == len(MEASUREMENT_NAMES)
+    assert MEASUREMENT_NAMES[Y_FORCE] == "force_N" and MEASUREMENT_NAMES[Y_POSITION] == "position_m"
+    with pytest.raises(ValueError, match="position_m, load_pressure_Pa, spool, force_N"):
+        st.initial_state(np.zeros(3), np.zeros(5))

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from backstep.design import MAX_GAIN_PER_S
+from backstep.controller import MAX_GAIN_PER_S
 from backstep.errors import CLIError
 
 
