@@ -291,7 +291,8 @@ def _deformation_at(specimen: SpecimenModel, force_N: float) -> float:
     for _ in range(60):
         phi, dphi, _ = specimen.evaluate(np.array([d]))
         if not dphi[0] > 0:
-            break
+            raise ValueError(f"the specimen's stiffness at {d:g} m is {dphi[0]:g} N/m; a force"
+                             f" loop needs a positive stiffness")
         step = (phi[0] - force_N) / dphi[0]
         d -= step
         if abs(step) <= 1e-14 * max(1.0, abs(d)) + 1e-18:
