@@ -32,6 +32,7 @@ import control
 import numpy as np
 
 from backstep.controller import Schedule
+from backstep.modes import ControlMode
 from backstep.plant import plant_function
 from backstep.rig import Rig
 from backstep.simulation import PIDController, rest_state
@@ -244,6 +245,11 @@ class PIDFForceController:
     @property
     def schedule(self) -> Schedule:
         return Schedule((1.0,) * 5)
+
+    @property
+    def mode(self) -> ControlMode:
+        """Force control on the load cell (what the simulator's metrics judge)."""
+        return ControlMode("force")
 
     def gain_vector(self) -> np.ndarray:
         return np.array([self.kp_V_per_N, self.ki_V_per_N_s, self.kd_V_s_per_N,
