@@ -1,0 +1,289 @@
+"""Issue 18's targets for force and strain control, measured on the validation plants.
+
+Three tables, every run on the two-chamber validation plant (v2) with sensor noise and
+12-bit quantisation, errors on the *true* controlled output (the load-train force from
+the plant's ``load_train``, the extensometer's noise-free strain), over the final five
+reference periods:
+
+1. ``force``: the paper's Case 1 specimen (``backstep.specimens.paper_case1``), 30 Hz sine
+   100-800 N, peak error as % of the 700 N range: the PIDF baseline
+   (``backstep.baseline.tune_pidf`` at 450 N on the design model) on the plain plant
+   and on the plant with every effect the rig describes (``rig_options``: the rig's
+   50 MN/m frame in series, the 2 kHz load cell; the PIDF then tuned with that frame).
+2. ``sweep``: the stiffness sweep at 10 Hz, 10-90 % of the rig's force capacity, frame
+   and load cell on: the elastomer pad (0.5 MN/m), the aluminium coupon (49 MN/m) and
+   the steel bar (302 MN/m, with its 2 um clearance); the PIDF tuned per specimen
+   (tuning time), its peak error, max |u| against the valve limit, and the margin test
+   (feedback gains x 1.25 and one more sample of delay): closed-loop eigenvalues of the
+   linearised sampled loop and the nonlinear run. Case 1 is not in the sweep: its fit
+   (Eq. 2) holds to 800 N only.
+3. ``strain``: the aluminium coupon, 0.1 % strain amplitude (fully reversed), 1 Hz and
+   10 Hz, frame compliance on: strain control through the paper's displacement law
+   (integral action, spool estimate, default gains, the coupon's series stiffness with
+   the frame as its specimen model)
+   with the piston reference ``x1_r = L_g eps_r / s`` (strain as displacement times a
+   gain: no compliance model) and with the frame's static compliance in the reference
+   (``x1_r = d_r + phi(d_r) / k_f``): what the compliance model buys.
+
+Backstepping force and strain designs (issue 18's ``mode``) are benched here once the
+controller takes a mode; ``--sections`` picks tables.
+
+    .venv/bin/python bench/bench_modes.py                     # all three, ~1-2 min
+    .venv/bin/python bench/bench_modes.py --sections force --seeds 0,1,2 -o bench-out
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from backstep.baseline import (
+    PIDFForceController,
+    _closed_loop_stable,
+    _filter_pole,
+    _Loop,
+    _sampled_force_loop,
+    linearised_force_plant,
+    tune_pidf,
+)
+from backstep.controller import BacksteppingController
+from backstep.reference import Reference, SineReference
+from backstep.rig import Rig, paper_rig
+from backstep.simulation import SimulationDiverged, SimulationOptions, simulate
+from backstep.specimen import LinearSpecimen
+from backstep.specimens import SpecimenSetEntry, specimen_set
+from backstep.validation import PlantModel, TwoChamberOptions, rig_options, validation_plant
+
+
+def _force_run(rig: Rig, ctrl: Any, entry: SpecimenSetEntry, plant: PlantModel, ref: Reference,
+               frame: float | None, duration: float, seed: int) -> dict[str, float]:
+    """One force-control run: peak and RMS error of the true load-train force (N)."""
+    F0 = float(ref.evaluate(np.array([0.0]))[0, 0])
+    d0 = entry.deformation_at(F0)
+    x1 = d0 + (F0 / frame if frame else 0.0)
+    opts = SimulationOptions(duration_s=duration, noise=True, quantise=True, seed=seed,
+                             initial_state=(x1, 0.0, F0 / rig.actuator.area_m2, 0.0))
+    res = simulate(rig, ctrl, ref, plant=plant, options=opts)
+    assert plant.load_train is not None
+    force = np.asarray(plant.load_train.map(res.t.size)(res.x, plant.parameters)[0]).ravel()
+    sel = res.t >= duration - 5 * float(ref.period_s or duration) - 1e-12
+    err = force[sel] - res.reference[0, sel]
+    span = ref.span_m
+    return {"peak_pct": 100 * float(np.max(np.abs(err))) / span,
+            "rms_pct": 100 * float(np.sqrt(np.mean(err**2))) / span,
+            "max_abs_u_V": float(np.max(np.abs(res.u_cmd))),
+            "at_limit": float(np.mean(np.abs(res.u_applied) >= rig.limits.u_max_V - 1e-12))}
+
+
+def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
+    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+    out.update({f"{k}_std": float(np.std([r[k] for r in rows])) for k in ("peak_pct",)})
+    out["max_abs_u_V"] = float(np.max([r["max_abs_u_V"] for r in rows]))
+    return out
+
+
+def force_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]]:
+    entry = specimen_set(rig)["paper_case1"]
+    ref = SineReference(30.0, 100.0, 800.0)
+    rows = []
+    for label, opts in (("v2 (rigid frame, ideal load cell)", TwoChamberOptions()),
+                        ("v2 + frame 50 MN/m + load cell 2 kHz", rig_options(rig, extensometer=False))):
+        frame = opts.frame_stiffness_N_per_m
+        t0 = time.perf_counter()
+        tuning = tune_pidf(rig, entry.design, 450.0, frame_stiffness_N_per_m=frame)
+        t_tune = time.perf_counter() - t0
+        plant = validation_plant(rig, entry.truth, options=opts)
+        runs = [_force_run(rig, tuning.controller, entry, plant, ref, frame, 0.5, s) for s in seeds]
+        no_ff = dataclasses.replace(tuning.controller, kff_V_s_per_N=0.0)
+        runs_noff = [_force_run(rig, no_ff, entry, plant, ref, frame, 0.5, s) for s in seeds]
+        row = {"plant": label, "controller": "PIDF + feed-forward + Delta-P (tuned)",
+               "tune_s": t_tune, "crossover_Hz": tuning.crossover_Hz,
+               "gain_margin_dB": tuning.gain_margin_dB, "phase_margin_deg": tuning.phase_margin_deg,
+               "kdp_V_per_Pa": tuning.controller.kdp_V_per_Pa,
+               "resonance_damping": tuning.resonance_damping, **_mean(runs)}
+        rows.append(row)
+        rows.append({"plant": label, "controller": "the same PIDF without feed-forward",
+                     **_mean(runs_noff)})
+        log(f"force: {label}: PIDF peak {row['peak_pct']:.3g} % of range")
+    return rows
+
+
+def _margin_test(rig: Rig, entry: SpecimenSetEntry, ctrl: PIDFForceController, force: float,
+                 frame: float | None) -> bool:
+    """Linear closed loop with feedback gains x 1.25 and one more sample of delay."""
+    T = 1.0 / rig.limits.sample_rate_Hz
+    lin = linearised_force_plant(rig, entry.design, force, frame)
+    loop = _Loop.of(*_sampled_force_loop(rig, lin, ctrl.delay_samples + 1, 1.25 * ctrl.kdp_V_per_Pa,
+                                         ctrl.dp_highpass_Hz), T, points=8)
+    return _closed_loop_stable(loop, 1.25 * ctrl.kp_V_per_N, 1.25 * ctrl.ki_V_per_N_s,
+                               1.25 * ctrl.kd_V_s_per_N, _filter_pole(ctrl.derivative_filter_Hz, T))
+
+
+def sweep_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]]:
+    entries = specimen_set(rig)
+    cap = rig.max_force_N
+    ref = SineReference(10.0, 0.1 * cap, 0.9 * cap)
+    opts = rig_options(rig, extensometer=False)
+    frame = opts.frame_stiffness_N_per_m
+    rows = []
+    for name in ("elastomer_pad", "aluminium_coupon", "steel_bar"):
+        entry = entries[name]
+        t0 = time.perf_counter()
+        tuning = tune_pidf(rig, entry.design, 0.5 * cap, frame_stiffness_N_per_m=frame)
+        t_tune = time.perf_counter() - t0
+        ctrl = tuning.controller
+        plant = validation_plant(rig, entry.truth, options=opts)
+        runs = [_force_run(rig, ctrl, entry, plant, ref, frame, 1.0, s) for s in seeds]
+        stressed = dataclasses.replace(ctrl, kp_V_per_N=1.25 * ctrl.kp_V_per_N,
+                                       ki_V_per_N_s=1.25 * ctrl.ki_V_per_N_s,
+                                       kd_V_s_per_N=1.25 * ctrl.kd_V_s_per_N,
+                                       kdp_V_per_Pa=1.25 * ctrl.kdp_V_per_Pa, delay_samples=1)
+        try:
+            margin_run = _force_run(rig, stressed, entry, plant, ref, frame, 1.0, seeds[0])
+            margin_peak: float | str = margin_run["peak_pct"]
+        except SimulationDiverged as exc:
+            margin_peak = f"diverged ({str(exc)[:40]})"
+        d_mid = entry.deformation_at(0.5 * cap)
+        k_mid = float(entry.design.evaluate(np.array([d_mid]))[1][0])
+        row = {"specimen": name, "stiffness_MN_per_m": k_mid / 1e6,
+               "series_MN_per_m": tuning.stiffness_N_per_m / 1e6, "tune_s": t_tune,
+               "crossover_Hz": tuning.crossover_Hz, "gain_margin_dB": tuning.gain_margin_dB,
+               "phase_margin_deg": tuning.phase_margin_deg, **_mean(runs),
+               "margin_linear_stable": _margin_test(rig, entry, ctrl, 0.5 * cap, frame),
+               "margin_run_peak_pct": margin_peak}
+        rows.append(row)
+        log(f"sweep: {name}: PIDF peak {row['peak_pct']:.3g} % of range")
+    return rows
+
+
+def strain_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]]:
+    entry = specimen_set(rig)["aluminium_coupon"]
+    opts = rig_options(rig)
+    kf = opts.frame_stiffness_N_per_m
+    assert kf is not None and rig.sensors.extensometer_gauge_length_m is not None
+    Lg, share = rig.sensors.extensometer_gauge_length_m, entry.truth.gauge_deformation_share
+    k = entry.stiffness_N_per_m
+    series = k * kf / (k + kf)
+    # The displacement law's specimen model: what the piston sees (specimen + frame).
+    piston_model = LinearSpecimen(valid_range_m=(-2e-4, 2e-4), coefficients_N=(0.0, series))
+    # The toolkit's displacement design with integral action and the spool estimate (its
+    # default gains): the paper's law alone leaves 99 um on this coupon (measured).
+    ctrl = BacksteppingController(piston_model, integral=True, estimator="spool")
+    plant = validation_plant(rig, entry.truth, options=opts)
+    amp = 1e-3
+    d_amp = amp * Lg / share  # the specimen's deformation at 0.1 % in the gauge
+    rows = []
+    for f in (1.0, 10.0):
+        for label, x_amp in (("x1_r = L_g eps_r / s (no compliance model)", d_amp),
+                             ("x1_r = d_r + phi(d_r) / k_f (frame compliance)", d_amp * (1 + k / kf))):
+            ref = SineReference(f, -x_amp, x_amp)
+            strain_ref = SineReference(f, -amp, amp)
+            duration = 5.5 / f
+            peaks = []
+            for seed in seeds:
+                res = simulate(rig, ctrl, ref, plant=plant, options=SimulationOptions(
+                    duration_s=duration, noise=True, quantise=True, seed=seed,
+                    check_feasibility=False, initial_state=(0.0, 0.0, 0.0, 0.0)))
+                y = np.asarray(plant.rhs.map(res.t.size)(res.x, 0.0, plant.parameters)[1])
+                strain = y[4]
+                target = strain_ref.evaluate(res.t)[0]
+                sel = res.t >= duration - 5 / f - 1e-12
+                peaks.append(100 * float(np.max(np.abs(strain[sel] - target[sel]))) / (2 * amp))
+            rows.append({"frequency_Hz": f, "reference": label, "peak_pct": float(np.mean(peaks)),
+                         "peak_pct_std": float(np.std(peaks))})
+            log(f"strain {f:g} Hz: {label}: {rows[-1]['peak_pct']:.3g} % of range")
+    return rows
+
+
+def _markdown(results: dict[str, list[dict[str, Any]]], seeds: Sequence[int]) -> str:
+    out = [f"noise and quantisation on; mean over seeds {', '.join(map(str, seeds))}", ""]
+    if "force" in results:
+        out += ["### Force control, Case 1, 30 Hz 100-800 N (peak error % of the 700 N range)", "",
+                "| plant | controller | peak % (std) | RMS % | max abs u V | at limit | crossover Hz"
+                " | GM dB | PM deg | tune s |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in results["force"]:
+            out.append(f"| {r['plant']} | {r['controller']} | {r['peak_pct']:.3f} ({r['peak_pct_std']:.3f})"
+                       f" | {r['rms_pct']:.3f} | {r['max_abs_u_V']:.2f} | {r['at_limit']:.3f} | "
+                       + (f"{r['crossover_Hz']:.1f} | {r['gain_margin_dB']:.2f} | {r['phase_margin_deg']:.1f}"
+                          f" | {r['tune_s']:.2f} |" if "crossover_Hz" in r else " | | | |"))
+        out += ["", "Backstepping force design: not on this branch yet (the controller has no"
+                " `mode`); target: <= 0.5 % and >= 5x lower than the PIDF row.", ""]
+    if "sweep" in results:
+        out += ["### Stiffness sweep, 10 Hz, 10-90 % of capacity, frame 50 MN/m + load cell on (PIDF)", "",
+                "| specimen | k at 50 % MN/m | with the frame MN/m | peak % (std) | max abs u V | at limit"
+                " | crossover Hz | GM dB | PM deg | x1.25 + delay: linear stable | x1.25 + delay: run peak %"
+                " | tune s |",
+                "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in results["sweep"]:
+            mp = r["margin_run_peak_pct"]
+            mp_s = f"{mp:.3f}" if isinstance(mp, float) else mp
+            out.append(f"| {r['specimen']} | {r['stiffness_MN_per_m']:.3g} | {r['series_MN_per_m']:.3g} |"
+                       f" {r['peak_pct']:.3f} ({r['peak_pct_std']:.3f}) | {r['max_abs_u_V']:.2f} |"
+                       f" {r['at_limit']:.3f} | {r['crossover_Hz']:.1f} | {r['gain_margin_dB']:.2f} |"
+                       f" {r['phase_margin_deg']:.1f} | {r['margin_linear_stable']} | {mp_s} |"
+                       f" {r['tune_s']:.2f} |")
+        out.append("")
+    if "strain" in results:
+        out += ["### Strain control, aluminium coupon, +-0.1 %, frame 50 MN/m (displacement design with"
+                " integral action and spool estimate)", "",
+                "| Hz | piston reference | peak % of range (std) |", "|---|---|---|"]
+        for r in results["strain"]:
+            out.append(f"| {r['frequency_Hz']:g} | {r['reference']} | {r['peak_pct']:.3f} ({r['peak_pct_std']:.3f}) |")
+        out.append("")
+    return "\n".join(out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sections", default="force,sweep,strain",
+                    help="comma-separated: force, sweep, strain (default: all)")
+    ap.add_argument("--seeds", default="0,1,2", help="noise seeds (default 0,1,2)")
+    ap.add_argument("-o", "--out", type=Path, help="directory for bench_modes.json and .md")
+    args = ap.parse_args(argv)
+    sections = [s.strip() for s in args.sections.split(",") if s.strip()]
+    bad = [s for s in sections if s not in ("force", "sweep", "strain")]
+    if bad:
+        print(f"bench_modes: --sections: unknown {', '.join(bad)}; allowed: force, sweep, strain",
+              file=sys.stderr)
+        return 2
+    try:
+        seeds = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        print(f"bench_modes: --seeds: expected comma-separated integers, got {args.seeds!r}",
+              file=sys.stderr)
+        return 2
+    rig = paper_rig()
+    t_start = time.perf_counter()
+
+    def log(msg: str) -> None:
+        print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr, flush=True)
+
+    tables = {"force": force_table, "sweep": sweep_table, "strain": strain_table}
+    results = {name: tables[name](rig, seeds, log) for name in sections}
+    text = _markdown(results, seeds)
+    print(text)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        for suffix, content in (("json", json.dumps(results, indent=1, default=str)), ("md", text)):
+            target = args.out / f"bench_modes.{suffix}"
+            fd, tmp = tempfile.mkstemp(dir=args.out, prefix=".bench_modes.")
+            with os.fdopen(fd, "w") as fh:
+                fh.write(content)
+            os.replace(tmp, target)
+        print(f"\nwrote {args.out / 'bench_modes.json'} and .md", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
