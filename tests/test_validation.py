@@ -594,3 +594,54 @@ def test_breaking_specimen_counts_its_fatigue_cycles(rig, specimens):
     assert np.max(np.abs(fat[:k] - count[:k])) < 0.01 / N
     # About N cycles of 30 Hz at the 700 N range the paper's sine imposes (+- one cycle).
     assert abs(res.t[k] * 30.0 - N * R / np.ptp(intact[: k])) < 1.0
+
+
+def test_extensometer_reaches_the_simulator_as_y4(rig, specimens):
+    """A plant with the extensometer gives 5 measured entries; a 4-entry controller runs on
+    it unchanged, and y[4] is the strain with the rig's noise and 16-bit ADC step."""
+    al = specimens["aluminium_coupon"]
+    plant = validation_plant(rig, al.truth, options=rig_options(rig))
+    ctrl = BacksteppingController(LinearSpecimen(valid_range_m=(-1e-4, 1e-4), coefficients_N=(0.0, 2.5e7)),
+                                  integral=True, estimator="spool")
+    ref = SineReference(10.0, -20e-6, 20e-6)
+    o = SimulationOptions(duration_s=0.05, noise=True, quantise=False, seed=4, check_feasibility=False,
+                          initial_state=(0.0, 0.0, 0.0, 0.0))
+    res = simulate(rig, ctrl, ref, plant=plant, options=o)
+    assert res.measured.shape == (5, res.t.size)
+    strain = np.asarray(plant.rhs.map(res.t.size)(res.x, 0.0, plant.parameters)[1])[4]
+    e = res.measured[4] - strain
+    draws = np.random.default_rng(4).standard_normal((plant.n_sensors, res.t.size))
+    np.testing.assert_allclose(e, rig.sensors.strain_noise_m_per_m * draws[5], rtol=0, atol=1e-15)
+    res_q = simulate(rig, ctrl, ref, plant=plant, options=dataclasses.replace(o, noise=False, quantise=True))
+    q = rig.sensors.strain_quantum_m_per_m
+    np.testing.assert_allclose(res_q.measured[4] / q, np.round(res_q.measured[4] / q), atol=1e-6)
+    # The same controller on the plant without the extensometer: the same first 4 entries.
+    plain = validation_plant(rig, al.truth, options=rig_options(rig, extensometer=False))
+    res_p = simulate(rig, ctrl, ref, plant=plain, options=o)
+    np.testing.assert_array_equal(res_p.x, res.x)
+    np.testing.assert_array_equal(res_p.measured, res.measured[:4])
+
+
+def test_breaking_specimen_in_force_control_runs_away(rig):
+    """The PIDF force loop at 100-800 N on the breaking Case 1: after the fracture the load
+    cell reads the residual friction, the loop drives the piston away (what a failure
+    detector must stop, issue 19) and the run leaves the envelope at an end stop."""
+    from backstep.baseline import tune_pidf
+
+    entry = breaking_case1(rig)
+    plant = validation_plant(rig, entry.truth)
+    ctrl = tune_pidf(rig, entry.design, 450.0).controller
+    ref = SineReference(30.0, 100.0, 800.0)
+    x0 = (entry.deformation_at(450.0), 0.0, 450.0 / rig.actuator.area_m2, 0.0)
+    with pytest.raises(SimulationDiverged, match="position") as info:
+        simulate(rig, ctrl, ref, plant=plant, options=SimulationOptions(duration_s=1.0, initial_state=x0))
+    t_stop = float(str(info.value).split("t = ")[1].split(" s")[0])
+    res = simulate(rig, ctrl, ref, plant=plant, options=SimulationOptions(duration_s=0.9 * t_stop,
+                                                                           initial_state=x0))
+    D = res.x[plant.state_names.index("damage")]
+    k = int(np.argmax(D > 0.5))
+    assert 0 < k and D[-1] > 0.999
+    force = np.asarray(plant.load_train.map(res.t.size)(res.x, plant.parameters)[0]).ravel()
+    assert np.max(force[:k]) == pytest.approx(780.0, abs=15.0)  # broke at its force
+    assert np.max(np.abs(force[k + 20:])) <= 5.0 + 1e-3  # then only the residual friction
+    assert res.x[0, -1] - res.x[0, k] > 3e-3  # the piston ran away (mm within a fraction of a s)
