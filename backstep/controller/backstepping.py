@@ -39,10 +39,35 @@ from backstep.controller.schedule import Schedule, schedule_parameters
 from backstep.fields import boolean, number, section
 from backstep.law import BacksteppingLaw, hydraulic_law, scheduled_control
 from backstep.models import DesignModel
+from backstep.modes import ControlMode
 from backstep.rig import Rig
 from backstep.specimen import SpecimenModel
 
-__all__ = ["ControllerStructure", "BacksteppingController", "parse_gains", "parse_schedule"]
+__all__ = ["ControllerStructure", "BacksteppingController", "parse_gains", "parse_schedule",
+           "mode_gain_names", "measured_output", "Y_STRAIN", "MEASUREMENT_NAMES_WITH_STRAIN"]
+
+#: The measured strain's index in y (after MEASUREMENT_NAMES): a strain design reads it.
+Y_STRAIN = len(MEASUREMENT_NAMES)
+#: The measurement vector of a design that reads the extensometer.
+MEASUREMENT_NAMES_WITH_STRAIN = (*MEASUREMENT_NAMES, "strain")
+
+
+def mode_gain_names(integral: bool, mode: ControlMode) -> tuple[str, ...]:
+    """The gains of a mode's law: C0 (integral) then C1..C_r, r the output's relative degree."""
+    if mode.relative_degree_drop == 0:
+        return backstepping_gain_names(integral)
+    r = 4 - mode.relative_degree_drop
+    return (("C0",) if integral else ()) + tuple(f"C{i + 1}" for i in range(r))
+
+
+def measured_output(mode: ControlMode, y: ca.SX, x_plant: ca.SX, area: ca.SX) -> ca.SX:
+    """The controlled output's measured value: one place for each mode's channel."""
+    if mode.kind == "displacement":
+        return x_plant[0]  # the position the law uses (measured or estimated)
+    if mode.kind == "force":
+        return area * x_plant[2] if mode.force_sensor == "pressure" else y[Y_FORCE]
+    return y[Y_STRAIN]
+
 
 #: The design model's smoothing options a design file may set.
 _MODEL_OPTIONS = ("friction_velocity_m_per_s", "orifice_linear_fraction", "spool_sign_width")
@@ -92,27 +117,39 @@ class ControllerStructure:
     delay_samples: int
     anti_windup: bool
     kalman: KalmanOptions = KalmanOptions()
+    mode: ControlMode = ControlMode()
 
     @functools.cached_property
     def law(self) -> BacksteppingLaw:
         return hydraulic_law(self.specimen, force_feedback=self.force_feedback, model=self.model,
-                             integral=self.integral)
+                             integral=self.integral, mode=self.mode)
 
     @property
     def n_gains(self) -> int:
-        return 4 + int(self.integral)
+        return len(self.gain_names)
 
     @property
     def gain_names(self) -> tuple[str, ...]:
-        return backstepping_gain_names(self.integral)
+        return mode_gain_names(self.integral, self.mode)
 
     @property
     def n_ref(self) -> int:
-        return 5
+        """Entries of yr: the output's reference and its derivatives up to the relative degree."""
+        return 5 - self.mode.relative_degree_drop
 
     @property
     def parameter_names(self) -> tuple[str, ...]:
-        return self.model.parameter_names
+        """The design model's parameters, then the mode's (the strain's gauge length)."""
+        return self.model.parameter_names + self.mode.parameter_names
+
+    @property
+    def n_measured(self) -> int:
+        """Entries of y the step reads: 4, or 5 for strain (y[4], the extensometer)."""
+        return self.mode.n_measured
+
+    @property
+    def measurement_names(self) -> tuple[str, ...]:
+        return MEASUREMENT_NAMES_WITH_STRAIN[:self.n_measured]
 
     @property
     def kalman_options(self) -> KalmanOptions:
@@ -144,11 +181,11 @@ class ControllerStructure:
         return np.array([typical.get(n, 1.0) for n in self.state_names])
 
     def initial_state(self, y0: np.ndarray, yr0: np.ndarray) -> np.ndarray:
-        """From the first measurement y0 = (position, pressure, spool, force)."""
+        """From the first measurement y0 = (position, pressure, spool, force[, strain])."""
         y0 = np.asarray(y0, dtype=float).ravel()
-        if y0.shape != (len(MEASUREMENT_NAMES),):
-            raise ValueError(f"y0: expected {len(MEASUREMENT_NAMES)} measurements"
-                             f" ({', '.join(MEASUREMENT_NAMES)}), got {y0.shape}")
+        if y0.shape != (self.n_measured,):
+            raise ValueError(f"y0: expected {self.n_measured} measurements"
+                             f" ({', '.join(self.measurement_names)}), got {y0.shape}")
         return np.asarray(self.initial_state_function()(y0, np.asarray(yr0, float))).ravel()
 
     def initial_state_function(self) -> ca.Function:
@@ -159,7 +196,8 @@ class ControllerStructure:
     def step_function(self, rig: Rig, saturate: bool = True) -> ca.Function:
         """``controller_step(xc, y, v_true, yr, rho, C, p) -> (xc_next, u_cmd, u, v_hat)``.
 
-        ``y`` is the measured (position, pressure, spool, force), ``u_cmd`` the
+        ``y`` is the measured (position, pressure, spool, force[, strain]:
+        :attr:`n_measured` entries), ``u_cmd`` the
         unsaturated command, ``u`` the command applied over the coming period
         (saturated, and ``delay_samples`` samples old). ``saturate=False``
         leaves the limit (and the anti-windup) out, for the tuning NLP, which constrains
@@ -179,7 +217,7 @@ class ControllerStructure:
 
 @functools.lru_cache(maxsize=128)
 def _backstepping_init(st: ControllerStructure) -> ca.Function:
-    y = ca.SX.sym("y", len(MEASUREMENT_NAMES))
+    y = ca.SX.sym("y", st.n_measured)
     yr = ca.SX.sym("yr", st.n_ref)
     init = {"x1_hat": y[Y_POSITION], "x2_hat": ca.SX(0), "P_prev": y[Y_PRESSURE], "F_prev": y[Y_FORCE],
             "x3_hat": y[Y_PRESSURE], "x4_hat": y[Y_SPOOL], "dF_hat": ca.SX(0), "dQ_hat": ca.SX(0),
@@ -190,23 +228,26 @@ def _backstepping_init(st: ControllerStructure) -> ca.Function:
 
 
 def _law_and_history(st: ControllerStructure, rig: Rig, saturate: bool, xc: ca.SX,
-                     x_plant: ca.SX, force: ca.SX, yr: ca.SX, rho: ca.SX, C: ca.SX, p: ca.SX,
+                     x_plant: ca.SX, y: ca.SX, yr: ca.SX, rho: ca.SX, C: ca.SX, p: ca.SX,
                      nxt: dict[str, ca.SX]) -> tuple[ca.SX, ca.SX]:
     """The law on the estimated plant state, the integral (with anti-windup) and the
-    command history; fills ``nxt`` and returns (u_cmd, u applied this period)."""
+    command history; fills ``nxt`` and returns (u_cmd, u applied this period). ``y`` is
+    what the sensors read (the law takes the load-cell force and the strain from it)."""
     law = st.law
     u_max = rig.limits.u_max_V
     T = 1.0 / rig.limits.sample_rate_Hz
     ix = {n: i for i, n in enumerate(st.state_names)}
     x_ctrl = ca.vertcat(xc[ix["xi"]], x_plant) if st.integral else x_plant
-    u_cmd = scheduled_control(law, x_ctrl, yr, C, rho, p, force if law.n_w else None,
-                              st.schedule_variant)
+    channels = {"force": y[Y_FORCE], "strain": y[Y_STRAIN] if y.numel() > Y_STRAIN else None}
+    w = ca.vertcat(*[channels[n] for n in law.w_names]) if law.n_w else None
+    u_cmd = scheduled_control(law, x_ctrl, yr, C, rho, p, w, st.schedule_variant)
     u_sat = ca.fmin(ca.fmax(u_cmd, -u_max), u_max) if saturate else u_cmd
     d = st.delay_samples
     # Computation delay: a FIFO of the last d saturated commands; the oldest is applied.
     u_out = xc[ix[f"u_hist{d}"]] if d else u_sat
     if st.integral:
-        e = x_plant[0] - yr[0]
+        area = p[st.parameter_names.index("area_m2")]
+        e = measured_output(st.mode, y, x_plant, area) - yr[0]
         xi_next = xc[ix["xi"]] + T * e
         if saturate and st.anti_windup:
             # Conditional integration: hold xi while saturated and integrating would push
@@ -239,7 +280,8 @@ def _kalman_correction(st: ControllerStructure, rig: Rig, xc: ca.SX, y: ca.SX, p
     f = kalman_model(st.model, st.specimen, options)
     xs = ca.SX.sym("x", len(names))
     us = ca.SX.sym("u", 2)
-    ps = ca.SX.sym("p", p.numel())
+    n_model = len(st.model.parameter_names)  # the mode's parameters (gauge length) follow
+    ps = ca.SX.sym("p", n_model)
     dae = {"x": xs, "u": us, "p": ps, "ode": f(xs, us, ps, ca.DM.zeros(len(KALMAN_ERROR_NAMES)))}
     # One RK4 step of the design model: |lambda T| < 0.3 on the paper rig (the oil column
     # at 230 Hz), a local error below 1e-5 of the state's change.
@@ -247,7 +289,7 @@ def _kalman_correction(st: ControllerStructure, rig: Rig, xc: ca.SX, y: ca.SX, p
                             {"simplify": True, "number_of_finite_elements": 1})
     x_prev = ca.vertcat(*[xc[ix[n]] for n in names])
     force = 0.5 * (xc[ix["F_prev"]] + y[Y_FORCE]) if options.load_cell else ca.SX(0)
-    x_pred = predict(x0=x_prev, u=ca.vertcat(xc[ix["u_applied"]], force), p=p)["xf"]
+    x_pred = predict(x0=x_prev, u=ca.vertcat(xc[ix["u_applied"]], force), p=p[:n_model])["xf"]
     meas = ca.vertcat(y[Y_POSITION], y[Y_PRESSURE], y[Y_SPOOL])
     innovation = meas - ca.mtimes(ca.DM(kf.C), x_pred)
     x_est = x_pred + ca.mtimes(ca.DM(kf.L), innovation)
@@ -264,7 +306,7 @@ def _backstepping_step(st: ControllerStructure, rig: Rig, saturate: bool) -> ca.
     names = st.state_names
     ix = {n: i for i, n in enumerate(names)}
     xc, yr, rho, C, p = _step_symbols(st)
-    y = ca.SX.sym("y", len(MEASUREMENT_NAMES))
+    y = ca.SX.sym("y", st.n_measured)
     v_true = ca.SX.sym("v_true")
     par = {n: p[i] for i, n in enumerate(st.parameter_names)}
     nxt: dict[str, ca.SX] = {}
@@ -288,7 +330,7 @@ def _backstepping_step(st: ControllerStructure, rig: Rig, saturate: bool) -> ca.
             spool = x4_pred + st.spool_gain * (y[Y_SPOOL] - x4_pred)
             nxt["x4_hat"] = spool
         x_plant = ca.vertcat(y[Y_POSITION], v, y[Y_PRESSURE], spool)
-    u_cmd, u_out = _law_and_history(st, rig, saturate, xc, x_plant, y[Y_FORCE], yr, rho, C, p, nxt)
+    u_cmd, u_out = _law_and_history(st, rig, saturate, xc, x_plant, y, yr, rho, C, p, nxt)
     xc_next = ca.vertcat(*[nxt[n] for n in names])
     return ca.Function(
         "controller_step",
@@ -303,11 +345,18 @@ def _backstepping_step(st: ControllerStructure, rig: Rig, saturate: bool) -> ca.
 def _full_state_step(st: ControllerStructure, rig: Rig, saturate: bool) -> ca.Function:
     xc, yr, rho, C, p = _step_symbols(st)
     x = ca.SX.sym("x", 4)
-    force = st.specimen.force_expr(x[0])
+    # The design model's sensors stand in for the load cell and the extensometer.
+    n_model = len(st.model.parameter_names)
+    force = st.model.piston_force(st.specimen, p[:n_model])(x[0])
+    y = [x[0], x[2], x[3], force]
+    if st.n_measured > Y_STRAIN:
+        gauge = p[st.parameter_names.index("extensometer_gauge_length_m")]
+        y.append(st.model.specimen_deformation(x[0], p[:n_model], st.specimen) / gauge)
     nxt: dict[str, ca.SX] = {"x1_hat": x[0], "x2_hat": x[1], "P_prev": x[2], "F_prev": force,
                              "x3_hat": x[2], "x4_hat": x[3], "dF_hat": ca.SX(0),
                              "dQ_hat": ca.SX(0)}
-    u_cmd, u_out = _law_and_history(st, rig, saturate, xc, x, force, yr, rho, C, p, nxt)
+    u_cmd, u_out = _law_and_history(st, rig, saturate, xc, x, ca.vertcat(*y), yr, rho, C, p,
+                                    nxt)
     xc_next = ca.vertcat(*[nxt[n] for n in st.state_names])
     return ca.Function("controller_full_state_step", [xc, x, yr, rho, C, p],
                        [xc_next, u_cmd, u_out], ["xc", "x", "yr", "rho", "C", "p"],
@@ -336,6 +385,7 @@ class BacksteppingController:
     spool_gain: float = 0.02
     anti_windup: bool = True
     kalman: KalmanOptions = KalmanOptions()
+    mode: ControlMode = ControlMode()
 
     def __post_init__(self) -> None:
         if not isinstance(self.specimen, SpecimenModel):
@@ -347,14 +397,16 @@ class BacksteppingController:
             raise TypeError(f"kalman: expected KalmanOptions, got {type(self.kalman).__name__}")
         if not isinstance(self.schedule, Schedule):
             raise TypeError(f"schedule: expected a Schedule, got {type(self.schedule).__name__}")
+        if not isinstance(self.mode, ControlMode):
+            raise TypeError(f"mode: expected a ControlMode, got {type(self.mode).__name__}")
         for name in ("force_feedback", "integral", "anti_windup"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected True or False, got {getattr(self, name)!r}")
-        n = 4 + int(self.integral)
-        names = backstepping_gain_names(self.integral)
+        names = mode_gain_names(self.integral, self.mode)
+        n = len(names)
         gains = self.gains
         if gains is None:
-            gains = ((DEFAULT_C0,) if self.integral else ()) + PAPER_GAINS
+            gains = ((DEFAULT_C0,) if self.integral else ()) + PAPER_GAINS[:n - self.integral]
         try:
             g = tuple(float(c) for c in gains)
         except (TypeError, ValueError):
@@ -386,7 +438,7 @@ class BacksteppingController:
         return ControllerStructure(self.specimen, self.model, self.integral, self.force_feedback,
                                    self.estimator, float(self.observer_bandwidth_Hz),
                                    float(self.spool_gain), self.schedule.applies_to,
-                                   self.delay_samples, self.anti_windup, self.kalman)
+                                   self.delay_samples, self.anti_windup, self.kalman, self.mode)
 
     @property
     def law(self) -> BacksteppingLaw:
@@ -399,8 +451,9 @@ class BacksteppingController:
         return schedule_parameters(self.schedule, self.structure.n_gains)
 
     def parameters(self, rig: Rig) -> np.ndarray:
-        """The plant parameters the controller believes: its design model's, from the rig."""
-        return self.model.parameters(rig)
+        """The plant parameters the controller believes: its design model's and its mode's
+        (:attr:`ControllerStructure.parameter_names`), from the rig."""
+        return rig.values(self.structure.parameter_names)
 
     def to_dict(self) -> dict[str, Any]:
         """The controller as the design file and the export manifest hold it (SI, 1/s).
@@ -425,6 +478,9 @@ class BacksteppingController:
         }
         if self.kalman != KalmanOptions():
             d["kalman"] = self.kalman.to_dict()
+        if self.mode != ControlMode():
+            # Only beside displacement control: earlier design files read and hash the same.
+            d["mode"] = self.mode.name
         return d
 
     @classmethod
@@ -455,7 +511,11 @@ class BacksteppingController:
         if delay not in range(MAX_DELAY_SAMPLES + 1) or isinstance(delay, bool):
             raise ValueError(f"{where}.delay_samples: expected an integer"
                              f" 0..{MAX_DELAY_SAMPLES}, got {delay!r}")
-        names = backstepping_gain_names(integral)
+        try:
+            mode = ControlMode.parse(str(c.get("mode", "displacement")))
+        except ValueError as exc:
+            raise ValueError(f"{where}.mode: {exc}") from None
+        names = mode_gain_names(integral, mode)
         gains = parse_gains(section(c, "gains", f"{where}."), names, f"{where}.gains")
         schedule = parse_schedule(section(c, "schedule", f"{where}."), len(names),
                                   f"{where}.schedule")
@@ -472,11 +532,12 @@ class BacksteppingController:
                                          c.get("observer_bandwidth_Hz", 200.0), positive=True),
             delay_samples=int(delay), model=model, integral=integral, spool_gain=spool_gain,
             anti_windup=boolean(f"{where}.anti_windup", c.get("anti_windup", True)),
-            kalman=kalman)
+            kalman=kalman, mode=mode)
 
     def describe(self) -> str:
-        """One line: model, integral, force feedback, estimator."""
-        parts = [f"design model {self.model.name}"]
+        """One line: mode, model, integral, force feedback, estimator."""
+        parts = [] if self.mode == ControlMode() else [self.mode.describe()]
+        parts.append(f"design model {self.model.name}")
         parts.append("integral action" if self.integral else "no integral action")
         if self.force_feedback:
             parts.append("force feedback")

@@ -209,8 +209,10 @@ def kalman_model(model: DesignModel, specimen: SpecimenModel, options: KalmanOpt
     d_force = x[4] if options.disturbance == "force" else 0
     d_flow = x[4] if options.disturbance == "flow" else 0
 
+    piston_force = model.piston_force(specimen, p)  # with the frame in series if modelled
+
     def phi(x1: ca.SX) -> ca.SX:
-        base = u[1] if options.load_cell else specimen.force_expr(x1)
+        base = u[1] if options.load_cell else piston_force(x1)
         return base + w[0] + d_force
 
     xdot = model.rhs(x[:4], u[0], p, phi)
