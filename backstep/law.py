@@ -573,8 +573,13 @@ def reference_state(law: BacksteppingLaw, yr: np.ndarray, p: np.ndarray, *,
     bad = ~np.isfinite(step) | ~np.isfinite(xr) | (step > rtol * scale)
     if bad.any():
         i, k = (int(v[0]) for v in np.nonzero(bad))
+        hint = "the design model's chain loses its input along this reference (e.g. load" \
+            " pressure near the supply)"
+        if law.mode.kind != "displacement" and i == int(law.integral) + law.chain_start:
+            hint = (f"the design model's {law.mode.name} output never reaches"
+                    f" {float(yr[0, k]):.4g} {law.mode.si_unit} near there (a specimen model"
+                    f" that cannot carry it, or one outside its valid range)")
         raise ReferenceStateNotConverged(
             f"the reference state did not converge at sample {k} (state {i}: last Newton"
-            f" step {step[i, k]:.3g}, state {xr[i, k]:.4g}): the design model's chain loses its"
-            f" input along this reference (e.g. load pressure near the supply)")
+            f" step {step[i, k]:.3g}, state {xr[i, k]:.4g}): {hint}")
     return xr, u.ravel()

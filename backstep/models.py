@@ -441,35 +441,48 @@ def input_gain_report(law: object, rig: Rig, p: np.ndarray, *, pressure_fraction
 
 
 def design_plant(rig: Rig, specimen: SpecimenModel, model: DesignModel | None = None,
-                 parameters: np.ndarray | None = None) -> PlantModel:
+                 parameters: np.ndarray | None = None, extensometer: bool = False
+                 ) -> PlantModel:
     """A design model as a plant to simulate (the law's own model: "the design model").
 
-    ``parameters`` overrides the rig's values (e.g. a robustness scenario). The same
+    ``parameters`` overrides the rig's values (e.g. a robustness scenario; with
+    ``extensometer`` they end with the gauge length). ``extensometer`` adds the strain
+    delta(x1)/L_g as y[4], with the rig's extensometer noise and ADC step. The same
     arguments give the same object, so compiled rollouts are reused.
     """
     model = model or DesignModel()
     key = None if parameters is None else tuple(np.asarray(parameters, float).tolist())
-    return _design_plant(rig, specimen, model, key)
+    return _design_plant(rig, specimen, model, key, extensometer)
 
 
 @functools.lru_cache(maxsize=64)
 def _design_plant(rig: Rig, specimen: SpecimenModel, model: DesignModel,
-                  parameters: tuple[float, ...] | None) -> PlantModel:
-    params = model.parameters(rig) if parameters is None else np.asarray(parameters, float)
-    if params.size != len(model.parameter_names):
-        raise ValueError(f"parameters: the {model.name} model has {len(model.parameter_names)}"
-                         f" parameters ({', '.join(model.parameter_names)}), got {params.size}")
+                  parameters: tuple[float, ...] | None, extensometer: bool = False
+                  ) -> PlantModel:
+    names = model.parameter_names + (("extensometer_gauge_length_m",) if extensometer else ())
+    params = rig.values(names) if parameters is None else np.asarray(parameters, float)
+    if params.size != len(names):
+        raise ValueError(f"parameters: the {model.name} model has {len(names)}"
+                         f" parameters ({', '.join(names)}), got {params.size}")
+    noise, quantum = sensor_noise_sigma(rig), measurement_quantisation(rig)
+    sensor_names: tuple[str, ...] = ("position", "pressure", "spool", "force")
+    if extensometer:
+        noise = np.r_[noise, rig.sensors.strain_noise_m_per_m]
+        quantum = np.r_[quantum, rig.sensors.strain_quantum_m_per_m]
+        sensor_names += ("strain",)
     return PlantModel(
         name="model" if model.name == "paper" else f"model ({model.name})",
-        rhs=model.simulation_function(specimen),
+        rhs=model.simulation_function(specimen, extensometer),
         parameters=params,
         state_names=STATE_NAMES,
         state_scale=STATE_SCALE.copy(),
         divergence_bounds=np.array([rig.actuator.stroke_m, 100.0, 10 * rig.supply_pressure_Pa,
                                     100.0]),
-        parameter_names=model.parameter_names,
-        sensor_noise=sensor_noise_sigma(rig),
-        sensor_quantum=measurement_quantisation(rig),
+        parameter_names=names,
+        sensor_names=sensor_names,
+        sensor_matrix=np.eye(len(sensor_names)),
+        sensor_noise=noise,
+        sensor_quantum=quantum,
     )
 
 

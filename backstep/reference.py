@@ -103,7 +103,14 @@ def _times(t: Any) -> np.ndarray:
 
 
 class Reference:
-    """Base: ``evaluate(t)`` returns an array (5, N) of y_r and its 4 derivatives (SI)."""
+    """Base: ``evaluate(t)`` returns an array (5, N) of y_r and its 4 derivatives (SI).
+
+    The values are in the SI unit of the controlled output: metres for displacement
+    control, newtons for force control, m/m for strain control
+    (:class:`backstep.modes.ControlMode`). The ``_m`` field names are displacement's,
+    kept so that design files of every version read the same;
+    :func:`backstep.modes.to_si` converts a test engineer's kN, µε or % to SI.
+    """
 
     kind: str = "reference"
 
@@ -454,15 +461,21 @@ class FeasibilityReport:
     max_abs_spool: float
     max_abs_pressure_Pa: float
     supply_pressure_Pa: float
+    position_range_m: tuple[float, float] = (0.0, 0.0)
+    stroke_m: float | None = None
 
     @property
     def message(self) -> str:
         verdict = "feasible" if self.feasible else "NOT feasible"
+        stroke = "" if self.stroke_m is None else (
+            f", position {1e3 * self.position_range_m[0]:.4g}..{1e3 * self.position_range_m[1]:.4g}"
+            f" mm (stroke +-{1e3 * self.stroke_m:.4g} mm)")
         return (
             f"reference {verdict}: the feedforward alone needs |u| up to {self.max_abs_u_V:.3g} V"
             f" (limit {self.u_max_V:.3g} V, worst at t = {self.worst_time_s:.4g} s), spool up to"
-            f" {self.max_abs_spool:.3g} of full opening, |pressure| up to"
-            f" {self.max_abs_pressure_Pa / 1e6:.3g} MPa (supply {self.supply_pressure_Pa / 1e6:.3g} MPa)"
+            f" {self.max_abs_spool:.3g} of full opening (valve flow), |pressure| up to"
+            f" {self.max_abs_pressure_Pa / 1e6:.3g} MPa (supply {self.supply_pressure_Pa / 1e6:.3g} MPa:"
+            f" force capacity P_s A){stroke}"
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -471,8 +484,15 @@ class FeasibilityReport:
 
 def check_feasibility(law: Any, reference: Reference, p: np.ndarray, t: np.ndarray,
                       u_max_V: float, supply_pressure_Pa: float,
-                      yr: np.ndarray | None = None) -> FeasibilityReport:
+                      yr: np.ndarray | None = None, stroke_m: float | None = None
+                      ) -> FeasibilityReport:
     """Feedforward along the reference against the limits.
+
+    The limits: the input, the valve's full opening (flow), the load pressure below the
+    supply (the force capacity P_s A) and, given ``stroke_m``, the position within the
+    stroke (|x1| <= stroke, the plant's envelope). The reference is in the law's output
+    (m, N or m/m: :class:`backstep.modes.ControlMode`); its rows beyond the law's
+    relative degree are not used.
 
     The reference state is where every error coordinate vanishes; where z_i is affine
     in x_i (Eq. 5) it is found exactly by one Newton step per state on the law's own
@@ -482,16 +502,18 @@ def check_feasibility(law: Any, reference: Reference, p: np.ndarray, t: np.ndarr
     """
     from backstep.law import reference_state
 
-    yr = reference.evaluate(t) if yr is None else yr
+    yr = (reference.evaluate(t) if yr is None else yr)[:law.n_ref]
     x_ref, u_ref = reference_state(law, yr, p)
     x_ref = x_ref[int(law.integral):]  # the plant's states (the integral state is 0 there)
     k = int(np.argmax(np.abs(u_ref)))
     max_u = float(np.abs(u_ref[k]))
     max_spool = float(np.max(np.abs(x_ref[3])))
     max_p = float(np.max(np.abs(x_ref[2])))
-    feasible = max_u <= u_max_V and max_spool <= 1.0 and max_p < supply_pressure_Pa
+    positions = (float(np.min(x_ref[0])), float(np.max(x_ref[0])))
+    feasible = max_u <= u_max_V and max_spool <= 1.0 and max_p < supply_pressure_Pa \
+        and (stroke_m is None or max(abs(positions[0]), abs(positions[1])) <= stroke_m)
     return FeasibilityReport(feasible, max_u, u_max_V, float(t[k]), max_spool, max_p,
-                             supply_pressure_Pa)
+                             supply_pressure_Pa, positions, stroke_m)
 
 
 @dataclass(frozen=True)

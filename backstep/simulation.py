@@ -52,6 +52,7 @@ from backstep.controller import (
 )
 from backstep.errors import RunFailed
 from backstep.models import design_plant
+from backstep.modes import ControlMode
 from backstep.reference import InfeasibleReference, Reference, check_feasibility
 from backstep.rig import Rig
 from backstep.specimen import SpecimenModel
@@ -128,7 +129,46 @@ def default_plant(rig: Rig, controller: Controller) -> PlantModel:
     """The design model a backstepping controller was derived for (its own prediction)."""
     if not isinstance(controller, BacksteppingController):
         raise ValueError("plant: a PID controller needs an explicit plant")
-    return design_plant(rig, controller.specimen, controller.model)
+    return design_plant(rig, controller.specimen, controller.model,
+                        extensometer=controller.mode.n_measured > 4)
+
+
+def controlled_mode(controller: Any) -> ControlMode:
+    """The output a controller tracks: its ``mode`` (a ControlMode), else displacement."""
+    mode = getattr(controller, "mode", None)
+    return mode if isinstance(mode, ControlMode) else ControlMode()
+
+
+def volts_per_output_unit(rig: Rig, mode: ControlMode) -> float:
+    """The mode's sensor calibration: V per m, per N (load cell) or per m/m (extensometer).
+
+    Both force variants are judged on the load cell: the specimen force is what the test
+    controls, whichever signal the law tracks.
+    """
+    if mode.kind == "force":
+        return rig.sensors.force_V_per_N
+    if mode.kind == "strain":
+        r = rig.sensors.extensometer_range_m_per_m
+        if r is None:
+            raise ValueError("strain control: the rig has no extensometer (sensors."
+                             "extensometer_range_m_per_m)")
+        return 10.0 / r
+    return rig.sensors.displacement_V_per_m
+
+
+def output_trajectory(plant: PlantModel, mode: ControlMode, x: np.ndarray,
+                      parameters: np.ndarray) -> np.ndarray:
+    """The controlled output along a plant trajectory, noise-free (SI): position, the
+    specimen force (load cell, both force variants) or the extensometer strain."""
+    if mode.kind == "displacement":
+        return np.asarray(x[0], float)
+    channel = 3 if mode.kind == "force" else 4
+    if mode.kind == "strain" and plant.n_measured <= 4:
+        raise ValueError(f"plant {plant.name}: strain control needs a plant with the"
+                         f" extensometer (y[4])")
+    y = plant.rhs.map(x.shape[1])(x, np.zeros((1, x.shape[1])), np.tile(
+        np.asarray(parameters, float)[:, None], (1, x.shape[1])))[1]
+    return np.asarray(y)[channel].ravel()
 
 
 def _plant_integrator(plant: PlantModel, T: float, substeps: int) -> ca.Function:
@@ -267,7 +307,11 @@ class SimulationOptions:
 
 @dataclass(frozen=True)
 class Metrics:
-    """Tracking metrics; errors in displacement-sensor volts, as the paper reads them.
+    """Tracking metrics; errors in the controlled output's sensor volts (displacement
+    sensor volts as the paper reads them; load-cell volts in force control, extensometer
+    volts in strain control) and in the output's SI unit ``output_unit`` (m, N or m/m):
+    ``steady_state_peak_error_output``, ``rms_error_output`` and the peak as a fraction
+    of the reference's range ``peak_error_fraction_of_range``.
 
     Over the steady-state window (the final 5 reference periods, or the final 20 % if
     aperiodic): the peak and RMS error and the static offset (mean error). The settling
@@ -283,8 +327,12 @@ class Metrics:
     window_s: float
     static_offset_V: float = 0.0
     transient_peak_error_V: float = 0.0
+    output_unit: str = "m"
+    steady_state_peak_error_output: float = 0.0
+    rms_error_output: float = 0.0
+    peak_error_fraction_of_range: float = 0.0
 
-    def to_dict(self) -> dict[str, float]:
+    def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
@@ -293,7 +341,10 @@ class SimulationResult:
     """A closed-loop run; arrays are indexed (signal, time).
 
     ``measured`` holds the signals the controller saw (position, pressure, spool,
-    force): with noise and quantisation as configured.
+    force[, strain]): with noise and quantisation as configured. ``error_m`` is the
+    controlled output's error in its SI unit (``metrics.output_unit``: m in displacement
+    control, N in force control (the specimen force), m/m in strain control; the name is
+    displacement's, kept for the saved files).
     """
 
     t: np.ndarray
@@ -342,16 +393,21 @@ def steady_state_window_s(reference: Reference, duration_s: float) -> float:
 
 
 def compute_metrics(t: np.ndarray, error_m: np.ndarray, u_cmd: np.ndarray, reference: Reference,
-                    rig: Rig) -> Metrics:
-    """Metrics over :func:`steady_state_window_s` (final 5 periods, or final 20 %)."""
+                    rig: Rig, mode: ControlMode | None = None) -> Metrics:
+    """Metrics over :func:`steady_state_window_s` (final 5 periods, or final 20 %).
+
+    ``error_m`` is the controlled output's error in its SI unit (m unless ``mode`` says).
+    """
+    mode = mode or ControlMode()
     T = t[1] - t[0]
     duration = t[-1] + T
     window = steady_state_window_s(reference, duration)
     sel = t >= duration - window - 1e-12
-    e_V = error_m * rig.sensors.displacement_V_per_m
+    volts = volts_per_output_unit(rig, mode)
+    e_V = error_m * volts
     peak = float(np.max(np.abs(e_V[sel])))
     rms = float(np.sqrt(np.mean(e_V[sel] ** 2)))
-    band = max(2 * peak, 0.01 * reference.span_m * rig.sensors.displacement_V_per_m)
+    band = max(2 * peak, 0.01 * reference.span_m * volts)
     outside = np.nonzero(np.abs(e_V) > band)[0]
     settling = float(t[outside[-1]] + T) if outside.size else 0.0
     u_max = rig.limits.u_max_V
@@ -364,6 +420,11 @@ def compute_metrics(t: np.ndarray, error_m: np.ndarray, u_cmd: np.ndarray, refer
         window_s=float(window),
         static_offset_V=float(np.mean(e_V[sel])),
         transient_peak_error_V=float(np.max(np.abs(e_V[~sel]))) if (~sel).any() else peak,
+        output_unit=mode.si_unit,
+        steady_state_peak_error_output=peak / volts,
+        rms_error_output=rms / volts,
+        peak_error_fraction_of_range=peak / volts / reference.span_m if reference.span_m > 0
+        else 0.0,
     )
 
 
@@ -451,14 +512,16 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
             f" {MAX_SIMULATION_BYTES / 1024**3:g} GiB ({MAX_SIMULATION_BYTES // per_sample:,} samples):"
             f" simulate shorter runs")
     t = np.arange(n) / fs
-    yr = reference.evaluate(t)
+    # The output's reference and its derivatives up to the law's relative degree.
+    yr = reference.evaluate(t)[:controller.structure.n_ref]
     pc = controller.parameters(rig)
     if options.check_feasibility and isinstance(controller, BacksteppingController):
         # A periodic reference repeats: one period (plus a sample) decides feasibility.
         period = reference.period_s
         m = n if period is None else min(n, int(math.ceil(period * fs)) + 1)
         report = check_feasibility(controller.law, reference, pc, t[:m],
-                                   rig.limits.u_max_V, rig.supply_pressure_Pa, yr=yr[:, :m])
+                                   rig.limits.u_max_V, rig.supply_pressure_Pa, yr=yr[:, :m],
+                                   stroke_m=rig.actuator.stroke_m)
         if not report.feasible:
             raise InfeasibleReference(report.message)
     if options.noise:
@@ -466,7 +529,14 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
             (plant.n_sensors, n))
     else:
         noise = np.zeros((plant.n_sensors, n))
-    if options.initial_state is None:
+    if options.initial_state is None and controlled_mode(controller).kind != "displacement" \
+            and isinstance(controller, BacksteppingController):
+        # At rest where the design model's output equals the reference's first value.
+        from backstep.law import reference_state
+
+        xr, _ = reference_state(controller.law, yr[:, :1], pc)
+        xp0 = plant.rest_state(float(xr[int(controller.integral), 0]))
+    elif options.initial_state is None:
         xp0 = plant.rest_state(float(yr[0, 0]))
     else:
         xp0 = plant.initial_state(np.asarray(options.initial_state))
@@ -572,11 +642,12 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
             kk = int(np.argmax(~np.isfinite(arr)))
             raise SimulationDiverged(f"{name} became non-finite at t = {t[kk]:.4g} s")
     rho = controller.schedule.factors(t)
-    error = x[0] - yr[0]
+    mode = controlled_mode(controller)
+    error = output_trajectory(plant, mode, x, pp) - yr[0]
     return SimulationResult(
         t=t, x=x, u_cmd=u_cmd, u_applied=u, reference=yr, error_m=error, schedule=rho,
         velocity_estimate=v_hat, measured=np.ascontiguousarray(Y[:, :n]),
-        metrics=compute_metrics(t, error, u_cmd, reference, rig),
+        metrics=compute_metrics(t, error, u_cmd, reference, rig, mode),
         plant=plant.name, displacement_V_per_m=rig.sensors.displacement_V_per_m,
         state_names=plant.state_names,
         controller_state=np.hstack([xc0.reshape(-1, 1), XC[:, : n - 1]]),
@@ -640,11 +711,12 @@ def simulate_cvodes(rig: Rig, controller: Controller, reference: Reference,
         U[:, k] = [float(u_cmd), float(u_k), float(v_hat)]
         Y[:, k] = y
     _check_envelope(plant, X, t)
-    error = X[0] - yr[0]
+    mode = controlled_mode(controller)
+    error = output_trajectory(plant, mode, X, plant.parameters) - yr[0]
     return SimulationResult(
         t=t, x=X, u_cmd=U[0], u_applied=U[1], reference=yr, error_m=error, schedule=rho,
         velocity_estimate=U[2], measured=Y,
-        metrics=compute_metrics(t, error, U[0], reference, rig),
+        metrics=compute_metrics(t, error, U[0], reference, rig, mode),
         plant=plant.name, displacement_V_per_m=rig.sensors.displacement_V_per_m,
         state_names=plant.state_names,
     )

@@ -232,3 +232,71 @@ def test_result_saves_arrays_without_pickles(rig, ctrl, tmp_path):
     np.testing.assert_array_equal(data["u_cmd"], res.u_cmd)
     assert data["measured"].shape == (4, res.t.size)
     assert json.loads(str(data["info"]))["metrics"]["max_abs_u_V"] == res.metrics.max_abs_u_V
+
+
+# --------------------------------------------------------------------- control modes
+def _mode_controller(rig, specimen, mode, estimator="kalman", model=None):
+    from backstep.controller import BacksteppingController
+    from backstep.models import DesignModel
+    from backstep.modes import ControlMode
+
+    m = ControlMode.parse(mode)
+    dm = DesignModel.richest(rig, m) if model is None else DesignModel.parse(model)
+    return BacksteppingController(specimen, model=dm, integral=True, estimator=estimator, mode=m)
+
+
+@pytest.mark.slow
+def test_force_control_tracks_the_load_cell_on_the_design_model(rig, case1):
+    # The paper's 30 Hz test in force units (100-800 N) with noise and 12-bit ADCs, the
+    # paper's gains untuned: the specimen force follows within 1 % of the range.
+    ctrl = _mode_controller(rig, case1, "force")
+    res = simulate(rig, ctrl, SineReference(30.0, 100.0, 800.0),
+                   options=SimulationOptions(duration_s=0.5, noise=True, quantise=True))
+    m = res.metrics
+    assert m.output_unit == "N" and m.steady_state_peak_error_output < 7.0
+    assert m.peak_error_fraction_of_range == pytest.approx(
+        m.steady_state_peak_error_output / 700.0)
+    # Volts of the load cell, the error against the true specimen force (not the position).
+    assert m.steady_state_peak_error_V == pytest.approx(
+        m.steady_state_peak_error_output * rig.sensors.force_V_per_N)
+    assert res.measured.shape[0] == 4
+
+
+@pytest.mark.slow
+def test_strain_control_reads_the_extensometer(rig):
+    from backstep.specimens import aluminium_coupon
+
+    coupon = aluminium_coupon().design
+    ctrl = _mode_controller(rig, coupon, "strain")
+    assert ctrl.structure.n_measured == 5
+    res = simulate(rig, ctrl, SineReference(10.0, -1e-3, 1e-3),
+                   options=SimulationOptions(duration_s=0.6, noise=True, quantise=True))
+    assert res.measured.shape[0] == 5
+    m = res.metrics
+    assert m.output_unit == "m/m" and m.peak_error_fraction_of_range < 0.05
+    # The plant's true strain is the deformation (not the piston position) over L_g.
+    kf, k = rig.value("frame_stiffness_N_per_m"), coupon.coefficients_N[1]
+    strain = res.x[0] * kf / (kf + k) / rig.value("extensometer_gauge_length_m")
+    np.testing.assert_allclose(res.error_m + res.reference[0], strain, rtol=1e-9, atol=1e-12)
+
+
+def test_mode_feasibility_checks_force_capacity_and_stroke(rig, case1):
+    from backstep.law import ReferenceStateNotConverged
+    from backstep.specimen import LinearSpecimen
+
+    bar = LinearSpecimen(valid_range_m=(0.0, 1e-4), coefficients_N=(0.0, 3e8))
+    ctrl = _mode_controller(rig, bar, "force", estimator="observer", model="paper+frame")
+    # 9 kN is beyond the 7.5 kN force capacity P_s A: the reference is refused with numbers.
+    with pytest.raises(InfeasibleReference, match=r"NOT feasible.*MPa \(supply 20.7 MPa: force"
+                                                  r" capacity P_s A\)"):
+        simulate(rig, ctrl, SineReference(10.0, 100.0, 9000.0),
+                 options=SimulationOptions(duration_s=0.03))
+    # An elastomer 2 m long would be needed for 300 N on a 0.15 N/mm spring: the stroke.
+    soft = LinearSpecimen(valid_range_m=(0.0, 1e-3), coefficients_N=(0.0, 5e3))
+    with pytest.raises(InfeasibleReference, match=r"stroke \+-50.8 mm"):
+        simulate(rig, _mode_controller(rig, soft, "force", estimator="observer", model="paper"),
+                 SineReference(10.0, 100.0, 300.0), options=SimulationOptions(duration_s=0.03))
+    # Case 1's quartic never carries 9 kN: the reference state says so.
+    with pytest.raises(ReferenceStateNotConverged, match="force output never reaches 9000 N"):
+        simulate(rig, _mode_controller(rig, case1, "force", estimator="observer"),
+                 SineReference(1.0, 9000.0, 9001.0), options=SimulationOptions(duration_s=0.01))
