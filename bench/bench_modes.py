@@ -57,6 +57,8 @@ from backstep.baseline import (
     tune_pidf,
 )
 from backstep.controller import BacksteppingController
+from backstep.models import DesignModel
+from backstep.modes import ControlMode
 from backstep.reference import Reference, SineReference
 from backstep.rig import Rig, paper_rig
 from backstep.simulation import SimulationDiverged, SimulationOptions, simulate
@@ -115,7 +117,30 @@ def force_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]
         rows.append({"plant": label, "controller": "the same PIDF without feed-forward",
                      **_mean(runs_noff)})
         log(f"force: {label}: PIDF peak {row['peak_pct']:.3g} % of range")
+        rig_c = rig if frame else dataclasses.replace(rig, actuator=dataclasses.replace(
+            rig.actuator, frame_stiffness_N_per_m=None))  # the design knows what the plant has
+        for name, ctrl in _force_designs(rig_c, entry):
+            try:
+                bs = _mean([_force_run(rig_c, ctrl, entry, plant, ref, frame, 0.5, s) for s in seeds])
+                bs["ratio_to_pidf"] = row["peak_pct"] / bs["peak_pct"]
+            except SimulationDiverged as exc:
+                bs = {"diverged": str(exc)[:80]}
+            rows.append({"plant": label, "controller": name, **bs})
+            log(f"force: {label}: {name}: {bs.get('peak_pct', 'diverged')}")
     return rows
+
+
+def _force_designs(rig: Rig, entry: SpecimenSetEntry) -> list[tuple[str, BacksteppingController]]:
+    """Backstepping force designs (load cell) with the toolkit's default gains (untuned:
+    ``tune`` has no force-mode scenarios on this branch): the paper's Eq. 5 law with the
+    observer, and the richest model the rig gives (orifice, leakage, friction, and the
+    frame's compliance when the rig has k_f) with integral action and the spool estimate."""
+    force = ControlMode("force")
+    return [("backstepping force, Eq. 5, observer, default gains",
+             BacksteppingController(entry.design, mode=force)),
+            ("backstepping force, richest model, integral, spool, default gains",
+             BacksteppingController(entry.design, mode=force, integral=True, estimator="spool",
+                                    model=DesignModel.richest(rig, force)))]
 
 
 def _margin_test(rig: Rig, entry: SpecimenSetEntry, ctrl: PIDFForceController, force: float,
@@ -163,6 +188,20 @@ def sweep_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]
                "margin_run_peak_pct": margin_peak}
         rows.append(row)
         log(f"sweep: {name}: PIDF peak {row['peak_pct']:.3g} % of range")
+        label, bs_ctrl = _force_designs(rig, entry)[1]
+        try:
+            bs = _mean([_force_run(rig, bs_ctrl, entry, plant, ref, frame, 1.0, s) for s in seeds])
+            stressed_bs = dataclasses.replace(bs_ctrl.with_gains(1.25 * np.asarray(bs_ctrl.gains)),
+                                              delay_samples=1)
+            try:
+                bs["margin_run_peak_pct"] = _force_run(rig, stressed_bs, entry, plant, ref, frame, 1.0,
+                                                       seeds[0])["peak_pct"]
+            except SimulationDiverged as exc:
+                bs["margin_run_peak_pct"] = f"diverged ({str(exc)[:40]})"
+        except SimulationDiverged as exc:
+            bs = {"diverged": str(exc)[:80]}
+        rows.append({"specimen": name, "controller": label, **bs})
+        log(f"sweep: {name}: {label}: {bs.get('peak_pct', 'diverged')}")
     return rows
 
 
@@ -202,6 +241,33 @@ def strain_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any
             rows.append({"frequency_Hz": f, "reference": label, "peak_pct": float(np.mean(peaks)),
                          "peak_pct_std": float(np.std(peaks))})
             log(f"strain {f:g} Hz: {label}: {rows[-1]['peak_pct']:.3g} % of range")
+    # The strain law (mode "strain", y[4]) on the coupon's gauge model: the gauge length's
+    # stiffness, the rest of the coupon in series with the frame (SpecimenSetEntry.gauge_model).
+    gauge, kf_eff = entry.gauge_model(kf)
+    rig_eff = rig.with_parameters(frame_stiffness_N_per_m=kf_eff)
+    strain_mode = ControlMode("strain")
+    for f in (1.0, 10.0):
+        for with_frame in (True, False):
+            model = dataclasses.replace(DesignModel.richest(rig_eff, strain_mode), frame=with_frame)
+            ctrl_s = BacksteppingController(gauge, mode=strain_mode, integral=True, estimator="spool",
+                                            model=model)
+            label = ("strain law, richest model + frame compliance, integral, spool, default gains"
+                     if with_frame else "the same law without the frame compliance")
+            for lc_label, o in (("load cell 2 kHz", opts),
+                                ("ideal load cell", rig_options(rig, load_cell_natural_frequency_Hz=None))):
+                pl = validation_plant(rig, entry.truth, options=o)
+                peaks, umax = [], []
+                for seed in seeds:
+                    res = simulate(rig_eff, ctrl_s, SineReference(f, -amp, amp), plant=pl,
+                                   options=SimulationOptions(duration_s=5.5 / f, noise=True,
+                                                             quantise=True, seed=seed,
+                                                             check_feasibility=False))
+                    peaks.append(100 * res.metrics.peak_error_fraction_of_range)
+                    umax.append(res.metrics.max_abs_u_V)
+                rows.append({"frequency_Hz": f, "reference": f"{label} ({lc_label})",
+                             "peak_pct": float(np.mean(peaks)), "peak_pct_std": float(np.std(peaks)),
+                             "max_abs_u_cmd_V": float(np.max(umax))})
+                log(f"strain {f:g} Hz: {rows[-1]['reference']}: {rows[-1]['peak_pct']:.3g} %")
     return rows
 
 
@@ -212,12 +278,16 @@ def _markdown(results: dict[str, list[dict[str, Any]]], seeds: Sequence[int]) ->
                 "| plant | controller | peak % (std) | RMS % | max abs u V | at limit | crossover Hz"
                 " | GM dB | PM deg | tune s |", "|---|---|---|---|---|---|---|---|---|---|"]
         for r in results["force"]:
-            out.append(f"| {r['plant']} | {r['controller']} | {r['peak_pct']:.3f} ({r['peak_pct_std']:.3f})"
+            if "diverged" in r:
+                out.append(f"| {r['plant']} | {r['controller']} | {r['diverged']} | | | | | | | |")
+                continue
+            extra = f" (PIDF / this: {r['ratio_to_pidf']:.2f}x)" if "ratio_to_pidf" in r else ""
+            out.append(f"| {r['plant']} | {r['controller']} | {r['peak_pct']:.3f} ({r['peak_pct_std']:.3f}){extra}"
                        f" | {r['rms_pct']:.3f} | {r['max_abs_u_V']:.2f} | {r['at_limit']:.3f} | "
                        + (f"{r['crossover_Hz']:.1f} | {r['gain_margin_dB']:.2f} | {r['phase_margin_deg']:.1f}"
                           f" | {r['tune_s']:.2f} |" if "crossover_Hz" in r else " | | | |"))
-        out += ["", "Backstepping force design: not on this branch yet (the controller has no"
-                " `mode`); target: <= 0.5 % and >= 5x lower than the PIDF row.", ""]
+        out += ["", "Targets: backstepping <= 0.5 % and >= 5x lower than the tuned PIDF. The backstepping"
+                " rows use default gains (force-mode tuning is not on this branch).", ""]
     if "sweep" in results:
         out += ["### Stiffness sweep, 10 Hz, 10-90 % of capacity, frame 50 MN/m + load cell on (PIDF)", "",
                 "| specimen | k at 50 % MN/m | with the frame MN/m | peak % (std) | max abs u V | at limit"
@@ -225,6 +295,17 @@ def _markdown(results: dict[str, list[dict[str, Any]]], seeds: Sequence[int]) ->
                 " | tune s |",
                 "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in results["sweep"]:
+            if "controller" in r:
+                if "diverged" in r:
+                    out.append(f"| {r['specimen']}: {r['controller']} | | | {r['diverged']} |"
+                               " | | | | | | | |")
+                    continue
+                mp = r["margin_run_peak_pct"]
+                mp_s = f"{mp:.3f}" if isinstance(mp, float) else mp
+                out.append(f"| {r['specimen']}: {r['controller']} | | | {r['peak_pct']:.3f}"
+                           f" ({r['peak_pct_std']:.3f}) | {r['max_abs_u_V']:.2f} | {r['at_limit']:.3f}"
+                           f" | | | | | {mp_s} | |")
+                continue
             mp = r["margin_run_peak_pct"]
             mp_s = f"{mp:.3f}" if isinstance(mp, float) else mp
             out.append(f"| {r['specimen']} | {r['stiffness_MN_per_m']:.3g} | {r['series_MN_per_m']:.3g} |"
@@ -234,11 +315,13 @@ def _markdown(results: dict[str, list[dict[str, Any]]], seeds: Sequence[int]) ->
                        f" {r['tune_s']:.2f} |")
         out.append("")
     if "strain" in results:
-        out += ["### Strain control, aluminium coupon, +-0.1 %, frame 50 MN/m (displacement design with"
-                " integral action and spool estimate)", "",
-                "| Hz | piston reference | peak % of range (std) |", "|---|---|---|"]
+        out += ["### Strain control, aluminium coupon, +-0.1 %, frame 50 MN/m", "",
+                "| Hz | design (the displacement design with integral action and spool estimate on a piston"
+                " reference, or the strain law) | peak % of range (std) |", "|---|---|---|"]
         for r in results["strain"]:
-            out.append(f"| {r['frequency_Hz']:g} | {r['reference']} | {r['peak_pct']:.3f} ({r['peak_pct_std']:.3f}) |")
+            u = f" (max abs u_cmd {r['max_abs_u_cmd_V']:.3g} V)" if "max_abs_u_cmd_V" in r else ""
+            out.append(f"| {r['frequency_Hz']:g} | {r['reference']} | {r['peak_pct']:.3f}"
+                       f" ({r['peak_pct_std']:.3f}){u} |")
         out.append("")
     return "\n".join(out)
 
