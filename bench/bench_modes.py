@@ -108,7 +108,7 @@ def force_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]
         runs = [_force_run(rig, tuning.controller, entry, plant, ref, frame, 0.5, s) for s in seeds]
         no_ff = dataclasses.replace(tuning.controller, kff_V_s_per_N=0.0)
         runs_noff = [_force_run(rig, no_ff, entry, plant, ref, frame, 0.5, s) for s in seeds]
-        row = {"plant": label, "controller": "PIDF + feed-forward + Delta-P (tuned)",
+        row: dict[str, Any] = {"plant": label, "controller": "PIDF + feed-forward + Delta-P (tuned)",
                "tune_s": t_tune, "crossover_Hz": tuning.crossover_Hz,
                "gain_margin_dB": tuning.gain_margin_dB, "phase_margin_deg": tuning.phase_margin_deg,
                "kdp_V_per_Pa": tuning.controller.kdp_V_per_Pa,
@@ -120,9 +120,10 @@ def force_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]
         rig_c = rig if frame else dataclasses.replace(rig, actuator=dataclasses.replace(
             rig.actuator, frame_stiffness_N_per_m=None))  # the design knows what the plant has
         for name, ctrl in _force_designs(rig_c, entry):
+            bs: dict[str, Any]
             try:
                 bs = _mean([_force_run(rig_c, ctrl, entry, plant, ref, frame, 0.5, s) for s in seeds])
-                bs["ratio_to_pidf"] = row["peak_pct"] / bs["peak_pct"]
+                bs["ratio_to_pidf"] = float(row["peak_pct"]) / bs["peak_pct"]
             except SimulationDiverged as exc:
                 bs = {"diverged": str(exc)[:80]}
             rows.append({"plant": label, "controller": name, **bs})
@@ -189,6 +190,7 @@ def sweep_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]
         rows.append(row)
         log(f"sweep: {name}: PIDF peak {row['peak_pct']:.3g} % of range")
         label, bs_ctrl = _force_designs(rig, entry)[1]
+        bs: dict[str, Any]
         try:
             bs = _mean([_force_run(rig, bs_ctrl, entry, plant, ref, frame, 1.0, s) for s in seeds])
             stressed_bs = dataclasses.replace(bs_ctrl.with_gains(1.25 * np.asarray(bs_ctrl.gains)),
