@@ -87,7 +87,7 @@ def _force_run(rig: Rig, ctrl: Any, entry: SpecimenSetEntry, plant: PlantModel, 
             "at_limit": float(np.mean(np.abs(res.u_applied) >= rig.limits.u_max_V - 1e-12))}
 
 
-def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
+def _mean(rows: list[dict[str, float]]) -> dict[str, Any]:
     out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
     out.update({f"{k}_std": float(np.std([r[k] for r in rows])) for k in ("peak_pct",)})
     out["max_abs_u_V"] = float(np.max([r["max_abs_u_V"] for r in rows]))
