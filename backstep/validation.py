@@ -21,6 +21,12 @@ in every way the paper's model reduction and specimen fit leave out. Two variant
 * **Sensors**: position, one transducer per chamber (the controller gets
   ``P_A - P_B``, whose noise and quantisation come from both), spool LVDT, load cell;
   noise and ADC quantisation per transducer (applied by the simulator).
+* **Optional, off by default** (:func:`rig_options` switches on what the rig gives):
+  the load frame's compliance in series with the specimen
+  (``TwoChamberOptions.frame_stiffness_N_per_m``), the load cell's own dynamics
+  (``load_cell_natural_frequency_Hz``), the extensometer's strain at ``y[4]``
+  (``extensometer``); on the specimen's side, a clearance at the grips and a fracture
+  (:class:`ValidationSpecimen`; the documented set is :mod:`backstep.specimens`).
 
 ``"load-pressure"`` (the first validation plant, kept for comparison):
 
