@@ -645,3 +645,27 @@ def test_breaking_specimen_in_force_control_runs_away(rig):
     assert np.max(force[:k]) == pytest.approx(780.0, abs=15.0)  # broke at its force
     assert np.max(np.abs(force[k + 20:])) <= 5.0 + 1e-3  # then only the residual friction
     assert res.x[0, -1] - res.x[0, k] > 3e-3  # the piston ran away (mm within a fraction of a s)
+
+
+def test_frame_compliance_agrees_with_rigid_and_with_the_design_model(rig, specimens):
+    """A very stiff frame is the rigid plant in closed loop; the truth's junction and the
+    design model's ``+frame`` compliance (its own Newton steps) give the same static force."""
+    from backstep.models import DesignModel, design_plant
+
+    c1 = specimens["paper_case1"]
+    ctrl = BacksteppingController(c1.design, PAPER_GAINS, PAPER_SCHEDULE)
+    opts = SimulationOptions(duration_s=0.1, initial_state=paper_initial_state(rig))
+    rigid = simulate(rig, ctrl, paper_reference(rig), plant=validation_plant(rig, c1.truth), options=opts)
+    stiff = simulate(rig, ctrl, paper_reference(rig), options=opts,
+                     plant=validation_plant(rig, c1.truth, options=TwoChamberOptions(
+                         frame_stiffness_N_per_m=1e14)))
+    # x1 - d = F / k_f = 1e-11 m here; the runs differ by that order, not by the 4 mV error.
+    assert np.max(np.abs(stiff.x[0] - rigid.x[0])) < 1e-9
+    pad = specimens["elastomer_pad"]
+    kf = rig.actuator.frame_stiffness_N_per_m
+    truth = validation_plant(rig, pad.truth, options=TwoChamberOptions(frame_stiffness_N_per_m=kf))
+    design = design_plant(rig, pad.design, DesignModel(frame=True))
+    for x1 in (1e-3, 5e-3, 11e-3):
+        f_truth = _train(truth, truth.rest_state(x1))["force"]
+        y = np.asarray(design.rhs(np.array([x1, 0.0, 0.0, 0.0]), 0.0, design.parameters)[1]).ravel()
+        assert y[3] == pytest.approx(f_truth, rel=1e-9)
