@@ -1,14 +1,29 @@
-"""The PI baseline designed with python-control."""
+"""The baselines designed with python-control: the PI position loop and the PIDF force loop."""
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import warnings
 
 import control
 import numpy as np
 import pytest
+import scipy.signal
 
-from backstep.baseline import linearised_plant, tune_pi
+from backstep.baseline import (
+    PIDFForceController,
+    _sampled_force_loop,
+    linearised_force_plant,
+    linearised_plant,
+    tune_pi,
+    tune_pidf,
+)
+from backstep.reference import SineReference
+from backstep.simulation import SimulationOptions, simulate
+from backstep.specimen import LinearSpecimen
+from backstep.specimens import paper_case1
+from backstep.validation import validation_plant
 
 
 def test_linearised_plant_dc_gain_and_order(rig, case1):
@@ -29,22 +44,8 @@ def test_pi_meets_margins_and_is_the_largest(rig, case1):
 
 # --- the PIDF force baseline -------------------------------------------------------------
 
-import dataclasses  # noqa: E402
-import math  # noqa: E402
 
-import scipy.signal  # noqa: E402
 
-from backstep.baseline import (  # noqa: E402
-    PIDFForceController,
-    _sampled_force_loop,
-    linearised_force_plant,
-    tune_pidf,
-)
-from backstep.reference import SineReference  # noqa: E402
-from backstep.simulation import SimulationOptions, simulate  # noqa: E402
-from backstep.specimen import LinearSpecimen  # noqa: E402
-from backstep.specimens import paper_case1  # noqa: E402
-from backstep.validation import validation_plant  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -13,15 +13,20 @@ import control
 import numpy as np
 import pytest
 
+from backstep.baseline import tune_pidf
+from backstep.models import DesignModel, design_plant
 from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
+from backstep.reference import SineReference
 from backstep.simulation import BacksteppingController, SimulationDiverged, SimulationOptions, simulate
 from backstep.specimen import LinearSpecimen
+from backstep.specimens import breaking_case1, specimen_set
 from backstep.validation import (
     TWO_CHAMBER_PARAMETER_NAMES,
     VALIDATION_PARAMETER_NAMES,
     TwoChamberOptions,
     ValidationSpecimen,
     model_plant,
+    rig_options,
     two_chamber_flows,
     validation_plant,
 )
@@ -395,9 +400,6 @@ def test_v2_pressure_difference_comes_from_two_transducers(rig, v2, case1):
 
 # --- the specimen set, frame compliance, load cell, extensometer, fracture (issue 18/19) ---
 
-from backstep.reference import SineReference  # noqa: E402
-from backstep.specimens import breaking_case1, specimen_set  # noqa: E402
-from backstep.validation import rig_options  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -549,8 +551,6 @@ def test_load_cell_dynamics_lag_the_force(rig, specimens):
 
 
 def _run(rig, plant, duration=0.2):  # type: ignore[no-untyped-def]
-    from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE
-
     ctrl = BacksteppingController(LinearSpecimen(valid_range_m=(0.8e-3, 1.8e-3),
                                                  coefficients_N=(-640.0, 8.0e5)),
                                   PAPER_GAINS, PAPER_SCHEDULE)
@@ -626,8 +626,6 @@ def test_breaking_specimen_in_force_control_runs_away(rig):
     """The PIDF force loop at 100-800 N on the breaking Case 1: after the fracture the load
     cell reads the residual friction, the loop drives the piston away (what a failure
     detector must stop, issue 19) and the run leaves the envelope at an end stop."""
-    from backstep.baseline import tune_pidf
-
     entry = breaking_case1(rig)
     plant = validation_plant(rig, entry.truth)
     ctrl = tune_pidf(rig, entry.design, 450.0).controller
@@ -650,8 +648,6 @@ def test_breaking_specimen_in_force_control_runs_away(rig):
 def test_frame_compliance_agrees_with_rigid_and_with_the_design_model(rig, specimens):
     """A very stiff frame is the rigid plant in closed loop; the truth's junction and the
     design model's ``+frame`` compliance (its own Newton steps) give the same static force."""
-    from backstep.models import DesignModel, design_plant
-
     c1 = specimens["paper_case1"]
     ctrl = BacksteppingController(c1.design, PAPER_GAINS, PAPER_SCHEDULE)
     opts = SimulationOptions(duration_s=0.1, initial_state=paper_initial_state(rig))
