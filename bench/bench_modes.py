@@ -25,8 +25,10 @@ reference periods:
    gain: no compliance model) and with the frame's static compliance in the reference
    (``x1_r = d_r + phi(d_r) / k_f``): what the compliance model buys.
 
-Backstepping force and strain designs (issue 18's ``mode``) are benched here once the
-controller takes a mode; ``--sections`` picks tables.
+Backstepping force and strain designs (issue 18's ``mode``) appear beside the PIDF with
+the toolkit's default gains (force/strain tuning was not on the branch). ``--sections
+diagnose``: where the force design loses the stiff coupon (design model with and without
+noise, v2 with its valve effects removed one by one).
 
     .venv/bin/python bench/bench_modes.py                     # all three, ~1-2 min
     .venv/bin/python bench/bench_modes.py --sections force --seeds 0,1,2 -o bench-out
@@ -273,6 +275,37 @@ def strain_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any
     return rows
 
 
+def diagnose_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]]:
+    """Where the backstepping force design loses the stiff coupon (seed ``seeds[0]``)."""
+    entry = specimen_set(rig)["aluminium_coupon"]
+    cap = rig.max_force_N
+    ref = SineReference(10.0, 0.1 * cap, 0.9 * cap)
+    label, ctrl = _force_designs(rig, entry)[1]
+    rows: list[dict[str, Any]] = []
+    for name, noisy in (("design model, no noise or ADC", False), ("design model, noise and ADC", True)):
+        res = simulate(rig, ctrl, ref, options=SimulationOptions(duration_s=1.0, noise=noisy,
+                                                                  quantise=noisy, seed=seeds[0]))
+        rows.append({"plant": name, "peak_pct": 100 * res.metrics.peak_error_fraction_of_range,
+                     "max_abs_u_V": res.metrics.max_abs_u_V, "at_limit": res.metrics.saturated_fraction})
+    off = {"extensometer": False, "load_cell_natural_frequency_Hz": None}
+    ideal = {"valve": "first-order", "spool_null_bias": 0.0, "flow_gain_asymmetry": 0.0,
+             "tank_pressure_Pa": 0.0, "supply_pressure_Pa": 1e3 * rig.supply_pressure_Pa}
+    for name, kw in (("v2 + frame", {}), ("v2 + frame, first-order valve", {"valve": "first-order"}),
+                     ("v2 + frame, first-order valve, no bias or asymmetry, 1000 x P_s", ideal)):
+        opts = rig_options(rig, **off, **kw)  # type: ignore[arg-type]
+        plant = validation_plant(rig, entry.truth, options=opts)
+        try:
+            r = _force_run(rig, ctrl, entry, plant, ref, opts.frame_stiffness_N_per_m, 1.0, seeds[0])
+            rows.append({"plant": name, "peak_pct": r["peak_pct"], "max_abs_u_V": r["max_abs_u_V"],
+                         "at_limit": r["at_limit"]})
+        except SimulationDiverged as exc:
+            rows.append({"plant": name, "diverged": str(exc)[:80]})
+        log(f"diagnose: {name}: {rows[-1].get('peak_pct', 'diverged')}")
+    for row in rows:
+        row["controller"] = label
+    return rows
+
+
 def _markdown(results: dict[str, list[dict[str, Any]]], seeds: Sequence[int]) -> str:
     out = [f"noise and quantisation on; mean over seeds {', '.join(map(str, seeds))}", ""]
     if "force" in results:
@@ -325,6 +358,16 @@ def _markdown(results: dict[str, list[dict[str, Any]]], seeds: Sequence[int]) ->
             out.append(f"| {r['frequency_Hz']:g} | {r['reference']} | {r['peak_pct']:.3f}"
                        f" ({r['peak_pct_std']:.3f}){u} |")
         out.append("")
+    if "diagnose" in results:
+        out += ["### Diagnosis: the backstepping force design (richest, integral, spool, default gains) on the"
+                " aluminium coupon, 10 Hz 10-90 % (seed 0, noise and ADC on v2)", "",
+                "| plant | peak % | max abs u_cmd V | at the valve limit |", "|---|---|---|---|"]
+        for r in results["diagnose"]:
+            if "diverged" in r:
+                out.append(f"| {r['plant']} | {r['diverged']} | | |")
+            else:
+                out.append(f"| {r['plant']} | {r['peak_pct']:.3f} | {r['max_abs_u_V']:.3g} | {r['at_limit']:.3f} |")
+        out.append("")
     return "\n".join(out)
 
 
@@ -332,14 +375,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sections", default="force,sweep,strain",
-                    help="comma-separated: force, sweep, strain (default: all)")
+                    help="comma-separated: force, sweep, strain, diagnose (default: the first three)")
     ap.add_argument("--seeds", default="0,1,2", help="noise seeds (default 0,1,2)")
     ap.add_argument("-o", "--out", type=Path, help="directory for bench_modes.json and .md")
     args = ap.parse_args(argv)
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
-    bad = [s for s in sections if s not in ("force", "sweep", "strain")]
+    bad = [s for s in sections if s not in ("force", "sweep", "strain", "diagnose")]
     if bad:
-        print(f"bench_modes: --sections: unknown {', '.join(bad)}; allowed: force, sweep, strain",
+        print(f"bench_modes: --sections: unknown {', '.join(bad)}; allowed: force, sweep, strain,"
+              f" diagnose",
               file=sys.stderr)
         return 2
     try:
@@ -354,7 +398,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
-    tables = {"force": force_table, "sweep": sweep_table, "strain": strain_table}
+    tables = {"force": force_table, "sweep": sweep_table, "strain": strain_table,
+              "diagnose": diagnose_table}
     results = {name: tables[name](rig, seeds, log) for name in sections}
     text = _markdown(results, seeds)
     print(text)
