@@ -334,20 +334,32 @@ def cycle_accuracy(t: np.ndarray, y: np.ndarray, r: np.ndarray, period_s: float,
     )
 
 
+_OUTPUTS = {"m": ("position", 0), "N": ("force", 3), "m/m": ("strain", 4)}
+
+
 def controlled_output(result: SimulationResult, signal: Signal = "measured"
                       ) -> tuple[np.ndarray, np.ndarray, str, str, float]:
     """The controlled output of a run and its reference: ``(y, r, name, SI unit, V per SI)``.
 
-    ``signal="measured"``: what the rig's transducer read (noise and ADC steps as the run
-    had them), as a lab judges; ``"true"``: the plant's own output. This is the one place
-    that says which signal a run controls (position; a force mode adds its own here).
+    The output is the run's mode's (``metrics.output_unit``: position in m, the specimen
+    force in N on the load cell, strain in m/m on the extensometer). ``signal="measured"``:
+    what the transducer read (noise and ADC steps as the run had them), as a lab judges;
+    ``"true"``: the plant's own output (the run's error plus its reference).
     """
     if signal not in ("measured", "true"):
         raise ValueError(f"signal: expected 'measured' or 'true', got {signal!r}")
-    if signal == "measured" and result.measured is None:
-        raise ValueError("signal 'measured': the run kept no measured signals")
-    y = result.measured[0] if signal == "measured" and result.measured is not None else result.x[0]
-    return y, result.reference[0], "position", "m", result.displacement_V_per_m
+    unit = getattr(result.metrics, "output_unit", "m")
+    name, channel = _OUTPUTS.get(unit, ("position", 0))
+    m = result.metrics
+    peak_out = getattr(m, "steady_state_peak_error_output", 0.0)
+    v_per_si = (m.steady_state_peak_error_V / peak_out if peak_out > 0
+                else result.displacement_V_per_m)
+    r = result.reference[0]
+    if signal == "true":
+        return result.error_m + r, r, name, unit, v_per_si
+    if result.measured is None or result.measured.shape[0] <= channel:
+        raise ValueError(f"signal 'measured': the run kept no measured {name}")
+    return result.measured[channel], r, name, unit, v_per_si
 
 
 def accuracy_from_result(result: SimulationResult, reference: Reference,
@@ -362,24 +374,45 @@ def accuracy_from_result(result: SimulationResult, reference: Reference,
     return cycle_accuracy(result.t, y, r, period, options, signal=name, unit=unit)
 
 
+def _log_columns(design: Design) -> tuple[Any, ...]:
+    """The log's columns for the design's controlled output (with its calibration)."""
+    from backstep.tables import ColumnSpec
+
+    kind = getattr(getattr(design.controller, "mode", None), "kind", "displacement")
+    sensors = design.rig.sensors
+    if kind == "force":
+        units: dict[str, float] = {"N": 1.0, "kN": 1e3}
+        per_V: float | None = 1.0 / sensors.force_V_per_N
+        name = "force"
+        aliases_t: tuple[str, ...] = ("load",)
+    elif kind == "strain":
+        units, per_V, name, aliases_t = {"1": 1.0, "%": 1e-2, "ue": 1e-6}, None, "strain", ()
+    else:
+        units = {"m": 1.0, "mm": 1e-3, "um": 1e-6}
+        per_V, name, aliases_t = 1.0 / sensors.displacement_V_per_m, "position", ("displacement",)
+    return (ColumnSpec("time", {"s": 1.0, "ms": 1e-3}),
+            ColumnSpec(name, units, per_V, aliases=aliases_t),
+            ColumnSpec("reference", units, per_V, aliases=("setpoint", "demand"),
+                       required=False))
+
+
 def read_accuracy_log(path: str | Path, design: Design
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
     """Time, controlled output and reference (SI) from a rig log CSV.
 
     Columns (units in the names, any dialect :func:`backstep.tables.read_table` reads):
-    ``time_s`` / ``_ms``; ``position_m`` / ``_mm`` / ``_um`` / ``_V`` (also
-    ``displacement_*``); optionally ``reference_*`` (also ``setpoint_*``, ``demand_*``)
-    in the same units. Without a reference column the design's reference is evaluated at
-    the log's times (the log's t = 0 is the reference's). Returns ``(t, y, r, source)``.
+    ``time_s`` / ``_ms``; the design's controlled output: ``position_m`` / ``_mm`` /
+    ``_um`` / ``_V`` (also ``displacement_*``), in force control ``force_N`` / ``_kN`` /
+    ``_V`` (also ``load_*``), in strain control ``strain_1`` / ``_%`` / ``_ue``;
+    optionally ``reference_*`` (also ``setpoint_*``, ``demand_*``) in the same units.
+    Without a reference column the design's reference is evaluated at the log's times
+    (the log's t = 0 is the reference's). Returns ``(t, y, r, source)``.
     """
     from backstep.identification.log import MAX_LOG_ROWS
-    from backstep.tables import ColumnSpec, read_table
+    from backstep.tables import read_table
 
-    per_V = 1.0 / design.rig.sensors.displacement_V_per_m
-    units = {"m": 1.0, "mm": 1e-3, "um": 1e-6}
-    cols = (ColumnSpec("time", {"s": 1.0, "ms": 1e-3}),
-            ColumnSpec("position", units, per_V, aliases=("displacement",)),
-            ColumnSpec("reference", units, per_V, aliases=("setpoint", "demand"), required=False))
+    cols = _log_columns(design)
+    output = cols[1].name
     table = read_table(path, cols, max_rows=MAX_LOG_ROWS)
     t = table.data["time"]
     if np.any(np.diff(t) <= 0):
@@ -387,9 +420,14 @@ def read_accuracy_log(path: str | Path, design: Design
         raise ValueError(f"{path}: column {table.header['time']!r}: times not increasing at data"
                          f" row {k + 2}")
     if "reference" in table.data:
-        return t, table.data["position"], table.data["reference"], f"column {table.header['reference']!r}"
-    return (t, table.data["position"], design.reference.evaluate(t)[0],
+        return t, table.data[output], table.data["reference"], f"column {table.header['reference']!r}"
+    return (t, table.data[output], design.reference.evaluate(t)[0],
             f"the design's {design.reference.kind} reference at the log's times")
+
+
+def _log_unit(design: Design) -> str:
+    kind = getattr(getattr(design.controller, "mode", None), "kind", "displacement")
+    return {"force": "N", "strain": "m/m"}.get(kind, "m")
 
 
 def accuracy_from_log(path: str | Path, design: Design, options: AccuracyOptions | None = None
@@ -401,7 +439,8 @@ def accuracy_from_log(path: str | Path, design: Design, options: AccuracyOptions
                          f" accuracy needs a periodic reference)")
     t, y, r, _ = read_accuracy_log(path, design)
     try:
-        return cycle_accuracy(t, y, r, period, options)
+        return cycle_accuracy(t, y, r, period, options, signal=_log_columns(design)[1].name,
+                              unit=_log_unit(design))
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
 

@@ -266,7 +266,9 @@ def lifted_loop(rig: Rig, controller: BacksteppingController, reference: Referen
     from backstep.simulation import (
         SimulationOptions,
         closed_loop_step_function,
+        controlled_mode,
         default_plant,
+        measured_output_channel,
         simulate,
     )
 
@@ -292,23 +294,27 @@ def lifted_loop(rig: Rig, controller: BacksteppingController, reference: Referen
     out = step(xp, xc, k, yr, ca.DM.zeros(step.size1_in(4)), 0, C, sched, pc, pp)
     z = ca.vertcat(xp, xc)
     zn = ca.vertcat(out[0], out[1])
+    # the controlled output as the compensator measures it (position, load cell, strain)
+    y_out = out[6][measured_output_channel(controlled_mode(controller))]
     jf = ca.Function("lifted_jacobians", [xp, xc, k, yr, C, sched, pc, pp],
-                     [ca.densify(ca.jacobian(zn, z)), ca.densify(ca.jacobian(zn, yr))])
+                     [ca.densify(ca.jacobian(zn, z)), ca.densify(ca.jacobian(zn, yr)),
+                      ca.densify(ca.jacobian(y_out, z))])
     assert res.controller_state is not None
     m = sel.size
-    Jz, Jr = jf.map(m)(res.x[:, sel], res.controller_state[:, sel], sel.astype(float)[None, :],
-                       res.reference[:, sel], controller.gain_vector(),
-                       controller.schedule_vector(), controller.parameters(rig),
-                       plant.parameters)
+    Jz, Jr, Jy = jf.map(m)(res.x[:, sel], res.controller_state[:, sel],
+                           sel.astype(float)[None, :], res.reference[:, sel],
+                           controller.gain_vector(), controller.schedule_vector(),
+                           controller.parameters(rig), plant.parameters)
     nz = z.numel()
     Jz = np.asarray(Jz).reshape(nz, m, nz).transpose(1, 0, 2)
     Jr = np.asarray(Jr).reshape(nz, m, 5).transpose(1, 0, 2)
+    Jy = np.asarray(Jy).reshape(1, m, nz).transpose(1, 0, 2)[:, 0, :]  # (m, nz)
     t = res.t[sel]
     basis = _basis_derivatives(idx, w, t)  # (q, 5, m)
     dz = np.zeros((nz, len(idx)))
     dy = np.zeros((m, len(idx)))
     for j in range(m):
-        dy[j] = dz[0]  # the position the controller measures at sample j
+        dy[j] = Jy[j] @ dz  # the output the compensator measures at sample j
         dz = Jz[j] @ dz + Jr[j] @ basis[:, :, j].T
     last = t >= t[-1] + 1 / fs - P - 1e-12
     return np.column_stack([_correlate(idx, w, t[last], dy[last, q]) for q in range(len(idx))])

@@ -100,7 +100,10 @@ def _golden(design: Design, comp: CyclicCompensator) -> dict[str, np.ndarray]:
                    cyclic=comp)
     assert res.measured is not None and res.commanded_reference is not None
     assert res.cyclic is not None
-    return {"y": res.measured[0], "r": res.reference[0], "nominal": res.reference.T,
+    from backstep.simulation import controlled_mode, measured_output_channel
+
+    row = measured_output_channel(controlled_mode(design.controller))
+    return {"y": res.measured[row], "r": res.reference[0], "nominal": res.reference.T,
             "cmd": res.commanded_reference.T,
             "scale": np.max(np.abs(res.commanded_reference), axis=1),
             "cycles": np.array(len(res.cyclic["amplitude_gain"]))}

@@ -87,6 +87,7 @@ __all__ = [
     "compute_metrics",
     "default_plant",
     "MAX_SIMULATION_BYTES",
+    "measured_output_channel",
 ]
 
 #: Work bound: a run whose arrays would exceed this is refused before it starts.
@@ -137,6 +138,12 @@ def controlled_mode(controller: Any) -> ControlMode:
     """The output a controller tracks: its ``mode`` (a ControlMode), else displacement."""
     mode = getattr(controller, "mode", None)
     return mode if isinstance(mode, ControlMode) else ControlMode()
+
+
+def measured_output_channel(mode: ControlMode) -> int:
+    """The row of the measured signals that reads the controlled output as the test judges
+    it: the position, the load cell (both force variants) or the extensometer."""
+    return {"displacement": 0, "force": 3, "strain": 4}[mode.kind]
 
 
 def volts_per_output_unit(rig: Rig, mode: ControlMode) -> float:
@@ -604,6 +611,7 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     # the compiled loop reads and writes them in place.
     yr_p = np.asfortranarray(np.pad(yr, ((0, 0), (0, pad)), mode="edge") if pad else yr)
     run = cyclic.runner() if cyclic is not None else None
+    out_row = measured_output_channel(controlled_mode(controller))
     starts = list(range(0, n if loop is not None else total, chunk))
     if run is not None:
         if loop is None:
@@ -654,7 +662,7 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
         xp = X_next[:, k0 + m - 1].copy()
         xc = XC[:, k0 + m - 1].copy()
         if run is not None:
-            run.observe(k0, k0 + m, Y[0, sl], yr[0, sl])  # the controlled output, measured
+            run.observe(k0, k0 + m, Y[out_row, sl], yr[0, sl])  # the controlled output
         if progress is not None:
             progress(min(1.0, (k0 + m) / n))
     x = np.hstack([prep.xp0.reshape(-1, 1), X_next[:, : n - 1]])

@@ -13,6 +13,7 @@ noise and quantisation, seeds 0..4, 1 s (30 cycles) per run:
 * the plant's K' off by +-5 % and the specimen's stiffness by +-7.5 % (4 corners);
 * the margin loop: gains x 1.25 and one more sample of delay, the compensator designed
   for the nominal loop;
+* force control (the load-cell design of the control modes), 100-800 N at 30 Hz;
 * the C cost per sample (method of bench_c.py: gcc -O2, golden trajectory replayed, best
   of ``--repeat`` rounds) of step + reference with and without the compensator, and its
   instruction count (valgrind's callgrind, if installed: not disturbed by a shared machine).
@@ -240,6 +241,46 @@ def accuracy_tables(seeds: int, duration: float) -> dict[str, Any]:
     return out
 
 
+def force_tables(seeds: int, duration: float) -> None:
+    """Force control (the modes' load-cell design: richest model, integral, spool, default
+    gains), Case 1, 100-800 N at 30 Hz: per method on both plants."""
+    from backstep.controller import BacksteppingController
+    from backstep.models import DesignModel
+    from backstep.modes import ControlMode
+    from backstep.reference import SineReference
+
+    rig = paper_rig()
+    case1 = paper_case(1, rig)
+    mode = ControlMode("force")
+    ctrl = BacksteppingController(case1, model=DesignModel.richest(rig, mode), integral=True,
+                                  estimator="spool", mode=mode)
+    ref = SineReference(30.0, 100.0, 800.0)
+    comps = {"none": None, **{m: cyclic_compensator(rig, ctrl, ref, CyclicOptions(method=m))
+                              for m in ("amplitude_phase", "both")}}
+    for variant in PLANTS:
+        plant = _plant(rig, case1, variant)
+        print(f"\nforce control on the {variant} plant, 100-800 N at 30 Hz, seeds 0..{seeds - 1},"
+              f" {duration:g} s (pv and peak on the specimen force; peak in N)")
+        print("  method              pv_meas%  pv_true%  phase_deg  cycles (5-mean)  peak_N")
+        for method, comp in comps.items():
+            rows = []
+            for seed in range(seeds):
+                res = simulate(rig, ctrl, ref, plant=plant, cyclic=comp, options=SimulationOptions(
+                    duration_s=duration, noise=True, quantise=True, seed=seed))
+                meas = accuracy_from_result(res, ref, TARGET_MEAN5)
+                true = accuracy_from_result(res, ref, TARGET_MEAN5, signal="true")
+                rows.append((meas.steady()["peak_valley_error_pct"],
+                             true.steady()["peak_valley_error_pct"],
+                             true.steady()["phase_error_deg"],
+                             np.nan if true.cycles_to_converge is None else true.cycles_to_converge,
+                             res.metrics.steady_state_peak_error_output))
+            a = np.array(rows)
+            cyc = (f"{int(np.nanmax(a[:, 3]))}" if np.all(np.isfinite(a[:, 3])) else
+                   f"{int(np.sum(~np.isfinite(a[:, 3])))}/{len(rows)} never")
+            print(f"  {method:18s} {a[:, 0].mean():6.3f}  {a[:, 1].mean():6.3f}    {a[:, 2].mean():6.3f}"
+                  f"  {cyc:>12}  {a[:, 4].mean():7.2f}")
+
+
 def c_cost(repeat: int) -> None:
     rig = paper_rig()
     ctrl = BEST_STRUCTURE.controller(paper_case(1, rig), gains=TUNED_GAINS)
@@ -285,6 +326,7 @@ def main() -> None:
     t0 = time.perf_counter()
     if not args.c_only:
         accuracy_tables(args.seeds, args.duration_s)
+        force_tables(args.seeds, args.duration_s)
     if not args.skip_c:
         c_cost(args.repeat)
     print(f"\nwall time {time.perf_counter() - t0:.0f} s")

@@ -267,3 +267,31 @@ def test_needs_the_compiled_loop(rig, ctrl):
     with pytest.raises(ValueError, match="compiled loop"):
         simulate(rig, ctrl, paper_reference(rig), cyclic=comp,
                  options=SimulationOptions(duration_s=0.05, compiled=False))
+
+
+@pytest.mark.slow
+def test_force_control_is_compensated_on_the_load_cell(rig):
+    """The same compensator on a force design: it measures the load cell (the test's
+    output), and the lifted loop is the force's."""
+    from backstep.controller import BacksteppingController
+    from backstep.models import DesignModel
+    from backstep.modes import ControlMode
+
+    mode = ControlMode("force")
+    ctrl = BacksteppingController(paper_case(1, rig), model=DesignModel.richest(rig, mode),
+                                  integral=True, estimator="spool", mode=mode)
+    ref = SineReference(30.0, 100.0, 800.0)
+    from backstep.validation import ValidationSpecimen, validation_plant
+
+    plant = validation_plant(rig, ValidationSpecimen(backbone=paper_case(1, rig)),
+                             variant="two-chamber")
+    comp = cyclic_compensator(rig, ctrl, ref, CyclicOptions(method="both"))
+    opts = SimulationOptions(duration_s=1.0, noise=True, quantise=True)
+    base = simulate(rig, ctrl, ref, plant=plant, options=opts)
+    res = simulate(rig, ctrl, ref, plant=plant, options=opts, cyclic=comp)
+    a0 = accuracy_from_result(base, ref, signal="true")
+    a = accuracy_from_result(res, ref, signal="true")
+    assert a.signal == "force" and a.unit == "N"
+    # measured 2.6 % -> 0.37 % of range, +-18.6 N -> +-3.2 N (seed 0)
+    assert a.steady()["peak_valley_error_pct"] < 0.3 * a0.steady()["peak_valley_error_pct"]
+    assert res.metrics.steady_state_peak_error_output < 0.4 * base.metrics.steady_state_peak_error_output

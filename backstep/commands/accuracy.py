@@ -28,9 +28,12 @@ def cmd_accuracy(args: argparse.Namespace) -> int:
     if period is None:
         raise ValueError(f"{args.design}: reference: a {design.reference.kind} reference has no"
                          f" period; cyclic accuracy needs a periodic reference")
+    from backstep.accuracy import _log_columns, _log_unit
+
     t, y, r, source = read_accuracy_log(args.log, design)
     try:
-        acc = cycle_accuracy(t, y, r, period, options)
+        acc = cycle_accuracy(t, y, r, period, options, signal=_log_columns(design)[1].name,
+                             unit=_log_unit(design))
     except ValueError as exc:
         raise ValueError(f"{args.log}: {exc}") from None
     doc = {"log": str(args.log), "design": str(args.design), "reference": source,
@@ -40,9 +43,10 @@ def cmd_accuracy(args: argparse.Namespace) -> int:
     if js is not None:
         write_atomic(js, json.dumps(doc, indent=2) + "\n")
     if not args.quiet:
-        sd = design.rig.sensors.displacement_V_per_m
+        s = design.rig.sensors
+        v_per_si = {"N": s.force_V_per_N, "m": s.displacement_V_per_m}.get(acc.unit)
         print(f"{args.log}: {acc.n_cycles} cycles against {source}")
-        print(acc.summary(sd, "V"))
+        print(acc.summary(1.0, acc.unit) if v_per_si is None else acc.summary(v_per_si, "V"))
     return 0 if acc.passed or not args.fail_exit else 1
 
 
@@ -50,8 +54,10 @@ def register(sub: Any) -> None:
     p = sub.add_parser("accuracy", help="per-cycle peak/valley, amplitude and phase accuracy of"
                                         " a rig log")
     p.add_argument("log", metavar="LOG.csv",
-                   help="time_s and position_mm (or _m, _um, _V); optionally reference_mm"
-                        " (else the design's reference at the log's times)")
+                   help="time_s and the controlled output: position_mm (or _m, _um, _V;"
+                        " force_N/_kN/_V in force control, strain_ue/_%% in strain control);"
+                        " optionally reference_* (else the design's reference at the log's"
+                        " times)")
     p.add_argument("--design", required=True, metavar="DESIGN.json")
     p.add_argument("--class-percent", type=float, default=1.0,
                    help="accuracy class: peak/valley error allowed in %% of range (ISO 4965-1 /"

@@ -96,7 +96,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                         f", learning rho {stab['spectral_radius_model']:.3g} (design model),"
                         f" {stab['spectral_radius_margin']:.3g} (margin loop)")))
         if acc is not None:
-            print(acc.summary(k / per_V, unit))  # SI -> the units printed
+            # SI -> the units printed (volts of the mode's sensor; mm/m: displacement)
+            v_per_si = (m.steady_state_peak_error_V / m.steady_state_peak_error_output
+                        if m.steady_state_peak_error_output > 0 else 1.0 / per_V)
+            print(acc.summary(k * v_per_si, unit))
         if args.plant == "model" and not args.delay and design.predicted:
             predicted = design.predicted.get("steady_state_peak_error_V", float("nan"))
             print(f"  design file predicted +-{k * predicted:.4g} {unit}")
