@@ -142,7 +142,12 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
     method_text = {"amplitude_phase": "amplitude/phase correction per cycle",
                    "learning": "harmonic learning (repetitive control) per cycle",
                    "both": "amplitude/phase correction and harmonic learning per cycle"}[o.method]
+    from backstep.simulation import controlled_mode, measured_output_channel
+
+    mode = controlled_mode(design.controller)
     header = _fill("cyclic.h.in", {
+        "output_channel": measured_output_channel(mode),
+        "output_name": f"{mode.kind}, {mode.si_unit}",
         "prefix": prefix, "PREFIX": P, "version": __version__, "precision": precision,
         "method_text": method_text, "memory_bytes": mem,
         "amplitude_phase": int(o.amplitude_phase),
@@ -190,8 +195,10 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
         f"{prefix}_cyclic_init": "no correction; the first cycle starts at the next sample",
         f"{prefix}_cyclic_reference": {"outputs": {"yr": ["y_r m", "y_r' m/s", "y_r'' m/s^2",
                                                           "y_r''' m/s^3", "y_r'''' m/s^4"]}},
-        f"{prefix}_cyclic_update": {"inputs": {"y": "measured controlled output (m)",
-                                               "r": "nominal reference (m)"},
+        f"{prefix}_cyclic_update": {"inputs": {
+            "y": f"measured controlled output: y[{measured_output_channel(mode)}] ({mode.kind},"
+                 f" {mode.si_unit})",
+            "r": f"nominal reference ({mode.si_unit})"},
                                     "returns": "1 at a cycle's end, 0, -1 for a NaN/Inf input"}},
         "state_reals": state_reals, "state_real_bytes": mem,
         "tolerance": {"rule": "|C - Python| <= tol * max |Python| per derivative", "tol": tol}}
