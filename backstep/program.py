@@ -1,0 +1,353 @@
+"""Test programs: ramp, hold, cyclic blocks and end, as the exported station runs them.
+
+A program is a list of :class:`Segment` values in SI units (the level, mean and amplitude
+in the units of the segment mode's output: m for a displacement design, N for a force
+design). The exported C runs it with integer counters only: samples per ramp or hold,
+cycles per cyclic block, and a phase accumulator with ``f / fs = phase_step /
+phase_modulus`` exactly (:func:`phase_fraction`), so that a 10^8-cycle block keeps its phase
+(no floating-point time). A ``PROGRAM.toml`` holds the station (its modes, the design files
+they come from, limits with their actions) and the segments; :func:`load_program_file`
+validates one, every error a ``ValueError`` naming the file and the field.
+
+Examples
+--------
+>>> seg = Segment("cyclic", mode="displacement", mean=1.3e-3, amplitude=0.5e-3,
+...               frequency_Hz=30.0, cycles=100)
+>>> phase_fraction(seg.frequency_Hz, 5000.0)
+(3, 500)
+>>> Program((Segment("ramp", "displacement", level=1e-3, duration_s=0.1), seg,
+...          Segment("end", "displacement"))).duration_s(5000.0)
+3.4333333333333333
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+if TYPE_CHECKING:
+    from backstep.station import Station
+
+__all__ = ["Segment", "Program", "SEGMENT_KINDS", "WAVEFORMS", "phase_fraction",
+           "load_program_file", "ProgramFile", "MAX_PHASE_MODULUS"]
+
+SegmentKind = Literal["ramp", "hold", "cyclic", "end"]
+SEGMENT_KINDS = ("ramp", "hold", "cyclic", "end")
+#: The law needs four continuous derivatives of its reference: a sine has them.
+WAVEFORMS = ("sine",)
+#: The phase accumulator's modulus fits a 32-bit unsigned long with room for one step.
+MAX_PHASE_MODULUS = 2**31 - 1
+#: Longest ramp or hold the C counts in one segment (32-bit sample counter).
+MAX_SEGMENT_SAMPLES = 2**32 - 1
+
+
+def phase_fraction(frequency_Hz: float, sample_rate_Hz: float) -> tuple[int, int]:
+    """``f / fs`` as (phase_step, phase_modulus), the closest fraction with a modulus of at
+    most :data:`MAX_PHASE_MODULUS` (exact for a rational f / fs such as 30 / 5000)."""
+    frac = (Fraction(frequency_Hz) / Fraction(sample_rate_Hz)).limit_denominator(
+        MAX_PHASE_MODULUS)
+    return frac.numerator, frac.denominator
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One program segment. ``mode`` is a station mode name; ``level``, ``mean`` and
+    ``amplitude`` are in that mode's output units (SI)."""
+
+    kind: SegmentKind
+    mode: str
+    level: float = 0.0
+    duration_s: float = 0.0
+    mean: float = 0.0
+    amplitude: float = 0.0
+    frequency_Hz: float = 0.0
+    cycles: int = 0
+    waveform: Literal["sine"] = "sine"
+
+    def __post_init__(self) -> None:
+        if self.kind not in SEGMENT_KINDS:
+            raise ValueError(f"kind: expected one of {', '.join(SEGMENT_KINDS)}, got {self.kind!r}")
+        if not isinstance(self.mode, str) or not self.mode:
+            raise ValueError(f"mode: expected a mode name, got {self.mode!r}")
+        if self.waveform not in WAVEFORMS:
+            raise ValueError(f"waveform: expected one of {', '.join(WAVEFORMS)} (the law needs"
+                             f" four continuous derivatives), got {self.waveform!r}")
+        for name in ("level", "duration_s", "mean", "amplitude", "frequency_Hz"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ValueError(f"{name}: expected a finite number, got {v!r}")
+        if self.kind in ("ramp", "hold") and not self.duration_s > 0:
+            raise ValueError(f"time_s: expected a positive duration for a {self.kind}, got"
+                             f" {self.duration_s!r}")
+        if self.kind == "cyclic":
+            if not self.frequency_Hz > 0:
+                raise ValueError(f"frequency_Hz: expected a positive frequency, got"
+                                 f" {self.frequency_Hz!r}")
+            if not self.amplitude > 0:
+                raise ValueError(f"amplitude: expected a positive amplitude, got"
+                                 f" {self.amplitude!r}")
+            if isinstance(self.cycles, bool) or not isinstance(self.cycles, int) \
+                    or not 1 <= self.cycles <= 2**32 - 1:
+                raise ValueError(f"cycles: expected an integer in 1..{2**32 - 1}, got"
+                                 f" {self.cycles!r}")
+
+    def samples(self, sample_rate_Hz: float) -> int:
+        """Samples of a ramp or hold (at least one)."""
+        return max(1, int(round(self.duration_s * sample_rate_Hz)))
+
+
+@dataclass(frozen=True)
+class Program:
+    """Segments run in order; the last is an ``end`` (the station then holds)."""
+
+    segments: tuple[Segment, ...]
+
+    def __post_init__(self) -> None:
+        segs = tuple(self.segments)
+        if not segs or not all(isinstance(s, Segment) for s in segs):
+            raise ValueError("segments: expected at least one Segment")
+        if segs[-1].kind != "end":
+            raise ValueError(f"segments[{len(segs) - 1}].kind: the last segment must be 'end',"
+                             f" got {segs[-1].kind!r}")
+        if any(s.kind == "end" for s in segs[:-1]):
+            raise ValueError("segments: 'end' only as the last segment")
+        object.__setattr__(self, "segments", segs)
+
+    def duration_s(self, sample_rate_Hz: float) -> float:
+        """Samples until the end segment, in seconds (cycles at their exact f / fs)."""
+        n = 0
+        for s in self.segments:
+            if s.kind in ("ramp", "hold"):
+                n += s.samples(sample_rate_Hz)
+            elif s.kind == "cyclic":
+                step, modulus = phase_fraction(s.frequency_Hz, sample_rate_Hz)
+                n += -(-s.cycles * modulus // step)  # ceil: the sample the last cycle closes
+        return n / sample_rate_Hz
+
+    def modes(self) -> tuple[str, ...]:
+        return tuple(dict.fromkeys(s.mode for s in self.segments))
+
+
+@dataclass(frozen=True)
+class ProgramFile:
+    """A validated PROGRAM.toml: the station it runs on and its program."""
+
+    path: Path
+    station: Station
+    program: Program
+
+
+def _where(path: Path, field: str) -> str:
+    return f"{path}: {field}"
+
+
+def _number(path: Path, field: str, value: Any, *, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{_where(path, field)}: expected a finite number, got {value!r}")
+    if positive and not value > 0:
+        raise ValueError(f"{_where(path, field)}: expected a positive number, got {value!r}")
+    return float(value)
+
+
+def _only(path: Path, where: str, table: dict[str, Any], allowed: set[str]) -> None:
+    extra = sorted(set(table) - allowed)
+    if extra:
+        raise ValueError(f"{_where(path, f'{where}.{extra[0]}')}: unknown field (expected"
+                         f" {', '.join(sorted(allowed))})")
+
+
+def _unit_field(path: Path, where: str, table: dict[str, Any], base: str, unit: str,
+                required: bool = True) -> float | None:
+    key = f"{base}_{unit}" if unit else base
+    others = [k for k in table if k.startswith(f"{base}_") or k == base]
+    if key not in table:
+        if others:
+            raise ValueError(f"{_where(path, f'{where}.{others[0]}')}: expected {key} (this"
+                             f" output is in {unit or 'no unit'})")
+        if required:
+            raise ValueError(f"{_where(path, f'{where}.{key}')}: missing")
+        return None
+    return _number(path, f"{where}.{key}", table[key])
+
+
+def load_program_file(path: str | Path) -> ProgramFile:
+    """Read and validate a PROGRAM.toml (station, limits, segments; see docs/c-api.md).
+
+    Raises
+    ------
+    ValueError
+        Naming the file and the field: unknown fields, units that do not match the output
+        (``level_N`` for a displacement mode), a design that does not load, modes that are
+        not the same rig, an empty program.
+    """
+    from backstep.design import load_design
+    from backstep.station import (
+        ACTIONS,
+        DETECTOR_KINDS,
+        SIGNALS,
+        Detector,
+        Station,
+        StationMode,
+        design_output,
+    )
+
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a UTF-8 text file") from None
+    _only(path, "", data, {"station", "limit", "segment"})
+    st = data.get("station")
+    if not isinstance(st, dict):
+        raise ValueError(f"{_where(path, 'station')}: missing ([station] with modes)")
+    _only(path, "station", st, {"modes", "hold_mode", "blend_time_s", "ramp_time_s"})
+    raw_modes = st.get("modes")
+    if not isinstance(raw_modes, list) or not raw_modes:
+        raise ValueError(f"{_where(path, 'station.modes')}: expected a list of"
+                         f" {{name, design}} tables")
+    modes = []
+    for i, m in enumerate(raw_modes):
+        where = f"station.modes[{i}]"
+        if not isinstance(m, dict):
+            raise ValueError(f"{_where(path, where)}: expected a table {{name, design}}")
+        name, design_file = m.get("name"), m.get("design")
+        if not isinstance(name, str) or not name.isidentifier():
+            raise ValueError(f"{_where(path, where + '.name')}: expected a name (letters, digits,"
+                             f" _), got {name!r}")
+        if not isinstance(design_file, str):
+            raise ValueError(f"{_where(path, where + '.design')}: expected a design file name")
+        design_path = (path.parent / design_file)
+        try:
+            design = load_design(design_path)
+        except (ValueError, OSError) as exc:
+            raise ValueError(f"{_where(path, where + '.design')}: {exc}") from None
+        out = design_output(design)
+        _only(path, where, m, {"name", "design", f"safe_level_{out.unit}"})
+        safe = _unit_field(path, where, m, "safe_level", out.unit, required=False)
+        modes.append(StationMode(name, design, safe_level=out.rest_level if safe is None
+                                 else safe))
+    names = [m.name for m in modes]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{_where(path, 'station.modes')}: mode names repeat ({names})")
+    units = {m.name: design_output(m.design).unit for m in modes}
+    hold = st.get("hold_mode", names[0])
+    if hold not in names:
+        raise ValueError(f"{_where(path, 'station.hold_mode')}: expected one of {names}, got"
+                         f" {hold!r}")
+    blend = _number(path, "station.blend_time_s", st.get("blend_time_s", 0.01), positive=True)
+    ramp = _number(path, "station.ramp_time_s", st.get("ramp_time_s", 0.5), positive=True)
+    detectors = []
+    for i, lim in enumerate(data.get("limit", [])):
+        where = f"limit[{i}]"
+        if not isinstance(lim, dict):
+            raise ValueError(f"{_where(path, where)}: expected a table")
+        kind = lim.get("kind", "range")
+        if kind not in DETECTOR_KINDS:
+            raise ValueError(f"{_where(path, where + '.kind')}: expected one of"
+                             f" {', '.join(DETECTOR_KINDS)}, got {kind!r}")
+        signal = lim.get("signal", "command" if kind == "stuck" else None)
+        if signal not in SIGNALS:
+            raise ValueError(f"{_where(path, where + '.signal')}: expected one of"
+                             f" {', '.join(SIGNALS)}, got {signal!r}")
+        action = lim.get("action")
+        if action not in ACTIONS:
+            raise ValueError(f"{_where(path, where + '.action')}: expected one of"
+                             f" {', '.join(ACTIONS)}, got {action!r}")
+        if signal == "error":
+            if len(set(units.values())) != 1:
+                raise ValueError(f"{_where(path, where + '.signal')}: a tracking-error limit"
+                                 f" needs modes of one unit, got {units}")
+            unit = next(iter(units.values()))
+        else:
+            unit = SIGNALS[signal]
+        common = {"kind", "signal", "action"}
+        lower = upper = min_peak = None
+        fraction = 0.0
+        time_s = 0.0
+        if kind == "range":
+            _only(path, where, lim, common | {f"lower_{unit}" if unit else "lower",
+                                              f"upper_{unit}" if unit else "upper"})
+            lower = _unit_field(path, where, lim, "lower", unit, required=False)
+            upper = _unit_field(path, where, lim, "upper", unit, required=False)
+            if lower is None and upper is None:
+                raise ValueError(f"{_where(path, where)}: a range limit needs lower_{unit}"
+                                 f" and/or upper_{unit}")
+        elif kind in ("constant", "stuck"):
+            _only(path, where, lim, common | {"time_s"})
+            time_s = _number(path, f"{where}.time_s", lim.get("time_s"), positive=True)
+        else:
+            _only(path, where, lim, common | {"fraction", "window_s",
+                                              f"min_peak_{unit}" if unit else "min_peak"})
+            fraction = _number(path, f"{where}.fraction", lim.get("fraction"), positive=True)
+            time_s = _number(path, f"{where}.window_s", lim.get("window_s"), positive=True)
+            min_peak = _unit_field(path, where, lim, "min_peak", unit)
+        try:
+            detectors.append(Detector(kind, signal, action, lower=lower, upper=upper,
+                                      fraction=fraction, time_s=time_s, min_peak=min_peak))
+        except ValueError as exc:
+            raise ValueError(f"{_where(path, where)}: {exc}") from None
+    try:
+        station = Station(tuple(modes), tuple(detectors), hold_mode=hold, blend_time_s=blend,
+                          ramp_time_s=ramp)
+    except ValueError as exc:
+        raise ValueError(f"{_where(path, 'station')}: {exc}") from None
+    fs = station.sample_rate_Hz
+    raw_segs = data.get("segment")
+    if not isinstance(raw_segs, list) or not raw_segs:
+        raise ValueError(f"{_where(path, 'segment')}: missing ([[segment]] tables: ramp, hold,"
+                         f" cyclic, end)")
+    segments = []
+    mode = names[0]
+    for i, sg in enumerate(raw_segs):
+        where = f"segment[{i}]"
+        if not isinstance(sg, dict):
+            raise ValueError(f"{_where(path, where)}: expected a table")
+        kind = sg.get("kind")
+        if kind not in SEGMENT_KINDS:
+            raise ValueError(f"{_where(path, where + '.kind')}: expected one of"
+                             f" {', '.join(SEGMENT_KINDS)}, got {kind!r}")
+        mode = sg.get("mode", mode)
+        if mode not in names:
+            raise ValueError(f"{_where(path, where + '.mode')}: expected one of {names}, got"
+                             f" {mode!r}")
+        unit = units[mode]
+        kw: dict[str, Any] = {}
+        if kind == "ramp":
+            _only(path, where, sg, {"kind", "mode", f"level_{unit}", "time_s"})
+            kw["level"] = _unit_field(path, where, sg, "level", unit)
+            kw["duration_s"] = _number(path, f"{where}.time_s", sg.get("time_s"), positive=True)
+        elif kind == "hold":
+            _only(path, where, sg, {"kind", "mode", "time_s"})
+            kw["duration_s"] = _number(path, f"{where}.time_s", sg.get("time_s"), positive=True)
+        elif kind == "cyclic":
+            _only(path, where, sg, {"kind", "mode", "waveform", f"mean_{unit}",
+                                    f"amplitude_{unit}", "frequency_Hz", "cycles"})
+            kw["mean"] = _unit_field(path, where, sg, "mean", unit)
+            kw["amplitude"] = _unit_field(path, where, sg, "amplitude", unit)
+            kw["frequency_Hz"] = _number(path, f"{where}.frequency_Hz", sg.get("frequency_Hz"),
+                                         positive=True)
+            if not kw["frequency_Hz"] < fs / 20:
+                raise ValueError(f"{_where(path, where + '.frequency_Hz')}: expected below"
+                                 f" fs/20 = {fs / 20:g} Hz, got {kw['frequency_Hz']:g}")
+            kw["cycles"] = sg.get("cycles")
+            kw["waveform"] = sg.get("waveform", "sine")
+        else:
+            _only(path, where, sg, {"kind", "mode"})
+        try:
+            segments.append(Segment(kind, mode, **kw))
+        except ValueError as exc:
+            raise ValueError(f"{_where(path, where)}: {exc}") from None
+        if kind in ("ramp", "hold") and segments[-1].samples(fs) > MAX_SEGMENT_SAMPLES:
+            raise ValueError(f"{_where(path, where + '.time_s')}: more than"
+                             f" {MAX_SEGMENT_SAMPLES} samples")
+    try:
+        program = Program(tuple(segments))
+    except ValueError as exc:
+        raise ValueError(f"{_where(path, 'segment')}: {exc}") from None
+    return ProgramFile(path, station, program)
