@@ -57,7 +57,8 @@ from backstep.program import Program, phase_fraction
 __all__ = ["StationMode", "Detector", "Station", "DesignOutput", "design_output",
            "station_functions", "export_station", "StationRun", "Event", "simulate_station",
            "station_events", "breaking_specimen_plant", "ACTIONS", "SIGNALS", "DETECTOR_KINDS",
-           "STATION_TEMPLATES", "STATUS_BITS"]
+           "STATION_TEMPLATES", "STATUS_BITS", "program_figure", "ExportedStation",
+           "detector_rows", "segment_rows"]
 
 DetectorKind = Literal["range", "constant", "stuck", "drop"]
 Action = Literal["indicate", "hold", "ramp", "displacement-hold", "fault"]
@@ -786,6 +787,8 @@ def station_events(run: StationRun, station: Station, program: Program | None = 
     prev_mode = int(run.mode[0]) if run.mode.size else 0
     prev_seg = -1
     prev_fault = 0
+    done = False
+    seg_cycles0 = 0
     for k in range(run.t.size):
         trip = int(run.tripped[k])
         new = trip & ~prev_trip
@@ -796,20 +799,27 @@ def station_events(run: StationRun, station: Station, program: Program | None = 
                 ev.append(Event(k, k / fs, "trip", f"detector {i} ({what}) tripped; action"
                                 f" {ACTIONS[int(run.action[k]) - 1] if run.action[k] else 'none'}"))
         prev_trip = trip
+        seg = int(run.segment[k])
+        if program is not None and seg != prev_seg and seg < len(program.segments):
+            s = program.segments[seg]
+            before = int(run.cycles[k - 1]) if k else 0
+            if prev_seg >= 0 and program.segments[prev_seg].kind == "cyclic":
+                ev.append(Event(k, k / fs, "count", f"segment {prev_seg} (cyclic) counted"
+                                f" {before - seg_cycles0} of"
+                                f" {program.segments[prev_seg].cycles} cycles; program total"
+                                f" {before}"))
+            seg_cycles0 = before
+            ev.append(Event(k, k / fs, "segment", f"segment {seg}: {s.kind} in {s.mode}"))
+            prev_seg = seg
         if int(run.mode[k]) != prev_mode:
             ev.append(Event(k, k / fs, "switch", f"mode {run.mode_names[prev_mode]} ->"
                             f" {run.mode_names[int(run.mode[k])]}"))
             prev_mode = int(run.mode[k])
-        seg = int(run.segment[k])
-        if program is not None and seg != prev_seg and seg < len(program.segments):
-            s = program.segments[seg]
-            if prev_seg >= 0 and program.segments[prev_seg].kind == "cyclic":
-                ev.append(Event(k, k / fs, "count", f"segment {prev_seg} (cyclic) counted"
-                                f" {program.segments[prev_seg].cycles} cycles; program total"
-                                f" {int(run.cycles[k])}"))
-            ev.append(Event(k, k / fs, "segment", f"segment {seg}: {s.kind} in {s.mode}"))
-            prev_seg = seg
         st = int(run.status[k])
+        if st >= 0 and st & STATUS_BITS["program_done"] and not done:
+            done = True
+            ev.append(Event(k, k / fs, "end", f"program done: {int(run.cycles[k])} cycle(s)"
+                            f" counted"))
         if st < 0 and prev_fault >= 0:
             ev.append(Event(k, k / fs, "fault", f"fault latched ({FAULT_CODES.get(st, st)}):"
                             f" 0 V"))
@@ -869,3 +879,42 @@ def breaking_specimen_plant(plant: Any, break_force_N: float, *, residual_fricti
                    sensors=sensors,
                    rest=lambda pos: np.append(base_rest(pos), 0.0),
                    from_design_state=lambda x0: np.append(base_from(x0), 0.0))
+
+
+def program_figure(run: StationRun, events: list[Event], station: Station, title: str) -> Any:
+    """A whole program run: the active mode's output and reference, the command, the mode
+    and the action in effect, with every event marked (trips red, switches blue)."""
+    from backstep.plots import _plt
+
+    plt = _plt()
+    fig, axes = plt.subplots(3, 1, figsize=(11, 7.5), sharex=True,
+                             gridspec_kw={"height_ratios": [3, 2, 1]})
+    t = run.t
+    ch = np.array([station.modes[int(m)].output.channel for m in run.mode], dtype=int)
+    out = run.y[ch, np.arange(t.size)] if t.size else np.zeros(0)
+    units = sorted({m.output.unit for m in station.modes})
+    axes[0].plot(t, out, lw=0.8, label="measured output of the active mode")
+    axes[0].plot(t, run.yr[0], lw=0.8, ls="--", label="reference")
+    axes[0].set_ylabel(f"output ({', '.join(units)})")
+    axes[1].plot(t, run.u, lw=0.6, color="k")
+    u_max = station.rig.limits.u_max_V
+    for s in (-1, 1):
+        axes[1].axhline(s * u_max, color="r", lw=0.6, ls=":")
+    axes[1].set_ylabel("command (V)")
+    axes[2].step(t, run.mode, where="post", label="mode")
+    axes[2].step(t, run.action, where="post", label="action")
+    axes[2].set_yticks(range(max(len(station.modes), len(ACTIONS) + 1)))
+    axes[2].set_ylabel("mode / action")
+    axes[2].set_xlabel("time (s)")
+    colours = {"trip": "r", "switch": "b", "fault": "m", "diverged": "m", "count": "g"}
+    for e in events:
+        if e.kind in colours:
+            for ax in axes:
+                ax.axvline(e.time_s, color=colours[e.kind], lw=0.6, alpha=0.7)
+            axes[0].annotate(e.kind, (e.time_s, 1.0), xycoords=("data", "axes fraction"),
+                             fontsize=7, rotation=90, va="top", color=colours[e.kind])
+    axes[0].legend(loc="lower right", fontsize=8)
+    axes[2].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(title)
+    fig.tight_layout()
+    return fig

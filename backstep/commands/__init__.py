@@ -16,6 +16,7 @@ from backstep.commands import (
     fit,
     identify,
     law,
+    program,
     reproduce_paper,
     simulate,
     tune,
@@ -25,7 +26,7 @@ from backstep.commands import (
 __all__ = ["MODULES", "register"]
 
 MODULES = (law, fit, tune, simulate, verify, export_c, reproduce_paper, example_data, excite,
-           identify)
+           identify, program)
 
 
 def register(sub: Any) -> None:

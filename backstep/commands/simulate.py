@@ -15,6 +15,12 @@ from backstep.commands._common import check_output, say_for
 def cmd_simulate(args: argparse.Namespace) -> int:
     from backstep.commands.excite import simulate_if_experiment
 
+    if args.program is not None:  # a test program through the exported station C
+        from backstep.commands.program import simulate_program
+
+        return simulate_program(args)
+    if args.design is None:
+        raise ValueError("DESIGN.json: missing (or give --program PROGRAM.toml)")
     if (code := simulate_if_experiment(args)) is not None:  # an experiment file (excite)
         return code
     import dataclasses
@@ -87,7 +93,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def register(sub: Any) -> None:
     p = sub.add_parser("simulate", help="simulate a design file")
-    p.add_argument("design", metavar="DESIGN.json")
+    p.add_argument("design", metavar="DESIGN.json", nargs="?")
     p.add_argument("--plant", choices=("model", "validation", "load-pressure"), default="model",
                    help="validation: the two-chamber plant (v2); load-pressure: the first one")
     p.add_argument("--duration-s", type=float, default=None)
@@ -103,4 +109,7 @@ def register(sub: Any) -> None:
     p.add_argument("--metrics-json", metavar="M.json")
     p.add_argument("--plot", metavar="SIM.png")
     p.add_argument("--log", metavar="LOG.csv", help="experiment files: write the log for identify")
+    from backstep.commands.program import add_simulate_arguments
+
+    add_simulate_arguments(p)
     p.set_defaults(func=cmd_simulate)
