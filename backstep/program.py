@@ -17,7 +17,7 @@ Examples
 (3, 500)
 >>> Program((Segment("ramp", "displacement", level=1e-3, duration_s=0.1), seg,
 ...          Segment("end", "displacement"))).duration_s(5000.0)
-3.4333333333333333
+3.4334
 """
 
 from __future__ import annotations
@@ -228,8 +228,8 @@ def load_program_file(path: str | Path) -> ProgramFile:
         except (ValueError, OSError) as exc:
             raise ValueError(f"{_where(path, where + '.design')}: {exc}") from None
         out = design_output(design)
-        _only(path, where, m, {"name", "design", f"safe_level_{out.unit}"})
         safe = _unit_field(path, where, m, "safe_level", out.unit, required=False)
+        _only(path, where, m, {"name", "design", f"safe_level_{out.unit}"})
         modes.append(StationMode(name, design, safe_level=out.rest_level if safe is None
                                  else safe))
     names = [m.name for m in modes]
@@ -271,10 +271,10 @@ def load_program_file(path: str | Path) -> ProgramFile:
         fraction = 0.0
         time_s = 0.0
         if kind == "range":
-            _only(path, where, lim, common | {f"lower_{unit}" if unit else "lower",
-                                              f"upper_{unit}" if unit else "upper"})
             lower = _unit_field(path, where, lim, "lower", unit, required=False)
             upper = _unit_field(path, where, lim, "upper", unit, required=False)
+            _only(path, where, lim, common | {f"lower_{unit}" if unit else "lower",
+                                              f"upper_{unit}" if unit else "upper"})
             if lower is None and upper is None:
                 raise ValueError(f"{_where(path, where)}: a range limit needs lower_{unit}"
                                  f" and/or upper_{unit}")
@@ -282,11 +282,11 @@ def load_program_file(path: str | Path) -> ProgramFile:
             _only(path, where, lim, common | {"time_s"})
             time_s = _number(path, f"{where}.time_s", lim.get("time_s"), positive=True)
         else:
+            min_peak = _unit_field(path, where, lim, "min_peak", unit)
             _only(path, where, lim, common | {"fraction", "window_s",
                                               f"min_peak_{unit}" if unit else "min_peak"})
             fraction = _number(path, f"{where}.fraction", lim.get("fraction"), positive=True)
             time_s = _number(path, f"{where}.window_s", lim.get("window_s"), positive=True)
-            min_peak = _unit_field(path, where, lim, "min_peak", unit)
         try:
             detectors.append(Detector(kind, signal, action, lower=lower, upper=upper,
                                       fraction=fraction, time_s=time_s, min_peak=min_peak))
@@ -319,17 +319,17 @@ def load_program_file(path: str | Path) -> ProgramFile:
         unit = units[mode]
         kw: dict[str, Any] = {}
         if kind == "ramp":
-            _only(path, where, sg, {"kind", "mode", f"level_{unit}", "time_s"})
             kw["level"] = _unit_field(path, where, sg, "level", unit)
+            _only(path, where, sg, {"kind", "mode", f"level_{unit}", "time_s"})
             kw["duration_s"] = _number(path, f"{where}.time_s", sg.get("time_s"), positive=True)
         elif kind == "hold":
             _only(path, where, sg, {"kind", "mode", "time_s"})
             kw["duration_s"] = _number(path, f"{where}.time_s", sg.get("time_s"), positive=True)
         elif kind == "cyclic":
-            _only(path, where, sg, {"kind", "mode", "waveform", f"mean_{unit}",
-                                    f"amplitude_{unit}", "frequency_Hz", "cycles"})
             kw["mean"] = _unit_field(path, where, sg, "mean", unit)
             kw["amplitude"] = _unit_field(path, where, sg, "amplitude", unit)
+            _only(path, where, sg, {"kind", "mode", "waveform", f"mean_{unit}",
+                                    f"amplitude_{unit}", "frequency_Hz", "cycles"})
             kw["frequency_Hz"] = _number(path, f"{where}.frequency_Hz", sg.get("frequency_Hz"),
                                          positive=True)
             if not kw["frequency_Hz"] < fs / 20:

@@ -680,8 +680,10 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
     sample what the DSP runs).
 
     ``inject`` maps a measured channel (0..3) to a per-sample array of values that replace
-    the measurement (NaN in the array: no replacement; use ``inject_nan`` samples through
-    ``commands`` for a NaN input). ``commands`` maps a sample to ``"mode:<name>"``
+    the measurement (NaN in the array: no replacement; a NaN input is the ``"nan"``
+    command). ``detectors`` replaces the station's table for this run (the C takes it at
+    ``<prefix>_station_init``; nothing is recompiled). ``commands`` maps a sample to
+    ``"mode:<name>"``
     (``set_mode``), ``"reset"`` (``fault_reset``), ``"start"`` (``program_start``) or
     ``"nan"`` (a NaN on every input at that sample). The program starts at sample 0. A run
     that leaves the plant's envelope stops there (``diverged_at``; arrays cut).
@@ -691,7 +693,6 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
     if n < 2:
         raise ValueError(f"duration_s: expected at least 2 samples, got {duration_s!r}")
     loop = _compile_loop(station, plant, precision, substeps, quantise)
-    R = loop.real
     tmp_station = Station(station.modes, tuple(detectors) if detectors is not None
                           else station.detectors, station.hold_mode, station.blend_time_s,
                           station.ramp_time_s)
@@ -708,11 +709,8 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
     if program is not None:
         loop.lib.st_program_start(buf)
     pp = np.ascontiguousarray(plant.parameters, dtype=float)
-    if initial_state is None:
-        pos = float(station.modes[mode0].design.initial_state[0])
-        first = program.segments[0] if program is not None else None
-        xp = plant.rest_state(pos if first is None or station.modes[mode0].output.channel != 0
-                              else pos)
+    if initial_state is None:  # at rest where the first mode's design starts
+        xp = plant.rest_state(float(station.modes[mode0].design.initial_state[0]))
     else:
         xp = np.asarray(initial_state, dtype=float).copy()
     xp = np.ascontiguousarray(xp, dtype=float)

@@ -1,0 +1,241 @@
+"""Test programs: segments and their counts, PROGRAM.toml validation (units in field names,
+one-line errors naming file and field), ``backstep program`` and ``simulate --program``."""
+
+from __future__ import annotations
+
+import json
+from fractions import Fraction
+from pathlib import Path
+
+import pytest
+
+from backstep.cli import main as cli_main
+from backstep.controller import BacksteppingController
+from backstep.design import Design, save_design
+from backstep.models import DesignModel
+from backstep.paper import paper_initial_state, paper_reference
+from backstep.program import (
+    MAX_PHASE_MODULUS,
+    Program,
+    Segment,
+    load_program_file,
+    phase_fraction,
+)
+from backstep.rig import paper_rig
+from backstep.specimen import paper_case
+
+PROGRAM = """\
+[station]
+modes = [{name = "disp", design = "disp.json", safe_level_m = 1.0e-3},
+         {name = "soft", design = "soft.json"}]
+hold_mode = "disp"
+blend_time_s = 0.01
+ramp_time_s = 0.2
+
+[[limit]]
+signal = "position"
+lower_m = -0.02
+upper_m = 0.02
+action = "fault"
+
+[[limit]]
+kind = "stuck"
+time_s = 0.01
+action = "displacement-hold"
+
+[[limit]]
+kind = "drop"
+signal = "force"
+fraction = 0.5
+window_s = 0.002
+min_peak_N = 300
+action = "displacement-hold"
+
+[[segment]]
+kind = "ramp"
+mode = "disp"
+level_m = 1.4e-3
+time_s = 0.05
+
+[[segment]]
+kind = "cyclic"
+mean_m = 1.4e-3
+amplitude_m = 0.4e-3
+frequency_Hz = 10
+cycles = 2
+
+[[segment]]
+kind = "cyclic"
+mode = "soft"
+mean_m = 1.4e-3
+amplitude_m = 0.4e-3
+frequency_Hz = 10
+cycles = 2
+
+[[segment]]
+kind = "hold"
+mode = "disp"
+time_s = 0.02
+
+[[segment]]
+kind = "end"
+"""
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("program")
+    rig = paper_rig()
+    spec = paper_case(1, rig)
+    model = DesignModel.parse("orifice")
+    a = BacksteppingController(spec, gains=(900.0,) * 5, integral=True, estimator="spool",
+                               model=model)
+    b = BacksteppingController(spec, gains=(600.0, 700.0, 700.0, 700.0, 700.0), integral=True,
+                               estimator="observer", model=model)
+    save_design(Design(rig, a, paper_reference(rig), paper_initial_state(rig)), out / "disp.json")
+    save_design(Design(rig, b, paper_reference(rig), paper_initial_state(rig)), out / "soft.json")
+    (out / "prog.toml").write_text(PROGRAM)
+    return out
+
+
+def test_phase_fraction_is_exact_for_rational_rates() -> None:
+    assert phase_fraction(30.0, 5000.0) == (3, 500)
+    assert phase_fraction(0.1, 5000.0) == (1, 50000)
+    step, mod = phase_fraction(2**0.5 * 10, 5000.0)  # irrational: the closest bounded one
+    assert mod <= MAX_PHASE_MODULUS
+    # Off by < 1e-12 Hz: over 10^8 cycles (7e6 s at 14 Hz) less than 1e-5 of a cycle.
+    assert abs(Fraction(step, mod) * 5000 - Fraction(2**0.5 * 10)) < Fraction(1, 10**12)
+
+
+def test_segments_and_program_are_validated() -> None:
+    with pytest.raises(ValueError, match="waveform: expected one of sine"):
+        Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=1,
+                waveform="triangle")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="cycles: expected an integer"):
+        Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=0)
+    with pytest.raises(ValueError, match="time_s: expected a positive duration"):
+        Segment("hold", "m")
+    with pytest.raises(ValueError, match="the last segment must be 'end'"):
+        Program((Segment("hold", "m", duration_s=1.0),))
+    with pytest.raises(ValueError, match="'end' only as the last"):
+        Program((Segment("end", "m"), Segment("end", "m")))
+
+
+def test_program_duration_counts_samples_and_cycles() -> None:
+    prog = Program((Segment("ramp", "m", level=1.0, duration_s=0.05),
+                    Segment("cyclic", "m", amplitude=1.0, frequency_Hz=30.0, cycles=3),
+                    Segment("end", "m")))
+    # 250 samples, then 3 cycles of 500/3 samples: the last closes at sample 500.
+    assert prog.duration_s(5000.0) == (250 + 500) / 5000.0
+
+
+def test_program_file_loads(folder: Path) -> None:
+    pf = load_program_file(folder / "prog.toml")
+    assert [m.name for m in pf.station.modes] == ["disp", "soft"]
+    assert pf.station.modes[0].safe_level == 1.0e-3
+    assert pf.station.modes[1].safe_level == paper_initial_state(paper_rig())[0]
+    assert [d.kind for d in pf.station.detectors] == ["range", "stuck", "drop"]
+    assert [s.kind for s in pf.program.segments] == ["ramp", "cyclic", "cyclic", "hold", "end"]
+    assert [s.mode for s in pf.program.segments] == ["disp", "disp", "soft", "disp", "disp"]
+
+
+@pytest.mark.parametrize("edit, message", [
+    (("level_m = 1.4e-3", "level_N = 1.4e-3"), "segment[0].level_N: expected level_m"),
+    (("cycles = 2\n\n[[segment]]\nkind = \"cyclic\"", "cycles = 0\n\n[[segment]]\nkind = \"cyclic\""),
+     "segment[1]: cycles: expected an integer"),
+    (("mode = \"soft\"", "mode = \"force\""), "segment[2].mode: expected one of"),
+    (("[[segment]]\nkind = \"end\"\n", ""), "the last segment must be 'end'"),
+    (("action = \"fault\"", "action = \"explode\""), "limit[0].action: expected one of"),
+    (("min_peak_N = 300", "min_peak_m = 300"), "limit[2].min_peak_m: expected min_peak_N"),
+    (("window_s = 0.002", "window_s = 0.02"), "a drop window of at most 32 samples"),
+    (("design = \"soft.json\"", "design = \"missing.json\""),
+     "station.modes[1].design: "),
+    (("hold_mode = \"disp\"", "hold_mode = \"nope\""), "station.hold_mode: expected one of"),
+    (("blend_time_s = 0.01", "blend_time_s = 0.01\ncolour = 1"),
+     "station.colour: unknown field"),
+    (("frequency_Hz = 10\ncycles = 2\n\n[[segment]]\nkind = \"cyclic\"\nmode",
+      "frequency_Hz = 400\ncycles = 2\n\n[[segment]]\nkind = \"cyclic\"\nmode"),
+     "segment[1].frequency_Hz: expected below fs/20"),
+])
+def test_program_file_errors_name_the_file_and_field(folder: Path, tmp_path: Path,
+                                                     edit: tuple[str, str], message: str) -> None:
+    for name in ("disp.json", "soft.json"):
+        (tmp_path / name).write_text((folder / name).read_text())
+    assert edit[0] in PROGRAM
+    bad = tmp_path / "bad.toml"
+    bad.write_text(PROGRAM.replace(edit[0], edit[1], 1))
+    with pytest.raises(ValueError) as info:
+        load_program_file(bad)
+    text = str(info.value)
+    assert text.startswith(f"{bad}: ") and message in text, text
+
+
+def test_not_toml_is_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "x.toml"
+    bad.write_text("[station\n")
+    with pytest.raises(ValueError, match="not valid TOML"):
+        load_program_file(bad)
+
+
+def test_cli_program_validates(folder: Path, capsys: pytest.CaptureFixture[str],
+                               tmp_path: Path) -> None:
+    assert cli_main(["program", str(folder / "prog.toml")]) == 0
+    out = capsys.readouterr().out
+    assert "2 mode(s), 3 limit(s), 5 segment(s)" in out and out.rstrip().endswith("valid")
+    assert "f/fs = 1/500 exactly" in out
+    bad = tmp_path / "bad.toml"
+    bad.write_text(PROGRAM.replace("disp.json", str(folder / "disp.json"))
+                   .replace("soft.json", str(folder / "soft.json")).replace("cycles = 2",
+                                                                            "cycles = -1", 1))
+    assert cli_main(["program", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "segment[1]: cycles" in err[0] and "Traceback" not in err[0]
+
+
+@pytest.mark.codegen
+def test_cli_program_exports_the_station(folder: Path, tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "c"
+    assert cli_main(["program", str(folder / "prog.toml"), "--export-c", str(out),
+                     "--precision", "float32"]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"bs_station.c", "bs_station.h", "bs_station_casadi.c", "bs_program.c",
+            "station_manifest.json"} <= names
+    manifest = json.loads((out / "station_manifest.json").read_text())
+    assert [m["name"] for m in manifest["modes"]] == ["disp", "soft"]
+    assert "const int bs_station_n_segments = 5;" in (out / "bs_program.c").read_text()
+
+
+@pytest.mark.codegen
+def test_cli_simulate_program_prints_events(folder: Path, tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    events = tmp_path / "events.json"
+    plot = tmp_path / "program.png"
+    assert cli_main(["simulate", "--program", str(folder / "prog.toml"), "--plant",
+                     "validation", "--events-json", str(events), "--plot", str(plot)]) == 0
+    out = capsys.readouterr().out
+    assert "switch   mode disp -> soft" in out and "program done: 4 cycle(s) counted" in out
+    doc = json.loads(events.read_text())
+    kinds = [e["kind"] for e in doc["events"]]
+    assert kinds.count("switch") == 2 and kinds.count("count") == 2 and "end" in kinds
+    assert len(doc["peak_valley"]) == 4 and plot.stat().st_size > 10_000
+    # A design file and a program together: one-line error, exit 2, nothing written.
+    again = tmp_path / "again.json"
+    assert cli_main(["simulate", str(folder / "disp.json"), "--program",
+                     str(folder / "prog.toml"), "--events-json", str(again)]) == 2
+    assert "with --program the designs come from" in capsys.readouterr().err
+    assert not again.exists()
+
+
+@pytest.mark.codegen
+def test_cli_simulate_program_with_a_breaking_specimen(folder: Path,
+                                                       capsys: pytest.CaptureFixture[str]
+                                                       ) -> None:
+    prog = folder / "high.toml"
+    prog.write_text(PROGRAM.replace("amplitude_m = 0.4e-3", "amplitude_m = 0.45e-3")
+                    .replace("mean_m = 1.4e-3", "mean_m = 1.45e-3"))
+    assert cli_main(["simulate", "--program", str(prog), "--plant", "validation",
+                     "--break-force-N", "800"]) == 0
+    out = capsys.readouterr().out
+    assert "detector 2 (drop force) tripped; action displacement-hold" in out
+    assert "program done" not in out
