@@ -1,0 +1,280 @@
+"""The exported test station (issue 19's targets), measured in one run:
+
+* bumpless switching disp -> soft -> disp during a 10 Hz test on the two-chamber validation
+  plant (two displacement designs: force and strain designs are not in the toolkit yet):
+  the command's change in the sample of the switch (% of u_max) and the output's deviation
+  from the run without switches over the 25 samples after it (% of its range), with and
+  without noise;
+* a fracture (the minimal breaking specimen of backstep.station, 800 N) in a cyclic
+  displacement test: samples from the break to detection, the piston's excursion from where
+  it broke, samples at the valve limit after detection;
+* the C step with every detector armed (16: ranges on every signal and the error, constant
+  signals, stuck command, force drop) against none, replaying a recorded closed-loop run
+  (ratio, best of `repeat` interleaved rounds; float32 and float64, gcc -O2);
+* a 10^8-cycle program at 30 Hz in the C (the program's counters only, no plant, no law):
+  cycles counted and the phase against exact integer arithmetic.
+
+    .venv/bin/python bench/bench_station.py [--repeat 15] [--cycles 100000000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from backstep.controller import BacksteppingController
+from backstep.design import Design
+from backstep.models import DesignModel
+from backstep.paper import paper_initial_state, paper_reference
+from backstep.program import Program, Segment, phase_fraction
+from backstep.rig import paper_rig
+from backstep.specimen import paper_case
+from backstep.station import (
+    Detector,
+    Station,
+    StationMode,
+    breaking_specimen_plant,
+    detector_rows,
+    export_station,
+    simulate_station,
+)
+from backstep.validation import ValidationSpecimen, validation_plant
+
+FS = 5000.0
+STRICT = ["-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic"]
+
+
+def _station() -> tuple[Station, object]:
+    rig = paper_rig()
+    spec = paper_case(1, rig)
+    model = DesignModel.parse("orifice")
+    a = BacksteppingController(spec, gains=(900.0,) * 5, integral=True, estimator="spool",
+                               model=model)
+    b = BacksteppingController(spec, gains=(600.0, 700.0, 700.0, 700.0, 700.0), integral=True,
+                               estimator="observer", model=model)
+    da = Design(rig, a, paper_reference(rig), paper_initial_state(rig))
+    db = Design(rig, b, paper_reference(rig), paper_initial_state(rig))
+    st = Station((StationMode("disp", da, safe_level=1e-3), StationMode("soft", db,
+                                                                       safe_level=1e-3)),
+                 hold_mode="disp", blend_time_s=0.01, ramp_time_s=0.05)
+    return st, validation_plant(rig, ValidationSpecimen(backbone=spec))
+
+
+def _program(modes: tuple[str, ...], mean: float, amp: float, cycles: int) -> Program:
+    segs = [Segment("ramp", modes[0], level=mean, duration_s=0.05)]
+    segs += [Segment("cyclic", m, mean=mean, amplitude=amp, frequency_Hz=10.0, cycles=cycles)
+             for m in modes]
+    return Program((*segs, Segment("end", modes[-1])))
+
+
+def bumpless(st: Station, plant: object) -> None:
+    u_max = st.rig.limits.u_max_V
+    amp = 0.4e-3
+    prog = _program(("disp", "soft", "disp"), 1.4e-3, amp, 3)
+    same = _program(("disp", "disp", "disp"), 1.4e-3, amp, 3)
+    print("bumpless switch, 10 Hz, 1.0..1.8 mm, two-chamber validation plant:")
+    for noise in (False, True):
+        run = simulate_station(st, plant, prog.duration_s(FS), program=prog, noise=noise,
+                               quantise=noise)
+        ref = simulate_station(st, plant, prog.duration_s(FS), program=same, noise=noise,
+                               quantise=noise)
+        du_typ = np.median(np.abs(np.diff(ref.u[500:])))
+        for k in np.nonzero(np.diff(run.mode))[0] + 1:
+            du = abs(run.u[k] - run.u[k - 1])
+            dx = np.max(np.abs(run.x[0, k:k + 25] - ref.x[0, k:k + 25]))
+            print(f"  {'noise  ' if noise else 'no noise'} sample {k}:"
+                  f" {run.mode_names[run.mode[k - 1]]} -> {run.mode_names[run.mode[k]]}:"
+                  f" |du| {du:.3g} V = {100 * du / u_max:.3g} % of u_max (median sample-to-sample"
+                  f" {du_typ:.3g} V without the switch); output vs no switch over 25 samples"
+                  f" {1e6 * dx:.3g} um = {100 * dx / (2 * amp):.3g} % of the range")
+
+
+def fracture(st: Station, plant: object) -> None:
+    broken = breaking_specimen_plant(plant, 800.0)
+    prog = _program(("disp",), 1.45e-3, 0.45e-3, 4)
+    det = (Detector("drop", "force", "displacement-hold", fraction=0.5, time_s=2e-3,
+                    min_peak=300.0),)
+    u_max = st.rig.limits.u_max_V
+    print("fracture at 800 N, cyclic displacement 1.0..1.9 mm at 10 Hz, noise on,"
+          " force drop 50 % in 10 samples -> displacement hold:")
+    for seed in range(5):
+        run = simulate_station(st, broken, prog.duration_s(FS), program=prog, detectors=det,
+                               noise=True, quantise=True, seed=seed)
+        kb = int(np.argmax(run.x[-1] > 0))
+        kd = int(np.argmax(run.tripped & 1))
+        exc = np.max(np.abs(run.x[0, kd:] - run.x[0, kb]))
+        sat = int(np.sum(np.abs(run.u[kd:]) >= u_max))
+        print(f"  seed {seed}: broke at sample {kb} (x {1e3 * run.x[0, kb]:.4g} mm), detected"
+              f" {kd - kb} samples later, held within {1e3 * exc:.3g} mm of it, {sat} samples"
+              f" at the valve limit after detection, max |u| after {np.max(np.abs(run.u[kd:])):.3g} V")
+
+
+_HARNESS = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "bs_station.h"
+#include "recorded.h"
+static double run(const bs_detector *det, int nd, int reps) {
+  static bs_station s;
+  struct timespec a, b;
+  bs_st_real u, acc = 0;
+  int r, k;
+  clock_gettime(CLOCK_MONOTONIC, &a);
+  for (r = 0; r < reps; ++r) {
+    (void)bs_station_init(&s, 0, det, nd, bs_station_program, bs_station_n_segments);
+    bs_program_start(&s);
+    for (k = 0; k < REC_N; ++k) { (void)bs_station_step(&s, &rec_y[4 * k], &u); acc += u; }
+  }
+  clock_gettime(CLOCK_MONOTONIC, &b);
+  if (acc == 12345) printf("!");
+  return ((b.tv_sec - a.tv_sec) * 1e9 + (b.tv_nsec - a.tv_nsec)) / ((double)reps * REC_N);
+}
+int main(int argc, char **argv) {
+  int rounds = argc > 1 ? atoi(argv[1]) : 15, i;
+  double best0 = 1e30, best1 = 1e30, t;
+  for (i = 0; i < rounds; ++i) {
+    t = run(bs_station_detectors, 0, 5); if (t < best0) best0 = t;
+    t = run(bs_station_detectors, bs_station_n_detectors, 5); if (t < best1) best1 = t;
+  }
+  printf("%.2f %.2f %d\n", best0, best1, bs_station_n_detectors);
+  return 0;
+}
+"""
+
+
+def _armed(st: Station) -> tuple[Detector, ...]:
+    """16 detectors that do not trip on the recorded run (so every sample runs the law)."""
+    big = 1e9
+    return (
+        Detector("range", "position", "fault", lower=-0.02, upper=0.02),
+        Detector("range", "pressure", "fault", lower=-big, upper=big),
+        Detector("range", "spool", "fault", lower=-1.0, upper=1.0),
+        Detector("range", "force", "fault", lower=-1e5, upper=1e5),
+        Detector("range", "error", "hold", lower=-1e-3, upper=1e-3),
+        Detector("range", "command", "indicate", lower=-9.9, upper=9.9),
+        Detector("constant", "position", "fault", time_s=0.5),
+        Detector("constant", "pressure", "fault", time_s=0.5),
+        Detector("constant", "spool", "fault", time_s=0.5),
+        Detector("constant", "force", "fault", time_s=0.5),
+        Detector("stuck", "command", "displacement-hold", time_s=0.01),
+        Detector("drop", "force", "displacement-hold", fraction=0.5, time_s=2e-3,
+                 min_peak=300.0),
+        Detector("drop", "position", "indicate", fraction=0.9, time_s=2e-3, min_peak=1e-3),
+        Detector("range", "position", "ramp", lower=-0.015, upper=0.015),
+        Detector("range", "force", "ramp", lower=-5e4, upper=5e4),
+        Detector("range", "error", "displacement-hold", lower=-2e-3, upper=2e-3),
+    )
+
+
+def detector_cost(st: Station, plant: object, repeat: int) -> None:
+    prog = _program(("disp", "soft", "disp"), 1.4e-3, 0.4e-3, 3)
+    armed = Station(st.modes, _armed(st), st.hold_mode, st.blend_time_s, st.ramp_time_s)
+    rec = simulate_station(armed, plant, prog.duration_s(FS), program=prog, noise=True,
+                           quantise=True)
+    assert not rec.tripped.any(), "the armed detectors must not trip on the recorded run"
+    print(f"C step with {len(armed.detectors)} detectors armed vs none (recorded run of"
+          f" {rec.t.size} samples with 2 switches, gcc -O2, best of {repeat}):")
+    assert len(detector_rows(armed)) == 16
+    for precision in ("float64", "float32"):
+        with tempfile.TemporaryDirectory() as tmp:
+            folder = Path(tmp)
+            export_station(armed, folder / "c", prog, precision=precision)  # type: ignore[arg-type]
+            c = folder / "c"
+            sfx = "f" if precision == "float32" else ""
+            vals = ",\n".join(", ".join(f"{v:.9e}{sfx}" for v in rec.y[:, k])
+                              for k in range(rec.t.size))
+            (c / "recorded.h").write_text(f"#define REC_N {rec.t.size}\nstatic const bs_st_real"
+                                          f" rec_y[{4 * rec.t.size}] = {{\n{vals}\n}};\n")
+            (c / "bench.c").write_text(_HARNESS)
+            exe = c / "bench"
+            subprocess.run(["gcc", *STRICT, "-I", str(c), "-o", str(exe), str(c / "bench.c"),
+                            str(c / "bs_station.c"), str(c / "bs_station_casadi.c"),
+                            str(c / "bs_program.c"), "-lm"], check=True)
+            t0, t1, nd = subprocess.run([str(exe), str(repeat)], capture_output=True, text=True,
+                                        check=True).stdout.split()
+            print(f"  {precision}: {float(t0):.1f} ns/step without detectors, {float(t1):.1f}"
+                  f" ns/step with {nd}: ratio {float(t1) / float(t0):.3f}")
+
+
+_PHASE = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <math.h>
+#include <time.h>
+#include "bs_station.h"
+int main(void) {
+  static bs_station s;
+  bs_segment seg[2] = {{BS_SEG_CYCLIC, 0, 0.0, 0UL, 0.0, 1.0, 188.49555921538757, %(step)dUL,
+                        %(mod)dUL, %(cycles)dUL},
+                       {BS_SEG_END, 0, 0.0, 0UL, 0.0, 0.0, 0.0, 0UL, 1UL, 0UL}};
+  unsigned long long k, n = %(samples)dULL, closed = 0ULL, exact;
+  double worst = 0.0, d, target[5];
+  struct timespec a, b;
+  if (bs_station_init(&s, 0, 0, 0, seg, 2) != 0) return 2;
+  bs_program_start(&s);
+  clock_gettime(CLOCK_MONOTONIC, &a);
+  for (k = 1ULL; k <= n; ++k) {
+    closed += (unsigned long long)bs_program_advance(&s);
+    if ((k %% 1000003ULL) == 0ULL && s.segment == 0) {
+      /* the phase against exact integer arithmetic, in samples */
+      exact = (k * %(step)dULL) %% %(mod)dULL;
+      d = fabs((double)s.phase - (double)exact) / %(step)d.0;
+      if (d > worst) worst = d;
+      bs_program_target(&s, target);
+    }
+  }
+  clock_gettime(CLOCK_MONOTONIC, &b);
+  printf("%%llu %%lu %%d %%lu %%.3g %%.2f\n", closed, s.cycles, s.segment, s.phase, worst,
+         (double)(b.tv_sec - a.tv_sec) + 1e-9 * (double)(b.tv_nsec - a.tv_nsec));
+  return 0;
+}
+"""
+
+
+def long_program(st: Station, cycles: int) -> None:
+    step, mod = phase_fraction(30.0, FS)
+    samples = -(-cycles * mod // step)
+    with tempfile.TemporaryDirectory() as tmp:
+        c = Path(tmp) / "c"
+        export_station(st, c, _program(("disp",), 1.4e-3, 0.4e-3, 1))
+        (c / "phase.c").write_text(_PHASE % {"step": step, "mod": mod, "cycles": cycles,
+                                             "samples": samples})
+        exe = c / "phase"
+        subprocess.run(["gcc", *STRICT, "-I", str(c), "-o", str(exe), str(c / "phase.c"),
+                        str(c / "bs_station.c"), str(c / "bs_station_casadi.c"),
+                        str(c / "bs_program.c"), "-lm"], check=True)
+        t = time.perf_counter()
+        out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.split()
+        wall = time.perf_counter() - t
+    closed, counted, seg, phase, worst, secs = out
+    print(f"{cycles:.3g}-cycle program at 30 Hz (f/fs = {step}/{mod}), {samples:,} samples"
+          f" ({samples / FS / 86400:.1f} days) of the C's counters in {float(secs):.1f} s"
+          f" (wall {wall:.1f} s): {int(closed):,} cycles closed, {int(counted):,} counted,"
+          f" segment {seg} at the end, phase left {phase}/{mod} (exact: "
+          f"{samples * step - cycles * mod}/{mod}); worst phase error against exact"
+          f" integer arithmetic at the checkpoints {float(worst):.3g} samples")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeat", type=int, default=15)
+    ap.add_argument("--cycles", type=int, default=10**8)
+    ap.add_argument("--skip-long", action="store_true", help="leave out the long program")
+    args = ap.parse_args()
+    st, plant = _station()
+    bumpless(st, plant)
+    fracture(st, plant)
+    detector_cost(st, plant, args.repeat)
+    if not args.skip_long:
+        long_program(st, args.cycles)
+
+
+if __name__ == "__main__":
+    main()
