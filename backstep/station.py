@@ -56,7 +56,7 @@ from backstep.program import Program, phase_fraction
 
 __all__ = ["StationMode", "Detector", "Station", "DesignOutput", "design_output",
            "station_functions", "export_station", "StationRun", "Event", "simulate_station",
-           "station_events", "breaking_specimen_plant", "ACTIONS", "SIGNALS", "DETECTOR_KINDS",
+           "station_events", "ACTIONS", "SIGNALS", "DETECTOR_KINDS",
            "STATION_TEMPLATES", "STATUS_BITS", "program_figure", "ExportedStation",
            "detector_rows", "segment_rows"]
 
@@ -95,15 +95,27 @@ class DesignOutput:
 
 
 def design_output(design: Design) -> DesignOutput:
-    """The output a design tracks (``controller.mode`` when a design has one; today every
-    backstepping design is displacement control: y[0], m)."""
+    """The output a design tracks: its channel in y and its unit, from the controller's
+    mode where it has one (a name, or a mode object with ``measured_channel`` and
+    ``si_unit``); a design without a mode is displacement control (y[0], m).
+
+    Raises
+    ------
+    ValueError
+        For an output the station cannot read from one of its 4 measured channels (the
+        actuator force from two pressures, a strain from the extensometer at y[4]).
+    """
     mode = getattr(design.controller, "mode", "displacement")
-    if mode == "displacement":
+    name = str(getattr(mode, "name", mode))
+    if name == "displacement":
         return DesignOutput("position", 0, "m", float(design.initial_state[0]))
-    if mode == "force":
-        return DesignOutput("force", 3, "N", 0.0)
-    raise ValueError(f"controller.mode: the station runs displacement or force designs, got"
-                     f" {mode!r}")
+    channel = getattr(mode, "measured_channel", 3 if name == "force" else None)
+    sensor = getattr(mode, "force_sensor", "load_cell")
+    if name == "force" and channel == 3 and sensor == "load_cell":
+        return DesignOutput("force", 3, str(getattr(mode, "si_unit", "N")), 0.0)
+    raise ValueError(f"controller.mode: the station runs displacement and load-cell force"
+                     f" designs (outputs y[0], y[3]), got {name!r}"
+                     f"{f' ({sensor})' if name == 'force' else ''}")
 
 
 @dataclass(frozen=True)
@@ -826,57 +838,6 @@ def station_events(run: StationRun, station: Station, program: Program | None = 
         k = run.diverged_at
         ev.append(Event(k, k / fs, "diverged", "the plant left its envelope; run stopped"))
     return ev
-
-
-def breaking_specimen_plant(plant: Any, break_force_N: float, *, residual_friction_N: float = 5.0,
-                            break_time_s: float = 2e-4, friction_velocity_m_per_s: float = 1e-3
-                            ) -> Any:
-    """``plant`` with a specimen that breaks: once |specimen force| exceeds
-    ``break_force_N`` a damage state runs from 0 to 1 in ``break_time_s`` and the specimen's
-    force (backbone, damping, Maxwell) goes with it, leaving a residual friction.
-
-    A minimal breaking specimen for the station's tests (the ``plants`` work may bring a
-    fuller one). The plant's ``y[3]`` (and raw force sensor, the last) must be the specimen
-    force and its parameters must hold ``mass_kg``.
-    """
-    from dataclasses import replace
-
-    names = list(plant.parameter_names)
-    if "mass_kg" not in names:
-        raise ValueError("plant: expected a parameter mass_kg")
-    im = names.index("mass_kg")
-    nx = plant.n_states
-    x = ca.SX.sym("x", nx + 1)
-    u = ca.SX.sym("u")
-    p = ca.SX.sym("p", plant.rhs.size1_in(2))
-    xdot, y, vel = plant.rhs(x[:nx], u, p)
-    force = y[3]
-    dmg = x[nx]
-    friction = residual_friction_N * ca.tanh(vel / friction_velocity_m_per_s)
-    removed = dmg * force - dmg * friction  # the force the broken specimen no longer gives
-    acc = xdot[1] + removed / p[im]
-    rate = ca.if_else(ca.logic_and(ca.logic_or(dmg > 0, ca.fabs(force) > break_force_N),
-                                   dmg < 1), 1.0 / break_time_s, 0.0)
-    xdot_n = ca.vertcat(xdot[0], acc, xdot[2:], rate)
-    y_n = ca.vertcat(y[:3], force - removed)
-    rhs = ca.Function(f"{plant.identifier}_breaking", [x, u, p], [xdot_n, y_n, vel],
-                      ["x", "u", "p"], ["xdot", "y", "velocity"])
-    sensors = None
-    if plant.sensors is not None:
-        s = plant.sensors(x[:nx], p)
-        ns = s.numel()
-        s_n = ca.vertcat(s[:ns - 1], s[ns - 1] - removed)
-        sensors = ca.Function(f"{plant.identifier}_breaking_sensors", [x, p], [s_n], ["x", "p"],
-                              ["s"])
-    base_rest, base_from = plant.rest_state, plant.initial_state
-    return replace(plant, name=f"{plant.name}_breaking", rhs=rhs,
-                   state_names=(*plant.state_names, "damage"),
-                   state_scale=np.append(plant.state_scale, 1.0),
-                   divergence_bounds=np.append(plant.divergence_bounds, 2.0)
-                   if plant.divergence_bounds.size else plant.divergence_bounds,
-                   sensors=sensors,
-                   rest=lambda pos: np.append(base_rest(pos), 0.0),
-                   from_design_state=lambda x0: np.append(base_from(x0), 0.0))
 
 
 def program_figure(run: StationRun, events: list[Event], station: Station, title: str) -> Any:

@@ -5,7 +5,7 @@
   the command's change in the sample of the switch (% of u_max) and the output's deviation
   from the run without switches over the 25 samples after it (% of its range), with and
   without noise;
-* a fracture (the minimal breaking specimen of backstep.station, 800 N) in a cyclic
+* a fracture (the validation plant's breaking specimen, 800 N) in a cyclic
   displacement test: samples from the break to detection, the piston's excursion from where
   it broke, samples at the valve limit after detection;
 * the C step with every detector armed (16: ranges on every signal and the error, constant
@@ -38,7 +38,6 @@ from backstep.station import (
     Detector,
     Station,
     StationMode,
-    breaking_specimen_plant,
     detector_rows,
     export_station,
     simulate_station,
@@ -95,7 +94,10 @@ def bumpless(st: Station, plant: object) -> None:
 
 
 def fracture(st: Station, plant: object) -> None:
-    broken = breaking_specimen_plant(plant, 800.0)
+    d = st.modes[0].design
+    broken = validation_plant(d.rig, ValidationSpecimen(backbone=d.specimen,
+                                                        fracture_force_N=800.0,
+                                                        residual_friction_N=5.0))
     prog = _program(("disp",), 1.45e-3, 0.45e-3, 4)
     det = (Detector("drop", "force", "displacement-hold", fraction=0.5, time_s=2e-3,
                     min_peak=300.0),)
@@ -105,7 +107,7 @@ def fracture(st: Station, plant: object) -> None:
     for seed in range(5):
         run = simulate_station(st, broken, prog.duration_s(FS), program=prog, detectors=det,
                                noise=True, quantise=True, seed=seed)
-        kb = int(np.argmax(run.x[-1] > 0))
+        kb = int(np.argmax(run.x[broken.state_names.index("damage")] > 0))
         kd = int(np.argmax(run.tripped & 1))
         exc = np.max(np.abs(run.x[0, kd:] - run.x[0, kb]))
         sat = int(np.sum(np.abs(run.u[kd:]) >= u_max))

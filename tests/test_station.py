@@ -4,9 +4,9 @@ Cortex-M4 builds, the phase accumulator over a long run.
 
 The closed-loop tests run the exported station C itself (``simulate_station``); the
 detectors are checked against the small Python reference below, an independent reading of
-their definitions, on the signals the C saw. The breaking specimen is the minimal one in
-``backstep.station`` (the validation plants do not have one yet), and the station is run
-with two displacement designs (force and strain designs are not in the toolkit yet).
+their definitions, on the signals the C saw. The breaking specimen is the validation plant's
+(``ValidationSpecimen.fracture_force_N``), and the station is run with two displacement
+designs (force designs do not export yet).
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import shutil
 import subprocess
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 import pytest
 
@@ -32,7 +31,6 @@ from backstep.station import (
     Station,
     StationMode,
     _handover_function,
-    breaking_specimen_plant,
     export_station,
     simulate_station,
     station_events,
@@ -317,7 +315,10 @@ def test_each_action(station: Station, plant, action: str) -> None:  # type: ign
 def test_fracture_is_detected_and_the_piston_held(station: Station, plant) -> None:  # type: ignore[no-untyped-def]
     """Cyclic displacement test up to ~1.9 mm on Case 1 (~900 N): the specimen breaks at
     800 N; the force-drop detector moves to displacement hold."""
-    broken = breaking_specimen_plant(plant, 800.0)
+    d = station.modes[0].design
+    broken = validation_plant(d.rig, ValidationSpecimen(backbone=d.specimen,
+                                                        fracture_force_N=800.0,
+                                                        residual_friction_N=5.0))
     prog = _program("disp", cycles=4, high=1.45e-3)
     prog = Program(tuple(Segment(s.kind, s.mode, level=s.level, duration_s=s.duration_s,
                                  mean=s.mean, amplitude=0.45e-3 if s.kind == "cyclic" else 0.0,
@@ -328,7 +329,7 @@ def test_fracture_is_detected_and_the_piston_held(station: Station, plant) -> No
     run = simulate_station(station, broken, prog.duration_s(FS), program=prog, detectors=det,
                            noise=True, quantise=True)
     assert run.diverged_at is None
-    k_break = int(np.argmax(run.x[-1] > 0))
+    k_break = int(np.argmax(run.x[broken.state_names.index("damage")] > 0))
     k_det = int(np.argmax(run.tripped & 1))
     assert 0 < k_break <= k_det <= k_break + 25
     x_break = run.x[0, k_break]
@@ -455,18 +456,3 @@ def test_phase_accumulator_counts_every_cycle_exactly(station: Station, tmp_path
     # The phase left over is exactly samples * f/fs - cycles: less than one sample's step.
     assert [int(v) for v in out] == [cycles, cycles, 1, samples * step - cycles * mod]
     assert 0 <= samples * step - cycles * mod < step
-
-
-def test_breaking_plant_breaks_once_past_its_force(plant) -> None:  # type: ignore[no-untyped-def]
-    broken = breaking_specimen_plant(plant, 500.0, residual_friction_N=5.0)
-    x = broken.rest_state(1.3e-3)
-    assert x[-1] == 0.0 and broken.n_states == plant.n_states + 1
-    f = float(broken.rhs(x, 0.0, broken.parameters)[1][3])
-    assert f == pytest.approx(float(plant.rhs(x[:-1], 0.0, plant.parameters)[1][3]))
-    assert float(broken.rhs(x, 0.0, broken.parameters)[0][-1]) == 0.0  # intact below 500 N
-    x_hi = broken.rest_state(1.85e-3)
-    assert float(broken.rhs(x_hi, 0.0, broken.parameters)[0][-1]) > 0  # breaking above
-    x_hi[-1] = 1.0
-    s = np.asarray(broken.sensor_function()(x_hi, broken.parameters)).ravel()
-    assert abs(s[-1]) <= 5.0 + 1e-9  # only the residual friction is left
-    assert isinstance(broken.rhs, ca.Function)

@@ -87,7 +87,7 @@ def simulate_program(args: argparse.Namespace) -> int:
     from backstep.io import guard_outputs, write_atomic
     from backstep.models import design_plant
     from backstep.program import load_program_file
-    from backstep.station import breaking_specimen_plant, simulate_station, station_events
+    from backstep.station import simulate_station, station_events
     from backstep.validation import ValidationSpecimen, validation_plant
 
     if args.design is not None:
@@ -105,17 +105,20 @@ def simulate_program(args: argparse.Namespace) -> int:
     if not (np.isfinite(duration) and duration > 0):
         raise ValueError(f"--duration-s: expected a positive duration, got {duration:g}")
     hold = st.modes[st.mode_index(str(st.hold_mode))].design
-    if args.plant == "model":
-        plant = design_plant(hold.rig, hold.specimen, hold.controller.model)
-    else:
-        plant = validation_plant(hold.rig, ValidationSpecimen(backbone=hold.specimen),
-                                 variant="two-chamber" if args.plant == "validation"
-                                 else "load-pressure")
     if args.break_force_N is not None:
         if not (np.isfinite(args.break_force_N) and args.break_force_N > 0):
             raise ValueError(f"--break-force-N: expected a positive force, got"
                              f" {args.break_force_N:g}")
-        plant = breaking_specimen_plant(plant, args.break_force_N)
+        if args.plant == "model":
+            raise ValueError("--break-force-N: a breaking specimen is a validation plant's;"
+                             " give --plant validation or load-pressure")
+    if args.plant == "model":
+        plant = design_plant(hold.rig, hold.specimen, hold.controller.model)
+    else:
+        spec = ValidationSpecimen(backbone=hold.specimen, fracture_force_N=args.break_force_N,
+                                  residual_friction_N=5.0 if args.break_force_N else 0.0)
+        plant = validation_plant(hold.rig, spec, variant="two-chamber"
+                                 if args.plant == "validation" else "load-pressure")
     noisy = args.plant != "model" if args.noise is None else args.noise
     say = say_for(args)
     if say:
@@ -168,8 +171,8 @@ def add_simulate_arguments(p: Any) -> None:
                    help="run a test program through the exported station C (designs from the"
                         " program file) and print its events")
     p.add_argument("--break-force-N", type=float, default=None,
-                   help="with --program: the specimen breaks at this force (minimal breaking"
-                        " specimen)")
+                   help="with --program, on a validation plant: the specimen breaks at this"
+                        " force (5 N of residual friction in the grips after)")
     p.add_argument("--events-json", metavar="EVENTS.json", help="with --program: events and"
                                                                " peak/valley records")
     p.add_argument("--precision", choices=("float32", "float64"), default="float64",
