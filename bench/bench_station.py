@@ -20,6 +20,7 @@
 from __future__ import annotations
 
 import argparse
+import shutil
 import subprocess
 import tempfile
 import time
@@ -141,6 +142,11 @@ static double run(const bs_detector *det, int nd, int reps) {
 int main(int argc, char **argv) {
   int rounds = argc > 1 ? atoi(argv[1]) : 15, i;
   double best0 = 1e30, best1 = 1e30, t;
+  if (argc > 2) { /* one configuration only (for instruction counts) */
+    t = run(bs_station_detectors, argv[2][0] == '1' ? bs_station_n_detectors : 0, 5);
+    printf("%.2f\n", t);
+    return 0;
+  }
   for (i = 0; i < rounds; ++i) {
     t = run(bs_station_detectors, 0, 5); if (t < best0) best0 = t;
     t = run(bs_station_detectors, bs_station_n_detectors, 5); if (t < best1) best1 = t;
@@ -201,8 +207,21 @@ def detector_cost(st: Station, plant: object, repeat: int) -> None:
                             str(c / "bs_program.c"), "-lm"], check=True)
             t0, t1, nd = subprocess.run([str(exe), str(repeat)], capture_output=True, text=True,
                                         check=True).stdout.split()
-            print(f"  {precision}: {float(t0):.1f} ns/step without detectors, {float(t1):.1f}"
-                  f" ns/step with {nd}: ratio {float(t1) / float(t0):.3f}")
+            line = (f"  {precision}: {float(t0):.1f} ns/step without detectors, {float(t1):.1f}"
+                    f" ns/step with {nd}: ratio {float(t1) / float(t0):.3f}")
+            if shutil.which("valgrind"):  # instructions: what an in-order DSP pays
+                ir = []
+                for cfg in ("0", "1"):
+                    out = subprocess.run(["valgrind", "--tool=callgrind",
+                                          f"--callgrind-out-file={c / ('cg' + cfg)}", str(exe),
+                                          "1", cfg], capture_output=True, text=True, check=True)
+                    refs = [ln for ln in out.stderr.splitlines() if "refs:" in ln][0]
+                    ir.append(int(refs.split()[-1].replace(",", "")))
+                steps = 5 * rec.t.size
+                line += (f"; instructions {ir[0] / steps:.0f} vs {ir[1] / steps:.0f} per step"
+                         f" (callgrind): ratio {ir[1] / ir[0]:.3f}, {(ir[1] - ir[0]) / steps / 16:.0f}"
+                         f" per detector")
+            print(line)
 
 
 _PHASE = r"""
