@@ -394,11 +394,12 @@ def _tables_c(station: Station, program: Program | None, prefix: str, f32: bool)
     P = prefix
     det = detector_rows(station)
     lines = [f"/* {P}_program.c - the program file's detectors and segments (generated). */",
-             f"#include \"{P}_station.h\"", ""]
+             "#include <math.h>", f"#include \"{P}_station.h\"", ""]
     body = ",\n".join(f"  {{{k}, {s}, {a}, {_lit(lo, f32)}, {_lit(hi, f32)}, {_lit(fr, f32)},"
                       f" {n}UL}}" for k, s, a, lo, hi, fr, n in det) or "  {0, 0, 1, 0, 0, 0, 0UL}"
     lines += [f"const {P}_detector {P}_station_detectors[{max(len(det), 1)}] = {{", body, "};",
               f"const int {P}_station_n_detectors = {len(det)};", ""]
+    lines += _detect_exported_c(station, prefix, f32)
     seg = segment_rows(station, program) if program is not None else []
     body = ",\n".join(f"  {{{k}, {m}, {_lit(lv, f32)}, {n}UL, {_lit(mu, f32)}, {_lit(a, f32)},"
                       f" {_lit(w, f32)}, {st}UL, {md}UL, {c}UL}}"
@@ -407,6 +408,50 @@ def _tables_c(station: Station, program: Program | None, prefix: str, f32: bool)
     lines += [f"const {P}_segment {P}_station_program[{max(len(seg), 1)}] = {{", body, "};",
               f"const int {P}_station_n_segments = {len(seg)};", ""]
     return "\n".join(lines)
+
+
+def _detect_exported_c(station: Station, prefix: str, f32: bool) -> list[str]:
+    """The exported detector table as straight-line C with its limits compiled in (the
+    generic loop reads them from the table: ~30 instructions a detector, this ~10)."""
+    P = prefix
+    fabs = "fabsf" if f32 else "fabs"
+    out = [f"unsigned long {P}_station_detect_exported({P}_station *s,",
+           f"                                                const {P}_st_real sig[6]) {{",
+           "  unsigned long hits = 0UL;",
+           "  unsigned long c;"]
+    rows = detector_rows(station)
+    if not rows:
+        out.append("  (void)s;")
+        out.append("  (void)sig;")
+        out.append("  (void)c;")
+    for i, (d, row) in enumerate(zip(station.detectors, rows, strict=True)):
+        v = f"sig[{row[1]}]"
+        out.append(f"  /* {i}: {d.kind} {d.signal} -> {d.action} */")
+        if d.kind == "range":
+            parts = []
+            if d.lower is not None:
+                parts.append(f"({v} < {_lit(row[3], f32)})")
+            if d.upper is not None:
+                parts.append(f"({v} > {_lit(row[4], f32)})")
+            out.append(f"  hits |= (unsigned long)({' | '.join(parts)}) << {i}U;")
+        elif d.kind == "constant":
+            out += [f"  c = (({v} == s->det_prev[{i}]) && (s->samples > 1UL))"
+                    f" ? s->det_count[{i}] + 1UL : 0UL;",
+                    f"  s->det_count[{i}] = c;",
+                    f"  s->det_prev[{i}] = {v};",
+                    f"  hits |= (unsigned long)(c >= {row[6]}UL) << {i}U;"]
+        elif d.kind == "stuck":
+            out += [f"  c = ({fabs}({v}) >= {P.upper()}_ST_U_MAX_V) ? s->det_count[{i}] + 1UL"
+                    f" : 0UL;",
+                    f"  s->det_count[{i}] = c;",
+                    f"  hits |= (unsigned long)(c >= {row[6]}UL) << {i}U;"]
+        else:
+            out.append(f"  hits |= {P}_station_drop(s, {i}, {v}, &{P}_station_detectors[{i}])"
+                       f" << {i}U;")
+    if rows and not any(d.kind in ("constant", "stuck") for d in station.detectors):
+        out.append("  (void)c;")
+    out += ["  return hits;", "}", ""]
+    return out
 
 
 def _sources(station: Station, program: Program | None, prefix: str, precision: str,

@@ -456,3 +456,73 @@ def test_phase_accumulator_counts_every_cycle_exactly(station: Station, tmp_path
     # The phase left over is exactly samples * f/fs - cycles: less than one sample's step.
     assert [int(v) for v in out] == [cycles, cycles, 1, samples * step - cycles * mod]
     assert 0 <= samples * step - cycles * mod < step
+
+
+_TWIN_MAIN = r"""
+#include <stdio.h>
+#include <string.h>
+#include "bs_station.h"
+/* The exported table runs as generated code; a copy of it through the generic loop. Both
+   must give the same trips and commands, sample for sample. */
+int main(void) {
+  static bs_station a, b;
+  static bs_detector copy[BS_ST_MAX_DETECTORS];
+  bs_st_real y[4], ua, ub;
+  unsigned long seed = 12345UL, k, all = 0UL;
+  int ra, rb, bad = 0, trips = 0;
+  memcpy(copy, bs_station_detectors, sizeof(bs_detector) * (size_t)bs_station_n_detectors);
+  if (bs_station_init(&a, 0, bs_station_detectors, bs_station_n_detectors, bs_station_program,
+                      bs_station_n_segments) != 0) return 2;
+  if (bs_station_init(&b, 0, copy, bs_station_n_detectors, bs_station_program,
+                      bs_station_n_segments) != 0) return 2;
+  bs_program_start(&a);
+  bs_program_start(&b);
+  for (k = 0UL; k < 20000UL; ++k) {
+    double r;
+    seed = seed * 1103515245UL + 12345UL;
+    r = (double)((seed >> 8) & 0xffffUL) / 65536.0 - 0.5;
+    y[0] = (bs_st_real)(1.3e-3 + 2e-4 * r + ((k / 3000UL) % 2UL) * 4e-4);
+    y[1] = (k > 6000UL && k < 7000UL) ? (bs_st_real)3e5 : (bs_st_real)(2e5 + 1e5 * r);
+    y[2] = (bs_st_real)(0.01 * r);
+    y[3] = (k > 9000UL && k < 9100UL) ? (bs_st_real)10.0 : (bs_st_real)(400.0 + 300.0 * r);
+    ra = bs_station_step(&a, y, &ua);
+    rb = bs_station_step(&b, y, &ub);
+    if (ra != rb || ua != ub || a.tripped != b.tripped) ++bad;
+    all |= a.tripped;
+    if (a.tripped != 0UL && k % 4000UL == 0UL) { bs_fault_reset(&a); bs_fault_reset(&b); ++trips; }
+  }
+  printf("%d %d %lu\n", bad, trips, all);
+  return 0;
+}
+"""
+
+
+@pytest.mark.codegen
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_exported_table_code_equals_the_generic_loop(station: Station, tmp_path: Path,
+                                                     precision: str) -> None:
+    det = (Detector("range", "position", "indicate", upper=1.6e-3),
+           Detector("range", "position", "indicate", lower=1.25e-3, upper=1.9e-3),
+           Detector("range", "error", "indicate", lower=-1e-4, upper=1e-4),
+           Detector("range", "command", "indicate", lower=-5.0),
+           Detector("constant", "pressure", "indicate", time_s=0.05),
+           Detector("stuck", "command", "indicate", time_s=4e-4),
+           Detector("drop", "force", "indicate", fraction=0.5, time_s=2e-3, min_peak=300.0))
+    st = Station(station.modes, det, station.hold_mode, station.blend_time_s,
+                 station.ramp_time_s)
+    out = tmp_path / "c"
+    export_station(st, out, _program("disp", "soft"), precision=precision)  # type: ignore[arg-type]
+    src = (out / "bs_program.c").read_text()
+    assert "hits |= (unsigned long)((sig[0] > 1.6" in src  # limits compiled in
+    (out / "twin.c").write_text(_TWIN_MAIN)
+    flags = STRICT + (FLOAT_STRICT if precision == "float32" else [])
+    flags = [f for f in flags if f != "-Wfloat-conversion"]  # the harness's own literals
+    srcs = [str(out / f) for f in ("bs_station.c", "bs_station_casadi.c", "bs_program.c")]
+    exe = out / "twin"
+    proc = subprocess.run(["gcc", *flags, "-Wno-double-promotion", "-I", str(out), "-o",
+                           str(exe), *srcs, str(out / "twin.c"), "-lm"], capture_output=True,
+                          text=True)
+    assert proc.returncode == 0, proc.stderr
+    bad, resets, tripped = (int(v) for v in subprocess.run(
+        [str(exe)], capture_output=True, text=True, check=True).stdout.split())
+    assert bad == 0 and resets >= 3 and tripped == 2 ** len(det) - 1  # every one tripped
