@@ -275,7 +275,7 @@ def test_help_of_every_subcommand_shows_the_defaults():
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     assert set(sub.choices) == {"law", "fit", "tune", "simulate", "export-c", "reproduce-paper",
-                                "example-data", "excite", "identify", "verify"}
+                                "example-data", "excite", "identify", "verify", "program"}
     for name, p in sub.choices.items():
         text = " ".join(p.format_help().split())
         for a in p._actions:
