@@ -251,7 +251,7 @@ def load_program_file(path: str | Path) -> ProgramFile:
         if kind not in DETECTOR_KINDS:
             raise ValueError(f"{_where(path, where + '.kind')}: expected one of"
                              f" {', '.join(DETECTOR_KINDS)}, got {kind!r}")
-        signal = lim.get("signal", "command" if kind == "stuck" else None)
+        signal = lim.get("signal", {"stuck": "command", "stiffness": "force"}.get(kind))
         if signal not in SIGNALS:
             raise ValueError(f"{_where(path, where + '.signal')}: expected one of"
                              f" {', '.join(SIGNALS)}, got {signal!r}")
@@ -267,7 +267,7 @@ def load_program_file(path: str | Path) -> ProgramFile:
         else:
             unit = SIGNALS[signal]
         common = {"kind", "signal", "action"}
-        lower = upper = min_peak = None
+        lower = upper = min_peak = stiffness = motion = None
         fraction = 0.0
         time_s = 0.0
         if kind == "range":
@@ -281,6 +281,14 @@ def load_program_file(path: str | Path) -> ProgramFile:
         elif kind in ("constant", "stuck"):
             _only(path, where, lim, common | {"time_s"})
             time_s = _number(path, f"{where}.time_s", lim.get("time_s"), positive=True)
+        elif kind == "stiffness":
+            _only(path, where, lim, common | {"window_s", "min_stiffness_N_per_m",
+                                              "min_motion_m"})
+            time_s = _number(path, f"{where}.window_s", lim.get("window_s"), positive=True)
+            stiffness = _number(path, f"{where}.min_stiffness_N_per_m",
+                                lim.get("min_stiffness_N_per_m"), positive=True)
+            motion = _number(path, f"{where}.min_motion_m", lim.get("min_motion_m"),
+                             positive=True)
         else:
             min_peak = _unit_field(path, where, lim, "min_peak", unit)
             _only(path, where, lim, common | {"fraction", "window_s",
@@ -289,7 +297,8 @@ def load_program_file(path: str | Path) -> ProgramFile:
             time_s = _number(path, f"{where}.window_s", lim.get("window_s"), positive=True)
         try:
             detectors.append(Detector(kind, signal, action, lower=lower, upper=upper,
-                                      fraction=fraction, time_s=time_s, min_peak=min_peak))
+                                      fraction=fraction, time_s=time_s, min_peak=min_peak,
+                                      min_stiffness_N_per_m=stiffness, min_motion_m=motion))
         except ValueError as exc:
             raise ValueError(f"{_where(path, where)}: {exc}") from None
     try:

@@ -60,10 +60,10 @@ __all__ = ["StationMode", "Detector", "Station", "DesignOutput", "design_output"
            "STATION_TEMPLATES", "STATUS_BITS", "program_figure", "ExportedStation",
            "detector_rows", "segment_rows"]
 
-DetectorKind = Literal["range", "constant", "stuck", "drop"]
+DetectorKind = Literal["range", "constant", "stuck", "drop", "stiffness"]
 Action = Literal["indicate", "hold", "ramp", "displacement-hold", "fault"]
 Signal = Literal["position", "pressure", "spool", "force", "error", "command"]
-DETECTOR_KINDS = ("range", "constant", "stuck", "drop")
+DETECTOR_KINDS = ("range", "constant", "stuck", "drop", "stiffness")
 #: Actions in rising severity (their C codes are 1..5).
 ACTIONS = ("indicate", "hold", "ramp", "displacement-hold", "fault")
 #: Signal name -> its unit suffix in the program file ("" for the dimensionless spool;
@@ -148,7 +148,10 @@ class Detector:
     ``constant``: the signal bit-identical for ``time_s`` (a broken cable, a frozen ADC);
     ``stuck``: the applied valve command at +-u_max for ``time_s``; ``drop``: |signal|
     below (1 - ``fraction``) of its maximum over the last ``time_s`` (at most 32 samples),
-    that maximum at least ``min_peak`` (specimen failure). Signals in SI units; ``error`` is
+    that maximum at least ``min_peak`` (specimen failure); ``stiffness``: the loop's
+    apparent stiffness |dF/dx| (load-cell force over position) across the last ``time_s``
+    (at most 16 samples) below ``min_stiffness_N_per_m`` while the piston moved by at least
+    ``min_motion_m`` (specimen failure; signal ``force``). Signals in SI units; ``error`` is
     the tracking error of the active mode, ``command`` the last applied command in V.
     """
 
@@ -160,6 +163,8 @@ class Detector:
     fraction: float = 0.0
     time_s: float = 0.0
     min_peak: float | None = None
+    min_stiffness_N_per_m: float | None = None
+    min_motion_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in DETECTOR_KINDS:
@@ -171,7 +176,7 @@ class Detector:
         if self.action not in ACTIONS:
             raise ValueError(f"action: expected one of {', '.join(ACTIONS)}, got"
                              f" {self.action!r}")
-        for name in ("lower", "upper", "min_peak"):
+        for name in ("lower", "upper", "min_peak", "min_stiffness_N_per_m", "min_motion_m"):
             v = getattr(self, name)
             if v is not None and not (isinstance(v, int | float) and math.isfinite(v)):
                 raise ValueError(f"{name}: expected a finite number or None, got {v!r}")
@@ -181,7 +186,7 @@ class Detector:
             if self.lower is not None and self.upper is not None and not self.lower < self.upper:
                 raise ValueError(f"lower: expected below upper ({self.upper!r}), got"
                                  f" {self.lower!r}")
-        if self.kind in ("constant", "stuck", "drop") and not self.time_s > 0:
+        if self.kind != "range" and not self.time_s > 0:
             raise ValueError(f"time_s: expected a positive duration, got {self.time_s!r}")
         if self.kind == "stuck" and self.signal != "command":
             raise ValueError(f"signal: a stuck detector watches the command, got"
@@ -191,6 +196,14 @@ class Detector:
                 raise ValueError(f"fraction: expected in (0, 1), got {self.fraction!r}")
             if self.min_peak is None or not self.min_peak > 0:
                 raise ValueError(f"min_peak: expected a positive level, got {self.min_peak!r}")
+        if self.kind == "stiffness":
+            if self.signal != "force":
+                raise ValueError(f"signal: a stiffness detector reads the load-cell force (and"
+                                 f" the position), got {self.signal!r}")
+            for name in ("min_stiffness_N_per_m", "min_motion_m"):
+                v = getattr(self, name)
+                if v is None or not v > 0:
+                    raise ValueError(f"{name}: expected a positive number, got {v!r}")
 
     @property
     def c_kind(self) -> int:
@@ -238,6 +251,10 @@ class Station:
                 raise ValueError(f"detectors[{i}].time_s: a drop window of at most"
                                  f" {DROP_WINDOW_MAX} samples ({DROP_WINDOW_MAX / fs:g} s),"
                                  f" got {d.time_s:g} s")
+            if d.kind == "stiffness" and 2 * d.samples(fs) > DROP_WINDOW_MAX:
+                raise ValueError(f"detectors[{i}].time_s: a stiffness window of at most"
+                                 f" {DROP_WINDOW_MAX // 2} samples"
+                                 f" ({DROP_WINDOW_MAX // 2 / fs:g} s), got {d.time_s:g} s")
         hold = names[0] if self.hold_mode is None else self.hold_mode
         if hold not in names:
             raise ValueError(f"hold_mode: expected one of {names}, got {hold!r}")
@@ -366,6 +383,8 @@ def detector_rows(station: Station) -> list[tuple[int, int, int, float, float, f
     for d in station.detectors:
         if d.kind == "drop":
             lower, upper = float(d.min_peak or 0.0), 0.0
+        elif d.kind == "stiffness":
+            lower, upper = float(d.min_stiffness_N_per_m or 0.0), float(d.min_motion_m or 0.0)
         else:
             lower = -big if d.lower is None else float(d.lower)
             upper = big if d.upper is None else float(d.upper)
@@ -445,9 +464,12 @@ def _detect_exported_c(station: Station, prefix: str, f32: bool) -> list[str]:
                     f" : 0UL;",
                     f"  s->det_count[{i}] = c;",
                     f"  hits |= (unsigned long)(c >= {row[6]}UL) << {i}U;"]
-        else:
+        elif d.kind == "drop":
             out.append(f"  hits |= {P}_station_drop(s, {i}, {v}, &{P}_station_detectors[{i}])"
                        f" << {i}U;")
+        else:
+            out.append(f"  hits |= {P}_station_stiffness(s, {i}, sig[0], sig[3],"
+                       f" &{P}_station_detectors[{i}]) << {i}U;")
     if rows and not any(d.kind in ("constant", "stuck") for d in station.detectors):
         out.append("  (void)c;")
     out += ["  return hits;", "}", ""]
@@ -564,7 +586,9 @@ def export_station(station: Station, folder: str | Path, program: Program | None
             "ramp_time_s": station.ramp_time_s,
             "detectors": [dict(kind=d.kind, signal=d.signal, action=d.action, lower=d.lower,
                                upper=d.upper, fraction=d.fraction, time_s=d.time_s,
-                               min_peak=d.min_peak) for d in station.detectors],
+                               min_peak=d.min_peak,
+                               min_stiffness_N_per_m=d.min_stiffness_N_per_m,
+                               min_motion_m=d.min_motion_m) for d in station.detectors],
             "program": None if program is None else [
                 {k: getattr(s, k) for k in ("kind", "mode", "level", "duration_s", "mean",
                                              "amplitude", "frequency_Hz", "cycles",

@@ -100,21 +100,30 @@ def fracture(st: Station, plant: object) -> None:
                                                         fracture_force_N=800.0,
                                                         residual_friction_N=5.0))
     prog = _program(("disp",), 1.45e-3, 0.45e-3, 4)
-    det = (Detector("drop", "force", "displacement-hold", fraction=0.5, time_s=2e-3,
-                    min_peak=300.0),)
     u_max = st.rig.limits.u_max_V
-    print("fracture at 800 N, cyclic displacement 1.0..1.9 mm at 10 Hz, noise on,"
-          " force drop 50 % in 10 samples -> displacement hold:")
-    for seed in range(5):
-        run = simulate_station(st, broken, prog.duration_s(FS), program=prog, detectors=det,
-                               noise=True, quantise=True, seed=seed)
-        kb = int(np.argmax(run.x[broken.state_names.index("damage")] > 0))
-        kd = int(np.argmax(run.tripped & 1))
-        exc = np.max(np.abs(run.x[0, kd:] - run.x[0, kb]))
-        sat = int(np.sum(np.abs(run.u[kd:]) >= u_max))
-        print(f"  seed {seed}: broke at sample {kb} (x {1e3 * run.x[0, kb]:.4g} mm), detected"
-              f" {kd - kb} samples later, held within {1e3 * exc:.3g} mm of it, {sat} samples"
-              f" at the valve limit after detection, max |u| after {np.max(np.abs(run.u[kd:])):.3g} V")
+    cases = {
+        "force drop 50 % in 10 samples (peak >= 300 N)":
+            Detector("drop", "force", "displacement-hold", fraction=0.5, time_s=2e-3,
+                     min_peak=300.0),
+        "stiffness below 5e4 N/m over 10 samples (motion >= 20 um)":
+            Detector("stiffness", "force", "displacement-hold", time_s=2e-3,
+                     min_stiffness_N_per_m=5e4, min_motion_m=2e-5)}
+    print("fracture at 800 N, cyclic displacement 1.0..1.9 mm at 10 Hz from rest at 1.45 mm,"
+          " noise on, -> displacement hold:")
+    for label, det in cases.items():
+        print(f"  {label}:")
+        for seed in range(5):
+            run = simulate_station(st, broken, prog.duration_s(FS), program=prog,
+                                   detectors=(det,), noise=True, quantise=True, seed=seed,
+                                   initial_state=broken.rest_state(1.45e-3))
+            kb = int(np.argmax(run.x[broken.state_names.index("damage")] > 0))
+            kd = int(np.argmax(run.tripped & 1))
+            exc = np.max(np.abs(run.x[0, kd:] - run.x[0, kb]))
+            sat = int(np.sum(np.abs(run.u[kd:]) >= u_max))
+            print(f"    seed {seed}: broke at sample {kb} (x {1e3 * run.x[0, kb]:.4g} mm),"
+                  f" detected {kd - kb} samples later at {1e3 * run.y[0, kd]:.4g} mm, held"
+                  f" within {1e3 * exc:.3g} mm of the break, {sat} samples at the valve limit"
+                  f" after detection, max |u| after {np.max(np.abs(run.u[kd:])):.3g} V")
 
 
 _HARNESS = r"""

@@ -239,3 +239,23 @@ def test_cli_simulate_program_with_a_breaking_specimen(folder: Path,
     out = capsys.readouterr().out
     assert "detector 2 (drop force) tripped; action displacement-hold" in out
     assert "program done" not in out
+
+
+def test_stiffness_limit_parses(folder: Path, tmp_path: Path) -> None:
+    for name in ("disp.json", "soft.json"):
+        (tmp_path / name).write_text((folder / name).read_text())
+    extra = ('[[limit]]\nkind = "stiffness"\nwindow_s = 0.002\nmin_stiffness_N_per_m = 5.0e4\n'
+             'min_motion_m = 2.0e-5\naction = "displacement-hold"\n\n')
+    good = tmp_path / "stiff.toml"
+    good.write_text(PROGRAM.replace("[[segment]]", extra + "[[segment]]", 1))
+    d = load_program_file(good).station.detectors[-1]
+    assert (d.kind, d.signal, d.min_stiffness_N_per_m, d.min_motion_m) == (
+        "stiffness", "force", 5.0e4, 2.0e-5)
+    bad = tmp_path / "bad.toml"
+    bad.write_text(good.read_text().replace("window_s = 0.002\nmin_stiffness",
+                                            "window_s = 0.004\nmin_stiffness"))
+    with pytest.raises(ValueError, match="a stiffness window of at most 16 samples"):
+        load_program_file(bad)
+    bad.write_text(good.read_text().replace("min_motion_m = 2.0e-5\n", ""))
+    with pytest.raises(ValueError, match=r"limit\[3\].min_motion_m: expected a finite number"):
+        load_program_file(bad)

@@ -92,6 +92,11 @@ def test_detector_options_are_validated() -> None:
         Detector("stuck", "force", "fault", time_s=1e-3)
     with pytest.raises(ValueError, match="time_s: expected a positive duration"):
         Detector("constant", "pressure", "fault")
+    with pytest.raises(ValueError, match="min_motion_m: expected a positive number"):
+        Detector("stiffness", "force", "fault", time_s=1e-3, min_stiffness_N_per_m=1e5)
+    with pytest.raises(ValueError, match="a stiffness detector reads the load-cell force"):
+        Detector("stiffness", "position", "fault", time_s=1e-3, min_stiffness_N_per_m=1e5,
+                 min_motion_m=1e-5)
 
 
 def test_station_is_one_rig_and_holds_in_displacement(designs: tuple[Design, Design]) -> None:
@@ -211,6 +216,11 @@ def _first_trips(det: list[Detector], y: np.ndarray, yr: np.ndarray, u: np.ndarr
             elif d.kind == "stuck":
                 count = count + 1 if abs(v[k]) >= u_max else 0
                 hit = count >= N
+            elif d.kind == "stiffness":
+                assert d.min_motion_m is not None and d.min_stiffness_N_per_m is not None
+                dx = abs(y[0, k] - y[0, k - N]) if k >= N else 0.0
+                dF = abs(y[3, k] - y[3, k - N]) if k >= N else 0.0
+                hit = k >= N and dx >= d.min_motion_m and dF < d.min_stiffness_N_per_m * dx
             else:
                 peak = max(window) if window else 0.0
                 hit = bool(window) and peak >= d.min_peak and abs(v[k]) < (1 - d.fraction) * peak
@@ -245,6 +255,8 @@ def test_every_detector_trips_at_the_sample_its_threshold_is_crossed(station: St
     inject[1][k0:k0 + 600] = 3.0e5 + rng.uniform(-1e4, 1e4)   # broken pressure cable
     kd = int(rng.integers(1600, 1700))
     inject[3][kd:kd + 20] = rng.uniform(0.0, 200.0)            # the force collapses
+    kf = int(rng.integers(1800, 1900))
+    inject[3][kf:kf + 30] = 350.0                              # a force frozen, piston moving
     ks = int(rng.integers(2000, 2100))
     inject[0][ks:ks + 40] = 4.0e-3                             # a position 2.6 mm off
     det = [
@@ -259,6 +271,9 @@ def test_every_detector_trips_at_the_sample_its_threshold_is_crossed(station: St
         Detector("drop", "force", "indicate", fraction=float(rng.uniform(0.3, 0.6)),
                  time_s=float(rng.integers(2, 33)) / FS, min_peak=float(rng.uniform(150, 250))),
         Detector("stuck", "command", "indicate", time_s=float(rng.integers(1, 5)) / FS),
+        Detector("stiffness", "force", "indicate", time_s=float(rng.integers(2, 17)) / FS,
+                 min_stiffness_N_per_m=float(rng.uniform(1e4, 1e5)),
+                 min_motion_m=float(rng.uniform(2e-6, 5e-6))),
     ]
     run = simulate_station(station, plant, dur, program=prog, detectors=tuple(det),
                            inject=inject, initial_state=plant.rest_state(MEAN))
@@ -312,9 +327,10 @@ def test_each_action(station: Station, plant, action: str) -> None:  # type: ign
 
 
 @pytest.mark.codegen
-def test_fracture_is_detected_and_the_piston_held(station: Station, plant) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("kind", ["drop", "stiffness"])
+def test_fracture_is_detected_and_the_piston_held(station: Station, plant, kind: str) -> None:  # type: ignore[no-untyped-def]
     """Cyclic displacement test up to ~1.9 mm on Case 1 (~900 N): the specimen breaks at
-    800 N; the force-drop detector moves to displacement hold."""
+    800 N; the force-drop (or the stiffness-collapse) detector moves to displacement hold."""
     d = station.modes[0].design
     broken = validation_plant(d.rig, ValidationSpecimen(backbone=d.specimen,
                                                         fracture_force_N=800.0,
@@ -325,15 +341,27 @@ def test_fracture_is_detected_and_the_piston_held(station: Station, plant) -> No
                                  frequency_Hz=s.frequency_Hz, cycles=s.cycles)
                          for s in prog.segments))
     det = (Detector("drop", "force", "displacement-hold", fraction=0.5, time_s=2e-3,
-                    min_peak=300.0),)
+                    min_peak=300.0) if kind == "drop" else
+           Detector("stiffness", "force", "displacement-hold", time_s=2e-3,
+                    min_stiffness_N_per_m=5e4, min_motion_m=2e-5),)
+    # Started at the mean: Case 1's stiffness has its minimum near 0.8 mm (where the design
+    # starts), which a stiffness detector cannot tell from a failure.
     run = simulate_station(station, broken, prog.duration_s(FS), program=prog, detectors=det,
-                           noise=True, quantise=True)
+                           noise=True, quantise=True, initial_state=broken.rest_state(1.45e-3))
     assert run.diverged_at is None
     k_break = int(np.argmax(run.x[broken.state_names.index("damage")] > 0))
     k_det = int(np.argmax(run.tripped & 1))
     assert 0 < k_break <= k_det <= k_break + 25
-    x_break = run.x[0, k_break]
-    assert np.max(np.abs(run.x[0, k_det:] - x_break)) < 0.5e-3
+    x_break, x_det = run.x[0, k_break], run.y[0, k_det]
+    # The force drop sees the break at once: the piston held within 0.5 mm of where it
+    # broke (the issue's target). The stiffness collapse needs the piston to move first:
+    # held where it was detected.
+    if kind == "drop":
+        assert np.max(np.abs(run.x[0, k_det:] - x_break)) < 0.5e-3
+    else:
+        assert 0.2e-3 < abs(x_det - x_break) < 0.5e-3
+        assert np.max(np.abs(run.x[0, k_det:] - x_det)) < 0.5e-3
+        assert abs(run.x[0, -1] - x_det) < 2e-5
     assert np.all(np.abs(run.u[k_det:]) < station.rig.limits.u_max_V)
     assert np.all(run.mode[k_det:] == 0) and np.all(run.action[k_det:] == 4)
 
@@ -507,7 +535,9 @@ def test_exported_table_code_equals_the_generic_loop(station: Station, tmp_path:
            Detector("range", "command", "indicate", lower=-5.0),
            Detector("constant", "pressure", "indicate", time_s=0.05),
            Detector("stuck", "command", "indicate", time_s=4e-4),
-           Detector("drop", "force", "indicate", fraction=0.5, time_s=2e-3, min_peak=300.0))
+           Detector("drop", "force", "indicate", fraction=0.5, time_s=2e-3, min_peak=300.0),
+           Detector("stiffness", "force", "indicate", time_s=2e-3, min_stiffness_N_per_m=1e5,
+                    min_motion_m=1e-5))
     st = Station(station.modes, det, station.hold_mode, station.blend_time_s,
                  station.ramp_time_s)
     out = tmp_path / "c"

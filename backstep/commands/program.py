@@ -31,6 +31,9 @@ def _describe(pf: Any) -> list[str]:
         if d.kind == "range":
             what = f"outside [{d.lower if d.lower is not None else '-inf'}," \
                    f" {d.upper if d.upper is not None else 'inf'}]"
+        elif d.kind == "stiffness":
+            what = f"|dF/dx| below {d.min_stiffness_N_per_m:g} N/m over {d.samples(fs)} samples" \
+                   f" (motion >= {d.min_motion_m:g} m)"
         elif d.kind == "drop":
             what = f"drops by {100 * d.fraction:g} % within {d.samples(fs)} samples (peak" \
                    f" >= {d.min_peak:g})"
