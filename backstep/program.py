@@ -139,6 +139,7 @@ class ProgramFile:
     path: Path
     station: Station
     program: Program
+    design_paths: tuple[Path, ...] = ()
 
 
 def _where(path: Path, field: str) -> str:
@@ -212,6 +213,7 @@ def load_program_file(path: str | Path) -> ProgramFile:
         raise ValueError(f"{_where(path, 'station.modes')}: expected a list of"
                          f" {{name, design}} tables")
     modes = []
+    design_paths = []
     for i, m in enumerate(raw_modes):
         where = f"station.modes[{i}]"
         if not isinstance(m, dict):
@@ -223,6 +225,7 @@ def load_program_file(path: str | Path) -> ProgramFile:
         if not isinstance(design_file, str):
             raise ValueError(f"{_where(path, where + '.design')}: expected a design file name")
         design_path = (path.parent / design_file)
+        design_paths.append(design_path)
         try:
             design = load_design(design_path)
         except (ValueError, OSError) as exc:
@@ -359,4 +362,4 @@ def load_program_file(path: str | Path) -> ProgramFile:
         program = Program(tuple(segments))
     except ValueError as exc:
         raise ValueError(f"{_where(path, 'segment')}: {exc}") from None
-    return ProgramFile(path, station, program)
+    return ProgramFile(path, station, program, tuple(design_paths))

@@ -225,6 +225,12 @@ def test_cli_simulate_program_prints_events(folder: Path, tmp_path: Path,
                      str(folder / "prog.toml"), "--events-json", str(again)]) == 2
     assert "with --program the designs come from" in capsys.readouterr().err
     assert not again.exists()
+    # Never over an input: the modes' design files are inputs too.
+    before = (folder / "soft.json").read_text()
+    assert cli_main(["simulate", "--program", str(folder / "prog.toml"), "--events-json",
+                     str(folder / "soft.json")]) == 2
+    assert "refusing to write over an input" in capsys.readouterr().err
+    assert (folder / "soft.json").read_text() == before
 
 
 @pytest.mark.codegen

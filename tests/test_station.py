@@ -156,6 +156,20 @@ def test_program_counts_cycles_and_records_peak_valley(station: Station, plant) 
 
 
 @pytest.mark.codegen
+def test_float32_station_runs_the_same_program(station: Station, plant) -> None:  # type: ignore[no-untyped-def]
+    """The DSP's precision in the loop: the same events, the command within float32's
+    rounding of the float64 station's."""
+    prog = _program("disp", "soft", cycles=2)
+    dur = prog.duration_s(FS)
+    r64 = simulate_station(station, plant, dur, program=prog)
+    r32 = simulate_station(station, plant, dur, program=prog, precision="float32")
+    assert np.array_equal(r64.mode, r32.mode) and np.array_equal(r64.segment, r32.segment)
+    assert int(r32.cycles[-1]) == 4 and r32.peak_valley.shape[1] == 4
+    assert np.max(np.abs(r32.u - r64.u)) < 1e-3 * np.max(np.abs(r64.u))
+    assert np.max(np.abs(r32.x[0] - r64.x[0])) < 1e-7
+
+
+@pytest.mark.codegen
 def test_switch_is_bumpless(station: Station, plant) -> None:  # type: ignore[no-untyped-def]
     """disp -> soft -> disp during a 10 Hz test: the command changes by <= 1 % of u_max in
     the sample of the switch, and the output differs from the run without switches by <= 0.5 %

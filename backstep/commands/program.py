@@ -67,6 +67,10 @@ def cmd_program(args: argparse.Namespace) -> int:
                   folders={"--export-c": args.export_c} if args.export_c else None,
                   force=args.force)
     pf = load_program_file(args.program)
+    if args.export_c:
+        guard_outputs({}, {f"the program's mode {m.name} design": p
+                           for m, p in zip(pf.station.modes, pf.design_paths, strict=True)},
+                      folders={"--export-c": args.export_c}, force=args.force)
     if not args.quiet:
         print("\n".join(_describe(pf)))
     if args.export_c:
@@ -101,6 +105,9 @@ def simulate_program(args: argparse.Namespace) -> int:
     events_out = check_output(args.events_json, "--events-json", (".json",))
     plot = check_output(args.plot, "--plot", (".png",))
     pf = load_program_file(args.program)
+    guard_outputs({"--events-json": args.events_json, "--plot": args.plot},
+                  {f"the program's mode {m.name} design": p
+                   for m, p in zip(pf.station.modes, pf.design_paths, strict=True)})
     st, prog = pf.station, pf.program
     fs = st.sample_rate_Hz
     duration = prog.duration_s(fs) + 5 * st.blend_time_s if args.duration_s is None \
