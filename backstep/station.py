@@ -764,31 +764,31 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
     the measurement (NaN in the array: no replacement; a NaN input is the ``"nan"``
     command). ``detectors`` replaces the station's table for this run (the C takes it at
     ``<prefix>_station_init``; nothing is recompiled). ``commands`` maps a sample to
-    ``"mode:<name>"``
-    (``set_mode``), ``"reset"`` (``fault_reset``), ``"start"`` (``program_start``) or
-    ``"nan"`` (a NaN on every input at that sample). The program starts at sample 0. A run
-    that leaves the plant's envelope stops there (``diverged_at``; arrays cut).
+    ``"mode:<name>"`` (``set_mode``), ``"reset"`` (``fault_reset``), ``"start"``
+    (``program_start``) or ``"nan"`` (a NaN on every input at that sample). The program
+    starts at sample 0. A run that leaves the plant's envelope stops there (``diverged_at``;
+    arrays cut).
+
+    Raises
+    ------
+    ValueError
+        Naming the argument: a duration under 2 samples, an injected channel outside 0..3 or
+        of the wrong length, a command at a sample outside the run or not one of the above,
+        a table the C refuses.
+    RuntimeError
+        Without a C compiler (the simulation is the exported C).
     """
     fs = station.sample_rate_Hz
     n = int(round(duration_s * fs))
     if n < 2:
         raise ValueError(f"duration_s: expected at least 2 samples, got {duration_s!r}")
-    loop = _compile_loop(station, plant, precision, substeps, quantise)
-    tmp_station = Station(station.modes, tuple(detectors) if detectors is not None
+    run_station = Station(station.modes, tuple(detectors) if detectors is not None
                           else station.detectors, station.hold_mode, station.blend_time_s,
-                          station.ramp_time_s)
-    det_rows = detector_rows(tmp_station)
-    det = (loop.DetectorC * max(len(det_rows), 1))(*[loop.DetectorC(*r) for r in det_rows])
+                          station.ramp_time_s)  # validates a replacement table
+    det_rows = detector_rows(run_station)
     seg_rows = segment_rows(station, program) if program is not None else []
-    seg = (loop.SegmentC * max(len(seg_rows), 1))(*[loop.SegmentC(*r) for r in seg_rows])
-    buf = ctypes.create_string_buffer(loop.size)
     mode0 = station.mode_index(start_mode or (program.segments[0].mode if program else
                                               station.modes[0].name))
-    rc = loop.lib.st_init(buf, mode0, det, len(det_rows), seg, len(seg_rows))
-    if rc != 0:
-        raise ValueError("station: the C refused the detector or program table")
-    if program is not None:
-        loop.lib.st_program_start(buf)
     pp = np.ascontiguousarray(plant.parameters, dtype=float)
     if initial_state is None:  # at rest where the first mode's design starts
         xp = plant.rest_state(float(station.modes[mode0].design.initial_state[0]))
@@ -801,6 +801,8 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
     mask = np.zeros((4, n), order="F")
     value = np.zeros((4, n), order="F")
     for ch, arr in (inject or {}).items():
+        if ch not in (0, 1, 2, 3):
+            raise ValueError(f"inject: expected measured channels 0..3, got {ch!r}")
         a = np.asarray(arr, dtype=float).ravel()
         if a.shape != (n,):
             raise ValueError(f"inject[{ch}]: expected {n} values, got {a.shape}")
@@ -809,6 +811,8 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
         value[ch, sel] = a[sel]
     cmd = np.full(n, -1, dtype=np.int32)
     for k, c in (commands or {}).items():
+        if not (isinstance(k, int) and 0 <= k < n):
+            raise ValueError(f"commands: expected samples in 0..{n - 1}, got {k!r}")
         if c == "reset":
             cmd[k] = -2
         elif c == "start":
@@ -820,6 +824,15 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
         else:
             raise ValueError(f"commands[{k}]: expected 'mode:<name>', 'reset', 'start' or 'nan',"
                              f" got {c!r}")
+    loop = _compile_loop(station, plant, precision, substeps, quantise)
+    det = (loop.DetectorC * max(len(det_rows), 1))(*[loop.DetectorC(*r) for r in det_rows])
+    seg = (loop.SegmentC * max(len(seg_rows), 1))(*[loop.SegmentC(*r) for r in seg_rows])
+    buf = ctypes.create_string_buffer(loop.size)
+    rc = loop.lib.st_init(buf, mode0, det, len(det_rows), seg, len(seg_rows))
+    if rc != 0:
+        raise ValueError("station: the C refused the detector or program table")
+    if program is not None:
+        loop.lib.st_program_start(buf)
     X = np.zeros((plant.n_states, n), order="F")
     Y = np.zeros((4, n), order="F")
     U = np.zeros(n)

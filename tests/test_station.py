@@ -570,3 +570,11 @@ def test_exported_table_code_equals_the_generic_loop(station: Station, tmp_path:
     bad, resets, tripped = (int(v) for v in subprocess.run(
         [str(exe)], capture_output=True, text=True, check=True).stdout.split())
     assert bad == 0 and resets >= 3 and tripped == 2 ** len(det) - 1  # every one tripped
+
+
+def test_simulate_station_refuses_bad_arguments(station: Station, plant) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ValueError, match="duration_s: expected at least 2 samples"):
+        simulate_station(station, plant, 1e-4)
+    with pytest.raises(ValueError, match="detectors: expected at most 16"):
+        simulate_station(station, plant, 0.01, detectors=(Detector(
+            "range", "position", "fault", upper=1.0),) * 17)
