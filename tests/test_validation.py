@@ -13,15 +13,20 @@ import control
 import numpy as np
 import pytest
 
+from backstep.baseline import tune_pidf
+from backstep.models import DesignModel, design_plant
 from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
+from backstep.reference import SineReference
 from backstep.simulation import BacksteppingController, SimulationDiverged, SimulationOptions, simulate
 from backstep.specimen import LinearSpecimen
+from backstep.specimens import breaking_case1, specimen_set
 from backstep.validation import (
     TWO_CHAMBER_PARAMETER_NAMES,
     VALIDATION_PARAMETER_NAMES,
     TwoChamberOptions,
     ValidationSpecimen,
     model_plant,
+    rig_options,
     two_chamber_flows,
     validation_plant,
 )
@@ -395,9 +400,6 @@ def test_v2_pressure_difference_comes_from_two_transducers(rig, v2, case1):
 
 # --- the specimen set, frame compliance, load cell, extensometer, fracture (issue 18/19) ---
 
-from backstep.reference import SineReference  # noqa: E402
-from backstep.specimens import breaking_case1, specimen_set  # noqa: E402
-from backstep.validation import rig_options  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -549,8 +551,6 @@ def test_load_cell_dynamics_lag_the_force(rig, specimens):
 
 
 def _run(rig, plant, duration=0.2):  # type: ignore[no-untyped-def]
-    from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE
-
     ctrl = BacksteppingController(LinearSpecimen(valid_range_m=(0.8e-3, 1.8e-3),
                                                  coefficients_N=(-640.0, 8.0e5)),
                                   PAPER_GAINS, PAPER_SCHEDULE)
@@ -594,3 +594,74 @@ def test_breaking_specimen_counts_its_fatigue_cycles(rig, specimens):
     assert np.max(np.abs(fat[:k] - count[:k])) < 0.01 / N
     # About N cycles of 30 Hz at the 700 N range the paper's sine imposes (+- one cycle).
     assert abs(res.t[k] * 30.0 - N * R / np.ptp(intact[: k])) < 1.0
+
+
+def test_extensometer_reaches_the_simulator_as_y4(rig, specimens):
+    """A plant with the extensometer gives 5 measured entries; a 4-entry controller runs on
+    it unchanged, and y[4] is the strain with the rig's noise and 16-bit ADC step."""
+    al = specimens["aluminium_coupon"]
+    plant = validation_plant(rig, al.truth, options=rig_options(rig))
+    ctrl = BacksteppingController(LinearSpecimen(valid_range_m=(-1e-4, 1e-4), coefficients_N=(0.0, 2.5e7)),
+                                  integral=True, estimator="spool")
+    ref = SineReference(10.0, -20e-6, 20e-6)
+    o = SimulationOptions(duration_s=0.05, noise=True, quantise=False, seed=4, check_feasibility=False,
+                          initial_state=(0.0, 0.0, 0.0, 0.0))
+    res = simulate(rig, ctrl, ref, plant=plant, options=o)
+    assert res.measured.shape == (5, res.t.size)
+    strain = np.asarray(plant.rhs.map(res.t.size)(res.x, 0.0, plant.parameters)[1])[4]
+    e = res.measured[4] - strain
+    draws = np.random.default_rng(4).standard_normal((plant.n_sensors, res.t.size))
+    np.testing.assert_allclose(e, rig.sensors.strain_noise_m_per_m * draws[5], rtol=0, atol=1e-15)
+    res_q = simulate(rig, ctrl, ref, plant=plant, options=dataclasses.replace(o, noise=False, quantise=True))
+    q = rig.sensors.strain_quantum_m_per_m
+    np.testing.assert_allclose(res_q.measured[4] / q, np.round(res_q.measured[4] / q), atol=1e-6)
+    # The same controller on the plant without the extensometer: the same first 4 entries.
+    plain = validation_plant(rig, al.truth, options=rig_options(rig, extensometer=False))
+    res_p = simulate(rig, ctrl, ref, plant=plain, options=o)
+    np.testing.assert_array_equal(res_p.x, res.x)
+    np.testing.assert_array_equal(res_p.measured, res.measured[:4])
+
+
+def test_breaking_specimen_in_force_control_runs_away(rig):
+    """The PIDF force loop at 100-800 N on the breaking Case 1: after the fracture the load
+    cell reads the residual friction, the loop drives the piston away (what a failure
+    detector must stop, issue 19) and the run leaves the envelope at an end stop."""
+    entry = breaking_case1(rig)
+    plant = validation_plant(rig, entry.truth)
+    ctrl = tune_pidf(rig, entry.design, 450.0).controller
+    ref = SineReference(30.0, 100.0, 800.0)
+    x0 = (entry.deformation_at(450.0), 0.0, 450.0 / rig.actuator.area_m2, 0.0)
+    with pytest.raises(SimulationDiverged, match="position") as info:
+        simulate(rig, ctrl, ref, plant=plant, options=SimulationOptions(duration_s=1.0, initial_state=x0))
+    t_stop = float(str(info.value).split("t = ")[1].split(" s")[0])
+    res = simulate(rig, ctrl, ref, plant=plant, options=SimulationOptions(duration_s=0.9 * t_stop,
+                                                                           initial_state=x0))
+    D = res.x[plant.state_names.index("damage")]
+    k = int(np.argmax(D > 0.5))
+    assert 0 < k and D[-1] > 0.999
+    force = np.asarray(plant.load_train.map(res.t.size)(res.x, plant.parameters)[0]).ravel()
+    assert np.max(force[:k]) == pytest.approx(780.0, abs=15.0)  # broke at its force
+    assert np.max(np.abs(force[k + 20:])) <= 5.0 + 1e-3  # then only the residual friction
+    assert res.x[0, -1] - res.x[0, k] > 3e-3  # the piston ran away (mm within a fraction of a s)
+
+
+def test_frame_compliance_agrees_with_rigid_and_with_the_design_model(rig, specimens):
+    """A very stiff frame is the rigid plant in closed loop; the truth's junction and the
+    design model's ``+frame`` compliance (its own Newton steps) give the same static force."""
+    c1 = specimens["paper_case1"]
+    ctrl = BacksteppingController(c1.design, PAPER_GAINS, PAPER_SCHEDULE)
+    opts = SimulationOptions(duration_s=0.1, initial_state=paper_initial_state(rig))
+    rigid = simulate(rig, ctrl, paper_reference(rig), plant=validation_plant(rig, c1.truth), options=opts)
+    stiff = simulate(rig, ctrl, paper_reference(rig), options=opts,
+                     plant=validation_plant(rig, c1.truth, options=TwoChamberOptions(
+                         frame_stiffness_N_per_m=1e14)))
+    # x1 - d = F / k_f = 1e-11 m here; the runs differ by that order, not by the 4 mV error.
+    assert np.max(np.abs(stiff.x[0] - rigid.x[0])) < 1e-9
+    pad = specimens["elastomer_pad"]
+    kf = rig.actuator.frame_stiffness_N_per_m
+    truth = validation_plant(rig, pad.truth, options=TwoChamberOptions(frame_stiffness_N_per_m=kf))
+    design = design_plant(rig, pad.design, DesignModel(frame=True))
+    for x1 in (1e-3, 5e-3, 11e-3):
+        f_truth = _train(truth, truth.rest_state(x1))["force"]
+        y = np.asarray(design.rhs(np.array([x1, 0.0, 0.0, 0.0]), 0.0, design.parameters)[1]).ravel()
+        assert y[3] == pytest.approx(f_truth, rel=1e-9)
