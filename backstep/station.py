@@ -335,6 +335,17 @@ def _fill(name: str, values: dict[str, Any]) -> str:
     return tpl.substitute({k: str(v) for k, v in values.items()})
 
 
+#: Samples of the measurement the station keeps for the rate at a switch (station.h.in).
+Y_HISTORY = 8
+
+
+def _slope_weights(sample_rate_Hz: float) -> np.ndarray:
+    """Weights w_i with sum w_i y_i = the least-squares slope (1/s) of Y_HISTORY equally
+    spaced samples (i = 0 the oldest)."""
+    i = np.arange(Y_HISTORY) - (Y_HISTORY - 1) / 2
+    return i / np.sum(i**2) * sample_rate_Hz
+
+
 def _lit(v: float, f32: bool) -> str:
     return f"{float(v):.9e}f" if f32 else f"{float(v):.17e}"
 
@@ -360,7 +371,12 @@ def _mode_tables(station: Station, prefix: str, f32: bool) -> str:
         maps = []
         for j, src in enumerate(station.modes):
             src_names = src.design.controller.structure.state_names
-            idx = [src_names.index(nm) if nm in src_names else -1 for nm in st.state_names]
+            # States by name; the integral only between modes of one output (a force
+            # integral in N s is no position integral): otherwise it starts at 0 and the
+            # handover solves it.
+            same_output = (src.output.channel, src.output.unit) == (m.output.channel, m.output.unit)
+            idx = [src_names.index(nm) if nm in src_names and (nm != "xi" or same_output)
+                   else -1 for nm in st.state_names]
             lines.append(f"static const int m{i}_from_m{j}[{len(idx)}] = "
                          f"{{{', '.join(str(v) for v in idx)}}};")
             maps.append(f"m{i}_from_m{j}")
@@ -518,6 +534,7 @@ def _sources(station: Station, program: Program | None, prefix: str, precision: 
         "zero": lit(0), "one": lit(1), "two": lit(2), "three": lit(3), "four": lit(4),
         "six": lit(6), "s9_coefficients": ", ".join(lit(c) for c in S9_COEFFICIENTS),
         "inv_factorials": ", ".join(_lit(1.0 / math.factorial(i), f32) for i in range(5)),
+        "slope_weights": ", ".join(_lit(w, f32) for w in _slope_weights(fs)),
         "two_pi": _lit(2 * math.pi, f32), "huge": "FLT_MAX" if f32 else "DBL_MAX",
         "sin": "sinf" if f32 else "sin", "cos": "cosf" if f32 else "cos",
         "fabs": "fabsf" if f32 else "fabs"})

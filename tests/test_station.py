@@ -578,3 +578,71 @@ def test_simulate_station_refuses_bad_arguments(station: Station, plant) -> None
     with pytest.raises(ValueError, match="detectors: expected at most 16"):
         simulate_station(station, plant, 0.01, detectors=(Detector(
             "range", "position", "fault", upper=1.0),) * 17)
+
+
+@pytest.fixture(scope="module")
+def force_station(designs: tuple[Design, Design]) -> Station:
+    """Displacement and load-cell force control of the same rig and specimen."""
+    from backstep.modes import ControlMode
+    from backstep.reference import SineReference
+
+    d = designs[0]
+    f = BacksteppingController(d.specimen, integral=True, estimator="spool", model=d.controller.model,
+                               mode=ControlMode.parse("force"))
+    df = Design(d.rig, f, SineReference(10.0, 100.0, 700.0), d.initial_state)
+    return Station((StationMode("disp", d, safe_level=1.0e-3),
+                    StationMode("force", df, safe_level=200.0)), hold_mode="disp")
+
+
+@pytest.mark.codegen
+def test_switch_between_displacement_and_force_is_bumpless(force_station: Station, plant) -> None:  # type: ignore[no-untyped-def]
+    """disp -> force -> disp during a 10 Hz test: the command changes by <= 1 % of u_max in
+    the sample of the switch and the next; the new reference starts at the measured output
+    (value and rate) and the new mode's error stays within 1 % (force) and 0.5 %
+    (position) of the test's range over the 25 samples after."""
+    st = force_station
+    prog = Program((Segment("ramp", "disp", level=MEAN, duration_s=0.05),
+                    Segment("cyclic", "disp", mean=MEAN, amplitude=AMP, frequency_Hz=FREQ,
+                            cycles=3),
+                    Segment("cyclic", "force", mean=400.0, amplitude=300.0, frequency_Hz=FREQ,
+                            cycles=3),
+                    Segment("cyclic", "disp", mean=MEAN, amplitude=AMP, frequency_Hz=FREQ,
+                            cycles=3),
+                    Segment("end", "disp")))
+    run = simulate_station(st, plant, prog.duration_s(FS), program=prog)
+    assert run.diverged_at is None and int(run.cycles[-1]) == 9
+    switches = np.nonzero(np.diff(run.mode))[0] + 1
+    assert list(switches) == [1750, 3250]
+    u_max = st.rig.limits.u_max_V
+    for k, ch, tol in ((switches[0], 3, 0.01 * 600.0), (switches[1], 0, 0.005 * 2 * AMP)):
+        assert abs(run.u[k] - run.u[k - 1]) <= 0.01 * u_max
+        assert abs(run.u[k + 1] - run.u[k]) <= 0.01 * u_max
+        assert run.yr[0, k] == run.y[ch, k]  # the new reference starts at the measurement
+        assert np.max(np.abs(run.y[ch, k:k + 25] - run.yr[0, k:k + 25])) <= tol
+
+
+@pytest.mark.codegen
+def test_fracture_in_force_control_is_held_in_displacement(force_station: Station) -> None:
+    """The issue's case: force control of the two-chamber validation plant, the specimen
+    breaks at 800 N; the force drop switches to displacement hold within 25 samples, the
+    piston held within 0.5 mm of where it broke, no sample at the valve limit after."""
+    st = force_station
+    d = st.modes[0].design
+    broken = validation_plant(d.rig, ValidationSpecimen(backbone=d.specimen,
+                                                        fracture_force_N=800.0,
+                                                        residual_friction_N=5.0))
+    prog = Program((Segment("ramp", "force", level=450.0, duration_s=0.05),
+                    Segment("cyclic", "force", mean=450.0, amplitude=400.0, frequency_Hz=FREQ,
+                            cycles=3),
+                    Segment("end", "force")))
+    det = (Detector("drop", "force", "displacement-hold", fraction=0.5, time_s=2e-3,
+                    min_peak=300.0),)
+    run = simulate_station(st, broken, prog.duration_s(FS), program=prog, detectors=det,
+                           noise=True, quantise=True, initial_state=broken.rest_state(1.45e-3))
+    assert run.diverged_at is None
+    k_break = int(np.argmax(run.x[broken.state_names.index("damage")] > 0))
+    k_det = int(np.argmax(run.tripped & 1))
+    assert 0 < k_break <= k_det <= k_break + 25
+    assert np.all(run.mode[:k_det] == 1) and np.all(run.mode[k_det:] == 0)
+    assert np.max(np.abs(run.x[0, k_det:] - run.x[0, k_break])) < 0.5e-3
+    assert np.all(np.abs(run.u[k_det:]) < st.rig.limits.u_max_V)
