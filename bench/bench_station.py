@@ -1,10 +1,12 @@
 """The exported test station (issue 19's targets), measured in one run:
 
-* bumpless switching disp -> soft -> disp during a 10 Hz test on the two-chamber validation
-  plant (two displacement designs: force and strain designs are not in the toolkit yet):
-  the command's change in the sample of the switch (% of u_max) and the output's deviation
-  from the run without switches over the 25 samples after it (% of its range), with and
-  without noise;
+* bumpless switching during a 10 Hz test on the two-chamber validation plant: disp -> soft
+  -> disp (two displacement designs; the command's change in the sample of the switch, % of
+  u_max, and the output against the run without switches over the 25 samples after it, % of
+  its range) and disp -> force -> disp (the command over the switch's sample and the next,
+  the new mode's tracking error over the 25 samples after), with and without noise;
+* a fracture at 800 N in force control: samples to detection, the piston's excursion from
+  where it broke, samples at the valve limit after detection;
 * a fracture (the validation plant's breaking specimen, 800 N) in a cyclic
   displacement test: samples from the break to detection, the piston's excursion from where
   it broke, samples at the valve limit after detection;
@@ -92,6 +94,73 @@ def bumpless(st: Station, plant: object) -> None:
                   f" |du| {du:.3g} V = {100 * du / u_max:.3g} % of u_max (median sample-to-sample"
                   f" {du_typ:.3g} V without the switch); output vs no switch over 25 samples"
                   f" {1e6 * dx:.3g} um = {100 * dx / (2 * amp):.3g} % of the range")
+
+
+def _force_station(st: Station) -> Station:
+    from backstep.modes import ControlMode
+    from backstep.reference import SineReference
+
+    d = st.modes[0].design
+    f = BacksteppingController(d.specimen, integral=True, estimator="spool",
+                               model=d.controller.model, mode=ControlMode.parse("force"))
+    df = Design(d.rig, f, SineReference(10.0, 100.0, 700.0), d.initial_state)
+    return Station((StationMode("disp", d, safe_level=1e-3), StationMode("force", df,
+                                                                        safe_level=200.0)),
+                   hold_mode="disp")
+
+
+def force_modes(st: Station, plant: object) -> None:
+    """disp -> force -> disp, and a fracture in force control (the issue's cases)."""
+    fst = _force_station(st)
+    u_max = st.rig.limits.u_max_V
+    amp = 0.4e-3
+    prog = Program((Segment("ramp", "disp", level=1.4e-3, duration_s=0.05),
+                    Segment("cyclic", "disp", mean=1.4e-3, amplitude=amp, frequency_Hz=10.0,
+                            cycles=3),
+                    Segment("cyclic", "force", mean=400.0, amplitude=300.0, frequency_Hz=10.0,
+                            cycles=3),
+                    Segment("cyclic", "disp", mean=1.4e-3, amplitude=amp, frequency_Hz=10.0,
+                            cycles=3),
+                    Segment("end", "disp")))
+    print("disp -> force (100..700 N) -> disp (1.0..1.8 mm), 10 Hz, two-chamber validation plant"
+          " (force design: default gains, integral, spool estimate):")
+    for noise in (False, True):
+        run = simulate_station(fst, plant, prog.duration_s(FS), program=prog, noise=noise,
+                               quantise=noise)
+        for k in np.nonzero(np.diff(run.mode))[0] + 1:
+            to = int(run.mode[k])
+            ch, rng, unit, scale = (3, 600.0, "N", 1.0) if to == 1 else (0, 2 * amp, "um", 1e6)
+            e = np.max(np.abs(run.y[ch, k:k + 25] - run.yr[0, k:k + 25]))
+            du = max(abs(run.u[k] - run.u[k - 1]), abs(run.u[k + 1] - run.u[k]))
+            print(f"  {'noise  ' if noise else 'no noise'} sample {k}:"
+                  f" {run.mode_names[run.mode[k - 1]]} -> {run.mode_names[to]}: max |du| over"
+                  f" the switch's sample and the next {du:.3g} V = {100 * du / u_max:.3g} % of"
+                  f" u_max; the new mode's error over 25 samples {scale * e:.3g} {unit} ="
+                  f" {100 * e / rng:.3g} % of the range")
+    d = st.modes[0].design
+    broken = validation_plant(d.rig, ValidationSpecimen(backbone=d.specimen,
+                                                        fracture_force_N=800.0,
+                                                        residual_friction_N=5.0))
+    fprog = Program((Segment("ramp", "force", level=450.0, duration_s=0.05),
+                     Segment("cyclic", "force", mean=450.0, amplitude=400.0, frequency_Hz=10.0,
+                             cycles=3),
+                     Segment("end", "force")))
+    det = (Detector("drop", "force", "displacement-hold", fraction=0.5, time_s=2e-3,
+                    min_peak=300.0),)
+    print("fracture at 800 N in force control (50..850 N, 10 Hz), noise on, force drop ->"
+          " displacement hold:")
+    for seed in range(5):
+        run = simulate_station(fst, broken, fprog.duration_s(FS), program=fprog, detectors=det,
+                               noise=True, quantise=True, seed=seed,
+                               initial_state=broken.rest_state(1.45e-3))
+        kb = int(np.argmax(run.x[broken.state_names.index("damage")] > 0))
+        kd = int(np.argmax(run.tripped & 1))
+        exc = np.max(np.abs(run.x[0, kd:] - run.x[0, kb]))
+        sat = int(np.sum(np.abs(run.u[kd:]) >= u_max))
+        print(f"  seed {seed}: broke at sample {kb} (x {1e3 * run.x[0, kb]:.4g} mm), detected"
+              f" {kd - kb} samples later, held within {1e3 * exc:.3g} mm of the break, {sat}"
+              f" samples at the valve limit after detection (max |u| after"
+              f" {np.max(np.abs(run.u[kd:])):.3g} V)")
 
 
 def fracture(st: Station, plant: object) -> None:
@@ -300,6 +369,7 @@ def main() -> None:
     args = ap.parse_args()
     st, plant = _station()
     bumpless(st, plant)
+    force_modes(st, plant)
     fracture(st, plant)
     detector_cost(st, plant, args.repeat)
     if not args.skip_long:
