@@ -16,6 +16,20 @@ steady-state peak error above the reference's own span), and the fraction in whi
 command saturated in the steady-state window. All draws are bounded (the simulator's
 envelope check; a diverging draw stops early and counts as unstable).
 
+The probability of an unstable draw is stated with a confidence: the one-sided
+Clopper-Pearson upper bound on P(unstable) from the unstable count (with none in n
+draws at 95 %, about 3/n: the rule of three). With ``max_unstable_probability`` set,
+verification is sequential: it looks at 100, 200, 400, ... draws (up to ``samples``)
+and stops at the first look whose bound decides (the upper bound below the target:
+accepted; the lower bound above it: rejected); each of the L possible looks is judged at
+confidence 1 - (1 - confidence) / L, so the decision holds at ``confidence`` overall
+(Bonferroni over the looks).
+
+Draws run in batches on ``jobs`` worker processes (default: every core available). Every
+draw's parameters and noise seed are fixed by its index before any runs, and the
+statistics are computed from all draws in index order, so the report is the same for the
+same seed whatever the number of workers (the wall time aside).
+
 Examples
 --------
 >>> from backstep.controller import BacksteppingController
@@ -26,15 +40,21 @@ Examples
 >>> rig = paper_rig()
 >>> d = Design(rig, BacksteppingController(paper_case(1, rig), PAPER_GAINS, PAPER_SCHEDULE),
 ...            paper_reference(rig), paper_initial_state(rig), simulation_duration_s=0.3)
->>> v = verify(d, VerificationOptions(samples=6, plant="model"))
+>>> v = verify(d, VerificationOptions(samples=6, plant="model", jobs=1))
 >>> v.samples, v.fraction_unstable, v.p95_peak_error_V > v.p50_peak_error_V
 (6, 0.0, True)
+>>> round(v.unstable_upper_bound, 3)  # none unstable in 6 draws: P(unstable) <= 0.393 at 95 %
+0.393
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
+import multiprocessing
+import os
+import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -49,7 +69,7 @@ from backstep.specimen import ScaledSpecimen, SpecimenModel
 from backstep.validation import PlantModel, ValidationSpecimen, validation_plant
 
 __all__ = ["VerificationOptions", "VerificationResult", "verify", "DEFAULT_RELATIVE_SIGMA",
-           "PlantKind"]
+           "PlantKind", "available_cores", "clopper_pearson", "look_schedule", "MAX_BATCH"]
 
 PlantKind = Literal["validation", "load-pressure", "model"]
 
@@ -72,17 +92,40 @@ DEFAULT_RELATIVE_SIGMA: dict[str, float] = {
 
 #: Work bound: draws per run.
 MAX_SAMPLES = 100_000
+#: Work bound: worker processes.
+MAX_JOBS = 256
+#: Most draws handed to a worker at once (fewer when that balances the workers better).
+MAX_BATCH = 100
+#: The sequential rule's first look, in draws (then doubling).
+FIRST_LOOK = 100
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity, else the CPU count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return max(1, os.cpu_count() or 1)
 
 
 @dataclass(frozen=True)
 class VerificationOptions:
-    """How to verify: draws, plant, seed, the specimen's stiffness uncertainty."""
+    """How to verify: draws, plant, seed, the specimen's stiffness uncertainty, workers,
+    and the statement on P(unstable).
+
+    ``jobs`` is the number of worker processes (None: :func:`available_cores`; 1 runs in
+    this process). ``confidence`` is that of the stated bound on P(unstable);
+    ``max_unstable_probability`` turns on the sequential stopping rule (module doc).
+    """
 
     samples: int = 1000
     plant: PlantKind = "validation"
     seed: int = 0
     specimen_sigma: float = 0.075
     duration_s: float | None = None
+    jobs: int | None = None
+    confidence: float = 0.95
+    max_unstable_probability: float | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.samples, bool) or not isinstance(self.samples, int) or not (
@@ -99,11 +142,29 @@ class VerificationOptions:
         if self.duration_s is not None and not (math.isfinite(self.duration_s)
                                                 and 0.05 <= self.duration_s <= 10):
             raise ValueError(f"duration_s: expected 0.05 .. 10 s, got {self.duration_s!r}")
+        if self.jobs is not None and (isinstance(self.jobs, bool) or not isinstance(self.jobs, int)
+                                      or not 1 <= self.jobs <= MAX_JOBS):
+            raise ValueError(f"jobs: expected an integer 1..{MAX_JOBS} (or None: every core),"
+                             f" got {self.jobs!r}")
+        if not (isinstance(self.confidence, float | int) and not isinstance(self.confidence, bool)
+                and 0.5 <= self.confidence < 1):
+            raise ValueError(f"confidence: expected 0.5 <= confidence < 1, got"
+                             f" {self.confidence!r}")
+        p = self.max_unstable_probability
+        if p is not None and not (isinstance(p, float | int) and not isinstance(p, bool)
+                                  and 0 < p < 1):
+            raise ValueError(f"max_unstable_probability: expected 0 < p < 1 (or None), got {p!r}")
 
 
 @dataclass(frozen=True)
 class VerificationResult:
-    """The Monte-Carlo statistics (errors in displacement-sensor volts)."""
+    """The Monte-Carlo statistics (errors in displacement-sensor volts).
+
+    ``samples`` is the number of draws run (fewer than asked when the sequential rule
+    stopped early); ``unstable_upper_bound`` bounds P(unstable) at ``confidence``
+    (``stopping`` says how); ``decision`` is the sequential rule's ("accepted",
+    "rejected", "undecided"; "" without a target).
+    """
 
     samples: int
     plant: str
@@ -117,6 +178,12 @@ class VerificationResult:
     wall_time_s: float
     peaks_V: np.ndarray = field(repr=False)
     draws: dict[str, np.ndarray] = field(repr=False, default_factory=dict)
+    unstable_draws: int = 0
+    confidence: float = 0.95
+    unstable_upper_bound: float = 1.0
+    decision: str = ""
+    stopping: str = ""
+    jobs: int = 1
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (an infinite statistic, from unstable draws, is written as null)."""
@@ -129,11 +196,47 @@ class VerificationResult:
             "p95_abs_offset_V": self.p95_abs_offset_V,
             "fraction_unstable": self.fraction_unstable,
             "fraction_saturated": self.fraction_saturated,
-            "uncertainty": self.uncertainty, "wall_time_s": self.wall_time_s,
+            "unstable_draws": self.unstable_draws, "confidence": self.confidence,
+            "unstable_upper_bound": self.unstable_upper_bound, "decision": self.decision,
+            "stopping": self.stopping,
+            "uncertainty": self.uncertainty, "wall_time_s": self.wall_time_s, "jobs": self.jobs,
             "histogram": {"counts": hist.tolist(), "edges_V": edges.tolist()},
         }
         return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                 for k, v in out.items()}
+
+
+def clopper_pearson(unstable: int, n: int, confidence: float) -> tuple[float, float]:
+    """One-sided Clopper-Pearson bounds (lower, upper) on a probability, each holding
+    at ``confidence``, from ``unstable`` of ``n`` draws.
+
+    >>> lo, hi = clopper_pearson(0, 1000, 0.95)  # the rule of three: about 3 / n
+    >>> lo, round(hi, 5)
+    (0.0, 0.00299)
+    """
+    from scipy.special import betaincinv  # exact beta quantiles (scipy.stats is slow to import)
+
+    if not (0 <= unstable <= n and n >= 1):
+        raise ValueError(f"unstable: expected 0..n draws of n >= 1, got {unstable} of {n}")
+    lower = 0.0 if unstable == 0 else float(betaincinv(unstable, n - unstable + 1, 1 - confidence))
+    upper = 1.0 if unstable == n else float(betaincinv(unstable + 1, n - unstable, confidence))
+    return lower, upper
+
+
+def look_schedule(samples: int, sequential: bool) -> list[int]:
+    """Draw counts at which the stopping rule looks: 100, 200, 400, ... then ``samples``
+    (one look at ``samples`` when not sequential).
+
+    >>> look_schedule(1000, True), look_schedule(1000, False)
+    ([100, 200, 400, 800, 1000], [1000])
+    """
+    looks = []
+    if sequential:
+        n = FIRST_LOOK
+        while n < samples:
+            looks.append(n)
+            n *= 2
+    return [*looks, samples]
 
 
 def _sigmas(rig: Rig, names: tuple[str, ...]) -> tuple[dict[str, float], str]:
@@ -156,16 +259,50 @@ def _plant(design: Design, kind: PlantKind, specimen: SpecimenModel) -> PlantMod
                             variant="two-chamber" if kind == "validation" else "load-pressure")
 
 
-def verify(design: Design, options: VerificationOptions | None = None, *,
-           progress: Callable[[int, int], None] | None = None) -> VerificationResult:
-    """Monte-Carlo over the parameter uncertainty and noise seeds (see the module doc)."""
-    if not isinstance(design, Design):
-        raise TypeError(f"design: expected a Design, got {type(design).__name__}")
-    options = options or VerificationOptions()
-    t0 = time.perf_counter()
-    rig, ctrl = design.rig, design.controller
+@dataclass(frozen=True)
+class _Draws:
+    """Everything one draw needs, fixed by its index before any draw runs."""
+
+    design: Design
+    plants: dict[float, PlantModel]
+    duration_s: float
+    level: np.ndarray  # specimen level of each draw
+    parameters: np.ndarray  # (draws, plant parameters)
+    noise_seeds: np.ndarray
+
+    def run(self, i: int, check_feasibility: bool = False) -> tuple[float, float, bool]:
+        """Draw ``i``: (steady-state peak error V, |static offset| V, saturated); an
+        unstable draw has infinite peak and offset."""
+        d = self.design
+        rig = d.rig
+        opts = SimulationOptions(duration_s=self.duration_s, noise=True, quantise=True,
+                                 seed=int(self.noise_seeds[i]), initial_state=d.initial_state,
+                                 check_feasibility=check_feasibility)
+        try:
+            res = simulate(rig, d.controller, d.reference, plant=self.plants[float(self.level[i])],
+                           options=opts, plant_parameters=self.parameters[i])
+        except SimulationDiverged:
+            return math.inf, math.inf, False
+        m = res.metrics
+        span_V = d.reference.span_m * rig.sensors.displacement_V_per_m
+        # A loop that no longer tracks (a bounded limit cycle) counts as unstable too.
+        if not m.steady_state_peak_error_V <= span_V:
+            return math.inf, math.inf, False
+        window = res.t >= res.t[-1] - m.window_s
+        return (m.steady_state_peak_error_V, abs(m.static_offset_V),
+                bool(np.any(np.abs(res.u_cmd[window]) > rig.limits.u_max_V)))
+
+    def run_batch(self, indices: np.ndarray) -> np.ndarray:
+        """Draws ``indices``: rows (peak, offset, saturated) in their order."""
+        return np.array([self.run(int(i)) for i in indices], float).reshape(-1, 3)
+
+
+def _build_draws(design: Design, options: VerificationOptions
+                 ) -> tuple[_Draws, dict[str, np.ndarray], str]:
+    rig = design.rig
     rng = np.random.default_rng(options.seed)  # parameter draws
-    noise_seeds = np.random.default_rng([options.seed, 1]).integers(2**31, size=options.samples)
+    n = options.samples
+    noise_seeds = np.random.default_rng([options.seed, 1]).integers(2**31, size=n)
     spec = design.specimen
     pivot = 0.5 * sum(spec.valid_range_m)
     levels = [-1.0, 0.0, 1.0] if options.specimen_sigma > 0 else [0.0]
@@ -174,56 +311,176 @@ def verify(design: Design, options: VerificationOptions | None = None, *,
                                                              base=spec, pivot_m=pivot,
                                                              scale=1 + lv * options.specimen_sigma))
               for lv in levels}
-    base = plants[0.0]
-    rel, source = _sigmas(rig, base.parameter_names)
-    duration = options.duration_s or design.simulation_duration_s
-    n = options.samples
-    peaks = np.full(n, np.inf)
-    offsets = np.full(n, np.inf)
-    saturated = np.zeros(n, bool)
+    rel, source = _sigmas(rig, plants[0.0].parameter_names)
     factors = {k: np.ones(n) for k in rel}
     level_of = np.asarray(levels)[np.arange(n) % len(levels)]
     for name, sig in rel.items():
         factors[name] = np.exp(sig * rng.standard_normal(n) - 0.5 * sig**2) \
             if not rig.standard_errors else np.maximum(1 + sig * rng.standard_normal(n), 0.05)
-    check = True
-    for i in range(n):
-        plant = plants[float(level_of[i])]
-        pp = plant.parameters.copy()
+    params = np.empty((n, plants[0.0].parameters.size))
+    for lv, plant in plants.items():
+        rows = level_of == lv
+        pp = np.tile(plant.parameters, (int(rows.sum()), 1))
         for name, f in factors.items():
-            pp[plant.parameter_names.index(name)] *= f[i]
-        opts = SimulationOptions(duration_s=duration, noise=True, quantise=True,
-                                 seed=int(noise_seeds[i]), initial_state=design.initial_state,
-                                 check_feasibility=check)
-        check = False  # the reference and the controller do not change between draws
-        try:
-            res = simulate(rig, ctrl, design.reference, plant=plant, options=opts,
-                           plant_parameters=pp)
-            m = res.metrics
-            span_V = design.reference.span_m * rig.sensors.displacement_V_per_m
-            # A loop that no longer tracks (a bounded limit cycle) counts as unstable too.
-            peaks[i] = m.steady_state_peak_error_V if m.steady_state_peak_error_V <= span_V \
-                else np.inf
-            offsets[i] = abs(m.static_offset_V)
-            window = res.t >= res.t[-1] - m.window_s
-            saturated[i] = bool(np.any(np.abs(res.u_cmd[window]) > rig.limits.u_max_V))
-        except SimulationDiverged:
-            pass  # counted as unstable (its peak stays infinite)
+            pp[:, plant.parameter_names.index(name)] *= f[rows]
+        params[rows] = pp
+    draws = _Draws(design, plants, options.duration_s or design.simulation_duration_s, level_of,
+                   params, noise_seeds)
+    return draws, {**factors, "specimen_level": level_of}, source
+
+
+_WORKER: dict[str, _Draws] = {}  # the draws of the pool this process serves (a worker's own)
+
+
+def _worker_init(draws: _Draws | dict[str, Any]) -> None:
+    """A worker's set-up: the draws inherited (fork), or rebuilt from the design file's
+    dict and the options (spawn); the compiled steps are then built at most once here."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
+    if isinstance(draws, dict):
+        from backstep.design import design_from_dict
+
+        draws = _build_draws(design_from_dict(draws["design"]),
+                             VerificationOptions(**draws["options"]))[0]
+    _WORKER["draws"] = draws
+
+
+def _worker_batch(indices: np.ndarray) -> np.ndarray:
+    return _WORKER["draws"].run_batch(indices)
+
+
+def _batches(indices: np.ndarray, jobs: int) -> list[np.ndarray]:
+    """Consecutive batches, about four per worker, at most MAX_BATCH draws each."""
+    size = max(1, min(MAX_BATCH, math.ceil(indices.size / (4 * jobs))))
+    return [indices[k:k + size] for k in range(0, indices.size, size)]
+
+
+class _Runner:
+    """Runs batches of draws in this process (one job) or on a pool of workers."""
+
+    def __init__(self, draws: _Draws, options: VerificationOptions, jobs: int):
+        self.draws, self.jobs = draws, jobs
+        self.pool: concurrent.futures.ProcessPoolExecutor | None = None
+        if jobs > 1:
+            methods = multiprocessing.get_all_start_methods()
+            ctx: Any
+            payload: _Draws | dict[str, Any]
+            if "fork" in methods:  # the workers inherit the compiled steps
+                ctx, payload = multiprocessing.get_context("fork"), draws
+            else:  # pragma: no cover - not on Linux
+                ctx = multiprocessing.get_context("spawn")
+                payload = {"design": draws.design.to_dict(),
+                           "options": dataclasses.asdict(options)}
+            self.pool = concurrent.futures.ProcessPoolExecutor(
+                jobs, mp_context=ctx, initializer=_worker_init, initargs=(payload,))
+
+    def run(self, indices: np.ndarray, done: Callable[[int], None]) -> np.ndarray:
+        """Rows (peak, offset, saturated) of ``indices``, in their order; ``done(k)``
+        after each batch of k draws."""
+        out = np.empty((indices.size, 3))
+        if self.pool is None:
+            for batch in _batches(indices, 1):
+                pos = np.searchsorted(indices, batch)
+                out[pos] = self.draws.run_batch(batch)
+                done(batch.size)
+            return out
+        futures = {self.pool.submit(_worker_batch, b): b for b in _batches(indices, self.jobs)}
+        for fut in concurrent.futures.as_completed(futures):
+            batch = futures[fut]
+            out[np.searchsorted(indices, batch)] = fut.result()
+            done(batch.size)
+        return out
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def verify(design: Design, options: VerificationOptions | None = None, *,
+           progress: Callable[[int, int], None] | None = None) -> VerificationResult:
+    """Monte-Carlo over the parameter uncertainty and noise seeds (see the module doc).
+
+    ``progress(done, samples)`` is called as batches of draws finish.
+    """
+    if not isinstance(design, Design):
+        raise TypeError(f"design: expected a Design, got {type(design).__name__}")
+    options = options or VerificationOptions()
+    if not isinstance(options, VerificationOptions):
+        raise TypeError(f"options: expected VerificationOptions, got {type(options).__name__}")
+    t0 = time.perf_counter()
+    draws, recorded, source = _build_draws(design, options)
+    n = options.samples
+    sequential = options.max_unstable_probability is not None
+    looks = look_schedule(n, sequential)
+    # Each look is judged at 1 - alpha / L: the decision holds at `confidence` overall.
+    alpha = (1 - options.confidence) / len(looks)
+    jobs = min(options.jobs or available_cores(), max(1, n - 1))
+    rows = np.full((n, 3), np.nan)
+    count = 0
+
+    def done(k: int) -> None:
+        nonlocal count
+        count += k
         if progress is not None:
-            progress(i + 1, n)
+            progress(count, n)
+
+    # The first draw of each specimen level runs here: the reference's feasibility is
+    # checked once and every plant's compiled step is built before the workers start.
+    first = sorted({int(np.argmax(draws.level == lv)) for lv in draws.plants})
+    for j, i in enumerate(first):
+        rows[i] = draws.run(i, check_feasibility=j == 0)
+        done(1)
+    decision, stopped = "", n
+    runner = _Runner(draws, options, jobs) if n > len(first) else None
+    try:
+        start = 0
+        for look in looks:
+            todo = np.setdiff1d(np.arange(start, look), first)
+            if todo.size:
+                assert runner is not None
+                rows[todo] = runner.run(todo, done)
+            start = look
+            if sequential:
+                assert options.max_unstable_probability is not None
+                k = int(np.sum(~np.isfinite(rows[:look, 0])))
+                lower, upper = clopper_pearson(k, look, 1 - alpha)
+                if upper < options.max_unstable_probability:
+                    decision, stopped = "accepted", look
+                    break
+                if lower > options.max_unstable_probability:
+                    decision, stopped = "rejected", look
+                    break
+        else:
+            decision = "undecided" if sequential else ""
+    finally:
+        if runner is not None:
+            runner.close()
+    rows = rows[:stopped]
+    peaks, offsets, saturated = rows[:, 0], rows[:, 1], rows[:, 2] > 0.5
     stable = np.isfinite(peaks)
     fin = peaks[stable]
+    unstable = int(np.sum(~stable))
+    bound = clopper_pearson(unstable, stopped, 1 - alpha)[1]
+    if sequential:
+        stopping = (f"sequential: looks at {', '.join(str(v) for v in looks)} draws, each at"
+                    f" {100 * (1 - alpha):.4g} % (Bonferroni over {len(looks)} looks); target"
+                    f" P(unstable) < {options.max_unstable_probability:g} at"
+                    f" {100 * options.confidence:g} %: {decision} after {stopped} draws")
+    else:
+        stopping = (f"fixed: {stopped} draws; one-sided Clopper-Pearson bound at"
+                    f" {100 * options.confidence:g} %")
     return VerificationResult(
-        samples=n, plant=base.name,
+        samples=stopped, plant=draws.plants[0.0].name,
         p50_peak_error_V=float(np.percentile(fin, 50)) if fin.size else math.inf,
         p95_peak_error_V=float(np.percentile(fin, 95)) if fin.size else math.inf,
         worst_peak_error_V=float(np.max(peaks)),
         p95_abs_offset_V=float(np.percentile(offsets[stable], 95)) if fin.size else math.inf,
-        fraction_unstable=float(np.mean(~stable)),
+        fraction_unstable=unstable / stopped,
         fraction_saturated=float(np.mean(saturated)),
         uncertainty=f"{source}; specimen stiffness +-{100 * options.specimen_sigma:g} % (1 sigma,"
                     f" 3 levels); a noise seed per draw",
         wall_time_s=time.perf_counter() - t0,
-        peaks_V=peaks,
-        draws={**factors, "specimen_level": level_of},
+        peaks_V=peaks.copy(),
+        draws={k: v[:stopped] for k, v in recorded.items()},
+        unstable_draws=unstable, confidence=options.confidence, unstable_upper_bound=bound,
+        decision=decision, stopping=stopping, jobs=jobs,
     )

@@ -1,5 +1,7 @@
 """Monte-Carlo verification: statistics equal to the draws run by hand, an unstable design
-counted as such, options validated, the summary JSON-ready."""
+counted as such, the same report whatever the number of workers, the bound on P(unstable)
+against the binomial distribution, the sequential stopping rule, options validated, the
+summary JSON-ready."""
 
 from __future__ import annotations
 
@@ -13,7 +15,7 @@ from backstep.controller import BacksteppingController
 from backstep.design import Design
 from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
 from backstep.simulation import SimulationOptions, simulate
-from backstep.verification import VerificationOptions, verify
+from backstep.verification import VerificationOptions, clopper_pearson, look_schedule, verify
 
 
 @pytest.fixture(scope="module")
@@ -63,8 +65,66 @@ def test_an_unstable_design_is_counted_unstable(rig, case1, design):  # type: ig
 def test_options_are_validated():
     for bad, field in [({"samples": 0}, "samples"), ({"plant": "real"}, "plant"),
                        ({"seed": -1}, "seed"), ({"specimen_sigma": 0.9}, "specimen_sigma"),
-                       ({"duration_s": 100.0}, "duration_s")]:
+                       ({"duration_s": 100.0}, "duration_s"), ({"jobs": 0}, "jobs"),
+                       ({"jobs": 2.0}, "jobs"), ({"confidence": 1.0}, "confidence"),
+                       ({"max_unstable_probability": 0.0}, "max_unstable_probability")]:
         with pytest.raises(ValueError, match=field):
             VerificationOptions(**bad)  # type: ignore[arg-type]
     with pytest.raises(TypeError, match="design"):
         verify("design.json")  # type: ignore[arg-type]
+
+
+def test_the_report_does_not_depend_on_the_number_of_workers(design):  # type: ignore[no-untyped-def]
+    opts = VerificationOptions(samples=26, plant="validation", seed=5, duration_s=0.2)
+    one = verify(design, dataclasses.replace(opts, jobs=1))
+    two = verify(design, dataclasses.replace(opts, jobs=2))
+    assert one.jobs == 1 and two.jobs == 2
+    np.testing.assert_array_equal(one.peaks_V, two.peaks_V)
+    for k in one.draws:
+        np.testing.assert_array_equal(one.draws[k], two.draws[k])
+    a, b = one.to_dict(), two.to_dict()
+    for d in (a, b):
+        del d["wall_time_s"], d["jobs"]
+    assert a == b
+    assert np.unique(one.peaks_V).size == 26  # every draw is its own plant and noise
+
+
+def test_clopper_pearson_bounds_against_the_binomial():
+    from scipy.stats import binom
+
+    for k, n, c in [(0, 1000, 0.95), (3, 200, 0.95), (10, 10, 0.9), (1, 7, 0.99)]:
+        lo, hi = clopper_pearson(k, n, c)
+        # The upper bound is the p at which k or fewer unstable draws have probability
+        # 1 - c; the lower bound the p at which k or more have.
+        if k < n:
+            assert binom.cdf(k, n, hi) == pytest.approx(1 - c, rel=1e-9)
+        else:
+            assert hi == 1.0
+        if k > 0:
+            assert binom.sf(k - 1, n, lo) == pytest.approx(1 - c, rel=1e-9)
+        else:
+            assert lo == 0.0
+    assert clopper_pearson(0, 1000, 0.95)[1] == pytest.approx(1 - 0.05 ** (1 / 1000))
+    assert 2.9 / 1000 < clopper_pearson(0, 1000, 0.95)[1] < 3.0 / 1000  # the rule of three
+    with pytest.raises(ValueError, match="unstable"):
+        clopper_pearson(5, 4, 0.95)
+    assert look_schedule(150, True) == [100, 150] and look_schedule(100, True) == [100]
+
+
+def test_the_sequential_rule_stops_at_the_first_deciding_look(design):  # type: ignore[no-untyped-def]
+    bad = dataclasses.replace(design, controller=design.controller.with_gains((5.0,) * 4))
+    res = verify(bad, VerificationOptions(samples=1000, plant="load-pressure",
+                                          max_unstable_probability=0.05, duration_s=0.2))
+    assert res.samples == 100 and res.decision == "rejected" and res.unstable_draws == 100
+    assert res.peaks_V.shape == (100,) and res.draws["specimen_level"].shape == (100,)
+    assert "rejected after 100 draws" in res.stopping
+    good = verify(design, VerificationOptions(samples=400, plant="model", duration_s=0.2,
+                                              max_unstable_probability=0.1))
+    # None unstable in 100 draws, each of the 3 looks judged at 1 - 0.05 / 3.
+    assert good.samples == 100 and good.decision == "accepted" and good.unstable_draws == 0
+    assert good.unstable_upper_bound == pytest.approx(1 - (0.05 / 3) ** (1 / 100))
+    assert good.unstable_upper_bound < 0.1
+    undecided = verify(design, VerificationOptions(samples=30, plant="model", duration_s=0.2,
+                                                   max_unstable_probability=0.01))
+    assert undecided.samples == 30 and undecided.decision == "undecided"
+    assert undecided.unstable_upper_bound > 0.01

@@ -15,7 +15,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
     from backstep import plots
     from backstep.design import load_design, save_design
     from backstep.io import guard_outputs, write_atomic
-    from backstep.verification import VerificationOptions, verify
+    from backstep.verification import VerificationOptions, available_cores, verify
 
     guard_outputs({"-o": args.output, "--plot": args.plot, "--json": args.json},
                   {"DESIGN.json": args.design})
@@ -23,7 +23,9 @@ def cmd_verify(args: argparse.Namespace) -> int:
     plot = check_output(args.plot, "--plot", (".png",))
     js = check_output(args.json, "--json", (".json",))
     options = VerificationOptions(samples=args.samples, plant=args.plant, seed=args.seed,
-                                  specimen_sigma=args.specimen_sigma)
+                                  specimen_sigma=args.specimen_sigma, jobs=args.jobs,
+                                  confidence=args.confidence,
+                                  max_unstable_probability=args.max_unstable)
     design = load_design(args.design)
     say = say_for(args)
     step = max(1, args.samples // 10)
@@ -33,7 +35,8 @@ def cmd_verify(args: argparse.Namespace) -> int:
             say(f"  {i}/{n} draws")
 
     if say:
-        say(f"verifying {args.design}: {args.samples} draws on the {args.plant} plant")
+        say(f"verifying {args.design}: {args.samples} draws on the {args.plant} plant"
+            f" ({options.jobs or available_cores()} worker(s))")
     result = verify(design, options, progress=progress)
     summary = result.to_dict()
     if plot is not None:
@@ -52,6 +55,9 @@ def cmd_verify(args: argparse.Namespace) -> int:
         print(f"  static offset, 95 %: {result.p95_abs_offset_V:.3g} V")
         print(f"  unstable {100 * result.fraction_unstable:.3g} % of draws, saturated in the"
               f" steady state {100 * result.fraction_saturated:.3g} %")
+        print(f"  P(unstable) <= {result.unstable_upper_bound:.3g} with"
+              f" {100 * result.confidence:g} % confidence ({result.unstable_draws} of"
+              f" {result.samples} draws; {result.stopping})")
         written = [str(p) for p in (out, js, plot) if p is not None]
         if written:
             print(f"wrote {', '.join(written)}")
@@ -67,6 +73,14 @@ def register(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed of the draws")
     p.add_argument("--specimen-sigma", type=float, default=0.075,
                    help="1-sigma relative uncertainty of the specimen's stiffness")
+    p.add_argument("--jobs", type=int, default=None, metavar="N",
+                   help="worker processes (default: every core); the report does not depend"
+                        " on it")
+    p.add_argument("--confidence", type=float, default=0.95,
+                   help="confidence of the stated bound on P(unstable) (default 0.95)")
+    p.add_argument("--max-unstable", type=float, default=None, metavar="P",
+                   help="sequential stopping rule: stop once P(unstable) < P (or > P) is shown"
+                        " at --confidence (looks at 100, 200, 400, ... draws up to --samples)")
     p.add_argument("-o", "--output", metavar="VERIFIED.json",
                    help="write a copy of the design with the verification summary in it")
     p.add_argument("--json", metavar="SUMMARY.json", help="write the summary alone")
