@@ -97,12 +97,15 @@ def test_fit_tune_simulate_export_workflow(capsys, data, tmp_path, csv, model, e
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
-def test_tune_from_csv_directly_and_robust(capsys, data, tmp_path):
+def test_tune_from_csv_directly(capsys, data, tmp_path):
     design = tmp_path / "d.json"
     code, _, err = run(capsys, "--quiet", "tune", "--specimen", str(data / "case1_volts.csv"),
-                       "--model", "poly", "-o", str(design), "--duration-s", "0.2")
+                       "--model", "poly", "-o", str(design), "--duration-s", "0.25",
+                       "--nominal", "--no-range")
     assert code == 0, err
-    assert json.loads(design.read_text())["provenance"]["input_sha256"]
+    doc = json.loads(design.read_text())
+    assert doc["provenance"]["input_sha256"] and doc["specimen"]["kind"] == "polynomial"
+    assert "monte_carlo" not in doc["validation"]  # --no-range
 
 
 CSV_ERRORS = [
@@ -153,8 +156,10 @@ def good_design(tmp_path_factory, data):
     spec = d / "spec.json"
     assert main(["--quiet", "fit", str(data / "case1_volts.csv"), "-o", str(spec)]) == 0
     design = d / "design.json"
+    # A nominal tune: these tests read a valid design file (the robust tune is tested by
+    # the workflow test); 0.25 s converges in fewer iterations than 0.2 s.
     assert main(["--quiet", "tune", "--specimen", str(spec), "-o", str(design),
-                 "--duration-s", "0.2"]) == 0
+                 "--duration-s", "0.25", "--nominal", "--no-range"]) == 0
     return json.loads(design.read_text())
 
 
@@ -234,7 +239,7 @@ def test_tune_solver_failure_exits_nonzero_and_says_so(capsys, tmp_path, data):
     out = tmp_path / "d.json"
     code, _, err = run(capsys, "--quiet", "tune", "--specimen", str(data / "case1_volts.csv"),
                        "--model", "poly", "-o", str(out), "--max-iter", "1", "--solver", "ipopt",
-                       "--duration-s", "0.1")
+                       "--duration-s", "0.1", "--nominal")
     assert code == 1
     assert "solver failed" in err and "Maximum_Iterations_Exceeded" in err
     assert not out.exists()
@@ -421,7 +426,13 @@ def test_tune_nominal_opt_out_is_labelled(capsys, tmp_path, data):
                           "--model", "poly", "-o", str(out), "--duration-s", "0.2", "--nominal")
     assert code == 0, err
     assert "(1 scenario(s))" in text and ", robust" not in text
+    # The prediction is the Monte-Carlo range; the nominal figures are the detail.
+    assert "validation plant, 100 draws  median +-" in text and "P(unstable) <= " in text
+    assert text.index("draws  median") < text.index("detail, at the nominal parameters")
     doc = json.loads(out.read_text())
+    mc = doc["validation"]["monte_carlo"]
+    assert mc["samples"] == 100 and mc["plant"] == "validation_two_chamber"
+    assert mc["p95_peak_error_V"] >= mc["p50_peak_error_V"] > 0
     assert doc["tuning"]["scenarios"] == ["nominal"]
     assert doc["stability"]["scenarios"]["nominal"]["meets"] is True
     assert doc["validation"]["metrics"]["steady_state_peak_error_V"] > 0
@@ -434,7 +445,7 @@ def test_a_diverging_design_is_a_run_failure_not_a_traceback(capsys, tmp_path, g
     f = tmp_path / "wild.json"
     f.write_text(json.dumps(bad))
     code, _, err = run(capsys, "--quiet", "simulate", str(f), "--plant", "load-pressure",
-                       "--metrics-json", str(tmp_path / "m.json"))
+                       "--duration-s", "0.5", "--metrics-json", str(tmp_path / "m.json"))
     lines = [ln for ln in err.strip().splitlines() if ln.strip()]
     assert code == 1 and len(lines) == 1 and "Traceback" not in err, err
     assert "run failed" in lines[0] and "diverged at t =" in lines[0]
