@@ -56,7 +56,7 @@ import multiprocessing
 import os
 import signal
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -69,7 +69,8 @@ from backstep.specimen import ScaledSpecimen, SpecimenModel
 from backstep.validation import PlantModel, ValidationSpecimen, validation_plant
 
 __all__ = ["VerificationOptions", "VerificationResult", "verify", "DEFAULT_RELATIVE_SIGMA",
-           "PlantKind", "available_cores", "clopper_pearson", "look_schedule", "MAX_BATCH"]
+           "PlantKind", "available_cores", "clopper_pearson", "combine", "look_schedule",
+           "verify_task", "MAX_BATCH"]
 
 PlantKind = Literal["validation", "load-pressure", "model"]
 
@@ -161,7 +162,8 @@ class VerificationResult:
     """The Monte-Carlo statistics (errors in displacement-sensor volts).
 
     ``samples`` is the number of draws run (fewer than asked when the sequential rule
-    stopped early); ``unstable_upper_bound`` bounds P(unstable) at ``confidence``
+    stopped early); ``peaks_V``, ``offsets_V`` (absolute static offset) and
+    ``saturated`` are per draw, in draw order; ``unstable_upper_bound`` bounds P(unstable) at ``confidence``
     (``stopping`` says how); ``decision`` is the sequential rule's ("accepted",
     "rejected", "undecided"; "" without a target).
     """
@@ -178,6 +180,8 @@ class VerificationResult:
     wall_time_s: float
     peaks_V: np.ndarray = field(repr=False)
     draws: dict[str, np.ndarray] = field(repr=False, default_factory=dict)
+    offsets_V: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    saturated: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, bool))
     unstable_draws: int = 0
     confidence: float = 0.95
     unstable_upper_bound: float = 1.0
@@ -455,11 +459,7 @@ def verify(design: Design, options: VerificationOptions | None = None, *,
         if runner is not None:
             runner.close()
     rows = rows[:stopped]
-    peaks, offsets, saturated = rows[:, 0], rows[:, 1], rows[:, 2] > 0.5
-    stable = np.isfinite(peaks)
-    fin = peaks[stable]
-    unstable = int(np.sum(~stable))
-    bound = clopper_pearson(unstable, stopped, 1 - alpha)[1]
+    unstable = int(np.sum(~np.isfinite(rows[:, 0])))
     if sequential:
         stopping = (f"sequential: looks at {', '.join(str(v) for v in looks)} draws, each at"
                     f" {100 * (1 - alpha):.4g} % (Bonferroni over {len(looks)} looks); target"
@@ -468,19 +468,92 @@ def verify(design: Design, options: VerificationOptions | None = None, *,
     else:
         stopping = (f"fixed: {stopped} draws; one-sided Clopper-Pearson bound at"
                     f" {100 * options.confidence:g} %")
+    return _summary(
+        rows[:, 0], rows[:, 1], rows[:, 2] > 0.5, {k: v[:stopped] for k, v in recorded.items()},
+        plant=draws.plants[0.0].name,
+        uncertainty=f"{source}; specimen stiffness +-{100 * options.specimen_sigma:g} % (1 sigma,"
+                    f" 3 levels); a noise seed per draw",
+        wall_time_s=time.perf_counter() - t0, confidence=options.confidence,
+        unstable_upper_bound=clopper_pearson(unstable, stopped, 1 - alpha)[1],
+        decision=decision, stopping=stopping, jobs=jobs)
+
+
+def _summary(peaks: np.ndarray, offsets: np.ndarray, saturated: np.ndarray,
+             draws: dict[str, np.ndarray], *, plant: str, uncertainty: str, wall_time_s: float,
+             confidence: float, unstable_upper_bound: float, decision: str, stopping: str,
+             jobs: int) -> VerificationResult:
+    """The statistics of the draws (unstable ones have infinite peak and offset)."""
+    stable = np.isfinite(peaks)
+    fin = peaks[stable]
+    n = peaks.size
     return VerificationResult(
-        samples=stopped, plant=draws.plants[0.0].name,
+        samples=n, plant=plant,
         p50_peak_error_V=float(np.percentile(fin, 50)) if fin.size else math.inf,
         p95_peak_error_V=float(np.percentile(fin, 95)) if fin.size else math.inf,
         worst_peak_error_V=float(np.max(peaks)),
         p95_abs_offset_V=float(np.percentile(offsets[stable], 95)) if fin.size else math.inf,
-        fraction_unstable=unstable / stopped,
+        fraction_unstable=float(np.sum(~stable)) / n,
         fraction_saturated=float(np.mean(saturated)),
-        uncertainty=f"{source}; specimen stiffness +-{100 * options.specimen_sigma:g} % (1 sigma,"
-                    f" 3 levels); a noise seed per draw",
-        wall_time_s=time.perf_counter() - t0,
-        peaks_V=peaks.copy(),
-        draws={k: v[:stopped] for k, v in recorded.items()},
-        unstable_draws=unstable, confidence=options.confidence, unstable_upper_bound=bound,
-        decision=decision, stopping=stopping, jobs=jobs,
-    )
+        uncertainty=uncertainty, wall_time_s=wall_time_s,
+        peaks_V=peaks.copy(), draws=draws, offsets_V=offsets.copy(),
+        saturated=np.asarray(saturated, bool).copy(),
+        unstable_draws=int(np.sum(~stable)), confidence=confidence,
+        unstable_upper_bound=unstable_upper_bound, decision=decision, stopping=stopping,
+        jobs=jobs)
+
+
+def verify_task(design: dict[str, Any], options: dict[str, Any]) -> VerificationResult:
+    """One task of a distributed campaign: ``verify`` of a design given as its design-file
+    dict (``Design.to_dict()``) with options given as a dict (``jobs`` forced to 1: the
+    engine supplies the parallelism). Picklable, for Ray, Dask or a process pool; a
+    long-lived worker process builds each plant's compiled step once and reuses it for
+    every later task of the same design. Give every task its own ``seed`` and merge the
+    results with :func:`combine` (``docs/verification.md``)."""
+    from backstep.design import design_from_dict
+
+    return verify(design_from_dict(design), VerificationOptions(**{**options, "jobs": 1}))
+
+
+def combine(results: Sequence[VerificationResult], confidence: float = 0.95
+            ) -> VerificationResult:
+    """One result from the batches of a campaign (say, one ``verify`` per task of a
+    distributed run, each with its own seed): statistics over every draw, in the order
+    given, and the Clopper-Pearson bound on P(unstable) at ``confidence`` over all of them.
+
+    The batches must be of the same design, plant and uncertainty (checked on the plant
+    and the uncertainty's description). ``wall_time_s`` is the sum of the batches'
+    (CPU-side work, not the campaign's elapsed time); ``jobs`` the number of batches.
+
+    >>> import numpy as np
+    >>> part = VerificationResult(3, "p", 1.0, 2.0, 2.0, 0.1, 0.0, 0.0, "u", 0.5,
+    ...                           peaks_V=np.array([1.0, 2.0, 1.5]),
+    ...                           offsets_V=np.array([0.1, 0.1, 0.1]),
+    ...                           saturated=np.zeros(3, bool))
+    >>> both = combine([part, part])
+    >>> both.samples, both.p50_peak_error_V, round(both.unstable_upper_bound, 3)
+    (6, 1.5, 0.393)
+    """
+    results = list(results)
+    if not results or not all(isinstance(r, VerificationResult) for r in results):
+        raise TypeError("results: expected a non-empty sequence of VerificationResult")
+    first = results[0]
+    for r in results[1:]:
+        if (r.plant, r.uncertainty) != (first.plant, first.uncertainty):
+            raise ValueError(f"results: batches of different plants or uncertainty ({first.plant!r}"
+                             f" / {r.plant!r}): expected one campaign")
+    for r in results:
+        if r.offsets_V.shape != r.peaks_V.shape or r.saturated.shape != r.peaks_V.shape:
+            raise ValueError("results: each batch needs its per-draw offsets_V and saturated")
+    peaks = np.concatenate([r.peaks_V for r in results])
+    keys = set.intersection(*(set(r.draws) for r in results))
+    unstable = int(np.sum(~np.isfinite(peaks)))
+    return _summary(
+        peaks, np.concatenate([r.offsets_V for r in results]),
+        np.concatenate([r.saturated for r in results]),
+        {k: np.concatenate([r.draws[k] for r in results]) for k in sorted(keys)},
+        plant=first.plant, uncertainty=first.uncertainty,
+        wall_time_s=sum(r.wall_time_s for r in results), confidence=confidence,
+        unstable_upper_bound=clopper_pearson(unstable, peaks.size, confidence)[1], decision="",
+        stopping=(f"combined: {len(results)} batches, {peaks.size} draws; one-sided"
+                  f" Clopper-Pearson bound at {100 * confidence:g} %"),
+        jobs=len(results))

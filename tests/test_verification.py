@@ -15,7 +15,14 @@ from backstep.controller import BacksteppingController
 from backstep.design import Design
 from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
 from backstep.simulation import SimulationOptions, simulate
-from backstep.verification import VerificationOptions, clopper_pearson, look_schedule, verify
+from backstep.verification import (
+    VerificationOptions,
+    clopper_pearson,
+    combine,
+    look_schedule,
+    verify,
+    verify_task,
+)
 
 
 @pytest.fixture(scope="module")
@@ -128,3 +135,31 @@ def test_the_sequential_rule_stops_at_the_first_deciding_look(design):  # type: 
                                                    max_unstable_probability=0.01))
     assert undecided.samples == 30 and undecided.decision == "undecided"
     assert undecided.unstable_upper_bound > 0.01
+
+
+def test_a_campaign_in_tasks_combines_to_the_statistics_of_all_draws(design):  # type: ignore[no-untyped-def]
+    import concurrent.futures
+    import multiprocessing
+
+    # The distributed recipe of docs/verification.md on a local pool: one task per seed,
+    # the design as its file's dict, the results merged.
+    opts = {"samples": 9, "plant": "model", "duration_s": 0.2}
+    with concurrent.futures.ProcessPoolExecutor(
+            2, mp_context=multiprocessing.get_context("fork")) as pool:
+        parts = list(pool.map(verify_task, [design.to_dict()] * 2,
+                              [{**opts, "seed": s} for s in (10, 11)]))
+    here = verify(design, VerificationOptions(**opts, seed=10, jobs=1))  # type: ignore[arg-type]
+    np.testing.assert_array_equal(parts[0].peaks_V, here.peaks_V)  # the file's dict: same draws
+    both = combine(parts)
+    peaks = np.concatenate([p.peaks_V for p in parts])
+    assert both.samples == 18 and both.jobs == 2
+    assert both.p95_peak_error_V == pytest.approx(np.percentile(peaks, 95))
+    assert both.worst_peak_error_V == max(p.worst_peak_error_V for p in parts)
+    assert both.unstable_upper_bound == pytest.approx(1 - 0.05 ** (1 / 18))
+    np.testing.assert_array_equal(both.draws["specimen_level"],
+                                  np.concatenate([p.draws["specimen_level"] for p in parts]))
+    with pytest.raises(ValueError, match="different plants"):
+        combine([parts[0], verify(design, VerificationOptions(samples=2, plant="load-pressure",
+                                                              duration_s=0.2, jobs=1))])
+    with pytest.raises(TypeError, match="results"):
+        combine([])
