@@ -461,10 +461,10 @@ def verify(design: Design, options: VerificationOptions | None = None, *,
     rows = rows[:stopped]
     unstable = int(np.sum(~np.isfinite(rows[:, 0])))
     if sequential:
-        stopping = (f"sequential: looks at {', '.join(str(v) for v in looks)} draws, each at"
-                    f" {100 * (1 - alpha):.4g} % (Bonferroni over {len(looks)} looks); target"
-                    f" P(unstable) < {options.max_unstable_probability:g} at"
-                    f" {100 * options.confidence:g} %: {decision} after {stopped} draws")
+        stopping = (f"sequential: target P(unstable) < {options.max_unstable_probability:g} at"
+                    f" {100 * options.confidence:g} %: {decision} after {stopped} draws (looks"
+                    f" at {', '.join(str(v) for v in looks)} draws, each at"
+                    f" {100 * (1 - alpha):.4g} %: Bonferroni over {len(looks)} looks)")
     else:
         stopping = (f"fixed: {stopped} draws; one-sided Clopper-Pearson bound at"
                     f" {100 * options.confidence:g} %")

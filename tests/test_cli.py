@@ -406,9 +406,10 @@ def test_verify_writes_a_verified_copy_never_over_its_input(capsys, tmp_path, go
     before = d.read_bytes()
     out = tmp_path / "verified.json"
     code, text, err = run(capsys, "verify", str(d), "--samples", "12", "-o", str(out),
-                          "--plot", str(tmp_path / "h.png"))
+                          "--plot", str(tmp_path / "h.png"), "--jobs", "2")
     assert code == 0, err
     assert "95 %" in text and "unstable" in text
+    assert "P(unstable) <= 0.221 with 95 % confidence (0 of 12 draws" in text
     v = json.loads(out.read_text())["verification"]
     assert v["samples"] == 12 and v["fraction_unstable"] == 0.0
     assert d.read_bytes() == before
@@ -418,6 +419,9 @@ def test_verify_writes_a_verified_copy_never_over_its_input(capsys, tmp_path, go
     assert d.read_bytes() == before
     code, _, err = run(capsys, "verify", str(d), "--samples", "0")
     assert_clean_error(code, err, "samples")
+    for flag, value in (("--jobs", "0"), ("--max-unstable", "1.5"), ("--confidence", "1")):
+        code, _, err = run(capsys, "verify", str(d), flag, value)
+        assert_clean_error(code, err, flag)
 
 
 def test_tune_nominal_opt_out_is_labelled(capsys, tmp_path, data):

@@ -15,23 +15,31 @@ def cmd_verify(args: argparse.Namespace) -> int:
     from backstep import plots
     from backstep.design import load_design, save_design
     from backstep.io import guard_outputs, write_atomic
-    from backstep.verification import VerificationOptions, available_cores, verify
+    from backstep.verification import MAX_JOBS, VerificationOptions, available_cores, verify
 
     guard_outputs({"-o": args.output, "--plot": args.plot, "--json": args.json},
                   {"DESIGN.json": args.design})
     out = check_output(args.output, "-o", (".json",))
     plot = check_output(args.plot, "--plot", (".png",))
     js = check_output(args.json, "--json", (".json",))
+    if args.jobs is not None and not 1 <= args.jobs <= MAX_JOBS:
+        raise ValueError(f"--jobs: expected 1 .. {MAX_JOBS} worker processes, got {args.jobs}")
+    if not 0.5 <= args.confidence < 1:
+        raise ValueError(f"--confidence: expected 0.5 <= c < 1, got {args.confidence:g}")
+    if args.max_unstable is not None and not 0 < args.max_unstable < 1:
+        raise ValueError(f"--max-unstable: expected a probability 0 < P < 1, got"
+                         f" {args.max_unstable:g}")
     options = VerificationOptions(samples=args.samples, plant=args.plant, seed=args.seed,
                                   specimen_sigma=args.specimen_sigma, jobs=args.jobs,
                                   confidence=args.confidence,
                                   max_unstable_probability=args.max_unstable)
     design = load_design(args.design)
     say = say_for(args)
-    step = max(1, args.samples // 10)
+    shown = [0]
 
-    def progress(i: int, n: int) -> None:
-        if say and (i % step == 0 or i == n):
+    def progress(i: int, n: int) -> None:  # batches finish in steps: a line per tenth
+        if say and (10 * i // n > shown[0] or i == n) and shown[0] < 10:
+            shown[0] = 10 * i // n
             say(f"  {i}/{n} draws")
 
     if say:
@@ -57,7 +65,9 @@ def cmd_verify(args: argparse.Namespace) -> int:
               f" steady state {100 * result.fraction_saturated:.3g} %")
         print(f"  P(unstable) <= {result.unstable_upper_bound:.3g} with"
               f" {100 * result.confidence:g} % confidence ({result.unstable_draws} of"
-              f" {result.samples} draws; {result.stopping})")
+              f" {result.samples} draws, one-sided Clopper-Pearson)")
+        if result.decision:
+            print(f"  stopping rule: {result.stopping.removeprefix('sequential: ')}")
         written = [str(p) for p in (out, js, plot) if p is not None]
         if written:
             print(f"wrote {', '.join(written)}")
