@@ -32,7 +32,7 @@ RICHEST = DesignModel.parse("orifice+leakage+friction")
 KALMAN_SCALE = np.array([1e-3, 0.1, 1e6, 0.1, 1e-6])
 
 
-def test_sizes_and_names_come_from_the_structure(case1):
+def test_sizes_and_names_come_from_the_structure(rig, case1):
     c = BacksteppingController(case1, integral=True, estimator="spool", delay_samples=2,
                                model=DesignModel.parse("orifice+friction"))
     st = c.structure
@@ -40,7 +40,15 @@ def test_sizes_and_names_come_from_the_structure(case1):
     assert st.state_names == ("x1_hat", "x2_hat", "P_prev", "F_prev", "x4_hat", "xi",
                               "u_hist1", "u_hist2", "u_applied")
     assert st.parameter_names[-2:] == ("supply_pressure_Pa", "coulomb_friction_N")
-    assert c.law.n == 5 and st.step_function.__self__ is st  # bound: built from the structure
+    assert c.law.n == 5
+    # The step is built from the structure (its sizes are the structure's) and only once:
+    # the same Function for an equal structure, whatever the gains.
+    step = st.step_function(rig)
+    assert step.name_in() == ["xc", "y", "v_true", "yr", "rho", "C", "p"]
+    assert step.size1_in("xc") == len(st.state_names) == step.size1_out("xc_next")
+    assert step.size1_in("C") == st.n_gains and step.size1_in("rho") == st.n_gains
+    assert step.size1_in("p") == len(st.parameter_names)
+    assert c.with_gains((2.0,) * 5).structure.step_function(rig) is step
     assert c.schedule.rho0 == (1.0,) * 5  # an inactive schedule follows the gain count
     assert c.with_gains((1.0,) * 5).structure == st  # re-tuning does not rebuild anything
     assert hash(st) == hash(dataclasses.replace(c, gains=(2.0,) * 5).structure)
