@@ -29,3 +29,21 @@ def case1(rig: Rig) -> SpecimenModel:
 @pytest.fixture(scope="session")
 def cases(rig: Rig) -> dict[int, SpecimenModel]:
     return {k: paper_case(k, rig) for k in (1, 2, 3)}
+
+
+#: Doctests that tune, identify or design an experiment (seconds each): marked slow, so the
+#: default run (the fast loop) leaves them to the full suite (``pytest -m ""``). Doctests
+#: take no decorators; they are named here by the object whose docstring holds them.
+SLOW_DOCTESTS = frozenset({
+    "tuning.nlp",
+    "backstep.identification.identify",
+    "backstep.excitation",
+    "backstep.baseline",
+})
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if isinstance(item, pytest.DoctestItem) and item.name in SLOW_DOCTESTS:
+            item.add_marker(pytest.mark.slow)

@@ -17,6 +17,7 @@ def test_linearised_plant_dc_gain_and_order(rig, case1):
     assert np.sum(np.abs(poles) < 1e-6) == 1
 
 
+@pytest.mark.slow  # a PI design search with margins
 def test_pi_meets_margins_and_is_the_largest(rig, case1):
     tuning = tune_pi(rig, case1, 1.3e-3)
     assert tuning.gain_margin_dB >= 6 and tuning.phase_margin_deg >= 45

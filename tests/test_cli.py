@@ -38,6 +38,7 @@ def data(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow  # 8 subprocess start-ups
 def test_help_for_every_subcommand():
     for cmd in ([], ["law"], ["fit"], ["tune"], ["simulate"], ["export-c"], ["reproduce-paper"],
                 ["example-data"]):
@@ -97,6 +98,7 @@ def test_fit_tune_simulate_export_workflow(capsys, data, tmp_path, csv, model, e
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
+@pytest.mark.slow  # a tune (the fast loop keeps test_tune_nominal_opt_out_is_labelled)
 def test_tune_from_csv_directly(capsys, data, tmp_path):
     design = tmp_path / "d.json"
     code, _, err = run(capsys, "--quiet", "tune", "--specimen", str(data / "case1_volts.csv"),
@@ -379,6 +381,7 @@ def test_warnings_do_not_come_before_the_clean_error(capsys, monkeypatch, tmp_pa
     assert "RuntimeWarning" not in err
 
 
+@pytest.mark.slow  # a subprocess and a long fit
 def test_sigint_stops_a_long_fit_promptly(tmp_path):
     x = np.random.default_rng(0).uniform(0.8, 1.8, 400_000)
     data = tmp_path / "long.csv"

@@ -118,6 +118,7 @@ def test_options_are_validated():
         ExcitationOptions(max_command_fraction=1.5)
 
 
+@pytest.mark.slow  # designs and simulates an experiment
 def test_command_line_excite_errors(tmp_path, capsys):
     out = tmp_path / "exc.json"
     code = main(["--quiet", "excite", "-o", str(out), "--duration-s", "1000"])

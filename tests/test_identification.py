@@ -366,6 +366,7 @@ def test_bad_log_files_are_one_clear_error(tmp_path, preset, text, words):
         read_log(path, preset)
 
 
+@pytest.mark.slow  # excite, a 2 s log and identify
 def test_command_line_excite_simulate_identify(tmp_path, capsys, preset):
     exc, csv, log, out, plot = (tmp_path / n for n in ("exc.json", "exc.csv", "log.csv",
                                                         "rig.toml", "id.png"))
@@ -434,6 +435,7 @@ def test_ctrl_c_during_the_solve_is_an_interrupt(experiment, preset):
         identify(log, preset, progress=progress)
 
 
+@pytest.mark.slow  # a robust tune
 def test_tune_takes_the_identified_rig(tmp_path, capsys, result_a, preset):
     rig_file = tmp_path / "rig_id.toml"
     rig_file.write_text(rig_toml(result_a.rig(preset)))
@@ -458,6 +460,7 @@ def test_log_length_is_bounded(log_a, preset, tmp_path):
         read_log(path, preset, max_rows=100)
 
 
+@pytest.mark.slow  # subprocess start-ups
 def test_help_of_the_new_subcommands():
     import subprocess
     import sys

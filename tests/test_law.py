@@ -60,6 +60,7 @@ def _rel_err(a: np.ndarray, b: np.ndarray, scale: np.ndarray) -> float:
     return float(np.max(np.abs(a - b) / scale))
 
 
+@pytest.mark.slow  # 1,000 hypothesis examples
 @settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(x=x_strategy, yr=yr_strategy, C=C_strategy, coefs=poly_strategy, ff=st.booleans())
 def test_closed_loop_error_dynamics_equal_eq29(x, yr, C, coefs, ff):

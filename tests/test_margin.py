@@ -47,6 +47,7 @@ def loop(rig, case1):  # type: ignore[no-untyped-def]
     return ctrl, margin, plant, ref, theta, value
 
 
+@pytest.mark.slow  # central differences over the margin loop
 def test_bound_gradient_matches_central_differences(loop):  # type: ignore[no-untyped-def]
     ctrl, _, _, _, theta, value = loop
     m = value(theta)
