@@ -79,29 +79,29 @@ def predictions(rig: Any, controller: Any, reference: Any, x0: Any, duration_s: 
     return model, validation
 
 
-#: Wall-time budget of tune's Monte-Carlo range (the draws are cut to fit it, 20 at least).
-RANGE_BUDGET_S = 30.0
+#: tune's Monte-Carlo range simulates at most this long per draw (its work is bounded by
+#: draws x this: 100 draws of 2 s are ~5 s of one core here, ~27 ms per simulated second).
+RANGE_MAX_DURATION_S = 2.0
+#: At most this many draws for tune's range (verify runs more).
+RANGE_MAX_DRAWS = 1000
 
 
-def prediction_range(design: Any, draws: int, seconds_per_run: float, say: Any = None) -> Any:
-    """The design's Monte-Carlo on the validation plant (``verify``, every core), as the
-    prediction's range: ``draws`` draws, fewer if they would exceed :data:`RANGE_BUDGET_S`
-    at ``seconds_per_run`` per draw and core (20 at least), at most 10 s each."""
+def prediction_range(design: Any, draws: int, say: Any = None) -> Any:
+    """The design's Monte-Carlo on the validation plant (``verify``, every core, seed 0),
+    as the prediction's range: ``draws`` draws of the design's duration, at most
+    :data:`RANGE_MAX_DURATION_S` each."""
     import dataclasses
 
     from backstep.verification import VerificationOptions, available_cores, verify
 
-    jobs = available_cores()
-    fit = max(20, int(RANGE_BUDGET_S * jobs / max(seconds_per_run, 1e-3)))
-    n = min(draws, fit)
-    duration = min(design.simulation_duration_s, 10.0)
+    duration = min(design.simulation_duration_s, RANGE_MAX_DURATION_S)
     if say:
-        cut = f" (cut from {draws} to fit ~{RANGE_BUDGET_S:g} s)" if n < draws else ""
         first = (f", the first {duration:g} s of each"
                  if duration < design.simulation_duration_s else "")
-        say(f"Monte-Carlo range: {n} draws on the validation plant{first}, {jobs} core(s){cut}")
+        say(f"Monte-Carlo range: {draws} draws on the validation plant{first},"
+            f" {available_cores()} core(s)")
     return verify(dataclasses.replace(design, simulation_duration_s=duration),
-                  VerificationOptions(samples=n, plant="validation", seed=0,
+                  VerificationOptions(samples=draws, plant="validation", seed=0,
                                       duration_s=duration))
 
 
@@ -133,8 +133,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-iter: expected 1 .. 10000, got {args.max_iter}")
     if not (np.isfinite(args.margin_gain) and 1.0 <= args.margin_gain <= 4.0):
         raise ValueError(f"--margin-gain: expected a factor in [1, 4], got {args.margin_gain:g}")
-    if not 0 <= args.range_draws <= 10_000:
-        raise ValueError(f"--range-draws: expected 0 .. 10000, got {args.range_draws}")
+    if not 0 <= args.range_draws <= RANGE_MAX_DRAWS:
+        raise ValueError(f"--range-draws: expected 0 .. {RANGE_MAX_DRAWS}, got {args.range_draws}")
     if not (np.isfinite(args.sigma_min) and args.sigma_min > 0):
         raise ValueError(f"--sigma-min: expected a positive decay rate in 1/s, got"
                          f" {args.sigma_min:g}")
@@ -163,11 +163,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     tuned = controller.with_gains(result.gains, result.schedule)
     if say:
         say(f"simulating the design for {args.duration_s:g} s on its design model")
-    import time
-
-    t_pred = time.perf_counter()
     model_run, val_run = predictions(rig, tuned, reference, x0, args.duration_s, say)
-    t_pred = time.perf_counter() - t_pred
     stability = {
         "definition": (f"decay rate (1/s) of deviations from the steady-state orbit, from the"
                        f" closed-loop transition matrix over the final 5 reference periods,"
@@ -194,7 +190,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     )
     spread = None
     if args.range_draws > 0 and not args.no_range and not isinstance(val_run, Exception):
-        spread = prediction_range(design, args.range_draws, 0.5 * t_pred, say)
+        spread = prediction_range(design, args.range_draws, say)
         design = dataclasses.replace(design, validation={**validation,
                                                          "monte_carlo": spread.to_dict()})
     if plot is not None:
@@ -230,7 +226,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
             what = (f"median +-{k * spread.p50_peak_error_V:.4g}, 95 %"
                     f" +-{k * spread.p95_peak_error_V:.4g}"
                     if spread.unstable_draws < spread.samples else "every draw unstable")
-            print(f"  validation plant, {spread.samples} draws  {what}; unstable"
+            span = (f", first {RANGE_MAX_DURATION_S:g} s"
+                    if args.duration_s > RANGE_MAX_DURATION_S else "")
+            print(f"  validation plant, {spread.samples} draws{span}  {what}; unstable"
                   f" {spread.unstable_draws} (P(unstable) <= {spread.unstable_upper_bound:.2g}"
                   f" at {100 * spread.confidence:g} %)")
             print(f"    over {spread.uncertainty} ({spread.wall_time_s:.1f} s)")
@@ -317,7 +315,8 @@ def register(sub: Any) -> None:
     p.add_argument("--max-iter", type=int, default=100, help="solver iteration limit")
     p.add_argument("--range-draws", type=int, default=100, metavar="N",
                    help="Monte-Carlo draws on the validation plant for the prediction's range"
-                        " (median and 95 %%, on every core, bounded to ~30 s; default 100)")
+                        " (median and 95 %%, on every core, at most 2 s simulated each; default"
+                        " 100, at most 1000)")
     p.add_argument("--no-range", action="store_true",
                    help="skip the Monte-Carlo range: print the nominal prediction only")
     p.add_argument("-o", "--output", required=True, metavar="DESIGN.json")
