@@ -6,7 +6,11 @@ plant, 0.5 s per draw with noise and quantisation, the default parameter and spe
 uncertainty. The runs alternate (1, N, 1, N, ...) so that a change in the machine's load
 hits both; the best of each is compared. The reports must be identical (the wall time
 aside), which the script checks. Prints the wall times, the time per draw, the speed-up
-and its ratio to N, and the load average (the machine may be shared).
+and its ratio to N, and the load average (the machine may be shared). It also prints the
+CPU time of each run (this process and its workers): on a loaded machine the wall-time
+speed-up is capped by the cores the others leave, while N x CPU(1) / CPU(N) is what the
+pool would reach on N idle cores (the work the parallel run adds: forking, pickling the
+batches, idle tails).
 
     .venv/bin/python bench/bench_verify.py [--samples 400] [--repeats 2] [--jobs N]
 """
@@ -40,11 +44,15 @@ def main() -> int:
     base = VerificationOptions(samples=args.samples, plant="validation", seed=0)
     verify(design, VerificationOptions(samples=3, plant="validation", jobs=1))  # compile cache
     times: dict[int, list[float]] = {1: [], args.jobs: []}
+    cpu: dict[int, list[float]] = {1: [], args.jobs: []}
     reports: dict[int, dict] = {}
     for _ in range(args.repeats):
         for jobs in (1, args.jobs):
+            c0 = os.times()
             res = verify(design, VerificationOptions(**{**base.__dict__, "jobs": jobs}))
+            c1 = os.times()
             times[jobs].append(res.wall_time_s)
+            cpu[jobs].append(sum(c1[:4]) - sum(c0[:4]))  # user + system, self + children
             d = res.to_dict()
             del d["wall_time_s"], d["jobs"]
             if jobs in reports and reports[jobs] != d:
@@ -57,11 +65,13 @@ def main() -> int:
     print(f"# {platform.node()}: {available_cores()} core(s) available, load average"
           f" {', '.join(f'{v:.2f}' for v in os.getloadavg())} (1, 5, 15 min)")
     print(f"# {args.samples} draws of 0.5 s on the validation plant, best of {args.repeats}")
-    print("| jobs | wall time s | ms per draw | speed-up | speed-up / jobs |")
-    print("|---:|---:|---:|---:|---:|")
-    print(f"| 1 (baseline) | {t1:.2f} | {1e3 * t1 / args.samples:.2f} | 1.00 | 1.00 |")
+    c1, cn = min(cpu[1]), min(cpu[args.jobs])
+    print("| jobs | wall time s | ms per draw | speed-up | speed-up / jobs | CPU s |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    print(f"| 1 (baseline) | {t1:.2f} | {1e3 * t1 / args.samples:.2f} | 1.00 | 1.00 | {c1:.2f} |")
     print(f"| {args.jobs} | {tn:.2f} | {1e3 * tn / args.samples:.2f} | {speedup:.2f} |"
-          f" {speedup / args.jobs:.2f} |")
+          f" {speedup / args.jobs:.2f} | {cn:.2f} |")
+    print(f"on {args.jobs} idle cores (N x CPU(1) / CPU(N)): speed-up {args.jobs * c1 / cn:.2f}")
     print(f"all runs: jobs 1 {', '.join(f'{t:.2f}' for t in times[1])} s; jobs {args.jobs}"
           f" {', '.join(f'{t:.2f}' for t in times[args.jobs])} s")
     print(f"reports identical for jobs 1 and {args.jobs}: {same}; median peak error"
