@@ -49,12 +49,13 @@ Examples
 
 from __future__ import annotations
 
-import concurrent.futures
+import ctypes
 import dataclasses
 import math
 import multiprocessing
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -336,10 +337,22 @@ def _build_draws(design: Design, options: VerificationOptions
 _WORKER: dict[str, _Draws] = {}  # the draws of the pool this process serves (a worker's own)
 
 
-def _worker_init(draws: _Draws | dict[str, Any]) -> None:
+def _worker_init(draws: _Draws | dict[str, Any], parent: int) -> None:
     """A worker's set-up: the draws inherited (fork), or rebuilt from the design file's
     dict and the options (spawn); the compiled steps are then built at most once here."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C ...
+    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is not None:  # ... and stops the workers; they keep no handler of its
+            signal.signal(sig, signal.SIG_DFL)
+    if sys.platform.startswith("linux"):
+        # A parent killed outright (SIGKILL, an unhandled SIGTERM) takes its workers with
+        # it, instead of leaving them to finish a batch and fail on the closed pipe.
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # pragma: no cover - no prctl
+            pass
+        if os.getppid() != parent:  # the parent died before the line above
+            os._exit(1)
     if isinstance(draws, dict):
         from backstep.design import design_from_dict
 
@@ -348,8 +361,8 @@ def _worker_init(draws: _Draws | dict[str, Any]) -> None:
     _WORKER["draws"] = draws
 
 
-def _worker_batch(indices: np.ndarray) -> np.ndarray:
-    return _WORKER["draws"].run_batch(indices)
+def _worker_batch(job: tuple[int, np.ndarray]) -> tuple[int, np.ndarray]:
+    return job[0], _WORKER["draws"].run_batch(job[1])
 
 
 def _batches(indices: np.ndarray, jobs: int) -> list[np.ndarray]:
@@ -363,40 +376,44 @@ class _Runner:
 
     def __init__(self, draws: _Draws, options: VerificationOptions, jobs: int):
         self.draws, self.jobs = draws, jobs
-        self.pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self.pool: Any = None
         if jobs > 1:
-            methods = multiprocessing.get_all_start_methods()
             ctx: Any
             payload: _Draws | dict[str, Any]
-            if "fork" in methods:  # the workers inherit the compiled steps
+            if "fork" in multiprocessing.get_all_start_methods():  # inherit the compiled steps
                 ctx, payload = multiprocessing.get_context("fork"), draws
             else:  # pragma: no cover - not on Linux
                 ctx = multiprocessing.get_context("spawn")
                 payload = {"design": draws.design.to_dict(),
                            "options": dataclasses.asdict(options)}
-            self.pool = concurrent.futures.ProcessPoolExecutor(
-                jobs, mp_context=ctx, initializer=_worker_init, initargs=(payload,))
+            self.pool = ctx.Pool(jobs, initializer=_worker_init,
+                                 initargs=(payload, os.getpid()))
 
     def run(self, indices: np.ndarray, done: Callable[[int], None]) -> np.ndarray:
         """Rows (peak, offset, saturated) of ``indices``, in their order; ``done(k)``
         after each batch of k draws."""
         out = np.empty((indices.size, 3))
-        if self.pool is None:
-            for batch in _batches(indices, 1):
-                pos = np.searchsorted(indices, batch)
-                out[pos] = self.draws.run_batch(batch)
-                done(batch.size)
-            return out
-        futures = {self.pool.submit(_worker_batch, b): b for b in _batches(indices, self.jobs)}
-        for fut in concurrent.futures.as_completed(futures):
-            batch = futures[fut]
-            out[np.searchsorted(indices, batch)] = fut.result()
-            done(batch.size)
+        batches = _batches(indices, self.jobs)
+        results = (map(_batch_here, [(k, b, self.draws) for k, b in enumerate(batches)])
+                   if self.pool is None else
+                   self.pool.imap_unordered(_worker_batch, list(enumerate(batches))))
+        for k, rows in results:
+            out[np.searchsorted(indices, batches[k])] = rows
+            done(batches[k].size)
         return out
 
-    def close(self) -> None:
+    def close(self, failed: bool) -> None:
+        """Stop the workers: at once after an error or an interrupt, else when idle."""
         if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+            if failed:
+                self.pool.terminate()
+            else:
+                self.pool.close()
+            self.pool.join()
+
+
+def _batch_here(job: tuple[int, np.ndarray, _Draws]) -> tuple[int, np.ndarray]:
+    return job[0], job[2].run_batch(job[1])
 
 
 def verify(design: Design, options: VerificationOptions | None = None, *,
@@ -435,6 +452,7 @@ def verify(design: Design, options: VerificationOptions | None = None, *,
         done(1)
     decision, stopped = "", n
     runner = _Runner(draws, options, jobs) if n > len(first) else None
+    failed = True
     try:
         start = 0
         for look in looks:
@@ -455,9 +473,10 @@ def verify(design: Design, options: VerificationOptions | None = None, *,
                     break
         else:
             decision = "undecided" if sequential else ""
+        failed = False
     finally:
         if runner is not None:
-            runner.close()
+            runner.close(failed)
     rows = rows[:stopped]
     unstable = int(np.sum(~np.isfinite(rows[:, 0])))
     if sequential:

@@ -163,3 +163,16 @@ def test_a_campaign_in_tasks_combines_to_the_statistics_of_all_draws(design):  #
                                                               duration_s=0.2, jobs=1))])
     with pytest.raises(TypeError, match="results"):
         combine([])
+
+
+def test_an_interrupt_stops_the_workers_at_once(design):  # type: ignore[no-untyped-def]
+    import multiprocessing
+
+    def interrupt(done: int, n: int) -> None:
+        if done > 3:  # the first batch back from a worker
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        verify(design, VerificationOptions(samples=400, plant="model", duration_s=0.2, jobs=2),
+               progress=interrupt)
+    assert multiprocessing.active_children() == []  # terminated and joined, none left
