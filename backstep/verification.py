@@ -434,7 +434,6 @@ def verify(design: Design, options: VerificationOptions | None = None, *,
     looks = look_schedule(n, sequential)
     # Each look is judged at 1 - alpha / L: the decision holds at `confidence` overall.
     alpha = (1 - options.confidence) / len(looks)
-    jobs = min(options.jobs or available_cores(), max(1, n - 1))
     rows = np.full((n, 3), np.nan)
     count = 0
 
@@ -447,6 +446,7 @@ def verify(design: Design, options: VerificationOptions | None = None, *,
     # The first draw of each specimen level runs here: the reference's feasibility is
     # checked once and every plant's compiled step is built before the workers start.
     first = sorted({int(np.argmax(draws.level == lv)) for lv in draws.plants})
+    jobs = min(options.jobs or available_cores(), max(1, n - len(first)))
     for j, i in enumerate(first):
         rows[i] = draws.run(i, check_feasibility=j == 0)
         done(1)
