@@ -37,3 +37,14 @@ def test_ci_runs_the_readme_test_command_and_it_selects_every_test():
     assert "--strict-markers" in addopts
     assert addopts[addopts.index("-m") + 1] == "not slow and not codegen"
     assert {m.split(":")[0] for m in ini["markers"]} >= {"slow", "codegen"}
+
+
+def test_the_slow_doctests_named_in_conftest_exist():
+    import importlib
+
+    from tests.conftest import SLOW_DOCTESTS
+
+    # A renamed module would silently put its heavy doctest back into the fast loop.
+    for name in SLOW_DOCTESTS:
+        module = importlib.import_module(name)
+        assert ">>>" in (module.__doc__ or ""), name
