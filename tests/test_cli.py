@@ -64,8 +64,10 @@ def test_law_prints_the_derived_law(capsys):
     ("case1_volts.csv", "poly", []),
     ("rubber_mm_N.csv", "pwl", ["--low", "0.8", "--high", "2.2", "--units", "mm",
                                 "--freq-hz", "20"]),
-    ("cyclic_hysteresis.csv", "spline", []),
-    ("case1_volts.csv", "linear", ["--force-feedback"]),
+    # Nominal tunes where the robust one would test nothing more (and costs 5-10x): the
+    # robust path is exercised by the first two.
+    ("cyclic_hysteresis.csv", "spline", ["--nominal"]),
+    ("case1_volts.csv", "linear", ["--force-feedback", "--nominal"]),
 ])
 def test_fit_tune_simulate_export_workflow(capsys, data, tmp_path, csv, model, extra):
     spec = tmp_path / "spec.json"
@@ -77,7 +79,8 @@ def test_fit_tune_simulate_export_workflow(capsys, data, tmp_path, csv, model, e
     code, out, err = run(capsys, "tune", "--specimen", str(spec), "-o", str(design),
                          "--duration-s", "0.3", *extra)
     assert code == 0, err
-    assert "  iteration   1: objective" in err and "robust" in out  # progress on stderr
+    assert "  iteration   1: objective" in err  # progress on stderr
+    assert ("robust" in out) == ("--nominal" not in extra)
     assert "stability margin: with gains x 1.25" in out and "validation plant" in out
     d = json.loads(design.read_text())
     assert d["schema"] == "backstep.design/2" and d["specimen"]["kind"] in (
