@@ -80,7 +80,8 @@ def predictions(rig: Any, controller: Any, reference: Any, x0: Any, duration_s: 
 
 
 #: tune's Monte-Carlo range simulates at most this long per draw (its work is bounded by
-#: draws x this: 100 draws of 2 s are ~5 s of one core here, ~27 ms per simulated second).
+#: draws x this: 100 draws of 2 s are ~2.2 s of one core here, at ~11 ms of CPU per
+#: simulated second).
 RANGE_MAX_DURATION_S = 2.0
 #: At most this many draws for tune's range (verify runs more).
 RANGE_MAX_DRAWS = 1000
