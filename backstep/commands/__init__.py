@@ -17,6 +17,7 @@ from backstep.commands import (
     fit,
     identify,
     law,
+    program,
     reproduce_paper,
     simulate,
     tune,
@@ -26,7 +27,7 @@ from backstep.commands import (
 __all__ = ["MODULES", "register"]
 
 MODULES = (law, fit, tune, simulate, verify, export_c, reproduce_paper, example_data, excite,
-           identify, accuracy)
+           identify, program, accuracy)
 
 
 def register(sub: Any) -> None:

@@ -79,6 +79,33 @@ def predictions(rig: Any, controller: Any, reference: Any, x0: Any, duration_s: 
     return model, validation
 
 
+#: tune's Monte-Carlo range simulates at most this long per draw (its work is bounded by
+#: draws x this: 100 draws of 2 s are ~2.2 s of one core here, at ~11 ms of CPU per
+#: simulated second).
+RANGE_MAX_DURATION_S = 2.0
+#: At most this many draws for tune's range (verify runs more).
+RANGE_MAX_DRAWS = 1000
+
+
+def prediction_range(design: Any, draws: int, say: Any = None) -> Any:
+    """The design's Monte-Carlo on the validation plant (``verify``, every core, seed 0),
+    as the prediction's range: ``draws`` draws of the design's duration, at most
+    :data:`RANGE_MAX_DURATION_S` each."""
+    import dataclasses
+
+    from backstep.verification import VerificationOptions, available_cores, verify
+
+    duration = min(design.simulation_duration_s, RANGE_MAX_DURATION_S)
+    if say:
+        first = (f", the first {duration:g} s of each"
+                 if duration < design.simulation_duration_s else "")
+        say(f"Monte-Carlo range: {draws} draws on the validation plant{first},"
+            f" {available_cores()} core(s)")
+    return verify(dataclasses.replace(design, simulation_duration_s=duration),
+                  VerificationOptions(samples=draws, plant="validation", seed=0,
+                                      duration_s=duration))
+
+
 def cmd_tune(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -107,6 +134,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-iter: expected 1 .. 10000, got {args.max_iter}")
     if not (np.isfinite(args.margin_gain) and 1.0 <= args.margin_gain <= 4.0):
         raise ValueError(f"--margin-gain: expected a factor in [1, 4], got {args.margin_gain:g}")
+    if not 0 <= args.range_draws <= RANGE_MAX_DRAWS:
+        raise ValueError(f"--range-draws: expected 0 .. {RANGE_MAX_DRAWS}, got {args.range_draws}")
     if not (np.isfinite(args.sigma_min) and args.sigma_min > 0):
         raise ValueError(f"--sigma-min: expected a positive decay rate in 1/s, got"
                          f" {args.sigma_min:g}")
@@ -160,6 +189,11 @@ def cmd_tune(args: argparse.Namespace) -> int:
         provenance=provenance(["backstep", *sys.argv[1:]] if args.argv is None else args.argv,
                               inputs),
     )
+    spread = None
+    if args.range_draws > 0 and not args.no_range and not isinstance(val_run, Exception):
+        spread = prediction_range(design, args.range_draws, say)
+        design = dataclasses.replace(design, validation={**validation,
+                                                         "monte_carlo": spread.to_dict()})
     if plot is not None:
         plots.save_figure(plots.simulation_figure(model_run, rig.limits.u_max_V,
                                                   "Tuned design on the design model"), plot)
@@ -189,6 +223,17 @@ def cmd_tune(args: argparse.Namespace) -> int:
             print("stability margin: not constrained (--no-margin)")
         m = model_run.metrics
         print(f"prediction, steady-state peak error (final {m.window_s:.3g} s), in {unit}:")
+        if spread is not None:
+            what = (f"median +-{k * spread.p50_peak_error_V:.4g}, 95 %"
+                    f" +-{k * spread.p95_peak_error_V:.4g}"
+                    if spread.unstable_draws < spread.samples else "every draw unstable")
+            span = (f", first {RANGE_MAX_DURATION_S:g} s"
+                    if args.duration_s > RANGE_MAX_DURATION_S else "")
+            print(f"  validation plant, {spread.samples} draws{span}  {what}; unstable"
+                  f" {spread.unstable_draws} (P(unstable) <= {spread.unstable_upper_bound:.2g}"
+                  f" at {100 * spread.confidence:g} %)")
+            print(f"    over {spread.uncertainty} ({spread.wall_time_s:.1f} s)")
+            print("  detail, at the nominal parameters:")
         print(f"  design model                 +-{k * m.steady_state_peak_error_V:.4g}"
               f" (offset {k * m.static_offset_V:+.2g}), max |u| {m.max_abs_u_V:.3g} V"
               f" (limit {rig.limits.u_max_V:g} V)")
@@ -269,6 +314,12 @@ def register(sub: Any) -> None:
     p.add_argument("--no-margin", action="store_true",
                    help="do not constrain the stability margin (not for a real rig)")
     p.add_argument("--max-iter", type=int, default=100, help="solver iteration limit")
+    p.add_argument("--range-draws", type=int, default=100, metavar="N",
+                   help="Monte-Carlo draws on the validation plant for the prediction's range"
+                        " (median and 95 %%, on every core, at most 2 s simulated each; default"
+                        " 100, at most 1000)")
+    p.add_argument("--no-range", action="store_true",
+                   help="skip the Monte-Carlo range: print the nominal prediction only")
     p.add_argument("-o", "--output", required=True, metavar="DESIGN.json")
     p.add_argument("--plot", metavar="TUNE.png")
     p.set_defaults(func=cmd_tune, argv=None)
