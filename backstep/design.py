@@ -1,6 +1,7 @@
 """The design file (``"schema": "backstep.design/2"``): everything to rebuild and re-run.
 
-SI units throughout. A design is a rig, a controller (its structure: design model,
+SI units throughout. A design is a rig, a controller (its structure: control mode,
+design model,
 integral action, force feedback, estimator, delay; and its values: gains named after the
 controller's structure, schedule), the reference, the initial state, and what is known
 of it: the prediction on the design model and on the validation plant, the stability
@@ -52,6 +53,7 @@ from backstep.fields import boolean as _bool
 from backstep.fields import number as _num
 from backstep.fields import section as _section
 from backstep.io import load_json, write_atomic
+from backstep.modes import ControlMode, unit_scale
 from backstep.reference import Reference, reference_from_dict
 from backstep.rig import RIG_PARAMETERS, Actuator, Fluid, Limits, Rig, Sensors, Servovalve
 from backstep.specimen import SpecimenModel, specimen_from_dict
@@ -87,6 +89,7 @@ class Design:
     verification: dict[str, Any] = field(default_factory=dict)
     tuning: dict[str, Any] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
+    display_unit: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.rig, Rig):
@@ -102,6 +105,17 @@ class Design:
                              f" {self.initial_state!r}")
         object.__setattr__(self, "initial_state", x0)
         self.controller.parameters(self.rig)  # the rig provides what the model needs
+        if self.display_unit is not None:
+            unit_scale(self.controller.mode.kind, self.display_unit)  # ValueError naming it
+
+    @property
+    def mode(self) -> ControlMode:
+        return self.controller.mode
+
+    @property
+    def unit(self) -> str:
+        """The unit reports show the output in (the design's choice, or the mode's default)."""
+        return self.display_unit or self.mode.default_unit
 
     @property
     def specimen(self) -> SpecimenModel:
@@ -140,7 +154,11 @@ class Design:
             "verification": dict(self.verification),
             "tuning": dict(self.tuning),
             "provenance": dict(self.provenance),
-        }
+        } | ({} if self.mode == ControlMode() and self.display_unit is None else {
+            # Beside displacement control only: earlier files read and hash the same.
+            "output": {"mode": self.mode.name, "si_unit": self.mode.si_unit,
+                       "sensor": self.mode.sensor, "n_measured": self.mode.n_measured,
+                       "display_unit": self.unit}})
 
 
 def provenance(argv: list[str] | None = None, inputs: list[Path] | None = None) -> dict[str, Any]:
@@ -301,12 +319,25 @@ def design_from_dict(data: dict[str, Any]) -> Design:
     predicted = _record(data, "predicted")
     for k, v in predicted.items():
         _num(f"predicted.{k}", v)
+    display_unit = None
+    if "output" in data:
+        out = _section(data, "output")
+        if out.get("mode", controller.mode.name) != controller.mode.name:
+            raise ValueError(f"output.mode: {out.get('mode')!r} disagrees with controller.mode"
+                             f" {controller.mode.name!r}")
+        display_unit = out.get("display_unit")
+        if display_unit is not None:
+            try:
+                unit_scale(controller.mode.kind, str(display_unit))
+            except ValueError as exc:
+                raise ValueError(f"output.display_unit: {exc}") from None
+            display_unit = str(display_unit)
     return Design(rig=rig, controller=controller, reference=reference,
                   initial_state=x0v,  # type: ignore[arg-type]
                   simulation_duration_s=duration, predicted=predicted,
                   validation=_record(data, "validation"), stability=_record(data, "stability"),
                   verification=_record(data, "verification"), tuning=_record(data, "tuning"),
-                  provenance=_record(data, "provenance"))
+                  provenance=_record(data, "provenance"), display_unit=display_unit)
 
 
 def load_design(path: str | Path) -> Design:

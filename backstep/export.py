@@ -73,6 +73,7 @@ from backstep.controller import BacksteppingController, schedule_expression, sch
 from backstep.design import Design, design_hash
 from backstep.law import operation_count
 from backstep.reference import SineReference, SweptSineReference
+from backstep.rig import RIG_PARAMETERS
 from backstep.simulation import SimulationOptions, simulate
 
 __all__ = ["ExportedCode", "export_c", "controller_functions", "template",
@@ -147,7 +148,7 @@ def controller_functions(design: Design, prefix: str = "bs") -> dict[str, ca.Fun
     p = ca.DM(ctrl.parameters(rig))
     nx, ng = len(st.state_names), st.n_gains
     xc = ca.SX.sym("xc", nx)
-    y = ca.SX.sym("y", 4)
+    y = ca.SX.sym("y", st.n_measured)  # 5 entries when the design reads the extensometer
     x = ca.SX.sym("x", 4)
     yr = ca.SX.sym("yr", st.n_ref)
     ts = ca.SX.sym("t_sched")
@@ -174,7 +175,7 @@ def controller_functions(design: Design, prefix: str = "bs") -> dict[str, ca.Fun
     out["init_measured"] = ca.Function(f"{prefix}_init_measured", [y, yr], [init(y, yr)],
                                        ["y", "yr"], ["xc"], opts)
     # The full-state path starts from the measurement the plant state would give.
-    y_of_x = ctrl.model.simulation_function(ctrl.specimen)(x, 0, p)[1]
+    y_of_x = ctrl.model.simulation_function(ctrl.specimen, st.n_measured > 4)(x, 0, p)[1]
     out["init_full"] = ca.Function(f"{prefix}_init_full", [x, yr], [init(y_of_x, yr)],
                                    ["x", "yr"], ["xc"], opts)
     ref = design.reference
@@ -288,7 +289,7 @@ def _structure(design: Design) -> dict[str, Any]:
         "state_names": list(st.state_names),
         "parameter_names": d.pop("parameter_names"),
         "parameters": {n: float(v) for n, v in zip(st.parameter_names, p, strict=True)},
-        "parameter_units": dict(zip(st.parameter_names, c.model.parameter_units, strict=True)),
+        "parameter_units": {n: RIG_PARAMETERS[n][2] for n in st.parameter_names},
     })
     out.update(d)  # what the controller adds beyond these (Kalman options)
     return out
@@ -301,12 +302,13 @@ def _header(design: Design, prefix: str, precision: Precision, sizes: dict[str, 
     st = c.structure
     sfx = "f" if precision == "float32" else ""
     sp = schedule_parameters(design.schedule, st.n_gains)
-    units = dict(zip(st.parameter_names, c.model.parameter_units, strict=True))
+    units = {n: RIG_PARAMETERS[n][2] for n in st.parameter_names}
     params = c.parameters(design.rig)
     return _fill("controller.h.in", {
         "prefix": prefix, "PREFIX": P, "version": __version__,
         "design_hash": design_hash(design)[:16], "precision": precision,
         "design_model": c.model.name,
+        **_mode_fields(design),
         "integral_text": "integral action" if c.integral else "no integral action",
         "estimator": c.estimator,
         "force_feedback_text": "force feedback" if c.force_feedback else "no force feedback",
@@ -337,6 +339,37 @@ def _header(design: Design, prefix: str, precision: Precision, sizes: dict[str, 
         "sz_arg": sizes["arg"], "sz_res": sizes["res"], "sz_iw": max(sizes["iw"], 1),
         "sz_w": max(sizes["w"], 1),
     })
+
+
+def _mode_fields(design: Design) -> dict[str, Any]:
+    """The header's words for the control mode: output, unit, sensor, measured entries."""
+    mode = design.controller.mode
+    u = mode.si_unit
+    output = {"displacement": "the piston position", "force": "the specimen force",
+              "strain": "the specimen strain (deformation / gauge length)"}[mode.kind]
+    if mode.name == "force-pressure":
+        output = "the actuator force A (P_A - P_B)"
+    n_ref = design.controller.structure.n_ref
+    derivs = ", ".join(f"{u}/s^{k}" if k > 1 else f"{u}/s" for k in range(1, 5))
+    note = "" if n_ref == 5 else f"; the law reads the first {n_ref}"
+    return {"mode": mode.name, "mode_unit": u, "mode_sensor": mode.sensor,
+            "mode_output": f"{output} ({u})", "n_measured": mode.n_measured,
+            "strain_entry": ", extensometer strain m/m" if mode.n_measured > 4 else "",
+            "yr_text": f"(y_r {u}, its derivatives in {derivs}{note})"}
+
+
+def quantities(design: Design) -> dict[str, list[str]]:
+    """The physical quantity of each entry of the C API's x, y and yr."""
+    mode = design.controller.mode
+    u = mode.si_unit
+    y = ["position m", "differential pressure Pa", "spool -", "load-cell force N"]
+    if mode.n_measured > 4:
+        y.append("extensometer strain m/m")
+    ticks = ["", "'", "'" * 2, "'" * 3, "'" * 4]
+    return {"x": ["position m", "velocity m/s", "differential pressure Pa", "spool -"],
+            "y": y,
+            "yr": [f"y_r{t} {u}" + (f"/s^{k}" if k > 1 else "/s" if k else "")
+                   for k, t in enumerate(ticks)]}
 
 
 def _wrapper(design: Design, prefix: str, precision: Precision) -> str:
@@ -386,7 +419,11 @@ def _golden(design: Design, funcs: dict[str, ca.Function], n: int) -> dict[str, 
     res = simulate(rig, ctrl, design.reference, options=SimulationOptions(
         duration_s=n / fs, initial_state=design.initial_state))
     assert res.measured is not None and res.controller_state is not None
-    x, y, yr = res.x[:4], res.measured, res.reference
+    x, y = res.x[:4], res.measured[:ctrl.structure.n_measured]
+    # The C API takes five reference entries in every mode; a law of lower relative degree
+    # reads the first n_ref of them.
+    yr5 = design.reference.evaluate(res.t)
+    yr = yr5[:ctrl.structure.n_ref]
     C = ctrl.gain_vector()
     sp = ctrl.schedule_vector()
     ks = _schedule_samples(design)
@@ -403,7 +440,7 @@ def _golden(design: Design, funcs: dict[str, ca.Function], n: int) -> dict[str, 
     scale_full = np.asarray(_term_scale(full).map(n)(xc_full, x, yr, t_s[None, :], C, sp)).ravel()
     scale_meas = np.asarray(_term_scale(funcs["measured"]).map(n)(
         res.controller_state, y, yr, t_s[None, :], C, sp)).ravel()
-    return {"x": x.T, "y": y.T, "yr": yr.T, "u_full": u_full, "u_measured": res.u_applied,
+    return {"x": x.T, "y": y.T, "yr": yr5.T, "u_full": u_full, "u_measured": res.u_applied,
             "scale_full": scale_full, "scale_measured": scale_meas}
 
 
@@ -507,11 +544,8 @@ def export_c(design: Design, folder: str | Path, *, precision: Precision = "floa
         (tmp / f"test_{prefix}_controller.c").write_text(_test_c(prefix, precision))
         (tmp / "Makefile").write_text(_makefile(prefix, precision))
         analysis = _cppcheck(tmp, prefix) if analyse else {"available": False, "note": "skipped"}
-        quantities = {"x": ["position m", "velocity m/s", "differential pressure Pa", "spool -"],
-                      "y": ["position m", "differential pressure Pa", "spool -",
-                            "load-cell force N"],
-                      "yr": ["y_r m", "y_r' m/s", "y_r'' m/s^2", "y_r''' m/s^3",
-                             "y_r'''' m/s^4"]}
+        q = quantities(design)
+        mode = design.controller.mode
         manifest = {
             "schema": "backstep.export/2",
             "design_sha256": design_hash(design),
@@ -520,11 +554,15 @@ def export_c(design: Design, folder: str | Path, *, precision: Precision = "floa
             "precision": precision,
             "prefix": prefix,
             "structure": structure,
+            "mode": {"name": mode.name, "unit": mode.si_unit, "sensor": mode.sensor,
+                     "measured_channel": mode.measured_channel, "n_measured": mode.n_measured,
+                     "display_unit": design.unit,
+                     "reference_entries_read": design.controller.structure.n_ref},
             "api": {
-                f"{prefix}_step": {"inputs": {"x": quantities["x"], "yr": quantities["yr"]},
+                f"{prefix}_step": {"inputs": {"x": q["x"], "yr": q["yr"]},
                                    "outputs": {"u_V": "servovalve command, V, saturated"}},
-                f"{prefix}_step_measured": {"inputs": {"y": quantities["y"],
-                                                       "yr": quantities["yr"]},
+                f"{prefix}_step_measured": {"inputs": {"y": q["y"],
+                                                       "yr": q["yr"]},
                                             "outputs": {"u_V": "servovalve command, V,"
                                                                " saturated"}},
                 f"{prefix}_state": {"xc": structure["state_names"]},

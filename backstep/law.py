@@ -568,6 +568,7 @@ def reference_state(law: BacksteppingLaw, yr: np.ndarray, p: np.ndarray, *,
     """
     from backstep.compile import map_columns
 
+    yr = np.asarray(yr, dtype=float)[:law.n_ref]  # rows beyond the relative degree unused
     xr, u, step = map_columns(law.reference_state_function, yr, p)
     scale = np.asarray(law.state_scale or (1.0,) * law.n)[:, None]
     bad = ~np.isfinite(step) | ~np.isfinite(xr) | (step > rtol * scale)

@@ -395,12 +395,14 @@ class InputGainReport:
 
 
 def input_gain_report(law: object, rig: Rig, p: np.ndarray, *, pressure_fraction: float = 0.9,
-                      points_per_axis: int = 9, threshold: float = 0.05) -> InputGainReport:
+                      points_per_axis: int = 9, threshold: float = 0.05,
+                      position_range_m: tuple[float, float] | None = None) -> InputGainReport:
     """Check that the recursion's ``gamma_i = dz_(i+1)/dx_(i+1)`` stays away from zero.
 
-    The grid: position over the stroke, velocity up to the no-load velocity, load
-    pressure within ``pressure_fraction`` of the supply, spool over its full opening.
-    ``law`` is a :class:`backstep.law.BacksteppingLaw`.
+    The grid: position over the stroke (or ``position_range_m``: for force and strain
+    control the specimen model's valid range, where its stiffness is known), velocity up
+    to the no-load velocity, load pressure within ``pressure_fraction`` of the supply,
+    spool over its full opening. ``law`` is a :class:`backstep.law.BacksteppingLaw`.
     """
     from backstep.law import BacksteppingLaw
 
@@ -408,15 +410,16 @@ def input_gain_report(law: object, rig: Rig, p: np.ndarray, *, pressure_fraction
         raise TypeError("law: expected a BacksteppingLaw")
     m = points_per_axis
     half = rig.actuator.stroke_m
-    axes = [np.linspace(0.05 * half, 0.95 * half, m),
+    lo, hi = position_range_m or (0.05 * half, 0.95 * half)
+    axes = [np.linspace(lo, hi, m),
             np.linspace(-rig.no_load_velocity_m_per_s, rig.no_load_velocity_m_per_s, m),
             np.linspace(-pressure_fraction, pressure_fraction, m) * rig.supply_pressure_Pa,
             np.linspace(-1.0, 1.0, m)]
     grid = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")])
     if law.integral:
         grid = np.vstack([np.zeros((1, grid.shape[1])), grid])
-    centre = np.array([0.5 * half, 0.0, 0.0, 0.0] if not law.integral
-                      else [0.0, 0.5 * half, 0.0, 0.0, 0.0])
+    mid = 0.5 * (lo + hi)
+    centre = np.array([mid, 0.0, 0.0, 0.0] if not law.integral else [0.0, mid, 0.0, 0.0, 0.0])
     gam = law.input_gains
     n = grid.shape[1]
     extra = [np.zeros((law.n_w, n))] if law.n_w else []
@@ -434,7 +437,9 @@ def input_gain_report(law: object, rig: Rig, p: np.ndarray, *, pressure_fraction
     for i in range(ratio.shape[0]):
         k = int(np.argmin(ratio[i]))
         worst.append({nm: float(grid[j, k]) for j, nm in enumerate(names)})
-    labels = tuple(f"dz{i + 2}/dx{i + 2}" if i < law.n - 1 else f"dz{law.n}'/du"
+    # gamma_i = dz_(i+1)/dx_(chain i+1); the chain starts at the output's highest state.
+    j = law.chain_start
+    labels = tuple(f"dz{i + 2}/dx{i + 2 + j}" if i < law.n - 1 else f"dz{law.n}'/du"
                    for i in range(ratio.shape[0]))
     return InputGainReport(labels, tuple(float(np.min(r)) for r in ratio), tuple(worst),
                            threshold, n)
@@ -487,28 +492,38 @@ def _design_plant(rig: Rig, specimen: SpecimenModel, model: DesignModel,
 
 
 def second_order_valve_plant(rig: Rig, specimen: SpecimenModel, model: DesignModel,
-                             parameters: np.ndarray, damping_ratio: float) -> PlantModel:
+                             parameters: np.ndarray, damping_ratio: float,
+                             extensometer: bool = False) -> PlantModel:
     """The design model with a second-order valve (unmodelled dynamics scenario).
 
     ``x4'' = omega_n^2 (K u - x4) - 2 zeta omega_n x4'`` with ``omega_n = 2 zeta / tau``:
     the same low-frequency lag as the model's first-order valve (its time constant tau),
     less damped above it for zeta < 1. States: the model's four and the spool velocity.
+    ``extensometer``: y[4] is the strain, and ``parameters`` end with the gauge length.
     """
     if not 0 < damping_ratio < 2:
         raise ValueError(f"damping_ratio: expected a value in (0, 2), got {damping_ratio!r}")
     params = np.asarray(parameters, dtype=float)
     x = ca.SX.sym("x", 5)
     u = ca.SX.sym("u")
-    p = ca.SX.sym("p", len(model.parameter_names))
+    names = model.parameter_names + (("extensometer_gauge_length_m",) if extensometer else ())
+    p = ca.SX.sym("p", len(names))
     tau = p[model.parameter_names.index("valve_time_constant_s")]
     K = p[model.parameter_names.index("valve_gain_per_V")]
     phi = model.piston_force(specimen, p)
     xdot4 = model.rhs(x[:4], u, p, phi)
     wn = 2 * damping_ratio / tau
     xdot = ca.vertcat(xdot4[:3], x[4], wn**2 * (K * u - x[3]) - 2 * damping_ratio * wn * x[4])
-    y = ca.vertcat(x[0], x[2], x[3], phi(x[0]))
-    f = ca.Function("second_order_valve_model", [x, u, p], [xdot, y, x[1]], ["x", "u", "p"],
-                    ["xdot", "y", "velocity"])
+    y = [x[0], x[2], x[3], phi(x[0])]
+    noise, quantum = sensor_noise_sigma(rig), measurement_quantisation(rig)
+    sensor_names: tuple[str, ...] = ("position", "pressure", "spool", "force")
+    if extensometer:
+        y.append(model.specimen_deformation(x[0], p, specimen) / p[len(names) - 1])
+        noise = np.r_[noise, rig.sensors.strain_noise_m_per_m]
+        quantum = np.r_[quantum, rig.sensors.strain_quantum_m_per_m]
+        sensor_names += ("strain",)
+    f = ca.Function("second_order_valve_model", [x, u, p], [xdot, ca.vertcat(*y), x[1]],
+                    ["x", "u", "p"], ["xdot", "y", "velocity"])
     return PlantModel(
         name=f"model ({model.name}, 2nd-order valve zeta {damping_ratio:g})",
         rhs=f, parameters=params,
@@ -516,7 +531,9 @@ def second_order_valve_plant(rig: Rig, specimen: SpecimenModel, model: DesignMod
         state_scale=np.r_[STATE_SCALE, 100.0],
         divergence_bounds=np.array([rig.actuator.stroke_m, 100.0, 10 * rig.supply_pressure_Pa,
                                     100.0, 1e7]),
-        parameter_names=model.parameter_names,
-        sensor_noise=sensor_noise_sigma(rig),
-        sensor_quantum=measurement_quantisation(rig),
+        parameter_names=names,
+        sensor_names=sensor_names,
+        sensor_matrix=np.eye(len(sensor_names)),
+        sensor_noise=noise,
+        sensor_quantum=quantum,
     )

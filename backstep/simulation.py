@@ -139,6 +139,20 @@ def controlled_mode(controller: Any) -> ControlMode:
     return mode if isinstance(mode, ControlMode) else ControlMode()
 
 
+def rest_position(controller: Any, yr0: np.ndarray, pc: np.ndarray) -> float:
+    """Where a run starts at rest: the position at which the design model's output equals
+    the reference's first value (y_r itself in displacement control)."""
+    yr0 = np.asarray(yr0, dtype=float).ravel()
+    if controlled_mode(controller).kind == "displacement" or not isinstance(
+            controller, BacksteppingController):
+        return float(yr0[0])
+    from backstep.law import reference_state
+
+    law = controller.law
+    xr, _ = reference_state(law, yr0[:law.n_ref, None], pc)
+    return float(xr[int(law.integral), 0])
+
+
 def volts_per_output_unit(rig: Rig, mode: ControlMode) -> float:
     """The mode's sensor calibration: V per m, per N (load cell) or per m/m (extensometer).
 
@@ -332,8 +346,9 @@ class Metrics:
     rms_error_output: float = 0.0
     peak_error_fraction_of_range: float = 0.0
 
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+    def to_dict(self) -> dict[str, float]:
+        """The numbers (the design file's ``predicted``); the unit is :attr:`output_unit`."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k != "output_unit"}
 
 
 @dataclass(frozen=True)
@@ -529,15 +544,8 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
             (plant.n_sensors, n))
     else:
         noise = np.zeros((plant.n_sensors, n))
-    if options.initial_state is None and controlled_mode(controller).kind != "displacement" \
-            and isinstance(controller, BacksteppingController):
-        # At rest where the design model's output equals the reference's first value.
-        from backstep.law import reference_state
-
-        xr, _ = reference_state(controller.law, yr[:, :1], pc)
-        xp0 = plant.rest_state(float(xr[int(controller.integral), 0]))
-    elif options.initial_state is None:
-        xp0 = plant.rest_state(float(yr[0, 0]))
+    if options.initial_state is None:
+        xp0 = plant.rest_state(rest_position(controller, yr[:, 0], pc))
     else:
         xp0 = plant.initial_state(np.asarray(options.initial_state))
     return _Prepared(plant, t, yr, noise, xp0, pc)

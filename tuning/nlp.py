@@ -74,8 +74,11 @@ from backstep.simulation import (
     SimulationDiverged,
     SimulationOptions,
     SimulationResult,
+    controlled_mode,
+    rest_position,
     simulate,
     steady_state_window_s,
+    volts_per_output_unit,
 )
 from backstep.specimen import ScaledSpecimen, SpecimenModel
 from backstep.stability import (
@@ -211,15 +214,17 @@ def _scaled_specimen(spec: SpecimenModel, scale: float) -> SpecimenModel:
 def scenario_plant(rig: Rig, controller: BacksteppingController, sc: Scenario) -> PlantModel:
     """The plant a scenario runs: the controller's design model, perturbed by name."""
     model = controller.model
-    names = model.parameter_names
+    names = controller.structure.parameter_names  # the model's, then the mode's
     pp = controller.parameters(rig).copy()
     for name, factor in sc.parameter_scale.items():
         if name in names:
             pp[names.index(name)] *= factor
     spec_sc = _scaled_specimen(controller.specimen, sc.specimen_scale)
+    strain = controller.mode.n_measured > 4  # pp then ends with the gauge length
     if sc.valve_damping_ratio is None:
-        return design_plant(rig, spec_sc, model, pp)
-    return second_order_valve_plant(rig, spec_sc, model, pp, sc.valve_damping_ratio)
+        return design_plant(rig, spec_sc, model, pp, extensometer=strain)
+    return second_order_valve_plant(rig, spec_sc, model, pp, sc.valve_damping_ratio,
+                                    extensometer=strain)
 
 
 @dataclass
@@ -271,7 +276,7 @@ class TuningProblem:
         n = int(round(options.duration_s * fs))
         self.n_samples = n
         t = np.arange(n) / fs
-        self.yr = reference.evaluate(t)
+        self.yr = reference.evaluate(t)[:st.n_ref]  # the output's derivatives the law reads
         # The metrics' window (final 5 periods) when it fits; for short horizons the final
         # 30 %, not the metrics' 20 %: at least a period of the paper's test at 0.15 s,
         # which the margin's decay estimate needs (20 % measured to stall the solvers).
@@ -372,7 +377,7 @@ class TuningProblem:
             xr, _ = reference_state(self.controller.law, self.yr[:, :1], self.pc)
             xp0 = plant.initial_state(xr[int(self.controller.integral):, 0])
         elif self.initial_state is None:
-            xp0 = plant.rest_state(float(self.yr[0, 0]))
+            xp0 = plant.rest_state(rest_position(self.controller, self.yr[:, 0], self.pc))
         else:
             xp0 = plant.initial_state(np.asarray(self.initial_state, dtype=float))
         y0 = plant.sensor_matrix @ np.asarray(plant.sensor_function()(xp0, plant.parameters)
@@ -490,7 +495,7 @@ class TuningProblem:
             theta, term.z0, self.yr[:, :n], term.noise, self.weights[:n], self.pc,
             ks_mask=self.window.astype(float) if term.margin else None,
             gamma=term.gamma, u_lim=self.rig.limits.u_max_V, rho_ks=self.options.ks_sharpness,
-            volts_per_m=self.rig.sensors.displacement_V_per_m,
+            volts_per_m=volts_per_output_unit(self.rig, controlled_mode(self.controller)),
             input_bias_V=0.0 if term.margin else term.scenario.input_bias_V)
 
     def evaluate(self, theta: np.ndarray) -> Evaluation:

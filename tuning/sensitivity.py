@@ -130,8 +130,18 @@ def _augmented_step(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap,
         du = ca.jtimes(u, zt, seeds)  # 1 x n_theta
     else:
         S_next, du = S, ca.SX(1, 0)
-    e = (z[0] - yr[0]) * sd
-    de = sd * S[0, :]
+    # The controlled output (noise-free): position, the specimen force (load cell; both
+    # force variants) or the strain, in its sensor's volts (sd: volts per output unit).
+    mode = getattr(structure, "mode", None)
+    kind = getattr(mode, "kind", "displacement")
+    if kind == "displacement":
+        y_out, dy = z[0], S[0, :]
+    else:
+        y_plant = plant.rhs(z[:nxp], 0, pp)[1]
+        y_out = y_plant[3] if kind == "force" else y_plant[4]
+        dy = ca.mtimes(ca.jacobian(y_out, z), S)
+    e = (y_out - yr[0]) * sd
+    de = sd * dy
     J, gJ = acc[0], acc[1:1 + nth]
     m, A, B = acc[1 + nth], acc[2 + nth], acc[3 + nth:]
     s = w[1] * (u / u_lim) ** 2

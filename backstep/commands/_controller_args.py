@@ -1,7 +1,9 @@
 """The controller options shared by ``tune``, ``law`` and ``simulate``.
 
-``--design-model`` (default ``auto``: the richest model whose parameters the rig file
-provides), ``--integral``/``--no-integral``, ``--estimator``, ``--force-feedback``.
+``--mode`` (displacement, force, force-pressure, strain), ``--design-model`` (default
+``auto``: the richest model whose parameters the rig file provides; with the frame's
+compliance for force and strain), ``--integral``/``--no-integral``, ``--estimator``,
+``--force-feedback``.
 """
 
 from __future__ import annotations
@@ -11,11 +13,15 @@ from typing import Any
 
 from backstep.controller import ESTIMATORS, BacksteppingController
 from backstep.models import DesignModel
+from backstep.modes import ControlMode
 from backstep.rig import Rig
 from backstep.specimen import SpecimenModel
 
 __all__ = ["add_controller_arguments", "controller_from_args", "design_model_from_arg",
-           "DEFAULT_DESIGN_MODEL"]
+           "mode_from_args", "DEFAULT_DESIGN_MODEL", "MODE_CHOICES"]
+
+#: ``--mode``: the controlled output (backstep.modes.ControlMode names).
+MODE_CHOICES = ("displacement", "force", "force-pressure", "strain")
 
 #: The default of ``--design-model``: the richest model the rig file provides. Measured
 #: (bench/bench_design_models.py): with integral action and the spool estimate it is the
@@ -27,10 +33,15 @@ DEFAULT_DESIGN_MODEL = "auto"
 def add_controller_arguments(p: argparse.ArgumentParser, *, integral_default: bool,
                              estimator_default: str) -> None:
     """Add the structure options of a backstepping controller to a subcommand."""
+    p.add_argument("--mode", choices=MODE_CHOICES, default="displacement",
+                   help="the controlled output: displacement (the piston), force (the load"
+                        " cell), force-pressure (A P_L from the chamber pressures) or strain"
+                        " (the extensometer, y[4]); default displacement")
     p.add_argument("--design-model", default=DEFAULT_DESIGN_MODEL, metavar="MODEL",
                    help="the plant model the law is derived for: paper (Eq. 5), orifice,"
-                        " orifice+leakage, orifice+friction, orifice+leakage+friction, or auto"
-                        " (the richest the rig file provides)")
+                        " with +leakage, +friction and/or +frame (the load frame's compliance),"
+                        " or auto (the richest the rig file provides; +frame for force and"
+                        " strain)")
     p.add_argument("--integral", action=argparse.BooleanOptionalAction, default=integral_default,
                    help="integral action (a fifth gain C0, anti-windup; default:"
                         f" {'on' if integral_default else 'off'})")
@@ -42,10 +53,15 @@ def add_controller_arguments(p: argparse.ArgumentParser, *, integral_default: bo
                    help="replace phi(x1) in the law by the measured load-cell force")
 
 
-def design_model_from_arg(text: str, rig: Rig) -> DesignModel:
+def mode_from_args(args: argparse.Namespace) -> ControlMode:
+    """The ``--mode`` option (displacement when the command has none)."""
+    return ControlMode.parse(getattr(args, "mode", "displacement") or "displacement")
+
+
+def design_model_from_arg(text: str, rig: Rig, mode: ControlMode | None = None) -> DesignModel:
     """``auto`` or a model name, checked against what the rig file provides."""
     if text == "auto":
-        return DesignModel.richest(rig)
+        return DesignModel.richest(rig, mode)
     try:
         model = DesignModel.parse(text)
     except ValueError as exc:
@@ -60,7 +76,19 @@ def design_model_from_arg(text: str, rig: Rig) -> DesignModel:
 
 def controller_from_args(args: argparse.Namespace, rig: Rig, specimen: SpecimenModel,
                          **values: Any) -> BacksteppingController:
-    """The controller the options describe, with optional values (gains, schedule)."""
+    """The controller the options describe, with optional values (gains, schedule).
+
+    A strain design needs the rig's extensometer (its gauge length); a ValueError says
+    so, naming the rig field.
+    """
+    mode = mode_from_args(args)
+    if mode.kind == "strain" and not rig.sensors.has_extensometer:
+        raise ValueError(f"--mode strain: the rig '{rig.name}' has no extensometer; give"
+                         f" sensors.extensometer_gauge_length_m and"
+                         f" sensors.extensometer_range_m_per_m in the rig file")
+    # Strain without +frame is allowed: strain as position / L_g, to measure what the
+    # frame's model buys.
+    model = design_model_from_arg(args.design_model, rig, mode)
     return BacksteppingController(
-        specimen, model=design_model_from_arg(args.design_model, rig), integral=args.integral,
-        estimator=args.estimator, force_feedback=args.force_feedback, **values)
+        specimen, model=model, integral=args.integral, estimator=args.estimator,
+        force_feedback=args.force_feedback, mode=mode, **values)

@@ -35,6 +35,34 @@ def _parse_gains(text: str | None, names: tuple[str, ...]) -> np.ndarray | None:
     return g
 
 
+def _output_and_slope(ctrl: Any, x: np.ndarray, p: np.ndarray) -> tuple[float, float]:
+    """The design model's output y = h(x) at ``x`` and dy/dx1 (by AD)."""
+    import casadi as ca
+
+    model, spec, mode = ctrl.model, ctrl.specimen, ctrl.mode
+    pm = ca.DM(p[:len(model.parameter_names)])
+    x1 = ca.SX.sym("x1")
+    if mode.kind == "displacement":
+        return float(x[0]), 1.0
+    if mode.name == "force-pressure":
+        # A P_L; at the sample state (at rest) it carries the piston force, slope phi_s'.
+        y = model.piston_force(spec, pm)(x1)
+        return float(rig_area(ctrl, p) * x[2]), float(
+            ca.Function("s", [x1], [ca.jacobian(y, x1)])(x[0]))
+    if mode.kind == "force":
+        y = model.piston_force(spec, pm)(x1)
+    else:
+        gauge = p[ctrl.structure.parameter_names.index("extensometer_gauge_length_m")]
+        y = model.specimen_deformation(x1, pm, spec) / gauge
+    f = ca.Function("y", [x1], [y, ca.jacobian(y, x1)])
+    v, d = f(x[0])
+    return float(v), float(d)
+
+
+def rig_area(ctrl: Any, p: np.ndarray) -> float:
+    return float(p[ctrl.structure.parameter_names.index("area_m2")])
+
+
 def cmd_law(args: argparse.Namespace) -> int:
     from backstep.commands._controller_args import controller_from_args
     from backstep.law import error_matrix
@@ -78,17 +106,33 @@ def cmd_law(args: argparse.Namespace) -> int:
     out.append(f"Eq. 29 eigenvalues ({law.n} x {law.n}): "
                + ", ".join(f"{complex(e):.5g}" for e in eig))
     out.append(f"operation count of u: {law.operations}")
-    report = input_gain_report(law, rig, p)
-    out.append(f"input gains dz(i+1)/dx(i+1) over the envelope: {report.message}")
-    yr = np.array([1.3e-3, 0.0942, 0.0, -3.35e3, 0.0])
+    mode = ctrl.mode
+    if mode.kind != "displacement":
+        out.append(f"output y = h(x): {mode.describe()}; relative degree {law.relative_degree},"
+                   f" the chain starts at x{law.chain_start + 1}"
+                   + (f"; x1..x{law.chain_start} are zero dynamics" if law.chain_start else ""))
+    # Force and strain laws use the specimen model's stiffness: check them where it is known.
+    report = input_gain_report(law, rig, p, position_range_m=None if mode.kind == "displacement"
+                               else specimen.valid_range_m)
+    where = "" if mode.kind == "displacement" else " (positions over the specimen's valid range)"
+    out.append(f"input gains dz(i+1)/dx(i+1) over the envelope{where}: {report.message}")
     x = np.array([1.25e-3, 0.09, float(specimen.evaluate(np.array([1.25e-3]))[0][0])
                   / rig.actuator.area_m2, 0.02])
+    # A 30 Hz sine of the output through the sample state: its value there, amplitude the
+    # output's slope times 0.5 mm (the paper's test in displacement control).
+    y0, slope = _output_and_slope(ctrl, x, p)
+    om = 2 * np.pi * 30.0
+    amp = 0.5e-3 * slope
+    yr = np.array([y0, amp * om, 0.0, -amp * om**3, 0.0])[:law.n_ref]
+    w: Any = np.asarray(law.sensors(x, p)).ravel() if law.n_w and law.sensors is not None \
+        else []
     x_chain = np.r_[0.0, x] if law.integral else x
-    extra = [float(specimen.evaluate(np.array([x[0]]))[0][0])] if law.n_w else []
+    extra = [w] if law.n_w else []
     res = law.function(x_chain, yr, C, p, *extra)
     out.append(
         "sample state x = (1.25 mm, 0.09 m/s, phi/A, 0.02)"
-        + (", xi = 0" if law.integral else "") + ", y_r = 30 Hz sine at mid-stroke:"
+        + (", xi = 0" if law.integral else "")
+        + f", y_r = a 30 Hz sine through it ({y0:.4g} {mode.si_unit}):"
     )
     out.append(f"  u = {float(res[0]):.6g} V  (feedforward {float(res[3]):.6g} V,"
                f" feedback {float(res[4]):.6g} V)")

@@ -11,12 +11,38 @@ import numpy as np
 
 from backstep.commands._common import check_output, say_for
 
+UNIT_CHOICES = ("V", "mm", "m", "um", "N", "kN", "ue", "%", "m/m")
+UNITS_CHOICES_HELP = (UNIT_CHOICES, "units of --low/--high in the --mode's quantity: V (the"
+                      " mode's sensor volts), mm|m|um (displacement), N|kN (force), ue|%|m/m"
+                      " (strain)")
+
+
+def unit_factor(args: argparse.Namespace, rig: Any) -> tuple[Any, str, float]:
+    """(mode, unit, SI per unit) of ``--low``/``--high``: V is the mode's sensor volts
+    (displacement transducer, load cell or extensometer), the rest the mode's units."""
+    from backstep.commands._controller_args import mode_from_args
+    from backstep.modes import unit_scale
+    from backstep.simulation import volts_per_output_unit
+
+    mode = mode_from_args(args)
+    if args.units == "V":
+        return mode, "V", 1.0 / volts_per_output_unit(rig, mode)
+    try:
+        return mode, args.units, unit_scale(mode.kind, args.units)
+    except ValueError:
+        raise ValueError(f"--units {args.units}: not a unit of {mode.name} control; allowed:"
+                         f" V, {', '.join(mode.units)}") from None
+
 
 def _reference_from_args(args: argparse.Namespace, rig: Any) -> Any:
     from backstep.reference import SineReference, profile_from_csv, trapezoid, triangle
 
-    scale = {"V": 1.0 / rig.sensors.displacement_V_per_m, "mm": 1e-3, "m": 1.0}[args.units]
+    mode, unit, scale = unit_factor(args, rig)
     if args.profile:
+        if mode.kind != "displacement":
+            raise ValueError(f"--profile: a profile CSV holds displacements; for {mode.name}"
+                             f" control give --reference sine|triangle|trapezoid with --low,"
+                             f" --high and --units")
         return profile_from_csv(args.profile, displacement_V_per_m=rig.sensors.displacement_V_per_m)
     if not (np.isfinite(args.freq_hz) and args.freq_hz > 0):
         raise ValueError(f"--freq-hz: expected a positive frequency, got {args.freq_hz:g}")
@@ -28,15 +54,52 @@ def _reference_from_args(args: argparse.Namespace, rig: Any) -> Any:
         raise ValueError(f"--low {args.low:g} / --high {args.high:g}: expected low < high")
     lo, hi = args.low * scale, args.high * scale
     stroke = rig.actuator.stroke_m
-    if max(abs(lo), abs(hi)) > stroke:
+    if mode.kind == "displacement" and max(abs(lo), abs(hi)) > stroke:
         raise ValueError(f"--low/--high: {1e3 * lo:.4g}..{1e3 * hi:.4g} mm is outside the"
                          f" actuator stroke (+-{1e3 * stroke:.4g} mm); check --units")
+    if mode.kind == "force" and max(abs(lo), abs(hi)) >= rig.max_force_N:
+        raise ValueError(f"--low/--high: {lo:.4g}..{hi:.4g} N reaches the rig's force capacity"
+                         f" P_s A = {rig.max_force_N:.4g} N; check --units")
+    if mode.kind == "strain":
+        r = rig.sensors.extensometer_range_m_per_m or 0.0
+        if max(abs(lo), abs(hi)) > r:
+            raise ValueError(f"--low/--high: {lo:.4g}..{hi:.4g} m/m is outside the"
+                             f" extensometer's range +-{r:.4g} m/m; check --units")
     if args.reference == "sine":
         return SineReference(args.freq_hz, lo, hi)
     cycles = max(1, int(np.ceil(args.duration_s * args.freq_hz)))
     if args.reference == "trapezoid":
         return trapezoid(lo, hi, args.freq_hz, cycles)
     return triangle(lo, hi, args.freq_hz, cycles)
+
+
+def initial_rest_state(rig: Any, controller: Any, reference: Any
+                       ) -> tuple[float, float, float, float]:
+    """At rest where the design model's output equals the reference at t = 0."""
+    from backstep.simulation import default_plant, rest_position
+
+    yr0 = reference.evaluate(np.array([0.0]))[:, 0]
+    x1 = rest_position(controller, yr0, controller.parameters(rig))
+    x = default_plant(rig, controller).rest_state(x1)
+    return (float(x[0]), float(x[1]), float(x[2]), float(x[3]))
+
+
+def judge_plant(rig: Any, controller: Any, variant: str = "two-chamber") -> Any:
+    """The validation plant a design of this mode is judged on: for force and strain
+    control with the rig's frame compliance (and its extensometer for strain)."""
+    from backstep.simulation import controlled_mode
+    from backstep.validation import TwoChamberOptions, ValidationSpecimen, validation_plant
+
+    mode = controlled_mode(controller)
+    spec = ValidationSpecimen(backbone=controller.specimen)
+    if mode.kind == "displacement" or variant != "two-chamber":
+        if mode.kind == "strain":
+            raise ValueError("--plant load-pressure: strain control needs the extensometer of"
+                             " the two-chamber plant (--plant validation)")
+        return validation_plant(rig, spec, variant=variant)  # type: ignore[arg-type]
+    opts = TwoChamberOptions(frame_stiffness_N_per_m=rig.value("frame_stiffness_N_per_m"),
+                             extensometer=mode.kind == "strain")
+    return validation_plant(rig, spec, options=opts)
 
 
 def _specimen_from_arg(path: str, rig: Any, model: str) -> tuple[Any, list[Path]]:
@@ -54,22 +117,23 @@ def _specimen_from_arg(path: str, rig: Any, model: str) -> tuple[Any, list[Path]
 
 
 def _error_units(args: argparse.Namespace, rig: Any) -> tuple[str, float]:
-    """Errors as the user gave the reference: (unit, factor from displacement volts)."""
-    per_V = 1.0 / rig.sensors.displacement_V_per_m
-    return {"V": ("V", 1.0), "mm": ("mm", 1e3 * per_V), "m": ("m", per_V)}[args.units]
+    """Errors as the user gave the reference: (unit, factor from the sensor's volts)."""
+    from backstep.simulation import volts_per_output_unit
+
+    mode, unit, scale = unit_factor(args, rig)
+    return unit, 1.0 / (volts_per_output_unit(rig, mode) * scale)
 
 
 def predictions(rig: Any, controller: Any, reference: Any, x0: Any, duration_s: float,
                 progress: Any = None) -> tuple[Any, Any]:
     """The design's run on its own design model and on the validation plant (noise on)."""
     from backstep.simulation import SimulationDiverged, SimulationOptions, simulate
-    from backstep.validation import ValidationSpecimen, validation_plant
 
     model = simulate(rig, controller, reference,
                      options=SimulationOptions(duration_s=duration_s, initial_state=x0))
     if progress:
         progress("simulating the design on the validation plant (two chambers, noise)")
-    vp = validation_plant(rig, ValidationSpecimen(backbone=controller.specimen))
+    vp = judge_plant(rig, controller)
     validation: Any
     try:
         validation = simulate(rig, controller, reference, plant=vp, options=SimulationOptions(
@@ -87,7 +151,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from backstep.design import Design, provenance, save_design
     from backstep.errors import SolverFailed
     from backstep.io import guard_outputs, load_rig
-    from backstep.simulation import SimulationDiverged, rest_state
+    from backstep.simulation import SimulationDiverged
     from tuning import MarginOptions, TuningFailed, TuningOptions, tune
     from tuning.scenarios import NOMINAL
 
@@ -116,7 +180,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         inputs.append(Path(args.profile))
     say = say_for(args)
     controller = controller_from_args(args, rig, specimen)
-    x0 = rest_state(rig, specimen, float(reference.evaluate(np.array([0.0]))[0, 0]))
+    x0 = initial_rest_state(rig, controller, reference)
     if say:
         say(f"tuning {controller.describe()}")
         say(f"reference: {_describe_reference(args, reference)}")
@@ -154,6 +218,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
                   {"plant": "two-chamber validation plant", "diverged": str(val_run)})
     design = Design(
         rig=rig, controller=tuned, reference=reference, initial_state=x0,
+        display_unit=None if args.units == "V" or tuned.mode.kind == "displacement"
+        else args.units,
         simulation_duration_s=args.duration_s,
         predicted=model_run.metrics.to_dict(), validation=validation, stability=stability,
         tuning=result.to_dict(),
@@ -204,8 +270,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
                 from backstep.models import DesignModel
 
                 hints = []
-                if controller.model != DesignModel.richest(rig):
-                    hints.append(f"--design-model {DesignModel.richest(rig).name}")
+                richest = DesignModel.richest(rig, controller.mode)
+                if controller.model != richest:
+                    hints.append(f"--design-model {richest.name}")
                 if not controller.integral:
                     hints.append("--integral")
                 if not rig.standard_errors:
@@ -222,8 +289,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
 def _describe_reference(args: argparse.Namespace, reference: Any) -> str:
     if args.profile:
         return f"profile {args.profile}"
-    defaults = {"freq_hz": 30.0, "low": 0.8, "high": 1.8, "units": "V", "reference": "sine"}
-    given = [k for k, v in defaults.items() if getattr(args, k) != v]
+    defaults = {"freq_hz": 30.0, "low": 0.8, "high": 1.8, "units": "V", "reference": "sine",
+                "mode": "displacement"}
+    given = [k for k, v in defaults.items() if getattr(args, k, v) != v]
     note = "" if given else " (the defaults: the paper's test)"
     return (f"{args.reference} {args.freq_hz:g} Hz between {args.low:g} and {args.high:g}"
             f" {args.units}{note}")
@@ -241,12 +309,13 @@ def register(sub: Any) -> None:
     p.add_argument("--rig", default="paper")
     p.add_argument("--reference", choices=("sine", "trapezoid", "triangle"), default="sine")
     p.add_argument("--profile", metavar="PROFILE.csv",
-                   help="a sampled profile (time_s, displacement_{m,mm,V}) instead")
+                   help="a sampled profile (time_s, displacement_{m,mm,V}) instead"
+                        " (displacement control)")
     p.add_argument("--freq-hz", type=float, default=30.0)
     p.add_argument("--low", type=float, default=0.8)
     p.add_argument("--high", type=float, default=1.8)
-    p.add_argument("--units", choices=("V", "mm", "m"), default="V",
-                   help="units of --low/--high (V: displacement-sensor volts)")
+    p.add_argument("--units", choices=UNITS_CHOICES_HELP[0], default="V",
+                   help=UNITS_CHOICES_HELP[1])
     p.add_argument("--u-max-v", type=float, default=None, help="input limit in V (rig's if unset)")
     p.add_argument("--duration-s", type=float, default=0.5,
                    help="simulated time for the prediction (the NLP uses min(this, 0.25 s))")
