@@ -153,6 +153,25 @@ def rest_position(controller: Any, yr0: np.ndarray, pc: np.ndarray) -> float:
     return float(xr[int(law.integral), 0])
 
 
+def mode_validation_plant(rig: Rig, controller: Any, specimen: SpecimenModel,
+                          variant: str = "two-chamber") -> PlantModel:
+    """The validation plant a design is judged on, for the design's mode: the two-chamber
+    plant with the rig's frame compliance for force and strain control (and the
+    extensometer at y[4] for strain); displacement designs as before (rigid frame)."""
+    from backstep.validation import TwoChamberOptions, ValidationSpecimen, validation_plant
+
+    mode = controlled_mode(controller)
+    spec = ValidationSpecimen(backbone=specimen)
+    if mode.kind == "displacement":
+        return validation_plant(rig, spec, variant=variant)  # type: ignore[arg-type]
+    if variant != "two-chamber":
+        raise ValueError(f"plant: {mode.name} control is judged on the two-chamber plant"
+                         f" with the frame's compliance (--plant validation), not {variant}")
+    opts = TwoChamberOptions(frame_stiffness_N_per_m=rig.value("frame_stiffness_N_per_m"),
+                             extensometer=mode.kind == "strain")
+    return validation_plant(rig, spec, options=opts)
+
+
 def volts_per_output_unit(rig: Rig, mode: ControlMode) -> float:
     """The mode's sensor calibration: V per m, per N (load cell) or per m/m (extensometer).
 

@@ -44,7 +44,14 @@ import numpy as np
 
 from backstep.design import Design
 from backstep.rig import RIG_PARAMETERS, Rig
-from backstep.simulation import SimulationDiverged, SimulationOptions, default_plant, simulate
+from backstep.simulation import (
+    SimulationDiverged,
+    SimulationOptions,
+    default_plant,
+    mode_validation_plant,
+    simulate,
+    volts_per_output_unit,
+)
 from backstep.specimen import ScaledSpecimen, SpecimenModel
 from backstep.validation import PlantModel, ValidationSpecimen, validation_plant
 
@@ -152,6 +159,9 @@ def _plant(design: Design, kind: PlantKind, specimen: SpecimenModel) -> PlantMod
     if kind == "model":
         return default_plant(design.rig, dataclasses.replace(design.controller,
                                                              specimen=specimen))
+    if design.controller.mode.kind != "displacement":
+        return mode_validation_plant(design.rig, design.controller, specimen,
+                                     "two-chamber" if kind == "validation" else "load-pressure")
     return validation_plant(design.rig, ValidationSpecimen(backbone=specimen),
                             variant="two-chamber" if kind == "validation" else "load-pressure")
 
@@ -200,7 +210,7 @@ def verify(design: Design, options: VerificationOptions | None = None, *,
             res = simulate(rig, ctrl, design.reference, plant=plant, options=opts,
                            plant_parameters=pp)
             m = res.metrics
-            span_V = design.reference.span_m * rig.sensors.displacement_V_per_m
+            span_V = design.reference.span_m * volts_per_output_unit(rig, ctrl.mode)
             # A loop that no longer tracks (a bounded limit cycle) counts as unstable too.
             peaks[i] = m.steady_state_peak_error_V if m.steady_state_peak_error_V <= span_V \
                 else np.inf

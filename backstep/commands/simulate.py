@@ -20,10 +20,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     import dataclasses
 
     from backstep import plots
+    from backstep.commands.tune import judge_plant
     from backstep.design import load_design
     from backstep.io import guard_outputs, write_atomic
     from backstep.simulation import SimulationOptions, simulate
-    from backstep.validation import ValidationSpecimen, validation_plant
 
     guard_outputs({"--metrics-json": args.metrics_json, "--plot": args.plot}, {"DESIGN.json": args.design})
     metrics_out = check_output(args.metrics_json, "--metrics-json", (".json",))
@@ -38,9 +38,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     validation = args.plant != "model"
     # The truth's static backbone is the design's own specimen model (the best estimate of
     # the measured curve); the validation plant adds what no static fit has.
-    plant = validation_plant(design.rig, ValidationSpecimen(backbone=design.specimen),
-                             variant="two-chamber" if args.plant == "validation"
-                             else "load-pressure") if validation else None
+    # For force and strain designs the validation plant has the rig's frame compliance
+    # (and its extensometer for strain).
+    plant = judge_plant(design.rig, ctrl, "two-chamber" if args.plant == "validation"
+                        else "load-pressure") if validation else None
     noisy = validation if args.noise is None else args.noise
     say = say_for(args)
     res = simulate(design.rig, ctrl, design.reference, plant=plant,
@@ -60,8 +61,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if metrics_out is not None:
         write_atomic(metrics_out, json.dumps(doc, indent=2) + "\n")
     if not args.quiet:
-        per_V = 1.0 / design.rig.sensors.displacement_V_per_m
-        unit, k = {"V": ("V", 1.0), "mm": ("mm", 1e3 * per_V), "m": ("m", per_V)}[args.units]
+        unit, k = _print_units(args.units, design)
         print(f"{args.design} on {where}, {duration:g} s"
               f"{f', {ctrl.delay_samples}-sample delay' if ctrl.delay_samples else ''}"
               f"{f', noise and quantisation (seed {args.seed})' if noisy else ', no noise'}:")
@@ -85,6 +85,25 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_units(units: str | None, design: Any) -> tuple[str, float]:
+    """(unit, factor from the mode's sensor volts): V, or a unit of the design's mode
+    (default: the unit the design file names, V for displacement designs)."""
+    from backstep.modes import unit_scale
+    from backstep.simulation import volts_per_output_unit
+
+    mode = design.controller.mode
+    if units is None:
+        units = "V" if mode.kind == "displacement" else design.unit
+    if units == "V":
+        return "V", 1.0
+    try:
+        scale = unit_scale(mode.kind, units)
+    except ValueError:
+        raise ValueError(f"--units {units}: not a unit of {mode.name} control; allowed: V,"
+                         f" {', '.join(mode.units)}") from None
+    return units, 1.0 / (volts_per_output_unit(design.rig, mode) * scale)
+
+
 def register(sub: Any) -> None:
     p = sub.add_parser("simulate", help="simulate a design file")
     p.add_argument("design", metavar="DESIGN.json")
@@ -94,8 +113,11 @@ def register(sub: Any) -> None:
     p.add_argument("--delay", action="store_true",
                    help="one more sample of computation delay than the design assumes")
     p.add_argument("--seed", type=int, default=0, help="noise seed")
-    p.add_argument("--units", choices=("V", "mm", "m"), default="V",
-                   help="units of the errors printed (V: displacement-sensor volts)")
+    p.add_argument("--units", choices=("V", "mm", "m", "um", "N", "kN", "ue", "%", "m/m"),
+                   default=None,
+                   help="units of the errors printed: V (the mode's sensor volts) or a unit of"
+                        " the design's mode (default: V for displacement, the design's unit"
+                        " otherwise)")
     noise = p.add_mutually_exclusive_group()
     noise.add_argument("--noise", dest="noise", action="store_true", default=None,
                        help="sensor noise and quantisation (default: on for validation)")

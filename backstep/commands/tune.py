@@ -85,21 +85,11 @@ def initial_rest_state(rig: Any, controller: Any, reference: Any
 
 
 def judge_plant(rig: Any, controller: Any, variant: str = "two-chamber") -> Any:
-    """The validation plant a design of this mode is judged on: for force and strain
-    control with the rig's frame compliance (and its extensometer for strain)."""
-    from backstep.simulation import controlled_mode
-    from backstep.validation import TwoChamberOptions, ValidationSpecimen, validation_plant
+    """The validation plant a design of this mode is judged on
+    (:func:`backstep.simulation.mode_validation_plant`)."""
+    from backstep.simulation import mode_validation_plant
 
-    mode = controlled_mode(controller)
-    spec = ValidationSpecimen(backbone=controller.specimen)
-    if mode.kind == "displacement" or variant != "two-chamber":
-        if mode.kind == "strain":
-            raise ValueError("--plant load-pressure: strain control needs the extensometer of"
-                             " the two-chamber plant (--plant validation)")
-        return validation_plant(rig, spec, variant=variant)  # type: ignore[arg-type]
-    opts = TwoChamberOptions(frame_stiffness_N_per_m=rig.value("frame_stiffness_N_per_m"),
-                             extensometer=mode.kind == "strain")
-    return validation_plant(rig, spec, options=opts)
+    return mode_validation_plant(rig, controller, controller.specimen, variant)
 
 
 def _specimen_from_arg(path: str, rig: Any, model: str) -> tuple[Any, list[Path]]:
