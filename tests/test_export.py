@@ -465,3 +465,147 @@ def test_cli_exports_a_rich_design_file(designs, tmp_path, capsys):
     assert code == 0, out
     assert json.loads((tmp_path / "c" / "manifest.json").read_text())["structure"][
         "force_feedback"]
+
+
+# --------------------------------------------------------------------- control modes
+#: Force (load cell, frame compliance), force from the chamber pressures, strain (reads y[4]).
+MODE_CASES = {
+    "force_frame_spool": ("force", "orifice+leakage+friction+frame", "spool"),
+    "force_pressure_observer": ("force-pressure", "orifice+leakage+friction", "observer"),
+    "strain_frame_kalman": ("strain", "orifice+leakage+friction+frame", "kalman"),
+}
+
+
+def _mode_design(rig, mode: str, model: str, estimator: str) -> Design:  # type: ignore[no-untyped-def]
+    from backstep.modes import ControlMode
+    from backstep.reference import SineReference
+    from backstep.simulation import rest_position
+    from backstep.specimens import aluminium_coupon
+
+    m = ControlMode.parse(mode)
+    if m.kind == "strain":
+        specimen, ref = aluminium_coupon().design, SineReference(10.0, -1e-3, 1e-3)
+    else:
+        specimen, ref = paper_case(1, rig), SineReference(30.0, 100.0, 800.0)
+    ctrl = BacksteppingController(specimen, schedule=PAPER_SCHEDULE.resized(
+        4 - m.relative_degree_drop + 1), estimator=estimator,  # type: ignore[arg-type]
+        model=DesignModel.parse(model), integral=True, mode=m)
+    x1 = rest_position(ctrl, ref.evaluate(np.array([0.0]))[:, 0], ctrl.parameters(rig))
+    plant = design_plant(rig, specimen, ctrl.model, extensometer=m.n_measured > 4)
+    x0 = tuple(float(v) for v in plant.rest_state(x1))
+    return Design(rig=rig, controller=ctrl, reference=ref, initial_state=x0,  # type: ignore[arg-type]
+                  display_unit="kN" if m.kind == "force" else "ue")
+
+
+@pytest.fixture(scope="module")
+def mode_exported(rig, tmp_path_factory):  # type: ignore[no-untyped-def]
+    cache: dict[tuple[str, str], tuple[Design, Path]] = {}
+
+    def get(name: str, precision: str) -> tuple[Design, Path]:
+        if (name, precision) not in cache:
+            d = _mode_design(rig, *MODE_CASES[name])
+            folder = tmp_path_factory.mktemp(f"{name}_{precision}") / "c"
+            export_c(d, folder, precision=precision, analyse=False)  # type: ignore[arg-type]
+            cache[name, precision] = (d, folder)
+        return cache[name, precision]
+
+    return get
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+@pytest.mark.parametrize("name", list(MODE_CASES))
+def test_mode_export_passes_make_check_and_states_its_mode(mode_exported, name, precision):
+    d, folder = mode_exported(name, precision)
+    mode = d.controller.mode
+    proc = subprocess.run(["make", "-C", str(folder), "check",
+                           "CFLAGS=" + " ".join(_cflags(precision))],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    m = re.search(r"full-state ([\d.e+-]+), measured ([\d.e+-]+).*; 0 failure\(s\)", proc.stdout)
+    assert m, proc.stdout
+    tol = _tolerance(precision)
+    assert float(m.group(1)) <= tol and float(m.group(2)) <= MEASURED_PATH_FACTOR * tol
+    header = (folder / "bs_controller.h").read_text()
+    assert f"#define BS_N_MEASURED {mode.n_measured}\n" in header
+    assert f'#define BS_MODE "{mode.name}"' in header
+    assert f'#define BS_MODE_UNIT "{mode.si_unit}"' in header
+    assert f'#define BS_MODE_SENSOR "{mode.sensor}"' in header
+    # The C API keeps its four calls and their arguments.
+    assert ("int bs_step_measured(\n    bs_state *s, const bs_real y[BS_N_MEASURED], const bs_real"
+            " yr[5], bs_real *u_V);") in header
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["mode"]["name"] == mode.name and manifest["mode"]["unit"] == mode.si_unit
+    assert manifest["mode"]["n_measured"] == mode.n_measured
+    assert len(manifest["api"]["bs_step_measured"]["inputs"]["y"]) == mode.n_measured
+    assert manifest["mode"]["display_unit"] == d.unit
+    if precision == "float32":
+        for f in ("bs_casadi.c", "bs_controller.c", "bs_controller.h"):
+            assert "double" not in (folder / f).read_text(), f
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(MODE_CASES))
+def test_mode_float32_cross_compiles_for_cortex_m4_without_double(mode_exported, name, tmp_path):
+    gcc = shutil.which("arm-none-eabi-gcc")
+    assert gcc is not None, "arm-none-eabi-gcc not found: install gcc-arm-none-eabi"
+    _, folder = mode_exported(name, "float32")
+    flags = _cflags("float32") + CORTEX_M4
+    objs = []
+    for s in (folder / "bs_controller.c", folder / "bs_casadi.c"):
+        obj = tmp_path / (s.stem + ".o")
+        proc = subprocess.run([gcc, *flags, "-c", str(s), "-o", str(obj)], capture_output=True,
+                              text=True)
+        assert proc.returncode == 0 and not proc.stderr, proc.stderr
+        objs.append(str(obj))
+    main = tmp_path / "arm_main.c"
+    main.write_text(
+        '#include "bs_controller.h"\n'
+        "int main(void) {\n"
+        "  static bs_state s;\n"
+        "  static const bs_real y[BS_N_MEASURED] = {1.0e-3f, 1.0e6f, 1.0e-2f, 100.0f};\n"
+        "  bs_real yr[5] = {100.0f, 0.0f, 0.0f, 0.0f, 0.0f};\n"
+        "  bs_real u = 0.0f;\n"
+        "  bs_init(&s);\n"
+        "  return bs_step_measured(&s, y, yr, &u) + (int)u;\n"
+        "}\n")
+    elf = tmp_path / "controller.elf"
+    proc = subprocess.run([gcc, *flags, "--specs=nosys.specs", "-I", str(folder), "-o", str(elf),
+                           str(main), *objs, "-lm"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    symbols = subprocess.run(["arm-none-eabi-nm", str(elf)], capture_output=True, text=True,
+                             check=True).stdout.split()
+    assert not [s for s in symbols if s.startswith("__aeabi_d")]
+    double_libm = {"sin", "cos", "tan", "tanh", "sqrt", "exp", "log", "pow", "fabs", "fmin",
+                   "fmax", "atan", "atan2", "sinh", "cosh", "floor", "ceil", "expm1", "log1p"}
+    assert not double_libm & set(symbols), double_libm & set(symbols)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["strain_frame_kalman", "force_frame_spool"])
+def test_mode_c_in_the_python_loop_reads_its_sensors(mode_exported, rig, name):
+    d, folder = mode_exported(name, "float64")
+    c = _Lib(folder, "float64")
+    c.init()
+    mode = d.controller.mode
+    plant = design_plant(rig, d.specimen, d.controller.model, extensometer=mode.n_measured > 4)
+    step = _plant_integrator(plant, 1 / rig.limits.sample_rate_Hz, 2)
+    sensors = plant.sensor_function()
+    n = 800
+    py = simulate(rig, d.controller, d.reference,
+                  options=SimulationOptions(duration_s=n / 5000, initial_state=d.initial_state))
+    yr5 = d.reference.evaluate(py.t)
+    x = plant.initial_state(np.asarray(d.initial_state))
+    u_c = np.zeros(n)
+    for k in range(n):
+        y = plant.sensor_matrix @ np.asarray(sensors(x, plant.parameters)).ravel()
+        assert y.size == mode.n_measured
+        rc, u = c.step(y, yr5[:, k], measured=True)
+        assert rc == 0
+        u_c[k] = u
+        x = np.asarray(step(x0=x, u=u, p=plant.parameters)["xf"]).ravel()
+    np.testing.assert_allclose(u_c, py.u_applied, atol=1e-9)
+    # A NaN in the extensometer (strain) or load cell reading: a fault and 0 V.
+    y = plant.sensor_matrix @ np.asarray(sensors(x, plant.parameters)).ravel()
+    y[mode.measured_channel] = np.nan
+    assert c.step(y, yr5[:, 0], measured=True) == (-1, 0.0)
