@@ -460,3 +460,50 @@ def test_simulate_says_which_plant_and_units(capsys, tmp_path, good_design):
     assert " mm (final" in out and "static offset" in out
     code, out, _ = run(capsys, "simulate", str(f), "--plant", "validation", "--seed", "3")
     assert code == 0 and "two-chamber validation plant" in out and "(seed 3)" in out
+
+
+def test_law_per_mode_states_the_output_and_its_chain(capsys):
+    code, out, _ = run(capsys, "law", "--mode", "force")
+    assert code == 0
+    assert "force control (load cell, N), design model orifice+leakage+friction+frame" in out
+    assert "relative degree 4, the chain starts at x1" in out
+    code, out, _ = run(capsys, "law", "--mode", "force-pressure", "--design-model", "orifice")
+    assert code == 0 and "gains C0, C1, C2 = (300, 900, 1000) 1/s" in out
+    assert "relative degree 2, the chain starts at x3; x1..x2 are zero dynamics" in out
+    assert "Eq. 29 eigenvalues (3 x 3)" in out
+    code, out, _ = run(capsys, "law", "--mode", "strain")
+    assert code == 0 and "strain control (extensometer, m/m)" in out and "(0.04985 m/m)" in out
+
+
+@pytest.mark.parametrize(("argv", "needle"), [
+    (["--mode", "force", "--units", "mm"], "--units mm: not a unit of force control; allowed: V,"
+                                           " N, kN"),
+    (["--mode", "force", "--units", "kN", "--low", "1", "--high", "9"],
+     "reaches the rig's force capacity P_s A = 7473 N"),
+    (["--mode", "strain", "--units", "%", "--low", "-3", "--high", "3"],
+     "outside the extensometer's range +-0.02 m/m"),
+    (["--mode", "displacement", "--units", "kN"], "--units kN: not a unit of displacement"),
+    (["--mode", "force", "--profile", "p.csv"], "--profile: a profile CSV holds displacements"),
+])
+def test_tune_mode_misuse_is_one_line(capsys, tmp_path, data, argv, needle):
+    if "--profile" in argv:
+        (tmp_path / "p.csv").write_text("time_s,displacement_mm\n0,1\n1,1.5\n")
+        argv = [a if a != "p.csv" else str(tmp_path / "p.csv") for a in argv]
+    code, _, err = run(capsys, "tune", "--specimen", str(data / "case1_volts.csv"), "-o",
+                       str(tmp_path / "d.json"), *argv)
+    assert_clean_error(code, err, needle)
+    assert not (tmp_path / "d.json").exists()
+
+
+def test_strain_mode_needs_the_rigs_extensometer(capsys, tmp_path, data):
+    import tomli_w
+
+    from backstep.rig import paper_rig
+
+    d = paper_rig().to_dict()
+    for k in ("extensometer_gauge_length_m", "extensometer_range_m_per_m",
+              "strain_noise_m_per_m", "extensometer_adc_bits"):
+        del d["sensors"][k]
+    (tmp_path / "rig.toml").write_text(tomli_w.dumps(d))
+    code, _, err = run(capsys, "law", "--mode", "strain", "--rig", str(tmp_path / "rig.toml"))
+    assert_clean_error(code, err, "--mode strain: the rig 'paper' has no extensometer")
