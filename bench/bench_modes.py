@@ -1,0 +1,161 @@
+"""Control modes (issue 18): the exported C per mode against the displacement law, and
+force-mode tracking on the design-model plant.
+
+For each mode (displacement, force from the load cell with and without the frame's
+compliance in the design model, force from the chamber pressures, strain with the
+frame), the richest design model, integral action and the spool estimator: ns per
+``bs_step_measured`` in C (float and double, gcc -O2, the golden trajectory replayed,
+best of ``--repeat`` rounds: bench_c.py's method) as a ratio to the displacement law's
+in the same run, the operation count of the measured step and the Cortex-M4 code size.
+Then the paper's 30 Hz test in force units (Case 1, 100-800 N) on the design model with
+noise and 12-bit ADCs, per estimator, with the paper's gains (untuned): peak error in N
+and % of the range. The validation-plant targets are the ``plants`` bench's.
+
+    .venv/bin/python bench/bench_modes.py [--repeat 30] [--no-tracking]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from bench_c import arm_text_bytes  # run as bench/bench_modes.py: bench/ is on sys.path
+
+from backstep.controller import BacksteppingController
+from backstep.design import Design
+from backstep.export import export_c
+from backstep.models import DesignModel, design_plant
+from backstep.modes import ControlMode
+from backstep.paper import PAPER_SCHEDULE, paper_initial_state, paper_reference
+from backstep.reference import SineReference
+from backstep.rig import paper_rig
+from backstep.simulation import SimulationOptions, rest_position, simulate
+from backstep.specimen import paper_case
+
+HARNESS = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "bs_controller.h"
+#include "golden_bs.h"
+int main(int argc, char **argv) {
+  static bs_state s; bs_real u, acc = 0; struct timespec a, b; unsigned long k, j, r, rounds = 30UL, n = 100UL;
+  double best = 1e30, ns; int faults = 0;
+  if (argc > 1) { rounds = (unsigned long)atol(argv[1]); }
+  for (r = 0; r < rounds; ++r) {
+    clock_gettime(CLOCK_MONOTONIC, &a);
+    for (k = 0; k < n; ++k) {
+      bs_init(&s);
+      for (j = 0; j < GOLDEN_N; ++j) {
+        faults += bs_step_measured(&s, &golden_y[BS_N_MEASURED * j], &golden_yr[5 * j], &u) != BS_OK;
+        acc += u;
+      }
+    }
+    clock_gettime(CLOCK_MONOTONIC, &b);
+    ns = ((double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec)) / (double)(n * GOLDEN_N);
+    if (ns < best) { best = ns; }
+  }
+  printf("%.3f %d %g\n", best, faults, (double)acc);
+  return 0;
+}
+"""
+
+#: (label, mode, design model)
+CASES = (
+    ("displacement", "displacement", "orifice+leakage+friction"),
+    ("force (load cell)", "force", "orifice+leakage+friction"),
+    ("force (load cell, +frame)", "force", "orifice+leakage+friction+frame"),
+    ("force (A P_L)", "force-pressure", "orifice+leakage+friction"),
+    ("strain (+frame)", "strain", "orifice+leakage+friction+frame"),
+)
+
+
+def mode_design(mode: str, model: str, estimator: str = "spool") -> Design:
+    """The design of a case: Case 1, integral action, the paper's gains and schedule."""
+    rig = paper_rig()
+    m = ControlMode.parse(mode)
+    spec = paper_case(1, rig)
+    ctrl = BacksteppingController(spec, schedule=PAPER_SCHEDULE.resized(
+        5 - m.relative_degree_drop), model=DesignModel.parse(model), integral=True,
+        estimator=estimator, mode=m)  # type: ignore[arg-type]
+    if m.kind == "displacement":
+        return Design(rig, ctrl, paper_reference(rig), paper_initial_state(rig))
+    ref = SineReference(30.0, 100.0, 800.0) if m.kind == "force" else \
+        SineReference(30.0, 0.036, 0.068)  # Case 1 deformed 0.9..1.7 mm over the 25 mm gauge
+    x1 = rest_position(ctrl, ref.evaluate(np.array([0.0]))[:, 0], ctrl.parameters(rig))
+    x0 = design_plant(rig, spec, ctrl.model, extensometer=m.n_measured > 4).rest_state(x1)
+    return Design(rig, ctrl, ref, tuple(float(v) for v in x0))  # type: ignore[arg-type]
+
+
+def c_ns_per_call(folder: Path, repeat: int) -> float:
+    import subprocess
+
+    (folder / "bench.c").write_text(HARNESS)
+    subprocess.run(["gcc", "-std=c99", "-O2", "-o", str(folder / "bench"), str(folder / "bench.c"),
+                    str(folder / "bs_controller.c"), str(folder / "bs_casadi.c"), "-lm"],
+                   check=True)
+    out = subprocess.run([str(folder / "bench"), str(repeat)], capture_output=True, text=True,
+                         check=True).stdout.split()
+    if int(out[1]) != 0:
+        raise RuntimeError(f"{folder}: {out[1]} faults while timing")
+    return float(out[0])
+
+
+def c_table(repeat: int) -> None:
+    print("exported C per mode: richest design model, integral, spool estimator, gcc -O2;"
+          " ratio to the displacement law in this run")
+    print(f"{'mode':28s} {'ops':>6s} {'f32 ns':>8s} {'ratio':>6s} {'f64 ns':>8s} {'ratio':>6s}"
+          f" {'M4 text B':>10s}")
+    base: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, mode, model in CASES:
+            d = mode_design(mode, model)
+            row = {}
+            ops = None
+            for prec in ("float32", "float64"):
+                folder = Path(tmp) / f"{mode}_{model}_{prec}".replace("+", "_")
+                exp = export_c(d, folder, precision=prec, analyse=False)  # type: ignore[arg-type]
+                ops = exp.manifest["operation_counts"]["measured"]
+                row[prec] = c_ns_per_call(folder, repeat)
+                if prec == "float32":
+                    text = arm_text_bytes(folder)
+            if label == "displacement":
+                base = dict(row)
+            print(f"{label:28s} {ops:6d} {row['float32']:8.1f} {row['float32'] / base['float32']:6.2f}"
+                  f" {row['float64']:8.1f} {row['float64'] / base['float64']:6.2f}"
+                  f" {text if text is not None else 'n/a':>10}")
+
+
+def tracking_table() -> None:
+    rig = paper_rig()
+    print("\nforce control on the design model: Case 1, 30 Hz sine 100-800 N, noise and 12-bit"
+          " ADCs, 0.5 s, the paper's gains (untuned), richest model + frame, integral")
+    print(f"{'estimator':10s} {'peak N':>8s} {'% range':>8s} {'RMS N':>7s} {'max|u| V':>9s}"
+          f" {'wall s':>7s}")
+    for est in ("observer", "spool", "kalman"):
+        d = mode_design("force", "orifice+leakage+friction+frame", est)
+        t0 = time.perf_counter()
+        res = simulate(rig, d.controller, d.reference, options=SimulationOptions(
+            duration_s=0.5, noise=True, quantise=True, initial_state=d.initial_state))
+        m = res.metrics
+        print(f"{est:10s} {m.steady_state_peak_error_output:8.3f}"
+              f" {100 * m.peak_error_fraction_of_range:8.3f} {m.rms_error_output:7.3f}"
+              f" {m.max_abs_u_V:9.3f} {time.perf_counter() - t0:7.2f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=30, help="timing rounds (best is kept)")
+    ap.add_argument("--no-tracking", action="store_true")
+    args = ap.parse_args()
+    c_table(args.repeat)
+    if not args.no_tracking:
+        tracking_table()
+
+
+if __name__ == "__main__":
+    main()
