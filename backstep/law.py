@@ -101,6 +101,10 @@ class BacksteppingLaw:
     ``sensors`` maps (x_plant, p) to the model's value of each measured signal in w;
     ``reference_guess`` (plant states, SI) starts the reference state's Newton iterations
     (the middle of the specimen's valid range for x1 when the output is a force or strain).
+    ``to_law_state`` (x_plant, p) maps the plant's (x1, x2, x3, x4) to the law's plant
+    states and ``to_plant_state`` back: with the frame's compliance the law's first state
+    is the specimen's deformation delta (:meth:`backstep.models.DesignModel.law_plant`);
+    ``x`` of ``function`` is then (xi, delta, x2, x3, x4). None: the identity.
     """
 
     n: int
@@ -121,6 +125,8 @@ class BacksteppingLaw:
     internal_rates: ca.Function | None = field(default=None, compare=False)
     sensors: ca.Function | None = field(default=None, compare=False)
     reference_guess: tuple[float, ...] = field(default=(), compare=False)
+    to_law_state: ca.Function | None = field(default=None, compare=False)
+    to_plant_state: ca.Function | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         if not self.n_state:
@@ -416,22 +422,16 @@ def _hydraulic_law(specimen: SpecimenModel, force_feedback: bool, model: DesignM
     law = derive_backstepping(lp.rhs, name="backstepping_law",
                               frozen_to_state=lp.frozen_to_state or None, integral=integral,
                               state_scale=scale,
-                              output=None if mode.kind == "displacement" else lp.output)
-    # The model's value of each measured signal (reference state, zero dynamics, studies).
-    x = ca.SX.sym("x", 4)
-    p = ca.SX.sym("p", len(lp.parameter_names))
-    values = {"force": model.piston_force(specimen, p)(x[0])}
-    if mode.kind == "strain":
-        values["strain"] = model.specimen_deformation(x[0], p, specimen) \
-            / p[lp.parameter_names.index("extensometer_gauge_length_m")]
-    sensors = ca.Function("law_sensors", [x, p], [ca.vertcat(*[values[k] for k in lp.w_names])],
-                          ["x", "p"], ["w"])
+                              output=None if mode.kind == "displacement" and not model.frame
+                              else lp.output)  # with the frame, x1 = delta + phi/k_f
+    sensors = lp.sensors  # the model's value of each measured signal, in the law's state
     guess = (0.5 * sum(specimen.valid_range_m), 0.0, 0.0, 0.0) if mode.kind != "displacement" \
         else ()
     law = dataclasses.replace(law, force_feedback=force_feedback,
                               force_model=specimen if lp.w_names else None,
                               w_names=lp.w_names, mode=mode, sensors=sensors,
-                              reference_guess=guess)
+                              reference_guess=guess, to_law_state=lp.to_law_state,
+                              to_plant_state=lp.to_plant_state)
     if law.chain_start:
         law = dataclasses.replace(law, zero_dynamics=zero_dynamics_function(law))
     return law
@@ -548,6 +548,9 @@ def reference_state_function(law: BacksteppingLaw, force_model: SpecimenModel | 
         steps[i] = step
         solved.add(i)
     u = law.function(xr, yr, C, p, *[ca.substitute(e, x, xr) for e in extra])[0]
+    if law.to_plant_state is not None:
+        # x_ref in the plant's coordinates (the piston position, not the deformation).
+        xr = ca.vertcat(xr[:pos], law.to_plant_state(xr[pos:], p))
     return ca.Function("reference_state", [yr, p], [xr, u, ca.fabs(steps)], ["yr", "p"],
                        ["x_ref", "u_ref", "step"])
 

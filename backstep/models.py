@@ -259,8 +259,15 @@ class DesignModel:
         ``p`` is the model's parameters followed by the mode's
         (:attr:`backstep.modes.ControlMode.parameter_names`). Measured signals ``w``:
         ``force`` (the load cell, with force feedback or in load-cell force control),
-        ``strain`` (the extensometer, strain control), then the frozen copy ``s`` of x1
-        (derivatives of the model, value of the sensor; set to x1 after the derivation).
+        ``strain`` (the extensometer, strain control), then the frozen copy ``s`` of the
+        first state (derivatives of the model, value of the sensor; set to the state after
+        the derivation).
+
+        With the frame (``+frame``) the law's first state is the specimen's deformation
+        delta instead of the piston position x1: ``x1 = delta + phi(delta)/k_f`` is
+        explicit, ``delta' = x2 k_f/(k_f + phi'(delta))``, and force, strain and position
+        are explicit functions of delta, so the law holds no Newton iteration inside its
+        four AD derivatives (``to_law_state`` solves delta(x1) once per sample, value only).
         """
         from backstep.modes import ControlMode
 
@@ -269,7 +276,7 @@ class DesignModel:
         x = ca.SX.sym("x", 4)
         u = ca.SX.sym("u")
         p = ca.SX.sym("p", len(names))
-        phi = self.piston_force(specimen, p)
+        phi = specimen.force_expr if self.frame else self.piston_force(specimen, p)
         use_force = force_feedback or (mode.kind == "force" and mode.measured_output)
         w_names = (("force",) if use_force else ()) + (("strain",) if mode.kind == "strain"
                                                        else ())
@@ -277,27 +284,50 @@ class DesignModel:
         s = ca.SX.sym("s")
         force = (lambda x1: measured["force"] + phi(x1) - phi(s)) if force_feedback else phi
         xdot = self.rhs(x, u, p, force)
+        if self.frame:
+            kf = p[names.index("frame_stiffness_N_per_m")]
+            dphi = ca.jacobian(phi(x[0]), x[0])
+            # x[0] is delta: the piston's x1 = delta + phi(delta)/k_f moves with x2.
+            xdot = ca.vertcat(x[1] * kf / (kf + dphi), xdot[1:])
+            position = x[0] + phi(x[0]) / kf
+            deformation = x[0]
+        else:
+            position, deformation = x[0], x[0]
         if mode.kind == "displacement":
-            y = x[0]
+            y = position
         elif mode.kind == "force" and mode.force_sensor == "pressure":
             y = p[names.index("area_m2")] * x[2]
         elif mode.kind == "force":
             y = measured["force"] + phi(x[0]) - phi(s)
         else:
             gauge = p[names.index("extensometer_gauge_length_m")]
-            h = self.specimen_deformation(x[0], p, specimen) / gauge
+            h = deformation / gauge
             y = measured["strain"] + h - ca.substitute(h, x[0], s)
         uses_s = ca.depends_on(ca.vertcat(xdot, y), s)
         w = ca.vertcat(*measured.values(), *([s] if uses_s else []))
         ins, in_names = [x, u, p] + ([w] if w.numel() else []), ["x", "u", "p"] + (
             ["w"] if w.numel() else [])
         tag = f"{self.identifier}_{mode.identifier}"
+        xp = ca.SX.sym("x_plant", 4)
+        if self.frame:
+            to_law = ca.vertcat(self.specimen_deformation(xp[0], p, specimen), xp[1:])
+            to_plant = ca.vertcat(xp[0] + phi(xp[0]) / kf, xp[1:])
+        else:
+            to_law = to_plant = xp
+        sensors = {"force": phi(x[0]), "strain": deformation / p[names.index(
+            "extensometer_gauge_length_m")] if mode.kind == "strain" else ca.SX(0)}
         return LawPlant(
             rhs=ca.Function(f"{tag}_plant", ins, [xdot], in_names, ["xdot"]),
             output=ca.Function(f"{tag}_output", ins, [y], in_names, ["y"]),
             w_names=w_names,
             frozen_to_state={len(w_names): 0} if uses_s else {},
             parameter_names=names,
+            to_law_state=ca.Function("to_law_state", [xp, p], [to_law], ["x", "p"], ["q"]),
+            to_plant_state=ca.Function("to_plant_state", [xp, p], [to_plant], ["q", "p"],
+                                       ["x"]),
+            sensors=ca.Function("law_sensors", [x, p], [ca.vertcat(*[sensors[n] for n in
+                                                                     w_names])],
+                                ["x", "p"], ["w"]),
         )
 
     def simulation_function(self, specimen: SpecimenModel, extensometer: bool = False
@@ -325,8 +355,12 @@ class DesignModel:
 class LawPlant:
     """What a law is derived from (:meth:`DesignModel.law_plant`).
 
-    ``rhs`` and ``output`` are Functions of (x, u, p[, w]); ``w_names`` name the measured
-    signals among w; ``frozen_to_state`` maps the frozen copy of x1 in w to state 0.
+    ``rhs`` and ``output`` are Functions of (x, u, p[, w]) in the law's coordinates;
+    ``w_names`` name the measured signals among w; ``frozen_to_state`` maps the frozen copy
+    of the first state in w to state 0. ``to_law_state`` (x_plant, p) -> the law's state
+    and ``to_plant_state`` back (identities without the frame; with it the first state is
+    the specimen's deformation); ``sensors`` (law state, p) -> the model's value of each
+    measured signal.
     """
 
     rhs: ca.Function
@@ -334,6 +368,9 @@ class LawPlant:
     w_names: tuple[str, ...]
     frozen_to_state: dict[int, int]
     parameter_names: tuple[str, ...]
+    to_law_state: ca.Function
+    to_plant_state: ca.Function
+    sensors: ca.Function
 
 
 @dataclass(frozen=True)

@@ -301,6 +301,8 @@ def test_operation_count_and_generated_c_roundtrip(case1, tmp_path):
 
 
 # --------------------------------------------------------------------- control modes
+from dataclasses import replace as dataclasses_replace  # noqa: E402
+
 from backstep.models import DesignModel  # noqa: E402
 from backstep.modes import ControlMode  # noqa: E402
 
@@ -359,7 +361,11 @@ def test_each_mode_obeys_eq29_along_an_independent_plant(case, x, seed, C):
     # The sensors read the independent plant's force and strain along the motion.
     meas = {"force": force, "strain": strain}
     extra = [ca.vertcat(*[meas[n] for n in law.w_names])] if law.n_w else []
-    out = law.function(xs, ys, Cv, p, *extra)
+    # With the frame the law's first state is the deformation (the series spring in closed
+    # form here); the chain rule below runs in the plant's coordinates.
+    x_law = ca.vertcat(xs[:int(integral)], (_KF * xp[0] - 20.0) / (_KF + k_s), xp[1:]) \
+        if dm.frame else xs
+    out = law.function(x_law, ys, Cv, p, *extra)
     u, z = out[0], out[1]
     y_true = {"force": force, "force-pressure": P[2] * xp[2], "strain": strain}[mode]
     xdot_p = plant(xp, u)[0]
@@ -401,13 +407,16 @@ def test_relative_degree_and_chain_start_come_from_the_output():
 
 def test_strain_with_the_frame_is_not_displacement_times_a_gain():
     # Without the frame, strain is x1 / L_g; with it, (k_f x1 - c0)/(k_f + k_s) / L_g: the
-    # law's own output (its z1 at w = the model's strain) says so, for a steel bar.
+    # model's strain at the law's state for the piston at x1 says so, for a steel bar.
     for model, expect in [("paper", lambda x1: x1 / _LG),
                           ("paper+frame", lambda x1: (_KF * x1 - 20.0) / (_KF + 3e8) / _LG)]:
         _, dm, law, p = _mode_law("strain", model, 3e8, integral=False)
         for x1 in (2e-5, 1e-4, 3e-4):
-            w = np.asarray(law.sensors([x1, 0, 0, 0], p)).ravel()
+            q = law.to_law_state([x1, 0, 0, 0], p)
+            w = np.asarray(law.sensors(q, p)).ravel()
             assert w[0] == pytest.approx(expect(x1), rel=1e-12)
+            # Back to the piston: x1 = delta + phi(delta)/k_f.
+            assert float(law.to_plant_state(q, p)[0]) == pytest.approx(x1, rel=1e-12)
 
 
 def test_frame_deformation_ad_matches_finite_differences_and_implicit_derivative(case1):
@@ -437,7 +446,7 @@ def test_mode_law_gradient_ad_matches_finite_differences(case1, mode, model):
     m, dm = ControlMode.parse(mode), DesignModel.parse(model)
     law = hydraulic_law(case1, model=dm, mode=m, integral=True)
     p = np.r_[dm.parameters(RIG), [RIG.value(n) for n in m.parameter_names]]
-    xs = ca.SX.sym("x", law.n_state)
+    xs = ca.SX.sym("x", law.n_state)  # the law's coordinates (delta first with the frame)
     w = [np.asarray(law.sensors([1.3e-3, 0, 0, 0], p)).ravel()] if law.n_w else []
     yr = np.r_[{"force": 300.0, "force-pressure": 300.0, "strain": 1e-3}[mode],
                np.zeros(law.n_ref - 1)]
@@ -506,9 +515,52 @@ def test_mode_reference_state_inverts_the_output(case1):
         xr, u, step = (np.asarray(v).ravel() for v in law.reference_state_function(
             np.r_[yr0, np.zeros(law.n_ref - 1)], p))
         assert np.all(step < 1e-9 * np.r_[1, 1e-3, 0.1, 1e6, 0.1])
-        w = np.asarray(law.sensors(xr[1:], p)).ravel()
+        # x_ref is the plant's (the piston position); the sensors read the law's state.
+        w = np.asarray(law.sensors(law.to_law_state(xr[1:], p), p)).ravel()
         y = P[2] * xr[3] if mode == "force-pressure" else w[0]
         assert y == pytest.approx(yr0, rel=1e-9)
         # At rest: the pressure holds the force the specimen and frame put on the piston.
         force = float(dm.piston_force(case1, p)(xr[1]))
         assert P[2] * xr[3] == pytest.approx(force, rel=1e-3)
+
+
+@pytest.mark.parametrize("mode", ["force", "strain", "displacement"])
+def test_frame_law_in_deformation_coordinates_equals_the_piston_coordinates_law(case1, mode):
+    # The +frame law runs on (delta, x2, x3, x4) with x1 = delta + phi(delta)/k_f explicit.
+    # Derived again here in the piston's coordinates, with delta(x1) by unrolled Newton
+    # inside the AD recursion, the same command comes out (a change of coordinates).
+    m, dm = ControlMode.parse(mode), DesignModel.parse("orifice+frame")
+    dm = dataclasses_replace(dm, frame_newton_steps=6)
+    law = hydraulic_law(case1, model=dm, mode=m)
+    names = dm.parameter_names + m.parameter_names
+    nm = len(dm.parameter_names)
+    x, u = ca.SX.sym("x", 4), ca.SX.sym("u")
+    q = ca.SX.sym("p", len(names))
+    w = ca.SX.sym("w", 2)
+    rhs = dm.rhs(x, u, q[:nm], dm.piston_force(case1, q[:nm]))
+    if mode == "force":
+        h = dm.piston_force(case1, q[:nm])
+        y = w[0] + h(x[0]) - h(w[1])
+    elif mode == "strain":
+        def h(v):  # type: ignore[no-untyped-def]
+            return dm.specimen_deformation(v, q[:nm], case1) / q[nm]
+
+        y = w[0] + h(x[0]) - h(w[1])
+    else:
+        y = x[0] + 0 * w[0]
+    old = derive_backstepping(ca.Function("r", [x, u, q, w], [rhs]),
+                              output=ca.Function("h", [x, u, q, w], [y]),
+                              frozen_to_state={1: 0})
+    p = np.r_[dm.parameters(RIG), [RIG.value(n) for n in m.parameter_names]]
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        xp = np.array([rng.uniform(0.9e-3, 1.7e-3), rng.uniform(-0.1, 0.1),
+                       rng.uniform(-2e6, 4e6), rng.uniform(-0.1, 0.1)])
+        q0 = np.asarray(law.to_law_state(xp, p)).ravel()
+        meas = float(np.asarray(law.sensors(q0, p)).ravel()[0]) if law.n_w else 0.0
+        yr = rng.normal(size=5) * np.r_[100, 1e4, 1e6, 1e8, 1e10] * (
+            1e-5 if mode == "strain" else 1e-6 if mode == "displacement" else 1.0)
+        C = rng.uniform(200, 2000, 4)
+        u_new = law.control(q0, yr, C, p, *([meas] if law.n_w else []))
+        u_old = float(old.function(xp, yr, C, p, meas)[0])
+        assert u_new == pytest.approx(u_old, rel=1e-6, abs=1e-9)

@@ -124,9 +124,10 @@ def cmd_law(args: argparse.Namespace) -> int:
     om = 2 * np.pi * 30.0
     amp = 0.5e-3 * slope
     yr = np.array([y0, amp * om, 0.0, -amp * om**3, 0.0])[:law.n_ref]
-    w: Any = np.asarray(law.sensors(x, p)).ravel() if law.n_w and law.sensors is not None \
+    x_law = np.asarray(law.to_law_state(x, p)).ravel() if law.to_law_state is not None else x
+    w: Any = np.asarray(law.sensors(x_law, p)).ravel() if law.n_w and law.sensors is not None \
         else []
-    x_chain = np.r_[0.0, x] if law.integral else x
+    x_chain = np.r_[0.0, x_law] if law.integral else x_law
     extra = [w] if law.n_w else []
     res = law.function(x_chain, yr, C, p, *extra)
     out.append(

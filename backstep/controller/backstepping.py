@@ -237,7 +237,9 @@ def _law_and_history(st: ControllerStructure, rig: Rig, saturate: bool, xc: ca.S
     u_max = rig.limits.u_max_V
     T = 1.0 / rig.limits.sample_rate_Hz
     ix = {n: i for i, n in enumerate(st.state_names)}
-    x_ctrl = ca.vertcat(xc[ix["xi"]], x_plant) if st.integral else x_plant
+    # The law's own coordinates (with the frame: the specimen's deformation first).
+    x_law = law.to_law_state(x_plant, p) if law.to_law_state is not None else x_plant
+    x_ctrl = ca.vertcat(xc[ix["xi"]], x_law) if st.integral else x_law
     channels = {"force": y[Y_FORCE], "strain": y[Y_STRAIN] if y.numel() > Y_STRAIN else None}
     w = ca.vertcat(*[channels[n] for n in law.w_names]) if law.n_w else None
     u_cmd = scheduled_control(law, x_ctrl, yr, C, rho, p, w, st.schedule_variant)
