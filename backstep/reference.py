@@ -386,13 +386,26 @@ def trapezoid(low_m: float, high_m: float, frequency_Hz: float, cycles: int,
     return FilteredProfile(tuple(times), tuple(values), smoothing_Hz, T, "trapezoid")
 
 
+#: The profile CSV's value column per control mode: name, aliases, units (to SI).
+PROFILE_COLUMNS: dict[str, tuple[str, tuple[str, ...], dict[str, float]]] = {
+    "displacement": ("displacement", (), {"m": 1.0, "mm": 1e-3}),
+    "force": ("force", ("load",), {"N": 1.0, "kN": 1e3}),
+    "strain": ("strain", (), {"ue": 1e-6, "pct": 1e-2, "m/m": 1.0}),
+}
+
+
 def profile_from_csv(path: str | Path, smoothing_Hz: float = 100.0,
-                     displacement_V_per_m: float | None = None) -> FilteredProfile:
-    """A user's sampled profile: a CSV with time (s or ms) and displacement (m, mm or V).
+                     displacement_V_per_m: float | None = None, *,
+                     quantity: str = "displacement", volts_to_si: float | None = None
+                     ) -> FilteredProfile:
+    """A user's sampled profile: a CSV with time (s or ms) and the controlled quantity.
 
     Read by :func:`backstep.tables.read_table` (headers ``time_s`` or ``Time (ms)``,
     ``displacement_mm`` or ``Displacement [V]``; ``,``/``;``/tab; decimal commas;
     comments). Volts need ``displacement_V_per_m``, the rig's sensor calibration.
+    ``quantity`` ``force`` reads ``force_N``/``force_kN`` (or ``load_...``), ``strain``
+    reads ``strain_ue``/``strain_pct``/``Strain (m/m)``; their volts need ``volts_to_si``
+    (SI per volt of the load cell or the extensometer).
 
     Examples
     --------
@@ -406,16 +419,23 @@ def profile_from_csv(path: str | Path, smoothing_Hz: float = 100.0,
     from backstep.tables import ColumnSpec, read_table
 
     _check_positive("profile_from_csv", smoothing_Hz=smoothing_Hz)
+    if quantity not in PROFILE_COLUMNS:
+        raise ValueError(f"profile_from_csv.quantity: expected one of"
+                         f" {', '.join(PROFILE_COLUMNS)}, got {quantity!r}")
     if displacement_V_per_m is not None:
         _check_positive("profile_from_csv", displacement_V_per_m=displacement_V_per_m)
-    volts = None if displacement_V_per_m is None else 1.0 / displacement_V_per_m
+    if volts_to_si is not None:
+        _check_positive("profile_from_csv", volts_to_si=volts_to_si)
+    volts = volts_to_si if quantity != "displacement" else (
+        None if displacement_V_per_m is None else 1.0 / displacement_V_per_m)
+    name, aliases, units = PROFILE_COLUMNS[quantity]
     table = read_table(path, (ColumnSpec("time", {"s": 1.0, "ms": 1e-3}),
-                              ColumnSpec("displacement", {"m": 1.0, "mm": 1e-3}, volts_to_si=volts)))
+                              ColumnSpec(name, units, volts_to_si=volts, aliases=aliases)))
     if table.rows < 2:
         raise ValueError(f"{table.path}: expected at least 2 data rows, got {table.rows}")
     try:
         return FilteredProfile(tuple(table.data["time"].tolist()),
-                               tuple(table.data["displacement"].tolist()), smoothing_Hz)
+                               tuple(table.data[name].tolist()), smoothing_Hz)
     except ValueError as exc:
         raise ValueError(f"{table.path}: {exc}") from None
 

@@ -483,7 +483,7 @@ def test_law_per_mode_states_the_output_and_its_chain(capsys):
     (["--mode", "strain", "--units", "%", "--low", "-3", "--high", "3"],
      "outside the extensometer's range +-0.02 m/m"),
     (["--mode", "displacement", "--units", "kN"], "--units kN: not a unit of displacement"),
-    (["--mode", "force", "--profile", "p.csv"], "--profile: a profile CSV holds displacements"),
+    (["--mode", "force", "--profile", "p.csv"], "and one force_<N|kN|V> column"),
 ])
 def test_tune_mode_misuse_is_one_line(capsys, tmp_path, data, argv, needle):
     if "--profile" in argv:

@@ -191,3 +191,22 @@ def test_misuse_names_the_argument(tmp_path, call, error, needle):
     p.write_text("time_s,displacement_mm\n0,0.8\n0.1,1.8\n")
     with pytest.raises(error, match=needle):
         call(p)
+
+
+def test_profile_csv_in_force_and_strain_units(tmp_path):
+    from backstep.reference import profile_from_csv
+
+    p = tmp_path / "f.csv"
+    p.write_text("Time (ms);Force (kN)\n0;0,1\n100;0,8\n")
+    prof = profile_from_csv(p, quantity="force")
+    assert prof.values_m == pytest.approx((100.0, 800.0))
+    p.write_text("time_s,strain_ue\n0,0\n1,1000\n")
+    assert profile_from_csv(p, quantity="strain").values_m == pytest.approx((0.0, 1e-3))
+    p.write_text("time_s,force_V\n0,1\n1,2\n")
+    assert profile_from_csv(p, quantity="force", volts_to_si=100.0).values_m == \
+        pytest.approx((100.0, 200.0))
+    with pytest.raises(ValueError, match="force"):
+        p.write_text("time_s,displacement_mm\n0,1\n1,2\n")
+        profile_from_csv(p, quantity="force")
+    with pytest.raises(ValueError, match="quantity: expected one of displacement, force, strain"):
+        profile_from_csv(p, quantity="torque")

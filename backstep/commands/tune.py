@@ -39,11 +39,13 @@ def _reference_from_args(args: argparse.Namespace, rig: Any) -> Any:
 
     mode, unit, scale = unit_factor(args, rig)
     if args.profile:
-        if mode.kind != "displacement":
-            raise ValueError(f"--profile: a profile CSV holds displacements; for {mode.name}"
-                             f" control give --reference sine|triangle|trapezoid with --low,"
-                             f" --high and --units")
-        return profile_from_csv(args.profile, displacement_V_per_m=rig.sensors.displacement_V_per_m)
+        # A force profile in N/kN/V (load cell), strain in ue/pct/m/m/V (extensometer).
+        from backstep.simulation import volts_per_output_unit
+
+        return profile_from_csv(args.profile, displacement_V_per_m=rig.sensors.displacement_V_per_m,
+                                quantity=mode.kind,
+                                volts_to_si=None if mode.kind == "displacement"
+                                else 1.0 / volts_per_output_unit(rig, mode))
     if not (np.isfinite(args.freq_hz) and args.freq_hz > 0):
         raise ValueError(f"--freq-hz: expected a positive frequency, got {args.freq_hz:g}")
     f_max = rig.limits.sample_rate_Hz / 20  # 10 samples per half period at least
@@ -299,8 +301,8 @@ def register(sub: Any) -> None:
     p.add_argument("--rig", default="paper")
     p.add_argument("--reference", choices=("sine", "trapezoid", "triangle"), default="sine")
     p.add_argument("--profile", metavar="PROFILE.csv",
-                   help="a sampled profile (time_s, displacement_{m,mm,V}) instead"
-                        " (displacement control)")
+                   help="a sampled profile instead: time_s and displacement_{m,mm,V},"
+                        " force_{N,kN,V} or strain_{ue,pct,V} (the --mode's quantity)")
     p.add_argument("--freq-hz", type=float, default=30.0)
     p.add_argument("--low", type=float, default=0.8)
     p.add_argument("--high", type=float, default=1.8)
