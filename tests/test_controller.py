@@ -415,3 +415,36 @@ def test_the_step_reads_the_measurement_by_its_named_layout(rig, case1):
     assert MEASUREMENT_NAMES[Y_FORCE] == "force_N" and MEASUREMENT_NAMES[Y_POSITION] == "position_m"
     with pytest.raises(ValueError, match="position_m, load_pressure_Pa, spool, force_N"):
         st.initial_state(np.zeros(3), np.zeros(5))
+
+
+def test_mode_structure_and_position_from_the_load_cell(rig):
+    import casadi as ca
+
+    from backstep.models import DesignModel
+    from backstep.modes import ControlMode
+    from backstep.specimen import LinearSpecimen
+
+    bar = LinearSpecimen(valid_range_m=(2e-6, 2.5e-5), coefficients_N=(-300.0, 3e8))
+    for mode, names, n_y in [("force", ("C0", "C1", "C2", "C3", "C4"), 4),
+                             ("force-pressure", ("C0", "C1", "C2"), 4),
+                             ("strain", ("C0", "C1", "C2", "C3", "C4"), 5)]:
+        m = ControlMode.parse(mode)
+        c = BacksteppingController(bar, model=DesignModel.parse("paper+frame"), integral=True,
+                                   mode=m)
+        st = c.structure
+        assert st.gain_names == names and st.n_measured == n_y
+        assert st.step_function(rig).size1_in(1) == n_y
+        assert BacksteppingController.from_dict(c.to_dict(), bar) == c
+        with pytest.raises(ValueError, match="y0: expected"):
+            st.initial_state(np.zeros(n_y + 1), np.zeros(st.n_ref))
+    # The estimator reads the position the load cell implies: the command no longer
+    # depends on the position transducer, only on the load cell.
+    c = BacksteppingController(bar, model=DesignModel.parse("paper+frame"), integral=True,
+                               mode=ControlMode("force"), position_from_load_cell=True)
+    f = c.structure.step_function(rig)
+    ins = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+    u = f(*ins)[1]
+    y = ins[1]
+    assert not ca.depends_on(u, y[0]) and ca.depends_on(u, y[3])
+    assert c.to_dict()["position_from_load_cell"] is True
+    assert BacksteppingController.from_dict(c.to_dict(), bar) == c

@@ -118,6 +118,7 @@ class ControllerStructure:
     anti_windup: bool
     kalman: KalmanOptions = KalmanOptions()
     mode: ControlMode = ControlMode()
+    position_from_load_cell: bool = False
 
     @functools.cached_property
     def law(self) -> BacksteppingLaw:
@@ -215,6 +216,28 @@ class ControllerStructure:
         return _full_state_step(self, rig, saturate)
 
 
+def _sensed(st: ControllerStructure, y: ca.SX, p: ca.SX) -> ca.SX:
+    """What the estimator reads: y, or with ``position_from_load_cell`` the position the
+    load-cell force implies through the design model (x1 = delta + F/k_f, phi(delta) = F by
+    Newton): on a stiff specimen the load cell resolves the motion far finer than the
+    position transducer (a 2.2 N load-cell step is 0.05 um on 43 MN/m; the 12-bit position
+    ADC's is 2.4 um)."""
+    if not st.position_from_load_cell:
+        return y
+    model, spec = st.model, st.specimen
+    pm = p[:len(model.parameter_names)]
+    d_sym = ca.SX.sym("d")
+    phi = ca.Function("phi", [d_sym], [spec.force_expr(d_sym), ca.jacobian(spec.force_expr(d_sym),
+                                                                             d_sym)])
+    F = y[Y_FORCE]
+    d = ca.SX(0.5 * sum(spec.valid_range_m))
+    for _ in range(4):
+        f, df = phi(d)
+        d = d - (f - F) / df
+    x1 = d + F / pm[model.parameter_names.index("frame_stiffness_N_per_m")] if model.frame else d
+    return ca.vertcat(x1, y[1:])
+
+
 @functools.lru_cache(maxsize=128)
 def _backstepping_init(st: ControllerStructure) -> ca.Function:
     y = ca.SX.sym("y", st.n_measured)
@@ -308,7 +331,8 @@ def _backstepping_step(st: ControllerStructure, rig: Rig, saturate: bool) -> ca.
     names = st.state_names
     ix = {n: i for i, n in enumerate(names)}
     xc, yr, rho, C, p = _step_symbols(st)
-    y = ca.SX.sym("y", st.n_measured)
+    y_in = ca.SX.sym("y", st.n_measured)
+    y = _sensed(st, y_in, p)
     v_true = ca.SX.sym("v_true")
     par = {n: p[i] for i, n in enumerate(st.parameter_names)}
     nxt: dict[str, ca.SX] = {}
@@ -336,7 +360,7 @@ def _backstepping_step(st: ControllerStructure, rig: Rig, saturate: bool) -> ca.
     xc_next = ca.vertcat(*[nxt[n] for n in names])
     return ca.Function(
         "controller_step",
-        [xc, y, v_true, yr, rho, C, p],
+        [xc, y_in, v_true, yr, rho, C, p],
         [xc_next, u_cmd, u_out, v],
         ["xc", "y", "v_true", "yr", "rho", "C", "p"],
         ["xc_next", "u_cmd", "u", "v_hat"],
@@ -388,6 +412,7 @@ class BacksteppingController:
     anti_windup: bool = True
     kalman: KalmanOptions = KalmanOptions()
     mode: ControlMode = ControlMode()
+    position_from_load_cell: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.specimen, SpecimenModel):
@@ -401,7 +426,7 @@ class BacksteppingController:
             raise TypeError(f"schedule: expected a Schedule, got {type(self.schedule).__name__}")
         if not isinstance(self.mode, ControlMode):
             raise TypeError(f"mode: expected a ControlMode, got {type(self.mode).__name__}")
-        for name in ("force_feedback", "integral", "anti_windup"):
+        for name in ("force_feedback", "integral", "anti_windup", "position_from_load_cell"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected True or False, got {getattr(self, name)!r}")
         names = mode_gain_names(self.integral, self.mode)
@@ -440,7 +465,8 @@ class BacksteppingController:
         return ControllerStructure(self.specimen, self.model, self.integral, self.force_feedback,
                                    self.estimator, float(self.observer_bandwidth_Hz),
                                    float(self.spool_gain), self.schedule.applies_to,
-                                   self.delay_samples, self.anti_windup, self.kalman, self.mode)
+                                   self.delay_samples, self.anti_windup, self.kalman, self.mode,
+                                   self.position_from_load_cell)
 
     @property
     def law(self) -> BacksteppingLaw:
@@ -483,6 +509,8 @@ class BacksteppingController:
         if self.mode != ControlMode():
             # Only beside displacement control: earlier design files read and hash the same.
             d["mode"] = self.mode.name
+        if self.position_from_load_cell:
+            d["position_from_load_cell"] = True
         return d
 
     @classmethod
@@ -534,7 +562,9 @@ class BacksteppingController:
                                          c.get("observer_bandwidth_Hz", 200.0), positive=True),
             delay_samples=int(delay), model=model, integral=integral, spool_gain=spool_gain,
             anti_windup=boolean(f"{where}.anti_windup", c.get("anti_windup", True)),
-            kalman=kalman, mode=mode)
+            kalman=kalman, mode=mode,
+            position_from_load_cell=boolean(f"{where}.position_from_load_cell",
+                                            c.get("position_from_load_cell", False)))
 
     def describe(self) -> str:
         """One line: mode, model, integral, force feedback, estimator."""
