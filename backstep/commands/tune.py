@@ -13,7 +13,7 @@ from backstep.commands._common import check_output, say_for
 
 UNIT_CHOICES = ("V", "mm", "m", "um", "N", "kN", "ue", "%", "m/m")
 UNITS_CHOICES_HELP = (UNIT_CHOICES, "units of --low/--high in the --mode's quantity: V (the"
-                      " mode's sensor volts), mm|m|um (displacement), N|kN (force), ue|%|m/m"
+                      " mode's sensor volts), mm|m|um (displacement), N|kN (force), ue|%%|m/m"
                       " (strain)")
 
 
