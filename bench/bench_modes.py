@@ -11,7 +11,12 @@ Then the paper's 30 Hz test in force units (Case 1, 100-800 N) on the design mod
 noise and 12-bit ADCs, per estimator, with the paper's gains (untuned): peak error in N
 and % of the range. The validation-plant targets are the ``plants`` bench's.
 
-    .venv/bin/python bench/bench_modes.py [--repeat 30] [--no-tracking]
+Then strain control of the aluminium coupon on the two-chamber plant with the frame's
+compliance and the extensometer (1 and 10 Hz, 0.1 % strain amplitude), the law with and
+without ``+frame``; and force control of the steel bar at 10 Hz, 10-90 % of the capacity,
+with one transducer's noise at a time.
+
+    .venv/bin/python bench/bench_modes.py [--repeat 30] [--no-tracking] [--no-c]
 """
 
 from __future__ import annotations
@@ -147,14 +152,69 @@ def tracking_table() -> None:
               f" {m.max_abs_u_V:9.3f} {time.perf_counter() - t0:7.2f}")
 
 
+def strain_table() -> None:
+    from backstep.specimens import aluminium_coupon
+    from backstep.validation import TwoChamberOptions, validation_plant
+
+    rig = paper_rig()
+    coupon = aluminium_coupon()
+    kf = rig.value("frame_stiffness_N_per_m")
+    gauge_spec, kf_design = coupon.gauge_model(kf)  # the coupon outside the gauge joins the frame
+    rig_d = rig.with_parameters(frame_stiffness_N_per_m=kf_design)
+    plant = validation_plant(rig, coupon.truth, options=TwoChamberOptions(
+        frame_stiffness_N_per_m=kf, extensometer=True))
+    print("\nstrain control, aluminium coupon, two-chamber plant + frame + extensometer, noise,"
+          " Kalman, integral, the paper's gains (untuned), +-0.1 % strain")
+    for f in (1.0, 10.0):
+        ref = SineReference(f, -1e-3, 1e-3)
+        for model in ("orifice+leakage+friction+frame", "orifice+leakage+friction"):
+            c = BacksteppingController(gauge_spec, model=DesignModel.parse(model), integral=True,
+                                       estimator="kalman", mode=ControlMode("strain"))
+            m = simulate(rig_d, c, ref, plant=plant, options=SimulationOptions(
+                duration_s=5.0 / f + 0.5 if f < 5 else 1.0, noise=True, quantise=True)).metrics
+            print(f"  {f:4g} Hz {model:32s} peak {1e6 * m.steady_state_peak_error_output:7.1f} ue"
+                  f" ({100 * m.peak_error_fraction_of_range:.3g} % of range)")
+
+
+def steel_table() -> None:
+    import dataclasses
+
+    from backstep.specimens import steel_bar
+
+    base = paper_rig()
+    bar = steel_bar()
+    ref = SineReference(10.0, 0.1 * base.max_force_N, 0.9 * base.max_force_N)
+    print("\nforce control, steel bar, design model (+frame), 10 Hz 10-90 % of capacity, Kalman,"
+          " position from the load cell, the paper's gains: one transducer's noise at a time")
+    names = ("displacement_noise_m", "pressure_noise_Pa", "spool_noise", "force_noise_N",
+             "adc_step_V")
+    for keep in (None, *names, "all"):
+        kw = {n: (getattr(base.sensors, n) if keep in (n, "all") else 0.0) for n in names}
+        rig = dataclasses.replace(base, sensors=dataclasses.replace(base.sensors, **kw))
+        c = BacksteppingController(bar.design, model=DesignModel.parse(
+            "orifice+leakage+friction+frame"), integral=True, estimator="kalman",
+            mode=ControlMode("force"), position_from_load_cell=True)
+        p = c.parameters(rig)
+        x1 = rest_position(c, ref.evaluate(np.array([0.0]))[:, 0], p)
+        x0 = tuple(float(v) for v in design_plant(rig, bar.design, c.model).rest_state(x1))
+        m = simulate(rig, c, ref, options=SimulationOptions(
+            duration_s=0.6, noise=True, quantise=True, initial_state=x0)).metrics
+        print(f"  {keep or 'none':22s} {100 * m.peak_error_fraction_of_range:7.3f} % of range,"
+              f" max |u| {m.max_abs_u_V:.3g} V")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=30, help="timing rounds (best is kept)")
     ap.add_argument("--no-tracking", action="store_true")
+    ap.add_argument("--no-c", action="store_true")
     args = ap.parse_args()
-    c_table(args.repeat)
+    if not args.no_c:
+        c_table(args.repeat)
     if not args.no_tracking:
         tracking_table()
+        strain_table()
+        steel_table()
 
 
 if __name__ == "__main__":
