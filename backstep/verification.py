@@ -65,7 +65,14 @@ import numpy as np
 
 from backstep.design import Design
 from backstep.rig import RIG_PARAMETERS, Rig
-from backstep.simulation import SimulationDiverged, SimulationOptions, default_plant, simulate
+from backstep.simulation import (
+    SimulationDiverged,
+    SimulationOptions,
+    default_plant,
+    mode_validation_plant,
+    simulate,
+    volts_per_output_unit,
+)
 from backstep.specimen import ScaledSpecimen, SpecimenModel
 from backstep.validation import PlantModel, ValidationSpecimen, validation_plant
 
@@ -260,6 +267,9 @@ def _plant(design: Design, kind: PlantKind, specimen: SpecimenModel) -> PlantMod
     if kind == "model":
         return default_plant(design.rig, dataclasses.replace(design.controller,
                                                              specimen=specimen))
+    if design.controller.mode.kind != "displacement":
+        return mode_validation_plant(design.rig, design.controller, specimen,
+                                     "two-chamber" if kind == "validation" else "load-pressure")
     return validation_plant(design.rig, ValidationSpecimen(backbone=specimen),
                             variant="two-chamber" if kind == "validation" else "load-pressure")
 
@@ -291,7 +301,7 @@ class _Draws:
         except SimulationDiverged:
             return math.inf, math.inf, False
         m = res.metrics
-        span_V = d.reference.span_m * rig.sensors.displacement_V_per_m
+        span_V = d.reference.span_m * volts_per_output_unit(rig, d.controller.mode)
         # A loop that no longer tracks (a bounded limit cycle) counts as unstable too.
         if not m.steady_state_peak_error_V <= span_V:
             return math.inf, math.inf, False
