@@ -318,6 +318,11 @@ def design_from_dict(data: dict[str, Any]) -> Design:
     duration = _num("simulation.duration_s", sim.get("duration_s", 0.5), positive=True)
     predicted = _record(data, "predicted")
     for k, v in predicted.items():
+        if k == "output_unit":  # the SI unit the metrics' *_output entries are in
+            if v != controller.mode.si_unit:
+                raise ValueError(f"predicted.output_unit: expected {controller.mode.si_unit!r}"
+                                 f" (the SI unit of {controller.mode.name} control), got {v!r}")
+            continue
         _num(f"predicted.{k}", v)
     display_unit = None
     if "output" in data:

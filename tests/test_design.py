@@ -103,3 +103,12 @@ def test_version_1_files_still_load(tmp_path):
     (tmp_path / "v1.json").write_text(json.dumps(bad))
     with pytest.raises(ValueError, match="v1.json: gains.C4: missing"):
         load_design(tmp_path / "v1.json")
+
+
+def test_predicted_metrics_keep_their_si_unit_and_a_wrong_one_is_refused(design):
+    d = design.to_dict()
+    d["predicted"] = {"steady_state_peak_error_V": 0.01, "output_unit": "m"}
+    assert design_from_dict(d).predicted["output_unit"] == "m"  # what tune writes
+    d["predicted"]["output_unit"] = "N"  # a displacement design's metrics are in m
+    with pytest.raises(ValueError, match=r"predicted\.output_unit: expected 'm'"):
+        design_from_dict(d)
