@@ -53,11 +53,13 @@ from typing import Any, Literal
 import numpy as np
 
 from backstep.identification.log import ExperimentLog, check_log
+from backstep.models import design_plant
+from backstep.plant import PlantModel
 from backstep.reference import MultisineReference
 from backstep.rig import Rig
 from backstep.simulation import PIDController, SimulationOptions, simulate
 from backstep.specimen import SpecimenModel, paper_case, specimen_from_dict
-from backstep.validation import PlantModel, model_plant, validation_plant
+from backstep.validation import validation_plant
 
 __all__ = ["EXPERIMENT_SCHEMA", "Multisine", "ExcitationOptions", "Experiment",
            "design_experiment", "run_experiment", "load_experiment", "is_experiment_file",
@@ -347,7 +349,7 @@ def run_experiment(experiment: Experiment, *, rig: Rig | None = None,
     elif plant == "load-pressure":
         model = load_pressure_plant(truth)
     elif plant == "model":
-        model = model_plant(truth, experiment.specimen)
+        model = design_plant(truth, experiment.specimen)
     else:
         raise ValueError(f"plant must be 'validation', 'load-pressure' or 'model', got {plant!r}")
     fs = truth.limits.sample_rate_Hz

@@ -14,7 +14,7 @@ the closed loop obeys Eq. 29, ``z' = A(C) z`` with ``-C`` on the diagonal, ``+1`
 and ``-1`` below. The paper's stabilising functions are ``alpha_i = gamma_i x_(i+1) -
 z_(i+1)`` with ``gamma_i = dz_(i+1)/dx_(i+1)`` (1, a3, a3 a5 for the 4th-order plant).
 The recursion only needs ``gamma_i != 0`` along the operating envelope; where the chain
-is not affine gamma_i depends on the state, and :func:`backstep.models.input_gain_report`
+is not affine gamma_i depends on the state, and :func:`input_gain_report`
 checks it. Integral action extends the chain at its front by ``xi' = x_1 - y_r``
 (``integral=True``): Eq. 29 then holds for n + 1 error coordinates starting at
 ``z_0 = xi``. Nothing here assumes n = 4.
@@ -44,8 +44,9 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from backstep.models import STATE_SCALE, DesignModel, stiffness_check
+from backstep.models import STATE_NAMES, STATE_SCALE, DesignModel, stiffness_check
 from backstep.modes import ControlMode
+from backstep.rig import Rig
 from backstep.specimen import SpecimenModel
 
 __all__ = [
@@ -59,6 +60,8 @@ __all__ = [
     "reference_state_function",
     "zero_dynamics_function",
     "ReferenceStateNotConverged",
+    "InputGainReport",
+    "input_gain_report",
 ]
 
 ScheduleVariant = Literal["all", "feedback"]
@@ -92,7 +95,7 @@ class BacksteppingLaw:
     ``error_rates`` has the same inputs and outputs ``zdot`` (by the chain rule along the
     plant with u applied) and ``Az`` (Eq. 29's right-hand side). ``input_gains`` gives
     ``gamma_i = dz_(i+1)/dx_(chain i+1)`` (i < n) and ``dz_n'/du``: where one is near zero
-    the law divides by it (see :func:`backstep.models.input_gain_report`).
+    the law divides by it (see :func:`input_gain_report`).
 
     The output ``y = h(x)`` starts the chain at plant state ``chain_start`` (0-based: the
     highest state h depends on): n = (4 - chain_start) + integral error coordinates, the
@@ -587,3 +590,83 @@ def reference_state(law: BacksteppingLaw, yr: np.ndarray, p: np.ndarray, *,
             f"the reference state did not converge at sample {k} (state {i}: last Newton"
             f" step {step[i, k]:.3g}, state {xr[i, k]:.4g}): {hint}")
     return xr, u.ravel()
+
+
+@dataclass(frozen=True)
+class InputGainReport:
+    """Where the chain keeps its input: dz_(i+1)/dx_(i+1) (and dz_n'/du) over a grid.
+
+    ``ratio[i]`` is the smallest value of gamma_i over the grid divided by its value at
+    the grid's centre (1 for the affine paper model); a ratio at or below ``threshold``
+    means the law's division by gamma_i blows up there: ``worst`` names the state.
+    """
+
+    gains: tuple[str, ...]
+    ratio: tuple[float, ...]
+    worst: tuple[dict[str, float], ...]
+    threshold: float
+    points: int
+
+    @property
+    def ok(self) -> bool:
+        return all(r > self.threshold for r in self.ratio)
+
+    @property
+    def message(self) -> str:
+        bad = [f"{g} falls to {100 * r:.3g} % of its nominal value at "
+               + ", ".join(f"{k} = {v:.3g}" for k, v in w.items())
+               for g, r, w in zip(self.gains, self.ratio, self.worst, strict=True)
+               if r <= self.threshold]
+        if not bad:
+            return (f"the chain keeps its input over the envelope ({self.points} points):"
+                    f" min gamma ratio {min(self.ratio):.3g}")
+        return "the law is singular in part of the envelope: " + "; ".join(bad)
+
+
+def input_gain_report(law: object, rig: Rig, p: np.ndarray, *, pressure_fraction: float = 0.9,
+                      points_per_axis: int = 9, threshold: float = 0.05,
+                      position_range_m: tuple[float, float] | None = None) -> InputGainReport:
+    """Check that the recursion's ``gamma_i = dz_(i+1)/dx_(i+1)`` stays away from zero.
+
+    The grid: position over the stroke (or ``position_range_m``: for force and strain
+    control the specimen model's valid range, where its stiffness is known), velocity up
+    to the no-load velocity, load pressure within ``pressure_fraction`` of the supply,
+    spool over its full opening. ``law`` is a :class:`backstep.law.BacksteppingLaw`.
+    """
+    if not isinstance(law, BacksteppingLaw):
+        raise TypeError("law: expected a BacksteppingLaw")
+    m = points_per_axis
+    half = rig.actuator.stroke_m
+    lo, hi = position_range_m or (0.05 * half, 0.95 * half)
+    axes = [np.linspace(lo, hi, m),
+            np.linspace(-rig.no_load_velocity_m_per_s, rig.no_load_velocity_m_per_s, m),
+            np.linspace(-pressure_fraction, pressure_fraction, m) * rig.supply_pressure_Pa,
+            np.linspace(-1.0, 1.0, m)]
+    grid = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")])
+    if law.integral:
+        grid = np.vstack([np.zeros((1, grid.shape[1])), grid])
+    mid = 0.5 * (lo + hi)
+    centre = np.array([mid, 0.0, 0.0, 0.0] if not law.integral else [0.0, mid, 0.0, 0.0, 0.0])
+    gam = law.input_gains
+    n = grid.shape[1]
+    extra = [np.zeros((law.n_w, n))] if law.n_w else []
+    yr = np.zeros((law.n_ref, n))
+    yr[0] = grid[1 if law.integral else 0]
+    C = np.ones(law.n)
+    vals = np.asarray(gam.map(n)(grid, yr, np.tile(C[:, None], (1, n)),
+                                 np.tile(p[:, None], (1, n)), *extra))
+    yr_c = np.zeros(law.n_ref)
+    yr_c[0] = centre[1 if law.integral else 0]
+    nominal = np.asarray(gam(centre, yr_c, C, p, *[np.zeros(law.n_w)] * bool(law.n_w))).ravel()
+    ratio = vals / nominal[:, None]
+    names = (("xi",) if law.integral else ()) + STATE_NAMES
+    worst = []
+    for i in range(ratio.shape[0]):
+        k = int(np.argmin(ratio[i]))
+        worst.append({nm: float(grid[j, k]) for j, nm in enumerate(names)})
+    # gamma_i = dz_(i+1)/dx_(chain i+1); the chain starts at the output's highest state.
+    j = law.chain_start
+    labels = tuple(f"dz{i + 2}/dx{i + 2 + j}" if i < law.n - 1 else f"dz{law.n}'/du"
+                   for i in range(ratio.shape[0]))
+    return InputGainReport(labels, tuple(float(np.min(r)) for r in ratio), tuple(worst),
+                           threshold, n)

@@ -57,21 +57,19 @@ import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import casadi as ca
 import numpy as np
 
+from backstep.modes import ControlMode
+from backstep.plant import PlantModel, measurement_quantisation, sensor_noise_sigma
 from backstep.rig import PARAMETER_NAMES, RIG_PARAMETERS, Rig
 from backstep.specimen import SpecimenModel
-from backstep.validation import PlantModel, measurement_quantisation, sensor_noise_sigma
-
-if TYPE_CHECKING:
-    from backstep.modes import ControlMode
 
 __all__ = ["DesignModel", "LawPlant", "FlowModel", "stiffness_check", "StiffnessCheck",
            "STATE_NAMES", "STATE_UNITS", "STATE_SCALE",
-           "input_gain_report", "InputGainReport", "design_plant", "second_order_valve_plant"]
+           "design_plant", "second_order_valve_plant"]
 
 FlowModel = Literal["linear", "orifice"]
 STATE_NAMES = ("position", "velocity", "pressure", "spool")
@@ -269,8 +267,6 @@ class DesignModel:
         are explicit functions of delta, so the law holds no Newton iteration inside its
         four AD derivatives (``to_law_state`` solves delta(x1) once per sample, value only).
         """
-        from backstep.modes import ControlMode
-
         mode = mode or ControlMode()
         names = self.parameter_names + mode.parameter_names
         x = ca.SX.sym("x", 4)
@@ -398,88 +394,6 @@ def stiffness_check(specimen: SpecimenModel, points: int = 201) -> StiffnessChec
 def _sigmoid(x: ca.SX | ca.MX, width: float) -> ca.SX | ca.MX:
     """sgn(x), smoothed over ``width``: ``x / sqrt(x^2 + width^2)``."""
     return x / ca.sqrt(x**2 + width**2)
-
-
-@dataclass(frozen=True)
-class InputGainReport:
-    """Where the chain keeps its input: dz_(i+1)/dx_(i+1) (and dz_n'/du) over a grid.
-
-    ``ratio[i]`` is the smallest value of gamma_i over the grid divided by its value at
-    the grid's centre (1 for the affine paper model); a ratio at or below ``threshold``
-    means the law's division by gamma_i blows up there: ``worst`` names the state.
-    """
-
-    gains: tuple[str, ...]
-    ratio: tuple[float, ...]
-    worst: tuple[dict[str, float], ...]
-    threshold: float
-    points: int
-
-    @property
-    def ok(self) -> bool:
-        return all(r > self.threshold for r in self.ratio)
-
-    @property
-    def message(self) -> str:
-        bad = [f"{g} falls to {100 * r:.3g} % of its nominal value at "
-               + ", ".join(f"{k} = {v:.3g}" for k, v in w.items())
-               for g, r, w in zip(self.gains, self.ratio, self.worst, strict=True)
-               if r <= self.threshold]
-        if not bad:
-            return (f"the chain keeps its input over the envelope ({self.points} points):"
-                    f" min gamma ratio {min(self.ratio):.3g}")
-        return "the law is singular in part of the envelope: " + "; ".join(bad)
-
-
-def input_gain_report(law: object, rig: Rig, p: np.ndarray, *, pressure_fraction: float = 0.9,
-                      points_per_axis: int = 9, threshold: float = 0.05,
-                      position_range_m: tuple[float, float] | None = None) -> InputGainReport:
-    """Check that the recursion's ``gamma_i = dz_(i+1)/dx_(i+1)`` stays away from zero.
-
-    The grid: position over the stroke (or ``position_range_m``: for force and strain
-    control the specimen model's valid range, where its stiffness is known), velocity up
-    to the no-load velocity, load pressure within ``pressure_fraction`` of the supply,
-    spool over its full opening. ``law`` is a :class:`backstep.law.BacksteppingLaw`.
-    """
-    from backstep.law import BacksteppingLaw
-
-    if not isinstance(law, BacksteppingLaw):
-        raise TypeError("law: expected a BacksteppingLaw")
-    m = points_per_axis
-    half = rig.actuator.stroke_m
-    lo, hi = position_range_m or (0.05 * half, 0.95 * half)
-    axes = [np.linspace(lo, hi, m),
-            np.linspace(-rig.no_load_velocity_m_per_s, rig.no_load_velocity_m_per_s, m),
-            np.linspace(-pressure_fraction, pressure_fraction, m) * rig.supply_pressure_Pa,
-            np.linspace(-1.0, 1.0, m)]
-    grid = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")])
-    if law.integral:
-        grid = np.vstack([np.zeros((1, grid.shape[1])), grid])
-    mid = 0.5 * (lo + hi)
-    centre = np.array([mid, 0.0, 0.0, 0.0] if not law.integral else [0.0, mid, 0.0, 0.0, 0.0])
-    gam = law.input_gains
-    n = grid.shape[1]
-    extra = [np.zeros((law.n_w, n))] if law.n_w else []
-    yr = np.zeros((law.n_ref, n))
-    yr[0] = grid[1 if law.integral else 0]
-    C = np.ones(law.n)
-    vals = np.asarray(gam.map(n)(grid, yr, np.tile(C[:, None], (1, n)),
-                                 np.tile(p[:, None], (1, n)), *extra))
-    yr_c = np.zeros(law.n_ref)
-    yr_c[0] = centre[1 if law.integral else 0]
-    nominal = np.asarray(gam(centre, yr_c, C, p, *[np.zeros(law.n_w)] * bool(law.n_w))).ravel()
-    ratio = vals / nominal[:, None]
-    names = (("xi",) if law.integral else ()) + STATE_NAMES
-    worst = []
-    for i in range(ratio.shape[0]):
-        k = int(np.argmin(ratio[i]))
-        worst.append({nm: float(grid[j, k]) for j, nm in enumerate(names)})
-    # gamma_i = dz_(i+1)/dx_(chain i+1); the chain starts at the output's highest state.
-    j = law.chain_start
-    labels = tuple(f"dz{i + 2}/dx{i + 2 + j}" if i < law.n - 1 else f"dz{law.n}'/du"
-                   for i in range(ratio.shape[0]))
-    return InputGainReport(labels, tuple(float(np.min(r)) for r in ratio), tuple(worst),
-                           threshold, n)
 
 
 def design_plant(rig: Rig, specimen: SpecimenModel, model: DesignModel | None = None,

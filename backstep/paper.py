@@ -29,7 +29,8 @@ import numpy as np
 
 from backstep.baseline import PITuning, tune_pi
 from backstep.controller import EstimatorKind
-from backstep.models import DesignModel
+from backstep.models import DesignModel, design_plant
+from backstep.plant import PlantModel
 from backstep.reference import Reference, SineReference
 from backstep.rig import Rig, paper_rig
 from backstep.simulation import (
@@ -42,7 +43,7 @@ from backstep.simulation import (
     simulate,
 )
 from backstep.specimen import SpecimenModel, paper_case
-from backstep.validation import PlantModel, ValidationSpecimen, Variant, model_plant, validation_plant
+from backstep.validation import ValidationSpecimen, Variant, validation_plant
 
 __all__ = ["PAPER_RESULTS_V", "PAPER_GAINS", "PAPER_PLANTS", "paper_reference", "PaperRun",
            "reproduce", "BeyondStep", "BEYOND_STEPS", "BEST_STRUCTURE", "BEYOND_SEEDS", "Tuner",
@@ -306,9 +307,9 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
     model_runs: dict[str, tuple[SimulationResult | None, str]] = {}
     for label, spec, ff in configs:
         ctrl = BacksteppingController(spec, PAPER_GAINS, PAPER_SCHEDULE, force_feedback=ff)
-        model_runs[label] = _try(label, _run, rig, ctrl, model_plant(rig, cases[1]), False, duration_s)
+        model_runs[label] = _try(label, _run, rig, ctrl, design_plant(rig, cases[1]), False, duration_s)
     pi = tune_pi(rig, cases[1], 1.3 / rig.sensors.displacement_V_per_m)
-    model_runs["PI"] = _try("PI", _run, rig, pi.controller, model_plant(rig, cases[1]), False,
+    model_runs["PI"] = _try("PI", _run, rig, pi.controller, design_plant(rig, cases[1]), False,
                             duration_s)
     per_plant: dict[str, dict[str, Any]] = {}
     for k, (key, (variant, title)) in enumerate(PAPER_PLANTS.items(), start=2):

@@ -46,6 +46,7 @@ import numpy as np
 
 from backstep.compile import map_columns
 from backstep.controller import BacksteppingController, Controller, Schedule
+from backstep.plant import PlantModel
 from backstep.reference import Reference
 from backstep.rig import Rig
 from backstep.simulation import (
@@ -55,7 +56,6 @@ from backstep.simulation import (
     default_plant,
     simulate,
 )
-from backstep.validation import PlantModel
 
 __all__ = ["StabilityMargin", "floquet_margin", "transition_spectrum", "loop_jacobian_function",
            "state_scale", "margin_controller", "GAIN_SCALE", "EXTRA_DELAY", "SIGMA_MIN_PER_S"]

@@ -64,6 +64,7 @@ from typing import Any, Literal
 import numpy as np
 
 from backstep.design import Design
+from backstep.plant import PlantModel
 from backstep.rig import RIG_PARAMETERS, Rig
 from backstep.simulation import (
     SimulationDiverged,
@@ -74,7 +75,7 @@ from backstep.simulation import (
     volts_per_output_unit,
 )
 from backstep.specimen import ScaledSpecimen, SpecimenModel
-from backstep.validation import PlantModel, ValidationSpecimen, validation_plant
+from backstep.validation import ValidationSpecimen, validation_plant
 
 __all__ = ["VerificationOptions", "VerificationResult", "verify", "DEFAULT_RELATIVE_SIGMA",
            "PlantKind", "available_cores", "clopper_pearson", "combine", "look_schedule",

@@ -53,13 +53,15 @@ import casadi as ca
 import numpy as np
 
 from backstep.controller import BacksteppingController, EstimatorKind, Schedule
-from backstep.models import DesignModel, input_gain_report
+from backstep.law import input_gain_report
+from backstep.models import DesignModel
 from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
+from backstep.plant import PlantModel
 from backstep.reference import InfeasibleReference, Reference, SineReference
 from backstep.rig import Rig, paper_rig
 from backstep.simulation import SimulationDiverged, SimulationOptions, rest_state, simulate
 from backstep.specimen import SpecimenModel, paper_case
-from backstep.validation import PlantModel, ValidationSpecimen, Variant, validation_plant
+from backstep.validation import ValidationSpecimen, Variant, validation_plant
 from tuning import TuningFailed, TuningOptions, robust_scenarios, tune
 
 MODELS = ("paper", "orifice", "orifice+leakage", "orifice+friction", "orifice+leakage+friction")

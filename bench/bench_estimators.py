@@ -57,11 +57,12 @@ from backstep.controller import (
 from backstep.design import Design
 from backstep.models import DesignModel
 from backstep.paper import PAPER_SCHEDULE, paper_initial_state, paper_reference
+from backstep.plant import PlantModel
 from backstep.reference import InfeasibleReference
 from backstep.rig import Rig, paper_rig
 from backstep.simulation import SimulationDiverged, SimulationOptions, SimulationResult, simulate
 from backstep.specimen import paper_case
-from backstep.validation import PlantModel, ValidationSpecimen, Variant, validation_plant
+from backstep.validation import ValidationSpecimen, Variant, validation_plant
 from tuning import TuningFailed, TuningOptions, tune
 
 PLANTS: tuple[Variant, ...] = ("two-chamber", "load-pressure")

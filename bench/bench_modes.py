@@ -61,12 +61,13 @@ from backstep.baseline import (
 from backstep.controller import BacksteppingController
 from backstep.models import DesignModel
 from backstep.modes import ControlMode
+from backstep.plant import PlantModel
 from backstep.reference import Reference, SineReference
 from backstep.rig import Rig, paper_rig
 from backstep.simulation import SimulationDiverged, SimulationOptions, simulate
 from backstep.specimen import LinearSpecimen
 from backstep.specimens import SpecimenSetEntry, specimen_set
-from backstep.validation import PlantModel, TwoChamberOptions, rig_options, validation_plant
+from backstep.validation import TwoChamberOptions, rig_options, validation_plant
 
 
 def _force_run(rig: Rig, ctrl: Any, entry: SpecimenSetEntry, plant: PlantModel, ref: Reference,

@@ -14,8 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from backstep.law import error_matrix, hydraulic_law, reference_state
-from backstep.models import DesignModel, design_plant, input_gain_report
+from backstep.law import error_matrix, hydraulic_law, input_gain_report, reference_state
+from backstep.models import DesignModel, design_plant
 from backstep.rig import paper_rig
 from backstep.specimen import PolynomialSpecimen
 

@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from backstep.models import design_plant
 from backstep.reference import InfeasibleReference, SineReference
 from backstep.simulation import (
     BacksteppingController,
@@ -23,7 +24,7 @@ from backstep.simulation import (
     simulate_cvodes,
     velocity_observer,
 )
-from backstep.validation import model_plant, validation_plant
+from backstep.validation import validation_plant
 
 REF = SineReference(30.0, 0.8e-3, 1.8e-3)
 X0 = (0.8e-3, 0.0, 0.0, 0.0)  # at rest, unpressurised: a hard start
@@ -36,7 +37,7 @@ def ctrl(case1):
 
 @pytest.mark.parametrize("plant_kind", ["model", "validation"])
 def test_fixed_step_matches_cvodes(rig, ctrl, case1, plant_kind):
-    plant = model_plant(rig, case1) if plant_kind == "model" else validation_plant(rig)
+    plant = design_plant(rig, case1) if plant_kind == "model" else validation_plant(rig)
     opts = SimulationOptions(duration_s=0.04, initial_state=X0)
     rk = simulate(rig, ctrl, REF, plant=plant, options=opts)
     cv = simulate_cvodes(rig, ctrl, REF, plant=plant, options=opts, abstol=1e-10, reltol=1e-10)
@@ -171,7 +172,7 @@ def test_velocity_observer_converges_and_tracks(rig, case1):
 
 def test_pid_controller_runs_with_antiwindup(rig, case1):
     pid = PIDController(kp_V_per_m=2000.0, ki_V_per_m_s=1e5)
-    res = simulate(rig, pid, REF, plant=model_plant(rig, case1),
+    res = simulate(rig, pid, REF, plant=design_plant(rig, case1),
                    options=SimulationOptions(duration_s=0.2))
     assert np.isfinite(res.metrics.steady_state_peak_error_V)
     assert res.metrics.steady_state_peak_error_V > 0.01  # a PI lags a 30 Hz sine
@@ -182,7 +183,7 @@ def test_pid_controller_runs_with_antiwindup(rig, case1):
 def test_step_function_is_named_and_differentiable(rig, ctrl, case1):
     import casadi as ca
 
-    f = closed_loop_step_function(model_plant(rig, case1), ctrl, rig)
+    f = closed_loop_step_function(design_plant(rig, case1), ctrl, rig)
     assert f.name() == "closed_loop_step"
     assert f.name_in() == ["xp", "xc", "k", "yr", "noise", "du", "C", "sched", "pc", "pp"]
     # Derivative of the next state w.r.t. the gains against central differences.

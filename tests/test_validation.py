@@ -25,7 +25,6 @@ from backstep.validation import (
     VALIDATION_PARAMETER_NAMES,
     TwoChamberOptions,
     ValidationSpecimen,
-    model_plant,
     rig_options,
     two_chamber_flows,
     validation_plant,
@@ -50,7 +49,7 @@ def test_first_order_valve_fits_true_valve_to_100_Hz(rig):
 def test_validation_plant_reduces_to_model_without_extras(rig, case1):
     vp = validation_plant(rig, ValidationSpecimen(case1, 0.0, 0.0, 1e-3), variant="load-pressure",
                           leakage_m3_per_s_Pa=0.0, coulomb_friction_N=0.0)
-    mp = model_plant(rig, case1)
+    mp = design_plant(rig, case1)
     x = np.array([1.2e-3, 0.05, 1.0e5, 0.01])
     xv = np.r_[x, 0.0, 0.0]
     p = vp.parameters.copy()
@@ -222,7 +221,7 @@ def test_v2_reduces_to_the_design_model(rig, case1):
         return validation_plant(rig, spec, leakage_m3_per_s_Pa=0.0, coulomb_friction_N=0.0,
                                 options=_reduced(rig, valve, factor))
 
-    model = x1(model_plant(rig, case1))
+    model = x1(design_plant(rig, case1))
     first = np.max(np.abs(x1(v2("first-order")) - model))
     assert first < 2e-7
     coarse = np.max(np.abs(x1(v2("first-order", 1e2)) - model))

@@ -33,9 +33,9 @@ import casadi as ca
 import numpy as np
 
 from backstep.compile import map_columns
+from backstep.plant import PlantModel
 from backstep.rig import Rig
 from backstep.simulation import closed_loop_step_function
-from backstep.validation import PlantModel
 from tuning.sensitivity import FLAGS, ThetaMap
 
 __all__ = ["MarginValue", "margin_functions", "margin_value", "propagation_functions"]

@@ -68,6 +68,7 @@ from backstep.controller import MAX_DELAY_SAMPLES, BacksteppingController, Sched
 from backstep.errors import RunFailed
 from backstep.law import reference_state
 from backstep.models import design_plant, second_order_valve_plant
+from backstep.plant import PlantModel
 from backstep.reference import InfeasibleReference, Reference, check_feasibility
 from backstep.rig import Rig
 from backstep.simulation import (
@@ -88,7 +89,6 @@ from backstep.stability import (
     floquet_margin,
     state_scale,
 )
-from backstep.validation import PlantModel
 from tuning.margin import margin_functions, margin_value, propagation_functions
 from tuning.scenarios import NOMINAL, Scenario, robust_scenarios
 from tuning.sensitivity import (

@@ -33,9 +33,9 @@ import casadi as ca
 import numpy as np
 
 from backstep.compile import BufferedFunction, compiled
+from backstep.plant import PlantModel
 from backstep.rig import Rig
 from backstep.simulation import closed_loop_step_function
-from backstep.validation import PlantModel
 
 __all__ = ["ThetaMap", "SensitivityRollout", "RolloutValue", "rollout_for", "rollout_graph",
            "FLAGS"]

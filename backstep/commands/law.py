@@ -65,8 +65,7 @@ def rig_area(ctrl: Any, p: np.ndarray) -> float:
 
 def cmd_law(args: argparse.Namespace) -> int:
     from backstep.commands._controller_args import controller_from_args
-    from backstep.law import error_matrix
-    from backstep.models import input_gain_report
+    from backstep.law import error_matrix, input_gain_report
     from backstep.rig import RIG_PARAMETERS
     from backstep.specimen import paper_case
 

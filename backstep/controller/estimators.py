@@ -14,6 +14,7 @@ import scipy.linalg
 import scipy.signal
 
 from backstep.models import DesignModel
+from backstep.plant import measurement_quantisation, sensor_noise_sigma
 from backstep.rig import Rig
 from backstep.specimen import SpecimenModel
 
@@ -252,7 +253,6 @@ def kalman_budget(rig: Rig, model: DesignModel, specimen: SpecimenModel,
     All standard deviations of the modelling errors are multiplied by
     ``options.process_noise_scale``.
     """
-    from backstep.validation import measurement_quantisation, sensor_noise_sigma
 
     noise, quantum = sensor_noise_sigma(rig), measurement_quantisation(rig)
     meas = np.sqrt(noise**2 + quantum**2 / 12.0)

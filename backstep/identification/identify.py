@@ -73,8 +73,8 @@ from backstep.identification.shooting import (
     solve,
     start_cost,
 )
+from backstep.plant import measurement_quantisation, sensor_noise_sigma
 from backstep.rig import Rig
-from backstep.validation import measurement_quantisation, sensor_noise_sigma
 
 __all__ = ["IdentificationOptions", "ParameterEstimate", "SignalFit", "HeldOut",
            "IdentificationResult", "identify", "noise_levels"]

@@ -38,9 +38,9 @@ from typing import Any, Literal
 import numpy as np
 import scipy.signal
 
+from backstep.plant import measurement_quantisation
 from backstep.rig import Rig
 from backstep.tables import ColumnSpec, read_table
-from backstep.validation import measurement_quantisation
 
 __all__ = ["ExperimentLog", "LogIssue", "LogCheck", "LogDefect", "log_columns", "read_log",
            "write_log", "check_log", "MAX_LOG_ROWS", "LOG_HEADER"]
