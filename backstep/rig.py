@@ -75,7 +75,13 @@ RIG_PARAMETERS: dict[str, tuple[str, str, str, str]] = {
     "valve_natural_frequency_Hz": ("valve", "true_natural_frequency_Hz", "Hz",
                                    "second-order valve natural frequency"),
     "valve_damping_ratio": ("valve", "true_damping_ratio", "1", "second-order valve damping"),
+    "flow_gain_asymmetry": ("valve", "flow_gain_asymmetry", "1",
+                            "flow-gain asymmetry a: extending edges pass K'(1 + a/2),"
+                            " retracting K'(1 - a/2)"),
 }
+#: Parameters that may be zero or negative (offsets): their standard error is not judged
+#: against their value.
+OFFSET_PARAMETERS = frozenset({"flow_gain_asymmetry"})
 
 
 #: Plausible ranges (SI) of the named parameters, for any servo-hydraulic test rig from a
@@ -95,6 +101,7 @@ PLAUSIBLE_RANGES: dict[str, tuple[float, float]] = {
     "coulomb_friction_N": (0.0, 1e7),
     "valve_natural_frequency_Hz": (1.0, 1e5),
     "valve_damping_ratio": (1e-3, 10.0),
+    "flow_gain_asymmetry": (-0.5, 0.5),
 }
 
 
@@ -116,6 +123,20 @@ def _non_negative(obj: Any, *names: str) -> None:
             raise ValueError(
                 f"{type(obj).__name__}.{name} must be a non-negative finite number, got {value!r}"
             )
+
+
+#: Plausible stroke and loop rate of a servo-hydraulic test rig (a stroke of micrometres or
+#: a 1 GHz loop is a unit slip; a loop rate beyond 100 kHz would also make every simulation
+#: and experiment of a few seconds millions of samples long).
+STROKE_RANGE_m = (1e-3, 10.0)
+SAMPLE_RATE_RANGE_Hz = (100.0, 1e5)
+
+
+def _in_range(obj: Any, name: str, lo: float, hi: float, unit: str) -> None:
+    value = getattr(obj, name)
+    if not lo <= value <= hi:
+        raise ValueError(f"{type(obj).__name__}.{name} = {value:g} {unit} is outside the plausible"
+                         f" range {lo:g}..{hi:g} {unit} (a unit slip?)")
 
 
 def _optional_non_negative(obj: Any, *names: str) -> None:
@@ -144,6 +165,7 @@ class Actuator:
         _positive(self, "mass_kg", "area_m2", "total_volume_m3", "stroke_m")
         _non_negative(self, "damping_N_s_per_m")
         _optional_non_negative(self, "coulomb_friction_N", "leakage_m3_per_s_Pa")
+        _in_range(self, "stroke_m", *STROKE_RANGE_m, "m")
 
 
 @dataclass(frozen=True)
@@ -153,7 +175,9 @@ class Servovalve:
     The spool position ``x4`` is dimensionless, +-1 at full opening, so
     ``flow_gain_m3_per_s`` is the no-load flow at full opening and ``x4 -> K u``
     in steady state. The second-order fields describe the faster *true* valve used
-    only by the validation plant.
+    only by the validation plant. ``flow_gain_asymmetry`` a: the extending edges pass
+    K'(1 + a/2), the retracting ones K'(1 - a/2) (identified by ``backstep identify``; 0 for
+    a symmetric valve; the load-pressure validation plant uses it).
     """
 
     flow_gain_m3_per_s: float
@@ -161,6 +185,7 @@ class Servovalve:
     amplifier_gain_per_V: float
     true_natural_frequency_Hz: float = 250.0
     true_damping_ratio: float = 0.8
+    flow_gain_asymmetry: float = 0.0
 
     def __post_init__(self) -> None:
         _positive(
@@ -171,6 +196,9 @@ class Servovalve:
             "true_natural_frequency_Hz",
             "true_damping_ratio",
         )
+        a = self.flow_gain_asymmetry
+        if isinstance(a, bool) or not isinstance(a, int | float) or not math.isfinite(a):
+            raise ValueError(f"Servovalve.flow_gain_asymmetry must be a finite number, got {a!r}")
 
 
 @dataclass(frozen=True)
@@ -217,6 +245,7 @@ class Limits:
 
     def __post_init__(self) -> None:
         _positive(self, "u_max_V", "sample_rate_Hz")
+        _in_range(self, "sample_rate_Hz", *SAMPLE_RATE_RANGE_Hz, "Hz")
 
 
 @dataclass(frozen=True)
@@ -253,6 +282,15 @@ class Rig:
                     or not math.isfinite(value) or value < 0:
                 raise ValueError(f"rig.standard_errors.{key} must be a non-negative finite"
                                  f" number, got {value!r}")
+            given = self.value(key)
+            unit = RIG_PARAMETERS[key][2]
+            if given is None:
+                raise ValueError(f"rig.standard_errors.{key} = {value:g} {unit} for a parameter"
+                                 f" the rig does not give; give its value too or drop the error")
+            if key not in OFFSET_PARAMETERS and value > abs(given):
+                raise ValueError(f"rig.standard_errors.{key} = {value:g} {unit} is larger than"
+                                 f" the value {given:g} {unit}: a 1-sigma error must be below the"
+                                 f" value (a parameter known that badly is not known)")
 
     def value(self, name: str) -> float | None:
         """The parameter ``name`` (a key of :data:`RIG_PARAMETERS`) in SI, None if unknown."""
@@ -323,7 +361,8 @@ class Rig:
                      for sec, kw in by_section.items()})
 
     def to_dict(self) -> dict[str, Any]:
-        """Sections as a RIG.toml holds them (unknown optional values left out)."""
+        """Sections as a RIG.toml holds them (unknown optional values, and a zero flow-gain
+        asymmetry, left out)."""
         def plain(obj: Any) -> dict[str, Any]:
             return {k: v for k, v in dataclasses.asdict(obj).items() if v is not None}
 
@@ -335,6 +374,8 @@ class Rig:
             "sensors": plain(self.sensors),
             "limits": plain(self.limits),
         }
+        if not self.valve.flow_gain_asymmetry:  # a symmetric valve: files (and hashes) as before
+            del out["valve"]["flow_gain_asymmetry"]
         if self.standard_errors:
             out["standard_errors"] = dict(self.standard_errors)
         return out

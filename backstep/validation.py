@@ -286,6 +286,9 @@ def _load_pressure_plant(rig: Rig, spec: ValidationSpecimen, leakage_m3_per_s_Pa
     # sign(dp) sqrt(|dp|/Ps), made linear within 1 % of Ps so that its derivative is finite
     dp_abs = ca.sqrt(dp**2 + (0.01 * Ps) ** 2)
     Q = Kq * xv * dp / ca.sqrt(dp_abs * Ps)
+    a = rig.valve.flow_gain_asymmetry  # the rig file's (identified) value; 0 leaves Q as is
+    if a:
+        Q = Q * (1 + 0.5 * a * ca.tanh(xv / 5e-3))
     friction = Fc * ca.tanh(x2 / 1e-3)
     xdot = ca.vertcat(
         x2,

@@ -113,3 +113,55 @@ def test_named_parameters_friction_leakage_and_standard_errors(rig):
     with pytest.raises(ValueError, match="coulomb_friction_N"):
         dataclasses.replace(rig.actuator, coulomb_friction_N=-1.0)
     assert set(PARAMETER_NAMES) < set(RIG_PARAMETERS)
+
+
+@pytest.mark.parametrize(("change", "words"), [
+    ({"actuator": {"stroke_m": 50e-6}}, "actuator.stroke_m = 5e-05 m is outside the plausible"),
+    ({"limits": {"sample_rate_Hz": 1e9}}, "limits.sample_rate_Hz = 1e+09 Hz is outside"),
+    ({"standard_errors": {"mass_kg": 7.0}}, "standard_errors.mass_kg = 7 kg is larger than the value 5"),
+    ({"standard_errors": {"mass_kg": [0.1, 0.2]}}, "standard_errors.mass_kg must be a non-negative"),
+    ({"standard_errors": {"mass_kg": {"sigma": 0.1}}}, "standard_errors.mass_kg must be"),
+    ({"standard_errors": [0.1]}, "'standard_errors' must be a table"),
+    ({"valve": {"flow_gain_asymmetry": 0.9}}, "flow_gain_asymmetry = 0.9 1 is outside"),
+    ({"valve": {"flow_gain_asymmetry": "3 %"}}, "flow_gain_asymmetry must be a finite number"),
+])
+def test_implausible_rig_files_are_one_clear_error(rig, change, words):
+    data = rig.to_dict()
+    for section, values in change.items():
+        if isinstance(values, dict) and isinstance(data.get(section), dict):
+            data[section] = {**data[section], **values}
+        else:
+            data[section] = values
+    with pytest.raises(ValueError, match=words.replace("(", r"\(").replace("+", r"\+")) as err:
+        Rig.from_dict(data)
+    assert "\n" not in str(err.value)
+
+
+def test_a_standard_error_needs_a_value(rig):
+    unknown = dataclasses.replace(rig, actuator=dataclasses.replace(rig.actuator,
+                                                                    coulomb_friction_N=None))
+    with pytest.raises(ValueError, match="coulomb_friction_N .* does not give"):
+        dataclasses.replace(unknown, standard_errors={"coulomb_friction_N": 1.0})
+    # an offset may be zero with an error: the asymmetry's is not judged against its value
+    sym = dataclasses.replace(rig, standard_errors={"flow_gain_asymmetry": 0.002})
+    assert sym.standard_errors["flow_gain_asymmetry"] == 0.002
+
+
+def test_the_flow_gain_asymmetry_field(rig):
+    from backstep.validation import validation_plant
+
+    assert rig.valve.flow_gain_asymmetry == 0.0
+    assert "flow_gain_asymmetry" not in rig.to_dict()["valve"]  # old files and hashes unchanged
+    skew = rig.with_parameters(flow_gain_asymmetry=0.04)
+    assert skew.value("flow_gain_asymmetry") == 0.04
+    assert Rig.from_dict(skew.to_dict()).valve.flow_gain_asymmetry == 0.04
+    # the load-pressure validation plant uses it: K'(1 +- a/2) extending / retracting
+    flows = []
+    for r in (rig, skew):
+        plant = validation_plant(r, variant="load-pressure")
+        for xv in (0.2, -0.2):
+            x = np.array([1.3e-3, 0.0, 0.0, xv, 0.0, 0.0])
+            flows.append(float(plant.rhs(x, 0.0, plant.parameters)[0][2]))
+    sym_ext, sym_ret, ext, ret = flows
+    assert ext / sym_ext == pytest.approx(1.02, rel=1e-6)
+    assert ret / sym_ret == pytest.approx(0.98, rel=1e-6)
