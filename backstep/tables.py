@@ -78,6 +78,9 @@ class ColumnSpec:
         Other quantity names accepted for this column, e.g. ``("position",)``.
     required : bool
         False: the column may be absent (then it is absent from the table too).
+    dimensionless : str or None
+        A header with no unit (``spool``) is read in this unit of ``units`` (e.g. ``"1"``),
+        and the table's assumptions say so; None: a unit is required.
 
     Examples
     --------
@@ -90,6 +93,7 @@ class ColumnSpec:
     volts_to_si: float | None = None
     aliases: tuple[str, ...] = ()
     required: bool = True
+    dimensionless: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _norm(self.name):
@@ -122,6 +126,9 @@ class ColumnSpec:
             raise ValueError(f"ColumnSpec.volts_to_si ({self.name}): expected a finite, non-zero"
                              f" calibration (SI per V) or None, got {v!r}")
         object.__setattr__(self, "aliases", tuple(self.aliases))
+        if self.dimensionless is not None and self.factor(self.dimensionless) is None:
+            raise ValueError(f"ColumnSpec.dimensionless ({self.name}): {self.dimensionless!r} is"
+                             f" not one of its units")
         object.__setattr__(self, "units", MappingProxyType(dict(self.units)))  # no later mutation
 
     @property
@@ -291,6 +298,8 @@ def _match_header(path: Path, header: list[str], specs: Sequence[ColumnSpec]
                 raise ValueError(f"{path}: header {header}: {_expected_columns(specs)}")
             continue
         idx, unit = cands[0]
+        if not unit and s.dimensionless is not None:
+            unit = s.dimensionless
         if not unit:
             raise ValueError(f"{path}: column {header[idx]!r}: no unit, expected {s.pattern} or"
                              f" '{s.name.capitalize()} ({next(iter(s.units))})'")
@@ -448,6 +457,11 @@ def read_table(path: str | Path, columns: Sequence[ColumnSpec], *,
         f"{name} from {header[idx]!r} in {unit}" for name, (idx, unit, _) in chosen.items()))
     assumptions += [f"{name} in V through the calibration {factor:.6g} SI units per V"
                     for name, (_, unit, factor) in chosen.items() if unit == _VOLTS]
+    by_name = {sp.name: sp for sp in specs}
+    assumptions += [f"column {header[idx]!r} has no unit: read as dimensionless ({unit})"
+                    for name, (idx, unit, _) in chosen.items()
+                    if by_name[name].dimensionless is not None
+                    and _split_header_cell(header[idx], specs)[1] is None]
     used = {idx for idx, _, _ in chosen.values()}
     ignored = [h for i, h in enumerate(header) if i not in used]
     if ignored:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import tomllib
 
 import casadi as ca
@@ -356,7 +357,7 @@ def test_log_csv_round_trip_and_units(log_a, preset, tmp_path):
     ("time_s,command_V,pressure_MPa\n0,1,2\n", "expected one time_<s|ms>"),
     ("time_s,command_V,position_mm,pressure_MPa\n0,1,x,2\n", "line 2: column 'position_mm'"),
     ("time_s,command_V,position_mm,pressure_psi\n0,1,1,2\n", "unit must be Pa, kPa, MPa or bar"),
-    ("time_s,command_V,position_mm,pressure_MPa,spool\n0,1,1,2,0\n", "'spool': no unit"),
+    ("time_s,command_V,position_mm,pressure_MPa,force\n0,1,1,2,0\n", "'force': no unit"),
     ("time_s,command_V,position_mm,pressure_MPa\n0,1,nan,2\n", "finite"),
 ])
 def test_bad_log_files_are_one_clear_error(tmp_path, preset, text, words):
@@ -469,3 +470,196 @@ def test_help_of_the_new_subcommands():
     proc = subprocess.run([sys.executable, "-m", "backstep.cli", "simulate", "--help"],
                           capture_output=True, text=True)
     assert "--log" in proc.stdout
+
+
+def test_a_bare_spool_column_is_read_as_dimensionless(log_a, preset, tmp_path, capsys):
+    n = 3000
+    rows = np.column_stack([log_a.time_s[:n], log_a.command_V[:n], log_a.position_m[:n] * 1e3,
+                            log_a.pressure_Pa[:n] / 1e6, log_a.spool[:n], log_a.force_N[:n]])
+    path = tmp_path / "bare.csv"
+    np.savetxt(path, rows, delimiter=",", comments="", fmt="%.12g",
+               header="time_s,command_V,position_mm,pressure_MPa,spool,force_N")
+    back = read_log(path, preset)
+    np.testing.assert_allclose(back.spool, log_a.spool[:n], rtol=1e-9, atol=1e-12)
+    assert any("'spool' has no unit" in a and "dimensionless" in a for a in back.assumptions)
+    # --verbose says so (before the check refuses this short log's lack of reversals or not)
+    main(["--verbose", "identify", str(path), "-o", str(tmp_path / "r.toml")])
+    assert "'spool' has no unit: read as dimensionless" in capsys.readouterr().err
+
+
+def test_a_wrong_time_base_is_refused_before_any_fit(log_a, preset, monkeypatch):
+    ident = sys.modules["backstep.identification.identify"]
+    monkeypatch.setattr(ident, "equation_error", lambda *a, **k: pytest.fail("fit work started"))
+    fast = _log_with(log_a, time_s=log_a.time_s / 2)  # 10 kHz stamps for a 5 kHz rig
+    with pytest.raises(LogDefect, match=r"time_s.*10000 Hz but the rig's loop runs at 5000 Hz"):
+        identify(fast, preset)
+    check = check_log(fast, preset)
+    assert "time base" in check.defects[0].problem and "mass by 0.25" in check.defects[0].problem
+
+
+@pytest.mark.parametrize(("change", "column", "words"), [
+    ({"pressure_Pa": 10}, "pressure_MPa", "above the rig's supply pressure"),
+    ({"position_m": 1000}, "position_mm", "beyond the actuator's stroke"),
+    ({"force_N": 1000}, "force_N", "P_s A"),
+    ({"spool": 100}, "spool_1", "full opening"),
+])
+def test_implausible_values_are_one_line_before_any_fit(log_a, preset, monkeypatch, change,
+                                                        column, words):
+    ident = sys.modules["backstep.identification.identify"]
+    monkeypatch.setattr(ident, "equation_error", lambda *a, **k: pytest.fail("fit work started"))
+    (name, factor), = change.items()
+    log = _log_with(log_a, **{name: getattr(log_a, name) * factor})
+    check = check_log(log, preset)
+    assert check.defects[0].column == column and words in check.defects[0].problem
+    # the unit slip is said, not a clipped transducer on the same column
+    assert not any(i.column == column and "clipped" in i.problem for i in check.defects)
+    with pytest.raises(LogDefect, match=f"{column}.*{words.split()[0]}"):
+        identify(log, preset)
+
+
+def test_the_supply_pressure_rule_is_judged_against_what_the_log_shows(experiment, preset):
+    from backstep.identification.equation_error import implied_supply_pressure
+
+    for factor in (0.7, 1.3):
+        truth = off_preset_rig("A").with_parameters(
+            supply_pressure_Pa=factor * preset.supply_pressure_Pa)
+        log = run_experiment(experiment, rig=truth, plant="load-pressure", seed=0)
+        check = check_log(log, preset)
+        assert check.supply_pressure_source == "log"
+        implied = implied_supply_pressure(log, preset)
+        assert check.supply_pressure_Pa == implied
+        # biased high by at most ~20 % (strict side), nowhere near the preset's value
+        assert 0.95 < implied / truth.supply_pressure_Pa < 1.25
+        assert check.lacks == ()
+    # judged against a stated P_s the same log is far too weak
+    strict = check_log(log, preset, supply_pressure_Pa=10 * truth.supply_pressure_Pa)
+    assert [i.parameters for i in strict.lacks] == [("supply_pressure_Pa",)]
+    assert "supply pressure given" in strict.lacks[0].problem
+    with pytest.raises(ValueError, match="supply_pressure_Pa"):
+        check_log(log, preset, supply_pressure_Pa=-1.0)
+
+
+@pytest.mark.slow
+def test_a_rig_with_the_supply_pressure_30_percent_off_needs_no_value_typed_in(experiment,
+                                                                                 preset):
+    truth = off_preset_rig("A").with_parameters(supply_pressure_Pa=1.3 * preset.supply_pressure_Pa)
+    log = run_experiment(experiment, rig=truth, plant="load-pressure", seed=0)
+    res = identify(log, preset)  # no --partial, nothing typed in
+    assert res.estimate("supply_pressure_Pa").status == "identified"
+    assert res.value("supply_pressure_Pa") == pytest.approx(truth.supply_pressure_Pa, rel=0.03)
+
+
+def test_wrong_types_are_type_errors(log_a, preset, tmp_path):
+    with pytest.raises(TypeError, match="identify: log must be an ExperimentLog"):
+        identify("log.csv", preset)
+    with pytest.raises(TypeError, match="identify: rig must be a backstep.rig.Rig"):
+        identify(log_a, "paper")
+    with pytest.raises(TypeError, match="options must be IdentificationOptions"):
+        identify(log_a, preset, {"partial": True})
+    with pytest.raises(TypeError, match="holdout must be an ExperimentLog"):
+        identify(log_a, preset, holdout="other.csv")
+    with pytest.raises(TypeError, match="check_log: log must be an ExperimentLog"):
+        check_log(str(tmp_path), preset)
+    with pytest.raises(TypeError, match="check_log: rig must be"):
+        check_log(log_a, None)
+    with pytest.raises(TypeError, match="read_log: rig must be"):
+        read_log(tmp_path / "log.csv", "paper")
+    with pytest.raises(TypeError, match="read_log: path must be"):
+        read_log(42, preset)
+
+
+def test_a_separate_held_out_log_is_scored(experiment, log_a, preset, tmp_path, capsys):
+    other = run_experiment(dataclasses.replace(experiment, duration_s=0.3),
+                           rig=off_preset_rig("A"), plant="load-pressure", seed=7)
+    res = identify(log_a, preset, holdout=other)
+    assert res.holdout is not None and res.holdout_source == other.source
+    fits = {f.signal: f.fit_percent for f in res.holdout.fits["physical"]}
+    assert fits["position"] > 95 and fits["pressure"] > 95
+    assert 0.8 < res.holdout.cost_per_residual < 1.3
+    # a log of another rig scores worse: the score can fail
+    wrong = run_experiment(dataclasses.replace(experiment, duration_s=0.3),
+                           rig=off_preset_rig("B"), plant="load-pressure", seed=7)
+    worse = identify(log_a, preset, holdout=wrong)
+    assert worse.holdout.cost_per_residual > 3 * res.holdout.cost_per_residual
+    assert res.to_dict()["holdout"]["samples"] == res.holdout.t.size
+    with pytest.raises(ValueError, match="no force column"):
+        identify(log_a, preset, holdout=other.without("force"))
+    # the command line
+    a, b, out = tmp_path / "a.csv", tmp_path / "b.csv", tmp_path / "rig.toml"
+    write_log(a, log_a)
+    write_log(b, other)
+    assert main(["identify", str(a), "--holdout", str(b), "-o", str(out)]) == 0
+    assert "separate held-out log" in capsys.readouterr().out
+    code = main(["--quiet", "identify", str(a), "--holdout", str(b), "-o", str(b)])
+    _one_line_error(code, capsys.readouterr().err, "refusing to write over an input")
+
+
+def test_the_flow_gain_asymmetry_is_written_to_the_rig_file(result_a, preset):
+    rig = result_a.rig(preset)
+    a = result_a.value("flow_gain_asymmetry")
+    assert rig.valve.flow_gain_asymmetry == a
+    assert "flow_gain_asymmetry" in rig.standard_errors
+    back = load_rig_text(rig_toml(rig))
+    assert back.valve.flow_gain_asymmetry == pytest.approx(a)
+
+
+def load_rig_text(text):
+    from backstep.rig import Rig
+
+    return Rig.from_dict(tomllib.loads(text))
+
+
+def test_residual_colour_and_the_inflation_rule():
+    from backstep.identification.identify import residual_colour, structure_inflation
+
+    rng = np.random.default_rng(1)
+    white = rng.standard_normal((2, 40_000))
+    assert residual_colour(white, 100) == pytest.approx(1.0, abs=0.1)
+    ar = np.zeros(40_000)
+    e = rng.standard_normal(ar.size)
+    for k in range(1, ar.size):
+        ar[k] = 0.8 * ar[k - 1] + e[k]
+    # (1 + rho)/(1 - rho) = 9 for an AR(1), less the Bartlett taper at 200 lags
+    assert 7.0 < residual_colour(ar[None, :], 200) < 11.0  # +-15 % sampling error
+    sd = np.full((4, 2), 0.1)
+    agree = np.array([[1.0, 5.0], [1.05, 5.1], [0.95, 4.9], [1.0, 5.0]])
+    np.testing.assert_allclose(structure_inflation(agree, sd, 1.0), [1.0, 1.0])
+    apart = agree + np.array([[0.0, 1.0], [0.0, -1.0], [0.0, 1.0], [0.0, -1.0]])
+    f = structure_inflation(apart, sd, 4.0)
+    assert f[0] == pytest.approx(2.0)  # the colour's sqrt(4) where the windows agree
+    assert f[1] > 10  # windows 20 sigma apart
+    assert structure_inflation(agree[:1], sd[:1], 4.0).tolist() == [2.0, 2.0]
+
+
+def test_effective_parameters_are_labelled_and_only_they_are_inflated(result_a, preset):
+    from backstep.identification.identify import EFFECTIVE_PARAMETERS
+
+    for p in result_a.parameters:
+        assert p.effective == (p.name in EFFECTIVE_PARAMETERS)
+        if p.status != "identified":
+            continue
+        assert p.standard_error == pytest.approx(p.fit_standard_error * p.inflation)
+        if not p.effective:
+            assert p.inflation == 1.0
+        else:  # the identified model's own structure: (almost) white residuals
+            assert 1.0 <= p.inflation < 1.5
+    assert "effective values" in result_a.notes["structure"]
+    assert "effective" in result_a.rig(preset).notes["supply_pressure_Pa"]
+    assert "(effective, sigma x" in "\n".join(report_lines(result_a))
+
+
+@pytest.mark.slow
+def test_on_the_two_chamber_truth_the_stated_sigma_covers_the_truth_better(preset):
+    exp = design_experiment(preset, ExcitationOptions(duration_s=1.25))
+    truth = off_preset_rig("A")
+    log = run_experiment(exp, rig=truth, plant="validation", seed=0)
+    res = identify(log, preset)
+    expected = truth_values(truth, preset)
+    assert "windows of" in res.notes["structure"]
+    for name in ("supply_pressure_Pa", "leakage_m3_per_s_Pa", "coulomb_friction_N"):
+        p = res.estimate(name)
+        err = abs(p.value - expected[name])
+        assert p.inflation > 1.2, (name, p.inflation)
+        assert err / p.standard_error < err / p.fit_standard_error / 1.2
+    for name in ("mass_kg", "area_m2", "valve_natural_frequency_Hz"):
+        assert res.estimate(name).inflation == 1.0

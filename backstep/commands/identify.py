@@ -20,7 +20,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from backstep.rig import Rig
 
     guard_outputs({"-o": args.output, "--plot": args.plot, "--report": args.report},
-                  {"LOG.csv": args.log, "--rig": args.rig})
+                  {"LOG.csv": args.log, "--rig": args.rig,
+                   **({"--holdout": args.holdout} if args.holdout else {})})
     out = check_output(args.output, "-o", (".toml",))
     plot = check_output(args.plot, "--plot", (".png",))
     report = check_output(args.report, "--report", (".json",))
@@ -29,8 +30,15 @@ def cmd_identify(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-iter: expected a positive count, got {args.max_iter}")
     rig = load_rig(args.rig)
     log = read_log(args.log, rig)
+    holdout = read_log(args.holdout, rig) if args.holdout else None
+    say = say_for(args)
+    if say and getattr(args, "verbose", False):
+        for one in (log, holdout):
+            if one is not None:
+                for assumption in one.assumptions:
+                    say(f"{one.source}: assumed {assumption}")
     options = IdentificationOptions(partial=args.partial, max_iter=args.max_iter)
-    result = identify(log, rig, options, progress=say_for(args))
+    result = identify(log, rig, options, progress=say, holdout=holdout)
     identified = result.rig(rig)
     text = rig_toml(identified)
     Rig.from_dict(tomllib.loads(text))  # what load_rig will read back
@@ -53,7 +61,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser("identify", help="identify the rig's parameters from a logged experiment")
     p.add_argument("log", metavar="LOG.csv",
                    help="time_s, command_V, position_{m,mm,V}, pressure_{Pa,kPa,MPa,bar}"
-                        " [, spool_1 or spool_V] [, force_{N,kN,V}]")
+                        " [, spool_1, spool (dimensionless) or spool_V] [, force_{N,kN,V}]")
     p.add_argument("--rig", default="paper",
                    help="'paper' or a RIG.toml: start values, sensors, V_t")
     p.add_argument("-o", "--output", required=True, metavar="RIG_ID.toml")
@@ -63,4 +71,7 @@ def register(sub: Any) -> None:
                    help="a log lacking some excitation keeps the rig's values for what it cannot"
                         " show (default: refuse it)")
     p.add_argument("--max-iter", type=int, default=100, help="IPOPT iteration limit")
+    p.add_argument("--holdout", metavar="LOG2.csv",
+                   help="a separate log (another run on the same rig) scored with the identified"
+                        " parameters, besides the held-out end of LOG.csv")
     p.set_defaults(func=cmd_identify)

@@ -47,7 +47,8 @@ from backstep.identification.model import (
 )
 from backstep.rig import Rig
 
-__all__ = ["smoothed", "held", "EquationErrorEstimate", "equation_error", "simulated_valve"]
+__all__ = ["smoothed", "held", "EquationErrorEstimate", "equation_error", "simulated_valve",
+           "implied_supply_pressure"]
 
 #: The common filter: Butterworth order and corner.
 FILTER_ORDER = 4
@@ -123,6 +124,73 @@ def _lstsq(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
     return theta, float(np.sqrt(np.mean((A @ theta - b) ** 2)))
 
 
+def _pressure_signals(log: ExperimentLog, rig: Rig, start: dict[str, float], spool: bool
+                      ) -> tuple[np.ndarray, ...]:
+    """(x2, P_L, P_L', x_v) filtered and trimmed; x_v simulated from u without a spool signal."""
+    T = log.sample_period_s
+    k_trim = max(2, int(round(END_TRIM_s / T)))
+    trim = slice(k_trim, log.n_samples - k_trim)
+    x2 = smoothed(log.position_m, T, 1)[trim]
+    PL = smoothed(log.pressure_Pa, T)[trim]
+    PLd = smoothed(log.pressure_Pa, T, 1)[trim]
+    if spool and log.spool is not None:
+        xv = smoothed(log.spool, T)[trim]
+    else:
+        xv_sim, _ = simulated_valve(log.command_V, T, start["valve_gain_per_V"],
+                                    start["valve_natural_frequency_Hz"],
+                                    start["valve_damping_ratio"])
+        xv = smoothed(xv_sim, T)[trim]
+    return x2, PL, PLd, xv
+
+
+def _supply_search(x2: np.ndarray, PL: np.ndarray, PLd: np.ndarray, xv: np.ndarray, Ps0: float,
+                   bounds: tuple[float, float]) -> tuple[float, np.ndarray, float]:
+    """P_s by a bounded scalar search on the pressure equation; (P_s, (cK', cA, cC_L), rms)."""
+    def pressure_fit(Ps: float) -> tuple[np.ndarray, float]:
+        return _lstsq(np.column_stack([_orifice(xv, PL, Ps), -x2, -PL]), PLd)
+
+    lo, hi = (math.log(Ps0 * f) for f in bounds)
+    best = scipy.optimize.minimize_scalar(lambda s: pressure_fit(math.exp(s))[1], bounds=(lo, hi),
+                                          method="bounded", options={"xatol": 1e-4})
+    Ps = math.exp(float(best.x))
+    theta, rms = pressure_fit(Ps)
+    return Ps, theta, rms
+
+
+def implied_supply_pressure(log: ExperimentLog, rig: Rig,
+                            bounds: tuple[float, float] = (0.3, 3.0)) -> float | None:
+    """The supply pressure the log implies: the equation-error search of the pressure equation.
+
+    Judges an experiment by the rig it ran on rather than by the rig file (a rig whose P_s
+    is 30 % off the preset). Biased high by 0-20 % on the load-pressure plant (the filter
+    does not commute with the orifice term; measured on 12 logs of 2 s) and up to +60 % on
+    the two-chamber plant, so a rule judged against it errs on the strict side. None when
+    the log is too short or the pressure equation gives non-physical coefficients.
+
+    Examples
+    --------
+    >>> from backstep.excitation import ExcitationOptions, design_experiment, run_experiment
+    >>> from backstep.rig import paper_rig
+    >>> rig = paper_rig()
+    >>> low = rig.with_parameters(supply_pressure_Pa=0.7 * rig.supply_pressure_Pa)
+    >>> log = run_experiment(design_experiment(rig, ExcitationOptions(duration_s=0.5)),
+    ...                      rig=low, plant="load-pressure")
+    >>> 0.6 < implied_supply_pressure(log, rig) / rig.supply_pressure_Pa < 0.9
+    True
+    """
+    T = log.sample_period_s
+    k_trim = max(2, int(round(END_TRIM_s / T)))
+    if log.n_samples <= 4 * k_trim or log.n_samples < 60:
+        return None
+    start = {n: rig_value(rig, n) or 0.0 for n in IDENTIFIED_NAMES}
+    try:
+        x2, PL, PLd, xv = _pressure_signals(log, rig, start, spool=True)
+    except ValueError:
+        return None
+    Ps, (cK, cA, _), _ = _supply_search(x2, PL, PLd, xv, rig.supply_pressure_Pa, bounds)
+    return Ps if cK > 0 and cA > 0 else None
+
+
 def equation_error(log: ExperimentLog, rig: Rig, *, spool: bool = True, force: bool = True,
                    supply_pressure_bounds: tuple[float, float] = (0.3, 3.0)
                    ) -> EquationErrorEstimate:
@@ -147,9 +215,6 @@ def equation_error(log: ExperimentLog, rig: Rig, *, spool: bool = True, force: b
     from_data: list[str] = []
     rms: dict[str, float] = {}
     u = smoothed(held(log.command_V), T)[trim]
-    x2 = smoothed(log.position_m, T, 1)[trim]
-    PL = smoothed(log.pressure_Pa, T)[trim]
-    PLd = smoothed(log.pressure_Pa, T, 1)[trim]
     if spool and log.spool is not None:
         xv = smoothed(log.spool, T)[trim]
         vv = smoothed(log.spool, T, 1)[trim]
@@ -162,21 +227,9 @@ def equation_error(log: ExperimentLog, rig: Rig, *, spool: bool = True, force: b
             from_data += ["valve_gain_per_V", "valve_natural_frequency_Hz", "valve_damping_ratio"]
         else:
             notes["valve"] = "the valve equation gave non-physical values; the rig's are used"
-    else:
-        xv_sim, _ = simulated_valve(log.command_V, T, start["valve_gain_per_V"],
-                                    start["valve_natural_frequency_Hz"],
-                                    start["valve_damping_ratio"])
-        xv = smoothed(xv_sim, T)[trim]
-
-    def pressure_fit(Ps: float) -> tuple[np.ndarray, float]:
-        return _lstsq(np.column_stack([_orifice(xv, PL, Ps), -x2, -PL]), PLd)
-
-    Ps0 = rig.supply_pressure_Pa
-    lo, hi = (math.log(Ps0 * f) for f in supply_pressure_bounds)
-    best = scipy.optimize.minimize_scalar(lambda s: pressure_fit(math.exp(s))[1], bounds=(lo, hi),
-                                          method="bounded", options={"xatol": 1e-4})
-    Ps = math.exp(float(best.x))
-    (cK, cA, cL), rms["pressure"] = pressure_fit(Ps)
+    x2, PL, PLd, xv = _pressure_signals(log, rig, start, spool)
+    Ps, (cK, cA, cL), rms["pressure"] = _supply_search(x2, PL, PLd, xv, rig.supply_pressure_Pa,
+                                                       supply_pressure_bounds)
     if force and log.force_N is not None:
         acc = smoothed(log.position_m, T, 2)[trim]
         F = smoothed(log.force_N, T)[trim]

@@ -43,6 +43,7 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 
+from backstep.errors import SolverFailed
 from backstep.identification.equation_error import (
     EquationErrorEstimate,
     equation_error,
@@ -77,7 +78,8 @@ from backstep.rig import Rig
 from backstep.validation import measurement_quantisation, sensor_noise_sigma
 
 __all__ = ["IdentificationOptions", "ParameterEstimate", "SignalFit", "HeldOut",
-           "IdentificationResult", "identify", "noise_levels"]
+           "IdentificationResult", "identify", "noise_levels", "EFFECTIVE_PARAMETERS",
+           "residual_colour", "structure_inflation"]
 
 Status = Literal["identified", "fixed", "not identified"]
 _SIGNALS = ("position", "pressure", "spool")
@@ -88,6 +90,18 @@ VELOCITY_CORNER_Hz = 700.0
 #: Equation-error starts beyond this factor of the rig's value are not trusted.
 PLAUSIBLE_FACTOR = 3.0
 _UNITS = {"position": "m", "pressure": "Pa", "spool": "1"}
+#: Parameters that are effective values of the identified model rather than physical
+#: constants: on a rig whose structure the model does not share (two chambers, four
+#: metering edges with a null opening and tank pressure, Stribeck friction) they absorb
+#: what it lacks (measured on the two-chamber plant: P_s +18..+21 %, C_L x2.7..x3.6, F_c
+#: +9..+17 %, while M..zeta stay within 1 %). Their stated sigma is inflated by the
+#: structure-mismatch diagnostics (:func:`structure_inflation`).
+EFFECTIVE_PARAMETERS = ("supply_pressure_Pa", "leakage_m3_per_s_Pa", "coulomb_friction_N",
+                        "spool_null_bias", "flow_gain_asymmetry")
+#: Lags (s) over which residual colour is summed.
+WHITENESS_LAG_s = 0.02
+#: The window-to-window spread uses windows at least this long (a log's minimum).
+MIN_SPREAD_WINDOW_s = 0.25
 
 
 @dataclass(frozen=True)
@@ -102,7 +116,10 @@ class IdentificationOptions:
     ``prediction_window_s``: the held-out part is simulated in windows of this length, each
     from the state the fit estimates there; ``partial``: a log lacking some excitation
     (see :func:`~backstep.identification.log.check_log`) keeps the rig's values for the
-    parameters it cannot show instead of being refused.
+    parameters it cannot show instead of being refused; ``spread_windows``: the fitted part
+    is also fitted in this many windows, and the window-to-window spread of the effective
+    parameters (:data:`EFFECTIVE_PARAMETERS`) beyond their own standard errors inflates
+    their stated 1-sigma, as does residual colour (0: neither).
     """
 
     interval_s: float = 2.0e-3
@@ -114,6 +131,7 @@ class IdentificationOptions:
     max_relative_error: float = 0.1
     prediction_window_s: float = 0.02
     partial: bool = False
+    spread_windows: int = 4
 
     def __post_init__(self) -> None:
         checks = {
@@ -125,11 +143,15 @@ class IdentificationOptions:
             "tolerance": 0 < self.tolerance < 1,
             "max_relative_error": 0 < self.max_relative_error <= 1,
             "prediction_window_s": 0 < self.prediction_window_s <= 1.0,
+            "spread_windows": isinstance(self.spread_windows, int)
+            and not isinstance(self.spread_windows, bool)
+            and (self.spread_windows == 0 or 2 <= self.spread_windows <= 16),
         }
         allowed = {"interval_s": "(0, 0.05] s", "holdout_fraction": "(0, 0.5)",
                    "max_fit_s": "[0.1, 20] s", "max_iter": "an integer in [1, 10000]",
                    "max_wall_s": "(0, 3600] s", "tolerance": "(0, 1)",
-                   "max_relative_error": "(0, 1]", "prediction_window_s": "(0, 1] s"}
+                   "max_relative_error": "(0, 1]", "prediction_window_s": "(0, 1] s",
+                   "spread_windows": "0 (off) or an integer in [2, 16]"}
         for name, ok in checks.items():
             value = getattr(self, name)
             if not ok or (isinstance(value, float) and not math.isfinite(value)):
@@ -153,6 +175,16 @@ class ParameterEstimate:
     rig_value: float | None
     status: Status
     reason: str = ""
+    #: The fit's own 1-sigma (white-noise statistics) before the structure-mismatch
+    #: inflation; ``standard_error`` = ``fit_standard_error`` x ``inflation``.
+    fit_standard_error: float | None = None
+    inflation: float = 1.0
+
+    @property
+    def effective(self) -> bool:
+        """A lumped value that absorbs what the model's structure lacks (see
+        :data:`EFFECTIVE_PARAMETERS`): its sigma includes the mismatch inflation."""
+        return self.name in EFFECTIVE_PARAMETERS
 
     @property
     def unit(self) -> str:
@@ -171,7 +203,9 @@ class ParameterEstimate:
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "unit": self.unit, "value": self.value,
                 "standard_error": self.standard_error, "start": self.start,
-                "rig_value": self.rig_value, "status": self.status, "reason": self.reason}
+                "rig_value": self.rig_value, "status": self.status, "reason": self.reason,
+                "fit_standard_error": self.fit_standard_error, "inflation": self.inflation,
+                "effective": self.effective}
 
 
 @dataclass(frozen=True)
@@ -239,6 +273,9 @@ class IdentificationResult:
     samples_fitted: int
     source: str
     notes: dict[str, str] = field(default_factory=dict)
+    #: A separate log scored with the identified parameters (``identify(..., holdout=)``).
+    holdout: HeldOut | None = None
+    holdout_source: str = ""
 
     def estimate(self, name: str) -> ParameterEstimate:
         for p in self.parameters:
@@ -277,6 +314,9 @@ class IdentificationResult:
                 notes[p.name] = (f"identified from {self.source or 'a log'}: {p.value:.6g}"
                                  f" +- {p.standard_error or 0:.3g} {p.unit} (1 sigma),"
                                  f" multiple shooting from {p.start:.6g}"
+                                 + (f"; an effective value of the identified model (its fit"
+                                    f" sigma x{p.inflation:.3g} for the structure mismatch)"
+                                    if p.effective else "")
                                  + ("" if in_rig else f"; {spec_of(p.name).meaning}; no field"
                                                       f" of the rig file holds it"))
             else:
@@ -316,6 +356,8 @@ class IdentificationResult:
             "equation_error": self.start.to_dict(), "shooting": self.fit.to_dict(),
             "timings_s": dict(self.timings_s), "samples_fitted": self.samples_fitted,
             "notes": dict(self.notes),
+            "holdout": None if self.holdout is None else {"source": self.holdout_source,
+                                                          **self.holdout.to_dict()},
         }
 
 
@@ -451,21 +493,104 @@ def _held_out(model: IdentificationModel, log: ExperimentLog, m: int, p: np.ndar
                    round(window * log.sample_period_s, 9))
 
 
+def residual_colour(residuals: np.ndarray, max_lag: int) -> float:
+    """How many samples one independent residual is worth: 1 + 2 sum (1 - k/L) rho_k.
+
+    ``residuals`` (n_y, n), each row normalised by its own variance; the mean over the rows
+    of the Bartlett-weighted autocorrelation sum up to ``max_lag`` (L), at least 1. White
+    residuals give ~1; residuals a structure mismatch leaves behind are coloured (>> 1).
+
+    >>> rng = np.random.default_rng(0)
+    >>> round(residual_colour(rng.standard_normal((2, 20000)), 50), 1)
+    1.0
+    """
+    out = []
+    for r in np.atleast_2d(residuals):
+        r = r - r.mean()
+        var = float(r @ r)
+        if var <= 0 or r.size <= max_lag + 1:
+            continue
+        rho = np.array([float(r[:-k] @ r[k:]) / var for k in range(1, max_lag + 1)])
+        out.append(1 + 2 * float(np.sum((1 - np.arange(1, max_lag + 1) / max_lag) * rho)))
+    return max(1.0, float(np.mean(out))) if out else 1.0
+
+
+def structure_inflation(window_values: np.ndarray, window_sigmas: np.ndarray, colour: float
+                        ) -> np.ndarray:
+    """Per parameter, the factor its fit sigma is inflated by: max(Birge ratio, sqrt(colour)).
+
+    ``window_values``/``window_sigmas`` (K, n_p): the estimates of K windows and their own
+    standard errors. The Birge ratio sqrt(sum_j (v_j - mean)^2 / s_j^2 / (K - 1)) is ~1 when
+    the windows agree within their errors (the model explains every window alike) and grows
+    when the value depends on what the window excited (an effective value); ``colour``
+    (:func:`residual_colour`) counts how few independent residuals there really are.
+    """
+    v = np.asarray(window_values, float)
+    sd = np.asarray(window_sigmas, float)
+    base = math.sqrt(max(colour, 1.0))
+    if v.shape[0] < 2:
+        return np.full(v.shape[1], base)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        chi2 = np.sum(((v - v.mean(axis=0)) / sd) ** 2, axis=0) / (v.shape[0] - 1)
+    birge = np.sqrt(np.where(np.isfinite(chi2), np.maximum(chi2, 1.0), 1.0))
+    return np.maximum(birge, base)
+
+
+def _window_spread(model: IdentificationModel, log: ExperimentLog, m: int, windows: int,
+                   theta: np.ndarray, values: dict[str, float], p_ref: np.ndarray,
+                   sigma: np.ndarray, Vt: float, x_scale: np.ndarray, fixed: np.ndarray,
+                   options: IdentificationOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Estimates and standard errors (K, n_p) of the same fit in ``windows`` equal windows,
+    each warm-started from the whole fit; windows whose solve fails are left out."""
+    n = log.n_samples // windows
+    vals, sds = [], []
+    problem = None
+    for j in range(windows):
+        seg = log.segment(j * n, min((j + 1) * n + 1, log.n_samples))
+        data, x0, _ = _prepare(model, seg, m, values, p_ref, sigma, Vt, x_scale)
+        if problem is None:
+            problem = shooting_problem(model, m, log.sample_period_s, data.U.shape[1],
+                                       max_iter=options.max_iter, max_wall_s=options.max_wall_s,
+                                       tol=options.tolerance)
+        try:
+            fit = solve(problem, data, theta, x0, fixed)
+        except SolverFailed:
+            continue
+        vals.append(fit.parameters)
+        sds.append(np.sqrt(np.maximum(np.diag(fit.covariance), 0.0)))
+    return np.array(vals).reshape(-1, N_PARAMETERS), np.array(sds).reshape(-1, N_PARAMETERS)
+
+
 def identify(log: ExperimentLog, rig: Rig, options: IdentificationOptions | None = None,
-             progress: Callable[[str], None] | None = None) -> IdentificationResult:
+             progress: Callable[[str], None] | None = None, *,
+             holdout: ExperimentLog | None = None) -> IdentificationResult:
     """Identify the rig's physical parameters from a log (see the module docstring).
 
     ``rig`` gives the start where the log gives nothing, the sensors' noise and
-    calibrations, u_max and the V_t that beta_e is identified for.
+    calibrations, u_max and the V_t that beta_e is identified for. ``holdout``: a separate
+    log of the same rig (same signals), scored with the identified parameters as the
+    held-out end of ``log`` is (at most ``options.max_fit_s`` of it); its defects are
+    refused before any fit work, its lack of excitation does not matter.
 
     Raises
     ------
+    TypeError
+        If ``log``, ``rig`` or ``options`` is not of its type.
     LogDefect
         If :func:`~backstep.identification.log.check_log` finds a defect (or a lack of
         excitation, unless ``options.partial``).
     SolverFailed
         If multiple shooting does not converge or ends on a bound.
     """
+    if not isinstance(log, ExperimentLog):
+        raise TypeError(f"identify: log must be an ExperimentLog (see read_log), got"
+                        f" {type(log).__name__}")
+    if not isinstance(rig, Rig):
+        raise TypeError(f"identify: rig must be a backstep.rig.Rig (see backstep.io.load_rig),"
+                        f" got {type(rig).__name__}")
+    if options is not None and not isinstance(options, IdentificationOptions):
+        raise TypeError(f"identify: options must be IdentificationOptions or None, got"
+                        f" {type(options).__name__}")
     options = options or IdentificationOptions()
     say = progress or (lambda _msg: None)
     timings: dict[str, float] = {}
@@ -477,6 +602,20 @@ def identify(log: ExperimentLog, rig: Rig, options: IdentificationOptions | None
         raise LogDefect(source, check.defects)
     if check.lacks and not options.partial:
         raise LogDefect(source, check.lacks)
+    if holdout is not None:
+        if not isinstance(holdout, ExperimentLog):
+            raise TypeError(f"identify: holdout must be an ExperimentLog or None, got"
+                            f" {type(holdout).__name__}")
+        h_source = holdout.source or "the holdout log"
+        h_check = check_log(holdout, rig)
+        if h_check.defects:
+            raise LogDefect(h_source, h_check.defects)
+        for name, present in (("force", log.force_N is not None),
+                              ("spool", log.spool is not None)):
+            if present and getattr(holdout, "force_N" if name == "force" else "spool") is None:
+                raise ValueError(f"{h_source}: no {name} column, which {source} has: the held-out"
+                                 f" log must have the signals the fit used (or drop them from"
+                                 f" both)")
     lacking = {name: issue for issue in check.lacks for name in issue.parameters}
     fs = log.sample_rate_Hz
     T = log.sample_period_s
@@ -551,26 +690,64 @@ def identify(log: ExperimentLog, rig: Rig, options: IdentificationOptions | None
     fit = solve(problem, data, theta0, x0, fixed)
     timings["solve"] = time.perf_counter() - t3
     rel = relative_errors(fit)
+    outputs = _outputs(fit_log, model)[:, :fit.predicted.shape[1]]
+    fitted_rows = [j for j, s in enumerate(model.output_names) if not (s == "spool" and not has_spool)]
+    residual = (outputs - fit.predicted)[fitted_rows]
+    colour = residual_colour(residual, max(1, int(round(WHITENESS_LAG_s * fs))))
+    inflation = np.ones(N_PARAMETERS)
+    windows = min(options.spread_windows, int(n_fit / fs / MIN_SPREAD_WINDOW_s))
+    if windows >= 2:
+        say(f"window-to-window spread: {windows} windows of {n_fit / fs / windows:.3g} s")
+        t5 = time.perf_counter()
+        theta_fit = np.array([math.log(fit.parameters[i] / p_ref[i]) if s.scaling == "log"
+                              else fit.parameters[i] / p_ref[i] for i, s in enumerate(PARAMETERS)])
+        win_values, win_sigmas = _window_spread(model, fit_log, m, windows,
+                                                theta_fit, values, p_ref, sigma, Vt, x_scale,
+                                                fixed, options)
+        factors = structure_inflation(win_values, win_sigmas, colour)
+        for i, name in enumerate(IDENTIFIED_NAMES):
+            if name in EFFECTIVE_PARAMETERS:
+                inflation[i] = float(factors[i])
+        timings["spread"] = time.perf_counter() - t5
+        notes["structure"] = (
+            f"effective values ({', '.join(EFFECTIVE_PARAMETERS)}): their fit sigma inflated by"
+            f" the window-to-window spread ({win_values.shape[0]} of {windows} windows of"
+            f" {n_fit / fs / windows:.3g} s fitted) and the residual colour (one independent"
+            f" residual per {colour:.3g} samples): x" + ", x".join(
+                f"{inflation[IDENTIFIED_NAMES.index(n)]:.3g} {n}" for n in EFFECTIVE_PARAMETERS))
+    else:
+        for i, name in enumerate(IDENTIFIED_NAMES):
+            if name in EFFECTIVE_PARAMETERS:
+                inflation[i] = math.sqrt(colour)
+        notes["structure"] = (
+            f"effective values ({', '.join(EFFECTIVE_PARAMETERS)}): their fit sigma inflated by"
+            f" the residual colour only (one independent residual per {colour:.3g} samples:"
+            f" x{math.sqrt(colour):.3g}); " + ("no window spread (spread_windows 0)"
+                                              if not options.spread_windows else
+                                              f"the fitted part is shorter than two windows of"
+                                              f" {MIN_SPREAD_WINDOW_s:g} s"))
     estimates = []
     for i, spec in enumerate(PARAMETERS):
         name = spec.name
         given = rig_value(rig, name)
-        se = float(math.sqrt(max(fit.covariance[i, i], 0.0)))
+        fit_se = float(math.sqrt(max(fit.covariance[i, i], 0.0)))
+        se = fit_se * float(inflation[i])
         if name in reasons:
             status, why = reasons[name]
             estimates.append(ParameterEstimate(name, given, None, values[name], given, status,
                                                why))
-        elif rel[i] > options.max_relative_error:
+        elif rel[i] * inflation[i] > options.max_relative_error:
             of = "of the value" if spec.scaling != "offset" else f"of its scale {spec.scale_si:g}"
             kept = "the input rig's value is kept" if spec.in_rig else "left out"
             estimates.append(ParameterEstimate(
                 name, given, None, values[name], given, "not identified",
-                f"standard error +-{100 * rel[i]:.3g} % {of} from this log (limit"
+                f"standard error +-{100 * rel[i] * inflation[i]:.3g} % {of} from this log (limit"
                 f" {100 * options.max_relative_error:g} %); {kept}"))
         else:
             estimates.append(ParameterEstimate(name, float(fit.parameters[i]), se, values[name],
-                                               given, "identified"))
-    outputs = _outputs(fit_log, model)[:, :fit.predicted.shape[1]]
+                                               given, "identified",
+                                               fit_standard_error=fit_se,
+                                               inflation=float(inflation[i])))
     residuals = tuple(_signal_fit(s, outputs[j], fit.predicted[j], sigma[_SIGNALS.index(s)])
                       for j, s in enumerate(model.output_names)
                       if not (s == "spool" and not has_spool))
@@ -578,6 +755,17 @@ def identify(log: ExperimentLog, rig: Rig, options: IdentificationOptions | None
     t4 = time.perf_counter()
     held = _held_out(model, hold_log, m, fit.parameters, p_ref, sigma, Vt, x_scale, options)
     timings["held_out"] = time.perf_counter() - t4
+    held_extra = None
+    if holdout is not None:
+        say(f"separate held-out log: {min(holdout.duration_s, options.max_fit_s):.3g} s")
+        t5 = time.perf_counter()
+        h = holdout if log.force_N is not None or holdout.force_N is None \
+            else holdout.without("force")
+        if log.spool is None and h.spool is not None:
+            h = h.without("spool")
+        h = h.segment(0, min(h.n_samples, int(round(options.max_fit_s * fs)) + 1))
+        held_extra = _held_out(model, h, m, fit.parameters, p_ref, sigma, Vt, x_scale, options)
+        timings["holdout"] = time.perf_counter() - t5
     timings["total"] = time.perf_counter() - t0
     notes.update({f"noise_{i}": note for i, note in enumerate(noise_notes)})
     if not has_force:
@@ -592,4 +780,5 @@ def identify(log: ExperimentLog, rig: Rig, options: IdentificationOptions | None
         parameters=tuple(estimates), model=model.name, total_volume_m3=Vt, check=check,
         start=start, fit=fit, cost_per_residual=2 * fit.cost / max(fit.n_residuals, 1),
         residuals=residuals, held_out=held, timings_s=timings, samples_fitted=N * m,
-        source=log.source, notes=notes)
+        source=log.source, notes=notes, holdout=held_extra,
+        holdout_source="" if holdout is None else holdout.source)

@@ -5,7 +5,8 @@ A log is a CSV with units in the column names, as the specimen CSVs (read by
 (or ``_ms``), ``command_V`` (the command sent to the servo amplifier, dither included),
 ``position_m`` / ``_mm`` / ``_um`` / ``_V``, ``pressure_Pa`` / ``_kPa`` / ``_MPa`` / ``_bar``
 (the load pressure P_L = P_A - P_B), and optionally ``spool_1`` (dimensionless, +-1 at full
-opening; also ``spool_-`` or ``spool_%``) or ``spool_V`` (LVDT, 10 V at full opening) and
+opening; also ``spool_-``, ``spool_%`` or a bare ``spool``, read as dimensionless and said so
+in :attr:`ExperimentLog.assumptions`) or ``spool_V`` (LVDT, 10 V at full opening) and
 ``force_N`` / ``_kN`` / ``_V`` (load cell). Volts are converted with the rig's calibrations.
 Other columns are ignored.
 
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import io
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -60,7 +62,18 @@ HIGH_BAND_Hz = 150.0
 MIN_HIGH_BAND_FRACTION = 0.02
 MIN_VELOCITY_REVERSALS = 20
 REVERSAL_VELOCITY_m_per_s = 5.0e-3
-MIN_PRESSURE_FRACTION = 0.15
+#: Against the supply pressure the log implies (:func:`~backstep.identification.equation_error.
+#: implied_supply_pressure`), not the rig file's: P_s came out within 1 % (standard error
+#: 0.3-0.9 %) from 2 s logs at 17 % down to 6 % of the true P_s (``bench_identify.py
+#: --supply``); a parameter whose standard error exceeds 10 % is not identified anyway.
+MIN_PRESSURE_FRACTION = 0.05
+#: A log whose rate is off the rig's ``limits.sample_rate_Hz`` by more than this is refused:
+#: a wrong time base scales the identified mass (T^2) and every rate (T).
+SAMPLE_RATE_TOLERANCE = 0.01
+#: A force beyond this multiple of the actuator's P_s A is a unit slip, not a measurement.
+FORCE_PLAUSIBLE_FACTOR = 2.0
+#: A spool reading beyond this (full opening is +-1) is a unit slip.
+SPOOL_PLAUSIBLE_MAX = 1.5
 MIN_SPOOL_FRACTION_EACH_WAY = 0.05
 
 
@@ -74,7 +87,8 @@ def log_columns(rig: Rig) -> tuple[ColumnSpec, ...]:
                    aliases=("displacement",)),
         ColumnSpec("pressure", {"Pa": 1.0, "kPa": 1e3, "MPa": 1e6, "bar": 1e5},
                    aliases=("load_pressure",)),
-        ColumnSpec("spool", {"1": 1.0, "-": 1.0, "%": 0.01}, 0.1, required=False),
+        ColumnSpec("spool", {"1": 1.0, "-": 1.0, "%": 0.01}, 0.1, required=False,
+                   dimensionless="1"),
         ColumnSpec("force", {"N": 1.0, "kN": 1e3}, 1.0 / s.force_V_per_N, required=False),
     )
 
@@ -93,7 +107,9 @@ class ExperimentLog:
     """A logged experiment in SI, one value per sample (arrays of equal length).
 
     ``spool`` and ``force_N`` are None when the rig did not log them. ``columns`` maps the
-    canonical names to the column headers of the file (used in messages).
+    canonical names to the column headers of the file (used in messages); ``assumptions``
+    what the reader assumed (encoding, delimiter, units, a unitless ``spool`` column read as
+    dimensionless).
     """
 
     time_s: np.ndarray
@@ -105,6 +121,7 @@ class ExperimentLog:
     source: str = ""
     columns: dict[str, str] = field(default_factory=lambda: dict(zip(
         ("time", "command", "position", "pressure", "spool", "force"), LOG_HEADER, strict=True)))
+    assumptions: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         t = _column_array("time_s", self.time_s, None)
@@ -170,11 +187,19 @@ class ExperimentLog:
 
 
 def read_log(path: str | Path, rig: Rig, *, max_rows: int = MAX_LOG_ROWS) -> ExperimentLog:
-    """Read a log CSV (units in the column names). ValueError naming file, line, column."""
+    """Read a log CSV (units in the column names). ValueError naming file, line, column.
+
+    TypeError if ``path`` is not a path or ``rig`` not a Rig.
+    """
+    if isinstance(path, bool) or not isinstance(path, str | os.PathLike):
+        raise TypeError(f"read_log: path must be a str or pathlib.Path, got {type(path).__name__}")
+    if not isinstance(rig, Rig):
+        raise TypeError(f"read_log: rig must be a backstep.rig.Rig (see backstep.io.load_rig),"
+                        f" got {type(rig).__name__}")
     table = read_table(path, log_columns(rig), max_rows=max_rows)
     d = table.data
     return ExperimentLog(d["time"], d["command"], d["position"], d["pressure"], d.get("spool"),
-                         d.get("force"), str(path), dict(table.header))
+                         d.get("force"), str(path), dict(table.header), table.assumptions)
 
 
 def write_log(path: str | Path, log: ExperimentLog) -> None:
@@ -221,6 +246,8 @@ class LogCheck:
     velocity_reversals: int
     pressure_fraction: float
     spool_fraction_each_way: tuple[float, float]
+    supply_pressure_Pa: float = math.nan
+    supply_pressure_source: Literal["log", "rig", "given", ""] = ""
 
     @property
     def defects(self) -> tuple[LogIssue, ...]:
@@ -237,10 +264,12 @@ class LogCheck:
                 "high_band_fraction": self.high_band_fraction,
                 "velocity_reversals": self.velocity_reversals,
                 "pressure_fraction": self.pressure_fraction,
-                "spool_fraction_each_way": list(self.spool_fraction_each_way)}
+                "spool_fraction_each_way": list(self.spool_fraction_each_way),
+                "supply_pressure_Pa": self.supply_pressure_Pa,
+                "supply_pressure_source": self.supply_pressure_source}
 
 
-def _sampling_issues(log: ExperimentLog) -> list[LogIssue]:
+def _sampling_issues(log: ExperimentLog, rig: Rig) -> list[LogIssue]:
     col = log.column("time")
     dt = np.diff(log.time_s)
     bad = np.nonzero(dt <= 0)[0]
@@ -264,6 +293,13 @@ def _sampling_issues(log: ExperimentLog) -> list[LogIssue]:
                                     f" differ from the median {1e3 * T:.4g} ms by more than 1 %,"
                                     f" the first at t = {log.time_s[k]:.6g} s"))
     fs = 1.0 / T
+    rig_fs = rig.limits.sample_rate_Hz
+    if abs(fs / rig_fs - 1) > SAMPLE_RATE_TOLERANCE:
+        issues.insert(0, LogIssue(col, f"sampled at {fs:.6g} Hz but the rig's loop runs at"
+                                       f" {rig_fs:.6g} Hz (limits.sample_rate_Hz): a time base"
+                                       f" {fs / rig_fs:.4g}x off would scale the identified mass by"
+                                       f" {(rig_fs / fs) ** 2:.3g} and every rate by {fs / rig_fs:.3g};"
+                                       f" fix the time column's unit or the rig file"))
     if fs < MIN_SAMPLE_RATE_Hz:
         issues.append(LogIssue(col, f"sampled at {fs:.4g} Hz; the valve and the oil column"
                                     f" (~250 Hz) need at least {MIN_SAMPLE_RATE_Hz:g} Hz"))
@@ -293,7 +329,50 @@ def _flat_extremes(x: np.ndarray, min_run: int = 5, min_places: int = 2) -> tupl
     return None
 
 
-def _signal_issues(log: ExperimentLog, rig: Rig) -> list[LogIssue]:
+def _plausibility_issues(log: ExperimentLog, rig: Rig) -> list[LogIssue]:
+    """Values no rig of this kind can log: a unit slip or a wrong column, said before any fit."""
+    issues = []
+    t = log.time_s
+    ps = rig.supply_pressure_Pa
+    p_noise = 5 * rig.sensors.pressure_noise_Pa
+    p_max = float(np.max(np.abs(log.pressure_Pa)))
+    if p_max > ps + p_noise:
+        k = int(np.argmax(np.abs(log.pressure_Pa)))
+        issues.append(LogIssue(log.column("pressure"),
+                               f"|P_L| reaches {p_max / 1e6:.4g} MPa at t = {t[k]:.6g} s, above the"
+                               f" rig's supply pressure {ps / 1e6:.4g} MPa, which a load pressure"
+                               f" cannot exceed: a unit slip (bar labelled MPa is 10x, Pa labelled"
+                               f" kPa 1000x) or the rig file's fluid.supply_pressure_Pa too low"))
+    stroke = rig.actuator.stroke_m
+    x_max = float(np.max(np.abs(log.position_m)))
+    if x_max > stroke:
+        k = int(np.argmax(np.abs(log.position_m)))
+        issues.append(LogIssue(log.column("position"),
+                               f"reaches {x_max:.4g} m at t = {t[k]:.6g} s, beyond the actuator's"
+                               f" stroke +-{1e3 * stroke:.4g} mm (actuator.stroke_m): a unit slip"
+                               f" (mm labelled _m is 1000x)?"))
+    if log.force_N is not None:
+        f_lim = FORCE_PLAUSIBLE_FACTOR * ps * rig.actuator.area_m2
+        f_max = float(np.max(np.abs(log.force_N)))
+        if f_max > f_lim:
+            k = int(np.argmax(np.abs(log.force_N)))
+            issues.append(LogIssue(log.column("force"),
+                                   f"|F| reaches {f_max:.4g} N at t = {t[k]:.6g} s, more than"
+                                   f" {FORCE_PLAUSIBLE_FACTOR:g}x the actuator's P_s A ="
+                                   f" {ps * rig.actuator.area_m2:.4g} N: a unit slip (N labelled"
+                                   f" kN is 1000x)?"))
+    if log.spool is not None:
+        s_max = float(np.max(np.abs(log.spool)))
+        if s_max > SPOOL_PLAUSIBLE_MAX:
+            k = int(np.argmax(np.abs(log.spool)))
+            issues.append(LogIssue(log.column("spool"),
+                                   f"reaches {s_max:.4g} at t = {t[k]:.6g} s; the spool is +-1 at"
+                                   f" full opening: a unit slip (% labelled _1 is 100x)?"))
+    return issues
+
+
+def _signal_issues(log: ExperimentLog, rig: Rig, skip: frozenset[str] = frozenset()
+                   ) -> list[LogIssue]:
     issues = []
     u_max = rig.limits.u_max_V
     col = log.column("command")
@@ -311,9 +390,9 @@ def _signal_issues(log: ExperimentLog, rig: Rig) -> list[LogIssue]:
         ("command", log.command_V), ("position", log.position_m), ("pressure", log.pressure_Pa),
         ("spool", log.spool), ("force", log.force_N)]
     for name, x in signals:
-        if x is None:
-            continue
         col = log.column(name)
+        if x is None or col in skip:
+            continue
         if name in full_scale:
             at_fs = np.abs(x) >= full_scale[name] * (1 - 1e-3) - quantum[name]
             if at_fs.any():
@@ -346,20 +425,43 @@ def _reversals(v: np.ndarray, threshold: float) -> int:
     return int(np.count_nonzero(np.diff(signs)))
 
 
-def check_log(log: ExperimentLog, rig: Rig) -> LogCheck:
+def check_log(log: ExperimentLog, rig: Rig, *, supply_pressure_Pa: float | None = None
+              ) -> LogCheck:
     """Check a log before identification; thresholds as the module constants.
 
-    Defects (any of them: nothing can be identified): time not increasing, gaps, non-uniform
-    sampling, too slow or too short; a command at the limit; a sensor at its full scale or
-    held flat at its extreme; a constant signal. Lacks (these parameters cannot be
-    identified): less than 2 % of the command's power above 150 Hz (valve dynamics),
-    fewer than 20 velocity reversals (Coulomb friction), max |P_L| below 15 % of the rig's
-    P_s or a spool (command, without spool signal) that does not move both ways (P_s).
+    Defects (any of them: nothing can be identified): values no such rig can log (|P_L|
+    above the rig's P_s, a position beyond the stroke, a force beyond twice P_s A, a spool
+    beyond +-1.5: unit slips, said first); time not increasing, a rate off the rig's
+    ``sample_rate_Hz`` by more than 1 % (a wrong time base), gaps, non-uniform sampling, too
+    slow or too short; a command at the limit; a sensor at its full scale or held flat at
+    its extreme; a constant signal. Lacks (these parameters cannot be identified): less
+    than 2 % of the command's power above 150 Hz (valve dynamics), fewer than 20 velocity
+    reversals (Coulomb friction), max |P_L| below 5 % of the supply pressure or a spool
+    (command, without spool signal) that does not move both ways (P_s).
+
+    The supply pressure the |P_L| rule is judged against is ``supply_pressure_Pa`` when
+    given, else the one the log implies (the equation-error estimate,
+    :func:`~backstep.identification.equation_error.implied_supply_pressure`: a rig whose P_s
+    is off the rig file's is judged by what it is), else the rig file's; the
+    :class:`LogCheck` says which.
+
+    Raises
+    ------
+    TypeError
+        If ``log`` is not an :class:`ExperimentLog` or ``rig`` not a Rig.
     """
-    issues = _sampling_issues(log)
+    if not isinstance(log, ExperimentLog):
+        raise TypeError(f"check_log: log must be an ExperimentLog (see read_log), got"
+                        f" {type(log).__name__}")
+    if not isinstance(rig, Rig):
+        raise TypeError(f"check_log: rig must be a backstep.rig.Rig (see backstep.io.load_rig),"
+                        f" got {type(rig).__name__}")
+    issues = _sampling_issues(log, rig)
     if issues and "not increasing" in issues[0].problem:
         return LogCheck(tuple(issues), math.nan, math.nan, 0, math.nan, (math.nan, math.nan))
-    issues += _signal_issues(log, rig)
+    implausible = _plausibility_issues(log, rig)
+    issues = implausible + issues
+    issues += _signal_issues(log, rig, frozenset(i.column for i in implausible))
     fs = log.sample_rate_Hz
     u = log.command_V
     f, psd = scipy.signal.welch(u - u.mean(), fs=fs, nperseg=min(u.size, 1024))
@@ -379,14 +481,30 @@ def check_log(log: ExperimentLog, rig: Rig) -> LogCheck:
                                f" mm/s (need >= {MIN_VELOCITY_REVERSALS}): Coulomb friction shows"
                                f" only where the motion reverses", "excitation",
                                ("coulomb_friction_N",)))
-    ps = rig.supply_pressure_Pa
+    ps_source: Literal["log", "rig", "given"] = "given"
+    ps = supply_pressure_Pa
+    if ps is None:
+        ps, ps_source = rig.supply_pressure_Pa, "rig"
+        if not implausible and not any(i.column == log.column("time") for i in issues):
+            from backstep.identification.equation_error import implied_supply_pressure
+
+            implied = implied_supply_pressure(log, rig)
+            if implied is not None:
+                ps, ps_source = implied, "log"
+    elif not (math.isfinite(ps) and ps > 0):
+        raise ValueError(f"check_log: supply_pressure_Pa must be a positive finite pressure,"
+                         f" got {ps!r}")
     p_frac = float(np.max(np.abs(log.pressure_Pa)) / ps)
     if p_frac < MIN_PRESSURE_FRACTION:
+        whose = {"log": f"the supply pressure the log implies, {ps / 1e6:.4g} MPa (the rig file"
+                        f" says {rig.supply_pressure_Pa / 1e6:.4g} MPa)",
+                 "rig": f"the rig's supply pressure {ps / 1e6:.4g} MPa",
+                 "given": f"the supply pressure given, {ps / 1e6:.4g} MPa"}[ps_source]
         issues.append(LogIssue(log.column("pressure"),
-                               f"|P_L| reaches {100 * p_frac:.2g} % of the rig's supply pressure"
-                               f" {ps / 1e6:.4g} MPa (need >= {100 * MIN_PRESSURE_FRACTION:g} %):"
-                               f" the supply pressure shows only in the flow at a sizeable load",
-                               "excitation", ("supply_pressure_Pa",)))
+                               f"|P_L| reaches {100 * p_frac:.2g} % of {whose} (need >="
+                               f" {100 * MIN_PRESSURE_FRACTION:g} %): the supply pressure shows"
+                               f" only in the flow at a sizeable load; raise --pressure-fraction"
+                               f" of `backstep excite`", "excitation", ("supply_pressure_Pa",)))
     opening = log.spool if log.spool is not None else log.command_V * rig.valve.amplifier_gain_per_V
     name = "spool" if log.spool is not None else "command"
     each = (float(np.mean(opening > 0.01)), float(np.mean(opening < -0.01)))
@@ -398,4 +516,4 @@ def check_log(log: ExperimentLog, rig: Rig) -> LogCheck:
                                f" {100 * MIN_SPOOL_FRACTION_EACH_WAY:g} % each way): the supply"
                                f" pressure shows in the difference between the two directions",
                                "excitation", ("supply_pressure_Pa",)))
-    return LogCheck(tuple(issues), fs, hf, reversals, p_frac, each)
+    return LogCheck(tuple(issues), fs, hf, reversals, p_frac, each, ps, ps_source)

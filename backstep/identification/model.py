@@ -15,7 +15,8 @@
   asymmetry a are zero in the load-pressure plant and are part of every real servovalve
   (and of the two-chamber validation plant): without them a log of that plant could not
   be fitted at all (IPOPT failed after 122 iterations; with them the fit reaches the
-  sensor noise). They have no field in a rig file.
+  sensor noise). The asymmetry is written to the rig file (``valve.flow_gain_asymmetry``,
+  used by the load-pressure validation plant); the null bias has no field there.
 * ``hydraulic``: the same pressure and valve equations with the velocity as an input (the
   derivative of the filtered position): what is left without a load cell. Measured: P_L, x_v.
 

@@ -60,9 +60,11 @@ def report_lines(result: IdentificationResult) -> list[str]:
     for p in result.parameters:
         unit, k = _DISPLAY.get(p.name, (p.unit, 1.0))
         rel = "-" if p.relative_error is None else f"{100 * p.relative_error:.2g}%"
+        status = f"{p.status} (effective, sigma x{p.inflation:.2g})" \
+            if p.effective and p.status == "identified" else p.status
         lines.append(f"{p.name:28s} {_num(p.value, k):>11s} {_num(p.standard_error, k):>10s}"
                      f" {rel:>7s} {_num(p.start, k):>11s} {_num(p.rig_value, k):>11s}  {unit:10s}"
-                     f"  {p.status}")
+                     f"  {status}")
     lines.append("")
     lines.append("residuals on the fitted part: " + "; ".join(
         f"{r.signal} RMS {r.rms_residual * _SIGNAL_DISPLAY[r.signal][1]:.3g}"
@@ -72,6 +74,13 @@ def report_lines(result: IdentificationResult) -> list[str]:
     for model, fits in result.held_out.fits.items():
         lines.append(f"held-out fit, {model} model ({1e3 * w:.3g} ms simulations from the fitted"
                      f" state): " + "; ".join(f"{r.signal} {r.fit_percent:.1f} %" for r in fits))
+    if result.holdout is not None:
+        h = result.holdout
+        lines.append(f"separate held-out log {result.holdout_source or ''} ({h.t.size} samples):"
+                     f" cost {h.cost_per_residual:.4g} per residual")
+        for model, fits in h.fits.items():
+            lines.append(f"held-out log, {model} model ({1e3 * h.window_s:.3g} ms simulations):"
+                         f" " + "; ".join(f"{r.signal} {r.fit_percent:.1f} %" for r in fits))
     for p in result.parameters:
         if p.status != "identified":
             lines.append(f"{p.name}: {p.status}: {p.reason}")
