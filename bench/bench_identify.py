@@ -8,12 +8,13 @@ validation plant (a structure the identified model does not share). Then robust 
 the identified rigs, on the true values and on the preset, each design judged on the true
 rig's two validation plants (noise, quantisation; 30 Hz paper test, Case 1).
 
-    .venv/bin/python bench/bench_identify.py [--quick]
+    .venv/bin/python bench/bench_identify.py [--quick] [--design-only] [--supply]
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import time
@@ -21,7 +22,7 @@ import time
 import numpy as np
 
 from backstep.excitation import ExcitationOptions, design_experiment, run_experiment
-from backstep.identification import identify
+from backstep.identification import IdentificationOptions, identify
 from backstep.identification.model import IDENTIFIED_NAMES
 from backstep.identification.truths import off_preset_rig, truth_values
 from backstep.models import DesignModel
@@ -196,6 +197,83 @@ def design(identified: dict[str, Rig]) -> None:
               f" {peaks['paper preset (no identification)'] / peaks['true values']:.2f}")
 
 
+def supply_pressure(seeds: int, slope: float, design_too: bool) -> None:
+    """Issue 21 item 1: rigs whose P_s is off the preset, identified with no value typed in.
+
+    The |P_L| rule is judged against the P_s the log implies. First a scan (rig A with P_s
+    1-3x the preset: how low a pressure fraction still shows P_s), then the plain workflow
+    (excite on the preset -> log -> identify -> tune) on rig A with P_s 0.7x and 1.3x the
+    preset's, each design judged against one tuned on the true values.
+    """
+    from backstep.identification import check_log
+
+    preset = paper_rig()
+    exp = design_experiment(preset, ExcitationOptions(duration_s=2.0, dither_slope=slope))
+    print("\n### supply pressure off the preset (rig A otherwise; 2 s logs, load-pressure plant,"
+          " the experiment designed on the preset)")
+    print(f"  {'P_s / preset':>12s} {'seed':>4s} {'|P_L|/P_s true':>14s} {'/ implied':>9s}"
+          f" {'check':>7s} {'P_s err %':>9s} {'sigma %':>7s} {'worst other %':>13s}")
+    for factor in (1.0, 1.3, 1.6, 2.0, 2.5, 3.0):
+        truth = off_preset_rig("A").with_parameters(
+            supply_pressure_Pa=factor * preset.supply_pressure_Pa)
+        expected = truth_values(truth, preset)
+        for seed in range(seeds):
+            log = run_experiment(exp, rig=truth, plant="load-pressure", seed=seed)
+            check = check_log(log, preset)
+            true_frac = float(np.max(np.abs(log.pressure_Pa))) / truth.supply_pressure_Pa
+            lacks = "lacks" if check.lacks else "passes"
+            res = identify(log, preset, IdentificationOptions(partial=True))
+            p = res.estimate("supply_pressure_Pa")
+            assert p.value is not None
+            others = max(abs(res.value(n) / expected[n] - 1) for n in IDENTIFIED_NAMES
+                         if n not in OFFSETS and n != "supply_pressure_Pa")
+            print(f"  {factor:12.2f} {seed:4d} {true_frac:14.3f} {check.pressure_fraction:9.3f}"
+                  f" {lacks:>7s} {100 * (p.value / expected['supply_pressure_Pa'] - 1):+9.2f}"
+                  f" {100 * (p.standard_error or math.nan) / p.value:7.2f} {100 * others:13.2f}")
+    if not design_too:
+        return
+    from tuning import TuningOptions, tune
+
+    print("\n  the plain workflow (excite on the preset -> identify, no --partial, no value typed"
+          " in -> robust tune) against a design tuned on the true values, judged on the true"
+          " rig's plant the log came from (30 Hz paper test, Case 1, 5 noise seeds):")
+    for factor in (0.7, 1.3):
+        truth = off_preset_rig("A").with_parameters(
+            supply_pressure_Pa=factor * preset.supply_pressure_Pa)
+        t0 = time.perf_counter()
+        true_res = tune(truth, default_structure(truth), paper_reference(truth), TuningOptions(),
+                        initial_state=paper_initial_state(truth))
+        t_true = time.perf_counter() - t0
+        for plant_name, kind in (("load-pressure", "load-pressure"), ("two-chamber", "validation")):
+            log = run_experiment(exp, rig=truth, plant=kind, seed=0)
+            check = check_log(log, preset)
+            try:
+                res = identify(log, preset)
+            except Exception as exc:  # the workflow's outcome is what is measured
+                print(f"  P_s {factor:g}x, {plant_name} log: identify refused it: {exc}")
+                continue
+            rig = res.rig(preset)
+            t1 = time.perf_counter()
+            id_res = tune(rig, default_structure(rig), paper_reference(rig), TuningOptions(),
+                          initial_state=paper_initial_state(rig))
+            t_id = time.perf_counter() - t1
+            plant = validation_plant(truth, variant="load-pressure") \
+                if kind == "load-pressure" else validation_plant(truth)
+            m_true, s_true = validation_peak(truth, true_res.gains, true_res.schedule, plant)
+            m_id, s_id = validation_peak(rig, id_res.gains, id_res.schedule, plant)
+            ratio = m_id / m_true
+            ps_err = 100 * (res.value("supply_pressure_Pa") / truth.supply_pressure_Pa - 1)
+            print(f"  P_s {factor:g}x ({truth.supply_pressure_Pa / 1e6:.3g} MPa), {plant_name} log:"
+                  f" |P_L| {100 * check.pressure_fraction:.1f} % of the implied"
+                  f" {check.supply_pressure_Pa / 1e6:.3g} MPa ({check.supply_pressure_source}),"
+                  f" {100 * float(np.max(np.abs(log.pressure_Pa))) / preset.supply_pressure_Pa:.1f} %"
+                  f" of the preset's; identified P_s {ps_err:+.1f} %, cost"
+                  f" {res.cost_per_residual:.2f}; design +-{m_id:.4f} ({s_id:.4f}) V against"
+                  f" +-{m_true:.4f} ({s_true:.4f}) V tuned on the true values: {ratio:.3f}"
+                  f" (target <= 1.10 -> {'met' if ratio <= 1.1 else 'not met'}); tunes"
+                  f" {t_true:.0f} s / {t_id:.0f} s")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="two seeds, no design")
@@ -203,9 +281,14 @@ def main() -> None:
                         help="one identification per log kind, then the designs")
     parser.add_argument("--dither-slope", type=float, default=ExcitationOptions().dither_slope,
                         help="dither amplitudes as (f / 50 Hz)^slope")
+    parser.add_argument("--supply", action="store_true",
+                        help="only the supply-pressure cases (P_s off the preset; issue 21)")
     args = parser.parse_args()
     print(f"machine: {platform.machine()}, Python {platform.python_version()}, {os.cpu_count()}"
           f" cores; load average {os.getloadavg()[0]:.2f}; dither slope {args.dither_slope:g}")
+    if args.supply:
+        supply_pressure(1 if args.quick else 2, args.dither_slope, not args.quick)
+        return
     if args.design_only:
         design({"lp": accuracy(2.0, 1, args.dither_slope), "2c": two_chamber(1, args.dither_slope)})
         return
