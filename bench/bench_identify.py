@@ -53,7 +53,7 @@ def accuracy(duration: float, seeds: int, slope: float) -> Rig:
     errors: dict[str, list[float]] = {n: [] for n in IDENTIFIED_NAMES}
     zscores: dict[str, list[float]] = {n: [] for n in IDENTIFIED_NAMES}
     start_errors: dict[str, list[float]] = {n: [] for n in IDENTIFIED_NAMES}
-    walls, solves, iters, costs, ee_times = [], [], [], [], []
+    walls, solves, iters, costs, ee_times, spreads = [], [], [], [], [], []
     first_rig = None
     for which in ("A", "B"):
         truth = off_preset_rig(which)
@@ -63,6 +63,7 @@ def accuracy(duration: float, seeds: int, slope: float) -> Rig:
             t1 = time.perf_counter()
             res = identify(log, preset)
             walls.append(time.perf_counter() - t1)
+            spreads.append(res.timings_s.get("spread", 0.0))
             solves.append(res.timings_s["solve"])
             iters.append(res.fit.iterations)
             costs.append(res.cost_per_residual)
@@ -85,7 +86,8 @@ def accuracy(duration: float, seeds: int, slope: float) -> Rig:
     print(f"  wall time per identification: median {np.median(walls):.2f} s, max {max(walls):.2f} s"
           f" (solve median {np.median(solves):.2f} s; {min(iters)}-{max(iters)} IPOPT iterations;"
           f" the first call includes building the NLP); cost per residual"
-          f" {min(costs):.3f}..{max(costs):.3f}")
+          f" {min(costs):.3f}..{max(costs):.3f}; the effective values' window spread"
+          f" {100 * np.median(np.array(spreads) / np.array(walls)):.0f} % of the wall time (median)")
     print(f"  {'parameter':8s} {'max |err| %':>11s} {'RMS err %':>10s} {'RMS z':>6s}"
           f" {'eq.-error start: max |err| %':>29s}")
     for n in IDENTIFIED_NAMES:

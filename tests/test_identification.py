@@ -663,3 +663,18 @@ def test_on_the_two_chamber_truth_the_stated_sigma_covers_the_truth_better(prese
         assert err / p.standard_error < err / p.fit_standard_error / 1.2
     for name in ("mass_kg", "area_m2", "valve_natural_frequency_Hz"):
         assert res.estimate(name).inflation == 1.0
+
+
+def test_spread_windows_option(log_a, preset, tmp_path, capsys):
+    with pytest.raises(ValueError, match="spread_windows"):
+        IdentificationOptions(spread_windows=1)
+    good = tmp_path / "log.csv"
+    write_log(good, log_a)
+    out = tmp_path / "rig.toml"
+    code = main(["--quiet", "identify", str(good), "-o", str(out), "--spread-windows", "1"])
+    _one_line_error(code, capsys.readouterr().err, "--spread-windows", "[2, 16]")
+    code = main(["--quiet", "identify", str(good), "-o", str(out), "--max-iter", "99999"])
+    _one_line_error(code, capsys.readouterr().err, "--max-iter")
+    assert not out.exists()
+    res = identify(log_a, preset, IdentificationOptions(spread_windows=0))
+    assert "colour only" in res.notes["structure"]

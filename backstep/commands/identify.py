@@ -28,6 +28,13 @@ def cmd_identify(args: argparse.Namespace) -> int:
     assert out is not None
     if args.max_iter < 1:
         raise ValueError(f"--max-iter: expected a positive count, got {args.max_iter}")
+    try:
+        options = IdentificationOptions(partial=args.partial, max_iter=args.max_iter,
+                                        spread_windows=args.spread_windows)
+    except ValueError as exc:
+        raise ValueError(str(exc).replace("IdentificationOptions.spread_windows",
+                                          "--spread-windows").replace(
+            "IdentificationOptions.max_iter", "--max-iter")) from None
     rig = load_rig(args.rig)
     log = read_log(args.log, rig)
     holdout = read_log(args.holdout, rig) if args.holdout else None
@@ -37,7 +44,6 @@ def cmd_identify(args: argparse.Namespace) -> int:
             if one is not None:
                 for assumption in one.assumptions:
                     say(f"{one.source}: assumed {assumption}")
-    options = IdentificationOptions(partial=args.partial, max_iter=args.max_iter)
     result = identify(log, rig, options, progress=say, holdout=holdout)
     identified = result.rig(rig)
     text = rig_toml(identified)
@@ -71,6 +77,9 @@ def register(sub: Any) -> None:
                    help="a log lacking some excitation keeps the rig's values for what it cannot"
                         " show (default: refuse it)")
     p.add_argument("--max-iter", type=int, default=100, help="IPOPT iteration limit")
+    p.add_argument("--spread-windows", type=int, default=4, metavar="K",
+                   help="fit the log also in K windows; their spread (and the residuals' colour)"
+                        " inflates the effective values' sigma (0: colour only, faster)")
     p.add_argument("--holdout", metavar="LOG2.csv",
                    help="a separate log (another run on the same rig) scored with the identified"
                         " parameters, besides the held-out end of LOG.csv")

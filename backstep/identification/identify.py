@@ -542,11 +542,11 @@ def _window_spread(model: IdentificationModel, log: ExperimentLog, m: int, windo
                    options: IdentificationOptions) -> tuple[np.ndarray, np.ndarray]:
     """Estimates and standard errors (K, n_p) of the same fit in ``windows`` equal windows,
     each warm-started from the whole fit; windows whose solve fails are left out."""
-    n = log.n_samples // windows
+    n = (log.n_samples - 1) // windows  # n + 1 samples each: every window the same NLP
     vals, sds = [], []
     problem = None
     for j in range(windows):
-        seg = log.segment(j * n, min((j + 1) * n + 1, log.n_samples))
+        seg = log.segment(j * n, (j + 1) * n + 1)
         data, x0, _ = _prepare(model, seg, m, values, p_ref, sigma, Vt, x_scale)
         if problem is None:
             problem = shooting_problem(model, m, log.sample_period_s, data.U.shape[1],

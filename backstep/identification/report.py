@@ -41,11 +41,18 @@ def report_lines(result: IdentificationResult) -> list[str]:
     """The report: check figures, parameters with errors, cost against noise, fits."""
     c = result.check
     f = result.fit
+    whose = {"log": "the P_s the log implies", "rig": "the rig's P_s",
+             "given": "the P_s given"}.get(c.supply_pressure_source, "P_s")
+    if math.isfinite(c.supply_pressure_Pa):
+        how = ", the equation-error estimate the check judges by" \
+            if c.supply_pressure_source == "log" else ""
+        whose += f" ({c.supply_pressure_Pa / 1e6:.4g} MPa{how})"
     lines = [
         f"log: {result.source}, {c.sample_rate_Hz:.5g} Hz; {100 * c.high_band_fraction:.3g} % of the"
         f" command's power above 150 Hz, {c.velocity_reversals} velocity reversals, |P_L| up to"
-        f" {100 * c.pressure_fraction:.3g} % of P_s, spool open {100 * c.spool_fraction_each_way[0]:.3g}"
-        f" % / {100 * c.spool_fraction_each_way[1]:.3g} % of the time each way",
+        f" {100 * c.pressure_fraction:.3g} % of {whose}, spool open"
+        f" {100 * c.spool_fraction_each_way[0]:.3g} % / {100 * c.spool_fraction_each_way[1]:.3g} %"
+        f" of the time each way",
         f"model: {result.model}; fitted {result.samples_fitted} samples, held out"
         f" {result.held_out.t.size}; V_t = {result.total_volume_m3:.4g} m^3 (the rig's: beta_e"
         f" is identified for it)",
