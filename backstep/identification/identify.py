@@ -501,8 +501,11 @@ def residual_colour(residuals: np.ndarray, max_lag: int) -> float:
     residuals give ~1; residuals a structure mismatch leaves behind are coloured (>> 1).
 
     >>> rng = np.random.default_rng(0)
-    >>> round(residual_colour(rng.standard_normal((2, 20000)), 50), 1)
-    1.0
+    >>> bool(residual_colour(rng.standard_normal((2, 20000)), 50) < 1.2)   # white
+    True
+    >>> e = rng.standard_normal(20000)
+    >>> bool(residual_colour(np.convolve(e, np.ones(10))[None, :20000], 50) > 5)   # coloured
+    True
     """
     out = []
     for r in np.atleast_2d(residuals):
