@@ -568,6 +568,7 @@ def test_wrong_types_are_type_errors(log_a, preset, tmp_path):
         read_log(42, preset)
 
 
+@pytest.mark.slow
 def test_a_separate_held_out_log_is_scored(experiment, log_a, preset, tmp_path, capsys):
     other = run_experiment(dataclasses.replace(experiment, duration_s=0.3),
                            rig=off_preset_rig("A"), plant="load-pressure", seed=7)
@@ -615,10 +616,9 @@ def test_residual_colour_and_the_inflation_rule():
     rng = np.random.default_rng(1)
     white = rng.standard_normal((2, 40_000))
     assert residual_colour(white, 100) == pytest.approx(1.0, abs=0.1)
-    ar = np.zeros(40_000)
-    e = rng.standard_normal(ar.size)
-    for k in range(1, ar.size):
-        ar[k] = 0.8 * ar[k - 1] + e[k]
+    import scipy.signal
+
+    ar = scipy.signal.lfilter([1.0], [1.0, -0.8], rng.standard_normal(40_000))  # AR(1)
     # (1 + rho)/(1 - rho) = 9 for an AR(1), less the Bartlett taper at 200 lags
     assert 7.0 < residual_colour(ar[None, :], 200) < 11.0  # +-15 % sampling error
     sd = np.full((4, 2), 0.1)

@@ -513,7 +513,8 @@ def residual_colour(residuals: np.ndarray, max_lag: int) -> float:
         var = float(r @ r)
         if var <= 0 or r.size <= max_lag + 1:
             continue
-        rho = np.array([float(r[:-k] @ r[k:]) / var for k in range(1, max_lag + 1)])
+        spectrum = np.fft.rfft(r, 2 * r.size)  # zero-padded: the linear autocorrelation
+        rho = np.fft.irfft(spectrum * np.conj(spectrum))[1:max_lag + 1] / var
         out.append(1 + 2 * float(np.sum((1 - np.arange(1, max_lag + 1) / max_lag) * rho)))
     return max(1.0, float(np.mean(out))) if out else 1.0
 
