@@ -100,8 +100,10 @@ EFFECTIVE_PARAMETERS = ("supply_pressure_Pa", "leakage_m3_per_s_Pa", "coulomb_fr
                         "spool_null_bias", "flow_gain_asymmetry")
 #: Lags (s) over which residual colour is summed.
 WHITENESS_LAG_s = 0.02
-#: The window-to-window spread uses windows at least this long (a log's minimum).
+#: The window-to-window spread uses windows at least this long (a log's minimum), solved to
+#: this IPOPT tolerance.
 MIN_SPREAD_WINDOW_s = 0.25
+WINDOW_TOLERANCE = 1e-5
 
 
 @dataclass(frozen=True)
@@ -553,9 +555,11 @@ def _window_spread(model: IdentificationModel, log: ExperimentLog, m: int, windo
         seg = log.segment(j * n, (j + 1) * n + 1)
         data, x0, _ = _prepare(model, seg, m, values, p_ref, sigma, Vt, x_scale)
         if problem is None:
+            # The spread needs the windows' values to a fraction of their own sigma, not
+            # to the whole fit's tolerance.
             problem = shooting_problem(model, m, log.sample_period_s, data.U.shape[1],
                                        max_iter=options.max_iter, max_wall_s=options.max_wall_s,
-                                       tol=options.tolerance)
+                                       tol=max(options.tolerance, WINDOW_TOLERANCE))
         try:
             fit = solve(problem, data, theta, x0, fixed)
         except SolverFailed:
