@@ -153,6 +153,16 @@ def two_chamber(seeds: int, slope: float) -> Rig:
                                              "bulk_modulus_Pa", "flow_gain_m3_per_s",
                                              "valve_gain_per_V", "valve_natural_frequency_Hz",
                                              "valve_damping_ratio"))
+            expected.update(spool_null_bias=o.spool_null_bias,
+                            flow_gain_asymmetry=o.flow_gain_asymmetry)
+            cover = "; ".join(
+                f"{SHORT[n]} |err|/sigma {abs(p.value - expected[n]) / p.fit_standard_error:.3g}"
+                f" -> {abs(p.value - expected[n]) / p.standard_error:.3g} (x{p.inflation:.3g})"
+                for n in ("supply_pressure_Pa", "leakage_m3_per_s_Pa", "coulomb_friction_N",
+                          "spool_null_bias", "flow_gain_asymmetry")
+                if (p := res.estimate(n)).standard_error and p.fit_standard_error
+                and p.value is not None)
+            print(f"  rig {which} seed {seed}: effective values, fit sigma -> stated: {cover}")
             print(f"  rig {which} seed {seed}: {wall:.2f} s, {res.fit.status}, cost"
                   f" {res.cost_per_residual:.2f} (held out {res.held_out.cost_per_residual:.2f});"
                   f" M..zeta within {core:.2f} %; P_s {err['supply_pressure_Pa']:+.1f} %, C_L"
