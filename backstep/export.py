@@ -274,30 +274,24 @@ def _structure(design: Design) -> dict[str, Any]:
     """What the exported controller is (the manifest's ``structure``)."""
     c = design.controller
     st = c.structure
-    m = c.model
     p = c.parameters(design.rig)
-    return {
-        "design_model": m.name,
-        "design_model_options": {"friction_velocity_m_per_s": m.friction_velocity_m_per_s,
-                                 "orifice_linear_fraction": m.orifice_linear_fraction,
-                                 "spool_sign_width": m.spool_sign_width},
-        "integral": c.integral,
-        "anti_windup": c.anti_windup,
-        "estimator": c.estimator,
-        "observer_bandwidth_Hz": c.observer_bandwidth_Hz,
-        "spool_gain": c.spool_gain,
-        "force_feedback": c.force_feedback,
-        "delay_samples": c.delay_samples,
+    d = c.to_dict()
+    order = ("design_model", "design_model_options", "integral", "anti_windup", "estimator",
+             "observer_bandwidth_Hz", "spool_gain", "force_feedback", "delay_samples")
+    out: dict[str, Any] = {k: d.pop(k) for k in order}
+    out.update({
         "specimen": c.specimen.kind,
-        "schedule": c.schedule.to_dict(),
+        "schedule": d.pop("schedule"),
         "schedule_variant": st.schedule_variant,
         "gain_names": list(st.gain_names),
-        "gains": dict(zip(st.gain_names, design.gains, strict=True)),
+        "gains": d.pop("gains"),
         "state_names": list(st.state_names),
-        "parameter_names": list(st.parameter_names),
+        "parameter_names": d.pop("parameter_names"),
         "parameters": {n: float(v) for n, v in zip(st.parameter_names, p, strict=True)},
-        "parameter_units": dict(zip(st.parameter_names, m.parameter_units, strict=True)),
-    }
+        "parameter_units": dict(zip(st.parameter_names, c.model.parameter_units, strict=True)),
+    })
+    out.update(d)  # what the controller adds beyond these (Kalman options)
+    return out
 
 
 def _header(design: Design, prefix: str, precision: Precision, sizes: dict[str, int],
@@ -464,8 +458,8 @@ def _cppcheck(folder: Path, prefix: str) -> dict[str, Any]:
 
 
 def export_c(design: Design, folder: str | Path, *, precision: Precision = "float64",
-             prefix: str = "bs", golden_samples: int = 1000, analyse: bool = True
-             ) -> ExportedCode:
+             prefix: str = "bs", golden_samples: int = 1000, analyse: bool = True,
+             cyclic: Any = None) -> ExportedCode:
     """Write the C99 package for ``design`` into ``folder`` (atomically: all or nothing).
 
     Any controller structure exports: every design model, integral action on or off,
@@ -473,7 +467,9 @@ def export_c(design: Design, folder: str | Path, *, precision: Precision = "floa
     every specimen kind. Files: ``<prefix>_controller.[ch]`` (the API), ``<prefix>_casadi.[ch]``
     (generated), ``golden_<prefix>.h`` and ``test_<prefix>_controller.c`` (``make check``,
     ``make sanitize``), ``Makefile``, ``manifest.json`` and, with ``analyse``, the
-    cppcheck reports.
+    cppcheck reports. With ``cyclic`` (:class:`backstep.cyclic.CyclicOptions`), also the
+    cyclic pre-compensator (``<prefix>_cyclic.[ch]``, its golden vectors and test, in
+    ``make check``; :mod:`backstep.cyclic_export`).
 
     Raises
     ------
@@ -513,6 +509,14 @@ def export_c(design: Design, folder: str | Path, *, precision: Precision = "floa
         (tmp / f"test_{prefix}_controller.c").write_text(_test_c(prefix, precision))
         (tmp / "Makefile").write_text(_makefile(prefix, precision))
         analysis = _cppcheck(tmp, prefix) if analyse else {"available": False, "note": "skipped"}
+        cyclic_manifest = None
+        if cyclic is not None:
+            from backstep.cyclic_export import write_cyclic_c
+
+            _, rules, cyclic_manifest = write_cyclic_c(tmp, design, cyclic, prefix, precision,
+                                                       has_ref)
+            with (tmp / "Makefile").open("a") as mk:
+                mk.write("\n" + rules)
         quantities = {"x": ["position m", "velocity m/s", "differential pressure Pa", "spool -"],
                       "y": ["position m", "differential pressure Pa", "spool -",
                             "load-cell force N"],
@@ -554,6 +558,7 @@ def export_c(design: Design, folder: str | Path, *, precision: Precision = "floa
                 "max_abs_u_V": float(np.max(np.abs(gold["u_measured"]))),
             },
             "static_analysis": analysis,
+            **({} if cyclic_manifest is None else {"cyclic": cyclic_manifest}),
             "files": sorted(p.name for p in tmp.iterdir()),
         }
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")

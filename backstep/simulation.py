@@ -52,6 +52,7 @@ from backstep.controller import (
 )
 from backstep.errors import RunFailed
 from backstep.models import design_plant
+from backstep.modes import ControlMode
 from backstep.reference import InfeasibleReference, Reference, check_feasibility
 from backstep.rig import Rig
 from backstep.specimen import SpecimenModel
@@ -86,6 +87,7 @@ __all__ = [
     "compute_metrics",
     "default_plant",
     "MAX_SIMULATION_BYTES",
+    "measured_output_channel",
 ]
 
 #: Work bound: a run whose arrays would exceed this is refused before it starts.
@@ -128,7 +130,52 @@ def default_plant(rig: Rig, controller: Controller) -> PlantModel:
     """The design model a backstepping controller was derived for (its own prediction)."""
     if not isinstance(controller, BacksteppingController):
         raise ValueError("plant: a PID controller needs an explicit plant")
-    return design_plant(rig, controller.specimen, controller.model)
+    return design_plant(rig, controller.specimen, controller.model,
+                        extensometer=controller.mode.n_measured > 4)
+
+
+def controlled_mode(controller: Any) -> ControlMode:
+    """The output a controller tracks: its ``mode`` (a ControlMode), else displacement."""
+    mode = getattr(controller, "mode", None)
+    return mode if isinstance(mode, ControlMode) else ControlMode()
+
+
+def measured_output_channel(mode: ControlMode) -> int:
+    """The row of the measured signals that reads the controlled output as the test judges
+    it: the position, the load cell (both force variants) or the extensometer."""
+    return {"displacement": 0, "force": 3, "strain": 4}[mode.kind]
+
+
+def volts_per_output_unit(rig: Rig, mode: ControlMode) -> float:
+    """The mode's sensor calibration: V per m, per N (load cell) or per m/m (extensometer).
+
+    Both force variants are judged on the load cell: the specimen force is what the test
+    controls, whichever signal the law tracks.
+    """
+    if mode.kind == "force":
+        return rig.sensors.force_V_per_N
+    if mode.kind == "strain":
+        r = rig.sensors.extensometer_range_m_per_m
+        if r is None:
+            raise ValueError("strain control: the rig has no extensometer (sensors."
+                             "extensometer_range_m_per_m)")
+        return 10.0 / r
+    return rig.sensors.displacement_V_per_m
+
+
+def output_trajectory(plant: PlantModel, mode: ControlMode, x: np.ndarray,
+                      parameters: np.ndarray) -> np.ndarray:
+    """The controlled output along a plant trajectory, noise-free (SI): position, the
+    specimen force (load cell, both force variants) or the extensometer strain."""
+    if mode.kind == "displacement":
+        return np.asarray(x[0], float)
+    channel = 3 if mode.kind == "force" else 4
+    if mode.kind == "strain" and plant.n_measured <= 4:
+        raise ValueError(f"plant {plant.name}: strain control needs a plant with the"
+                         f" extensometer (y[4])")
+    y = plant.rhs.map(x.shape[1])(x, np.zeros((1, x.shape[1])), np.tile(
+        np.asarray(parameters, float)[:, None], (1, x.shape[1])))[1]
+    return np.asarray(y)[channel].ravel()
 
 
 def _plant_integrator(plant: PlantModel, T: float, substeps: int) -> ca.Function:
@@ -186,7 +233,9 @@ def closed_loop_step_function(plant: PlantModel, controller: Controller | Struct
     v_true = plant.rhs(xp, 0, pp)[2]
     y = _measure(plant, xp, pp, nz, quantise)
     rho = schedule_expression(k / fs, sched)
-    xc_next, u_cmd, u, v_hat = ctrl(xc, y, v_true, yr, rho, C, pc)
+    # A controller reads the first entries of y it was built for (4, or 5 with strain).
+    y_ctrl = y[:ctrl.size1_in(1)]
+    xc_next, u_cmd, u, v_hat = ctrl(xc, y_ctrl, v_true, yr, rho, C, pc)
     u = u + du
     if saturate:
         u_max = rig.limits.u_max_V
@@ -265,7 +314,11 @@ class SimulationOptions:
 
 @dataclass(frozen=True)
 class Metrics:
-    """Tracking metrics; errors in displacement-sensor volts, as the paper reads them.
+    """Tracking metrics; errors in the controlled output's sensor volts (displacement
+    sensor volts as the paper reads them; load-cell volts in force control, extensometer
+    volts in strain control) and in the output's SI unit ``output_unit`` (m, N or m/m):
+    ``steady_state_peak_error_output``, ``rms_error_output`` and the peak as a fraction
+    of the reference's range ``peak_error_fraction_of_range``.
 
     Over the steady-state window (the final 5 reference periods, or the final 20 % if
     aperiodic): the peak and RMS error and the static offset (mean error). The settling
@@ -281,8 +334,12 @@ class Metrics:
     window_s: float
     static_offset_V: float = 0.0
     transient_peak_error_V: float = 0.0
+    output_unit: str = "m"
+    steady_state_peak_error_output: float = 0.0
+    rms_error_output: float = 0.0
+    peak_error_fraction_of_range: float = 0.0
 
-    def to_dict(self) -> dict[str, float]:
+    def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
@@ -291,7 +348,10 @@ class SimulationResult:
     """A closed-loop run; arrays are indexed (signal, time).
 
     ``measured`` holds the signals the controller saw (position, pressure, spool,
-    force): with noise and quantisation as configured.
+    force[, strain]): with noise and quantisation as configured. ``error_m`` is the
+    controlled output's error in its SI unit (``metrics.output_unit``: m in displacement
+    control, N in force control (the specimen force), m/m in strain control; the name is
+    displacement's, kept for the saved files).
     """
 
     t: np.ndarray
@@ -308,6 +368,10 @@ class SimulationResult:
     displacement_V_per_m: float
     state_names: tuple[str, ...] = field(default=())
     controller_state: np.ndarray | None = field(default=None, repr=False)
+    #: With a cyclic pre-compensator: the reference the law was given (5, N), and the
+    #: compensator's per-cycle record (``reference`` and ``error_m`` stay the test's).
+    commanded_reference: np.ndarray | None = field(default=None, repr=False)
+    cyclic: dict[str, Any] | None = field(default=None, repr=False)
 
     @property
     def error_V(self) -> np.ndarray:
@@ -340,16 +404,21 @@ def steady_state_window_s(reference: Reference, duration_s: float) -> float:
 
 
 def compute_metrics(t: np.ndarray, error_m: np.ndarray, u_cmd: np.ndarray, reference: Reference,
-                    rig: Rig) -> Metrics:
-    """Metrics over :func:`steady_state_window_s` (final 5 periods, or final 20 %)."""
+                    rig: Rig, mode: ControlMode | None = None) -> Metrics:
+    """Metrics over :func:`steady_state_window_s` (final 5 periods, or final 20 %).
+
+    ``error_m`` is the controlled output's error in its SI unit (m unless ``mode`` says).
+    """
+    mode = mode or ControlMode()
     T = t[1] - t[0]
     duration = t[-1] + T
     window = steady_state_window_s(reference, duration)
     sel = t >= duration - window - 1e-12
-    e_V = error_m * rig.sensors.displacement_V_per_m
+    volts = volts_per_output_unit(rig, mode)
+    e_V = error_m * volts
     peak = float(np.max(np.abs(e_V[sel])))
     rms = float(np.sqrt(np.mean(e_V[sel] ** 2)))
-    band = max(2 * peak, 0.01 * reference.span_m * rig.sensors.displacement_V_per_m)
+    band = max(2 * peak, 0.01 * reference.span_m * volts)
     outside = np.nonzero(np.abs(e_V) > band)[0]
     settling = float(t[outside[-1]] + T) if outside.size else 0.0
     u_max = rig.limits.u_max_V
@@ -362,6 +431,11 @@ def compute_metrics(t: np.ndarray, error_m: np.ndarray, u_cmd: np.ndarray, refer
         window_s=float(window),
         static_offset_V=float(np.mean(e_V[sel])),
         transient_peak_error_V=float(np.max(np.abs(e_V[~sel]))) if (~sel).any() else peak,
+        output_unit=mode.si_unit,
+        steady_state_peak_error_output=peak / volts,
+        rms_error_output=rms / volts,
+        peak_error_fraction_of_range=peak / volts / reference.span_m if reference.span_m > 0
+        else 0.0,
     )
 
 
@@ -422,8 +496,11 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
              options: SimulationOptions) -> _Prepared:
     if not isinstance(rig, Rig):
         raise TypeError(f"rig: expected a Rig (backstep.rig), got {type(rig).__name__}")
-    if not isinstance(controller, BacksteppingController | PIDController):
-        raise TypeError(f"controller: expected a BacksteppingController or PIDController, got"
+    if not isinstance(controller, BacksteppingController | PIDController) and not all(
+            hasattr(controller, a) for a in ("structure", "gain_vector", "schedule_vector",
+                                             "parameters", "schedule")):
+        raise TypeError(f"controller: expected a BacksteppingController, a PIDController or"
+                        f" another Controller (backstep.controller), got"
                         f" {type(controller).__name__}")
     if not isinstance(reference, Reference):
         raise TypeError(f"reference: expected a Reference (backstep.reference), got"
@@ -446,14 +523,16 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
             f" {MAX_SIMULATION_BYTES / 1024**3:g} GiB ({MAX_SIMULATION_BYTES // per_sample:,} samples):"
             f" simulate shorter runs")
     t = np.arange(n) / fs
-    yr = reference.evaluate(t)
+    # The output's reference and its derivatives up to the law's relative degree.
+    yr = reference.evaluate(t)[:controller.structure.n_ref]
     pc = controller.parameters(rig)
     if options.check_feasibility and isinstance(controller, BacksteppingController):
         # A periodic reference repeats: one period (plus a sample) decides feasibility.
         period = reference.period_s
         m = n if period is None else min(n, int(math.ceil(period * fs)) + 1)
         report = check_feasibility(controller.law, reference, pc, t[:m],
-                                   rig.limits.u_max_V, rig.supply_pressure_Pa, yr=yr[:, :m])
+                                   rig.limits.u_max_V, rig.supply_pressure_Pa, yr=yr[:, :m],
+                                   stroke_m=rig.actuator.stroke_m)
         if not report.feasible:
             raise InfeasibleReference(report.message)
     if options.noise:
@@ -461,7 +540,14 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
             (plant.n_sensors, n))
     else:
         noise = np.zeros((plant.n_sensors, n))
-    if options.initial_state is None:
+    if options.initial_state is None and controlled_mode(controller).kind != "displacement" \
+            and isinstance(controller, BacksteppingController):
+        # At rest where the design model's output equals the reference's first value.
+        from backstep.law import reference_state
+
+        xr, _ = reference_state(controller.law, yr[:, :1], pc)
+        xp0 = plant.rest_state(float(xr[int(controller.integral), 0]))
+    elif options.initial_state is None:
         xp0 = plant.rest_state(float(yr[0, 0]))
     else:
         xp0 = plant.initial_state(np.asarray(options.initial_state))
@@ -472,7 +558,8 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
              plant: PlantModel | None = None, options: SimulationOptions | None = None,
              progress: Callable[[float], None] | None = None,
              input_offset: np.ndarray | None = None,
-             plant_parameters: np.ndarray | None = None) -> SimulationResult:
+             plant_parameters: np.ndarray | None = None,
+             cyclic: Any = None) -> SimulationResult:
     """Simulate the sampled-data closed loop with the fixed-step (RK4) integrator.
 
     ``plant`` defaults to the controller's own design model (its prediction).
@@ -480,6 +567,10 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     Monte-Carlo draw: the compiled rollout is reused; the plant's structure is not).
     ``input_offset`` (V, one value per sample) is added to the controller's command
     before the valve: an excitation or dither for identification experiments.
+    ``cyclic`` (a :class:`backstep.cyclic.CyclicCompensator`, or its ``CyclicOff``)
+    corrects the reference the law gets once per cycle from the measured output (the
+    run is cut at the cycle boundaries; needs the compiled loop); the errors and
+    metrics stay against ``reference``.
 
     Raises
     ------
@@ -519,6 +610,15 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     # Inputs and outputs as Fortran-ordered arrays: a chunk's columns are contiguous, so
     # the compiled loop reads and writes them in place.
     yr_p = np.asfortranarray(np.pad(yr, ((0, 0), (0, pad)), mode="edge") if pad else yr)
+    run = cyclic.runner() if cyclic is not None else None
+    out_row = measured_output_channel(controlled_mode(controller))
+    starts = list(range(0, n if loop is not None else total, chunk))
+    if run is not None:
+        if loop is None:
+            raise ValueError("cyclic: the per-cycle compensation needs the compiled loop"
+                             " (a C compiler; options.compiled on)")
+        yr_p = np.array(yr, order="F", copy=True)  # the commanded reference, per cycle
+        starts = sorted(set(starts) | {int(b) for b in run.bounds(n)})
     noise_p = np.asfortranarray(np.pad(prep.noise, ((0, 0), (0, pad))) if pad else prep.noise)
     du_p = np.asfortranarray(np.pad(du, (0, pad)).reshape(1, -1) if pad else du.reshape(1, -1))
     consts = [np.asarray(controller.gain_vector(), float), np.asarray(controller.schedule_vector(),
@@ -531,19 +631,23 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     U_cmd = np.zeros((1, total), order="F")
     U = np.zeros((1, total), order="F")
     V = np.zeros((1, total), order="F")
-    Y = np.zeros((4, total), order="F")
+    Y = np.zeros((plant.n_measured, total), order="F")
     y0 = plant.sensor_matrix @ (np.asarray(plant.sensor_function()(prep.xp0, pp)
                                            ).ravel() + prep.noise[:, 0])
     xp = np.asarray(prep.xp0, float).copy()
-    xc0 = np.asarray(structure.initial_state(y0, yr[:, 0]), float).ravel()
+    n_read = structure.step_function(rig).size1_in(1)  # the controller's own y (cached)
+    xc0 = np.asarray(structure.initial_state(y0[:n_read], yr[:, 0]), float).ravel()
     xc = xc0.copy()
     if xc.size != nxc:
         raise ValueError(f"controller state: expected {nxc} entries, got {xc.size}")
     k = np.zeros(1)
     _check_envelope(plant, xp.reshape(-1, 1), t)
-    for k0 in range(0, n if loop is not None else total, chunk):
+    for i_seg, k0 in enumerate(starts):
         # The compiled loop runs exactly the samples left; the VM rollout a whole chunk.
         m = min(chunk, n - k0) if loop is not None else chunk
+        if run is not None:
+            m = (starts[i_seg + 1] if i_seg + 1 < len(starts) else n) - k0
+            yr_p[:, k0:k0 + m] = run.command(k0, k0 + m)
         sl = slice(k0, k0 + m)
         k[0] = float(k0)
         args = [xp, xc, k, yr_p[:, sl], noise_p[:, sl], du_p[:, sl], *consts]
@@ -557,6 +661,8 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
         _check_envelope(plant, X_next[:, k0:min(k0 + m, n - 1)], t[k0 + 1:])
         xp = X_next[:, k0 + m - 1].copy()
         xc = XC[:, k0 + m - 1].copy()
+        if run is not None:
+            run.observe(k0, k0 + m, Y[out_row, sl], yr[0, sl])  # the controlled output
         if progress is not None:
             progress(min(1.0, (k0 + m) / n))
     x = np.hstack([prep.xp0.reshape(-1, 1), X_next[:, : n - 1]])
@@ -566,14 +672,18 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
             kk = int(np.argmax(~np.isfinite(arr)))
             raise SimulationDiverged(f"{name} became non-finite at t = {t[kk]:.4g} s")
     rho = controller.schedule.factors(t)
-    error = x[0] - yr[0]
+    mode = controlled_mode(controller)
+    error = output_trajectory(plant, mode, x, pp) - yr[0]
     return SimulationResult(
         t=t, x=x, u_cmd=u_cmd, u_applied=u, reference=yr, error_m=error, schedule=rho,
         velocity_estimate=v_hat, measured=np.ascontiguousarray(Y[:, :n]),
-        metrics=compute_metrics(t, error, u_cmd, reference, rig),
+        metrics=compute_metrics(t, error, u_cmd, reference, rig, mode),
         plant=plant.name, displacement_V_per_m=rig.sensors.displacement_V_per_m,
         state_names=plant.state_names,
         controller_state=np.hstack([xc0.reshape(-1, 1), XC[:, : n - 1]]),
+        commanded_reference=None if run is None else np.ascontiguousarray(yr_p[:, :n]),
+        cyclic=None if cyclic is None else {**cyclic.to_dict(),
+                                            **({} if run is None else run.record())},
     )
 
 
@@ -608,7 +718,8 @@ def simulate_cvodes(rig: Rig, controller: Controller, reference: Reference,
     n = t.size
     X = np.zeros((plant.n_states, n))
     U = np.zeros((3, n))
-    Y = np.zeros((4, n))
+    Y = np.zeros((plant.n_measured, n))
+    n_read = ctrl.size1_in(1)
     xp = prep.xp0.copy()
     xc = None
     for k in range(n):
@@ -616,8 +727,8 @@ def simulate_cvodes(rig: Rig, controller: Controller, reference: Reference,
         y_m, v_true = meas(xp, plant.parameters, noise[:, k])
         y = np.asarray(y_m).ravel()
         if xc is None:
-            xc = structure.initial_state(y, yr[:, 0])
-        xc_next, u_cmd, u_k, v_hat = ctrl(xc, y, v_true, yr[:, k], rho[:, k], C, pc)
+            xc = structure.initial_state(y[:n_read], yr[:, 0])
+        xc_next, u_cmd, u_k, v_hat = ctrl(xc, y[:n_read], v_true, yr[:, k], rho[:, k], C, pc)
         try:
             xf = integ(x0=xp / plant.state_scale, u=u_k, p=plant.parameters)["xf"]
         except RuntimeError as exc:
@@ -633,11 +744,12 @@ def simulate_cvodes(rig: Rig, controller: Controller, reference: Reference,
         U[:, k] = [float(u_cmd), float(u_k), float(v_hat)]
         Y[:, k] = y
     _check_envelope(plant, X, t)
-    error = X[0] - yr[0]
+    mode = controlled_mode(controller)
+    error = output_trajectory(plant, mode, X, plant.parameters) - yr[0]
     return SimulationResult(
         t=t, x=X, u_cmd=U[0], u_applied=U[1], reference=yr, error_m=error, schedule=rho,
         velocity_estimate=U[2], measured=Y,
-        metrics=compute_metrics(t, error, U[0], reference, rig),
+        metrics=compute_metrics(t, error, U[0], reference, rig, mode),
         plant=plant.name, displacement_V_per_m=rig.sensors.displacement_V_per_m,
         state_names=plant.state_names,
     )

@@ -38,6 +38,7 @@ def data(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow  # 8 subprocess start-ups
 def test_help_for_every_subcommand():
     for cmd in ([], ["law"], ["fit"], ["tune"], ["simulate"], ["export-c"], ["reproduce-paper"],
                 ["example-data"]):
@@ -63,8 +64,10 @@ def test_law_prints_the_derived_law(capsys):
     ("case1_volts.csv", "poly", []),
     ("rubber_mm_N.csv", "pwl", ["--low", "0.8", "--high", "2.2", "--units", "mm",
                                 "--freq-hz", "20"]),
-    ("cyclic_hysteresis.csv", "spline", []),
-    ("case1_volts.csv", "linear", ["--force-feedback"]),
+    # Nominal tunes where the robust one would test nothing more (and costs 5-10x): the
+    # robust path is exercised by the first two.
+    ("cyclic_hysteresis.csv", "spline", ["--nominal"]),
+    ("case1_volts.csv", "linear", ["--force-feedback", "--nominal"]),
 ])
 def test_fit_tune_simulate_export_workflow(capsys, data, tmp_path, csv, model, extra):
     spec = tmp_path / "spec.json"
@@ -76,7 +79,8 @@ def test_fit_tune_simulate_export_workflow(capsys, data, tmp_path, csv, model, e
     code, out, err = run(capsys, "tune", "--specimen", str(spec), "-o", str(design),
                          "--duration-s", "0.3", *extra)
     assert code == 0, err
-    assert "  iteration   1: objective" in err and "robust" in out  # progress on stderr
+    assert "  iteration   1: objective" in err  # progress on stderr
+    assert ("robust" in out) == ("--nominal" not in extra)
     assert "stability margin: with gains x 1.25" in out and "validation plant" in out
     d = json.loads(design.read_text())
     assert d["schema"] == "backstep.design/2" and d["specimen"]["kind"] in (
@@ -97,12 +101,16 @@ def test_fit_tune_simulate_export_workflow(capsys, data, tmp_path, csv, model, e
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
-def test_tune_from_csv_directly_and_robust(capsys, data, tmp_path):
+@pytest.mark.slow  # a tune (the fast loop keeps test_tune_nominal_opt_out_is_labelled)
+def test_tune_from_csv_directly(capsys, data, tmp_path):
     design = tmp_path / "d.json"
     code, _, err = run(capsys, "--quiet", "tune", "--specimen", str(data / "case1_volts.csv"),
-                       "--model", "poly", "-o", str(design), "--duration-s", "0.2")
+                       "--model", "poly", "-o", str(design), "--duration-s", "0.25",
+                       "--nominal", "--no-range")
     assert code == 0, err
-    assert json.loads(design.read_text())["provenance"]["input_sha256"]
+    doc = json.loads(design.read_text())
+    assert doc["provenance"]["input_sha256"] and doc["specimen"]["kind"] == "polynomial"
+    assert "monte_carlo" not in doc["validation"]  # --no-range
 
 
 CSV_ERRORS = [
@@ -153,8 +161,10 @@ def good_design(tmp_path_factory, data):
     spec = d / "spec.json"
     assert main(["--quiet", "fit", str(data / "case1_volts.csv"), "-o", str(spec)]) == 0
     design = d / "design.json"
+    # A nominal tune: these tests read a valid design file (the robust tune is tested by
+    # the workflow test); 0.25 s converges in fewer iterations than 0.2 s.
     assert main(["--quiet", "tune", "--specimen", str(spec), "-o", str(design),
-                 "--duration-s", "0.2"]) == 0
+                 "--duration-s", "0.25", "--nominal", "--no-range"]) == 0
     return json.loads(design.read_text())
 
 
@@ -234,7 +244,7 @@ def test_tune_solver_failure_exits_nonzero_and_says_so(capsys, tmp_path, data):
     out = tmp_path / "d.json"
     code, _, err = run(capsys, "--quiet", "tune", "--specimen", str(data / "case1_volts.csv"),
                        "--model", "poly", "-o", str(out), "--max-iter", "1", "--solver", "ipopt",
-                       "--duration-s", "0.1")
+                       "--duration-s", "0.1", "--nominal")
     assert code == 1
     assert "solver failed" in err and "Maximum_Iterations_Exceeded" in err
     assert not out.exists()
@@ -275,7 +285,8 @@ def test_help_of_every_subcommand_shows_the_defaults():
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     assert set(sub.choices) == {"law", "fit", "tune", "simulate", "export-c", "reproduce-paper",
-                                "example-data", "excite", "identify", "verify"}
+                                "example-data", "excite", "identify", "verify", "program",
+                                "accuracy"}
     for name, p in sub.choices.items():
         text = " ".join(p.format_help().split())
         for a in p._actions:
@@ -374,6 +385,7 @@ def test_warnings_do_not_come_before_the_clean_error(capsys, monkeypatch, tmp_pa
     assert "RuntimeWarning" not in err
 
 
+@pytest.mark.slow  # a subprocess and a long fit
 def test_sigint_stops_a_long_fit_promptly(tmp_path):
     x = np.random.default_rng(0).uniform(0.8, 1.8, 400_000)
     data = tmp_path / "long.csv"
@@ -401,9 +413,10 @@ def test_verify_writes_a_verified_copy_never_over_its_input(capsys, tmp_path, go
     before = d.read_bytes()
     out = tmp_path / "verified.json"
     code, text, err = run(capsys, "verify", str(d), "--samples", "12", "-o", str(out),
-                          "--plot", str(tmp_path / "h.png"))
+                          "--plot", str(tmp_path / "h.png"), "--jobs", "2")
     assert code == 0, err
     assert "95 %" in text and "unstable" in text
+    assert "P(unstable) <= 0.221 with 95 % confidence (0 of 12 draws" in text
     v = json.loads(out.read_text())["verification"]
     assert v["samples"] == 12 and v["fraction_unstable"] == 0.0
     assert d.read_bytes() == before
@@ -413,6 +426,9 @@ def test_verify_writes_a_verified_copy_never_over_its_input(capsys, tmp_path, go
     assert d.read_bytes() == before
     code, _, err = run(capsys, "verify", str(d), "--samples", "0")
     assert_clean_error(code, err, "samples")
+    for flag, value in (("--jobs", "0"), ("--max-unstable", "1.5"), ("--confidence", "1")):
+        code, _, err = run(capsys, "verify", str(d), flag, value)
+        assert_clean_error(code, err, flag)
 
 
 def test_tune_nominal_opt_out_is_labelled(capsys, tmp_path, data):
@@ -421,7 +437,13 @@ def test_tune_nominal_opt_out_is_labelled(capsys, tmp_path, data):
                           "--model", "poly", "-o", str(out), "--duration-s", "0.2", "--nominal")
     assert code == 0, err
     assert "(1 scenario(s))" in text and ", robust" not in text
+    # The prediction is the Monte-Carlo range; the nominal figures are the detail.
+    assert "validation plant, 100 draws  median +-" in text and "P(unstable) <= " in text
+    assert text.index("draws  median") < text.index("detail, at the nominal parameters")
     doc = json.loads(out.read_text())
+    mc = doc["validation"]["monte_carlo"]
+    assert mc["samples"] == 100 and mc["plant"] == "validation_two_chamber"
+    assert mc["p95_peak_error_V"] >= mc["p50_peak_error_V"] > 0
     assert doc["tuning"]["scenarios"] == ["nominal"]
     assert doc["stability"]["scenarios"]["nominal"]["meets"] is True
     assert doc["validation"]["metrics"]["steady_state_peak_error_V"] > 0
@@ -434,7 +456,7 @@ def test_a_diverging_design_is_a_run_failure_not_a_traceback(capsys, tmp_path, g
     f = tmp_path / "wild.json"
     f.write_text(json.dumps(bad))
     code, _, err = run(capsys, "--quiet", "simulate", str(f), "--plant", "load-pressure",
-                       "--metrics-json", str(tmp_path / "m.json"))
+                       "--duration-s", "0.5", "--metrics-json", str(tmp_path / "m.json"))
     lines = [ln for ln in err.strip().splitlines() if ln.strip()]
     assert code == 1 and len(lines) == 1 and "Traceback" not in err, err
     assert "run failed" in lines[0] and "diverged at t =" in lines[0]

@@ -14,7 +14,10 @@ import scipy.signal
 
 from backstep.controller import (
     DEFAULT_C0,
+    MEASUREMENT_NAMES,
     PAPER_GAINS,
+    Y_FORCE,
+    Y_POSITION,
     BacksteppingController,
     KalmanOptions,
     PIDController,
@@ -32,7 +35,7 @@ RICHEST = DesignModel.parse("orifice+leakage+friction")
 KALMAN_SCALE = np.array([1e-3, 0.1, 1e6, 0.1, 1e-6])
 
 
-def test_sizes_and_names_come_from_the_structure(case1):
+def test_sizes_and_names_come_from_the_structure(rig, case1):
     c = BacksteppingController(case1, integral=True, estimator="spool", delay_samples=2,
                                model=DesignModel.parse("orifice+friction"))
     st = c.structure
@@ -40,7 +43,15 @@ def test_sizes_and_names_come_from_the_structure(case1):
     assert st.state_names == ("x1_hat", "x2_hat", "P_prev", "F_prev", "x4_hat", "xi",
                               "u_hist1", "u_hist2", "u_applied")
     assert st.parameter_names[-2:] == ("supply_pressure_Pa", "coulomb_friction_N")
-    assert c.law.n == 5 and st.step_function.__self__ is st  # bound: built from the structure
+    assert c.law.n == 5
+    # The step is built from the structure (its sizes are the structure's) and only once:
+    # the same Function for an equal structure, whatever the gains.
+    step = st.step_function(rig)
+    assert step.name_in() == ["xc", "y", "v_true", "yr", "rho", "C", "p"]
+    assert step.size1_in("xc") == len(st.state_names) == step.size1_out("xc_next")
+    assert step.size1_in("C") == st.n_gains and step.size1_in("rho") == st.n_gains
+    assert step.size1_in("p") == len(st.parameter_names)
+    assert c.with_gains((2.0,) * 5).structure.step_function(rig) is step
     assert c.schedule.rho0 == (1.0,) * 5  # an inactive schedule follows the gain count
     assert c.with_gains((1.0,) * 5).structure == st  # re-tuning does not rebuild anything
     assert hash(st) == hash(dataclasses.replace(c, gains=(2.0,) * 5).structure)
@@ -377,3 +388,38 @@ def test_the_kalman_step_is_smooth_for_the_tuning_nlp(rig, case1):
             # In scaled units (output scale over input scale) the entries are O(1)..O(1e3).
             np.testing.assert_allclose(col * scale[j] / out_scale, J[:, j] * scale[j] / out_scale,
                                        rtol=1e-5, atol=1e-6, err_msg=f"input {i}, entry {j}")
+
+
+def test_the_controller_round_trips_through_its_dict_with_kalman_options(case1):
+    c = BacksteppingController(case1, integral=True, estimator="kalman",
+                               model=DesignModel.parse("orifice+friction"),
+                               kalman=KalmanOptions(disturbance="flow", process_noise_scale=0.5))
+    d = c.to_dict()
+    assert d["kalman"]["disturbance"] == "flow" and list(d["gains"]) == list(c.structure.gain_names)
+    back = BacksteppingController.from_dict(d, case1)
+    assert back == c and back.structure == c.structure
+    assert "dQ_hat" in back.structure.state_names  # the options reach the structure
+    # Default options are not written: files from before they could be set read the same.
+    assert "kalman" not in dataclasses.replace(c, kalman=KalmanOptions()).to_dict()
+
+
+@pytest.mark.parametrize(("patch", "match"), [
+    ({"kalman": {"disturbance": "heat"}}, r"ctl\.kalman: KalmanOptions\.disturbance"),
+    ({"kalman": {"colour": 1}}, r"ctl\.kalman\.colour: unknown"),
+    ({"kalman": 3}, r"ctl\.kalman: expected an object"),
+    ({"gains": {"C1": 1.0}}, r"ctl\.gains\.C2: missing"),
+    ({"integral": "yes"}, r"ctl\.integral: expected true or false"),
+])
+def test_from_dict_names_the_field_it_refuses(case1, patch, match):
+    d = {**BacksteppingController(case1).to_dict(), **patch}
+    with pytest.raises(ValueError, match=match):
+        BacksteppingController.from_dict(d, case1, "ctl")
+
+
+def test_the_step_reads_the_measurement_by_its_named_layout(rig, case1):
+    st = BacksteppingController(case1, estimator="spool").structure
+    f = st.step_function(rig)
+    assert f.size1_in("y") == len(MEASUREMENT_NAMES)
+    assert MEASUREMENT_NAMES[Y_FORCE] == "force_N" and MEASUREMENT_NAMES[Y_POSITION] == "position_m"
+    with pytest.raises(ValueError, match="position_m, load_pressure_Pa, spool, force_N"):
+        st.initial_state(np.zeros(3), np.zeros(5))

@@ -10,12 +10,14 @@ from __future__ import annotations
 from typing import Any
 
 from backstep.commands import (
+    accuracy,
     example_data,
     excite,
     export_c,
     fit,
     identify,
     law,
+    program,
     reproduce_paper,
     simulate,
     tune,
@@ -25,7 +27,7 @@ from backstep.commands import (
 __all__ = ["MODULES", "register"]
 
 MODULES = (law, fit, tune, simulate, verify, export_c, reproduce_paper, example_data, excite,
-           identify)
+           identify, program, accuracy)
 
 
 def register(sub: Any) -> None:
