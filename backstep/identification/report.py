@@ -41,11 +41,18 @@ def report_lines(result: IdentificationResult) -> list[str]:
     """The report: check figures, parameters with errors, cost against noise, fits."""
     c = result.check
     f = result.fit
+    whose = {"log": "the P_s the log implies", "rig": "the rig's P_s",
+             "given": "the P_s given"}.get(c.supply_pressure_source, "P_s")
+    if math.isfinite(c.supply_pressure_Pa):
+        how = ", the equation-error estimate the check judges by" \
+            if c.supply_pressure_source == "log" else ""
+        whose += f" ({c.supply_pressure_Pa / 1e6:.4g} MPa{how})"
     lines = [
         f"log: {result.source}, {c.sample_rate_Hz:.5g} Hz; {100 * c.high_band_fraction:.3g} % of the"
         f" command's power above 150 Hz, {c.velocity_reversals} velocity reversals, |P_L| up to"
-        f" {100 * c.pressure_fraction:.3g} % of P_s, spool open {100 * c.spool_fraction_each_way[0]:.3g}"
-        f" % / {100 * c.spool_fraction_each_way[1]:.3g} % of the time each way",
+        f" {100 * c.pressure_fraction:.3g} % of {whose}, spool open"
+        f" {100 * c.spool_fraction_each_way[0]:.3g} % / {100 * c.spool_fraction_each_way[1]:.3g} %"
+        f" of the time each way",
         f"model: {result.model}; fitted {result.samples_fitted} samples, held out"
         f" {result.held_out.t.size}; V_t = {result.total_volume_m3:.4g} m^3 (the rig's: beta_e"
         f" is identified for it)",
@@ -60,9 +67,11 @@ def report_lines(result: IdentificationResult) -> list[str]:
     for p in result.parameters:
         unit, k = _DISPLAY.get(p.name, (p.unit, 1.0))
         rel = "-" if p.relative_error is None else f"{100 * p.relative_error:.2g}%"
+        status = f"{p.status} (effective, sigma x{p.inflation:.2g})" \
+            if p.effective and p.status == "identified" else p.status
         lines.append(f"{p.name:28s} {_num(p.value, k):>11s} {_num(p.standard_error, k):>10s}"
                      f" {rel:>7s} {_num(p.start, k):>11s} {_num(p.rig_value, k):>11s}  {unit:10s}"
-                     f"  {p.status}")
+                     f"  {status}")
     lines.append("")
     lines.append("residuals on the fitted part: " + "; ".join(
         f"{r.signal} RMS {r.rms_residual * _SIGNAL_DISPLAY[r.signal][1]:.3g}"
@@ -72,6 +81,13 @@ def report_lines(result: IdentificationResult) -> list[str]:
     for model, fits in result.held_out.fits.items():
         lines.append(f"held-out fit, {model} model ({1e3 * w:.3g} ms simulations from the fitted"
                      f" state): " + "; ".join(f"{r.signal} {r.fit_percent:.1f} %" for r in fits))
+    if result.holdout is not None:
+        h = result.holdout
+        lines.append(f"separate held-out log {result.holdout_source or ''} ({h.t.size} samples):"
+                     f" cost {h.cost_per_residual:.4g} per residual")
+        for model, fits in h.fits.items():
+            lines.append(f"held-out log, {model} model ({1e3 * h.window_s:.3g} ms simulations):"
+                         f" " + "; ".join(f"{r.signal} {r.fit_percent:.1f} %" for r in fits))
     for p in result.parameters:
         if p.status != "identified":
             lines.append(f"{p.name}: {p.status}: {p.reason}")
