@@ -35,12 +35,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-import scipy.interpolate
-import scipy.optimize
-import scipy.signal
 
 from backstep.rig import Rig
 from backstep.specimen import (
@@ -51,6 +48,9 @@ from backstep.specimen import (
     SpecimenModel,
 )
 from backstep.tables import ColumnSpec, read_table
+
+if TYPE_CHECKING:  # SciPy is loaded where a fit needs it: the CLI's start-up (issue 21)
+    import scipy.interpolate
 
 __all__ = ["SpecimenData", "specimen_columns", "load_specimen_csv", "FitReport", "FitResult",
            "fit_specimen", "compare_models", "report_table", "specimen_file", "MODEL_KINDS"]
@@ -159,6 +159,8 @@ class FitResult:
 def _mean_curve(data_x: np.ndarray, data_f: np.ndarray, bins: int
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Binned mean curve (branches averaged) and its derivatives (Savitzky-Golay)."""
+    import scipy.signal
+
     order = np.argsort(data_x)
     x, f = data_x[order], data_f[order]
     edges = np.linspace(x[0], x[-1], bins + 1)
@@ -277,6 +279,9 @@ def fit_specimen(x: np.ndarray, f: np.ndarray, kind: ModelKind, *, degree: int =
     >>> [round(c, 3) for c in fit.model.coefficients_N]
     [10.0, 300000.0]
     """
+    import scipy.interpolate
+    import scipy.optimize
+
     x, f = _samples(x, f)
     if not isinstance(kind, str) or kind not in MODEL_KINDS:
         raise ValueError(f"model: expected one of {', '.join(MODEL_KINDS)}, got {kind!r}")

@@ -29,7 +29,6 @@ from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
-import scipy.linalg
 
 __all__ = [
     "Reference",
@@ -282,6 +281,8 @@ class FilteredProfile(Reference):
         return np.interp(t, self.times_s, self.values_m)
 
     def evaluate(self, t: np.ndarray) -> np.ndarray:
+        import scipy.linalg  # here, not at import: the CLI's start-up (issue 21)
+
         t = _times(t)
         if not np.all(np.isfinite(t)):
             raise ValueError("reference: evaluation times must be finite")

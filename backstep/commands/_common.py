@@ -7,7 +7,11 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["say_for", "check_output"]
+__all__ = ["say_for", "check_output", "MODEL_CHOICES"]
+
+#: ``backstep.fitting.MODEL_KINDS``, spelled out so that building the parser imports
+#: nothing heavy (tests/test_cli.py checks the two agree).
+MODEL_CHOICES: tuple[str, ...] = ("poly", "linear", "pwl", "spline")
 
 
 def say_for(args: argparse.Namespace) -> Callable[[str], None] | None:

@@ -7,15 +7,20 @@ provides), ``--integral``/``--no-integral``, ``--estimator``, ``--force-feedback
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from backstep.controller import ESTIMATORS, BacksteppingController
-from backstep.models import DesignModel
-from backstep.rig import Rig
-from backstep.specimen import SpecimenModel
+if TYPE_CHECKING:  # CasADi and numpy: loaded when a command runs, not for --help
+    from backstep.controller import BacksteppingController
+    from backstep.models import DesignModel
+    from backstep.rig import Rig
+    from backstep.specimen import SpecimenModel
 
 __all__ = ["add_controller_arguments", "controller_from_args", "design_model_from_arg",
-           "DEFAULT_DESIGN_MODEL"]
+           "DEFAULT_DESIGN_MODEL", "ESTIMATOR_CHOICES"]
+
+#: ``backstep.controller.ESTIMATORS``, spelled out so that building the parser imports
+#: nothing heavy (tests/test_cli.py checks the two agree).
+ESTIMATOR_CHOICES: tuple[str, ...] = ("observer", "spool", "kalman", "true")
 
 #: The default of ``--design-model``: the richest model the rig file provides. Measured
 #: (bench/bench_design_models.py): with integral action and the spool estimate it is the
@@ -34,7 +39,7 @@ def add_controller_arguments(p: argparse.ArgumentParser, *, integral_default: bo
     p.add_argument("--integral", action=argparse.BooleanOptionalAction, default=integral_default,
                    help="integral action (a fifth gain C0, anti-windup; default:"
                         f" {'on' if integral_default else 'off'})")
-    p.add_argument("--estimator", choices=ESTIMATORS, default=estimator_default,
+    p.add_argument("--estimator", choices=ESTIMATOR_CHOICES, default=estimator_default,
                    help="state estimator: observer (velocity), spool (velocity and spool),"
                         " kalman (steady-state Kalman filter on the design model: velocity,"
                         " pressure, spool), true (ideal velocity; studies only)")
@@ -44,6 +49,8 @@ def add_controller_arguments(p: argparse.ArgumentParser, *, integral_default: bo
 
 def design_model_from_arg(text: str, rig: Rig) -> DesignModel:
     """``auto`` or a model name, checked against what the rig file provides."""
+    from backstep.models import DesignModel
+
     if text == "auto":
         return DesignModel.richest(rig)
     try:
@@ -61,6 +68,8 @@ def design_model_from_arg(text: str, rig: Rig) -> DesignModel:
 def controller_from_args(args: argparse.Namespace, rig: Rig, specimen: SpecimenModel,
                          **values: Any) -> BacksteppingController:
     """The controller the options describe, with optional values (gains, schedule)."""
+    from backstep.controller import BacksteppingController
+
     return BacksteppingController(
         specimen, model=design_model_from_arg(args.design_model, rig), integral=args.integral,
         estimator=args.estimator, force_feedback=args.force_feedback, **values)

@@ -11,15 +11,14 @@ import argparse
 import json
 from typing import Any
 
-import numpy as np
-
 from backstep.commands._common import check_output, say_for
 
 __all__ = ["register", "cmd_excite", "simulate_if_experiment", "simulate_experiment"]
 
 
 def cmd_excite(args: argparse.Namespace) -> int:
-    from backstep.excitation import ExcitationOptions, design_experiment
+    import numpy as np
+
     from backstep.io import guard_outputs, load_rig, load_specimen, write_atomic
 
     guard_outputs({"-o": args.output, "--csv": args.csv},
@@ -29,6 +28,8 @@ def cmd_excite(args: argparse.Namespace) -> int:
     assert out is not None
     rig = load_rig(args.rig)
     specimen = load_specimen(args.specimen, rig) if args.specimen else None
+    from backstep.excitation import ExcitationOptions, design_experiment  # SciPy: after the files
+
     try:
         options = ExcitationOptions(duration_s=args.duration_s, seed=args.seed,
                                     target_pressure_fraction=args.pressure_fraction,
@@ -74,18 +75,35 @@ def cmd_excite(args: argparse.Namespace) -> int:
 def simulate_if_experiment(args: argparse.Namespace) -> int | None:
     """For ``simulate``: run an experiment file (and return the exit status), or None for a
     design file (which must not be given ``--log``)."""
-    from backstep.excitation import is_experiment_file
+    if _looks_like_experiment(args.design):
+        from backstep.excitation import is_experiment_file  # SciPy: only for an experiment
 
-    if is_experiment_file(args.design):
-        return simulate_experiment(args)
+        if is_experiment_file(args.design):
+            return simulate_experiment(args)
     if getattr(args, "log", None):
         raise ValueError(f"--log: only for an experiment file (backstep excite); {args.design}"
                          f" is not one")
     return None
 
 
+def _looks_like_experiment(path: str) -> bool:
+    """A cheap first test for :func:`backstep.excitation.is_experiment_file` (which loads
+    SciPy): a ``.json`` file that mentions the experiment schema. A design file's errors
+    are then found without that import (issue 21: errors in <= 0.5 s)."""
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        return p.suffix.lower() == ".json" and p.is_file() and b"backstep.experiment/" in \
+            p.read_bytes()
+    except OSError:
+        return False
+
+
 def simulate_experiment(args: argparse.Namespace) -> int:
     """``simulate EXC.json --log LOG.csv``: run an experiment file and write its log."""
+    import numpy as np
+
     from backstep.excitation import load_experiment, run_experiment
     from backstep.identification.log import write_log
 

@@ -14,9 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from backstep.commands._common import check_output, say_for
+from backstep.commands._common import MODEL_CHOICES, check_output, say_for
 
 #: From this many rows on, progress is shown.
 LONG_INPUT_ROWS = 100_000
@@ -25,6 +23,8 @@ MAX_PLOT_POINTS = 20_000
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from backstep import plots
     from backstep.fitting import (
         compare_models,
@@ -90,14 +90,12 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    from backstep.fitting import MODEL_KINDS
-
     p = sub.add_parser("fit", help="fit a stiffness model to force-displacement data")
     p.add_argument("data", metavar="DATA.csv",
                    help="CSV with displacement (m, mm or V) and force (N, kN or V) columns:"
                         " headers like displacement_mm or 'Force (kN)', delimiter , ; or tab,"
                         " decimal commas, # comments")
-    p.add_argument("--model", choices=MODEL_KINDS, default="poly", help="model to write")
+    p.add_argument("--model", choices=MODEL_CHOICES, default="poly", help="model to write")
     p.add_argument("--degree", type=int, default=4, help="polynomial degree (poly)")
     p.add_argument("--segments", type=int, default=3,
                    help="segments (pwl) or knot intervals (spline)")

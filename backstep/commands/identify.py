@@ -14,8 +14,6 @@ __all__ = ["register", "cmd_identify"]
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
-    from backstep.identification import IdentificationOptions, identify, read_log
-    from backstep.identification.report import figure, report_lines, rig_toml
     from backstep.io import guard_outputs, load_rig, write_atomic
     from backstep.rig import Rig
 
@@ -28,6 +26,10 @@ def cmd_identify(args: argparse.Namespace) -> int:
     if args.max_iter < 1:
         raise ValueError(f"--max-iter: expected a positive count, got {args.max_iter}")
     rig = load_rig(args.rig)
+    # SciPy (the identification package): loaded once the arguments and the rig are read
+    from backstep.identification import IdentificationOptions, identify, read_log
+    from backstep.identification.report import figure, report_lines, rig_toml
+
     log = read_log(args.log, rig)
     options = IdentificationOptions(partial=args.partial, max_iter=args.max_iter)
     result = identify(log, rig, options, progress=say_for(args))

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from backstep.controller import MAX_GAIN_PER_S
 from backstep.errors import CLIError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def _rig(spec: str) -> Any:
@@ -18,6 +18,10 @@ def _rig(spec: str) -> Any:
 
 
 def _parse_gains(text: str | None, names: tuple[str, ...]) -> np.ndarray | None:
+    import numpy as np
+
+    from backstep.controller import MAX_GAIN_PER_S
+
     if text is None:
         return None
     n = len(names)
@@ -36,6 +40,8 @@ def _parse_gains(text: str | None, names: tuple[str, ...]) -> np.ndarray | None:
 
 
 def cmd_law(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from backstep.commands._controller_args import controller_from_args
     from backstep.law import error_matrix
     from backstep.models import input_gain_report

@@ -32,7 +32,6 @@ def robust_tuner() -> Any:
 
 def cmd_reproduce_paper(args: argparse.Namespace) -> int:
     from backstep.io import atomic_directory, guard_outputs
-    from backstep.paper import reproduce
 
     guard_outputs({}, {}, folders={"-o": args.output}, force=args.force)
     if not (math.isfinite(args.duration_s) and MIN_DURATION_S < args.duration_s <= MAX_DURATION_S):
@@ -43,6 +42,8 @@ def cmd_reproduce_paper(args: argparse.Namespace) -> int:
         raise ValueError(f"-o {out}: exists and is not a directory")
     if not 1 <= args.beyond_seeds <= MAX_BEYOND_SEEDS:
         raise ValueError(f"--beyond-seeds: expected 1..{MAX_BEYOND_SEEDS}, got {args.beyond_seeds}")
+    from backstep.paper import reproduce  # python-control, SciPy: after the argument checks
+
     with atomic_directory(out) as tmp:
         summary = reproduce(tmp, duration_s=args.duration_s, progress=say_for(args),
                             beyond_seeds=args.beyond_seeds,

@@ -7,8 +7,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from backstep.commands._common import check_output, say_for
 
 
@@ -18,6 +16,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if (code := simulate_if_experiment(args)) is not None:  # an experiment file (excite)
         return code
     import dataclasses
+
+    import numpy as np
 
     from backstep import plots
     from backstep.design import load_design

@@ -7,12 +7,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from backstep.commands._common import check_output, say_for
+from backstep.commands._common import MODEL_CHOICES, check_output, say_for
 
 
 def _reference_from_args(args: argparse.Namespace, rig: Any) -> Any:
+    import numpy as np
+
     from backstep.reference import SineReference, profile_from_csv, trapezoid, triangle
 
     scale = {"V": 1.0 / rig.sensors.displacement_V_per_m, "mm": 1e-3, "m": 1.0}[args.units]
@@ -82,14 +82,12 @@ def predictions(rig: Any, controller: Any, reference: Any, x0: Any, duration_s: 
 def cmd_tune(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from backstep import plots
+    import numpy as np
+
     from backstep.commands._controller_args import controller_from_args
     from backstep.design import Design, provenance, save_design
     from backstep.errors import SolverFailed
     from backstep.io import guard_outputs, load_rig
-    from backstep.simulation import SimulationDiverged, rest_state
-    from tuning import MarginOptions, TuningFailed, TuningOptions, tune
-    from tuning.scenarios import NOMINAL
 
     guard_outputs({"-o": args.output, "--plot": args.plot},
                   {"--specimen": args.specimen, "--profile": args.profile,
@@ -116,6 +114,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
         inputs.append(Path(args.profile))
     say = say_for(args)
     controller = controller_from_args(args, rig, specimen)
+    # SciPy's optimisers and the simulator: loaded once the arguments and files are read
+    from backstep import plots
+    from backstep.simulation import SimulationDiverged, rest_state
+    from tuning import MarginOptions, TuningFailed, TuningOptions, tune
+    from tuning.scenarios import NOMINAL
+
     x0 = rest_state(rig, specimen, float(reference.evaluate(np.array([0.0]))[0, 0]))
     if say:
         say(f"tuning {controller.describe()}")
@@ -231,12 +235,10 @@ def _describe_reference(args: argparse.Namespace, reference: Any) -> str:
 
 def register(sub: Any) -> None:
     from backstep.commands._controller_args import add_controller_arguments
-    from backstep.fitting import MODEL_KINDS
-
     p = sub.add_parser("tune", help="tune gains and schedule by NLP (exact gradients, robust,"
                        " with a stability margin) and write a design")
     p.add_argument("--specimen", required=True, metavar="SPECIMEN.json|DATA.csv")
-    p.add_argument("--model", choices=MODEL_KINDS, default="spline",
+    p.add_argument("--model", choices=MODEL_CHOICES, default="spline",
                    help="model fitted when --specimen is a CSV (default spline)")
     p.add_argument("--rig", default="paper")
     p.add_argument("--reference", choices=("sine", "trapezoid", "triangle"), default="sine")

@@ -10,8 +10,6 @@ from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
-import scipy.linalg
-import scipy.signal
 
 from backstep.models import DesignModel
 from backstep.rig import Rig
@@ -32,6 +30,9 @@ def velocity_observer(rig: Rig, bandwidth_Hz: float) -> tuple[np.ndarray, np.nda
     and then lags 1 ms at 30 Hz). Poles at ``exp(-w T)`` and ``exp(-1.5 w T)``,
     ``w = 2 pi bandwidth``; ZOH-exact discretisation at the sample rate.
     """
+    import scipy.linalg  # here, not at import: the CLI's start-up (issue 21)
+    import scipy.signal
+
     T = 1.0 / rig.limits.sample_rate_Hz
     M, b = rig.actuator.mass_kg, rig.actuator.damping_N_s_per_m
     Ao = np.array([[0.0, 1.0], [0.0, -b / M]])
@@ -322,6 +323,8 @@ def kalman_filter(rig: Rig, model: DesignModel, specimen: SpecimenModel,
 @functools.lru_cache(maxsize=64)
 def _kalman_filter(rig: Rig, model: DesignModel, specimen: SpecimenModel,
                    options: KalmanOptions) -> KalmanFilter:
+    import scipy.linalg  # here, not at import: the CLI's start-up (issue 21)
+
     f = kalman_model(model, specimen, options)
     names = _kalman_state_names(options)
     n = len(names)
