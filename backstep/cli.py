@@ -3,8 +3,14 @@
 Every error a user can cause ends with one line on stderr naming the file, the field
 and what was expected, exit status 2, and no output file created or half-written
 (outputs are written to a temporary file and renamed). A solver that does not converge
-exits with status 1 and says so. Ctrl-C ends any command with "interrupted", exit
-status 130, and nothing written. Warnings raised while a command runs (numpy's
+exits with status 1 and says so. Ctrl-C (SIGINT), SIGTERM and SIGHUP end any command
+the same way: one line ("interrupted", or "interrupted (SIGTERM)"), exit status 128 +
+the signal's number (130, 143, 129), nothing half-written (the signal is raised as
+``KeyboardInterrupt`` where the command is, so every temporary file and folder is
+removed on the way out; a second signal while that happens is noted, not raised).
+Progress lines go to stderr only when it is a terminal (or with ``--progress``), so a
+failing command's stderr in a script or a CI log is its one error line. Warnings
+raised while a command runs (numpy's
 RuntimeWarning about an overflow, say) are held back: shown after a command that
 succeeds (one line each), dropped after one that fails with its clean message (shown
 with --verbose).
@@ -13,11 +19,14 @@ with --verbose).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import functools
+import signal
 import sys
+import threading
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any, NoReturn
 
 from backstep import __version__
@@ -27,6 +36,42 @@ __all__ = ["main", "build_parser", "FOLDER_COMMANDS"]
 
 #: Subcommands that write a folder; they share one ``--force`` flag.
 FOLDER_COMMANDS = ("export-c", "reproduce-paper", "example-data")
+
+#: The signals that stop a command like Ctrl-C does (exit status 128 + the number).
+STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+@contextlib.contextmanager
+def _stop_signals() -> Iterator[list[int]]:
+    """SIGINT, SIGTERM, SIGHUP raise ``KeyboardInterrupt`` (the first one only) and are
+    recorded in the list yielded, in the order received; the previous handlers come
+    back afterwards. Outside the main thread (no handlers can be set) the list stays
+    empty and the default behaviour is kept."""
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+
+    def handler(signum: int, _frame: Any) -> None:
+        received.append(signum)
+        if len(received) == 1:  # later ones must not break the clean-up the first started
+            raise KeyboardInterrupt
+
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    try:
+        yield received
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def _interrupted(command: str | None, received: list[int]) -> tuple[str, int]:
+    """The one line and the exit status for a command stopped by a signal."""
+    signum = received[0] if received else int(signal.SIGINT)
+    where = f"backstep {command}" if command else "backstep"
+    name = signal.Signals(signum).name
+    text = "interrupted" if signum == signal.SIGINT else f"interrupted ({name})"
+    return f"{where}: {text}", 128 + signum
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -73,6 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
     verbosity = parser.add_mutually_exclusive_group()
     verbosity.add_argument("--quiet", action="store_true", help="no progress output")
     verbosity.add_argument("--verbose", action="store_true", help="more detail (solver logs)")
+    parser.add_argument("--progress", action="store_true",
+                        help="progress lines on stderr also when it is no terminal (by default"
+                             " only on a terminal, so that a script sees one error line)")
     # The same flags after the subcommand (SUPPRESS: they do not reset the global ones).
     common = _Parser(add_help=False)
     common_v = common.add_mutually_exclusive_group()
@@ -80,6 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
                           help="no progress output")
     common_v.add_argument("--verbose", action="store_true", default=argparse.SUPPRESS,
                           help="more detail (solver logs)")
+    common.add_argument("--progress", action="store_true", default=argparse.SUPPRESS,
+                        help="progress lines on stderr also when it is no terminal")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     add_parser = sub.add_parser
     sub.add_parser = functools.partial(add_parser, parents=[common])  # type: ignore[method-assign]
@@ -113,39 +163,58 @@ def _reference_source(args: argparse.Namespace) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    with _stop_signals() as received:
+        return _main(argv, received)
+
+
+def _main(argv: Sequence[str] | None, received: list[int]) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
     except KeyboardInterrupt:  # while the command's modules load
-        print("backstep: interrupted", file=sys.stderr)
-        return 130
+        line, code = _interrupted(None, received)
+        print(line, file=sys.stderr)
+        return code
     failed = True
     with warnings.catch_warnings(record=True) as caught:
         try:
             code = int(args.func(args))
             failed = False
-        except (CLIError, ValueError, OSError) as exc:
-            from backstep.law import ReferenceStateNotConverged  # loaded by the command
-            from backstep.reference import InfeasibleReference
-
-            msg = _one_line(exc)
-            if isinstance(exc, InfeasibleReference | ReferenceStateNotConverged):
-                msg = f"{_reference_source(args)}: {msg}"
-            print(f"backstep {args.command}: error: {msg}", file=sys.stderr)
-            code = 2
-        except SolverFailed as exc:
-            print(f"backstep {args.command}: solver failed: {_one_line(exc)}", file=sys.stderr)
-            code = 1
-        except RunFailed as exc:  # a run that diverged or an integrator that failed
-            print(f"backstep {args.command}: run failed: {_one_line(exc)}", file=sys.stderr)
-            code = 1
         except KeyboardInterrupt:
-            print(f"backstep {args.command}: interrupted", file=sys.stderr)
-            code = 130
+            line, code = _interrupted(args.command, received)
+            print(line, file=sys.stderr)
+        except Exception as exc:
+            if not received:
+                code = _report(args, exc)  # re-raises what is no user or run error
+            else:  # a solver that turned the signal into a status or an error, say
+                line, code = _interrupted(args.command, received)
+                print(line, file=sys.stderr)
     if not failed or getattr(args, "verbose", False):
         for text in dict.fromkeys(f"{w.message} ({w.category.__name__})" for w in caught):
             print(f"backstep {args.command}: warning: {text}", file=sys.stderr)
     return code
+
+
+def _report(args: argparse.Namespace, exc: Exception) -> int:
+    """Print the one line for a command's error and return its exit status; re-raise an
+    exception that is neither a user error nor a failed run (a bug: its traceback)."""
+    if isinstance(exc, CLIError | ValueError | OSError):
+        msg = _one_line(exc)
+        # Not imported here: an error found before the command loaded them stays fast.
+        law, ref = sys.modules.get("backstep.law"), sys.modules.get("backstep.reference")
+        kinds = tuple(getattr(m, n) for m, n in ((law, "ReferenceStateNotConverged"),
+                                                 (ref, "InfeasibleReference")) if m is not None)
+        if kinds and isinstance(exc, kinds):
+            msg = f"{_reference_source(args)}: {msg}"
+        print(f"backstep {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    if isinstance(exc, SolverFailed):
+        print(f"backstep {args.command}: solver failed: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    if isinstance(exc, RunFailed):  # a run that diverged or an integrator that failed
+        print(f"backstep {args.command}: run failed: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    raise exc
 
 
 if __name__ == "__main__":

@@ -300,15 +300,30 @@ def test_fit_reads_a_lab_export_and_says_what_it_assumed(capsys, tmp_path):
     assert "30 points" in out
 
 
-def test_fit_shows_progress_on_long_inputs_and_not_with_quiet(capsys, tmp_path):
+def test_fit_shows_progress_on_a_terminal_or_with_progress_never_with_quiet(capsys, tmp_path,
+                                                                           monkeypatch):
     x = np.random.default_rng(0).uniform(0.8, 1.8, 100_000)
     data = tmp_path / "long.csv"
     np.savetxt(data, np.c_[x, 100 + 300 * x], delimiter=",", header="displacement_mm,force_N",
                comments="", fmt="%.5f")
     code, _, err = run(capsys, "fit", str(data), "-o", str(tmp_path / "s.json"))
+    assert code == 0 and err == ""  # stderr is no terminal here: no progress
+    code, _, err = run(capsys, "fit", str(data), "-o", str(tmp_path / "s.json"), "--progress")
     assert code == 0 and "read 100,000 rows" in err and "fitting spline (4/4)" in err
+    monkeypatch.setattr("sys.stderr.isatty", lambda: True, raising=False)
+    code, _, err = run(capsys, "fit", str(data), "-o", str(tmp_path / "s.json"))
+    assert code == 0 and "read 100,000 rows" in err
     code, _, err = run(capsys, "--quiet", "fit", str(data), "-o", str(tmp_path / "s.json"))
     assert code == 0 and err == ""
+
+
+def test_a_failing_command_on_a_terminal_still_ends_with_its_error_line(capsys, tmp_path,
+                                                                         monkeypatch):
+    monkeypatch.setattr("sys.stderr.isatty", lambda: True, raising=False)
+    bad = tmp_path / "d.csv"
+    bad.write_text("displacement_mm,force_N\n" + "1,2\n" * 5 + "2,n/a\n")
+    code, _, err = run(capsys, "fit", str(bad), "-o", str(tmp_path / "s.json"))
+    assert code == 2 and err.strip().splitlines()[-1].startswith("backstep fit: error:")
 
 
 def test_written_files_honour_the_umask(capsys, tmp_path, data):
@@ -374,25 +389,116 @@ def test_warnings_do_not_come_before_the_clean_error(capsys, monkeypatch, tmp_pa
     assert "RuntimeWarning" not in err
 
 
-def test_sigint_stops_a_long_fit_promptly(tmp_path):
+STOPS = [(signal.SIGINT, 130, "backstep {}: interrupted"),
+         (signal.SIGTERM, 143, "backstep {}: interrupted (SIGTERM)"),
+         (signal.SIGHUP, 129, "backstep {}: interrupted (SIGHUP)")]
+
+
+def _signal_mid_run(argv, folder, sig, started):  # type: ignore[no-untyped-def]
+    """Run the CLI in a subprocess in ``folder``, send ``sig`` once ``started(line)`` holds
+    for a progress line; (exit status, stderr after the signal)."""
+    proc = subprocess.Popen([sys.executable, "-m", "backstep.cli", "--progress", *argv],
+                            stderr=subprocess.PIPE, text=True, cwd=folder)
+    assert proc.stderr is not None
+    try:
+        for line in proc.stderr:
+            if started(line):
+                break
+        else:
+            raise AssertionError("the command ended before the signal")
+        proc.send_signal(sig)
+        rest = proc.communicate(timeout=60)[1]
+    finally:
+        proc.kill()
+        proc.wait()
+    return proc.returncode, rest
+
+
+@pytest.mark.parametrize(("sig", "status", "line"), STOPS, ids=[s[0].name for s in STOPS])
+def test_a_signal_stops_a_long_fit_promptly_and_leaves_nothing(tmp_path, sig, status, line):
     x = np.random.default_rng(0).uniform(0.8, 1.8, 400_000)
     data = tmp_path / "long.csv"
     np.savetxt(data, np.c_[x, 100 + 300 * x], delimiter=",", header="displacement_mm,force_N",
                comments="", fmt="%.5f")
-    out = tmp_path / "s.json"
-    proc = subprocess.Popen([sys.executable, "-m", "backstep.cli", "fit", str(data), "-o", str(out)],
-                            stderr=subprocess.PIPE, text=True)
-    assert proc.stderr is not None
-    first = proc.stderr.readline()  # "read 400,000 rows ...": the fit has started
-    assert "read 400,000 rows" in first
-    proc.send_signal(signal.SIGINT)
+    code, rest = _signal_mid_run(["fit", "long.csv", "-o", "s.json", "--plot", "f.png"], tmp_path,
+                                 sig, lambda ln: "read 400,000 rows" in ln)  # the fit has started
+    assert code == status and rest.strip().splitlines() == [line.format("fit")]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["long.csv"]  # no output, no temp file
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("sig", "status", "line"), STOPS[1:], ids=[s[0].name for s in STOPS[1:]])
+@pytest.mark.parametrize("solver", ["slsqp", "ipopt"])
+def test_a_signal_during_tune_is_one_line(tmp_path, good_design, sig, status, line, solver):
+    (tmp_path / "spec.json").write_text(json.dumps(
+        {"schema": "backstep.specimen/1", "specimen": good_design["specimen"]}))
+    code, rest = _signal_mid_run(["tune", "--specimen", "spec.json", "-o", "t.json", "--solver",
+                                  solver, "--nominal"], tmp_path, sig,
+                                 lambda ln: "iteration" in ln)
+    assert code == status and rest.strip().splitlines() == [line.format("tune")]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["spec.json"]
+
+
+@pytest.mark.slow
+@pytest.mark.codegen
+@pytest.mark.parametrize(("sig", "status", "line"), STOPS, ids=[s[0].name for s in STOPS])
+def test_a_signal_during_export_leaves_no_folder(tmp_path, good_design, sig, status, line):
+    import time
+
+    (tmp_path / "d.json").write_text(json.dumps(good_design))
+    proc = subprocess.Popen([sys.executable, "-m", "backstep.cli", "export-c", "d.json", "-o",
+                             "dsp"], stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     try:
-        rest = proc.communicate(timeout=20)[1]
+        deadline = time.monotonic() + 60
+        while not any(p.name.startswith(".dsp.") for p in tmp_path.iterdir()):  # building
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.01)
+        proc.send_signal(sig)
+        err = proc.communicate(timeout=60)[1]
     finally:
         proc.kill()
-    assert proc.returncode == 130 and "backstep fit: interrupted" in rest
-    assert "Traceback" not in rest
-    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["long.csv"]
+        proc.wait()
+    assert proc.returncode == status and err.strip().splitlines() == [line.format("export-c")]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.json"]
+
+
+@pytest.mark.slow
+def test_tune_past_max_time_is_a_run_failure_and_writes_nothing(capsys, tmp_path, good_design):
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps({"schema": "backstep.specimen/1",
+                                "specimen": good_design["specimen"]}))
+    code, out, err = run(capsys, "tune", "--specimen", str(spec), "-o", str(tmp_path / "t.json"),
+                         "--max-time", "1")
+    assert code == 1 and out == ""
+    assert err.strip().splitlines() == [err.strip()]
+    assert "run failed: stopped at --max-time (1 s of wall time)" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["spec.json"]
+
+
+def test_building_the_parser_imports_nothing_heavy():
+    code = ("import sys\nfrom backstep.cli import build_parser\nbuild_parser()\n"
+            "print(sorted(m for m in ('numpy', 'casadi', 'scipy', 'matplotlib') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stdout.strip() == "[]", proc.stderr
+
+
+def test_a_file_error_loads_no_scipy():
+    code = ("import sys\nfrom backstep.cli import main\n"
+            "assert main(['simulate', 'missing.json']) == 2\n"
+            "assert main(['tune', '--specimen', 'missing.json', '-o', 't.json']) == 2\n"
+            "assert main(['fit', 'missing.csv', '-o', 's.json']) == 2\n"
+            "print(sorted(m for m in ('scipy', 'matplotlib') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stdout.strip() == "[]", proc.stderr
+
+
+def test_the_parser_choices_spelled_out_match_the_library():
+    from backstep.commands._common import MODEL_CHOICES
+    from backstep.commands._controller_args import ESTIMATOR_CHOICES
+    from backstep.controller import ESTIMATORS
+    from backstep.fitting import MODEL_KINDS
+
+    assert MODEL_CHOICES == MODEL_KINDS and ESTIMATOR_CHOICES == ESTIMATORS
 
 
 def test_verify_writes_a_verified_copy_never_over_its_input(capsys, tmp_path, good_design):

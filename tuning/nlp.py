@@ -155,6 +155,9 @@ class TuningOptions:
     is then held by the limits alone, docs/tuning.md measures both). ``schedule_anchor``: a
     quadratic pull of the schedule's variables towards ``schedule_start`` (for
     ``transient_weight=0``, where the objective hardly depends on the schedule).
+    ``max_time_s``: a bound on the wall time, checked at each solver iteration (and
+    before each solve); past it the tune ends with :class:`TuningFailed` ("stopped at
+    --max-time"), never with an unchecked design.
     """
 
     duration_s: float = 0.25
@@ -175,6 +178,7 @@ class TuningOptions:
     max_rounds: int = 3
     seed: int = 0
     ipopt_options: dict[str, Any] = field(default_factory=dict)
+    max_time_s: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and 0.02 <= self.duration_s <= 2.0):
@@ -199,6 +203,11 @@ class TuningOptions:
                              f" {self.schedule_anchor!r}")
         if not (isinstance(self.max_rounds, int) and self.max_rounds >= 1):
             raise ValueError("TuningOptions.max_rounds must be a positive integer")
+        if self.max_time_s is not None and not (
+                isinstance(self.max_time_s, int | float) and not isinstance(self.max_time_s, bool)
+                and math.isfinite(self.max_time_s) and self.max_time_s > 0):
+            raise ValueError(f"TuningOptions.max_time_s must be a positive number of seconds or"
+                             f" None, got {self.max_time_s!r}")
 
 
 def _scaled_specimen(spec: SpecimenModel, scale: float) -> SpecimenModel:
@@ -652,12 +661,36 @@ class TuningResult:
         }
 
 
+class _Clock:
+    """The wall-clock bound of a tune (``TuningOptions.max_time_s``), checked at the
+    solvers' iteration boundaries, and the stop request a signal leaves in a callback."""
+
+    def __init__(self, max_time_s: float | None):
+        self.max_time_s = max_time_s
+        self.deadline = None if max_time_s is None else time.perf_counter() + max_time_s
+        self.interrupted = False
+
+    def expired(self) -> bool:
+        return self.deadline is not None and time.perf_counter() > self.deadline
+
+    def check(self, status: str = "", stats: dict[str, Any] | None = None) -> None:
+        """Raise KeyboardInterrupt after a signal, TuningFailed past the bound."""
+        if self.interrupted:
+            raise KeyboardInterrupt
+        if self.expired():
+            raise TuningFailed(f"stopped at --max-time ({self.max_time_s:g} s of wall time) before"
+                               f" the tune converged; allow more time, or fewer scenarios"
+                               f" (--nominal) or a shorter --max-iter", "max_time",
+                               {"solver_status": status, **(stats or {})})
+
+
 class _NLPFunction(ca.Callback):
     """theta -> (f, g) for IPOPT, with the exact Jacobian from the same evaluation."""
 
-    def __init__(self, problem: TuningProblem, ng: int, name: str = "tuning_nlp"):
+    def __init__(self, problem: TuningProblem, ng: int, clock: _Clock,
+                 name: str = "tuning_nlp"):
         ca.Callback.__init__(self)
-        self.problem, self.nth, self.ng = problem, problem.tmap.n_theta, ng
+        self.problem, self.nth, self.ng, self.clock = problem, problem.tmap.n_theta, ng, clock
         self._jac: _NLPJacobian | None = None
         self.construct(name, {"enable_fd": False})
 
@@ -680,23 +713,30 @@ class _NLPFunction(ca.Callback):
         return ca.Sparsity.dense(1) if i == 0 else ca.Sparsity.dense(self.ng)
 
     def eval(self, arg: list[Any]) -> list[Any]:
-        ev = self.problem.evaluate(np.asarray(arg[0]).ravel())
-        return [ev.f, ev.g]
+        # A signal here must not become a CasADi exception (and its warning lines): note it
+        # and answer NaN, which ends IPOPT at once (_solve_ipopt raises it again).
+        if not self.clock.interrupted:
+            try:
+                ev = self.problem.evaluate(np.asarray(arg[0]).ravel())
+                return [ev.f, ev.g]
+            except KeyboardInterrupt:
+                self.clock.interrupted = True
+        return [np.nan, np.full(self.ng, np.nan)]
 
     def has_jacobian(self) -> bool:
         return True
 
     def get_jacobian(self, name: str, inames: list[str], onames: list[str], opts: dict[str, Any]
                      ) -> ca.Function:
-        self._jac = _NLPJacobian(self.problem, self.ng, name, inames, onames)
+        self._jac = _NLPJacobian(self.problem, self.ng, name, inames, onames, self.clock)
         return self._jac
 
 
 class _NLPJacobian(ca.Callback):
     def __init__(self, problem: TuningProblem, ng: int, name: str, inames: list[str],
-                 onames: list[str]):
+                 onames: list[str], clock: _Clock):
         ca.Callback.__init__(self)
-        self.problem, self.nth, self.ng = problem, problem.tmap.n_theta, ng
+        self.problem, self.nth, self.ng, self.clock = problem, problem.tmap.n_theta, ng, clock
         self.inames, self.onames = inames, onames
         self.construct(name, {"enable_fd": False})
 
@@ -719,14 +759,20 @@ class _NLPJacobian(ca.Callback):
         return ca.Sparsity.dense(1, self.nth) if i == 0 else ca.Sparsity.dense(self.ng, self.nth)
 
     def eval(self, arg: list[Any]) -> list[Any]:
-        ev = self.problem.evaluate(np.asarray(arg[0]).ravel())
-        return [ev.grad_f.reshape(1, -1), ev.jac_g]
+        if not self.clock.interrupted:
+            try:
+                ev = self.problem.evaluate(np.asarray(arg[0]).ravel())
+                return [ev.grad_f.reshape(1, -1), ev.jac_g]
+            except KeyboardInterrupt:
+                self.clock.interrupted = True
+        return [np.full((1, self.nth), np.nan), np.full((self.ng, self.nth), np.nan)]
 
 
 def _solve_ipopt(problem: TuningProblem, theta0: np.ndarray, options: TuningOptions,
-                 say: Callable[[str], None]) -> tuple[np.ndarray, str, bool, int, dict[str, Any]]:
+                 say: Callable[[str], None], clock: _Clock
+                 ) -> tuple[np.ndarray, str, bool, int, dict[str, Any]]:
     ng = problem.evaluate(theta0).g.size
-    fun = _NLPFunction(problem, ng)
+    fun = _NLPFunction(problem, ng, clock)
     th = ca.MX.sym("theta", problem.tmap.n_theta)
     f, g = fun(th)
     ipopt = {"max_iter": options.max_iter, "tol": options.tol,
@@ -740,14 +786,17 @@ def _solve_ipopt(problem: TuningProblem, theta0: np.ndarray, options: TuningOpti
         iters.append(k)
         say(f"  iteration {k:3d}: {_objective_text(fk)}, " + _worst(problem, gk))
 
-    printer = _IterationPrinter(problem.tmap.n_theta, ng, report)
+    printer = _IterationPrinter(problem.tmap.n_theta, ng, report, clock)
     solver = ca.nlpsol("tuning", "ipopt", {"x": th, "f": f, "g": g},
                        {"ipopt": ipopt, "print_time": False, "iteration_callback": printer,
                         "show_eval_warnings": False})
     sol = solver(x0=theta0, lbx=problem.lbx, ubx=problem.ubx, lbg=-np.inf, ubg=0.0)
     stats = solver.stats()
     status = str(stats.get("return_status", "unknown"))
-    if status == "User_Requested_Stop" or printer.interrupted:
+    if printer.interrupted or clock.interrupted:
+        raise KeyboardInterrupt
+    clock.check(status, _plain(stats))  # the printer stopped IPOPT at the time bound
+    if status == "User_Requested_Stop":
         raise KeyboardInterrupt
     ok = bool(stats.get("success", False))
     return (np.asarray(sol["x"]).ravel(), status, ok, int(stats.get("iter_count", -1)),
@@ -755,7 +804,8 @@ def _solve_ipopt(problem: TuningProblem, theta0: np.ndarray, options: TuningOpti
 
 
 def _solve_slsqp(problem: TuningProblem, theta0: np.ndarray, options: TuningOptions,
-                 say: Callable[[str], None]) -> tuple[np.ndarray, str, bool, int, dict[str, Any]]:
+                 say: Callable[[str], None], clock: _Clock
+                 ) -> tuple[np.ndarray, str, bool, int, dict[str, Any]]:
     def fun(th: np.ndarray) -> tuple[float, np.ndarray]:
         ev = problem.evaluate(th)
         if not np.isfinite(ev.f):
@@ -776,6 +826,7 @@ def _solve_slsqp(problem: TuningProblem, theta0: np.ndarray, options: TuningOpti
         k[0] += 1
         ev = problem.evaluate(th)
         say(f"  iteration {k[0]:3d}: {_objective_text(ev.f)}, " + _worst(problem, ev.g))
+        clock.check()
 
     res = scipy.optimize.minimize(fun, theta0, jac=True, method="SLSQP",
                                   bounds=list(zip(problem.lbx, problem.ubx, strict=True)),
@@ -789,9 +840,10 @@ def _solve_slsqp(problem: TuningProblem, theta0: np.ndarray, options: TuningOpti
 class _IterationPrinter(ca.Callback):
     """IPOPT iteration callback: one progress line per iteration; Ctrl-C stops the solve."""
 
-    def __init__(self, nx: int, ng: int, report: Callable[[int, float, np.ndarray], None]):
+    def __init__(self, nx: int, ng: int, report: Callable[[int, float, np.ndarray], None],
+                 clock: _Clock):
         ca.Callback.__init__(self)
-        self.nx, self.ng, self.report, self.k = nx, ng, report, 0
+        self.nx, self.ng, self.report, self.k, self.clock = nx, ng, report, 0, clock
         self.interrupted = False
         self.construct("tuning_progress", {})
 
@@ -826,7 +878,7 @@ class _IterationPrinter(ca.Callback):
             self.interrupted = True
             return [1]  # non-zero: IPOPT stops with User_Requested_Stop
         self.k += 1
-        return [0]
+        return [1 if self.clock.expired() else 0]  # past --max-time: stop (_solve_ipopt says so)
 
 
 def _objective_text(f: float) -> str:
@@ -934,6 +986,7 @@ def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
             f" at most {MAX_DELAY_SAMPLES} are modelled; expected delay_samples <="
             f" {MAX_DELAY_SAMPLES - options.margin.extra_delay} (or MarginOptions(extra_delay=0))")
     t_start = time.perf_counter()
+    clock = _Clock(options.max_time_s)
     fs = rig.limits.sample_rate_Hz
     t_chk = np.arange(int(round(options.duration_s * fs))) / fs
     report = check_feasibility(controller.law, reference, controller.parameters(rig), t_chk,
@@ -961,7 +1014,8 @@ def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
             say(f"solving with {name.upper()} (round {rounds}; margin loops in the NLP:"
                 f" {', '.join(prob.margin_names()) or 'none'})")
             solve = _solve_ipopt if name == "ipopt" else _solve_slsqp
-            th, status, ok, it, stats = solve(prob, theta, options, say)
+            clock.check()
+            th, status, ok, it, stats = solve(prob, theta, options, say, clock)
             iterations += it
             used = name
             if ok:

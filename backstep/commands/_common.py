@@ -15,14 +15,28 @@ MODEL_CHOICES: tuple[str, ...] = ("poly", "linear", "pwl", "spline")
 
 
 def say_for(args: argparse.Namespace) -> Callable[[str], None] | None:
-    """A progress printer on stderr, or None with ``--quiet``."""
+    """A progress printer on stderr, or None.
+
+    None with ``--quiet``, and when stderr is no terminal (a script, a CI log: a failing
+    command's stderr is then its one error line) unless ``--progress`` asks for it.
+    """
     if getattr(args, "quiet", False):
+        return None
+    if not getattr(args, "progress", False) and not _is_terminal(sys.stderr):
         return None
 
     def say(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
     return say
+
+
+def _is_terminal(stream: object) -> bool:
+    isatty = getattr(stream, "isatty", None)
+    try:
+        return bool(isatty()) if callable(isatty) else False
+    except (OSError, ValueError):  # a closed stream
+        return False
 
 
 def check_output(path: str | None, flag: str, suffixes: tuple[str, ...]) -> Path | None:

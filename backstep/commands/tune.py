@@ -9,6 +9,11 @@ from typing import Any
 
 from backstep.commands._common import MODEL_CHOICES, check_output, say_for
 
+#: ``--max-time``: the default bound (the slowest tunes measured took 71-171 s of CPU,
+#: issue 21) and the largest accepted.
+DEFAULT_MAX_TIME_S = 900.0
+MAX_TIME_S = 86_400.0
+
 
 def _reference_from_args(args: argparse.Namespace, rig: Any) -> Any:
     import numpy as np
@@ -86,7 +91,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     from backstep.commands._controller_args import controller_from_args
     from backstep.design import Design, provenance, save_design
-    from backstep.errors import SolverFailed
+    from backstep.errors import RunFailed, SolverFailed
     from backstep.io import guard_outputs, load_rig
 
     guard_outputs({"-o": args.output, "--plot": args.plot},
@@ -103,6 +108,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise ValueError(f"--duration-s: expected 0.05 .. 60 s, got {args.duration_s:g}")
     if not 1 <= args.max_iter <= 10_000:
         raise ValueError(f"--max-iter: expected 1 .. 10000, got {args.max_iter}")
+    if not (np.isfinite(args.max_time) and 1 <= args.max_time <= MAX_TIME_S):
+        raise ValueError(f"--max-time: expected 1 .. {MAX_TIME_S:g} s of wall time, got"
+                         f" {args.max_time:g}")
     if not (np.isfinite(args.margin_gain) and 1.0 <= args.margin_gain <= 4.0):
         raise ValueError(f"--margin-gain: expected a factor in [1, 4], got {args.margin_gain:g}")
     if not (np.isfinite(args.sigma_min) and args.sigma_min > 0):
@@ -129,10 +137,14 @@ def cmd_tune(args: argparse.Namespace) -> int:
     options = TuningOptions(duration_s=min(args.duration_s, 0.25), max_iter=args.max_iter,
                             scenarios=NOMINAL if args.nominal else None, solver=args.solver,
                             margin=margin,
-                            ipopt_options={"print_level": 5} if args.verbose else {})
+                            ipopt_options={"print_level": 5} if args.verbose else {},
+                            max_time_s=args.max_time)
     try:
-        result = tune(rig, controller, reference, options, initial_state=x0, progress=say)
+        result = tune(rig, controller, reference, options, initial_state=x0,
+                      progress=_with_estimate(say, args) if say else None)
     except TuningFailed as exc:
+        if exc.status == "max_time":
+            raise RunFailed(str(exc)) from None
         raise SolverFailed(str(exc)) from None
     except SimulationDiverged as exc:
         raise SolverFailed(f"a run diverged while tuning: {exc}") from None
@@ -223,6 +235,32 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _with_estimate(say: Any, args: argparse.Namespace) -> Any:
+    """``say``, plus one line at the first solver iteration: the measured time of that
+    iteration, what ``--max-iter`` iterations would take at that pace, the fallback and
+    the bound (issue 21: a tune says how long it may take)."""
+    import time
+
+    start = time.perf_counter()
+    marks: dict[str, float] = {}
+
+    def progress(msg: str) -> None:
+        say(msg)
+        now = time.perf_counter()
+        if msg.startswith("solving with") and "solve" not in marks:
+            marks["solve"] = now
+        elif msg.lstrip().startswith("iteration") and "solve" in marks and "told" not in marks:
+            marks["told"] = now
+            per = now - marks["solve"]
+            fallback = ("; if SLSQP fails, IPOPT follows (as many iterations again)"
+                        if args.solver == "auto" else "")
+            say(f"  first iteration {per:.2g} s (NLP built in {marks['solve'] - start:.2g} s):"
+                f" at this pace at most ~{per * args.max_iter:.0f} s for --max-iter"
+                f" {args.max_iter}{fallback}; stopped at --max-time {args.max_time:g} s")
+
+    return progress
+
+
 def _describe_reference(args: argparse.Namespace, reference: Any) -> str:
     if args.profile:
         return f"profile {args.profile}"
@@ -271,6 +309,9 @@ def register(sub: Any) -> None:
     p.add_argument("--no-margin", action="store_true",
                    help="do not constrain the stability margin (not for a real rig)")
     p.add_argument("--max-iter", type=int, default=100, help="solver iteration limit")
+    p.add_argument("--max-time", type=float, default=DEFAULT_MAX_TIME_S, metavar="SECONDS",
+                   help="wall-time bound of the tune: past it, at the next solver iteration, the"
+                        " run fails (exit 1) and writes nothing")
     p.add_argument("-o", "--output", required=True, metavar="DESIGN.json")
     p.add_argument("--plot", metavar="TUNE.png")
     p.set_defaults(func=cmd_tune, argv=None)
