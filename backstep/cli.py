@@ -146,11 +146,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Control characters (a newline in a file name, a terminal escape) shown escaped, so the
+#: error stays one whole line.
+_ESCAPES = {c: repr(chr(c))[1:-1] for c in (*range(32), 127) if c != 9}
+#: An error line is cut beyond this many characters.
+MAX_ERROR_CHARS = 2000
+
+
 def _one_line(exc: BaseException) -> str:
     if isinstance(exc, OSError) and exc.filename and exc.strerror:
-        return f"{exc.filename}: {exc.strerror}"
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
+        text = f"{exc.filename}: {exc.strerror}"
+    else:
+        text = str(exc).strip() or type(exc).__name__
+    text = text.translate(_ESCAPES)
+    if len(text) > MAX_ERROR_CHARS:
+        text = text[:MAX_ERROR_CHARS] + f"... ({len(text):,} characters)"
+    return text
 
 
 def _reference_source(args: argparse.Namespace) -> str:

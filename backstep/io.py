@@ -22,6 +22,7 @@ ValueError: -o .../a.json: is the input DATA.csv (.../a.json); refusing to write
 
 from __future__ import annotations
 
+import datetime as _dt
 import errno
 import json
 import math
@@ -51,8 +52,10 @@ PathLike = str | os.PathLike[str]
 
 
 def _as_path(name: str, value: Any) -> Path:
-    if isinstance(value, bool) or not isinstance(value, str | os.PathLike) or str(value) == "":
+    if isinstance(value, bool) or not isinstance(value, str | os.PathLike):
         raise TypeError(f"{name}: expected a file name (str or Path), got {value!r}")
+    if str(value) == "":  # a user's empty argument: a value error, one line in the CLI
+        raise ValueError(f"{name}: expected a file or folder name, got an empty one ({value!r})")
     return Path(value)
 
 
@@ -322,8 +325,37 @@ def _parse_float(token: str) -> float | _NotFinite:
 
 
 def _parse_int(token: str) -> int | _NotFinite:
+    if len(token.lstrip("-")) > 308:  # beyond the float range (and Python's int parser)
+        return _NotFinite(token)
     value = int(token)
     return value if abs(value) < 2**1023 else _NotFinite(token)
+
+
+class _DuplicateKey(ValueError):
+    """A JSON object that names a field twice (``json`` would keep the last silently)."""
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
+
+
+def _find_date(node: Any, where: str) -> tuple[str, Any] | None:
+    """The first TOML date or time in ``node`` (tomllib reads ``1979-05-27`` as one)."""
+    if isinstance(node, _dt.date | _dt.time):
+        return where, node
+    items: Any = node.items() if isinstance(node, dict) else (
+        ((f"[{i}]", v) for i, v in enumerate(node)) if isinstance(node, list) else ())
+    for key, value in items:
+        hit = _find_date(value, f"{where}{key}" if str(key).startswith("[") else
+                         (f"{where}.{key}" if where else str(key)))
+        if hit:
+            return hit
+    return None
 
 
 def _find_not_finite(node: Any, where: str) -> tuple[str, str] | None:
@@ -377,7 +409,10 @@ def load_json(path: PathLike) -> dict[str, Any]:
         raise ValueError(f"{path}: empty file, expected a JSON object")
     try:
         data = json.loads(text, parse_constant=_NotFinite, parse_float=_parse_float,
-                          parse_int=_parse_int)
+                          parse_int=_parse_int, object_pairs_hook=_unique_keys)
+    except _DuplicateKey as exc:
+        raise ValueError(f"{path}: the key {exc.args[0]!r} appears twice in one object; expected"
+                         f" each field once") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
     except RecursionError:
@@ -405,6 +440,15 @@ def load_rig(spec: PathLike) -> Rig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML ({exc})") from None
+    except ValueError as exc:  # Python's integer parser: more than 4300 digits
+        raise ValueError(f"{path}: a number with thousands of digits, expected a value like 5.0"
+                         f" or 2e-13 ({str(exc).split(':')[0].lower()})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: nested too deeply, expected a RIG.toml") from None
+    date = _find_date(data, "")
+    if date is not None:
+        raise ValueError(f"{path}: {date[0]}: a date or time ({date[1].isoformat()}), expected a"
+                         f" number")
     try:
         return Rig.from_dict(data)
     except (ValueError, TypeError) as exc:

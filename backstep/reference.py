@@ -437,7 +437,8 @@ def reference_from_dict(data: dict[str, Any]) -> Reference:
     except KeyError as exc:
         raise ValueError(f"reference.{exc.args[0]} is missing") from None
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"reference: {exc}") from None
+        msg = str(exc)  # the profile's own checks already start with "reference:"
+        raise ValueError(msg if msg.startswith("reference") else f"reference: {msg}") from None
     raise ValueError(
         f"reference.kind must be sine, swept_sine, multisine, ramp_hold, triangle, trapezoid or profile,"
         f" got {kind!r}"

@@ -166,7 +166,39 @@ class Table:
     assumptions: tuple[str, ...]
 
 
+#: File signatures of what users give in place of a CSV (workbooks, archives).
+_NOT_CSV = ((b"PK\x03\x04", "a ZIP archive (an .xlsx or .ods workbook?)"),
+            (b"\xd0\xcf\x11\xe0\xa1\xb1\x1a\xe1", "an old Excel (.xls) workbook"),
+            (b"%PDF", "a PDF document"), (b"\x1f\x8b", "a gzip archive"),
+            (b"\x89HDF", "an HDF5 file"), (b"\x93NUMPY", "a NumPy .npy file"))
+#: Bytes no text CSV holds (C0 controls but tab, newline, carriage return; DEL).
+_BINARY = bytes(b for b in range(32) if b not in (9, 10, 13)) + b"\x7f"
+
+
+def _refuse_binary(path: Path, raw: bytes) -> None:
+    """A workbook, an archive or other binary data given as a CSV: one line saying so."""
+    for magic, what in _NOT_CSV:
+        if raw.startswith(magic):
+            raise ValueError(f"{path}: {what}, not a CSV text file; export the sheet as CSV")
+    head = raw[:65536]
+    if head and sum(head.count(bytes([b])) for b in _BINARY) > max(2, len(head) // 100):
+        raise ValueError(f"{path}: binary data (control bytes in the first {len(head):,} bytes),"
+                         f" not a CSV text file")
+
+
 def _decode(path: Path, raw: bytes) -> tuple[str, str]:
+    head = raw[:4096]
+    if not raw.startswith((b"\xff\xfe", b"\xfe\xff")) and len(head) >= 4 and head.count(0) > 0:
+        # UTF-16 without a byte-order mark: every other byte of ASCII text is zero
+        even, odd = head[0::2], head[1::2]
+        for zeros, codec in ((odd, "utf-16-le"), (even, "utf-16-be")):
+            if zeros.count(0) >= 0.9 * len(zeros):
+                try:
+                    return raw.decode(codec), f"encoding: {codec.upper()} without a byte-order mark"
+                except UnicodeDecodeError:
+                    break
+    if not raw.startswith((b"\xff\xfe", b"\xfe\xff", b"\xef\xbb\xbf")):
+        _refuse_binary(path, raw)
     if raw.startswith(b"\xef\xbb\xbf"):
         return raw[3:].decode("utf-8", errors="strict"), "encoding: UTF-8 with a byte-order mark"
     if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
