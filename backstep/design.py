@@ -162,7 +162,17 @@ def provenance(argv: list[str] | None = None, inputs: list[Path] | None = None) 
 
 
 def save_design(design: Design, path: str | Path) -> None:
-    """Write atomically (temporary file, then rename)."""
+    """Write atomically (temporary file, then rename).
+
+    Raises
+    ------
+    TypeError
+        ``design`` is not a :class:`Design` or ``path`` is no file name (str or Path).
+    """
+    if not isinstance(design, Design):
+        raise TypeError(f"design: expected a backstep.design.Design, got {type(design).__name__}")
+    if isinstance(path, bool) or not isinstance(path, str | Path):
+        raise TypeError(f"path: expected a file name (str or Path), got {type(path).__name__}")
     write_atomic(path, json.dumps(design.to_dict(), indent=2, allow_nan=False) + "\n")
 
 

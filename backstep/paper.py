@@ -364,7 +364,8 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
         {PAPER_PLANTS[key][1]: ([r["peak_V"] for r in beyond["plants"][key]],
                                 [r.get("peak_std_V") for r in beyond["plants"][key]])
          for key in (judge, other)},
-        f"Beyond the paper: Case 1, paper's gains, mean of {beyond_seeds} seeds",
+        f"Beyond the paper: Case 1, mean of {beyond_seeds} seeds (the paper's gains"
+        f"{'; the last bar robust-tuned' if tuner is not None else ''})",
         "steady-state peak error [+-V]"), out_dir / "fig_beyond.png")
 
     say(f"[{steps}/{steps}] tables")

@@ -21,6 +21,24 @@ __all__ = ["save_figure", "fit_figure", "fit_report_figure", "tracking_error_fig
            "simulation_figure", "table_figure", "verification_figure", "grouped_bar_figure"]
 
 
+#: The specimen kinds by the names ``backstep fit --model`` gives them.
+MODEL_NAMES = {"polynomial": "poly", "linear": "linear", "piecewise_linear": "pwl",
+               "bspline": "spline"}
+
+
+def _error_axis(ax: Any, t: np.ndarray, e: np.ndarray, peak: float, window_s: float) -> None:
+    """The steady-state window shaded; the whole error on the axis: linear within 3x the
+    steady-state peak, symmetric-log beyond it (so a large start-up stays visible)."""
+    if t.size:
+        ax.axvspan(max(float(t[-1]) - window_s, float(t[0])), float(t[-1]), color="C2",
+                   alpha=0.12, lw=0, label=f"steady-state window (final {window_s:.3g} s)")
+    finite = e[np.isfinite(e)]
+    worst = float(np.max(np.abs(finite))) if finite.size else 0.0
+    if peak > 0 and worst > 3 * peak:
+        ax.set_yscale("symlog", linthresh=peak)
+        ax.set_ylim(-1.3 * worst, 1.3 * worst)
+
+
 def _plt() -> Any:
     import matplotlib
 
@@ -77,7 +95,7 @@ def fit_report_figure(rig: Rig, model: SpecimenModel, x: np.ndarray, f: np.ndarr
     phi, d1, d2 = model.evaluate(xs)
     xm, e1, e2 = data_derivs
     axes[0].plot(x * 1e3, f, ".", ms=2, color="0.6", label="data")
-    axes[0].plot(xs * 1e3, phi, lw=1.6, label=f"fit ({model.kind})")
+    axes[0].plot(xs * 1e3, phi, lw=1.6, label=f"fit ({MODEL_NAMES.get(model.kind, model.kind)})")
     axes[0].set(xlabel="displacement [mm]", ylabel="force [N]", title=title)
     axes[1].plot(xm * 1e3, e1 * 1e-3, "o", ms=3, color="0.5", label="from data")
     axes[1].plot(xs * 1e3, d1 * 1e-3, lw=1.6, label="model")
@@ -102,12 +120,13 @@ def tracking_error_figure(results: Sequence[tuple[str, SimulationResult, float |
         ax.plot(res.t, e, lw=0.7, color="C0")
         peak = res.metrics.steady_state_peak_error_V
         ax.axhline(peak, color="C3", lw=0.9)
-        ax.axhline(-peak, color="C3", lw=0.9, label=f"ours: +-{peak:.3g} V (final 5 periods)")
+        ax.axhline(-peak, color="C3", lw=0.9, label=f"ours: +-{peak:.3g} V")
         if paper_band is not None:
             ax.axhline(paper_band, color="k", ls="--", lw=0.9)
             ax.axhline(-paper_band, color="k", ls="--", lw=0.9, label=f"paper: +-{paper_band:g} V")
         lim = max(3 * peak, 1.3 * (paper_band or 0))
         ax.set_ylim(-lim, lim)
+        _error_axis(ax, res.t, e, lim / 3, res.metrics.window_s)
         ax.set_ylabel("error [V]")
         ax.set_title(label, fontsize=9, loc="left")
         ax.legend(fontsize=7, loc="upper right")
@@ -149,6 +168,8 @@ def simulation_figure(res: SimulationResult, u_max_V: float, title: str) -> Any:
     axes[0].legend(fontsize=8)
     axes[1].plot(res.t, res.error_V, lw=0.7)
     m = res.metrics
+    _error_axis(axes[1], res.t, res.error_V, m.steady_state_peak_error_V, m.window_s)
+    axes[1].legend(fontsize=8, loc="upper right")
     axes[1].set(ylabel="error [V]",
                 title=f"steady-state peak +-{m.steady_state_peak_error_V:.3g} V,"
                       f" RMS {m.rms_error_V:.3g} V")

@@ -976,6 +976,14 @@ def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
         If the solver does not converge, or the optimum fails a check (limit, margin,
         re-simulation, four horizons).
     """
+    for name, value, kind in (("rig", rig, Rig), ("controller", controller, BacksteppingController),
+                              ("reference", reference, Reference),
+                              ("options", options, (TuningOptions, type(None)))):
+        if not isinstance(value, kind):
+            what = kind.__name__ if isinstance(kind, type) else f"{kind[0].__name__} or None"
+            raise TypeError(f"{name}: expected a {what}, got {type(value).__name__}")
+    if progress is not None and not callable(progress):
+        raise TypeError(f"progress: expected a callable or None, got {type(progress).__name__}")
     options = options or TuningOptions()
     say = progress or (lambda _m: None)
     if options.margin.enabled and (controller.delay_samples + options.margin.extra_delay

@@ -7,7 +7,11 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["say_for", "check_output", "MODEL_CHOICES"]
+__all__ = ["say_for", "check_output", "check_samples", "MODEL_CHOICES", "MAX_SAMPLES"]
+
+#: The most samples one simulated run may have (200 s at 5 kHz): a bound on the wait and
+#: the memory, checked before any work (issue 21: refuse up front what cannot succeed).
+MAX_SAMPLES = 1_000_000
 
 #: ``backstep.fitting.MODEL_KINDS``, spelled out so that building the parser imports
 #: nothing heavy (tests/test_cli.py checks the two agree).
@@ -52,3 +56,14 @@ def check_output(path: str | None, flag: str, suffixes: tuple[str, ...]) -> Path
     if not parent.exists():
         raise ValueError(f"{flag} {out}: folder {parent} does not exist")
     return out
+
+
+def check_samples(what: str, duration_s: float, sample_rate_Hz: float) -> int:
+    """The sample count of a run of ``duration_s`` at the rig's rate; ValueError naming
+    ``what`` beyond :data:`MAX_SAMPLES`."""
+    n = duration_s * sample_rate_Hz
+    if not n <= MAX_SAMPLES:  # NaN too
+        raise ValueError(f"{what}: {duration_s:g} s at the rig's {sample_rate_Hz:g} Hz is"
+                         f" {n:.3g} samples, expected at most {MAX_SAMPLES:,} (a shorter run, or"
+                         f" check the rig's sample_rate_Hz)")
+    return int(round(n))

@@ -11,7 +11,7 @@ import argparse
 import json
 from typing import Any
 
-from backstep.commands._common import check_output, say_for
+from backstep.commands._common import check_output, check_samples, say_for
 
 __all__ = ["register", "cmd_excite", "simulate_if_experiment", "simulate_experiment"]
 
@@ -28,6 +28,8 @@ def cmd_excite(args: argparse.Namespace) -> int:
     assert out is not None
     rig = load_rig(args.rig)
     specimen = load_specimen(args.specimen, rig) if args.specimen else None
+    if np.isfinite(args.duration_s) and args.duration_s > 0:  # else ExcitationOptions says why
+        check_samples("--duration-s", args.duration_s, rig.limits.sample_rate_Hz)
     from backstep.excitation import ExcitationOptions, design_experiment  # SciPy: after the files
 
     try:
@@ -125,6 +127,7 @@ def simulate_experiment(args: argparse.Namespace) -> int:
     duration = exp.duration_s if args.duration_s is None else args.duration_s
     if not (np.isfinite(duration) and 0 < duration <= 60):
         raise ValueError(f"--duration-s: expected a duration in (0, 60] s, got {duration:g}")
+    check_samples("--duration-s", duration, exp.rig.limits.sample_rate_Hz)
     noisy = args.plant != "model" if args.noise is None else args.noise
     say = say_for(args)
     if say:

@@ -22,7 +22,9 @@ def cmd_export_c(args: Any) -> int:
         sa = m["static_analysis"]
         print(f"wrote {len(exp.files)} files to {out} ({args.precision}, prefix {args.prefix}):"
               f" {', '.join(exp.files)}")
-        print(f"operation counts: {m['operation_counts']}")
+        ops = m["operation_counts"]
+        print("arithmetic operations per call: "
+              + ", ".join(f"{name} {count:,}" for name, count in ops.items()))
         if sa.get("available"):
             misra = sa.get("misra", {})
             print(f"cppcheck: {sa['cppcheck']['findings']} finding(s); MISRA add-on:"

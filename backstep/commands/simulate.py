@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from backstep.commands._common import check_output, say_for
+from backstep.commands._common import check_output, check_samples, say_for
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -32,6 +32,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     duration = design.simulation_duration_s if args.duration_s is None else args.duration_s
     if not (np.isfinite(duration) and duration > 0):
         raise ValueError(f"--duration-s: expected a positive duration, got {duration:g}")
+    check_samples("--duration-s" if args.duration_s is not None else f"{args.design}:"
+                  " simulation_duration_s", duration, design.rig.limits.sample_rate_Hz)
     ctrl = design.controller
     if args.delay:
         ctrl = dataclasses.replace(ctrl, delay_samples=min(ctrl.delay_samples + 1, 2))

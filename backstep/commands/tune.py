@@ -9,6 +9,8 @@ from typing import Any
 
 from backstep.commands._common import MODEL_CHOICES, check_output, say_for
 
+#: A profile longer than this (in samples of the rig) is refused: no run uses it.
+MAX_PROFILE_S = 60.0
 #: ``--max-time``: the default bound (the slowest tunes measured took 71-171 s of CPU,
 #: issue 21) and the largest accepted.
 DEFAULT_MAX_TIME_S = 900.0
@@ -22,7 +24,22 @@ def _reference_from_args(args: argparse.Namespace, rig: Any) -> Any:
 
     scale = {"V": 1.0 / rig.sensors.displacement_V_per_m, "mm": 1e-3, "m": 1.0}[args.units]
     if args.profile:
-        return profile_from_csv(args.profile, displacement_V_per_m=rig.sensors.displacement_V_per_m)
+        profile = profile_from_csv(args.profile,
+                                   displacement_V_per_m=rig.sensors.displacement_V_per_m)
+        fs = rig.limits.sample_rate_Hz
+        n, span = len(profile.times_s), profile.times_s[-1]
+        most = int(MAX_PROFILE_S * fs)
+        if n > most:
+            raise ValueError(f"--profile {args.profile}: {n:,} points, expected at most {most:,}"
+                             f" (one per sample of {MAX_PROFILE_S:g} s at the rig's {fs:g} Hz)")
+        if span > args.duration_s:
+            import warnings
+
+            warnings.warn(f"--profile {args.profile}: spans {span:.4g} s ({n:,} points); the"
+                          f" tune simulates its first {min(args.duration_s, 0.25):g} s and"
+                          f" predicts {args.duration_s:g} s (--duration-s, at most 60 s): the"
+                          f" rest is not used", UserWarning, stacklevel=2)
+        return profile
     if not (np.isfinite(args.freq_hz) and args.freq_hz > 0):
         raise ValueError(f"--freq-hz: expected a positive frequency, got {args.freq_hz:g}")
     f_max = rig.limits.sample_rate_Hz / 20  # 10 samples per half period at least
