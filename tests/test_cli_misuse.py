@@ -49,6 +49,12 @@ def _design_json_reference(**values: float) -> str:
     return json.dumps(d)
 
 
+def _design_json_with(section: str, value: object) -> str:
+    d = json.loads(json.dumps(DESIGN))
+    d[section] = value
+    return json.dumps(d)
+
+
 def _rig_line(key: str, value: str) -> str:
     """RIG_TOML with the line ``key = ...`` set to ``value``."""
     lines = [f"{key} = {value}" if ln.split(" = ")[0] == key else ln
@@ -68,6 +74,7 @@ class Case:
     links: dict[str, str] = field(default_factory=dict)  # symlink -> target
     hard_links: dict[str, str] = field(default_factory=dict)
     status: int = 2
+    absent: tuple[str, ...] = ()  # must not be in the line (a doubled prefix, Python's wording)
 
 
 CASES = [
@@ -219,6 +226,64 @@ CASES = [
 ]
 
 
+BIG = "9" * 5000
+#: A rig sampling at 1 kHz: its longest accepted profile is 60,000 points.
+SLOW_RIG = _rig_line("sample_rate_Hz", "1000.0")
+LONG_PROFILE = "time_s,displacement_mm\n" + "".join(
+    f"{k / 1000:.3f},{1.3 + 0.5 * np.sin(k / 50):.4f}\n" for k in range(60_001))
+
+CASES += [
+    # issue 21: tracebacks, Python's own wording, cut names, doubled prefixes
+    Case("export-c empty output", ("export-c", "d.json", "-o", ""),
+         ("-o: expected a file or folder name, got an empty one",), {"d.json": "{}"}),
+    Case("fit empty output", ("fit", "d.csv", "-o", ""), ("-o: expected a file or folder name",),
+         {"d.csv": GOOD_CSV}),
+    Case("simulate empty design name", ("simulate", ""), ("DESIGN.json: expected a file",)),
+    Case("identify binary log", ("identify", "log.csv", "-o", "r.toml"),
+         ("log.csv: binary data", "not a CSV text file"),
+         {"log.csv": bytes(range(256)) * 8}),
+    Case("fit xlsx", ("fit", "d.xlsx", "-o", "s.json"),
+         ("d.xlsx: a ZIP archive (an .xlsx or .ods workbook?)", "export the sheet as CSV"),
+         {"d.xlsx": b"PK\x03\x04\x14\x00\x06\x00" + bytes(range(256)) * 4}),
+    Case("fit file name with a newline", ("fit", "a\nb.csv", "-o", "s.json"),
+         ("a\\nb.csv: file not found",)),
+    Case("law specimen duplicate key", ("law", "--specimen", "s.json"),
+         ("s.json: the key 'kind' appears twice",),
+         {"s.json": SPEC_JSON.replace('"kind": "linear",', '"kind": "linear", "kind": "poly",')}),
+    Case("law specimen 5000 digits", ("law", "--specimen", "s.json"),
+         ("s.json: specimen.coefficients_N[1]", "is not a finite number"),
+         {"s.json": SPEC_JSON.replace("300000.0", BIG)}, absent=("sys.set_int_max_str_digits",)),
+    Case("law rig 5000 digits", ("law", "--rig", "r.toml"),
+         ("r.toml: a number with thousands of digits",), {"r.toml": _rig_line("mass_kg", BIG)},
+         absent=("sys.set_int_max_str_digits",)),
+    Case("law rig date", ("law", "--rig", "r.toml"),
+         ("r.toml: actuator.mass_kg: a date or time (1979-05-27T07:32:00+00:00), expected a number",),
+         {"r.toml": _rig_line("mass_kg", "1979-05-27T07:32:00Z")}, absent=("datetime.",)),
+    Case("simulate design nested too deeply", ("simulate", "d.json"),
+         ("d.json: nested too deeply",), {"d.json": "[" * 100_000 + "]" * 100_000}),
+    Case("simulate design profile reference", ("simulate", "d.json"),
+         ("d.json: reference: profile times must start at 0 and increase strictly",),
+         {"d.json": _design_json_with("reference", {
+             "kind": "profile", "times_s": [0.0, 0.2, 0.1], "values_m": [1e-3, 1.2e-3, 1.1e-3]})},
+         absent=("reference: reference:",)),
+    # issue 21: bounded work, refused before it starts
+    Case("simulate run beyond the sample bound", ("simulate", "d.json", "--duration-s", "1e4"),
+         ("--duration-s: 10000 s at the rig's 5000 Hz is 5e+07 samples", "at most 1,000,000"),
+         {"d.json": json.dumps(DESIGN)}),
+    Case("excite at an absurd sample rate", ("excite", "--rig", "r.toml", "-o", "e.json"),
+         ("--duration-s: 2 s at the rig's 1e+09 Hz", "at most 1,000,000"),
+         {"r.toml": _rig_line("sample_rate_Hz", "1e9")}),
+    Case("tune profile beyond any run", ("tune", "--specimen", "s.json", "--rig", "r.toml",
+                                         "--profile", "p.csv", "-o", "t.json"),
+         ("--profile p.csv: 60,001 points, expected at most 60,000", "1000 Hz"),
+         {"s.json": SPEC_JSON, "r.toml": SLOW_RIG, "p.csv": LONG_PROFILE}),
+    Case("tune max-time zero", ("tune", "--specimen", "s.json", "--max-time", "0", "-o", "t.json"),
+         ("--max-time: expected 1 .. 86400 s",), {"s.json": SPEC_JSON}),
+    Case("tune max-time nan", ("tune", "--specimen", "s.json", "--max-time", "nan", "-o", "t.json"),
+         ("--max-time",), {"s.json": SPEC_JSON}),
+]
+
+
 def snapshot(root: Path) -> dict[str, str]:
     """Every file and folder under ``root`` (hidden ones too) with its SHA-256."""
     out = {}
@@ -257,4 +322,6 @@ def test_misuse_is_one_clean_line_and_touches_nothing(case, tmp_path, monkeypatc
     assert "Traceback" not in captured.err and "Warning" not in captured.err
     for needle in case.needles:
         assert needle in lines[0], lines[0]
+    for needle in case.absent:
+        assert needle not in lines[0], lines[0]
     assert snapshot(tmp_path) == before  # no new file, no file changed

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from typing import Any
 
@@ -52,10 +53,27 @@ def cmd_verify(args: argparse.Namespace) -> int:
         print(f"  static offset, 95 %: {result.p95_abs_offset_V:.3g} V")
         print(f"  unstable {100 * result.fraction_unstable:.3g} % of draws, saturated in the"
               f" steady state {100 * result.fraction_saturated:.3g} %")
+        if not math.isfinite(result.worst_peak_error_V):
+            print(f"  warning: {_diverged_note(design.rig, result.fraction_unstable)}")
         written = [str(p) for p in (out, js, plot) if p is not None]
         if written:
             print(f"wrote {', '.join(written)}")
     return 0
+
+
+def _diverged_note(rig: Any, fraction: float) -> str:
+    """Why the worst draw is +-inf: draws that diverged, and the rig file's widest
+    standard error when it is beyond half its value (issue 21)."""
+    text = (f"{100 * fraction:.3g} % of the draws diverged (worst +-inf): the design is not"
+            f" stable over this uncertainty")
+    ratios = {n: se / abs(v) for n, se in rig.standard_errors.items()
+              if (v := rig.value(n)) not in (None, 0.0)}
+    if ratios:
+        name, r = max(ratios.items(), key=lambda kv: kv[1])
+        if r > 0.5:
+            text += (f"; the rig file states {name} +-{r:.3g}x its value (1 sigma): check its"
+                     f" standard errors")
+    return text
 
 
 def register(sub: Any) -> None:
