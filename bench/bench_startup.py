@@ -105,7 +105,7 @@ def main() -> int:
     if args.baseline_tree is not None:
         envs["baseline tree"] = environment(args.baseline_tree.resolve())
     head = (f"{'call':<38} {'exit':>4}  {'wall median':>11} {'best':>6} {'CPU':>6}"
-            f" {'x pass':>6}")
+            f" {'x pass':>6} {'CPU x pass':>10}")
     if "baseline tree" in envs:
         head += f"  | {'before: wall':>12} {'CPU':>6}  {'before/ours CPU':>15}"
     print(head)
@@ -122,7 +122,7 @@ def main() -> int:
             elif "backstep" in " ".join(call):
                 worst = max(worst, med)
             line = (f"{label:<38} {code:>4}  {med:>9.3f} s {best:>6.3f} {cpu:>6.3f}"
-                    f" {med / base_wall:>6.1f}")
+                    f" {med / base_wall:>6.1f} {cpu / base_cpu:>10.1f}")
             if "baseline tree" in envs and call[:1] == ["-m"]:
                 bmed, _, bcpu, _ = measure(call, cwd, envs["baseline tree"], args.repeat)
                 line += f"  | {bmed:>10.3f} s {bcpu:>6.3f}  {bcpu / max(cpu, 1e-9):>14.1f}x"

@@ -103,3 +103,11 @@ def test_version_1_files_still_load(tmp_path):
     (tmp_path / "v1.json").write_text(json.dumps(bad))
     with pytest.raises(ValueError, match="v1.json: gains.C4: missing"):
         load_design(tmp_path / "v1.json")
+
+
+def test_save_design_wants_a_design_and_a_file_name(design, tmp_path):
+    with pytest.raises(TypeError, match="design: expected a backstep.design.Design, got dict"):
+        save_design(design.to_dict(), tmp_path / "d.json")  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="path: expected a file name"):
+        save_design(design, 3)  # type: ignore[arg-type]
+    assert list(tmp_path.iterdir()) == []

@@ -225,3 +225,27 @@ def test_rig_toml_errors_name_the_file(tmp_path):
     p.write_text("name = 'x'\n")
     with pytest.raises(ValueError, match="rig.toml: rig: missing section 'actuator'"):
         load_rig(p)
+
+
+def test_json_duplicate_keys_huge_integers_and_toml_dates_are_named(tmp_path):
+    p = tmp_path / "d.json"
+    p.write_text('{"a": {"b": 1, "b": 2}}')
+    with pytest.raises(ValueError, match="d.json: the key 'b' appears twice in one object"):
+        load_json(p)
+    p.write_text('{"a": [1, ' + "7" * 5000 + "]}")
+    with pytest.raises(ValueError, match=r"d.json: a\[1\]: 7+\.\.\. is not a finite number"):
+        load_json(p)
+    r = tmp_path / "r.toml"
+    r.write_text("[actuator]\nmass_kg = 2026-12-18\n")
+    with pytest.raises(ValueError, match="r.toml: actuator.mass_kg: a date or time \\(2026-12-18\\)"):
+        load_rig(r)
+    r.write_text("[actuator]\nmass_kg = " + "7" * 5000 + "\n")
+    with pytest.raises(ValueError, match="r.toml: a number with thousands of digits"):
+        load_rig(r)
+
+
+def test_an_empty_file_name_is_a_value_error(tmp_path):
+    with pytest.raises(ValueError, match="path: expected a file or folder name, got an empty one"):
+        write_atomic("", "x")
+    with pytest.raises(ValueError, match="-o: expected a file or folder name"):
+        guard_outputs({"-o": ""}, {})

@@ -163,3 +163,22 @@ def test_large_files_take_the_fast_path_and_agree_with_the_slow_one(tmp_path):
         t = read_table(p, SPECS)
         np.testing.assert_array_equal(t.data["displacement"], x * 1e-3)
         np.testing.assert_array_equal(t.data["force"], f)
+
+
+def test_workbooks_binary_data_and_utf16_without_a_bom(tmp_path):
+    specs = (ColumnSpec("displacement", {"mm": 1e-3}), ColumnSpec("force", {"N": 1.0}))
+    (tmp_path / "w.xlsx").write_bytes(b"PK\x03\x04" + bytes(range(256)))
+    with pytest.raises(ValueError, match="w.xlsx: a ZIP archive .* not a CSV text file"):
+        read_table(tmp_path / "w.xlsx", specs)
+    (tmp_path / "b.csv").write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(ValueError, match="b.csv: binary data"):
+        read_table(tmp_path / "b.csv", specs)
+    text = "displacement_mm,force_N\n1,2\n2,3\n"
+    for codec in ("utf-16-le", "utf-16-be"):
+        (tmp_path / "u.csv").write_bytes(text.encode(codec))
+        table = read_table(tmp_path / "u.csv", specs)
+        assert table.data["force"].tolist() == [2.0, 3.0]
+        assert f"{codec.upper()} without a byte-order mark" in table.assumptions[0]
+    # Latin-1 text with a few accented letters is still text
+    (tmp_path / "l.csv").write_bytes("# Prüfung für Gummi\n".encode("latin-1") + text.encode())
+    assert read_table(tmp_path / "l.csv", specs).data["force"].tolist() == [2.0, 3.0]

@@ -56,6 +56,33 @@ def test_options_are_validated():
             TuningOptions(**bad)
     with pytest.raises(ValueError, match="gain_scale"):
         MarginOptions(gain_scale=0.5)
+    for bad in (0, -1.0, math.nan, math.inf, True, "10"):
+        with pytest.raises(ValueError, match="max_time_s"):
+            TuningOptions(max_time_s=bad)
+
+
+def test_wrong_argument_types_are_type_errors_naming_the_argument(rig, case1, ref):  # type: ignore[no-untyped-def]
+    ctrl = BacksteppingController(case1)
+    for args, name in [(("rig.toml", ctrl, ref), "rig: expected a Rig, got str"),
+                       ((rig, "ctrl", ref), "controller: expected a BacksteppingController"),
+                       ((rig, ctrl, "sine"), "reference: expected a Reference"),
+                       ((rig, ctrl, ref, {"max_iter": 3}), "options: expected a TuningOptions or"
+                                                           " None, got dict")]:
+        with pytest.raises(TypeError, match=name):
+            tune(*args)
+    with pytest.raises(TypeError, match="progress: expected a callable"):
+        tune(rig, ctrl, ref, progress="stderr")
+
+
+def test_a_tune_past_its_time_bound_fails_at_an_iteration(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    lines: list[str] = []
+    with pytest.raises(TuningFailed, match="stopped at --max-time") as exc:
+        tune(rig, BacksteppingController(case1), ref,
+             TuningOptions(duration_s=0.1, scenarios=NOMINAL, solver="ipopt", max_time_s=1e-3),
+             initial_state=x0, progress=lines.append)
+    assert exc.value.status == "max_time"
+    # stopped before any solver iteration ran (the bound had passed when IPOPT was to start)
+    assert not any("iteration" in ln for ln in lines)
 
 
 def test_robust_default_keeps_the_margin_in_every_scenario(rig, case1, ref, x0, robust):  # type: ignore[no-untyped-def]

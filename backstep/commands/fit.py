@@ -3,13 +3,15 @@
 The work is linear in the row count (the model-selection report bins the data for its
 derivative estimates, the pwl breakpoint search runs on at most 2,000 bins, the figure
 draws at most 20,000 of the points). Inputs of 100,000 rows or more get progress lines
-on stderr (not with ``--quiet``); ``--verbose`` prints what the CSV reader assumed.
+on stderr when it is a terminal (or with ``--progress``; never with ``--quiet``);
+``--verbose`` prints what the CSV reader assumed.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -53,9 +55,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if progress:
         progress(f"read {x.size:,} rows in {time.perf_counter() - start:.1f} s; fitting"
                  f" {args.model} and the models to compare")
-    if say and args.verbose:
+    if args.verbose:  # asked for: on stderr whether or not it is a terminal
         for assumption in data.assumptions:
-            say(f"{args.data}: assumed {assumption}")
+            print(f"{args.data}: assumed {assumption}", file=sys.stderr)
     try:
         others = compare_models(x, f, degree=args.degree, segments=args.segments,
                                 progress=progress)
