@@ -566,3 +566,59 @@ def test_simulate_says_which_plant_and_units(capsys, tmp_path, good_design):
     assert " mm (final" in out and "static offset" in out
     code, out, _ = run(capsys, "simulate", str(f), "--plant", "validation", "--seed", "3")
     assert code == 0 and "two-chamber validation plant" in out and "(seed 3)" in out
+
+
+def test_a_profile_longer_than_the_run_is_warned_about(tmp_path):
+    import argparse
+    import warnings
+
+    from backstep.commands.tune import _reference_from_args
+    from backstep.rig import paper_rig
+
+    p = tmp_path / "p.csv"
+    p.write_text("time_s,displacement_mm\n0,1.0\n2.5,1.5\n5,1.0\n")
+    args = argparse.Namespace(profile=str(p), units="mm", duration_s=0.5)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _reference_from_args(args, paper_rig())
+    assert [str(w.message) for w in caught] == [
+        f"--profile {p}: spans 5 s (3 points); the tune simulates its first 0.25 s and predicts"
+        " 0.5 s (--duration-s, at most 60 s): the rest is not used"]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _reference_from_args(argparse.Namespace(profile=str(p), units="mm", duration_s=6.0),
+                             paper_rig())
+    assert caught == []
+
+
+def test_verify_says_why_the_worst_draw_is_infinite():
+    import dataclasses
+
+    from backstep.commands.verify import _diverged_note
+    from backstep.rig import paper_rig
+
+    rig = paper_rig()
+    assert _diverged_note(rig, 0.25) == ("25 % of the draws diverged (worst +-inf): the design is"
+                                         " not stable over this uncertainty")
+    wide = dataclasses.replace(rig, standard_errors={"mass_kg": 0.8 * rig.actuator.mass_kg,
+                                                     "bulk_modulus_Pa": 1e6})
+    assert _diverged_note(wide, 0.01).endswith(
+        "; the rig file states mass_kg +-0.8x its value (1 sigma): check its standard errors")
+
+
+def test_export_c_prints_the_operation_counts_as_a_sentence(capsys, tmp_path, monkeypatch,
+                                                             good_design):
+    import types
+
+    def fake_export(design, out, **_kwargs):  # type: ignore[no-untyped-def]
+        return types.SimpleNamespace(files=["a.c"], manifest={
+            "operation_counts": {"law": 1234, "measured": 56},
+            "static_analysis": {"available": False, "note": "cppcheck not found"}})
+
+    monkeypatch.setattr("backstep.export.export_c", fake_export)
+    d = tmp_path / "d.json"
+    d.write_text(json.dumps(good_design))
+    code, out, err = run(capsys, "export-c", str(d), "-o", str(tmp_path / "dsp"))
+    assert code == 0, err
+    assert "arithmetic operations per call: law 1,234, measured 56" in out
+    assert "{" not in out
