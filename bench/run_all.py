@@ -15,7 +15,7 @@ HERE = Path(__file__).parent
 # bench_design_models.py (35 min) and bench_estimators.py (tunes 6 structures) are run
 # on their own; their tables are in bench/README.md.
 SCRIPTS = ["bench_simulation.py", "bench_tuning.py", "bench_c.py", "bench_fit.py",
-           "bench_identify.py", "ablation_validation.py"]
+           "bench_identify.py", "ablation_validation.py", "bench_startup.py"]
 
 
 def main() -> int:
