@@ -105,11 +105,11 @@ def main() -> int:
     if args.baseline_tree is not None:
         envs["baseline tree"] = environment(args.baseline_tree.resolve())
     head = (f"{'call':<38} {'exit':>4}  {'wall median':>11} {'best':>6} {'CPU':>6}"
-            f" {'x pass':>6} {'CPU x pass':>10}")
+            f" {'wall/pass':>9} {'CPU/pass':>8}")
     if "baseline tree" in envs:
         head += f"  | {'before: wall':>12} {'CPU':>6}  {'before/ours CPU':>15}"
     print(head)
-    worst = 0.0
+    worst = worst_cpu = 0.0
     with tempfile.TemporaryDirectory() as tmp:
         cwd = Path(tmp)
         for name, text in FILES.items():
@@ -120,15 +120,16 @@ def main() -> int:
             if label.endswith("(baseline)"):
                 base_cpu, base_wall = cpu, med
             elif "backstep" in " ".join(call):
-                worst = max(worst, med)
+                worst, worst_cpu = max(worst, med), max(worst_cpu, cpu)
             line = (f"{label:<38} {code:>4}  {med:>9.3f} s {best:>6.3f} {cpu:>6.3f}"
-                    f" {med / base_wall:>6.1f} {cpu / base_cpu:>10.1f}")
+                    f" {med / base_wall:>9.1f} {cpu / base_cpu:>8.1f}")
             if "baseline tree" in envs and call[:1] == ["-m"]:
                 bmed, _, bcpu, _ = measure(call, cwd, envs["baseline tree"], args.repeat)
                 line += f"  | {bmed:>10.3f} s {bcpu:>6.3f}  {bcpu / max(cpu, 1e-9):>14.1f}x"
             print(line, flush=True)
-    print(f"slowest backstep call: median {worst:.3f} s wall"
-          f" ({'meets' if worst <= TARGET_S else 'misses'} the {TARGET_S} s target on this load)")
+    print(f"slowest backstep call: median {worst:.3f} s wall, {worst_cpu:.3f} s CPU"
+          f" (wall {'meets' if worst <= TARGET_S else 'misses'} the {TARGET_S} s target at this"
+          f" load; CPU {'meets' if worst_cpu <= TARGET_S else 'misses'} it)")
     return 0
 
 
