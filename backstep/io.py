@@ -28,7 +28,9 @@ import json
 import math
 import os
 import shutil
+import signal
 import stat
+import sys
 import tempfile
 import tomllib
 from collections.abc import Iterator, Mapping
@@ -41,7 +43,7 @@ from backstep.specimen import SpecimenModel, specimen_from_dict
 from backstep.tables import require_regular_file
 
 __all__ = ["load_rig", "load_specimen", "load_json", "write_atomic", "atomic_path",
-           "atomic_directory", "guard_outputs", "plain_mode", "SPECIMEN_SCHEMA", "FOLDER_MARKER"]
+           "atomic_paths", "atomic_directory", "guard_outputs", "plain_mode", "SPECIMEN_SCHEMA", "FOLDER_MARKER"]
 
 SPECIMEN_SCHEMA = "backstep.specimen/1"
 #: The list of files the toolkit wrote into a folder (JSON, ``{"schema", "files"}``).
@@ -138,6 +140,60 @@ def atomic_path(path: PathLike) -> Iterator[Path]:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+@contextmanager
+def _stop_signals_held() -> Iterator[None]:
+    """SIGINT, SIGTERM and SIGHUP held back (delivered afterwards) in the main thread."""
+    held = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+    try:
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    except (AttributeError, OSError, ValueError):  # no POSIX signal masks here
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+@contextmanager
+def atomic_paths(*paths: PathLike | None) -> Iterator[list[Path | None]]:
+    """Temporary names beside several outputs, renamed onto them together: all or none.
+
+    Like :func:`atomic_path` for each (``None`` stays ``None``), but the renames happen
+    only when the whole block succeeds, one after the other with Ctrl-C, SIGTERM and
+    SIGHUP held back until the last is done; on any exception every temporary file is
+    removed and no output appears (a figure without its design file, say).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> with atomic_paths(folder / "a.txt", None, folder / "b.txt") as (a, none, b):
+    ...     _ = a.write_text("a"), b.write_text("b")
+    >>> sorted(p.name for p in folder.iterdir()), none
+    (['a.txt', 'b.txt'], None)
+    """
+    entered: list[tuple[Any, Path | None]] = []
+    try:
+        for p in paths:
+            if p is None:
+                entered.append((None, None))
+                continue
+            ctx = atomic_path(p)
+            entered.append((ctx, ctx.__enter__()))
+        yield [tmp for _, tmp in entered]
+    except BaseException:
+        info = sys.exc_info()
+        for ctx, _ in reversed(entered):
+            if ctx is not None:
+                ctx.__exit__(*info)  # removes its temporary file
+        raise
+    with _stop_signals_held():
+        for ctx, _ in entered:
+            if ctx is not None:
+                ctx.__exit__(None, None, None)  # chmod and rename
 
 
 def write_atomic(path: PathLike, data: str | bytes) -> None:

@@ -622,3 +622,17 @@ def test_export_c_prints_the_operation_counts_as_a_sentence(capsys, tmp_path, mo
     assert code == 0, err
     assert "arithmetic operations per call: law 1,234, measured 56" in out
     assert "{" not in out
+
+
+def test_an_interrupt_between_two_outputs_leaves_neither(capsys, tmp_path, monkeypatch,
+                                                           good_design):
+    def interrupt(*_args, **_kwargs):  # type: ignore[no-untyped-def]
+        raise KeyboardInterrupt
+
+    d = tmp_path / "d.json"
+    d.write_text(json.dumps(good_design))
+    monkeypatch.setattr("backstep.io.write_atomic", interrupt)  # the metrics, after the figure
+    code, _, err = run(capsys, "simulate", str(d), "--plot", str(tmp_path / "s.png"),
+                       "--metrics-json", str(tmp_path / "m.json"), "--duration-s", "0.1")
+    assert code == 130 and err.strip() == "backstep simulate: interrupted"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.json"]

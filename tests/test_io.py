@@ -16,6 +16,7 @@ from backstep.io import (
     FOLDER_MARKER,
     atomic_directory,
     atomic_path,
+    atomic_paths,
     guard_outputs,
     load_json,
     load_rig,
@@ -249,3 +250,20 @@ def test_an_empty_file_name_is_a_value_error(tmp_path):
         write_atomic("", "x")
     with pytest.raises(ValueError, match="-o: expected a file or folder name"):
         guard_outputs({"-o": ""}, {})
+
+
+def test_atomic_paths_write_all_outputs_or_none(tmp_path):
+    a, b = tmp_path / "a.json", tmp_path / "b.png"
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_paths(a, None, b) as (ta, none, tb):
+            assert none is None and ta is not None and tb is not None
+            ta.write_text("a")  # the first output is complete ...
+            raise KeyboardInterrupt  # ... when the second is interrupted
+    assert list(tmp_path.iterdir()) == []
+    b.write_text("old")
+    with atomic_paths(a, b) as (ta, tb):
+        ta.write_text("a")
+        tb.write_text("b")
+        assert b.read_text() == "old"  # nothing replaced before the block ends
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.png"]
+    assert b.read_text() == "b"

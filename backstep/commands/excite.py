@@ -49,9 +49,13 @@ def cmd_excite(args: argparse.Namespace) -> int:
         say(f"designing the experiment on {args.rig} (PI loop, multisine, dither; simulating"
             f" the rig's own plant to set the dither)")
     exp = design_experiment(rig, options, specimen)
-    write_atomic(out, json.dumps(exp.to_dict(), indent=2, allow_nan=False) + "\n")
-    if csv_out is not None:
-        write_atomic(csv_out, exp.csv())
+    from backstep.io import atomic_paths
+
+    with atomic_paths(out, csv_out) as (out_tmp, csv_tmp):  # both files or none
+        assert out_tmp is not None
+        write_atomic(out_tmp, json.dumps(exp.to_dict(), indent=2, allow_nan=False) + "\n")
+        if csv_tmp is not None:
+            write_atomic(csv_tmp, exp.csv())
     if not args.quiet:
         c, r, d, p = exp.controller, exp.reference, exp.dither, exp.predicted
         print(f"PI loop: kp {c.kp_V_per_m:.4g} V/m, ki {c.ki_V_per_m_s:.4g} V/(m s); gain margin"

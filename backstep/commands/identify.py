@@ -14,7 +14,7 @@ __all__ = ["register", "cmd_identify"]
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
-    from backstep.io import guard_outputs, load_rig, write_atomic
+    from backstep.io import atomic_paths, guard_outputs, load_rig, write_atomic
     from backstep.rig import Rig
 
     guard_outputs({"-o": args.output, "--plot": args.plot, "--report": args.report},
@@ -36,13 +36,16 @@ def cmd_identify(args: argparse.Namespace) -> int:
     identified = result.rig(rig)
     text = rig_toml(identified)
     Rig.from_dict(tomllib.loads(text))  # what load_rig will read back
-    if plot is not None:
-        from backstep import plots
+    with atomic_paths(out, plot, report) as (out_tmp, plot_tmp, report_tmp):  # all or none
+        if plot_tmp is not None:
+            from backstep import plots
 
-        plots.save_figure(figure(result, f"{Path(args.log).name}: held-out part"), plot)
-    if report is not None:
-        write_atomic(report, json.dumps(result.to_dict(), indent=2, allow_nan=False) + "\n")
-    write_atomic(out, text)
+            plots.save_figure(figure(result, f"{Path(args.log).name}: held-out part"), plot_tmp)
+        if report_tmp is not None:
+            write_atomic(report_tmp, json.dumps(result.to_dict(), indent=2, allow_nan=False)
+                         + "\n")
+        assert out_tmp is not None
+        write_atomic(out_tmp, text)
     if not args.quiet:
         for line in report_lines(result):
             print(line)

@@ -21,7 +21,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     from backstep import plots
     from backstep.design import load_design
-    from backstep.io import guard_outputs, write_atomic
+    from backstep.io import atomic_paths, guard_outputs, write_atomic
     from backstep.simulation import SimulationOptions, simulate
     from backstep.validation import ValidationSpecimen, validation_plant
 
@@ -56,11 +56,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     doc = {"design": str(args.design), "plant": args.plant, "plant_description": where,
            "duration_s": duration, "delay_samples": ctrl.delay_samples, "noise": noisy,
            "seed": args.seed, "metrics": m.to_dict()}
-    if plot is not None:
-        plots.save_figure(plots.simulation_figure(res, design.rig.limits.u_max_V,
-                                                  f"{Path(args.design).name} on {where}"), plot)
-    if metrics_out is not None:
-        write_atomic(metrics_out, json.dumps(doc, indent=2) + "\n")
+    with atomic_paths(plot, metrics_out) as (plot_tmp, metrics_tmp):  # both or none
+        if plot_tmp is not None:
+            plots.save_figure(plots.simulation_figure(res, design.rig.limits.u_max_V,
+                                                      f"{Path(args.design).name} on {where}"),
+                              plot_tmp)
+        if metrics_tmp is not None:
+            write_atomic(metrics_tmp, json.dumps(doc, indent=2) + "\n")
     if not args.quiet:
         per_V = 1.0 / design.rig.sensors.displacement_V_per_m
         unit, k = {"V": ("V", 1.0), "mm": ("mm", 1e3 * per_V), "m": ("m", per_V)}[args.units]

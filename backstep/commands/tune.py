@@ -109,7 +109,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from backstep.commands._controller_args import controller_from_args
     from backstep.design import Design, provenance, save_design
     from backstep.errors import RunFailed, SolverFailed
-    from backstep.io import guard_outputs, load_rig
+    from backstep.io import atomic_paths, guard_outputs, load_rig
 
     guard_outputs({"-o": args.output, "--plot": args.plot},
                   {"--specimen": args.specimen, "--profile": args.profile,
@@ -193,11 +193,14 @@ def cmd_tune(args: argparse.Namespace) -> int:
         provenance=provenance(["backstep", *sys.argv[1:]] if args.argv is None else args.argv,
                               inputs),
     )
-    if plot is not None:
-        plots.save_figure(plots.simulation_figure(model_run, rig.limits.u_max_V,
-                                                  "Tuned design on the design model"), plot)
     assert out is not None
-    save_design(design, out)
+    with atomic_paths(out, plot) as (out_tmp, plot_tmp):  # the design and its figure, or none
+        if plot_tmp is not None:
+            plots.save_figure(plots.simulation_figure(model_run, rig.limits.u_max_V,
+                                                      "Tuned design on the design model"),
+                              plot_tmp)
+        assert out_tmp is not None
+        save_design(design, out_tmp)
     if not args.quiet:
         unit, k = _error_units(args, rig)
         print(f"{result.solver.upper()}: {result.status}, {result.iterations} iterations,"
