@@ -98,8 +98,12 @@ def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Funct
             sources.append(folder / f"{g.name()}.c")
         with concurrent.futures.ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1
                                                    ) as pool:
-            libs = list(pool.map(lambda a: shared_library(a[0], a[1][2].name(), a[1][3]),
-                                 zip(sources, jobs, strict=True)))
+            try:
+                libs = list(pool.map(lambda a: shared_library(a[0], a[1][2].name(), a[1][3]),
+                                     zip(sources, jobs, strict=True)))
+            except BaseException:  # Ctrl-C, SIGTERM: the queued builds are not started
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
     for (key, f, g, _), so in zip(jobs, libs, strict=True):
         loaded = g if so is None else ca.external(g.name(), str(so))
         if len(key[1]) > 1 and key[1][0] == "map":
