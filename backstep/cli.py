@@ -65,6 +65,50 @@ def _stop_signals() -> Iterator[list[int]]:
             signal.signal(s, h)
 
 
+class _InterruptNoiseFilter:
+    """``sys.stderr`` while a command runs: CasADi's warning about the interrupt it caught
+    inside a solver (``WARNING("KeyboardInterruptException")``, written in pieces) is
+    dropped, so a stopped command's one "interrupted" line is all a user sees. Every
+    other line passes through unchanged, as soon as it is complete."""
+
+    NOISE = 'WARNING("KeyboardInterruptException")'
+
+    def __init__(self, stream: Any) -> None:
+        self._stream, self._line = stream, ""
+
+    def write(self, text: str) -> int:
+        self._line += text
+        while "\n" in self._line:
+            line, self._line = self._line.split("\n", 1)
+            if self.NOISE not in line:
+                self._stream.write(line + "\n")
+        return len(text)
+
+    def flush(self) -> None:
+        self._stream.flush()
+
+    def flush_line(self) -> None:
+        if self._line and self.NOISE not in self._line:
+            self._stream.write(self._line)
+        self._line = ""
+
+    def __getattr__(self, name: str) -> Any:  # isatty, flush, fileno, encoding ...
+        return getattr(self._stream, name)
+
+
+@contextlib.contextmanager
+def _stderr_filtered() -> Iterator[None]:
+    stream = sys.stderr
+    filtered = _InterruptNoiseFilter(stream)
+    sys.stderr = filtered  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        filtered.flush_line()
+        if sys.stderr is filtered:
+            sys.stderr = stream
+
+
 def _interrupted(command: str | None, received: list[int]) -> tuple[str, int]:
     """The one line and the exit status for a command stopped by a signal."""
     signum = received[0] if received else int(signal.SIGINT)
@@ -187,7 +231,7 @@ def _main(argv: Sequence[str] | None, received: list[int]) -> int:
         print(line, file=sys.stderr)
         return code
     failed = True
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings(record=True) as caught, _stderr_filtered():
         try:
             code = int(args.func(args))
             failed = False

@@ -394,9 +394,11 @@ STOPS = [(signal.SIGINT, 130, "backstep {}: interrupted"),
          (signal.SIGHUP, 129, "backstep {}: interrupted (SIGHUP)")]
 
 
-def _signal_mid_run(argv, folder, sig, started):  # type: ignore[no-untyped-def]
-    """Run the CLI in a subprocess in ``folder``, send ``sig`` once ``started(line)`` holds
-    for a progress line; (exit status, stderr after the signal)."""
+def _signal_mid_run(argv, folder, sig, started, delay_s=0.0):  # type: ignore[no-untyped-def]
+    """Run the CLI in a subprocess in ``folder``, send ``sig`` ``delay_s`` after
+    ``started(line)`` holds for a progress line; (exit status, stderr after the signal)."""
+    import time
+
     proc = subprocess.Popen([sys.executable, "-m", "backstep.cli", "--progress", *argv],
                             stderr=subprocess.PIPE, text=True, cwd=folder)
     assert proc.stderr is not None
@@ -406,6 +408,7 @@ def _signal_mid_run(argv, folder, sig, started):  # type: ignore[no-untyped-def]
                 break
         else:
             raise AssertionError("the command ended before the signal")
+        time.sleep(delay_s)
         proc.send_signal(sig)
         rest = proc.communicate(timeout=60)[1]
     finally:
@@ -437,6 +440,22 @@ def test_a_signal_during_tune_is_one_line(tmp_path, good_design, sig, status, li
                                  lambda ln: "iteration" in ln)
     assert code == status and rest.strip().splitlines() == [line.format("tune")]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["spec.json"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("sig", "status", "line"), STOPS, ids=[s[0].name for s in STOPS])
+def test_a_signal_during_identify_is_one_line_and_leaves_nothing(tmp_path_factory, sig, status,
+                                                                 line):
+    work = tmp_path_factory.mktemp("identify")
+    assert main(["--quiet", "excite", "-o", str(work / "exc.json"), "--duration-s", "1"]) == 0
+    assert main(["--quiet", "simulate", str(work / "exc.json"), "--plant", "load-pressure",
+                 "--log", str(work / "log.csv")]) == 0
+    before = sorted(p.name for p in work.iterdir())
+    code, rest = _signal_mid_run(["identify", "log.csv", "-o", "r.toml", "--plot", "id.png",
+                                  "--report", "id.json"], work, sig,
+                                 lambda ln: "multiple shooting" in ln, delay_s=0.5)  # in IPOPT
+    assert code == status and rest.strip().splitlines() == [line.format("identify")]
+    assert sorted(p.name for p in work.iterdir()) == before
 
 
 @pytest.mark.slow
