@@ -13,6 +13,12 @@ from backstep.commands._common import check_output, check_samples, say_for
 def cmd_simulate(args: argparse.Namespace) -> int:
     from backstep.commands.excite import simulate_if_experiment
 
+    if args.program is not None:  # a test program through the exported station C
+        from backstep.commands.program import simulate_program
+
+        return simulate_program(args)
+    if args.design is None:
+        raise ValueError("DESIGN.json: missing (or give --program PROGRAM.toml)")
     if (code := simulate_if_experiment(args)) is not None:  # an experiment file (excite)
         return code
     import dataclasses
@@ -45,7 +51,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                              else "load-pressure") if validation else None
     noisy = validation if args.noise is None else args.noise
     say = say_for(args)
-    res = simulate(design.rig, ctrl, design.reference, plant=plant,
+    cyclic = None
+    if args.cyclic is not None:
+        from backstep.cyclic import CyclicOptions, cyclic_compensator
+
+        cyclic = cyclic_compensator(design.rig, design.controller, design.reference,
+                                    CyclicOptions(method=args.cyclic.replace("-", "_")))
+    res = simulate(design.rig, ctrl, design.reference, plant=plant, cyclic=cyclic,
                    options=SimulationOptions(duration_s=duration, noise=noisy, quantise=noisy,
                                              seed=args.seed, initial_state=design.initial_state),
                    progress=(lambda f: say(f"  simulated {100 * f:.0f} %")) if say else None)
@@ -55,7 +67,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
              "load-pressure": "the load-pressure validation plant"}[args.plant]
     doc = {"design": str(args.design), "plant": args.plant, "plant_description": where,
            "duration_s": duration, "delay_samples": ctrl.delay_samples, "noise": noisy,
-           "seed": args.seed, "metrics": m.to_dict()}
+           "seed": args.seed, "metrics": m.to_dict(),
+           **({} if res.cyclic is None else {"cyclic": res.cyclic})}
+    acc = _cyclic_accuracy(res, design.reference)
+    if acc is not None:
+        doc["cyclic_accuracy"] = acc.to_dict()
     with atomic_paths(plot, metrics_out) as (plot_tmp, metrics_tmp):  # both or none
         if plot_tmp is not None:
             plots.save_figure(plots.simulation_figure(res, design.rig.limits.u_max_V,
@@ -79,6 +95,21 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if m.saturated_fraction > 0.05:
             print(f"  warning: the command sits on the valve limit in"
                   f" {100 * m.saturated_fraction:.0f} % of the samples: not a usable design")
+        if res.cyclic is not None:
+            info = res.cyclic
+            stab = info.get("stability")
+            print(f"  cyclic compensation ({args.cyclic}): "
+                  + (info["reason"] if not info["active"] else
+                     f"final amplitude gain {info['amplitude_gain'][-1]:.4g}, time advance"
+                     f" {1e6 * info['time_advance_s'][-1]:.3g} us"
+                     + ("" if stab is None else
+                        f", learning rho {stab['spectral_radius_model']:.3g} (design model),"
+                        f" {stab['spectral_radius_margin']:.3g} (margin loop)")))
+        if acc is not None:
+            # SI -> the units printed (volts of the mode's sensor; mm/m: displacement)
+            v_per_si = (m.steady_state_peak_error_V / m.steady_state_peak_error_output
+                        if m.steady_state_peak_error_output > 0 else 1.0 / per_V)
+            print(acc.summary(k * v_per_si, unit))
         if args.plant == "model" and not args.delay and design.predicted:
             predicted = design.predicted.get("steady_state_peak_error_V", float("nan"))
             print(f"  design file predicted +-{k * predicted:.4g} {unit}")
@@ -89,9 +120,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cyclic_accuracy(res: Any, reference: Any) -> Any:
+    """Per-cycle accuracy of a run of a periodic reference (None: aperiodic, or too short
+    for one cycle after the first)."""
+    from backstep.accuracy import accuracy_from_result
+
+    period = reference.period_s
+    if period is None or res.t[-1] < 2 * period:
+        return None
+    return accuracy_from_result(res, reference)
+
+
 def register(sub: Any) -> None:
     p = sub.add_parser("simulate", help="simulate a design file")
-    p.add_argument("design", metavar="DESIGN.json")
+    p.add_argument("design", metavar="DESIGN.json", nargs="?")
     p.add_argument("--plant", choices=("model", "validation", "load-pressure"), default="model",
                    help="validation: the two-chamber plant (v2); load-pressure: the first one")
     p.add_argument("--duration-s", type=float, default=None)
@@ -104,7 +146,12 @@ def register(sub: Any) -> None:
     noise.add_argument("--noise", dest="noise", action="store_true", default=None,
                        help="sensor noise and quantisation (default: on for validation)")
     noise.add_argument("--no-noise", dest="noise", action="store_false")
+    p.add_argument("--cyclic", choices=("amplitude-phase", "learning", "both"), default=None,
+                   help="per-cycle compensation of a periodic reference (docs/cyclic.md)")
     p.add_argument("--metrics-json", metavar="M.json")
     p.add_argument("--plot", metavar="SIM.png")
     p.add_argument("--log", metavar="LOG.csv", help="experiment files: write the log for identify")
+    from backstep.commands.program import add_simulate_arguments
+
+    add_simulate_arguments(p)
     p.set_defaults(func=cmd_simulate)
