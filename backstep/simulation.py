@@ -146,6 +146,39 @@ def measured_output_channel(mode: ControlMode) -> int:
     return {"displacement": 0, "force": 3, "strain": 4}[mode.kind]
 
 
+def rest_position(controller: Any, yr0: np.ndarray, pc: np.ndarray) -> float:
+    """Where a run starts at rest: the position at which the design model's output equals
+    the reference's first value (y_r itself in displacement control)."""
+    yr0 = np.asarray(yr0, dtype=float).ravel()
+    if controlled_mode(controller).kind == "displacement" or not isinstance(
+            controller, BacksteppingController):
+        return float(yr0[0])
+    from backstep.law import reference_state
+
+    law = controller.law
+    xr, _ = reference_state(law, yr0[:law.n_ref, None], pc)
+    return float(xr[int(law.integral), 0])
+
+
+def mode_validation_plant(rig: Rig, controller: Any, specimen: SpecimenModel,
+                          variant: str = "two-chamber") -> PlantModel:
+    """The validation plant a design is judged on, for the design's mode: the two-chamber
+    plant with the rig's frame compliance for force and strain control (and the
+    extensometer at y[4] for strain); displacement designs as before (rigid frame)."""
+    from backstep.validation import TwoChamberOptions, ValidationSpecimen, validation_plant
+
+    mode = controlled_mode(controller)
+    spec = ValidationSpecimen(backbone=specimen)
+    if mode.kind == "displacement":
+        return validation_plant(rig, spec, variant=variant)  # type: ignore[arg-type]
+    if variant != "two-chamber":
+        raise ValueError(f"plant: {mode.name} control is judged on the two-chamber plant"
+                         f" with the frame's compliance (--plant validation), not {variant}")
+    opts = TwoChamberOptions(frame_stiffness_N_per_m=rig.value("frame_stiffness_N_per_m"),
+                             extensometer=mode.kind == "strain")
+    return validation_plant(rig, spec, options=opts)
+
+
 def volts_per_output_unit(rig: Rig, mode: ControlMode) -> float:
     """The mode's sensor calibration: V per m, per N (load cell) or per m/m (extensometer).
 
@@ -339,8 +372,9 @@ class Metrics:
     rms_error_output: float = 0.0
     peak_error_fraction_of_range: float = 0.0
 
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+    def to_dict(self) -> dict[str, float]:
+        """The numbers (the design file's ``predicted``); the unit is :attr:`output_unit`."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k != "output_unit"}
 
 
 @dataclass(frozen=True)
@@ -540,15 +574,8 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
             (plant.n_sensors, n))
     else:
         noise = np.zeros((plant.n_sensors, n))
-    if options.initial_state is None and controlled_mode(controller).kind != "displacement" \
-            and isinstance(controller, BacksteppingController):
-        # At rest where the design model's output equals the reference's first value.
-        from backstep.law import reference_state
-
-        xr, _ = reference_state(controller.law, yr[:, :1], pc)
-        xp0 = plant.rest_state(float(xr[int(controller.integral), 0]))
-    elif options.initial_state is None:
-        xp0 = plant.rest_state(float(yr[0, 0]))
+    if options.initial_state is None:
+        xp0 = plant.rest_state(rest_position(controller, yr[:, 0], pc))
     else:
         xp0 = plant.initial_state(np.asarray(options.initial_state))
     return _Prepared(plant, t, yr, noise, xp0, pc)
