@@ -449,7 +449,7 @@ def test_a_signal_during_tune_is_one_line(tmp_path, good_design, sig, status, li
         {"schema": "backstep.specimen/1", "specimen": good_design["specimen"]}))
     code, rest = _signal_mid_run(["tune", "--specimen", "spec.json", "-o", "t.json", "--solver",
                                   solver, "--nominal"], tmp_path, sig,
-                                 lambda ln: "iteration" in ln)
+                                 lambda ln: "first iteration" in ln)  # after the estimate line
     assert code == status and rest.strip().splitlines() == [line.format("tune")]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["spec.json"]
 
