@@ -52,10 +52,13 @@ True
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import signal
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -689,6 +692,32 @@ class _Clock:
                                {"solver_status": status, **(stats or {})})
 
 
+@contextlib.contextmanager
+def _signals_noted(clock: _Clock) -> Iterator[None]:
+    """While IPOPT runs: a stop signal whose handler raises (Ctrl-C's default, the CLI's
+    SIGTERM/SIGHUP) is noted on ``clock`` first, because CasADi turns the exception into
+    an IPOPT status (NonIpopt_Exception_Thrown) that would read as a solver failure."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous: dict[int, Any] = {}
+
+    def handler(signum: int, frame: Any) -> None:
+        clock.interrupted = True
+        previous[signum](signum, frame)
+
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        h = signal.getsignal(sig)
+        if callable(h):
+            previous[sig] = h
+            signal.signal(sig, handler)
+    try:
+        yield
+    finally:
+        for signum, h in previous.items():
+            signal.signal(signum, h)
+
+
 class _NLPFunction(ca.Callback):
     """theta -> (f, g) for IPOPT, with the exact Jacobian from the same evaluation."""
 
@@ -795,7 +824,8 @@ def _solve_ipopt(problem: TuningProblem, theta0: np.ndarray, options: TuningOpti
     solver = ca.nlpsol("tuning", "ipopt", {"x": th, "f": f, "g": g},
                        {"ipopt": ipopt, "print_time": False, "iteration_callback": printer,
                         "show_eval_warnings": False})
-    sol = solver(x0=theta0, lbx=problem.lbx, ubx=problem.ubx, lbg=-np.inf, ubg=0.0)
+    with _signals_noted(clock):
+        sol = solver(x0=theta0, lbx=problem.lbx, ubx=problem.ubx, lbg=-np.inf, ubg=0.0)
     stats = solver.stats()
     status = str(stats.get("return_status", "unknown"))
     if printer.interrupted or clock.interrupted:
