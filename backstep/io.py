@@ -22,12 +22,15 @@ ValueError: -o .../a.json: is the input DATA.csv (.../a.json); refusing to write
 
 from __future__ import annotations
 
+import datetime as _dt
 import errno
 import json
 import math
 import os
 import shutil
+import signal
 import stat
+import sys
 import tempfile
 import tomllib
 from collections.abc import Iterator, Mapping
@@ -40,7 +43,7 @@ from backstep.specimen import SpecimenModel, specimen_from_dict
 from backstep.tables import require_regular_file
 
 __all__ = ["load_rig", "load_specimen", "load_json", "write_atomic", "atomic_path",
-           "atomic_directory", "guard_outputs", "plain_mode", "SPECIMEN_SCHEMA", "FOLDER_MARKER"]
+           "atomic_paths", "atomic_directory", "guard_outputs", "plain_mode", "SPECIMEN_SCHEMA", "FOLDER_MARKER"]
 
 SPECIMEN_SCHEMA = "backstep.specimen/1"
 #: The list of files the toolkit wrote into a folder (JSON, ``{"schema", "files"}``).
@@ -51,8 +54,10 @@ PathLike = str | os.PathLike[str]
 
 
 def _as_path(name: str, value: Any) -> Path:
-    if isinstance(value, bool) or not isinstance(value, str | os.PathLike) or str(value) == "":
+    if isinstance(value, bool) or not isinstance(value, str | os.PathLike):
         raise TypeError(f"{name}: expected a file name (str or Path), got {value!r}")
+    if str(value) == "":  # a user's empty argument: a value error, one line in the CLI
+        raise ValueError(f"{name}: expected a file or folder name, got an empty one ({value!r})")
     return Path(value)
 
 
@@ -135,6 +140,60 @@ def atomic_path(path: PathLike) -> Iterator[Path]:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+@contextmanager
+def _stop_signals_held() -> Iterator[None]:
+    """SIGINT, SIGTERM and SIGHUP held back (delivered afterwards) in the main thread."""
+    held = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+    try:
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    except (AttributeError, OSError, ValueError):  # no POSIX signal masks here
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+@contextmanager
+def atomic_paths(*paths: PathLike | None) -> Iterator[list[Path | None]]:
+    """Temporary names beside several outputs, renamed onto them together: all or none.
+
+    Like :func:`atomic_path` for each (``None`` stays ``None``), but the renames happen
+    only when the whole block succeeds, one after the other with Ctrl-C, SIGTERM and
+    SIGHUP held back until the last is done; on any exception every temporary file is
+    removed and no output appears (a figure without its design file, say).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> with atomic_paths(folder / "a.txt", None, folder / "b.txt") as (a, none, b):
+    ...     _ = a.write_text("a"), b.write_text("b")
+    >>> sorted(p.name for p in folder.iterdir()), none
+    (['a.txt', 'b.txt'], None)
+    """
+    entered: list[tuple[Any, Path | None]] = []
+    try:
+        for p in paths:
+            if p is None:
+                entered.append((None, None))
+                continue
+            ctx = atomic_path(p)
+            entered.append((ctx, ctx.__enter__()))
+        yield [tmp for _, tmp in entered]
+    except BaseException:
+        info = sys.exc_info()
+        for ctx, _ in reversed(entered):
+            if ctx is not None:
+                ctx.__exit__(*info)  # removes its temporary file
+        raise
+    with _stop_signals_held():
+        for ctx, _ in entered:
+            if ctx is not None:
+                ctx.__exit__(None, None, None)  # chmod and rename
 
 
 def write_atomic(path: PathLike, data: str | bytes) -> None:
@@ -322,8 +381,37 @@ def _parse_float(token: str) -> float | _NotFinite:
 
 
 def _parse_int(token: str) -> int | _NotFinite:
+    if len(token.lstrip("-")) > 308:  # beyond the float range (and Python's int parser)
+        return _NotFinite(token)
     value = int(token)
     return value if abs(value) < 2**1023 else _NotFinite(token)
+
+
+class _DuplicateKey(ValueError):
+    """A JSON object that names a field twice (``json`` would keep the last silently)."""
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
+
+
+def _find_date(node: Any, where: str) -> tuple[str, Any] | None:
+    """The first TOML date or time in ``node`` (tomllib reads ``1979-05-27`` as one)."""
+    if isinstance(node, _dt.date | _dt.time):
+        return where, node
+    items: Any = node.items() if isinstance(node, dict) else (
+        ((f"[{i}]", v) for i, v in enumerate(node)) if isinstance(node, list) else ())
+    for key, value in items:
+        hit = _find_date(value, f"{where}{key}" if str(key).startswith("[") else
+                         (f"{where}.{key}" if where else str(key)))
+        if hit:
+            return hit
+    return None
 
 
 def _find_not_finite(node: Any, where: str) -> tuple[str, str] | None:
@@ -377,7 +465,10 @@ def load_json(path: PathLike) -> dict[str, Any]:
         raise ValueError(f"{path}: empty file, expected a JSON object")
     try:
         data = json.loads(text, parse_constant=_NotFinite, parse_float=_parse_float,
-                          parse_int=_parse_int)
+                          parse_int=_parse_int, object_pairs_hook=_unique_keys)
+    except _DuplicateKey as exc:
+        raise ValueError(f"{path}: the key {exc.args[0]!r} appears twice in one object; expected"
+                         f" each field once") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
     except RecursionError:
@@ -405,6 +496,15 @@ def load_rig(spec: PathLike) -> Rig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML ({exc})") from None
+    except ValueError as exc:  # Python's integer parser: more than 4300 digits
+        raise ValueError(f"{path}: a number with thousands of digits, expected a value like 5.0"
+                         f" or 2e-13 ({str(exc).split(':')[0].lower()})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: nested too deeply, expected a RIG.toml") from None
+    date = _find_date(data, "")
+    if date is not None:
+        raise ValueError(f"{path}: {date[0]}: a date or time ({date[1].isoformat()}), expected a"
+                         f" number")
     try:
         return Rig.from_dict(data)
     except (ValueError, TypeError) as exc:

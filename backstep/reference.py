@@ -29,7 +29,6 @@ from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
-import scipy.linalg
 
 __all__ = [
     "Reference",
@@ -289,6 +288,8 @@ class FilteredProfile(Reference):
         return np.interp(t, self.times_s, self.values_m)
 
     def evaluate(self, t: np.ndarray) -> np.ndarray:
+        import scipy.linalg  # here, not at import: the CLI's start-up (issue 21)
+
         t = _times(t)
         if not np.all(np.isfinite(t)):
             raise ValueError("reference: evaluation times must be finite")
@@ -463,7 +464,8 @@ def reference_from_dict(data: dict[str, Any]) -> Reference:
     except KeyError as exc:
         raise ValueError(f"reference.{exc.args[0]} is missing") from None
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"reference: {exc}") from None
+        msg = str(exc)  # the profile's own checks already start with "reference:"
+        raise ValueError(msg if msg.startswith("reference") else f"reference: {msg}") from None
     raise ValueError(
         f"reference.kind must be sine, swept_sine, multisine, ramp_hold, triangle, trapezoid or profile,"
         f" got {kind!r}"

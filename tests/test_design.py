@@ -112,3 +112,11 @@ def test_predicted_metrics_keep_their_si_unit_and_a_wrong_one_is_refused(design)
     d["predicted"]["output_unit"] = "N"  # a displacement design's metrics are in m
     with pytest.raises(ValueError, match=r"predicted\.output_unit: expected 'm'"):
         design_from_dict(d)
+
+
+def test_save_design_wants_a_design_and_a_file_name(design, tmp_path):
+    with pytest.raises(TypeError, match="design: expected a backstep.design.Design, got dict"):
+        save_design(design.to_dict(), tmp_path / "d.json")  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="path: expected a file name"):
+        save_design(design, 3)  # type: ignore[arg-type]
+    assert list(tmp_path.iterdir()) == []

@@ -9,19 +9,23 @@ compliance for force and strain), ``--integral``/``--no-integral``, ``--estimato
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from backstep.controller import ESTIMATORS, BacksteppingController
-from backstep.models import DesignModel
-from backstep.modes import ControlMode
-from backstep.rig import Rig
-from backstep.specimen import SpecimenModel
+if TYPE_CHECKING:  # CasADi and numpy: loaded when a command runs, not for --help
+    from backstep.controller import BacksteppingController
+    from backstep.models import DesignModel
+    from backstep.modes import ControlMode
+    from backstep.rig import Rig
+    from backstep.specimen import SpecimenModel
 
 __all__ = ["add_controller_arguments", "controller_from_args", "design_model_from_arg",
-           "mode_from_args", "DEFAULT_DESIGN_MODEL", "MODE_CHOICES"]
+           "mode_from_args", "DEFAULT_DESIGN_MODEL", "MODE_CHOICES", "ESTIMATOR_CHOICES"]
 
 #: ``--mode``: the controlled output (backstep.modes.ControlMode names).
 MODE_CHOICES = ("displacement", "force", "force-pressure", "strain")
+#: ``backstep.controller.ESTIMATORS``, spelled out so that building the parser imports
+#: nothing heavy (tests/test_cli.py checks the two agree).
+ESTIMATOR_CHOICES: tuple[str, ...] = ("observer", "spool", "kalman", "true")
 
 #: The default of ``--design-model``: the richest model the rig file provides. Measured
 #: (bench/bench_design_models.py): with integral action and the spool estimate it is the
@@ -45,7 +49,7 @@ def add_controller_arguments(p: argparse.ArgumentParser, *, integral_default: bo
     p.add_argument("--integral", action=argparse.BooleanOptionalAction, default=integral_default,
                    help="integral action (a fifth gain C0, anti-windup; default:"
                         f" {'on' if integral_default else 'off'})")
-    p.add_argument("--estimator", choices=ESTIMATORS, default=estimator_default,
+    p.add_argument("--estimator", choices=ESTIMATOR_CHOICES, default=estimator_default,
                    help="state estimator: observer (velocity), spool (velocity and spool),"
                         " kalman (steady-state Kalman filter on the design model: velocity,"
                         " pressure, spool), true (ideal velocity; studies only)")
@@ -55,11 +59,15 @@ def add_controller_arguments(p: argparse.ArgumentParser, *, integral_default: bo
 
 def mode_from_args(args: argparse.Namespace) -> ControlMode:
     """The ``--mode`` option (displacement when the command has none)."""
+    from backstep.modes import ControlMode
+
     return ControlMode.parse(getattr(args, "mode", "displacement") or "displacement")
 
 
 def design_model_from_arg(text: str, rig: Rig, mode: ControlMode | None = None) -> DesignModel:
     """``auto`` or a model name, checked against what the rig file provides."""
+    from backstep.models import DesignModel
+
     if text == "auto":
         return DesignModel.richest(rig, mode)
     try:
@@ -81,6 +89,8 @@ def controller_from_args(args: argparse.Namespace, rig: Rig, specimen: SpecimenM
     A strain design needs the rig's extensometer (its gauge length); a ValueError says
     so, naming the rig field.
     """
+    from backstep.controller import BacksteppingController
+
     mode = mode_from_args(args)
     if mode.kind == "strain" and not rig.sensors.has_extensometer:
         raise ValueError(f"--mode strain: the rig '{rig.name}' has no extensometer; give"

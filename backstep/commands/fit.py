@@ -3,20 +3,20 @@
 The work is linear in the row count (the model-selection report bins the data for its
 derivative estimates, the pwl breakpoint search runs on at most 2,000 bins, the figure
 draws at most 20,000 of the points). Inputs of 100,000 rows or more get progress lines
-on stderr (not with ``--quiet``); ``--verbose`` prints what the CSV reader assumed.
+on stderr when it is a terminal (or with ``--progress``; never with ``--quiet``);
+``--verbose`` prints what the CSV reader assumed.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from backstep.commands._common import check_output, say_for
+from backstep.commands._common import MODEL_CHOICES, check_output, say_for
 
 #: From this many rows on, progress is shown.
 LONG_INPUT_ROWS = 100_000
@@ -25,6 +25,8 @@ MAX_PLOT_POINTS = 20_000
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from backstep import plots
     from backstep.fitting import (
         compare_models,
@@ -53,9 +55,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if progress:
         progress(f"read {x.size:,} rows in {time.perf_counter() - start:.1f} s; fitting"
                  f" {args.model} and the models to compare")
-    if say and args.verbose:
+    if args.verbose:  # asked for: on stderr whether or not it is a terminal
         for assumption in data.assumptions:
-            say(f"{args.data}: assumed {assumption}")
+            print(f"{args.data}: assumed {assumption}", file=sys.stderr)
     try:
         others = compare_models(x, f, degree=args.degree, segments=args.segments,
                                 progress=progress)
@@ -90,14 +92,12 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    from backstep.fitting import MODEL_KINDS
-
     p = sub.add_parser("fit", help="fit a stiffness model to force-displacement data")
     p.add_argument("data", metavar="DATA.csv",
                    help="CSV with displacement (m, mm or V) and force (N, kN or V) columns:"
                         " headers like displacement_mm or 'Force (kN)', delimiter , ; or tab,"
                         " decimal commas, # comments")
-    p.add_argument("--model", choices=MODEL_KINDS, default="poly", help="model to write")
+    p.add_argument("--model", choices=MODEL_CHOICES, default="poly", help="model to write")
     p.add_argument("--degree", type=int, default=4, help="polynomial degree (poly)")
     p.add_argument("--segments", type=int, default=3,
                    help="segments (pwl) or knot intervals (spline)")

@@ -7,9 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from backstep.commands._common import check_output, say_for
+from backstep.commands._common import check_output, check_samples, say_for
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -25,10 +23,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         return code
     import dataclasses
 
+    import numpy as np
+
     from backstep import plots
     from backstep.commands.tune import judge_plant
     from backstep.design import load_design
-    from backstep.io import guard_outputs, write_atomic
+    from backstep.io import atomic_paths, guard_outputs, write_atomic
     from backstep.simulation import SimulationOptions, simulate, volts_per_output_unit
 
     guard_outputs({"--metrics-json": args.metrics_json, "--plot": args.plot}, {"DESIGN.json": args.design})
@@ -38,6 +38,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     duration = design.simulation_duration_s if args.duration_s is None else args.duration_s
     if not (np.isfinite(duration) and duration > 0):
         raise ValueError(f"--duration-s: expected a positive duration, got {duration:g}")
+    check_samples("--duration-s" if args.duration_s is not None else f"{args.design}:"
+                  " simulation_duration_s", duration, design.rig.limits.sample_rate_Hz)
     ctrl = design.controller
     if args.delay:
         ctrl = dataclasses.replace(ctrl, delay_samples=min(ctrl.delay_samples + 1, 2))
@@ -71,11 +73,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     acc = _cyclic_accuracy(res, design.reference)
     if acc is not None:
         doc["cyclic_accuracy"] = acc.to_dict()
-    if plot is not None:
-        plots.save_figure(plots.simulation_figure(res, design.rig.limits.u_max_V,
-                                                  f"{Path(args.design).name} on {where}"), plot)
-    if metrics_out is not None:
-        write_atomic(metrics_out, json.dumps(doc, indent=2) + "\n")
+    with atomic_paths(plot, metrics_out) as (plot_tmp, metrics_tmp):  # both or none
+        if plot_tmp is not None:
+            plots.save_figure(plots.simulation_figure(res, design.rig.limits.u_max_V,
+                                                      f"{Path(args.design).name} on {where}"),
+                              plot_tmp)
+        if metrics_tmp is not None:
+            write_atomic(metrics_tmp, json.dumps(doc, indent=2) + "\n")
     if not args.quiet:
         unit, k = _print_units(args.units, design)
         print(f"{args.design} on {where}, {duration:g} s"

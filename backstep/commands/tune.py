@@ -7,9 +7,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from backstep.commands._common import MODEL_CHOICES, check_output, say_for
 
-from backstep.commands._common import check_output, say_for
+#: A profile longer than this (in samples of the rig) is refused: no run uses it.
+MAX_PROFILE_S = 60.0
+#: ``--max-time``: the default bound (the slowest tunes measured took 71-171 s of CPU,
+#: issue 21) and the largest accepted.
+DEFAULT_MAX_TIME_S = 900.0
+MAX_TIME_S = 86_400.0
 
 UNIT_CHOICES = ("V", "mm", "m", "um", "N", "kN", "ue", "%", "m/m")
 UNITS_CHOICES_HELP = (UNIT_CHOICES, "units of --low/--high in the --mode's quantity: V (the"
@@ -35,6 +40,8 @@ def unit_factor(args: argparse.Namespace, rig: Any) -> tuple[Any, str, float]:
 
 
 def _reference_from_args(args: argparse.Namespace, rig: Any) -> Any:
+    import numpy as np
+
     from backstep.reference import SineReference, profile_from_csv, trapezoid, triangle
 
     mode, unit, scale = unit_factor(args, rig)
@@ -42,10 +49,25 @@ def _reference_from_args(args: argparse.Namespace, rig: Any) -> Any:
         # A force profile in N/kN/V (load cell), strain in ue/pct/m/m/V (extensometer).
         from backstep.simulation import volts_per_output_unit
 
-        return profile_from_csv(args.profile, displacement_V_per_m=rig.sensors.displacement_V_per_m,
-                                quantity=mode.kind,
-                                volts_to_si=None if mode.kind == "displacement"
-                                else 1.0 / volts_per_output_unit(rig, mode))
+        profile = profile_from_csv(args.profile,
+                                   displacement_V_per_m=rig.sensors.displacement_V_per_m,
+                                   quantity=mode.kind,
+                                   volts_to_si=None if mode.kind == "displacement"
+                                   else 1.0 / volts_per_output_unit(rig, mode))
+        fs = rig.limits.sample_rate_Hz
+        n, span = len(profile.times_s), profile.times_s[-1]
+        most = int(MAX_PROFILE_S * fs)
+        if n > most:
+            raise ValueError(f"--profile {args.profile}: {n:,} points, expected at most {most:,}"
+                             f" (one per sample of {MAX_PROFILE_S:g} s at the rig's {fs:g} Hz)")
+        if span > args.duration_s:
+            import warnings
+
+            warnings.warn(f"--profile {args.profile}: spans {span:.4g} s ({n:,} points); the"
+                          f" tune simulates its first {min(args.duration_s, 0.25):g} s and"
+                          f" predicts {args.duration_s:g} s (--duration-s, at most 60 s): the"
+                          f" rest is not used", UserWarning, stacklevel=2)
+        return profile
     if not (np.isfinite(args.freq_hz) and args.freq_hz > 0):
         raise ValueError(f"--freq-hz: expected a positive frequency, got {args.freq_hz:g}")
     f_max = rig.limits.sample_rate_Hz / 20  # 10 samples per half period at least
@@ -78,6 +100,8 @@ def _reference_from_args(args: argparse.Namespace, rig: Any) -> Any:
 def initial_rest_state(rig: Any, controller: Any, reference: Any
                        ) -> tuple[float, float, float, float]:
     """At rest where the design model's output equals the reference at t = 0."""
+    import numpy as np
+
     from backstep.simulation import default_plant, rest_position
 
     yr0 = reference.evaluate(np.array([0.0]))[:, 0]
@@ -165,14 +189,12 @@ def prediction_range(design: Any, draws: int, say: Any = None) -> Any:
 def cmd_tune(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from backstep import plots
+    import numpy as np
+
     from backstep.commands._controller_args import controller_from_args
     from backstep.design import Design, provenance, save_design
-    from backstep.errors import SolverFailed
-    from backstep.io import guard_outputs, load_rig
-    from backstep.simulation import SimulationDiverged
-    from tuning import MarginOptions, TuningFailed, TuningOptions, tune
-    from tuning.scenarios import NOMINAL
+    from backstep.errors import RunFailed, SolverFailed
+    from backstep.io import atomic_paths, guard_outputs, load_rig
 
     guard_outputs({"-o": args.output, "--plot": args.plot},
                   {"--specimen": args.specimen, "--profile": args.profile,
@@ -188,6 +210,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise ValueError(f"--duration-s: expected 0.05 .. 60 s, got {args.duration_s:g}")
     if not 1 <= args.max_iter <= 10_000:
         raise ValueError(f"--max-iter: expected 1 .. 10000, got {args.max_iter}")
+    if not (np.isfinite(args.max_time) and 1 <= args.max_time <= MAX_TIME_S):
+        raise ValueError(f"--max-time: expected 1 .. {MAX_TIME_S:g} s of wall time, got"
+                         f" {args.max_time:g}")
     if not (np.isfinite(args.margin_gain) and 1.0 <= args.margin_gain <= 4.0):
         raise ValueError(f"--margin-gain: expected a factor in [1, 4], got {args.margin_gain:g}")
     if not 0 <= args.range_draws <= RANGE_MAX_DRAWS:
@@ -201,6 +226,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
         inputs.append(Path(args.profile))
     say = say_for(args)
     controller = controller_from_args(args, rig, specimen)
+    # SciPy's optimisers and the simulator: loaded once the arguments and files are read
+    from backstep import plots
+    from backstep.simulation import SimulationDiverged
+    from tuning import MarginOptions, TuningFailed, TuningOptions, tune
+    from tuning.scenarios import NOMINAL
+
     x0 = initial_rest_state(rig, controller, reference)
     if say:
         say(f"tuning {controller.describe()}")
@@ -210,10 +241,14 @@ def cmd_tune(args: argparse.Namespace) -> int:
     options = TuningOptions(duration_s=min(args.duration_s, 0.25), max_iter=args.max_iter,
                             scenarios=NOMINAL if args.nominal else None, solver=args.solver,
                             margin=margin,
-                            ipopt_options={"print_level": 5} if args.verbose else {})
+                            ipopt_options={"print_level": 5} if args.verbose else {},
+                            max_time_s=args.max_time)
     try:
-        result = tune(rig, controller, reference, options, initial_state=x0, progress=say)
+        result = tune(rig, controller, reference, options, initial_state=x0,
+                      progress=_with_estimate(say, args) if say else None)
     except TuningFailed as exc:
+        if exc.status == "max_time":
+            raise RunFailed(str(exc)) from None
         raise SolverFailed(str(exc)) from None
     except SimulationDiverged as exc:
         raise SolverFailed(f"a run diverged while tuning: {exc}") from None
@@ -252,11 +287,14 @@ def cmd_tune(args: argparse.Namespace) -> int:
         spread = prediction_range(design, args.range_draws, say)
         design = dataclasses.replace(design, validation={**validation,
                                                          "monte_carlo": spread.to_dict()})
-    if plot is not None:
-        plots.save_figure(plots.simulation_figure(model_run, rig.limits.u_max_V,
-                                                  "Tuned design on the design model"), plot)
     assert out is not None
-    save_design(design, out)
+    with atomic_paths(out, plot) as (out_tmp, plot_tmp):  # the design and its figure, or none
+        if plot_tmp is not None:
+            plots.save_figure(plots.simulation_figure(model_run, rig.limits.u_max_V,
+                                                      "Tuned design on the design model"),
+                              plot_tmp)
+        assert out_tmp is not None
+        save_design(design, out_tmp)
     if not args.quiet:
         unit, k = _error_units(args, rig)
         print(f"{result.solver.upper()}: {result.status}, {result.iterations} iterations,"
@@ -323,6 +361,32 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _with_estimate(say: Any, args: argparse.Namespace) -> Any:
+    """``say``, plus one line at the first solver iteration: the measured time of that
+    iteration, what ``--max-iter`` iterations would take at that pace, the fallback and
+    the bound (issue 21: a tune says how long it may take)."""
+    import time
+
+    start = time.perf_counter()
+    marks: dict[str, float] = {}
+
+    def progress(msg: str) -> None:
+        say(msg)
+        now = time.perf_counter()
+        if msg.startswith("solving with") and "solve" not in marks:
+            marks["solve"] = now
+        elif msg.lstrip().startswith("iteration") and "solve" in marks and "told" not in marks:
+            marks["told"] = now
+            per = now - marks["solve"]
+            fallback = ("; if SLSQP fails, IPOPT follows (as many iterations again)"
+                        if args.solver == "auto" else "")
+            say(f"  first iteration {per:.2g} s (NLP built in {marks['solve'] - start:.2g} s):"
+                f" at this pace at most ~{per * args.max_iter:.0f} s for --max-iter"
+                f" {args.max_iter}{fallback}; stopped at --max-time {args.max_time:g} s")
+
+    return progress
+
+
 def _describe_reference(args: argparse.Namespace, reference: Any) -> str:
     if args.profile:
         return f"profile {args.profile}"
@@ -336,12 +400,10 @@ def _describe_reference(args: argparse.Namespace, reference: Any) -> str:
 
 def register(sub: Any) -> None:
     from backstep.commands._controller_args import add_controller_arguments
-    from backstep.fitting import MODEL_KINDS
-
     p = sub.add_parser("tune", help="tune gains and schedule by NLP (exact gradients, robust,"
                        " with a stability margin) and write a design")
     p.add_argument("--specimen", required=True, metavar="SPECIMEN.json|DATA.csv")
-    p.add_argument("--model", choices=MODEL_KINDS, default="spline",
+    p.add_argument("--model", choices=MODEL_CHOICES, default="spline",
                    help="model fitted when --specimen is a CSV (default spline)")
     p.add_argument("--rig", default="paper")
     p.add_argument("--reference", choices=("sine", "trapezoid", "triangle"), default="sine")
@@ -375,6 +437,9 @@ def register(sub: Any) -> None:
     p.add_argument("--no-margin", action="store_true",
                    help="do not constrain the stability margin (not for a real rig)")
     p.add_argument("--max-iter", type=int, default=100, help="solver iteration limit")
+    p.add_argument("--max-time", type=float, default=DEFAULT_MAX_TIME_S, metavar="SECONDS",
+                   help="wall-time bound of the tune: past it, at the next solver iteration, the"
+                        " run fails (exit 1) and writes nothing")
     p.add_argument("--range-draws", type=int, default=100, metavar="N",
                    help="Monte-Carlo draws on the validation plant for the prediction's range"
                         " (median and 95 %%, on every core, at most 2 s simulated each; default"
