@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -42,11 +43,11 @@ def cmd_identify(args: argparse.Namespace) -> int:
     log = read_log(args.log, rig)
     holdout = read_log(args.holdout, rig) if args.holdout else None
     say = say_for(args)
-    if say and getattr(args, "verbose", False):
+    if getattr(args, "verbose", False):  # asked for: on stderr whether or not a terminal
         for one in (log, holdout):
             if one is not None:
                 for assumption in one.assumptions:
-                    say(f"{one.source}: assumed {assumption}")
+                    print(f"{one.source}: assumed {assumption}", file=sys.stderr)
     result = identify(log, rig, options, progress=say, holdout=holdout)
     identified = result.rig(rig)
     text = rig_toml(identified)
