@@ -135,9 +135,10 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
     P = prefix.upper()
     cycles_per_wrap = int(round(comp.wrap / comp.period_samples))
     n_harm = 1 + max([1] + [h for h, _ in comp.learn_index])
-    # the struct's reals (work arrays apart): coefficients and previous; per harmonic 4 x 5
-    # weights, 2 sums, cached cos/sin; amplitude/phase state, its sums and the peaks
-    state_reals = 2 * comp.n_coefficients + 24 * n_harm + 16
+    # the struct's reals: coefficients and previous; per harmonic the coefficients and their
+    # change (4), 2 sums, cached cos/sin; amplitude/phase state and its shift's cos/sin,
+    # its sums and the peaks
+    state_reals = 2 * comp.n_coefficients + 8 * n_harm + 22
     mem = (4 if f32 else 8) * state_reals
     method_text = {"amplitude_phase": "amplitude/phase correction per cycle",
                    "learning": "harmonic learning (repetitive control) per cycle",
@@ -160,7 +161,9 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
     w = 2 * math.pi / comp.period_s
     src = _fill("cyclic.c.in", {
         "prefix": prefix, "PREFIX": P,
-        "mean_m": _lit(comp.mean_m, f32), "gain": _lit(o.gain, f32),
+        "mean_m": _lit(comp.mean_m, f32),
+        "mid_m": _lit(0.5 * (design.reference.low_m + design.reference.high_m), f32),
+        "gain": _lit(o.gain, f32),
         "g_max": _lit(o.max_amplitude_correction, f32),
         "m_max": _lit(o.max_mean_fraction * comp.range_m, f32),
         "tau_max": _lit(math.radians(o.max_phase_deg) / w, f32),

@@ -196,7 +196,8 @@ def test_cutoff_below_the_fundamental_is_refused(rig, ctrl):
 @pytest.mark.codegen
 @pytest.mark.slow
 @pytest.mark.parametrize("precision", ["float64", "float32"])
-def test_c_export_matches_the_python_mirror(rig, ctrl, tmp_path, precision):
+@pytest.mark.parametrize("method", ["both", "amplitude_phase", "learning"])
+def test_c_export_matches_the_python_mirror(rig, ctrl, tmp_path, precision, method):
     import json
     import subprocess
 
@@ -205,13 +206,16 @@ def test_c_export_matches_the_python_mirror(rig, ctrl, tmp_path, precision):
 
     design = Design(rig, ctrl, paper_reference(rig), paper_initial_state(rig))
     out = tmp_path / "c"
-    exp = export_c(design, out, precision=precision, cyclic=CyclicOptions(method="both"),
+    exp = export_c(design, out, precision=precision, cyclic=CyclicOptions(method=method),
                    analyse=False)
     assert {"bs_cyclic.c", "bs_cyclic.h", "golden_bs_cyclic.h", "test_bs_cyclic.c"} <= set(
         exp.files)
     cy = json.loads((out / "manifest.json").read_text())["cyclic"]
-    # 18 coefficients (and the previous cycle's); harmonics 0..10: weights, sums, cos/sin
-    assert cy["stability"]["stable"] and cy["state_reals"] == 2 * 18 + 24 * 11 + 16
+    # both: 18 coefficients (and the previous cycle's); harmonics 0..10: the coefficients and
+    # their change, sums, cos/sin; 22 for amplitude/phase, its shift, sums and peaks
+    n_coef, n_harm = {"both": (18, 11), "learning": (21, 11), "amplitude_phase": (0, 2)}[method]
+    assert cy["state_reals"] == 2 * n_coef + 8 * n_harm + 22
+    assert method == "amplitude_phase" or cy["stability"]["stable"]
     # the controller's API is untouched: its header does not know the compensator
     assert "cyclic" not in (out / "bs_controller.h").read_text()
     proc = subprocess.run(["make", "-s", "check"], cwd=out, capture_output=True, text=True)
