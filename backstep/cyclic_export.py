@@ -68,7 +68,7 @@ def _tables(comp: CyclicCompensator, real: str, f32: bool) -> str:
     kind = np.array([i[1] for i in idx] or [0])
     h_max = max(1, int(h.max()))
     hw = np.array([[(hh * w) ** d if hh > 0 else 0.0 for d in range(5)]
-                   for hh in range(h_max + 1)])  # by harmonic, 0..H
+                   for hh in range(h_max + 1)])  # (h w)^d by harmonic 0..H, d = 0..4
     L = comp.learning_matrix if idx else np.zeros((1, 1))
     q = comp.q if idx else np.zeros(1)
     table = 0 < comp.wrap <= MAX_TABLE_SAMPLES
@@ -76,13 +76,16 @@ def _tables(comp: CyclicCompensator, real: str, f32: bool) -> str:
     tk = k / comp.sample_rate_Hz
     return "\n".join([
         f"#define CYC_H_MAX {h_max}",
+        "/* the learned harmonics: the mean (CYC_DC) and CYC_H_LO..CYC_H_MAX */",
+        f"#define CYC_DC {int((0, 0) in idx)}",
+        f"#define CYC_H_LO {min([hh for hh, _ in idx if hh > 0] or [1])}",
         f"#define CYC_TABLE {int(table)}",
         _array("cyc_cos_table", np.cos(w * tk), real, f32, f"[{k.size}]") if table else "",
         _array("cyc_sin_table", np.sin(w * tk), real, f32, f"[{k.size}]") if table else "",
         f"#define HUGE_VAL_REAL {'HUGE_VALF' if f32 else 'HUGE_VAL'}",
         _array("cyc_h", h, "int", f32, f"[{n}]"),
         _array("cyc_kind", kind, "int", f32, f"[{n}]"),
-        _array("cyc_hw", hw, real, f32, f"[{h_max + 1}][5]"),
+        *[_array(f"cyc_k{d}", hw[:, d], real, f32, f"[{h_max + 1}]") for d in range(1, 5)],
         _array("cyc_q", q, real, f32, f"[{n}]"),
         _array("cyc_learning", L, real, f32, f"[{n}][{n}]"),
     ])

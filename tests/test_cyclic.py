@@ -299,3 +299,30 @@ def test_force_control_is_compensated_on_the_load_cell(rig):
     # measured 2.6 % -> 0.37 % of range, +-18.6 N -> +-3.2 N (seed 0)
     assert a.steady()["peak_valley_error_pct"] < 0.3 * a0.steady()["peak_valley_error_pct"]
     assert res.metrics.steady_state_peak_error_output < 0.4 * base.metrics.steady_state_peak_error_output
+
+
+@pytest.mark.slow
+def test_strain_control_is_compensated_on_the_extensometer(rig):
+    # Strain mode once through the compensator: the extensometer (y[4]) is the measured
+    # output, the lifted loop differentiates the strain, the accuracy is stated in strain.
+    from backstep.controller import BacksteppingController
+    from backstep.models import DesignModel
+    from backstep.modes import ControlMode
+    from backstep.specimens import aluminium_coupon
+
+    coupon = aluminium_coupon().design
+    mode = ControlMode("strain")
+    ctrl = BacksteppingController(coupon, model=DesignModel.richest(rig, mode), integral=True,
+                                  estimator="kalman", mode=mode)
+    ref = SineReference(30.0, -1e-3, 1e-3)
+    comp = cyclic_compensator(rig, ctrl, ref, CyclicOptions(method="both"))
+    assert comp.stability is not None and comp.stability.stable
+    opts = SimulationOptions(duration_s=0.8, noise=True, quantise=True)
+    base = simulate(rig, ctrl, ref, options=opts)
+    res = simulate(rig, ctrl, ref, options=opts, cyclic=comp)
+    a0 = accuracy_from_result(base, ref, signal="true")
+    a = accuracy_from_result(res, ref, signal="true")
+    assert a.signal == "strain" and a.unit == "m/m"
+    print(a0.steady(), a.steady(), base.metrics.steady_state_peak_error_output,
+          res.metrics.steady_state_peak_error_output)
+    assert a.steady()["peak_valley_error_pct"] < 0.5 * a0.steady()["peak_valley_error_pct"]
