@@ -91,6 +91,16 @@ def _tables(comp: CyclicCompensator, real: str, f32: bool) -> str:
     ])
 
 
+def _sine_mid_m(design: Design) -> float:
+    """The sine's mid level: the C shifts the sine in time by rotating it about it."""
+    from backstep.reference import SineReference
+
+    ref = design.reference
+    if not isinstance(ref, SineReference):  # wrap_samples > 0 only for a sine: a bug here
+        raise RuntimeError(f"cyclic C: expected a sine reference, got {ref.kind}")
+    return 0.5 * (ref.low_m + ref.high_m)
+
+
 def _golden(design: Design, comp: CyclicCompensator) -> dict[str, np.ndarray]:
     from backstep.simulation import SimulationOptions, simulate
     from backstep.validation import ValidationSpecimen, validation_plant
@@ -120,7 +130,8 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
     ------
     ValueError
         The design's reference is not a sine that repeats on the sample grid (the C
-        evaluates the exported reference at shifted times and wraps its time), or the
+        shifts the sine in time by rotating the nominal reference with its derivative and
+        wraps its time), or the
         learning's stability condition fails (:class:`backstep.cyclic.LearningUnstable`).
     """
     from backstep.export import _single_precision
@@ -130,8 +141,8 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
         raise ValueError(f"--cyclic: {comp.reason}")
     if not has_reference or comp.wrap <= 0:
         raise ValueError(f"--cyclic: the C compensator needs a sine reference whose period is a"
-                         f" rational number of samples (it evaluates the exported reference at"
-                         f" shifted times); the design's is a {design.reference.kind}")
+                         f" rational number of samples (it shifts the sine in time by rotation"
+                         f" and wraps its time); the design's is a {design.reference.kind}")
     f32 = precision == "float32"
     real = "float" if f32 else "double"
     o = comp.options
@@ -165,7 +176,7 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
     src = _fill("cyclic.c.in", {
         "prefix": prefix, "PREFIX": P,
         "mean_m": _lit(comp.mean_m, f32),
-        "mid_m": _lit(0.5 * (design.reference.low_m + design.reference.high_m), f32),
+        "mid_m": _lit(_sine_mid_m(design), f32),
         "gain": _lit(o.gain, f32),
         "g_max": _lit(o.max_amplitude_correction, f32),
         "m_max": _lit(o.max_mean_fraction * comp.range_m, f32),

@@ -24,6 +24,7 @@ noise and quantisation, seeds 0..4, 1 s (30 cycles) per run:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shutil
 import subprocess
 import tempfile
@@ -139,6 +140,106 @@ def _instructions(folder: Path, mode: int) -> int | None:
                          check=True).stderr
     line = next(ln for ln in out.splitlines() if "Collected" in ln)
     return int(line.split()[-1])
+
+
+def force_limits(seeds: int, duration: float) -> None:
+    """What limits force control's peak/valley with ``both``: the load cell's noise and
+    ADC (off), the learning's cut-off and gain, a longer run, the law's gains (x 1.5)."""
+    from backstep.controller import BacksteppingController
+    from backstep.models import DesignModel
+    from backstep.modes import ControlMode
+    from backstep.reference import SineReference
+
+    rig = paper_rig()
+    case1 = paper_case(1, rig)
+    mode = ControlMode("force")
+    ref = SineReference(30.0, 100.0, 800.0)
+
+    def ctrl_with(scale: float) -> Any:
+        c = BacksteppingController(case1, model=DesignModel.richest(rig, mode), integral=True,
+                                   estimator="spool", mode=mode)
+        return c if scale == 1.0 else c.with_gains(tuple(scale * g for g in c.gains))
+
+    both = CyclicOptions(method="both")
+    cases = [  # label, gain scale, options, (noise, ADC), duration factor
+        ("default (300 Hz, gamma 0.5)", 1.0, both, (True, True), 1.0),
+        ("no noise, no ADC", 1.0, both, (False, False), 1.0),
+        ("noise, no ADC", 1.0, both, (True, False), 1.0),
+        ("ADC, no noise", 1.0, both, (False, True), 1.0),
+        ("cut-off 150 Hz", 1.0, CyclicOptions(method="both", cutoff_Hz=150.0), (True, True), 1.0),
+        ("learning gain 0.3", 1.0, CyclicOptions(method="both", learning_gain=0.3), (True, True),
+         1.0),
+        ("learning gain 0.8", 1.0, CyclicOptions(method="both", learning_gain=0.8), (True, True),
+         1.0),
+        ("2x as long", 1.0, both, (True, True), 2.0),
+        ("2x as long, gain 0.3", 1.0, CyclicOptions(method="both", learning_gain=0.3),
+         (True, True), 2.0),
+        ("law gains x 0.7", 0.7, both, (True, True), 1.0),
+        ("law gains x 1.15", 1.15, both, (True, True), 1.0),
+        ("16-bit ADCs", 1.0, both, (True, True), 1.0),
+        ("16-bit ADCs, gain 0.3, 2x long", 1.0, CyclicOptions(method="both", learning_gain=0.3),
+         (True, True), 2.0),
+    ]
+    rig16 = dataclasses.replace(rig, sensors=dataclasses.replace(
+        rig.sensors, adc_step_V=20.0 / 2**16))
+    step_pct = 100 * rig.sensors.adc_step_V / rig.sensors.force_V_per_N / 700.0
+    print(f"\nthe load cell's ADC step: {rig.sensors.adc_step_V / rig.sensors.force_V_per_N:.3g} N"
+          f" = {step_pct:.3g} % of the 700 N range; noise {rig.sensors.force_noise_N:g} N (1 sigma)")
+    for variant in PLANTS:
+        plants = {id(rig): _plant(rig, case1, variant), id(rig16): _plant(rig16, case1, variant)}
+        print(f"\nforce limits on the {variant} plant, both, seeds 0..{seeds - 1}"
+              f" (steady: the final 5 cycles; true specimen force)")
+        print("  case                          pv_true%  pv_meas%  pv_true% (median of the last"
+              " 10 cycles)  peak_N")
+        for label, scale, opts, noisy, dur in cases:
+            ctrl = ctrl_with(scale)
+            r = rig16 if label.startswith("16-bit") else rig
+            try:
+                comp = cyclic_compensator(r, ctrl, ref, opts)
+            except ValueError as exc:
+                print(f"  {label:30s} refused: {exc}")
+                continue
+            rows = []
+            for seed in range(seeds):
+                res = simulate(r, ctrl, ref, plant=plants[id(r)], cyclic=comp, options=SimulationOptions(
+                    duration_s=duration * dur, noise=noisy[0], quantise=noisy[1], seed=seed))
+                true = accuracy_from_result(res, ref, TARGET_MEAN5, signal="true")
+                meas = accuracy_from_result(res, ref, TARGET_MEAN5)
+                rows.append((true.steady()["peak_valley_error_pct"],
+                             meas.steady()["peak_valley_error_pct"],
+                             float(np.median(true.peak_valley_error_pct[-10:])),
+                             res.metrics.steady_state_peak_error_output))
+            a = np.array(rows).mean(axis=0)
+            print(f"  {label:30s} {a[0]:7.3f}   {a[1]:7.3f}   {a[2]:7.3f}                  {a[3]:6.2f}")
+
+
+def tuning_study(seeds: int, duration: float) -> None:
+    """Does tuning the law for the learning's presence help? Case 1 displacement on the
+    two-chamber plant: the robust-tuned gains scaled (a 1-D re-simulation search with the
+    compensator active) and the paper's untuned gains, each without and with ``both``,
+    and with ``both`` on its margin loop (gains x 1.25, one more sample of delay)."""
+    rig = paper_rig()
+    case1 = paper_case(1, rig)
+    plant = _plant(rig, case1, "two-chamber")
+    sets = [("paper (untuned)", BEST_STRUCTURE.controller(case1))]
+    sets += [(f"tuned x {k:g}", BEST_STRUCTURE.controller(
+        case1, gains=tuple(k * g for g in TUNED_GAINS))) for k in (0.6, 0.8, 0.9, 1.0, 1.1)]
+    print(f"\ntuning with the learning present: two-chamber plant, Case 1, seeds 0..{seeds - 1},"
+          f" {duration:g} s")
+    print("  gains            rho(margin)  " + HEAD.strip())
+    for label, ctrl in sets:
+        try:
+            comp = cyclic_compensator(rig, ctrl, paper_reference(rig), CyclicOptions(method="both"),
+                                      check_plants=(plant,))
+        except ValueError as exc:
+            print(f"  {label:16s} refused: {exc}")
+            continue
+        st = comp.stability
+        rho = max([st.spectral_radius_margin, *[max(v) for v in st.checked_plants.values()]])
+        for method, c, loop in (("none", None, ctrl), ("both", comp, ctrl),
+                                ("both, margin loop", comp, margin_controller(ctrl))):
+            rows = [_run(rig, loop, plant, c, seed, duration) for seed in range(seeds)]
+            print(f"  {label:16s} {rho:6.2f}  {method:18s} {_summary(rows)}")
 
 
 def _plant(rig: Any, specimen: Any, variant: str) -> Any:
@@ -322,8 +423,19 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=30)
     ap.add_argument("--skip-c", action="store_true")
     ap.add_argument("--c-only", action="store_true")
+    ap.add_argument("--force-limits", action="store_true",
+                    help="only the force-control study: what limits peak/valley")
+    ap.add_argument("--tuning", action="store_true",
+                    help="only the study of tuning the law with the learning present")
     args = ap.parse_args()
     t0 = time.perf_counter()
+    if args.tuning:
+        tuning_study(args.seeds, args.duration_s)
+    if args.force_limits:
+        force_limits(args.seeds, args.duration_s)
+    if args.force_limits or args.tuning:
+        print(f"\nwall time {time.perf_counter() - t0:.0f} s")
+        return
     if not args.c_only:
         accuracy_tables(args.seeds, args.duration_s)
         force_tables(args.seeds, args.duration_s)
