@@ -18,7 +18,15 @@ noise and quantisation, seeds 0..4, 1 s (30 cycles) per run:
   of ``--repeat`` rounds) of step + reference with and without the compensator, and its
   instruction count (valgrind's callgrind, if installed: not disturbed by a shared machine).
 
+Two studies run alone, by flag:
+
+* ``--force-limits``: what limits force control's peak/valley with ``both`` (noise and ADC
+  on/off, 16-bit ADCs, the learning's cut-off and gain, a longer run, the law's gains);
+* ``--tuning``: the robust-tuned gains scaled (0.6..1.1) and the paper's, without and with
+  ``both`` and on each one's margin loop (does tuning for the learning's presence help?).
+
     .venv/bin/python bench/bench_cyclic.py [--seeds 5] [--duration-s 1.0] [--repeat 30]
+    .venv/bin/python bench/bench_cyclic.py --force-limits | --tuning [--seeds 5]
 """
 
 from __future__ import annotations
@@ -389,7 +397,7 @@ def c_cost(repeat: int) -> None:
     print("\nC per sample (gcc -O2, bs_reference + bs_step_measured, with: + bs_cyclic_reference"
           " + bs_cyclic_update; best of rounds)")
     for method, cutoff in (("amplitude_phase", 300.0), ("learning", 300.0), ("both", 300.0),
-                           ("both", 200.0)):
+                           ("both", 200.0), ("learning", 150.0), ("learning", 100.0)):
         for precision in ("float64", "float32"):
             with tempfile.TemporaryDirectory() as tmp:
                 folder = Path(tmp) / "c"
