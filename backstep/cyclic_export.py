@@ -68,7 +68,7 @@ def _tables(comp: CyclicCompensator, real: str, f32: bool) -> str:
     kind = np.array([i[1] for i in idx] or [0])
     h_max = max(1, int(h.max()))
     hw = np.array([[(hh * w) ** d if hh > 0 else 0.0 for d in range(5)]
-                   for hh in range(h_max + 1)])  # by harmonic, 0..H
+                   for hh in range(h_max + 1)])  # (h w)^d by harmonic 0..H, d = 0..4
     L = comp.learning_matrix if idx else np.zeros((1, 1))
     q = comp.q if idx else np.zeros(1)
     table = 0 < comp.wrap <= MAX_TABLE_SAMPLES
@@ -76,16 +76,29 @@ def _tables(comp: CyclicCompensator, real: str, f32: bool) -> str:
     tk = k / comp.sample_rate_Hz
     return "\n".join([
         f"#define CYC_H_MAX {h_max}",
+        "/* the learned harmonics: the mean (CYC_DC) and CYC_H_LO..CYC_H_MAX */",
+        f"#define CYC_DC {int((0, 0) in idx)}",
+        f"#define CYC_H_LO {min([hh for hh, _ in idx if hh > 0] or [1])}",
         f"#define CYC_TABLE {int(table)}",
         _array("cyc_cos_table", np.cos(w * tk), real, f32, f"[{k.size}]") if table else "",
         _array("cyc_sin_table", np.sin(w * tk), real, f32, f"[{k.size}]") if table else "",
         f"#define HUGE_VAL_REAL {'HUGE_VALF' if f32 else 'HUGE_VAL'}",
         _array("cyc_h", h, "int", f32, f"[{n}]"),
         _array("cyc_kind", kind, "int", f32, f"[{n}]"),
-        _array("cyc_hw", hw, real, f32, f"[{h_max + 1}][5]"),
+        *[_array(f"cyc_k{d}", hw[:, d], real, f32, f"[{h_max + 1}]") for d in range(1, 5)],
         _array("cyc_q", q, real, f32, f"[{n}]"),
         _array("cyc_learning", L, real, f32, f"[{n}][{n}]"),
     ])
+
+
+def _sine_mid_m(design: Design) -> float:
+    """The sine's mid level: the C shifts the sine in time by rotating it about it."""
+    from backstep.reference import SineReference
+
+    ref = design.reference
+    if not isinstance(ref, SineReference):  # wrap_samples > 0 only for a sine: a bug here
+        raise RuntimeError(f"cyclic C: expected a sine reference, got {ref.kind}")
+    return 0.5 * (ref.low_m + ref.high_m)
 
 
 def _golden(design: Design, comp: CyclicCompensator) -> dict[str, np.ndarray]:
@@ -117,7 +130,8 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
     ------
     ValueError
         The design's reference is not a sine that repeats on the sample grid (the C
-        evaluates the exported reference at shifted times and wraps its time), or the
+        shifts the sine in time by rotating the nominal reference with its derivative and
+        wraps its time), or the
         learning's stability condition fails (:class:`backstep.cyclic.LearningUnstable`).
     """
     from backstep.export import _single_precision
@@ -127,17 +141,18 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
         raise ValueError(f"--cyclic: {comp.reason}")
     if not has_reference or comp.wrap <= 0:
         raise ValueError(f"--cyclic: the C compensator needs a sine reference whose period is a"
-                         f" rational number of samples (it evaluates the exported reference at"
-                         f" shifted times); the design's is a {design.reference.kind}")
+                         f" rational number of samples (it shifts the sine in time by rotation"
+                         f" and wraps its time); the design's is a {design.reference.kind}")
     f32 = precision == "float32"
     real = "float" if f32 else "double"
     o = comp.options
     P = prefix.upper()
     cycles_per_wrap = int(round(comp.wrap / comp.period_samples))
     n_harm = 1 + max([1] + [h for h, _ in comp.learn_index])
-    # the struct's reals (work arrays apart): coefficients and previous; per harmonic 4 x 5
-    # weights, 2 sums, cached cos/sin; amplitude/phase state, its sums and the peaks
-    state_reals = 2 * comp.n_coefficients + 24 * n_harm + 16
+    # the struct's reals: coefficients and previous; per harmonic the coefficients and their
+    # change (4), 2 sums, cached cos/sin; amplitude/phase state and its shift's cos/sin,
+    # its sums and the peaks
+    state_reals = 2 * comp.n_coefficients + 8 * n_harm + 22
     mem = (4 if f32 else 8) * state_reals
     method_text = {"amplitude_phase": "amplitude/phase correction per cycle",
                    "learning": "harmonic learning (repetitive control) per cycle",
@@ -160,7 +175,9 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
     w = 2 * math.pi / comp.period_s
     src = _fill("cyclic.c.in", {
         "prefix": prefix, "PREFIX": P,
-        "mean_m": _lit(comp.mean_m, f32), "gain": _lit(o.gain, f32),
+        "mean_m": _lit(comp.mean_m, f32),
+        "mid_m": _lit(_sine_mid_m(design), f32),
+        "gain": _lit(o.gain, f32),
         "g_max": _lit(o.max_amplitude_correction, f32),
         "m_max": _lit(o.max_mean_fraction * comp.range_m, f32),
         "tau_max": _lit(math.radians(o.max_phase_deg) / w, f32),

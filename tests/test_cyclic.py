@@ -196,7 +196,8 @@ def test_cutoff_below_the_fundamental_is_refused(rig, ctrl):
 @pytest.mark.codegen
 @pytest.mark.slow
 @pytest.mark.parametrize("precision", ["float64", "float32"])
-def test_c_export_matches_the_python_mirror(rig, ctrl, tmp_path, precision):
+@pytest.mark.parametrize("method", ["both", "amplitude_phase", "learning"])
+def test_c_export_matches_the_python_mirror(rig, ctrl, tmp_path, precision, method):
     import json
     import subprocess
 
@@ -205,13 +206,16 @@ def test_c_export_matches_the_python_mirror(rig, ctrl, tmp_path, precision):
 
     design = Design(rig, ctrl, paper_reference(rig), paper_initial_state(rig))
     out = tmp_path / "c"
-    exp = export_c(design, out, precision=precision, cyclic=CyclicOptions(method="both"),
+    exp = export_c(design, out, precision=precision, cyclic=CyclicOptions(method=method),
                    analyse=False)
     assert {"bs_cyclic.c", "bs_cyclic.h", "golden_bs_cyclic.h", "test_bs_cyclic.c"} <= set(
         exp.files)
     cy = json.loads((out / "manifest.json").read_text())["cyclic"]
-    # 18 coefficients (and the previous cycle's); harmonics 0..10: weights, sums, cos/sin
-    assert cy["stability"]["stable"] and cy["state_reals"] == 2 * 18 + 24 * 11 + 16
+    # both: 18 coefficients (and the previous cycle's); harmonics 0..10: the coefficients and
+    # their change, sums, cos/sin; 22 for amplitude/phase, its shift, sums and peaks
+    n_coef, n_harm = {"both": (18, 11), "learning": (21, 11), "amplitude_phase": (0, 2)}[method]
+    assert cy["state_reals"] == 2 * n_coef + 8 * n_harm + 22
+    assert method == "amplitude_phase" or cy["stability"]["stable"]
     # the controller's API is untouched: its header does not know the compensator
     assert "cyclic" not in (out / "bs_controller.h").read_text()
     proc = subprocess.run(["make", "-s", "check"], cwd=out, capture_output=True, text=True)
@@ -295,3 +299,38 @@ def test_force_control_is_compensated_on_the_load_cell(rig):
     # measured 2.6 % -> 0.37 % of range, +-18.6 N -> +-3.2 N (seed 0)
     assert a.steady()["peak_valley_error_pct"] < 0.3 * a0.steady()["peak_valley_error_pct"]
     assert res.metrics.steady_state_peak_error_output < 0.4 * base.metrics.steady_state_peak_error_output
+
+
+@pytest.mark.slow
+def test_strain_control_is_compensated_on_the_extensometer(rig):
+    # Strain mode once through the compensator: the extensometer (y[4]) is the measured
+    # output, the lifted loop differentiates the strain, the accuracy is stated in strain.
+    # Without noise the loop's error is repeatable and the compensator removes it (measured:
+    # peak/valley 0.625 % -> 0.000 % of range); with noise (Kalman estimate) the untuned
+    # strain loop's error wanders 0.5-2.3 % from cycle to cycle, which no per-cycle
+    # correction can remove: there it must be harmless.
+    from backstep.controller import BacksteppingController
+    from backstep.models import DesignModel
+    from backstep.modes import ControlMode
+    from backstep.specimens import aluminium_coupon
+
+    coupon = aluminium_coupon().design
+    mode = ControlMode("strain")
+    ctrl = BacksteppingController(coupon, model=DesignModel.richest(rig, mode), integral=True,
+                                  estimator="kalman", mode=mode)
+    ref = SineReference(30.0, -1e-3, 1e-3)
+    comp = cyclic_compensator(rig, ctrl, ref, CyclicOptions(method="both"))
+    assert comp.stability is not None and comp.stability.stable
+    steady = {}
+    for noisy in (False, True):
+        opts = SimulationOptions(duration_s=0.8, noise=noisy, quantise=noisy)
+        for c in (None, comp):
+            res = simulate(rig, ctrl, ref, options=opts, cyclic=c)
+            acc = accuracy_from_result(res, ref, signal="true")
+            assert acc.signal == "strain" and acc.unit == "m/m"
+            steady[noisy, c is not None] = acc.steady()
+    clean_base, clean = steady[False, False], steady[False, True]
+    assert clean_base["peak_valley_error_pct"] > 0.3
+    assert clean["peak_valley_error_pct"] < 0.05
+    assert clean["pointwise_error_pct"] < 0.05 * clean_base["pointwise_error_pct"]
+    assert steady[True, True]["pointwise_error_pct"] < 1.5 * steady[True, False]["pointwise_error_pct"]
