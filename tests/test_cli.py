@@ -613,8 +613,8 @@ def test_a_profile_longer_than_the_run_is_warned_about(tmp_path):
     import argparse
     import warnings
 
-    from backstep.commands.tune import _reference_from_args
     from backstep.rig import paper_rig
+    from tuning.commands.tune import _reference_from_args
 
     p = tmp_path / "p.csv"
     p.write_text("time_s,displacement_mm\n0,1.0\n2.5,1.5\n5,1.0\n")

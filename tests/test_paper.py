@@ -93,9 +93,9 @@ def test_beyond_the_paper_reports_a_failed_tune(rig, case1):
 def test_cli_beyond_tuned_passes_the_robust_tuner(monkeypatch, tmp_path, case1):
     import tuning
     from backstep.cli import main
-    from backstep.commands.reproduce_paper import robust_tuner
     from backstep.paper import paper_initial_state, paper_reference
     from backstep.rig import paper_rig
+    from tuning.commands.reproduce_paper import robust_tuner
 
     seen = {}
 

@@ -6,6 +6,7 @@ import argparse
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 __all__ = ["say_for", "check_output", "check_samples", "MODEL_CHOICES", "MAX_SAMPLES"]
 
@@ -67,3 +68,11 @@ def check_samples(what: str, duration_s: float, sample_rate_Hz: float) -> int:
                          f" {n:.3g} samples, expected at most {MAX_SAMPLES:,} (a shorter run, or"
                          f" check the rig's sample_rate_Hz)")
     return int(round(n))
+
+
+def judge_plant(rig: Any, controller: Any, variant: str = "two-chamber") -> Any:
+    """The validation plant a design of this mode is judged on
+    (:func:`backstep.simulation.mode_validation_plant`)."""
+    from backstep.simulation import mode_validation_plant
+
+    return mode_validation_plant(rig, controller, controller.specimen, variant)

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from backstep.commands._common import check_output, check_samples, say_for
+from backstep.commands._common import check_output, check_samples, judge_plant, say_for
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -26,7 +26,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
     from backstep import plots
-    from backstep.commands.tune import judge_plant
     from backstep.design import load_design
     from backstep.io import atomic_paths, guard_outputs, write_atomic
     from backstep.simulation import SimulationOptions, simulate, volts_per_output_unit

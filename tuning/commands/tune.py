@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from backstep.commands._common import MODEL_CHOICES, check_output, say_for
+from backstep.commands._common import MODEL_CHOICES, check_output, judge_plant, say_for
 
 #: A profile longer than this (in samples of the rig) is refused: no run uses it.
 MAX_PROFILE_S = 60.0
@@ -108,14 +108,6 @@ def initial_rest_state(rig: Any, controller: Any, reference: Any
     x1 = rest_position(controller, yr0, controller.parameters(rig))
     x = default_plant(rig, controller).rest_state(x1)
     return (float(x[0]), float(x[1]), float(x[2]), float(x[3]))
-
-
-def judge_plant(rig: Any, controller: Any, variant: str = "two-chamber") -> Any:
-    """The validation plant a design of this mode is judged on
-    (:func:`backstep.simulation.mode_validation_plant`)."""
-    from backstep.simulation import mode_validation_plant
-
-    return mode_validation_plant(rig, controller, controller.specimen, variant)
 
 
 def _specimen_from_arg(path: str, rig: Any, model: str) -> tuple[Any, list[Path]]:
