@@ -62,15 +62,18 @@ __all__ = ["StationMode", "Detector", "Station", "DesignOutput", "design_output"
 
 DetectorKind = Literal["range", "constant", "stuck", "drop", "stiffness"]
 Action = Literal["indicate", "hold", "ramp", "displacement-hold", "fault"]
-Signal = Literal["position", "pressure", "spool", "force", "error", "command"]
+Signal = Literal["position", "pressure", "spool", "force", "error", "command", "strain"]
 DETECTOR_KINDS = ("range", "constant", "stuck", "drop", "stiffness")
 #: Actions in rising severity (their C codes are 1..5).
 ACTIONS = ("indicate", "hold", "ramp", "displacement-hold", "fault")
 #: Signal name -> its unit suffix in the program file ("" for the dimensionless spool;
 #: the tracking error is in the modes' unit).
 SIGNALS = {"position": "m", "pressure": "Pa", "spool": "", "force": "N", "error": "",
-           "command": "V"}
-_SIGNAL_CODE = {"position": 0, "pressure": 1, "spool": 2, "force": 3, "error": 4, "command": 5}
+           "command": "V", "strain": "m_per_m"}
+_SIGNAL_CODE = {"position": 0, "pressure": 1, "spool": 2, "force": 3, "error": 4, "command": 5,
+                "strain": 6}
+#: Measured channel -> its signal name (y[4], the extensometer, only in a strain station).
+CHANNEL_SIGNALS = ("position", "pressure", "spool", "force", "strain")
 _KIND_CODE = {k: i for i, k in enumerate(DETECTOR_KINDS)}
 _SEGMENT_CODE = {"ramp": 0, "hold": 1, "cyclic": 2, "end": 3}
 MAX_DETECTORS = 16
@@ -85,8 +88,9 @@ S9_COEFFICIENTS = (126.0, -420.0, 540.0, -315.0, 70.0)
 
 @dataclass(frozen=True)
 class DesignOutput:
-    """What a design controls: its channel in y (0..3 = position, pressure, spool, force)
-    and the unit of its reference."""
+    """What a design controls: its channel in y (0..4 = position, pressure, spool, force,
+    extensometer strain) and the unit of its reference (the suffix of its fields in a
+    program file: ``m``, ``N``, ``m_per_m``)."""
 
     name: str
     channel: int
@@ -97,13 +101,14 @@ class DesignOutput:
 def design_output(design: Design) -> DesignOutput:
     """The output a design tracks: its channel in y and its unit, from the controller's
     mode where it has one (a name, or a mode object with ``measured_channel`` and
-    ``si_unit``); a design without a mode is displacement control (y[0], m).
+    ``si_unit``); a design without a mode is displacement control (y[0], m); a strain
+    design reads the extensometer at y[4] (unit m/m, written ``m_per_m`` in field names).
 
     Raises
     ------
     ValueError
-        For an output the station cannot read from one of its 4 measured channels (the
-        actuator force from two pressures, a strain from the extensometer at y[4]).
+        For an output the station cannot read from one measured channel (the actuator
+        force from two pressures, A (y[1])).
     """
     mode = getattr(design.controller, "mode", "displacement")
     name = str(getattr(mode, "name", mode))
@@ -113,8 +118,10 @@ def design_output(design: Design) -> DesignOutput:
     sensor = getattr(mode, "force_sensor", "load_cell")
     if name == "force" and channel == 3 and sensor == "load_cell":
         return DesignOutput("force", 3, str(getattr(mode, "si_unit", "N")), 0.0)
-    raise ValueError(f"controller.mode: the station runs displacement and load-cell force"
-                     f" designs (outputs y[0], y[3]), got {name!r}"
+    if name == "strain" and channel == 4:
+        return DesignOutput("strain", 4, "m_per_m", 0.0)
+    raise ValueError(f"controller.mode: the station runs displacement, load-cell force and"
+                     f" strain designs (outputs y[0], y[3], y[4]), got {name!r}"
                      f"{f' ({sensor})' if name == 'force' else ''}")
 
 
@@ -246,7 +253,11 @@ class Station:
         if len(dets) > MAX_DETECTORS or not all(isinstance(d, Detector) for d in dets):
             raise ValueError(f"detectors: expected at most {MAX_DETECTORS} Detector values")
         fs = rig0.limits.sample_rate_Hz
+        n_measured = 5 if any(m.output.channel == 4 for m in modes) else 4
         for i, d in enumerate(dets):
+            if d.signal == "strain" and n_measured < 5:
+                raise ValueError(f"detectors[{i}].signal: 'strain' reads the extensometer"
+                                 f" (y[4]), which only a station with a strain mode has")
             if d.kind == "drop" and d.samples(fs) > DROP_WINDOW_MAX:
                 raise ValueError(f"detectors[{i}].time_s: a drop window of at most"
                                  f" {DROP_WINDOW_MAX} samples ({DROP_WINDOW_MAX / fs:g} s),"
@@ -272,6 +283,12 @@ class Station:
     @property
     def rig(self) -> Any:
         return self.modes[0].design.rig
+
+    @property
+    def n_measured(self) -> int:
+        """Entries of y the station step reads: 5 when a mode is strain control (the
+        extensometer at y[4]), else 4."""
+        return 5 if any(m.output.channel == 4 for m in self.modes) else 4
 
     @property
     def sample_rate_Hz(self) -> float:
@@ -451,7 +468,7 @@ def _detect_exported_c(station: Station, prefix: str, f32: bool) -> list[str]:
     P = prefix
     fabs = "fabsf" if f32 else "fabs"
     out = [f"unsigned long {P}_station_detect_exported({P}_station *s,",
-           f"                                                const {P}_st_real sig[6]) {{",
+           f"                                                const {P}_st_real sig[7]) {{",
            "  unsigned long hits = 0UL;",
            "  unsigned long c;"]
     rows = detector_rows(station)
@@ -488,6 +505,8 @@ def _detect_exported_c(station: Station, prefix: str, f32: bool) -> list[str]:
                        f" &{P}_station_detectors[{i}]) << {i}U;")
     if rows and not any(d.kind in ("constant", "stuck") for d in station.detectors):
         out.append("  (void)c;")
+    if rows and all(d.kind == "range" for d in station.detectors):
+        out.append("  (void)s;")  # only range limits: no detector state
     out += ["  return hits;", "}", ""]
     return out
 
@@ -522,6 +541,7 @@ def _sources(station: Station, program: Program | None, prefix: str, precision: 
                                   for i, m in enumerate(modes)),
         "mode_names": " ".join(m.name for m in modes),
         "mode_units": " ".join(m.output.unit for m in modes),
+        "n_measured": station.n_measured,
         "sz_arg": sizes["arg"], "sz_res": sizes["res"], "sz_iw": sizes["iw"],
         "sz_w": sizes["w"]})
     sfx = "f" if f32 else ""
@@ -537,7 +557,8 @@ def _sources(station: Station, program: Program | None, prefix: str, precision: 
         "slope_weights": ", ".join(_lit(w, f32) for w in _slope_weights(fs)),
         "two_pi": _lit(2 * math.pi, f32), "huge": "FLT_MAX" if f32 else "DBL_MAX",
         "sin": "sinf" if f32 else "sin", "cos": "cosf" if f32 else "cos",
-        "fabs": "fabsf" if f32 else "fabs"})
+        "fabs": "fabsf" if f32 else "fabs",
+        "strain_signal": "y[4]" if station.n_measured > 4 else lit(0)})
     (folder / f"{prefix}_station.h").write_text(header)
     (folder / f"{prefix}_station.c").write_text(source)
     (folder / f"{prefix}_program.c").write_text(_tables_c(station, program, prefix, f32))
@@ -684,7 +705,7 @@ def _compile_loop(station: Station, plant: Any, precision: str, substeps: int,
         f32 = precision == "float32"
         loop = _fill("station_loop.c.in", {
             "prefix": "bs", "PREFIX": "BS", "n_states": plant.n_states,
-            "n_sensors": plant.n_sensors,
+            "n_sensors": plant.n_sensors, "n_plant_measured": plant.n_measured,
             "sz_arg": max(measure.sz_arg(), advance.sz_arg()),
             "sz_res": max(measure.sz_res(), advance.sz_res()),
             "sz_iw": max(measure.sz_iw(), advance.sz_iw(), 1),
@@ -777,7 +798,7 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
     """Run the exported station C in closed loop with ``plant`` (compiled, sample for
     sample what the DSP runs).
 
-    ``inject`` maps a measured channel (0..3) to a per-sample array of values that replace
+    ``inject`` maps a measured channel (0..3, 0..4 in a station with a strain mode) to a per-sample array of values that replace
     the measurement (NaN in the array: no replacement; a NaN input is the ``"nan"``
     command). ``detectors`` replaces the station's table for this run (the C takes it at
     ``<prefix>_station_init``; nothing is recompiled). ``commands`` maps a sample to
@@ -789,7 +810,8 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
     Raises
     ------
     ValueError
-        Naming the argument: a duration under 2 samples, an injected channel outside 0..3 or
+        Naming the argument: a duration under 2 samples, a plant without the extensometer
+        for a strain station, an injected channel outside 0..3 (0..4) or
         of the wrong length, a command at a sample outside the run or not one of the above,
         a table the C refuses.
     RuntimeError
@@ -815,11 +837,16 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
     nz = (plant.sensor_noise[:, None] * np.random.default_rng(seed).standard_normal(
         (plant.n_sensors, n)) if noise else np.zeros((plant.n_sensors, n)))
     noise_a = np.asfortranarray(nz)
-    mask = np.zeros((4, n), order="F")
-    value = np.zeros((4, n), order="F")
+    nm = station.n_measured
+    if plant.n_measured < nm:
+        raise ValueError(f"plant: the station reads {nm} measured channels (a strain mode"
+                         f" reads the extensometer at y[4]); {plant.name} gives"
+                         f" {plant.n_measured}: use TwoChamberOptions(extensometer=True)")
+    mask = np.zeros((nm, n), order="F")
+    value = np.zeros((nm, n), order="F")
     for ch, arr in (inject or {}).items():
-        if ch not in (0, 1, 2, 3):
-            raise ValueError(f"inject: expected measured channels 0..3, got {ch!r}")
+        if ch not in range(nm):
+            raise ValueError(f"inject: expected measured channels 0..{nm - 1}, got {ch!r}")
         a = np.asarray(arr, dtype=float).ravel()
         if a.shape != (n,):
             raise ValueError(f"inject[{ch}]: expected {n} values, got {a.shape}")
@@ -851,7 +878,7 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
     if program is not None:
         loop.lib.st_program_start(buf)
     X = np.zeros((plant.n_states, n), order="F")
-    Y = np.zeros((4, n), order="F")
+    Y = np.zeros((nm, n), order="F")
     U = np.zeros(n)
     YR = np.zeros((5, n), order="F")
     info = np.zeros((6, n), dtype=np.int64, order="F")

@@ -646,3 +646,117 @@ def test_fracture_in_force_control_is_held_in_displacement(force_station: Statio
     assert np.all(run.mode[:k_det] == 1) and np.all(run.mode[k_det:] == 0)
     assert np.max(np.abs(run.x[0, k_det:] - run.x[0, k_break])) < 0.5e-3
     assert np.all(np.abs(run.u[k_det:]) < st.rig.limits.u_max_V)
+
+
+@pytest.fixture(scope="module")
+def strain_station(designs: tuple[Design, Design]) -> Station:
+    """Displacement and strain control (the extensometer at y[4]) of the same rig and
+    specimen, the strain design's model with the frame's compliance."""
+    from backstep.modes import ControlMode
+    from backstep.reference import SineReference
+
+    d = designs[0]
+    lg = d.rig.value("extensometer_gauge_length_m")
+    mode = ControlMode.parse("strain")
+    s = BacksteppingController(d.specimen, integral=True, estimator="spool",
+                               model=DesignModel.richest(d.rig, mode), mode=mode)
+    ds = Design(d.rig, s, SineReference(10.0, (MEAN - AMP) / lg, (MEAN + AMP) / lg),
+                d.initial_state)
+    return Station((StationMode("disp", d, safe_level=1.0e-3),
+                    StationMode("strain", ds, safe_level=1.0e-3 / lg)), hold_mode="disp")
+
+
+@pytest.fixture(scope="module")
+def strain_plant(strain_station: Station):  # type: ignore[no-untyped-def]
+    from backstep.simulation import mode_validation_plant
+
+    d = strain_station.modes[1].design
+    return mode_validation_plant(d.rig, d.controller, d.specimen)
+
+
+def test_strain_station_reads_five_channels(strain_station: Station, station: Station,
+                                            plant) -> None:  # type: ignore[no-untyped-def]
+    assert strain_station.n_measured == 5 and station.n_measured == 4
+    assert strain_station.modes[1].output.channel == 4
+    assert strain_station.modes[1].output.unit == "m_per_m"
+    with pytest.raises(ValueError, match=r"detectors\[0\].signal: 'strain' reads the"
+                                         r" extensometer"):
+        Station(station.modes, (Detector("range", "strain", "fault", upper=0.1),))
+    with pytest.raises(ValueError, match="plant: the station reads 5 measured channels"):
+        simulate_station(strain_station, plant, 0.01)  # the rigid plant: no extensometer
+
+
+@pytest.mark.codegen
+def test_switch_into_strain_is_bumpless_on_the_compliant_frame(strain_station: Station,
+                                                               strain_plant) -> None:  # type: ignore[no-untyped-def]
+    """disp -> strain -> disp during a 10 Hz test on the two-chamber plant with the frame's
+    compliance and the extensometer: the command changes by <= 1 % of u_max over the
+    switch's sample and the next, the strain reference starts at the extensometer's
+    reading, and a strain limit trips the displacement hold in closed loop."""
+    st = strain_station
+    lg = st.modes[1].design.rig.value("extensometer_gauge_length_m")
+    e_mean, e_amp = MEAN / lg, AMP / lg
+    prog = Program((Segment("ramp", "disp", level=MEAN, duration_s=0.05),
+                    Segment("cyclic", "disp", mean=MEAN, amplitude=AMP, frequency_Hz=FREQ,
+                            cycles=3),
+                    Segment("cyclic", "strain", mean=e_mean, amplitude=e_amp, frequency_Hz=FREQ,
+                            cycles=3),
+                    Segment("cyclic", "disp", mean=MEAN, amplitude=AMP, frequency_Hz=FREQ,
+                            cycles=3),
+                    Segment("end", "disp")))
+    run = simulate_station(st, strain_plant, prog.duration_s(FS), program=prog)
+    assert run.diverged_at is None and int(run.cycles[-1]) == 9 and run.y.shape[0] == 5
+    switches = np.nonzero(np.diff(run.mode))[0] + 1
+    assert list(switches) == [1750, 3250]
+    u_max = st.rig.limits.u_max_V
+    for k, ch, rng in ((switches[0], 4, 2 * e_amp), (switches[1], 0, 2 * AMP)):
+        assert abs(run.u[k] - run.u[k - 1]) <= 0.01 * u_max
+        assert abs(run.u[k + 1] - run.u[k]) <= 0.01 * u_max
+        assert run.yr[0, k] == run.y[ch, k]  # the new reference starts at the measurement
+        assert np.max(np.abs(run.y[ch, k:k + 25] - run.yr[0, k:k + 25])) <= 0.01 * rng
+    seg = slice(switches[0] + 500, switches[1])  # strain control settled: the extensometer
+    assert np.max(np.abs(run.y[4, seg] - run.yr[0, seg])) <= 0.01 * 2 * e_amp
+    # A strain limit above the displacement cycles' peaks, below the strain cycles' (now
+    # larger): it trips in strain control and the position is held where it was.
+    limit = e_mean + 1.1 * e_amp
+    big = Program(tuple(Segment("cyclic", "strain", mean=e_mean, amplitude=1.25 * e_amp,
+                                frequency_Hz=FREQ, cycles=3) if g.mode == "strain" else g
+                        for g in prog.segments))
+    det = (Detector("range", "strain", "displacement-hold", upper=limit),)
+    run = simulate_station(st, strain_plant, big.duration_s(FS), program=big, detectors=det)
+    k_det = int(np.argmax(run.tripped & 1))
+    assert run.y[4, k_det] > limit and np.all(run.y[4, :k_det] <= limit)
+    assert k_det > switches[0] and run.mode[k_det - 1] == 1 and np.all(run.mode[k_det:] == 0)
+    assert np.max(np.abs(run.x[0, k_det:] - run.y[0, k_det])) < 0.1e-3
+
+
+@pytest.mark.codegen
+def test_strain_station_builds_strict_in_float32_and_cross_compiles(strain_station: Station,
+                                                                    tmp_path: Path) -> None:
+    """The five-channel station (BS_ST_N_MEASURED 5, a strain limit in the exported table)
+    builds under the strict float32 flags, runs, and has no double routine on the M4."""
+    lg = strain_station.modes[1].design.rig.value("extensometer_gauge_length_m")
+    st = Station(strain_station.modes, (Detector("range", "strain", "fault", upper=3e-3 / lg),
+                                        Detector("range", "position", "hold", upper=3e-3)),
+                 "disp")
+    export_station(st, tmp_path / "s", _program("disp", "strain"), precision="float32")
+    folder = tmp_path / "s"
+    assert "#define BS_ST_N_MEASURED 5" in (folder / "bs_station.h").read_text()
+    (folder / "main.c").write_text(_MAIN.replace("bs_st_real y[4] = {1.3e-3f, 2.0e5f, 0.0f,"
+                                                 " 220.0f};", "bs_st_real y[5] = {1.3e-3f,"
+                                                 " 2.0e5f, 0.0f, 220.0f, 0.05f};"))
+    srcs = [str(folder / f) for f in ("bs_station.c", "bs_station_casadi.c", "bs_program.c")]
+    proc = subprocess.run(["gcc", *STRICT, *FLOAT_STRICT, "-I", str(folder), "-o",
+                           str(folder / "main"), *srcs, str(folder / "main.c"), "-lm"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0 and not proc.stderr, proc.stderr
+    assert subprocess.run([str(folder / "main")]).returncode == 0
+    gcc = shutil.which("arm-none-eabi-gcc")
+    assert gcc is not None, "arm-none-eabi-gcc not found: install gcc-arm-none-eabi"
+    proc = subprocess.run([gcc, *STRICT, *FLOAT_STRICT, *CORTEX_M4, "--specs=nosys.specs", "-I",
+                           str(folder), "-o", str(tmp_path / "s.elf"), *srcs,
+                           str(folder / "main.c"), "-lm"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    symbols = subprocess.run(["arm-none-eabi-nm", str(tmp_path / "s.elf")], capture_output=True,
+                             text=True, check=True).stdout.split()
+    assert not [s for s in symbols if s.startswith("__aeabi_d")]
