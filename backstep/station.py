@@ -322,9 +322,66 @@ def _handover_function(measured: ca.Function, names: tuple[str, ...], prefix: st
                        [*measured.name_in(), "u_target"], ["xc_out"], {"cse": True})
 
 
+def _output_map(design: Design) -> ca.Function:
+    """(x1) -> the design's output at piston position x1 in its own model (position; the
+    load-cell force phi_s(x1), with the frame's compliance where the model has it; the
+    strain delta(x1)/L_g): the static map the law's output is of the position."""
+    ctrl = design.controller
+    st = ctrl.structure
+    out = design_output(design)
+    x1 = ca.SX.sym("x1")
+    if out.channel == 0:
+        return ca.Function("h", [x1], [x1])
+    x = ca.vertcat(x1, ca.SX.zeros(3))
+    y = ctrl.model.simulation_function(ctrl.specimen, st.n_measured > 4)(
+        x, 0, ca.DM(ctrl.parameters(design.rig)))[1]
+    return ca.Function("h", [x1], [y[out.channel]])
+
+
+def _taylor_derivatives(h: ca.Function, x0: ca.SX, p: list[Any]) -> list[ca.SX]:
+    """d^k/dt^k h(x(t)) at t = 0 (k = 1..4) for x(t) = x0 + sum_k p[k] t^k / k! (AD)."""
+    t = ca.SX.sym("t")
+    xt = x0 + sum(p[k] * t**k / math.factorial(k) for k in range(1, 5))
+    f = h(xt)
+    out = []
+    for _ in range(4):
+        f = ca.jacobian(f, t)
+        out.append(ca.substitute(f, t, 0.0))
+    return out
+
+
+def _reference_maps(design: Design, prefix: str) -> tuple[ca.Function, ca.Function]:
+    """The reference handover at a switch between outputs, through the position: ``ref_in``
+    (x1, r[5]) -> p[5], the position's derivatives 1..4 along a trajectory on which this
+    design's output has derivatives r[1..4] at position x1 (the output map inverted order
+    by order: each order is linear in the new derivative, with coefficient h'(x1));
+    ``ref_out`` (x1, p[5]) -> r[5], this output's derivatives along a position
+    trajectory (the chain rule by AD). Entry 0: x1, h(x1). A flat map (h'(x1) = 0) gives
+    non-finite values (the C then falls back to the measured rate)."""
+    h = _output_map(design)
+    x1 = ca.SX.sym("x1")
+    pv = ca.SX.sym("p", 5)  # pv[0] unused: the position is x1
+    ps = [x1] + [pv[k] for k in range(1, 5)]
+    fwd = _taylor_derivatives(h, x1, ps)
+    ref_out = ca.Function(f"{prefix}_ref_out", [x1, pv], [ca.vertcat(h(x1), *fwd)],
+                          ["x1", "p"], ["r"], {"cse": True})
+    r = ca.SX.sym("r", 5)
+    slope = ca.jacobian(h(x1), x1)
+    sol: list[Any] = [x1]
+    for k in range(1, 5):
+        zeroed = ca.substitute(fwd[k - 1], ps[k], 0.0)  # order k without p_k
+        lower = ca.substitute([zeroed], ps[1:k], sol[1:k])[0] if k > 1 else zeroed
+        sol.append((r[k] - lower) / slope)
+    ref_in = ca.Function(f"{prefix}_ref_in", [x1, r], [ca.vertcat(*sol)], ["x1", "r"], ["p"],
+                         {"cse": True})
+    return ref_in, ref_out
+
+
 def station_functions(station: Station, prefix: str = "bs") -> dict[str, ca.Function]:
     """Every generated Function of the station, by ``"<mode index>.<kind>"`` with kind
-    ``measured``, ``init`` or ``handover``; named ``<prefix>_m<index>_<kind>``."""
+    ``measured``, ``init``, ``handover``, ``ref_in`` or ``ref_out`` (the reference handed
+    over between outputs through the position, :func:`_reference_maps`); named
+    ``<prefix>_m<index>_<kind>``."""
     from backstep.export import controller_functions
 
     out: dict[str, ca.Function] = {}
@@ -335,6 +392,7 @@ def station_functions(station: Station, prefix: str = "bs") -> dict[str, ca.Func
         out[f"{i}.init"] = f["init_measured"]
         out[f"{i}.handover"] = _handover_function(f["measured"],
                                                   m.design.controller.structure.state_names, p)
+        out[f"{i}.ref_in"], out[f"{i}.ref_out"] = _reference_maps(m.design, p)
     return out
 
 
@@ -399,7 +457,8 @@ def _mode_tables(station: Station, prefix: str, f32: bool) -> str:
             maps.append(f"m{i}_from_m{j}")
         lines.append(f"static const int *const m{i}_map[{n}] = {{{', '.join(maps)}}};")
         rows.append(f"  {{{len(st.state_names)}, {m.output.channel}, {P}_m{i}_measured,"
-                    f" {P}_m{i}_init_measured, {P}_m{i}_handover, m{i}_gains, m{i}_sched,"
+                    f" {P}_m{i}_init_measured, {P}_m{i}_handover, {P}_m{i}_ref_in, {P}_m{i}_ref_out,"
+                    f" m{i}_gains, m{i}_sched,"
                     f" {_schedule_samples(d)}UL, {_lit(m.safe_level, f32)}, m{i}_map}}")
     lines.append(f"static const {P}_st_mode modes[{P.upper()}_ST_N_DESIGNS] = {{")
     lines.append(",\n".join(rows))

@@ -598,8 +598,9 @@ def force_station(designs: tuple[Design, Design]) -> Station:
 def test_switch_between_displacement_and_force_is_bumpless(force_station: Station, plant) -> None:  # type: ignore[no-untyped-def]
     """disp -> force -> disp during a 10 Hz test: the command changes by <= 1 % of u_max in
     the sample of the switch and the next; the new reference starts at the measured output
-    (value and rate) and the new mode's error stays within 1 % (force) and 0.5 %
-    (position) of the test's range over the 25 samples after."""
+    (value; its derivatives the old reference's through the position) and the new mode's
+    error stays within 0.5 % of the test's range over the 25 samples after (the issue's
+    target; 0.76 % into force when only the measured rate was handed over)."""
     st = force_station
     prog = Program((Segment("ramp", "disp", level=MEAN, duration_s=0.05),
                     Segment("cyclic", "disp", mean=MEAN, amplitude=AMP, frequency_Hz=FREQ,
@@ -614,11 +615,35 @@ def test_switch_between_displacement_and_force_is_bumpless(force_station: Statio
     switches = np.nonzero(np.diff(run.mode))[0] + 1
     assert list(switches) == [1750, 3250]
     u_max = st.rig.limits.u_max_V
-    for k, ch, tol in ((switches[0], 3, 0.01 * 600.0), (switches[1], 0, 0.005 * 2 * AMP)):
+    for k, ch, tol in ((switches[0], 3, 0.005 * 600.0), (switches[1], 0, 0.005 * 2 * AMP)):
         assert abs(run.u[k] - run.u[k - 1]) <= 0.01 * u_max
         assert abs(run.u[k + 1] - run.u[k]) <= 0.01 * u_max
         assert run.yr[0, k] == run.y[ch, k]  # the new reference starts at the measurement
         assert np.max(np.abs(run.y[ch, k:k + 25] - run.yr[0, k:k + 25])) <= tol
+
+
+def test_reference_maps_hand_derivatives_through_the_position(force_station: Station) -> None:
+    """ref_out is the chain rule of the design's output map (checked against finite
+    differences of h(x(t)) along a sine), ref_in its inverse order by order."""
+    from backstep.station import _output_map, _reference_maps
+
+    d = force_station.modes[1].design
+    ref_in, ref_out = _reference_maps(d, "t")
+    h = _output_map(d)
+    w, t0 = 2 * np.pi * FREQ, 0.013
+    p = np.array([MEAN + AMP * np.sin(w * t0)] + [AMP * w**k * np.sin(w * t0 + k * np.pi / 2)
+                                                  for k in range(1, 5)])
+    r = np.asarray(ref_out(p[0], p)).ravel()
+
+    def force(t: float) -> float:
+        return float(h(MEAN + AMP * np.sin(w * t)))
+
+    dt = 1e-5
+    assert r[0] == pytest.approx(force(t0), rel=1e-12)
+    assert r[1] == pytest.approx((force(t0 + dt) - force(t0 - dt)) / (2 * dt), rel=1e-6)
+    assert r[2] == pytest.approx((force(t0 + dt) - 2 * force(t0) + force(t0 - dt)) / dt**2,
+                                 rel=1e-4)
+    np.testing.assert_allclose(np.asarray(ref_in(p[0], r)).ravel(), p, rtol=1e-9)
 
 
 @pytest.mark.codegen
