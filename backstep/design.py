@@ -90,6 +90,9 @@ class Design:
     tuning: dict[str, Any] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
     display_unit: str | None = None
+    #: Limits and their actions for the station (docs/station.md), as the design file's
+    #: ``limits`` list holds them: tables in SI with the unit in each field's name.
+    limits: tuple[dict[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.rig, Rig):
@@ -107,6 +110,14 @@ class Design:
         self.controller.parameters(self.rig)  # the rig provides what the model needs
         if self.display_unit is not None:
             unit_scale(self.controller.mode.kind, self.display_unit)  # ValueError naming it
+        if isinstance(self.limits, dict) or not isinstance(self.limits, list | tuple):
+            raise ValueError(f"limits: expected a list of limit tables, got {self.limits!r}")
+        object.__setattr__(self, "limits", tuple(dict(v) if isinstance(v, dict) else v
+                                                 for v in self.limits))
+        if self.limits:
+            from backstep.program import design_limits
+
+            design_limits(self)  # ValueError naming limits[k].field
 
     @property
     def mode(self) -> ControlMode:
@@ -158,7 +169,8 @@ class Design:
             # Beside displacement control only: earlier files read and hash the same.
             "output": {"mode": self.mode.name, "si_unit": self.mode.si_unit,
                        "sensor": self.mode.sensor, "n_measured": self.mode.n_measured,
-                       "display_unit": self.unit}})
+                       "display_unit": self.unit}}) | ({"limits": [dict(v) for v in self.limits]}
+                                                   if self.limits else {})
 
 
 def provenance(argv: list[str] | None = None, inputs: list[Path] | None = None) -> dict[str, Any]:
@@ -187,11 +199,12 @@ def save_design(design: Design, path: str | Path) -> None:
 def design_hash(design: Design) -> str:
     """SHA-256 of what defines the controller (rig, controller, specimen, reference, x0).
 
-    Predictions, verification, tuning record and provenance are excluded: re-verifying a
-    design does not change its hash.
+    Predictions, verification, tuning record, provenance and the station's limits are
+    excluded: re-verifying a design or setting its interlocks does not change its hash.
     """
     d = design.to_dict()
-    for key in ("provenance", "predicted", "validation", "stability", "verification", "tuning"):
+    for key in ("provenance", "predicted", "validation", "stability", "verification", "tuning",
+                "limits"):
         d.pop(key, None)
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
@@ -332,8 +345,12 @@ def design_from_dict(data: dict[str, Any]) -> Design:
             except ValueError as exc:
                 raise ValueError(f"output.display_unit: {exc}") from None
             display_unit = str(display_unit)
+    limits = data.get("limits", [])
+    if not isinstance(limits, list):
+        raise ValueError(f"limits: expected a list of limit tables, got {limits!r}")
     return Design(rig=rig, controller=controller, reference=reference,
                   initial_state=x0v,  # type: ignore[arg-type]
+                  limits=tuple(limits),
                   simulation_duration_s=duration, predicted=predicted,
                   validation=_record(data, "validation"), stability=_record(data, "stability"),
                   verification=_record(data, "verification"), tuning=_record(data, "tuning"),

@@ -23,6 +23,7 @@ Examples
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from dataclasses import dataclass
 from fractions import Fraction
@@ -30,13 +31,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 if TYPE_CHECKING:
-    from backstep.station import Station
+    from backstep.station import Detector, Station
 
 __all__ = ["Segment", "Program", "SEGMENT_KINDS", "WAVEFORMS", "phase_fraction",
-           "load_program_file", "ProgramFile", "MAX_PHASE_MODULUS"]
+           "load_program_file", "ProgramFile", "MAX_PHASE_MODULUS", "parse_limit",
+           "design_limits", "MAX_LIMITS"]
 
 SegmentKind = Literal["ramp", "hold", "cyclic", "end"]
 SEGMENT_KINDS = ("ramp", "hold", "cyclic", "end")
+#: Detectors a station runs (the design files' limits and the program file's together).
+MAX_LIMITS = 16
 #: The law needs four continuous derivatives of its reference: a sine has them.
 WAVEFORMS = ("sine",)
 #: The phase accumulator's modulus fits a 32-bit unsigned long with room for one step.
@@ -140,13 +144,16 @@ class ProgramFile:
     station: Station
     program: Program
     design_paths: tuple[Path, ...] = ()
+    #: Where each of ``station.detectors`` was written: "<design file> limits[k]" (a
+    #: design file's, first, mode by mode) or "<program file> limit[k]".
+    limit_sources: tuple[str, ...] = ()
 
 
-def _where(path: Path, field: str) -> str:
-    return f"{path}: {field}"
+def _where(path: Path | None, field: str) -> str:
+    return field if path is None else f"{path}: {field}"
 
 
-def _number(path: Path, field: str, value: Any, *, positive: bool = False) -> float:
+def _number(path: Path | None, field: str, value: Any, *, positive: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ValueError(f"{_where(path, field)}: expected a finite number, got {value!r}")
     if positive and not value > 0:
@@ -154,14 +161,14 @@ def _number(path: Path, field: str, value: Any, *, positive: bool = False) -> fl
     return float(value)
 
 
-def _only(path: Path, where: str, table: dict[str, Any], allowed: set[str]) -> None:
+def _only(path: Path | None, where: str, table: dict[str, Any], allowed: set[str]) -> None:
     extra = sorted(set(table) - allowed)
     if extra:
         raise ValueError(f"{_where(path, f'{where}.{extra[0]}')}: unknown field (expected"
                          f" {', '.join(sorted(allowed))})")
 
 
-def _unit_field(path: Path, where: str, table: dict[str, Any], base: str, unit: str,
+def _unit_field(path: Path | None, where: str, table: dict[str, Any], base: str, unit: str,
                 required: bool = True) -> float | None:
     key = f"{base}_{unit}" if unit else base
     others = [k for k in table if k.startswith(f"{base}_") or k == base]
@@ -173,6 +180,98 @@ def _unit_field(path: Path, where: str, table: dict[str, Any], base: str, unit: 
             raise ValueError(f"{_where(path, f'{where}.{key}')}: missing")
         return None
     return _number(path, f"{where}.{key}", table[key])
+
+
+def parse_limit(path: Path | None, where: str, lim: Any, units: dict[str, str], *,
+                error_allowed: bool = True) -> Detector:
+    """One limit table (a PROGRAM.toml ``[[limit]]``, a design file's ``limits`` entry) as a
+    :class:`~backstep.station.Detector`: kind, signal, action and the kind's fields with
+    their units in their names (a signal's unit; the modes' for ``error``, which needs
+    modes of one unit, ``units`` by mode name).
+
+    Raises
+    ------
+    ValueError
+        Naming ``path`` (when given) and the field: an unknown kind, signal, action or
+        field, a field in another unit, a missing or impossible value.
+    """
+    from backstep.station import ACTIONS, DETECTOR_KINDS, SIGNALS, Detector
+
+    if not isinstance(lim, dict):
+        raise ValueError(f"{_where(path, where)}: expected a table")
+    kind = lim.get("kind", "range")
+    if kind not in DETECTOR_KINDS:
+        raise ValueError(f"{_where(path, where + '.kind')}: expected one of"
+                         f" {', '.join(DETECTOR_KINDS)}, got {kind!r}")
+    signal = lim.get("signal", {"stuck": "command", "stiffness": "force"}.get(kind))
+    if signal not in SIGNALS:
+        raise ValueError(f"{_where(path, where + '.signal')}: expected one of"
+                         f" {', '.join(SIGNALS)}, got {signal!r}")
+    action = lim.get("action")
+    if action not in ACTIONS:
+        raise ValueError(f"{_where(path, where + '.action')}: expected one of"
+                         f" {', '.join(ACTIONS)}, got {action!r}")
+    if signal == "error":
+        if not error_allowed:
+            raise ValueError(f"{_where(path, where + '.signal')}: 'error' is the active"
+                             f" mode's tracking error: set its limit in the program file")
+        if len(set(units.values())) != 1:
+            raise ValueError(f"{_where(path, where + '.signal')}: a tracking-error limit"
+                             f" needs modes of one unit, got {units}")
+        unit = next(iter(units.values()))
+    else:
+        unit = SIGNALS[signal]
+    common = {"kind", "signal", "action"}
+    lower = upper = min_peak = stiffness = motion = None
+    fraction = 0.0
+    time_s = 0.0
+    if kind == "range":
+        lower = _unit_field(path, where, lim, "lower", unit, required=False)
+        upper = _unit_field(path, where, lim, "upper", unit, required=False)
+        _only(path, where, lim, common | {f"lower_{unit}" if unit else "lower",
+                                          f"upper_{unit}" if unit else "upper"})
+        if lower is None and upper is None:
+            raise ValueError(f"{_where(path, where)}: a range limit needs lower_{unit}"
+                             f" and/or upper_{unit}")
+    elif kind in ("constant", "stuck"):
+        _only(path, where, lim, common | {"time_s"})
+        time_s = _number(path, f"{where}.time_s", lim.get("time_s"), positive=True)
+    elif kind == "stiffness":
+        _only(path, where, lim, common | {"window_s", "min_stiffness_N_per_m",
+                                          "min_motion_m"})
+        time_s = _number(path, f"{where}.window_s", lim.get("window_s"), positive=True)
+        stiffness = _number(path, f"{where}.min_stiffness_N_per_m",
+                            lim.get("min_stiffness_N_per_m"), positive=True)
+        motion = _number(path, f"{where}.min_motion_m", lim.get("min_motion_m"),
+                         positive=True)
+    else:
+        min_peak = _unit_field(path, where, lim, "min_peak", unit)
+        _only(path, where, lim, common | {"fraction", "window_s",
+                                          f"min_peak_{unit}" if unit else "min_peak"})
+        fraction = _number(path, f"{where}.fraction", lim.get("fraction"), positive=True)
+        time_s = _number(path, f"{where}.window_s", lim.get("window_s"), positive=True)
+    try:
+        return Detector(kind, signal, action, lower=lower, upper=upper, fraction=fraction,
+                        time_s=time_s, min_peak=min_peak, min_stiffness_N_per_m=stiffness,
+                        min_motion_m=motion)
+    except ValueError as exc:
+        raise ValueError(f"{_where(path, where)}: {exc}") from None
+
+
+def design_limits(design: Any) -> tuple[Detector, ...]:
+    """The limits a design file carries (its ``limits`` list, :attr:`Design.limits`) as
+    detectors, in the design's output unit; a tracking-error limit is the program file's.
+
+    Raises
+    ------
+    ValueError
+        Naming the field (``limits[2].upper_m``) as :func:`parse_limit` does.
+    """
+    from backstep.station import design_output
+
+    units = {"design": design_output(design).unit}
+    return tuple(parse_limit(None, f"limits[{k}]", lim, units, error_allowed=False)
+                 for k, lim in enumerate(getattr(design, "limits", ())))
 
 
 def load_program_file(path: str | Path) -> ProgramFile:
@@ -187,10 +286,6 @@ def load_program_file(path: str | Path) -> ProgramFile:
     """
     from backstep.design import load_design
     from backstep.station import (
-        ACTIONS,
-        DETECTOR_KINDS,
-        SIGNALS,
-        Detector,
         Station,
         StationMode,
         design_output,
@@ -245,69 +340,24 @@ def load_program_file(path: str | Path) -> ProgramFile:
                          f" {hold!r}")
     blend = _number(path, "station.blend_time_s", st.get("blend_time_s", 0.01), positive=True)
     ramp = _number(path, "station.ramp_time_s", st.get("ramp_time_s", 0.5), positive=True)
-    detectors = []
+    detectors = [d for m in modes for d in design_limits(m.design)]
+    sources = [f"{design_paths[j]} limits[{k}]" for j, m in enumerate(modes)
+               for k in range(len(design_limits(m.design)))]
     for i, lim in enumerate(data.get("limit", [])):
-        where = f"limit[{i}]"
-        if not isinstance(lim, dict):
-            raise ValueError(f"{_where(path, where)}: expected a table")
-        kind = lim.get("kind", "range")
-        if kind not in DETECTOR_KINDS:
-            raise ValueError(f"{_where(path, where + '.kind')}: expected one of"
-                             f" {', '.join(DETECTOR_KINDS)}, got {kind!r}")
-        signal = lim.get("signal", {"stuck": "command", "stiffness": "force"}.get(kind))
-        if signal not in SIGNALS:
-            raise ValueError(f"{_where(path, where + '.signal')}: expected one of"
-                             f" {', '.join(SIGNALS)}, got {signal!r}")
-        action = lim.get("action")
-        if action not in ACTIONS:
-            raise ValueError(f"{_where(path, where + '.action')}: expected one of"
-                             f" {', '.join(ACTIONS)}, got {action!r}")
-        if signal == "error":
-            if len(set(units.values())) != 1:
-                raise ValueError(f"{_where(path, where + '.signal')}: a tracking-error limit"
-                                 f" needs modes of one unit, got {units}")
-            unit = next(iter(units.values()))
-        else:
-            unit = SIGNALS[signal]
-        common = {"kind", "signal", "action"}
-        lower = upper = min_peak = stiffness = motion = None
-        fraction = 0.0
-        time_s = 0.0
-        if kind == "range":
-            lower = _unit_field(path, where, lim, "lower", unit, required=False)
-            upper = _unit_field(path, where, lim, "upper", unit, required=False)
-            _only(path, where, lim, common | {f"lower_{unit}" if unit else "lower",
-                                              f"upper_{unit}" if unit else "upper"})
-            if lower is None and upper is None:
-                raise ValueError(f"{_where(path, where)}: a range limit needs lower_{unit}"
-                                 f" and/or upper_{unit}")
-        elif kind in ("constant", "stuck"):
-            _only(path, where, lim, common | {"time_s"})
-            time_s = _number(path, f"{where}.time_s", lim.get("time_s"), positive=True)
-        elif kind == "stiffness":
-            _only(path, where, lim, common | {"window_s", "min_stiffness_N_per_m",
-                                              "min_motion_m"})
-            time_s = _number(path, f"{where}.window_s", lim.get("window_s"), positive=True)
-            stiffness = _number(path, f"{where}.min_stiffness_N_per_m",
-                                lim.get("min_stiffness_N_per_m"), positive=True)
-            motion = _number(path, f"{where}.min_motion_m", lim.get("min_motion_m"),
-                             positive=True)
-        else:
-            min_peak = _unit_field(path, where, lim, "min_peak", unit)
-            _only(path, where, lim, common | {"fraction", "window_s",
-                                              f"min_peak_{unit}" if unit else "min_peak"})
-            fraction = _number(path, f"{where}.fraction", lim.get("fraction"), positive=True)
-            time_s = _number(path, f"{where}.window_s", lim.get("window_s"), positive=True)
-        try:
-            detectors.append(Detector(kind, signal, action, lower=lower, upper=upper,
-                                      fraction=fraction, time_s=time_s, min_peak=min_peak,
-                                      min_stiffness_N_per_m=stiffness, min_motion_m=motion))
-        except ValueError as exc:
-            raise ValueError(f"{_where(path, where)}: {exc}") from None
+        detectors.append(parse_limit(path, f"limit[{i}]", lim, units))
+        sources.append(f"{path} limit[{i}]")
+    if len(detectors) > MAX_LIMITS:
+        raise ValueError(f"{_where(path, 'limit')}: at most {MAX_LIMITS} limits in all, the"
+                         f" design files' and this file's; got {len(detectors)}")
     try:
         station = Station(tuple(modes), tuple(detectors), hold_mode=hold, blend_time_s=blend,
                           ramp_time_s=ramp)
     except ValueError as exc:
+        m = re.match(r"detectors\[(\d+)\]\.?(.*)", str(exc))
+        if m:  # name the file and the entry the limit came from
+            raise ValueError(f"{sources[int(m.group(1))]}{'.' if m.group(2)[:1] != ':' else ''}"
+                             f"{m.group(2)}".replace(f"{path} limit", f"{path}: limit", 1)
+                             ) from None
         raise ValueError(f"{_where(path, 'station')}: {exc}") from None
     fs = station.sample_rate_Hz
     raw_segs = data.get("segment")
@@ -362,4 +412,4 @@ def load_program_file(path: str | Path) -> ProgramFile:
         program = Program(tuple(segments))
     except ValueError as exc:
         raise ValueError(f"{_where(path, 'segment')}: {exc}") from None
-    return ProgramFile(path, station, program, tuple(design_paths))
+    return ProgramFile(path, station, program, tuple(design_paths), tuple(sources))

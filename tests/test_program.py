@@ -265,3 +265,66 @@ def test_stiffness_limit_parses(folder: Path, tmp_path: Path) -> None:
     bad.write_text(good.read_text().replace("min_motion_m = 2.0e-5\n", ""))
     with pytest.raises(ValueError, match=r"limit\[3\].min_motion_m: expected a finite number"):
         load_program_file(bad)
+
+
+def _with_limits(folder: Path, tmp_path: Path, limits: list[dict]) -> Path:  # type: ignore[type-arg]
+    """The example program beside a copy of its designs, disp.json carrying ``limits``."""
+    data = json.loads((folder / "disp.json").read_text())
+    data["limits"] = limits
+    (tmp_path / "disp.json").write_text(json.dumps(data))
+    (tmp_path / "soft.json").write_text((folder / "soft.json").read_text())
+    (tmp_path / "prog.toml").write_text(PROGRAM)
+    return tmp_path / "prog.toml"
+
+
+RIG_LIMITS = [{"signal": "position", "lower_m": -0.04, "upper_m": 0.04, "action": "fault"},
+              {"signal": "pressure", "upper_Pa": 2.0e7, "action": "ramp"},
+              {"kind": "constant", "signal": "force", "time_s": 0.05, "action": "hold"}]
+
+
+def test_design_file_limits_join_the_station(folder: Path, tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    from backstep.design import design_hash, load_design
+
+    prog = _with_limits(folder, tmp_path, RIG_LIMITS)
+    d = load_design(tmp_path / "disp.json")
+    assert d.limits == tuple(RIG_LIMITS)
+    # The interlocks are no part of the controller: the hash stays; saved, they stay.
+    assert design_hash(d) == design_hash(load_design(folder / "disp.json"))
+    save_design(d, tmp_path / "again.json")
+    assert load_design(tmp_path / "again.json").limits == tuple(RIG_LIMITS)
+    pf = load_program_file(prog)
+    dets = pf.station.detectors
+    assert [(x.kind, x.signal, x.action) for x in dets[:3]] == [
+        ("range", "position", "fault"), ("range", "pressure", "ramp"),
+        ("constant", "force", "hold")]
+    assert dets[1].upper == 2.0e7 and dets[1].lower is None and dets[2].time_s == 0.05
+    assert [x.kind for x in dets[3:]] == ["range", "stuck", "drop"]  # then the program's
+    assert pf.limit_sources[0] == f"{tmp_path / 'disp.json'} limits[0]"
+    assert pf.limit_sources[3] == f"{prog} limit[0]"
+    assert cli_main(["program", str(prog)]) == 0
+    out = capsys.readouterr().out
+    assert "6 limit(s)" in out and f"-> ramp ({tmp_path / 'disp.json'} limits[1])" in out
+
+
+@pytest.mark.parametrize("limit, message", [
+    ({"signal": "position", "upper_N": 1.0, "action": "fault"},
+     "limits[0].upper_N: expected upper_m (this output is in m)"),
+    ({"signal": "position", "upper_m": 1.0, "action": "explode"},
+     "limits[0].action: expected one of indicate, hold, ramp"),
+    ({"signal": "error", "upper_m": 1e-3, "action": "hold"},
+     "limits[0].signal: 'error' is the active mode's tracking error"),
+    ({"kind": "drop", "signal": "force", "fraction": 0.5, "window_s": 1e-3, "action": "hold"},
+     "limits[0].min_peak_N: missing"),
+    ({"signal": "strain", "upper_m_per_m": 0.01, "action": "fault"},
+     "limits[0].signal: 'strain' reads the extensometer"),
+])
+def test_design_file_limit_errors_are_one_line(folder: Path, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str],
+                                               limit: dict, message: str) -> None:  # type: ignore[type-arg]
+    prog = _with_limits(folder, tmp_path, [limit])
+    assert cli_main(["program", str(prog)]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert captured.out == ""
+    assert len(err) == 1 and str(tmp_path / "disp.json") in err[0] and message in err[0], err

@@ -39,7 +39,9 @@ def _describe(pf: Any) -> list[str]:
                    f" >= {d.min_peak:g})"
         else:
             what = f"for {d.samples(fs)} samples"
-        lines.append(f"  limit {i}: {d.kind} {d.signal} {what} -> {d.action}")
+        src = pf.limit_sources[i] if i < len(pf.limit_sources) else ""
+        lines.append(f"  limit {i}: {d.kind} {d.signal} {what} -> {d.action}"
+                     f"{f' ({src})' if src else ''}")
     for i, s in enumerate(prog.segments):
         unit = st.modes[st.mode_index(s.mode)].output.unit
         if s.kind == "ramp":
