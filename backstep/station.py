@@ -523,31 +523,66 @@ def _tables_c(station: Station, program: Program | None, prefix: str, f32: bool)
 
 def _detect_exported_c(station: Station, prefix: str, f32: bool) -> list[str]:
     """The exported detector table as straight-line C with its limits compiled in (the
-    generic loop reads them from the table: ~30 instructions a detector, this ~10)."""
+    generic loop reads them from the table). Range limits: one test of each signal against
+    the tightest of its limits first (exact: no limit is crossed unless that one is), the
+    detectors' own bits only when it fails; constant and stuck counters branch-free; the
+    drop detectors' window maxima (van Herk, as ``<prefix>_station_drop``) inlined with
+    their window, fraction and peak as constants."""
     P = prefix
     fabs = "fabsf" if f32 else "fabs"
-    out = [f"unsigned long {P}_station_detect_exported({P}_station *s,",
-           f"                                                const {P}_st_real sig[7]) {{",
-           "  unsigned long hits = 0UL;",
-           "  unsigned long c;"]
+    real = f"{P}_st_real"
     rows = detector_rows(station)
+    dets = station.detectors
+    out = [f"unsigned long {P}_station_detect_exported({P}_station *s,",
+           f"                                                const {real} sig[7]) {{",
+           "  unsigned long hits = 0UL;"]
+    if any(d.kind in ("constant", "stuck") for d in dets):
+        out.append("  unsigned long c;")
+    if any(d.kind == "drop" for d in dets):
+        out += [f"  {real} a;", f"  {real} m;", f"  {real} cur;", f"  {real} *r;",
+                "  unsigned long p;"]
+    if not any(d.kind != "range" for d in dets):
+        out.append("  (void)s;")  # only range limits (or none): no detector state
     if not rows:
-        out.append("  (void)s;")
         out.append("  (void)sig;")
-        out.append("  (void)c;")
-    for i, (d, row) in enumerate(zip(station.detectors, rows, strict=True)):
-        v = f"sig[{row[1]}]"
-        out.append(f"  /* {i}: {d.kind} {d.signal} -> {d.action} */")
-        if d.kind == "range":
+    ranges = [(i, d, row) for i, (d, row) in enumerate(zip(dets, rows, strict=True))
+              if d.kind == "range"]
+    if ranges:
+        envelope: dict[int, list[float | None]] = {}
+        for _, d, row in ranges:
+            lo_hi = envelope.setdefault(row[1], [None, None])
+            if d.lower is not None:
+                lo_hi[0] = row[3] if lo_hi[0] is None else max(lo_hi[0], row[3])
+            if d.upper is not None:
+                lo_hi[1] = row[4] if lo_hi[1] is None else min(lo_hi[1], row[4])
+        tests = []
+        for sig_code, (lo, hi) in sorted(envelope.items()):
+            if lo is not None and hi is not None and lo == -hi:  # exact: -x, |x| are
+                tests.append(f"({fabs}(sig[{sig_code}]) > {_lit(hi, f32)})")
+                continue
+            if lo is not None:
+                tests.append(f"(sig[{sig_code}] < {_lit(lo, f32)})")
+            if hi is not None:
+                tests.append(f"(sig[{sig_code}] > {_lit(hi, f32)})")
+        out.append("  /* range limits: the tightest of each signal's first */")
+        out.append(f"  if (({' | '.join(tests)}) != 0) {{")
+        for i, d, row in ranges:
+            v = f"sig[{row[1]}]"
             parts = []
             if d.lower is not None:
                 parts.append(f"({v} < {_lit(row[3], f32)})")
             if d.upper is not None:
                 parts.append(f"({v} > {_lit(row[4], f32)})")
-            out.append(f"  hits |= (unsigned long)({' | '.join(parts)}) << {i}U;")
-        elif d.kind == "constant":
-            out += [f"  c = (({v} == s->det_prev[{i}]) && (s->samples > 1UL))"
-                    f" ? s->det_count[{i}] + 1UL : 0UL;",
+            out.append(f"    hits |= (unsigned long)({' | '.join(parts)}) << {i}U; /* {i}:"
+                       f" {d.signal} -> {d.action} */")
+        out.append("  }")
+    for i, (d, row) in enumerate(zip(dets, rows, strict=True)):
+        v = f"sig[{row[1]}]"
+        if d.kind == "range":
+            continue
+        out.append(f"  /* {i}: {d.kind} {d.signal} -> {d.action} */")
+        if d.kind == "constant":  # det_prev is NaN after a reset: never the same
+            out += [f"  c = ({v} == s->det_prev[{i}]) ? s->det_count[{i}] + 1UL : 0UL;",
                     f"  s->det_count[{i}] = c;",
                     f"  s->det_prev[{i}] = {v};",
                     f"  hits |= (unsigned long)(c >= {row[6]}UL) << {i}U;"]
@@ -557,15 +592,28 @@ def _detect_exported_c(station: Station, prefix: str, f32: bool) -> list[str]:
                     f"  s->det_count[{i}] = c;",
                     f"  hits |= (unsigned long)(c >= {row[6]}UL) << {i}U;"]
         elif d.kind == "drop":
-            out.append(f"  hits |= {P}_station_drop(s, {i}, {v}, &{P}_station_detectors[{i}])"
-                       f" << {i}U;")
+            w = row[6]
+            keep = (float(np.float32(1.0) - np.float32(row[5])) if f32 else 1.0 - row[5])
+            out += [f"  a = {fabs}({v});",
+                    f"  r = s->det_ring[{i}];",
+                    f"  p = s->det_pos[{i}];",
+                    f"  cur = s->det_max[{i}];",
+                    f"  m = (r[{w}UL + p] > cur) ? r[{w}UL + p] : cur;",
+                    f"  hits |= (unsigned long)((m >= {_lit(row[3], f32)})"
+                    f" & (a < {_lit(keep, f32)} * m)) << {i}U;",
+                    "  r[p] = a;",
+                    f"  s->det_max[{i}] = (a > cur) ? a : cur;",
+                    f"  if (++p == {w}UL) {{ /* the block closed: its suffix maxima */",
+                    f"    r[{2 * w - 1}] = r[{w - 1}];",
+                    *[f"    r[{w + j}] = (r[{j}] > r[{w + j + 1}]) ? r[{j}] : r[{w + j + 1}];"
+                      for j in range(w - 2, -1, -1)],
+                    f"    s->det_max[{i}] = {_lit(0.0, f32)};",
+                    "    p = 0UL;",
+                    "  }",
+                    f"  s->det_pos[{i}] = p;"]
         else:
             out.append(f"  hits |= {P}_station_stiffness(s, {i}, sig[0], sig[3],"
                        f" &{P}_station_detectors[{i}]) << {i}U;")
-    if rows and not any(d.kind in ("constant", "stuck") for d in station.detectors):
-        out.append("  (void)c;")
-    if rows and all(d.kind == "range" for d in station.detectors):
-        out.append("  (void)s;")  # only range limits: no detector state
     out += ["  return hits;", "}", ""]
     return out
 

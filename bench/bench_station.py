@@ -16,7 +16,7 @@
 * a 10^8-cycle program at 30 Hz in the C (the program's counters only, no plant, no law):
   cycles counted and the phase against exact integer arithmetic.
 
-    .venv/bin/python bench/bench_station.py [--repeat 15] [--cycles 100000000]
+    .venv/bin/python bench/bench_station.py [--repeat 15] [--cycles 100000000] [--only cost]
 """
 
 from __future__ import annotations
@@ -366,13 +366,20 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=15)
     ap.add_argument("--cycles", type=int, default=10**8)
     ap.add_argument("--skip-long", action="store_true", help="leave out the long program")
+    ap.add_argument("--only", choices=("bumpless", "force", "fracture", "cost", "long"),
+                    action="append", help="run only these parts (repeatable; default all)")
     args = ap.parse_args()
+    only = set(args.only or ("bumpless", "force", "fracture", "cost", "long"))
     st, plant = _station()
-    bumpless(st, plant)
-    force_modes(st, plant)
-    fracture(st, plant)
-    detector_cost(st, plant, args.repeat)
-    if not args.skip_long:
+    if "bumpless" in only:
+        bumpless(st, plant)
+    if "force" in only:
+        force_modes(st, plant)
+    if "fracture" in only:
+        fracture(st, plant)
+    if "cost" in only:
+        detector_cost(st, plant, args.repeat)
+    if "long" in only and not args.skip_long:
         long_program(st, args.cycles)
 
 
