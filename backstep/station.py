@@ -510,7 +510,6 @@ def _tables_c(station: Station, program: Program | None, prefix: str, f32: bool)
                       f" {n}UL}}" for k, s, a, lo, hi, fr, n in det) or "  {0, 0, 1, 0, 0, 0, 0UL}"
     lines += [f"const {P}_detector {P}_station_detectors[{max(len(det), 1)}] = {{", body, "};",
               f"const int {P}_station_n_detectors = {len(det)};", ""]
-    lines += _detect_exported_c(station, prefix, f32)
     seg = segment_rows(station, program) if program is not None else []
     body = ",\n".join(f"  {{{k}, {m}, {_lit(lv, f32)}, {n}UL, {_lit(mu, f32)}, {_lit(a, f32)},"
                       f" {_lit(w, f32)}, {st}UL, {md}UL, {c}UL}}"
@@ -533,8 +532,7 @@ def _detect_exported_c(station: Station, prefix: str, f32: bool) -> list[str]:
     real = f"{P}_st_real"
     rows = detector_rows(station)
     dets = station.detectors
-    out = [f"unsigned long {P}_station_detect_exported({P}_station *s,",
-           f"                                                const {real} sig[7]) {{",
+    out = [f"static unsigned long detect_exported({P}_station *s, const {real} sig[7]) {{",
            "  unsigned long hits = 0UL;"]
     if any(d.kind in ("constant", "stuck") for d in dets):
         out.append("  unsigned long c;")
@@ -592,28 +590,38 @@ def _detect_exported_c(station: Station, prefix: str, f32: bool) -> list[str]:
                     f"  s->det_count[{i}] = c;",
                     f"  hits |= (unsigned long)(c >= {row[6]}UL) << {i}U;"]
         elif d.kind == "drop":
-            w = row[6]
+            continue  # below, by window
+        else:
+            out.append(f"  hits |= {P}_station_stiffness(s, {i}, sig[0], sig[3],"
+                       f" &{P}_station_detectors[{i}]) << {i}U;")
+    # Drop detectors of one window advance in lockstep (every sample, reset together):
+    # one position counter (the first one's det_pos) for them all.
+    windows: dict[int, list[int]] = {}
+    for i, (d, row) in enumerate(zip(dets, rows, strict=True)):
+        if d.kind == "drop":
+            windows.setdefault(row[6], []).append(i)
+    for w, group in windows.items():
+        out.append(f"  /* drop detectors {', '.join(map(str, group))}: window {w} samples */")
+        out.append(f"  p = s->det_pos[{group[0]}];")
+        for i in group:
+            d, row = dets[i], rows[i]
             keep = (float(np.float32(1.0) - np.float32(row[5])) if f32 else 1.0 - row[5])
-            out += [f"  a = {fabs}({v});",
+            out += [f"  a = {fabs}(sig[{row[1]}]); /* {i}: {d.signal} -> {d.action} */",
                     f"  r = s->det_ring[{i}];",
-                    f"  p = s->det_pos[{i}];",
                     f"  cur = s->det_max[{i}];",
                     f"  m = (r[{w}UL + p] > cur) ? r[{w}UL + p] : cur;",
                     f"  hits |= (unsigned long)((m >= {_lit(row[3], f32)})"
                     f" & (a < {_lit(keep, f32)} * m)) << {i}U;",
                     "  r[p] = a;",
-                    f"  s->det_max[{i}] = (a > cur) ? a : cur;",
-                    f"  if (++p == {w}UL) {{ /* the block closed: its suffix maxima */",
+                    f"  s->det_max[{i}] = (a > cur) ? a : cur;"]
+        out.append(f"  if (++p == {w}UL) {{ /* the block closed: its suffix maxima */")
+        for i in group:
+            out += [f"    r = s->det_ring[{i}];",
                     f"    r[{2 * w - 1}] = r[{w - 1}];",
                     *[f"    r[{w + j}] = (r[{j}] > r[{w + j + 1}]) ? r[{j}] : r[{w + j + 1}];"
                       for j in range(w - 2, -1, -1)],
-                    f"    s->det_max[{i}] = {_lit(0.0, f32)};",
-                    "    p = 0UL;",
-                    "  }",
-                    f"  s->det_pos[{i}] = p;"]
-        else:
-            out.append(f"  hits |= {P}_station_stiffness(s, {i}, sig[0], sig[3],"
-                       f" &{P}_station_detectors[{i}]) << {i}U;")
+                    f"    s->det_max[{i}] = {_lit(0.0, f32)};"]
+        out += ["    p = 0UL;", "  }", f"  s->det_pos[{group[0]}] = p;"]
     out += ["  return hits;", "}", ""]
     return out
 
@@ -665,7 +673,8 @@ def _sources(station: Station, program: Program | None, prefix: str, precision: 
         "two_pi": _lit(2 * math.pi, f32), "huge": "FLT_MAX" if f32 else "DBL_MAX",
         "sin": "sinf" if f32 else "sin", "cos": "cosf" if f32 else "cos",
         "fabs": "fabsf" if f32 else "fabs",
-        "strain_signal": "y[4]" if station.n_measured > 4 else lit(0)})
+        "strain_signal": "y[4]" if station.n_measured > 4 else lit(0),
+        "detect_exported": "\n".join(_detect_exported_c(station, prefix, f32))})
     (folder / f"{prefix}_station.h").write_text(header)
     (folder / f"{prefix}_station.c").write_text(source)
     (folder / f"{prefix}_program.c").write_text(_tables_c(station, program, prefix, f32))

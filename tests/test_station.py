@@ -550,14 +550,18 @@ def test_exported_table_code_equals_the_generic_loop(station: Station, tmp_path:
            Detector("constant", "pressure", "indicate", time_s=0.05),
            Detector("stuck", "command", "indicate", time_s=4e-4),
            Detector("drop", "force", "indicate", fraction=0.5, time_s=2e-3, min_peak=300.0),
+           # the same window: one position counter for both in the generated code
+           Detector("drop", "force", "indicate", fraction=0.3, time_s=2e-3, min_peak=500.0),
+           Detector("drop", "pressure", "indicate", fraction=0.4, time_s=3e-3, min_peak=2.5e5),
            Detector("stiffness", "force", "indicate", time_s=2e-3, min_stiffness_N_per_m=1e5,
                     min_motion_m=1e-5))
     st = Station(station.modes, det, station.hold_mode, station.blend_time_s,
                  station.ramp_time_s)
     out = tmp_path / "c"
     export_station(st, out, _program("disp", "soft"), precision=precision)  # type: ignore[arg-type]
-    src = (out / "bs_program.c").read_text()
+    src = (out / "bs_station.c").read_text()
     assert "hits |= (unsigned long)((sig[0] > 1.6" in src  # limits compiled in
+    assert "static unsigned long detect_exported(" in src  # beside detect(): inlined
     (out / "twin.c").write_text(_TWIN_MAIN)
     flags = STRICT + (FLOAT_STRICT if precision == "float32" else [])
     flags = [f for f in flags if f != "-Wfloat-conversion"]  # the harness's own literals
