@@ -5,6 +5,8 @@
   u_max, and the output against the run without switches over the 25 samples after it, % of
   its range) and disp -> force -> disp (the command over the switch's sample and the next,
   the new mode's tracking error over the 25 samples after), with and without noise;
+* disp -> strain -> disp on the two-chamber plant with the frame's compliance and the
+  extensometer: the same measures, and the strain error once settled;
 * a fracture at 800 N in force control: samples to detection, the piston's excursion from
   where it broke, samples at the valve limit after detection;
 * a fracture (the validation plant's breaking specimen, 800 N) in a cyclic
@@ -161,6 +163,57 @@ def force_modes(st: Station, plant: object) -> None:
               f" {kd - kb} samples later, held within {1e3 * exc:.3g} mm of the break, {sat}"
               f" samples at the valve limit after detection (max |u| after"
               f" {np.max(np.abs(run.u[kd:])):.3g} V)")
+
+
+def strain_modes(st: Station) -> None:
+    """disp -> strain -> disp on the two-chamber plant with the frame's compliance and the
+    extensometer (y[4]); the strain design's model has the frame."""
+    from backstep.modes import ControlMode
+    from backstep.reference import SineReference
+    from backstep.simulation import mode_validation_plant
+
+    d = st.modes[0].design
+    lg = d.rig.value("extensometer_gauge_length_m")
+    mode = ControlMode.parse("strain")
+    sc = BacksteppingController(d.specimen, integral=True, estimator="spool",
+                                model=DesignModel.richest(d.rig, mode), mode=mode)
+    mean, amp = 1.4e-3, 0.4e-3
+    ds = Design(d.rig, sc, SineReference(10.0, (mean - amp) / lg, (mean + amp) / lg),
+                d.initial_state)
+    sst = Station((StationMode("disp", d, safe_level=1e-3),
+                   StationMode("strain", ds, safe_level=1e-3 / lg)), hold_mode="disp")
+    plant = mode_validation_plant(d.rig, sc, d.specimen)
+    u_max = st.rig.limits.u_max_V
+    prog = Program((Segment("ramp", "disp", level=mean, duration_s=0.05),
+                    Segment("cyclic", "disp", mean=mean, amplitude=amp, frequency_Hz=10.0,
+                            cycles=3),
+                    Segment("cyclic", "strain", mean=mean / lg, amplitude=amp / lg,
+                            frequency_Hz=10.0, cycles=3),
+                    Segment("cyclic", "disp", mean=mean, amplitude=amp, frequency_Hz=10.0,
+                            cycles=3),
+                    Segment("end", "disp")))
+    print(f"disp (1.0..1.8 mm) -> strain ({(mean - amp) / lg:.3g}..{(mean + amp) / lg:.3g}"
+          f" m/m, L_g {1e3 * lg:g} mm) -> disp, 10 Hz, two-chamber plant with the frame"
+          f" compliance and the extensometer (strain design: model {sc.model.name}, default"
+          f" gains, integral, spool estimate):")
+    for noise in (False, True):
+        run = simulate_station(sst, plant, prog.duration_s(FS), program=prog, noise=noise,
+                               quantise=noise)
+        sw = np.nonzero(np.diff(run.mode))[0] + 1
+        for k in sw:
+            to = int(run.mode[k])
+            ch, rng = (4, 2 * amp / lg) if to == 1 else (0, 2 * amp)
+            e = np.max(np.abs(run.y[ch, k:k + 25] - run.yr[0, k:k + 25]))
+            du = max(abs(run.u[k] - run.u[k - 1]), abs(run.u[k + 1] - run.u[k]))
+            print(f"  {'noise  ' if noise else 'no noise'} sample {k}:"
+                  f" {run.mode_names[run.mode[k - 1]]} -> {run.mode_names[to]}: max |du| over"
+                  f" the switch's sample and the next {du:.3g} V = {100 * du / u_max:.3g} % of"
+                  f" u_max; the new mode's error over 25 samples {100 * e / rng:.3g} % of the"
+                  f" range")
+        seg = slice(sw[0] + 500, sw[1])
+        e = np.max(np.abs(run.y[4, seg] - run.yr[0, seg]))
+        print(f"  {'noise  ' if noise else 'no noise'} strain control settled (the last 2"
+              f" cycles): error {100 * e / (2 * amp / lg):.3g} % of the range")
 
 
 def fracture(st: Station, plant: object) -> None:
@@ -366,15 +419,18 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=15)
     ap.add_argument("--cycles", type=int, default=10**8)
     ap.add_argument("--skip-long", action="store_true", help="leave out the long program")
-    ap.add_argument("--only", choices=("bumpless", "force", "fracture", "cost", "long"),
+    ap.add_argument("--only", choices=("bumpless", "force", "strain", "fracture", "cost",
+                                       "long"),
                     action="append", help="run only these parts (repeatable; default all)")
     args = ap.parse_args()
-    only = set(args.only or ("bumpless", "force", "fracture", "cost", "long"))
+    only = set(args.only or ("bumpless", "force", "strain", "fracture", "cost", "long"))
     st, plant = _station()
     if "bumpless" in only:
         bumpless(st, plant)
     if "force" in only:
         force_modes(st, plant)
+    if "strain" in only:
+        strain_modes(st)
     if "fracture" in only:
         fracture(st, plant)
     if "cost" in only:
