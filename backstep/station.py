@@ -916,12 +916,12 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
 
     ``inject`` maps a measured channel (0..3, 0..4 in a station with a strain mode) to a
     per-sample array of values that replace the measurement (NaN in the array: no
-    replacement; a NaN input is the ``"nan"`` command). ``detectors`` replaces the station's table for this run (the C takes it at
-    ``<prefix>_station_init``; nothing is recompiled). ``commands`` maps a sample to
-    ``"mode:<name>"`` (``set_mode``), ``"reset"`` (``fault_reset``), ``"start"``
-    (``program_start``) or ``"nan"`` (a NaN on every input at that sample). The program
-    starts at sample 0. A run that leaves the plant's envelope stops there (``diverged_at``;
-    arrays cut).
+    replacement; a NaN input is the ``"nan"`` command). ``detectors`` replaces the station's
+    table for this run (the C takes it at ``<prefix>_station_init``; nothing is recompiled).
+    ``commands`` maps a sample to ``"mode:<name>"`` (``set_mode``), ``"reset"``
+    (``fault_reset``), ``"start"`` (``program_start``) or ``"nan"`` (a NaN on every input at
+    that sample). The program starts at sample 0. A run that leaves the plant's envelope
+    stops there (``diverged_at``; arrays cut).
 
     Raises
     ------

@@ -328,3 +328,21 @@ def test_design_file_limit_errors_are_one_line(folder: Path, tmp_path: Path,
     err = captured.err.strip().splitlines()
     assert captured.out == ""
     assert len(err) == 1 and str(tmp_path / "disp.json") in err[0] and message in err[0], err
+
+
+@pytest.mark.codegen
+def test_design_file_limit_trips_in_closed_loop(folder: Path, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """A position limit in disp.json below the cycles' peak (1.8 mm): the station runs it
+    as detector 0 and its hold action pauses the program at the crossing."""
+    prog = _with_limits(folder, tmp_path, [{"signal": "position", "upper_m": 1.7e-3,
+                                            "action": "hold"}])
+    events = tmp_path / "events.json"
+    assert cli_main(["simulate", "--program", str(prog), "--plant", "validation",
+                     "--events-json", str(events)]) == 0
+    out = capsys.readouterr().out
+    assert "detector 0 (range position) tripped; action hold" in out
+    assert "program done" not in out
+    doc = json.loads(events.read_text())
+    trip = [e for e in doc["events"] if e["kind"] == "trip"]
+    assert len(trip) == 1 and trip[0]["sample"] > 250  # in the first cyclic segment
