@@ -771,9 +771,15 @@ def test_strain_station_builds_strict_in_float32_and_cross_compiles(strain_stati
     export_station(st, tmp_path / "s", _program("disp", "strain"), precision="float32")
     folder = tmp_path / "s"
     assert "#define BS_ST_N_MEASURED 5" in (folder / "bs_station.h").read_text()
-    (folder / "main.c").write_text(_MAIN.replace("bs_st_real y[4] = {1.3e-3f, 2.0e5f, 0.0f,"
-                                                 " 220.0f};", "bs_st_real y[5] = {1.3e-3f,"
-                                                 " 2.0e5f, 0.0f, 220.0f, 0.05f};"))
+    # ... and a NaN on the extensometer alone latches 0 V (the fifth channel is checked).
+    main = _MAIN.replace("bs_st_real y[4] = {1.3e-3f, 2.0e5f, 0.0f, 220.0f};",
+                         "bs_st_real y[5] = {1.3e-3f, 2.0e5f, 0.0f, 220.0f, 0.05f};")
+    main = main.replace("  return rc < 0 ? 1 : 0;", "  if (rc < 0) return 1;\n"
+                        "  y[4] = NAN;\n"
+                        "  if (bs_station_step(&s, y, &u) != BS_ST_FAULT_INPUT || u != 0.0f)"
+                        " return 3;\n  return 0;")
+    assert "y[4] = NAN" in main
+    (folder / "main.c").write_text("#include <math.h>\n" + main)
     srcs = [str(folder / f) for f in ("bs_station.c", "bs_station_casadi.c", "bs_program.c")]
     proc = subprocess.run(["gcc", *STRICT, *FLOAT_STRICT, "-I", str(folder), "-o",
                            str(folder / "main"), *srcs, str(folder / "main.c"), "-lm"],
@@ -789,3 +795,4 @@ def test_strain_station_builds_strict_in_float32_and_cross_compiles(strain_stati
     symbols = subprocess.run(["arm-none-eabi-nm", str(tmp_path / "s.elf")], capture_output=True,
                              text=True, check=True).stdout.split()
     assert not [s for s in symbols if s.startswith("__aeabi_d")]
+
