@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any, Literal
 if TYPE_CHECKING:
     from backstep.station import Detector, Station
 
-__all__ = ["Segment", "Program", "SEGMENT_KINDS", "WAVEFORMS", "phase_fraction",
+__all__ = ["Segment", "Program", "SEGMENT_KINDS", "WAVEFORMS", "phase_fraction", "waveform",
            "load_program_file", "ProgramFile", "MAX_PHASE_MODULUS", "parse_limit",
            "design_limits", "MAX_LIMITS"]
 
@@ -41,8 +41,65 @@ SegmentKind = Literal["ramp", "hold", "cyclic", "end"]
 SEGMENT_KINDS = ("ramp", "hold", "cyclic", "end")
 #: Detectors a station runs (the design files' limits and the program file's together).
 MAX_LIMITS = 16
-#: The law needs four continuous derivatives of its reference: a sine has them.
-WAVEFORMS = ("sine",)
+#: The law needs four continuous derivatives of its reference: a sine has them; the
+#: triangle and the trapezoid get them from smoothed corners (:func:`waveform`).
+WAVEFORMS = ("sine", "triangle", "trapezoid")
+#: The 9th-order smoothstep S9(s) = sum a_c s^c, c = 5..9 (as the station's blend).
+_S9 = (126.0, -420.0, 540.0, -315.0, 70.0)
+
+
+def _s9(s: float, order: int) -> float:
+    """d^order S9 / ds^order at s (order -1: the integral from 0)."""
+    out = 0.0
+    for j, a in enumerate(_S9):
+        c = j + 5
+        if order == -1:
+            out += a * s ** (c + 1) / (c + 1)
+        else:
+            k = math.prod(range(c - order + 1, c + 1))
+            out += a * k * s ** (c - order) if c >= order else 0.0
+    return out
+
+
+def waveform(kind: str, theta: float, corner_fraction: float = 0.0,
+             hold_fraction: float = 0.0) -> tuple[float, float, float, float, float]:
+    """The unit waveform w(theta) in [-1, 1] over one cycle (theta in [0, 1), w(0) = 0 rising,
+    as the sine) and its derivatives 1..4 in theta, as the station's C computes them.
+
+    ``triangle`` and ``trapezoid``: linear ramps whose corners are smoothed over
+    ``corner_fraction`` of a cycle each, the slope going to and from zero as the smoothstep
+    S9 (its derivatives 1..4 vanish at both ends, so w has five continuous derivatives); a
+    trapezoid holds its peak and valley for ``hold_fraction`` of a cycle each. The ramps'
+    slope is V = 2 / (L + c), L = 1/2 - 2c - h their length.
+
+    >>> [round(v, 12) + 0.0 for v in waveform("triangle", 0.25, 0.05)[:2]]  # the peak
+    [1.0, 0.0]
+    """
+    if kind == "sine":
+        th = 2 * math.pi * theta
+        w = 2 * math.pi
+        return (math.sin(th), w * math.cos(th), -w**2 * math.sin(th), -w**3 * math.cos(th),
+                w**4 * math.sin(th))
+    c, h = corner_fraction, hold_fraction
+    sign = 1.0
+    if theta >= 0.5:
+        theta, sign = theta - 0.5, -1.0
+    lin = 0.5 - 2 * c - h
+    v = 2.0 / (lin + c)
+    b1, b2, b3 = lin / 2, lin / 2 + c, lin / 2 + c + h
+    if theta < b1:
+        out = (v * theta, v, 0.0, 0.0, 0.0)
+    elif theta < b2 or (b3 <= theta < b3 + c):
+        first = theta < b2
+        sc = (theta - (b1 if first else b3)) / c
+        w0 = (v * b1 + v * c * (sc - _s9(sc, -1))) if first else 1.0 - v * c * _s9(sc, -1)
+        w1 = v * (1.0 - _s9(sc, 0)) if first else -v * _s9(sc, 0)
+        out = (w0, w1, -v * _s9(sc, 1) / c, -v * _s9(sc, 2) / c**2, -v * _s9(sc, 3) / c**3)
+    elif theta < b3:
+        out = (1.0, 0.0, 0.0, 0.0, 0.0)
+    else:
+        out = (1.0 - v * c / 2 - v * (theta - b3 - c), -v, 0.0, 0.0, 0.0)
+    return tuple(sign * x for x in out)  # type: ignore[return-value]
 #: The phase accumulator's modulus fits a 32-bit unsigned long with room for one step.
 MAX_PHASE_MODULUS = 2**31 - 1
 #: Longest ramp or hold the C counts in one segment (32-bit sample counter).
@@ -70,7 +127,9 @@ class Segment:
     amplitude: float = 0.0
     frequency_Hz: float = 0.0
     cycles: int = 0
-    waveform: Literal["sine"] = "sine"
+    waveform: Literal["sine", "triangle", "trapezoid"] = "sine"
+    corner_fraction: float = 0.0
+    hold_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in SEGMENT_KINDS:
@@ -87,6 +146,25 @@ class Segment:
         if self.kind in ("ramp", "hold") and not self.duration_s > 0:
             raise ValueError(f"time_s: expected a positive duration for a {self.kind}, got"
                              f" {self.duration_s!r}")
+        for name in ("corner_fraction", "hold_fraction"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ValueError(f"{name}: expected a finite number, got {v!r}")
+        if self.waveform == "sine" and (self.corner_fraction or self.hold_fraction):
+            raise ValueError("corner_fraction: a sine has no corners (triangle, trapezoid)")
+        if self.waveform in ("triangle", "trapezoid"):
+            if not 0 < self.corner_fraction:
+                raise ValueError(f"corner_fraction: expected a positive fraction of a cycle"
+                                 f" (the corners must be smoothed), got {self.corner_fraction!r}")
+            if self.waveform == "triangle" and self.hold_fraction:
+                raise ValueError("hold_fraction: a triangle does not hold (trapezoid)")
+            if self.waveform == "trapezoid" and not self.hold_fraction > 0:
+                raise ValueError(f"hold_fraction: expected a positive fraction of a cycle,"
+                                 f" got {self.hold_fraction!r}")
+            if not 4 * self.corner_fraction + 2 * self.hold_fraction < 1:
+                raise ValueError(f"corner_fraction: 4 corners and 2 holds must leave room for"
+                                 f" the ramps (4 x {self.corner_fraction:g} + 2 x"
+                                 f" {self.hold_fraction:g} < 1)")
         if self.kind == "cyclic":
             if not self.frequency_Hz > 0:
                 raise ValueError(f"frequency_Hz: expected a positive frequency, got"
@@ -391,7 +469,11 @@ def load_program_file(path: str | Path) -> ProgramFile:
             kw["mean"] = _unit_field(path, where, sg, "mean", unit)
             kw["amplitude"] = _unit_field(path, where, sg, "amplitude", unit)
             _only(path, where, sg, {"kind", "mode", "waveform", f"mean_{unit}",
-                                    f"amplitude_{unit}", "frequency_Hz", "cycles"})
+                                    f"amplitude_{unit}", "frequency_Hz", "cycles",
+                                    "corner_fraction", "hold_fraction"})
+            for name in ("corner_fraction", "hold_fraction"):
+                if name in sg:
+                    kw[name] = _number(path, f"{where}.{name}", sg[name])
             kw["frequency_Hz"] = _number(path, f"{where}.frequency_Hz", sg.get("frequency_Hz"),
                                          positive=True)
             if not kw["frequency_Hz"] < fs / 20:

@@ -52,7 +52,7 @@ import numpy as np
 from backstep import __version__
 from backstep.compile import cache_dir
 from backstep.design import Design, design_hash
-from backstep.program import Program, phase_fraction
+from backstep.program import WAVEFORMS, Program, phase_fraction
 
 __all__ = ["StationMode", "Detector", "Station", "DesignOutput", "design_output",
            "station_functions", "export_station", "StationRun", "Event", "simulate_station",
@@ -486,9 +486,10 @@ def detector_rows(station: Station) -> list[tuple[int, int, int, float, float, f
 
 
 def segment_rows(station: Station, program: Program
-                 ) -> list[tuple[int, int, float, int, float, float, float, int, int, int]]:
+                 ) -> list[tuple[int, int, float, int, float, float, float, int, int, int, int,
+                                 float, float]]:
     """The program as the C table holds it: (kind, mode, level, samples, mean, amplitude,
-    omega, phase_step, phase_modulus, cycles)."""
+    omega, phase_step, phase_modulus, cycles, waveform, corner, hold)."""
     fs = station.sample_rate_Hz
     rows = []
     for s in program.segments:
@@ -497,7 +498,8 @@ def segment_rows(station: Station, program: Program
         rows.append((_SEGMENT_CODE[s.kind], mode, float(s.level),
                      s.samples(fs) if s.kind in ("ramp", "hold") else 0, float(s.mean),
                      float(s.amplitude), 2 * math.pi * step / modulus * fs if step else 0.0,
-                     step, modulus, int(s.cycles)))
+                     step, modulus, int(s.cycles), WAVEFORMS.index(s.waveform),
+                     float(s.corner_fraction), float(s.hold_fraction)))
     return rows
 
 
@@ -512,9 +514,10 @@ def _tables_c(station: Station, program: Program | None, prefix: str, f32: bool)
               f"const int {P}_station_n_detectors = {len(det)};", ""]
     seg = segment_rows(station, program) if program is not None else []
     body = ",\n".join(f"  {{{k}, {m}, {_lit(lv, f32)}, {n}UL, {_lit(mu, f32)}, {_lit(a, f32)},"
-                      f" {_lit(w, f32)}, {st}UL, {md}UL, {c}UL}}"
-                      for k, m, lv, n, mu, a, w, st, md, c in seg) \
-        or "  {3, 0, 0, 0UL, 0, 0, 0, 0UL, 1UL, 0UL}"
+                      f" {_lit(w, f32)}, {st}UL, {md}UL, {c}UL, {wf}, {_lit(cf, f32)},"
+                      f" {_lit(hf, f32)}}}"
+                      for k, m, lv, n, mu, a, w, st, md, c, wf, cf, hf in seg) \
+        or "  {3, 0, 0, 0UL, 0, 0, 0, 0UL, 1UL, 0UL, 0, 0, 0}"
     lines += [f"const {P}_segment {P}_station_program[{max(len(seg), 1)}] = {{", body, "};",
               f"const int {P}_station_n_segments = {len(seg)};", ""]
     return "\n".join(lines)
@@ -746,7 +749,8 @@ def export_station(station: Station, folder: str | Path, program: Program | None
             "program": None if program is None else [
                 {k: getattr(s, k) for k in ("kind", "mode", "level", "duration_s", "mean",
                                              "amplitude", "frequency_Hz", "cycles",
-                                             "waveform")} for s in program.segments],
+                                             "waveform", "corner_fraction",
+                                             "hold_fraction")} for s in program.segments],
             "generated_functions": {k: {"name": f.name(), "inputs": f.name_in(),
                                         "outputs": f.name_out()} for k, f in funcs.items()},
             "work_sizes": info["sizes"],
@@ -795,7 +799,8 @@ class _Loop:
             _fields_ = [("kind", ctypes.c_int), ("mode", ctypes.c_int), ("level", R),
                         ("samples", ctypes.c_ulong), ("mean", R), ("amplitude", R),
                         ("omega", R), ("phase_step", ctypes.c_ulong),
-                        ("phase_modulus", ctypes.c_ulong), ("cycles", ctypes.c_ulong)]
+                        ("phase_modulus", ctypes.c_ulong), ("cycles", ctypes.c_ulong),
+                        ("waveform", ctypes.c_int), ("corner", R), ("hold", R)]
 
         class PeakValleyC(ctypes.Structure):
             _fields_ = [("cycle", ctypes.c_ulong), ("segment", ctypes.c_int), ("peak", R),

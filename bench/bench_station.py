@@ -364,8 +364,8 @@ _PHASE = r"""
 int main(void) {
   static bs_station s;
   bs_segment seg[2] = {{BS_SEG_CYCLIC, 0, 0.0, 0UL, 0.0, 1.0, 188.49555921538757, %(step)dUL,
-                        %(mod)dUL, %(cycles)dUL},
-                       {BS_SEG_END, 0, 0.0, 0UL, 0.0, 0.0, 0.0, 0UL, 1UL, 0UL}};
+                        %(mod)dUL, %(cycles)dUL, BS_WAVE_SINE, 0.0, 0.0},
+                       {BS_SEG_END, 0, 0.0, 0UL, 0.0, 0.0, 0.0, 0UL, 1UL, 0UL, BS_WAVE_SINE, 0.0, 0.0}};
   unsigned long long k, n = %(samples)dULL, closed = 0ULL, exact;
   double worst = 0.0, d, target[5];
   struct timespec a, b;

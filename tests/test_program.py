@@ -7,6 +7,7 @@ import json
 from fractions import Fraction
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from backstep.cli import main as cli_main
@@ -108,9 +109,22 @@ def test_phase_fraction_is_exact_for_rational_rates() -> None:
 
 
 def test_segments_and_program_are_validated() -> None:
-    with pytest.raises(ValueError, match="waveform: expected one of sine"):
+    with pytest.raises(ValueError, match="waveform: expected one of sine, triangle, trapezoid"):
         Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=1,
-                waveform="triangle")  # type: ignore[arg-type]
+                waveform="square")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="corner_fraction: expected a positive fraction"):
+        Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=1, waveform="triangle")
+    with pytest.raises(ValueError, match="hold_fraction: a triangle does not hold"):
+        Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=1, waveform="triangle",
+                corner_fraction=0.05, hold_fraction=0.1)
+    with pytest.raises(ValueError, match="hold_fraction: expected a positive fraction"):
+        Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=1, waveform="trapezoid",
+                corner_fraction=0.05)
+    with pytest.raises(ValueError, match="must leave room for the ramps"):
+        Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=1, waveform="trapezoid",
+                corner_fraction=0.2, hold_fraction=0.1)
+    with pytest.raises(ValueError, match="a sine has no corners"):
+        Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=1, corner_fraction=0.1)
     with pytest.raises(ValueError, match="cycles: expected an integer"):
         Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=0)
     with pytest.raises(ValueError, match="time_s: expected a positive duration"):
@@ -346,3 +360,38 @@ def test_design_file_limit_trips_in_closed_loop(folder: Path, tmp_path: Path,
     doc = json.loads(events.read_text())
     trip = [e for e in doc["events"] if e["kind"] == "trip"]
     assert len(trip) == 1 and trip[0]["sample"] > 250  # in the first cyclic segment
+
+
+@pytest.mark.parametrize("kind, corner, hold", [("triangle", 0.05, 0.0),
+                                                ("trapezoid", 0.04, 0.1)])
+def test_smoothed_waveforms_have_continuous_derivatives(kind: str, corner: float,
+                                                        hold: float) -> None:
+    """w in [-1, 1], w(0) = 0 rising, each derivative the finite difference of the one
+    before (so none jumps: the corners are smoothed), the second half the first negated."""
+    from backstep.program import waveform
+
+    th = np.linspace(0.0, 1.0, 40001)[:-1]
+    w = np.array([waveform(kind, t, corner, hold) for t in th])
+    assert w[0, 0] == 0.0 and w[0, 1] > 0
+    assert np.max(w[:, 0]) == pytest.approx(1.0, abs=1e-12)
+    assert np.min(w[:, 0]) == pytest.approx(-1.0, abs=1e-12)
+    d = th[1] - th[0]
+    for k in range(4):
+        fd = np.diff(w[:, k]) / d
+        mid = 0.5 * (w[1:, k + 1] + w[:-1, k + 1])
+        assert np.max(np.abs(fd - mid)) < 1e-4 * np.max(np.abs(w[:, k + 1]))
+    scale = np.max(np.abs(w), axis=0)
+    assert np.max(np.abs(w[20000:] + w[:20000]) / scale) < 1e-9
+
+
+def test_program_file_reads_smoothed_waveforms(folder: Path, tmp_path: Path) -> None:
+    for name in ("disp.json", "soft.json"):
+        (tmp_path / name).write_text((folder / name).read_text())
+    text = PROGRAM.replace('mode = "soft"\n', 'mode = "soft"\nwaveform = "trapezoid"\n'
+                           'corner_fraction = 0.04\nhold_fraction = 0.1\n', 1)
+    (tmp_path / "p.toml").write_text(text)
+    seg = load_program_file(tmp_path / "p.toml").program.segments[2]
+    assert (seg.waveform, seg.corner_fraction, seg.hold_fraction) == ("trapezoid", 0.04, 0.1)
+    (tmp_path / "p.toml").write_text(text.replace("hold_fraction = 0.1", "hold_fraction = 0.45"))
+    with pytest.raises(ValueError, match=r"segment\[2\]: corner_fraction: 4 corners and 2 holds"):
+        load_program_file(tmp_path / "p.toml")

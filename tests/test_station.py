@@ -465,8 +465,8 @@ _PHASE_MAIN = r"""
 int main(int argc, char **argv) {
   static bs_station s;
   bs_segment seg[2] = {{BS_SEG_CYCLIC, 0, 0.0, 0UL, 0.0, 1.0, 188.49555921538757, %(step)dUL,
-                        %(mod)dUL, %(cycles)dUL},
-                       {BS_SEG_END, 0, 0.0, 0UL, 0.0, 0.0, 0.0, 0UL, 1UL, 0UL}};
+                        %(mod)dUL, %(cycles)dUL, BS_WAVE_SINE, 0.0, 0.0},
+                       {BS_SEG_END, 0, 0.0, 0UL, 0.0, 0.0, 0.0, 0UL, 1UL, 0UL, BS_WAVE_SINE, 0.0, 0.0}};
   unsigned long long k, n = %(samples)dULL, closed = 0ULL;
   (void)argc; (void)argv;
   if (bs_station_init(&s, 0, 0, 0, seg, 2) != 0) return 2;
@@ -796,3 +796,34 @@ def test_strain_station_builds_strict_in_float32_and_cross_compiles(strain_stati
                              text=True, check=True).stdout.split()
     assert not [s for s in symbols if s.startswith("__aeabi_d")]
 
+
+
+@pytest.mark.codegen
+@pytest.mark.parametrize("kind, corner, hold", [("triangle", 0.05, 0.0),
+                                                ("trapezoid", 0.04, 0.1)])
+def test_smoothed_waveform_in_closed_loop(station: Station, plant, kind: str, corner: float,  # type: ignore[no-untyped-def]
+                                          hold: float) -> None:
+    """A cyclic block of a triangle / trapezoid with smoothed corners: the reference the C
+    gives the law is backstep.program.waveform's (value and four derivatives), the piston
+    follows it, every cycle is counted and its peak/valley recorded."""
+    from backstep.program import waveform
+
+    prog = Program((Segment("ramp", "disp", level=MEAN, duration_s=0.05),
+                    Segment("cyclic", "disp", mean=MEAN, amplitude=AMP, frequency_Hz=FREQ,
+                            cycles=3, waveform=kind, corner_fraction=corner,  # type: ignore[arg-type]
+                            hold_fraction=hold),
+                    Segment("end", "disp")))
+    run = simulate_station(station, plant, prog.duration_s(FS), program=prog)
+    assert run.diverged_at is None and int(run.cycles[-1]) == 3 and run.peak_valley.shape[1] == 3
+    k0 = 250
+    step, mod = phase_fraction(FREQ, FS)
+    ks = np.arange(k0 + 100, k0 + 1500)  # past the blend into the segment
+    want = np.array([waveform(kind, ((k - k0) * step % mod) / mod, corner, hold) for k in ks]).T
+    scale = AMP * FREQ ** np.arange(5)[:, None]
+    ref = np.vstack([MEAN + AMP * want[0], (scale * want)[1:]])
+    err = np.abs(run.yr[:, ks] - ref) / (scale[:, 0] * np.max(np.abs(want), axis=1))[:, None]
+    assert np.max(err) < 1e-9
+    # the piston follows the waveform; the records hold its peak and valley
+    assert np.max(np.abs(run.x[0, ks] - run.yr[0, ks])) < 0.03 * 2 * AMP
+    np.testing.assert_allclose(run.peak_valley[2], MEAN + AMP, atol=0.03 * AMP)
+    np.testing.assert_allclose(run.peak_valley[3], MEAN - AMP, atol=0.03 * AMP)
