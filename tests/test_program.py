@@ -395,3 +395,62 @@ def test_program_file_reads_smoothed_waveforms(folder: Path, tmp_path: Path) -> 
     (tmp_path / "p.toml").write_text(text.replace("hold_fraction = 0.1", "hold_fraction = 0.45"))
     with pytest.raises(ValueError, match=r"segment\[2\]: corner_fraction: 4 corners and 2 holds"):
         load_program_file(tmp_path / "p.toml")
+
+
+@pytest.mark.codegen
+def test_cli_runs_a_strain_program(folder: Path, tmp_path: Path,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """A station with a strain mode from its design file: `backstep program` reads its levels
+    in m/m (`_m_per_m`) and a strain limit; `simulate --program` runs it on the two-chamber
+    plant with the frame's compliance and the extensometer, the limit tripping there."""
+    from backstep.modes import ControlMode
+    from backstep.reference import SineReference
+
+    rig = paper_rig()
+    lg = rig.value("extensometer_gauge_length_m")
+    mode = ControlMode.parse("strain")
+    ctrl = BacksteppingController(paper_case(1, rig), integral=True, estimator="spool",
+                                  model=DesignModel.richest(rig, mode), mode=mode)
+    save_design(Design(rig, ctrl, SineReference(10.0, 1.0e-3 / lg, 1.8e-3 / lg),
+                       paper_initial_state(rig)), tmp_path / "strain.json")
+    (tmp_path / "disp.json").write_text((folder / "disp.json").read_text())
+    (tmp_path / "s.toml").write_text(f"""\
+[station]
+modes = [{{name = "disp", design = "disp.json"}},
+         {{name = "strain", design = "strain.json", safe_level_m_per_m = {1.0e-3 / lg}}}]
+
+[[limit]]
+signal = "strain"
+upper_m_per_m = {1.7e-3 / lg}
+action = "indicate"
+
+[[segment]]
+kind = "ramp"
+mode = "disp"
+level_m = 1.4e-3
+time_s = 0.05
+
+[[segment]]
+kind = "cyclic"
+mode = "strain"
+mean_m_per_m = {1.4e-3 / lg}
+amplitude_m_per_m = {0.4e-3 / lg}
+frequency_Hz = 10
+cycles = 2
+
+[[segment]]
+kind = "end"
+""")
+    assert cli_main(["program", str(tmp_path / "s.toml")]) == 0
+    out = capsys.readouterr().out
+    assert "mode 1 strain: y[4] strain in m_per_m" in out and out.rstrip().endswith("valid")
+    assert cli_main(["simulate", "--program", str(tmp_path / "s.toml"), "--plant",
+                     "validation"]) == 0
+    out = capsys.readouterr().out
+    assert "switch   mode disp -> strain" in out
+    assert "detector 0 (range strain) tripped; action indicate" in out
+    assert "program done: 2 cycle(s) counted" in out  # indicate: the program goes on
+    assert cli_main(["simulate", "--program", str(tmp_path / "s.toml"), "--plant",
+                     "load-pressure"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--plant load-pressure: a station with a strain mode" in err[0]

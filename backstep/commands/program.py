@@ -124,13 +124,26 @@ def simulate_program(args: argparse.Namespace) -> int:
         if args.plant == "model":
             raise ValueError("--break-force-N: a breaking specimen is a validation plant's;"
                              " give --plant validation or load-pressure")
+    strain = st.n_measured > 4  # a strain mode: the plant needs the extensometer (y[4])
+    if strain and args.plant == "load-pressure":
+        raise ValueError("--plant load-pressure: a station with a strain mode reads the"
+                         " extensometer; give --plant validation (the two-chamber plant with"
+                         " the frame's compliance and the extensometer) or model")
     if args.plant == "model":
-        plant = design_plant(hold.rig, hold.specimen, hold.controller.model)
+        plant = design_plant(hold.rig, hold.specimen, hold.controller.model,
+                             extensometer=strain)
     else:
         spec = ValidationSpecimen(backbone=hold.specimen, fracture_force_N=args.break_force_N,
                                   residual_friction_N=5.0 if args.break_force_N else 0.0)
-        plant = validation_plant(hold.rig, spec, variant="two-chamber"
-                                 if args.plant == "validation" else "load-pressure")
+        if strain:
+            from backstep.validation import TwoChamberOptions
+
+            opts = TwoChamberOptions(frame_stiffness_N_per_m=hold.rig.value(
+                "frame_stiffness_N_per_m"), extensometer=True)
+            plant = validation_plant(hold.rig, spec, options=opts)
+        else:
+            plant = validation_plant(hold.rig, spec, variant="two-chamber"
+                                     if args.plant == "validation" else "load-pressure")
     noisy = args.plant != "model" if args.noise is None else args.noise
     say = say_for(args)
     if say:
