@@ -52,7 +52,7 @@ import numpy as np
 from backstep import __version__
 from backstep.compile import cache_dir
 from backstep.design import Design, design_hash
-from backstep.program import Program, phase_fraction
+from backstep.program import WAVEFORMS, Program, phase_fraction
 
 __all__ = ["StationMode", "Detector", "Station", "DesignOutput", "design_output",
            "station_functions", "export_station", "StationRun", "Event", "simulate_station",
@@ -62,15 +62,18 @@ __all__ = ["StationMode", "Detector", "Station", "DesignOutput", "design_output"
 
 DetectorKind = Literal["range", "constant", "stuck", "drop", "stiffness"]
 Action = Literal["indicate", "hold", "ramp", "displacement-hold", "fault"]
-Signal = Literal["position", "pressure", "spool", "force", "error", "command"]
+Signal = Literal["position", "pressure", "spool", "force", "error", "command", "strain"]
 DETECTOR_KINDS = ("range", "constant", "stuck", "drop", "stiffness")
 #: Actions in rising severity (their C codes are 1..5).
 ACTIONS = ("indicate", "hold", "ramp", "displacement-hold", "fault")
 #: Signal name -> its unit suffix in the program file ("" for the dimensionless spool;
 #: the tracking error is in the modes' unit).
 SIGNALS = {"position": "m", "pressure": "Pa", "spool": "", "force": "N", "error": "",
-           "command": "V"}
-_SIGNAL_CODE = {"position": 0, "pressure": 1, "spool": 2, "force": 3, "error": 4, "command": 5}
+           "command": "V", "strain": "m_per_m"}
+_SIGNAL_CODE = {"position": 0, "pressure": 1, "spool": 2, "force": 3, "error": 4, "command": 5,
+                "strain": 6}
+#: Measured channel -> its signal name (y[4], the extensometer, only in a strain station).
+CHANNEL_SIGNALS = ("position", "pressure", "spool", "force", "strain")
 _KIND_CODE = {k: i for i, k in enumerate(DETECTOR_KINDS)}
 _SEGMENT_CODE = {"ramp": 0, "hold": 1, "cyclic": 2, "end": 3}
 MAX_DETECTORS = 16
@@ -85,8 +88,9 @@ S9_COEFFICIENTS = (126.0, -420.0, 540.0, -315.0, 70.0)
 
 @dataclass(frozen=True)
 class DesignOutput:
-    """What a design controls: its channel in y (0..3 = position, pressure, spool, force)
-    and the unit of its reference."""
+    """What a design controls: its channel in y (0..4 = position, pressure, spool, force,
+    extensometer strain) and the unit of its reference (the suffix of its fields in a
+    program file: ``m``, ``N``, ``m_per_m``)."""
 
     name: str
     channel: int
@@ -97,13 +101,14 @@ class DesignOutput:
 def design_output(design: Design) -> DesignOutput:
     """The output a design tracks: its channel in y and its unit, from the controller's
     mode where it has one (a name, or a mode object with ``measured_channel`` and
-    ``si_unit``); a design without a mode is displacement control (y[0], m).
+    ``si_unit``); a design without a mode is displacement control (y[0], m); a strain
+    design reads the extensometer at y[4] (unit m/m, written ``m_per_m`` in field names).
 
     Raises
     ------
     ValueError
-        For an output the station cannot read from one of its 4 measured channels (the
-        actuator force from two pressures, a strain from the extensometer at y[4]).
+        For an output the station cannot read from one measured channel (the actuator
+        force from two pressures, A (y[1])).
     """
     mode = getattr(design.controller, "mode", "displacement")
     name = str(getattr(mode, "name", mode))
@@ -113,8 +118,10 @@ def design_output(design: Design) -> DesignOutput:
     sensor = getattr(mode, "force_sensor", "load_cell")
     if name == "force" and channel == 3 and sensor == "load_cell":
         return DesignOutput("force", 3, str(getattr(mode, "si_unit", "N")), 0.0)
-    raise ValueError(f"controller.mode: the station runs displacement and load-cell force"
-                     f" designs (outputs y[0], y[3]), got {name!r}"
+    if name == "strain" and channel == 4:
+        return DesignOutput("strain", 4, "m_per_m", 0.0)
+    raise ValueError(f"controller.mode: the station runs displacement, load-cell force and"
+                     f" strain designs (outputs y[0], y[3], y[4]), got {name!r}"
                      f"{f' ({sensor})' if name == 'force' else ''}")
 
 
@@ -246,7 +253,11 @@ class Station:
         if len(dets) > MAX_DETECTORS or not all(isinstance(d, Detector) for d in dets):
             raise ValueError(f"detectors: expected at most {MAX_DETECTORS} Detector values")
         fs = rig0.limits.sample_rate_Hz
+        n_measured = 5 if any(m.output.channel == 4 for m in modes) else 4
         for i, d in enumerate(dets):
+            if d.signal == "strain" and n_measured < 5:
+                raise ValueError(f"detectors[{i}].signal: 'strain' reads the extensometer"
+                                 f" (y[4]), which only a station with a strain mode has")
             if d.kind == "drop" and d.samples(fs) > DROP_WINDOW_MAX:
                 raise ValueError(f"detectors[{i}].time_s: a drop window of at most"
                                  f" {DROP_WINDOW_MAX} samples ({DROP_WINDOW_MAX / fs:g} s),"
@@ -272,6 +283,12 @@ class Station:
     @property
     def rig(self) -> Any:
         return self.modes[0].design.rig
+
+    @property
+    def n_measured(self) -> int:
+        """Entries of y the station step reads: 5 when a mode is strain control (the
+        extensometer at y[4]), else 4."""
+        return 5 if any(m.output.channel == 4 for m in self.modes) else 4
 
     @property
     def sample_rate_Hz(self) -> float:
@@ -305,9 +322,66 @@ def _handover_function(measured: ca.Function, names: tuple[str, ...], prefix: st
                        [*measured.name_in(), "u_target"], ["xc_out"], {"cse": True})
 
 
+def _output_map(design: Design) -> ca.Function:
+    """(x1) -> the design's output at piston position x1 in its own model (position; the
+    load-cell force phi_s(x1), with the frame's compliance where the model has it; the
+    strain delta(x1)/L_g): the static map the law's output is of the position."""
+    ctrl = design.controller
+    st = ctrl.structure
+    out = design_output(design)
+    x1 = ca.SX.sym("x1")
+    if out.channel == 0:
+        return ca.Function("h", [x1], [x1])
+    x = ca.vertcat(x1, ca.SX.zeros(3))
+    y = ctrl.model.simulation_function(ctrl.specimen, st.n_measured > 4)(
+        x, 0, ca.DM(ctrl.parameters(design.rig)))[1]
+    return ca.Function("h", [x1], [y[out.channel]])
+
+
+def _taylor_derivatives(h: ca.Function, x0: ca.SX, p: list[Any]) -> list[ca.SX]:
+    """d^k/dt^k h(x(t)) at t = 0 (k = 1..4) for x(t) = x0 + sum_k p[k] t^k / k! (AD)."""
+    t = ca.SX.sym("t")
+    xt = x0 + sum(p[k] * t**k / math.factorial(k) for k in range(1, 5))
+    f = h(xt)
+    out = []
+    for _ in range(4):
+        f = ca.jacobian(f, t)
+        out.append(ca.substitute(f, t, 0.0))
+    return out
+
+
+def _reference_maps(design: Design, prefix: str) -> tuple[ca.Function, ca.Function]:
+    """The reference handover at a switch between outputs, through the position: ``ref_in``
+    (x1, r[5]) -> p[5], the position's derivatives 1..4 along a trajectory on which this
+    design's output has derivatives r[1..4] at position x1 (the output map inverted order
+    by order: each order is linear in the new derivative, with coefficient h'(x1));
+    ``ref_out`` (x1, p[5]) -> r[5], this output's derivatives along a position
+    trajectory (the chain rule by AD). Entry 0: x1, h(x1). A flat map (h'(x1) = 0) gives
+    non-finite values (the C then falls back to the measured rate)."""
+    h = _output_map(design)
+    x1 = ca.SX.sym("x1")
+    pv = ca.SX.sym("p", 5)  # pv[0] unused: the position is x1
+    ps = [x1] + [pv[k] for k in range(1, 5)]
+    fwd = _taylor_derivatives(h, x1, ps)
+    ref_out = ca.Function(f"{prefix}_ref_out", [x1, pv], [ca.vertcat(h(x1), *fwd)],
+                          ["x1", "p"], ["r"], {"cse": True})
+    r = ca.SX.sym("r", 5)
+    slope = ca.jacobian(h(x1), x1)
+    sol: list[Any] = [x1]
+    for k in range(1, 5):
+        zeroed = ca.substitute(fwd[k - 1], ps[k], 0.0)  # order k without p_k
+        lower = ca.substitute([zeroed], ps[1:k], sol[1:k])[0] if k > 1 else zeroed
+        sol.append((r[k] - lower) / slope)
+    ref_in = ca.Function(f"{prefix}_ref_in", [x1, r], [ca.vertcat(*sol)], ["x1", "r"], ["p"],
+                         {"cse": True})
+    return ref_in, ref_out
+
+
 def station_functions(station: Station, prefix: str = "bs") -> dict[str, ca.Function]:
     """Every generated Function of the station, by ``"<mode index>.<kind>"`` with kind
-    ``measured``, ``init`` or ``handover``; named ``<prefix>_m<index>_<kind>``."""
+    ``measured``, ``init``, ``handover``, ``ref_in`` or ``ref_out`` (the reference handed
+    over between outputs through the position, :func:`_reference_maps`); named
+    ``<prefix>_m<index>_<kind>``."""
     from backstep.export import controller_functions
 
     out: dict[str, ca.Function] = {}
@@ -318,6 +392,7 @@ def station_functions(station: Station, prefix: str = "bs") -> dict[str, ca.Func
         out[f"{i}.init"] = f["init_measured"]
         out[f"{i}.handover"] = _handover_function(f["measured"],
                                                   m.design.controller.structure.state_names, p)
+        out[f"{i}.ref_in"], out[f"{i}.ref_out"] = _reference_maps(m.design, p)
     return out
 
 
@@ -382,7 +457,8 @@ def _mode_tables(station: Station, prefix: str, f32: bool) -> str:
             maps.append(f"m{i}_from_m{j}")
         lines.append(f"static const int *const m{i}_map[{n}] = {{{', '.join(maps)}}};")
         rows.append(f"  {{{len(st.state_names)}, {m.output.channel}, {P}_m{i}_measured,"
-                    f" {P}_m{i}_init_measured, {P}_m{i}_handover, m{i}_gains, m{i}_sched,"
+                    f" {P}_m{i}_init_measured, {P}_m{i}_handover, {P}_m{i}_ref_in, {P}_m{i}_ref_out,"
+                    f" m{i}_gains, m{i}_sched,"
                     f" {_schedule_samples(d)}UL, {_lit(m.safe_level, f32)}, m{i}_map}}")
     lines.append(f"static const {P}_st_mode modes[{P.upper()}_ST_N_DESIGNS] = {{")
     lines.append(",\n".join(rows))
@@ -410,9 +486,10 @@ def detector_rows(station: Station) -> list[tuple[int, int, int, float, float, f
 
 
 def segment_rows(station: Station, program: Program
-                 ) -> list[tuple[int, int, float, int, float, float, float, int, int, int]]:
+                 ) -> list[tuple[int, int, float, int, float, float, float, int, int, int, int,
+                                 float, float]]:
     """The program as the C table holds it: (kind, mode, level, samples, mean, amplitude,
-    omega, phase_step, phase_modulus, cycles)."""
+    omega, phase_step, phase_modulus, cycles, waveform, corner, hold)."""
     fs = station.sample_rate_Hz
     rows = []
     for s in program.segments:
@@ -421,7 +498,8 @@ def segment_rows(station: Station, program: Program
         rows.append((_SEGMENT_CODE[s.kind], mode, float(s.level),
                      s.samples(fs) if s.kind in ("ramp", "hold") else 0, float(s.mean),
                      float(s.amplitude), 2 * math.pi * step / modulus * fs if step else 0.0,
-                     step, modulus, int(s.cycles)))
+                     step, modulus, int(s.cycles), WAVEFORMS.index(s.waveform),
+                     float(s.corner_fraction), float(s.hold_fraction)))
     return rows
 
 
@@ -434,12 +512,12 @@ def _tables_c(station: Station, program: Program | None, prefix: str, f32: bool)
                       f" {n}UL}}" for k, s, a, lo, hi, fr, n in det) or "  {0, 0, 1, 0, 0, 0, 0UL}"
     lines += [f"const {P}_detector {P}_station_detectors[{max(len(det), 1)}] = {{", body, "};",
               f"const int {P}_station_n_detectors = {len(det)};", ""]
-    lines += _detect_exported_c(station, prefix, f32)
     seg = segment_rows(station, program) if program is not None else []
     body = ",\n".join(f"  {{{k}, {m}, {_lit(lv, f32)}, {n}UL, {_lit(mu, f32)}, {_lit(a, f32)},"
-                      f" {_lit(w, f32)}, {st}UL, {md}UL, {c}UL}}"
-                      for k, m, lv, n, mu, a, w, st, md, c in seg) \
-        or "  {3, 0, 0, 0UL, 0, 0, 0, 0UL, 1UL, 0UL}"
+                      f" {_lit(w, f32)}, {st}UL, {md}UL, {c}UL, {wf}, {_lit(cf, f32)},"
+                      f" {_lit(hf, f32)}}}"
+                      for k, m, lv, n, mu, a, w, st, md, c, wf, cf, hf in seg) \
+        or "  {3, 0, 0, 0UL, 0, 0, 0, 0UL, 1UL, 0UL, 0, 0, 0}"
     lines += [f"const {P}_segment {P}_station_program[{max(len(seg), 1)}] = {{", body, "};",
               f"const int {P}_station_n_segments = {len(seg)};", ""]
     return "\n".join(lines)
@@ -447,31 +525,65 @@ def _tables_c(station: Station, program: Program | None, prefix: str, f32: bool)
 
 def _detect_exported_c(station: Station, prefix: str, f32: bool) -> list[str]:
     """The exported detector table as straight-line C with its limits compiled in (the
-    generic loop reads them from the table: ~30 instructions a detector, this ~10)."""
+    generic loop reads them from the table). Range limits: one test of each signal against
+    the tightest of its limits first (exact: no limit is crossed unless that one is), the
+    detectors' own bits only when it fails; constant and stuck counters branch-free; the
+    drop detectors' window maxima (van Herk, as ``<prefix>_station_drop``) inlined with
+    their window, fraction and peak as constants."""
     P = prefix
     fabs = "fabsf" if f32 else "fabs"
-    out = [f"unsigned long {P}_station_detect_exported({P}_station *s,",
-           f"                                                const {P}_st_real sig[6]) {{",
-           "  unsigned long hits = 0UL;",
-           "  unsigned long c;"]
+    real = f"{P}_st_real"
     rows = detector_rows(station)
+    dets = station.detectors
+    out = [f"static unsigned long detect_exported({P}_station *s, const {real} sig[7]) {{",
+           "  unsigned long hits = 0UL;"]
+    if any(d.kind in ("constant", "stuck") for d in dets):
+        out.append("  unsigned long c;")
+    if any(d.kind == "drop" for d in dets):
+        out += [f"  {real} a;", f"  {real} m;", f"  {real} cur;", f"  {real} *r;",
+                "  unsigned long p;"]
+    if not any(d.kind != "range" for d in dets):
+        out.append("  (void)s;")  # only range limits (or none): no detector state
     if not rows:
-        out.append("  (void)s;")
         out.append("  (void)sig;")
-        out.append("  (void)c;")
-    for i, (d, row) in enumerate(zip(station.detectors, rows, strict=True)):
-        v = f"sig[{row[1]}]"
-        out.append(f"  /* {i}: {d.kind} {d.signal} -> {d.action} */")
-        if d.kind == "range":
+    ranges = [(i, d, row) for i, (d, row) in enumerate(zip(dets, rows, strict=True))
+              if d.kind == "range"]
+    if ranges:
+        envelope: dict[int, list[float | None]] = {}
+        for _, d, row in ranges:
+            lo_hi = envelope.setdefault(row[1], [None, None])
+            if d.lower is not None:
+                lo_hi[0] = row[3] if lo_hi[0] is None else max(lo_hi[0], row[3])
+            if d.upper is not None:
+                lo_hi[1] = row[4] if lo_hi[1] is None else min(lo_hi[1], row[4])
+        tests = []
+        for sig_code, (lo, hi) in sorted(envelope.items()):
+            if lo is not None and hi is not None and lo == -hi:  # exact: -x, |x| are
+                tests.append(f"({fabs}(sig[{sig_code}]) > {_lit(hi, f32)})")
+                continue
+            if lo is not None:
+                tests.append(f"(sig[{sig_code}] < {_lit(lo, f32)})")
+            if hi is not None:
+                tests.append(f"(sig[{sig_code}] > {_lit(hi, f32)})")
+        out.append("  /* range limits: the tightest of each signal's first */")
+        out.append(f"  if (({' | '.join(tests)}) != 0) {{")
+        for i, d, row in ranges:
+            v = f"sig[{row[1]}]"
             parts = []
             if d.lower is not None:
                 parts.append(f"({v} < {_lit(row[3], f32)})")
             if d.upper is not None:
                 parts.append(f"({v} > {_lit(row[4], f32)})")
-            out.append(f"  hits |= (unsigned long)({' | '.join(parts)}) << {i}U;")
-        elif d.kind == "constant":
-            out += [f"  c = (({v} == s->det_prev[{i}]) && (s->samples > 1UL))"
-                    f" ? s->det_count[{i}] + 1UL : 0UL;",
+            out.append(f"    hits |= (unsigned long)({' | '.join(parts)}) << {i}U; /* {i}:"
+                       f" {d.signal} -> {d.action} */")
+        out.append("  }")
+    for i, (d, row) in enumerate(zip(dets, rows, strict=True)):
+        v = f"sig[{row[1]}]"
+        if d.kind == "range":
+            continue
+        out.append(f"  /* {i}: {d.kind} {d.signal} -> {d.action} */")
+        if d.kind == "constant":  # det_prev is NaN after a reset: never the same
+            out += [f"  c = ({v} == s->det_prev[{i}]) ? s->det_count[{i}] + 1UL : 0UL;",
                     f"  s->det_count[{i}] = c;",
                     f"  s->det_prev[{i}] = {v};",
                     f"  hits |= (unsigned long)(c >= {row[6]}UL) << {i}U;"]
@@ -481,13 +593,38 @@ def _detect_exported_c(station: Station, prefix: str, f32: bool) -> list[str]:
                     f"  s->det_count[{i}] = c;",
                     f"  hits |= (unsigned long)(c >= {row[6]}UL) << {i}U;"]
         elif d.kind == "drop":
-            out.append(f"  hits |= {P}_station_drop(s, {i}, {v}, &{P}_station_detectors[{i}])"
-                       f" << {i}U;")
+            continue  # below, by window
         else:
             out.append(f"  hits |= {P}_station_stiffness(s, {i}, sig[0], sig[3],"
                        f" &{P}_station_detectors[{i}]) << {i}U;")
-    if rows and not any(d.kind in ("constant", "stuck") for d in station.detectors):
-        out.append("  (void)c;")
+    # Drop detectors of one window advance in lockstep (every sample, reset together):
+    # one position counter (the first one's det_pos) for them all.
+    windows: dict[int, list[int]] = {}
+    for i, (d, row) in enumerate(zip(dets, rows, strict=True)):
+        if d.kind == "drop":
+            windows.setdefault(row[6], []).append(i)
+    for w, group in windows.items():
+        out.append(f"  /* drop detectors {', '.join(map(str, group))}: window {w} samples */")
+        out.append(f"  p = s->det_pos[{group[0]}];")
+        for i in group:
+            d, row = dets[i], rows[i]
+            keep = (float(np.float32(1.0) - np.float32(row[5])) if f32 else 1.0 - row[5])
+            out += [f"  a = {fabs}(sig[{row[1]}]); /* {i}: {d.signal} -> {d.action} */",
+                    f"  r = s->det_ring[{i}];",
+                    f"  cur = s->det_max[{i}];",
+                    f"  m = (r[{w}UL + p] > cur) ? r[{w}UL + p] : cur;",
+                    f"  hits |= (unsigned long)((m >= {_lit(row[3], f32)})"
+                    f" & (a < {_lit(keep, f32)} * m)) << {i}U;",
+                    "  r[p] = a;",
+                    f"  s->det_max[{i}] = (a > cur) ? a : cur;"]
+        out.append(f"  if (++p == {w}UL) {{ /* the block closed: its suffix maxima */")
+        for i in group:
+            out += [f"    r = s->det_ring[{i}];",
+                    f"    r[{2 * w - 1}] = r[{w - 1}];",
+                    *[f"    r[{w + j}] = (r[{j}] > r[{w + j + 1}]) ? r[{j}] : r[{w + j + 1}];"
+                      for j in range(w - 2, -1, -1)],
+                    f"    s->det_max[{i}] = {_lit(0.0, f32)};"]
+        out += ["    p = 0UL;", "  }", f"  s->det_pos[{group[0]}] = p;"]
     out += ["  return hits;", "}", ""]
     return out
 
@@ -522,6 +659,7 @@ def _sources(station: Station, program: Program | None, prefix: str, precision: 
                                   for i, m in enumerate(modes)),
         "mode_names": " ".join(m.name for m in modes),
         "mode_units": " ".join(m.output.unit for m in modes),
+        "n_measured": station.n_measured,
         "sz_arg": sizes["arg"], "sz_res": sizes["res"], "sz_iw": sizes["iw"],
         "sz_w": sizes["w"]})
     sfx = "f" if f32 else ""
@@ -537,7 +675,9 @@ def _sources(station: Station, program: Program | None, prefix: str, precision: 
         "slope_weights": ", ".join(_lit(w, f32) for w in _slope_weights(fs)),
         "two_pi": _lit(2 * math.pi, f32), "huge": "FLT_MAX" if f32 else "DBL_MAX",
         "sin": "sinf" if f32 else "sin", "cos": "cosf" if f32 else "cos",
-        "fabs": "fabsf" if f32 else "fabs"})
+        "fabs": "fabsf" if f32 else "fabs",
+        "strain_signal": "y[4]" if station.n_measured > 4 else lit(0),
+        "detect_exported": "\n".join(_detect_exported_c(station, prefix, f32))})
     (folder / f"{prefix}_station.h").write_text(header)
     (folder / f"{prefix}_station.c").write_text(source)
     (folder / f"{prefix}_program.c").write_text(_tables_c(station, program, prefix, f32))
@@ -609,7 +749,8 @@ def export_station(station: Station, folder: str | Path, program: Program | None
             "program": None if program is None else [
                 {k: getattr(s, k) for k in ("kind", "mode", "level", "duration_s", "mean",
                                              "amplitude", "frequency_Hz", "cycles",
-                                             "waveform")} for s in program.segments],
+                                             "waveform", "corner_fraction",
+                                             "hold_fraction")} for s in program.segments],
             "generated_functions": {k: {"name": f.name(), "inputs": f.name_in(),
                                         "outputs": f.name_out()} for k, f in funcs.items()},
             "work_sizes": info["sizes"],
@@ -658,7 +799,8 @@ class _Loop:
             _fields_ = [("kind", ctypes.c_int), ("mode", ctypes.c_int), ("level", R),
                         ("samples", ctypes.c_ulong), ("mean", R), ("amplitude", R),
                         ("omega", R), ("phase_step", ctypes.c_ulong),
-                        ("phase_modulus", ctypes.c_ulong), ("cycles", ctypes.c_ulong)]
+                        ("phase_modulus", ctypes.c_ulong), ("cycles", ctypes.c_ulong),
+                        ("waveform", ctypes.c_int), ("corner", R), ("hold", R)]
 
         class PeakValleyC(ctypes.Structure):
             _fields_ = [("cycle", ctypes.c_ulong), ("segment", ctypes.c_int), ("peak", R),
@@ -684,7 +826,7 @@ def _compile_loop(station: Station, plant: Any, precision: str, substeps: int,
         f32 = precision == "float32"
         loop = _fill("station_loop.c.in", {
             "prefix": "bs", "PREFIX": "BS", "n_states": plant.n_states,
-            "n_sensors": plant.n_sensors,
+            "n_sensors": plant.n_sensors, "n_plant_measured": plant.n_measured,
             "sz_arg": max(measure.sz_arg(), advance.sz_arg()),
             "sz_res": max(measure.sz_res(), advance.sz_res()),
             "sz_iw": max(measure.sz_iw(), advance.sz_iw(), 1),
@@ -777,19 +919,20 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
     """Run the exported station C in closed loop with ``plant`` (compiled, sample for
     sample what the DSP runs).
 
-    ``inject`` maps a measured channel (0..3) to a per-sample array of values that replace
-    the measurement (NaN in the array: no replacement; a NaN input is the ``"nan"``
-    command). ``detectors`` replaces the station's table for this run (the C takes it at
-    ``<prefix>_station_init``; nothing is recompiled). ``commands`` maps a sample to
-    ``"mode:<name>"`` (``set_mode``), ``"reset"`` (``fault_reset``), ``"start"``
-    (``program_start``) or ``"nan"`` (a NaN on every input at that sample). The program
-    starts at sample 0. A run that leaves the plant's envelope stops there (``diverged_at``;
-    arrays cut).
+    ``inject`` maps a measured channel (0..3, 0..4 in a station with a strain mode) to a
+    per-sample array of values that replace the measurement (NaN in the array: no
+    replacement; a NaN input is the ``"nan"`` command). ``detectors`` replaces the station's
+    table for this run (the C takes it at ``<prefix>_station_init``; nothing is recompiled).
+    ``commands`` maps a sample to ``"mode:<name>"`` (``set_mode``), ``"reset"``
+    (``fault_reset``), ``"start"`` (``program_start``) or ``"nan"`` (a NaN on every input at
+    that sample). The program starts at sample 0. A run that leaves the plant's envelope
+    stops there (``diverged_at``; arrays cut).
 
     Raises
     ------
     ValueError
-        Naming the argument: a duration under 2 samples, an injected channel outside 0..3 or
+        Naming the argument: a duration under 2 samples, a plant without the extensometer
+        for a strain station, an injected channel outside 0..3 (0..4) or
         of the wrong length, a command at a sample outside the run or not one of the above,
         a table the C refuses.
     RuntimeError
@@ -815,11 +958,16 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
     nz = (plant.sensor_noise[:, None] * np.random.default_rng(seed).standard_normal(
         (plant.n_sensors, n)) if noise else np.zeros((plant.n_sensors, n)))
     noise_a = np.asfortranarray(nz)
-    mask = np.zeros((4, n), order="F")
-    value = np.zeros((4, n), order="F")
+    nm = station.n_measured
+    if plant.n_measured < nm:
+        raise ValueError(f"plant: the station reads {nm} measured channels (a strain mode"
+                         f" reads the extensometer at y[4]); {plant.name} gives"
+                         f" {plant.n_measured}: use TwoChamberOptions(extensometer=True)")
+    mask = np.zeros((nm, n), order="F")
+    value = np.zeros((nm, n), order="F")
     for ch, arr in (inject or {}).items():
-        if ch not in (0, 1, 2, 3):
-            raise ValueError(f"inject: expected measured channels 0..3, got {ch!r}")
+        if ch not in range(nm):
+            raise ValueError(f"inject: expected measured channels 0..{nm - 1}, got {ch!r}")
         a = np.asarray(arr, dtype=float).ravel()
         if a.shape != (n,):
             raise ValueError(f"inject[{ch}]: expected {n} values, got {a.shape}")
@@ -851,7 +999,7 @@ def simulate_station(station: Station, plant: Any, duration_s: float, *,
     if program is not None:
         loop.lib.st_program_start(buf)
     X = np.zeros((plant.n_states, n), order="F")
-    Y = np.zeros((4, n), order="F")
+    Y = np.zeros((nm, n), order="F")
     U = np.zeros(n)
     YR = np.zeros((5, n), order="F")
     info = np.zeros((6, n), dtype=np.int64, order="F")

@@ -7,6 +7,7 @@ import json
 from fractions import Fraction
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from backstep.cli import main as cli_main
@@ -108,9 +109,22 @@ def test_phase_fraction_is_exact_for_rational_rates() -> None:
 
 
 def test_segments_and_program_are_validated() -> None:
-    with pytest.raises(ValueError, match="waveform: expected one of sine"):
+    with pytest.raises(ValueError, match="waveform: expected one of sine, triangle, trapezoid"):
         Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=1,
-                waveform="triangle")  # type: ignore[arg-type]
+                waveform="square")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="corner_fraction: expected a positive fraction"):
+        Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=1, waveform="triangle")
+    with pytest.raises(ValueError, match="hold_fraction: a triangle does not hold"):
+        Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=1, waveform="triangle",
+                corner_fraction=0.05, hold_fraction=0.1)
+    with pytest.raises(ValueError, match="hold_fraction: expected a positive fraction"):
+        Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=1, waveform="trapezoid",
+                corner_fraction=0.05)
+    with pytest.raises(ValueError, match="must leave room for the ramps"):
+        Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=1, waveform="trapezoid",
+                corner_fraction=0.2, hold_fraction=0.1)
+    with pytest.raises(ValueError, match="a sine has no corners"):
+        Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=1, corner_fraction=0.1)
     with pytest.raises(ValueError, match="cycles: expected an integer"):
         Segment("cyclic", "m", amplitude=1.0, frequency_Hz=1.0, cycles=0)
     with pytest.raises(ValueError, match="time_s: expected a positive duration"):
@@ -265,3 +279,178 @@ def test_stiffness_limit_parses(folder: Path, tmp_path: Path) -> None:
     bad.write_text(good.read_text().replace("min_motion_m = 2.0e-5\n", ""))
     with pytest.raises(ValueError, match=r"limit\[3\].min_motion_m: expected a finite number"):
         load_program_file(bad)
+
+
+def _with_limits(folder: Path, tmp_path: Path, limits: list[dict]) -> Path:  # type: ignore[type-arg]
+    """The example program beside a copy of its designs, disp.json carrying ``limits``."""
+    data = json.loads((folder / "disp.json").read_text())
+    data["limits"] = limits
+    (tmp_path / "disp.json").write_text(json.dumps(data))
+    (tmp_path / "soft.json").write_text((folder / "soft.json").read_text())
+    (tmp_path / "prog.toml").write_text(PROGRAM)
+    return tmp_path / "prog.toml"
+
+
+RIG_LIMITS = [{"signal": "position", "lower_m": -0.04, "upper_m": 0.04, "action": "fault"},
+              {"signal": "pressure", "upper_Pa": 2.0e7, "action": "ramp"},
+              {"kind": "constant", "signal": "force", "time_s": 0.05, "action": "hold"}]
+
+
+def test_design_file_limits_join_the_station(folder: Path, tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    from backstep.design import design_hash, load_design
+
+    prog = _with_limits(folder, tmp_path, RIG_LIMITS)
+    d = load_design(tmp_path / "disp.json")
+    assert d.limits == tuple(RIG_LIMITS)
+    # The interlocks are no part of the controller: the hash stays; saved, they stay.
+    assert design_hash(d) == design_hash(load_design(folder / "disp.json"))
+    save_design(d, tmp_path / "again.json")
+    assert load_design(tmp_path / "again.json").limits == tuple(RIG_LIMITS)
+    pf = load_program_file(prog)
+    dets = pf.station.detectors
+    assert [(x.kind, x.signal, x.action) for x in dets[:3]] == [
+        ("range", "position", "fault"), ("range", "pressure", "ramp"),
+        ("constant", "force", "hold")]
+    assert dets[1].upper == 2.0e7 and dets[1].lower is None and dets[2].time_s == 0.05
+    assert [x.kind for x in dets[3:]] == ["range", "stuck", "drop"]  # then the program's
+    assert pf.limit_sources[0] == f"{tmp_path / 'disp.json'} limits[0]"
+    assert pf.limit_sources[3] == f"{prog} limit[0]"
+    assert cli_main(["program", str(prog)]) == 0
+    out = capsys.readouterr().out
+    assert "6 limit(s)" in out and f"-> ramp ({tmp_path / 'disp.json'} limits[1])" in out
+
+
+@pytest.mark.parametrize("limit, message", [
+    ({"signal": "position", "upper_N": 1.0, "action": "fault"},
+     "limits[0].upper_N: expected upper_m (this output is in m)"),
+    ({"signal": "position", "upper_m": 1.0, "action": "explode"},
+     "limits[0].action: expected one of indicate, hold, ramp"),
+    ({"signal": "error", "upper_m": 1e-3, "action": "hold"},
+     "limits[0].signal: 'error' is the active mode's tracking error"),
+    ({"kind": "drop", "signal": "force", "fraction": 0.5, "window_s": 1e-3, "action": "hold"},
+     "limits[0].min_peak_N: missing"),
+    ({"signal": "strain", "upper_m_per_m": 0.01, "action": "fault"},
+     "limits[0].signal: 'strain' reads the extensometer"),
+])
+def test_design_file_limit_errors_are_one_line(folder: Path, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str],
+                                               limit: dict, message: str) -> None:  # type: ignore[type-arg]
+    prog = _with_limits(folder, tmp_path, [limit])
+    assert cli_main(["program", str(prog)]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert captured.out == ""
+    assert len(err) == 1 and str(tmp_path / "disp.json") in err[0] and message in err[0], err
+
+
+@pytest.mark.codegen
+def test_design_file_limit_trips_in_closed_loop(folder: Path, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """A position limit in disp.json below the cycles' peak (1.8 mm): the station runs it
+    as detector 0 and its hold action pauses the program at the crossing."""
+    prog = _with_limits(folder, tmp_path, [{"signal": "position", "upper_m": 1.7e-3,
+                                            "action": "hold"}])
+    events = tmp_path / "events.json"
+    assert cli_main(["simulate", "--program", str(prog), "--plant", "validation",
+                     "--events-json", str(events)]) == 0
+    out = capsys.readouterr().out
+    assert "detector 0 (range position) tripped; action hold" in out
+    assert "program done" not in out
+    doc = json.loads(events.read_text())
+    trip = [e for e in doc["events"] if e["kind"] == "trip"]
+    assert len(trip) == 1 and trip[0]["sample"] > 250  # in the first cyclic segment
+
+
+@pytest.mark.parametrize("kind, corner, hold", [("triangle", 0.05, 0.0),
+                                                ("trapezoid", 0.04, 0.1)])
+def test_smoothed_waveforms_have_continuous_derivatives(kind: str, corner: float,
+                                                        hold: float) -> None:
+    """w in [-1, 1], w(0) = 0 rising, each derivative the finite difference of the one
+    before (so none jumps: the corners are smoothed), the second half the first negated."""
+    from backstep.program import waveform
+
+    th = np.linspace(0.0, 1.0, 40001)[:-1]
+    w = np.array([waveform(kind, t, corner, hold) for t in th])
+    assert w[0, 0] == 0.0 and w[0, 1] > 0
+    assert np.max(w[:, 0]) == pytest.approx(1.0, abs=1e-12)
+    assert np.min(w[:, 0]) == pytest.approx(-1.0, abs=1e-12)
+    d = th[1] - th[0]
+    for k in range(4):
+        fd = np.diff(w[:, k]) / d
+        mid = 0.5 * (w[1:, k + 1] + w[:-1, k + 1])
+        assert np.max(np.abs(fd - mid)) < 1e-4 * np.max(np.abs(w[:, k + 1]))
+    scale = np.max(np.abs(w), axis=0)
+    assert np.max(np.abs(w[20000:] + w[:20000]) / scale) < 1e-9
+
+
+def test_program_file_reads_smoothed_waveforms(folder: Path, tmp_path: Path) -> None:
+    for name in ("disp.json", "soft.json"):
+        (tmp_path / name).write_text((folder / name).read_text())
+    text = PROGRAM.replace('mode = "soft"\n', 'mode = "soft"\nwaveform = "trapezoid"\n'
+                           'corner_fraction = 0.04\nhold_fraction = 0.1\n', 1)
+    (tmp_path / "p.toml").write_text(text)
+    seg = load_program_file(tmp_path / "p.toml").program.segments[2]
+    assert (seg.waveform, seg.corner_fraction, seg.hold_fraction) == ("trapezoid", 0.04, 0.1)
+    (tmp_path / "p.toml").write_text(text.replace("hold_fraction = 0.1", "hold_fraction = 0.45"))
+    with pytest.raises(ValueError, match=r"segment\[2\]: corner_fraction: 4 corners and 2 holds"):
+        load_program_file(tmp_path / "p.toml")
+
+
+@pytest.mark.codegen
+def test_cli_runs_a_strain_program(folder: Path, tmp_path: Path,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """A station with a strain mode from its design file: `backstep program` reads its levels
+    in m/m (`_m_per_m`) and a strain limit; `simulate --program` runs it on the two-chamber
+    plant with the frame's compliance and the extensometer, the limit tripping there."""
+    from backstep.modes import ControlMode
+    from backstep.reference import SineReference
+
+    rig = paper_rig()
+    lg = rig.value("extensometer_gauge_length_m")
+    mode = ControlMode.parse("strain")
+    ctrl = BacksteppingController(paper_case(1, rig), integral=True, estimator="spool",
+                                  model=DesignModel.richest(rig, mode), mode=mode)
+    save_design(Design(rig, ctrl, SineReference(10.0, 1.0e-3 / lg, 1.8e-3 / lg),
+                       paper_initial_state(rig)), tmp_path / "strain.json")
+    (tmp_path / "disp.json").write_text((folder / "disp.json").read_text())
+    (tmp_path / "s.toml").write_text(f"""\
+[station]
+modes = [{{name = "disp", design = "disp.json"}},
+         {{name = "strain", design = "strain.json", safe_level_m_per_m = {1.0e-3 / lg}}}]
+
+[[limit]]
+signal = "strain"
+upper_m_per_m = {1.7e-3 / lg}
+action = "indicate"
+
+[[segment]]
+kind = "ramp"
+mode = "disp"
+level_m = 1.4e-3
+time_s = 0.05
+
+[[segment]]
+kind = "cyclic"
+mode = "strain"
+mean_m_per_m = {1.4e-3 / lg}
+amplitude_m_per_m = {0.4e-3 / lg}
+frequency_Hz = 10
+cycles = 2
+
+[[segment]]
+kind = "end"
+""")
+    assert cli_main(["program", str(tmp_path / "s.toml")]) == 0
+    out = capsys.readouterr().out
+    assert "mode 1 strain: y[4] strain in m_per_m" in out and out.rstrip().endswith("valid")
+    assert cli_main(["simulate", "--program", str(tmp_path / "s.toml"), "--plant",
+                     "validation"]) == 0
+    out = capsys.readouterr().out
+    assert "switch   mode disp -> strain" in out
+    assert "detector 0 (range strain) tripped; action indicate" in out
+    assert "program done: 2 cycle(s) counted" in out  # indicate: the program goes on
+    assert cli_main(["simulate", "--program", str(tmp_path / "s.toml"), "--plant",
+                     "load-pressure"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--plant load-pressure: a station with a strain mode" in err[0]

@@ -465,8 +465,8 @@ _PHASE_MAIN = r"""
 int main(int argc, char **argv) {
   static bs_station s;
   bs_segment seg[2] = {{BS_SEG_CYCLIC, 0, 0.0, 0UL, 0.0, 1.0, 188.49555921538757, %(step)dUL,
-                        %(mod)dUL, %(cycles)dUL},
-                       {BS_SEG_END, 0, 0.0, 0UL, 0.0, 0.0, 0.0, 0UL, 1UL, 0UL}};
+                        %(mod)dUL, %(cycles)dUL, BS_WAVE_SINE, 0.0, 0.0},
+                       {BS_SEG_END, 0, 0.0, 0UL, 0.0, 0.0, 0.0, 0UL, 1UL, 0UL, BS_WAVE_SINE, 0.0, 0.0}};
   unsigned long long k, n = %(samples)dULL, closed = 0ULL;
   (void)argc; (void)argv;
   if (bs_station_init(&s, 0, 0, 0, seg, 2) != 0) return 2;
@@ -550,14 +550,18 @@ def test_exported_table_code_equals_the_generic_loop(station: Station, tmp_path:
            Detector("constant", "pressure", "indicate", time_s=0.05),
            Detector("stuck", "command", "indicate", time_s=4e-4),
            Detector("drop", "force", "indicate", fraction=0.5, time_s=2e-3, min_peak=300.0),
+           # the same window: one position counter for both in the generated code
+           Detector("drop", "force", "indicate", fraction=0.3, time_s=2e-3, min_peak=500.0),
+           Detector("drop", "pressure", "indicate", fraction=0.4, time_s=3e-3, min_peak=2.5e5),
            Detector("stiffness", "force", "indicate", time_s=2e-3, min_stiffness_N_per_m=1e5,
                     min_motion_m=1e-5))
     st = Station(station.modes, det, station.hold_mode, station.blend_time_s,
                  station.ramp_time_s)
     out = tmp_path / "c"
     export_station(st, out, _program("disp", "soft"), precision=precision)  # type: ignore[arg-type]
-    src = (out / "bs_program.c").read_text()
+    src = (out / "bs_station.c").read_text()
     assert "hits |= (unsigned long)((sig[0] > 1.6" in src  # limits compiled in
+    assert "static unsigned long detect_exported(" in src  # beside detect(): inlined
     (out / "twin.c").write_text(_TWIN_MAIN)
     flags = STRICT + (FLOAT_STRICT if precision == "float32" else [])
     flags = [f for f in flags if f != "-Wfloat-conversion"]  # the harness's own literals
@@ -598,8 +602,9 @@ def force_station(designs: tuple[Design, Design]) -> Station:
 def test_switch_between_displacement_and_force_is_bumpless(force_station: Station, plant) -> None:  # type: ignore[no-untyped-def]
     """disp -> force -> disp during a 10 Hz test: the command changes by <= 1 % of u_max in
     the sample of the switch and the next; the new reference starts at the measured output
-    (value and rate) and the new mode's error stays within 1 % (force) and 0.5 %
-    (position) of the test's range over the 25 samples after."""
+    (value; its derivatives the old reference's through the position) and the new mode's
+    error stays within 0.5 % of the test's range over the 25 samples after (the issue's
+    target; 0.76 % into force when only the measured rate was handed over)."""
     st = force_station
     prog = Program((Segment("ramp", "disp", level=MEAN, duration_s=0.05),
                     Segment("cyclic", "disp", mean=MEAN, amplitude=AMP, frequency_Hz=FREQ,
@@ -614,11 +619,35 @@ def test_switch_between_displacement_and_force_is_bumpless(force_station: Statio
     switches = np.nonzero(np.diff(run.mode))[0] + 1
     assert list(switches) == [1750, 3250]
     u_max = st.rig.limits.u_max_V
-    for k, ch, tol in ((switches[0], 3, 0.01 * 600.0), (switches[1], 0, 0.005 * 2 * AMP)):
+    for k, ch, tol in ((switches[0], 3, 0.005 * 600.0), (switches[1], 0, 0.005 * 2 * AMP)):
         assert abs(run.u[k] - run.u[k - 1]) <= 0.01 * u_max
         assert abs(run.u[k + 1] - run.u[k]) <= 0.01 * u_max
         assert run.yr[0, k] == run.y[ch, k]  # the new reference starts at the measurement
         assert np.max(np.abs(run.y[ch, k:k + 25] - run.yr[0, k:k + 25])) <= tol
+
+
+def test_reference_maps_hand_derivatives_through_the_position(force_station: Station) -> None:
+    """ref_out is the chain rule of the design's output map (checked against finite
+    differences of h(x(t)) along a sine), ref_in its inverse order by order."""
+    from backstep.station import _output_map, _reference_maps
+
+    d = force_station.modes[1].design
+    ref_in, ref_out = _reference_maps(d, "t")
+    h = _output_map(d)
+    w, t0 = 2 * np.pi * FREQ, 0.013
+    p = np.array([MEAN + AMP * np.sin(w * t0)] + [AMP * w**k * np.sin(w * t0 + k * np.pi / 2)
+                                                  for k in range(1, 5)])
+    r = np.asarray(ref_out(p[0], p)).ravel()
+
+    def force(t: float) -> float:
+        return float(h(MEAN + AMP * np.sin(w * t)))
+
+    dt = 1e-5
+    assert r[0] == pytest.approx(force(t0), rel=1e-12)
+    assert r[1] == pytest.approx((force(t0 + dt) - force(t0 - dt)) / (2 * dt), rel=1e-6)
+    assert r[2] == pytest.approx((force(t0 + dt) - 2 * force(t0) + force(t0 - dt)) / dt**2,
+                                 rel=1e-4)
+    np.testing.assert_allclose(np.asarray(ref_in(p[0], r)).ravel(), p, rtol=1e-9)
 
 
 @pytest.mark.codegen
@@ -646,3 +675,155 @@ def test_fracture_in_force_control_is_held_in_displacement(force_station: Statio
     assert np.all(run.mode[:k_det] == 1) and np.all(run.mode[k_det:] == 0)
     assert np.max(np.abs(run.x[0, k_det:] - run.x[0, k_break])) < 0.5e-3
     assert np.all(np.abs(run.u[k_det:]) < st.rig.limits.u_max_V)
+
+
+@pytest.fixture(scope="module")
+def strain_station(designs: tuple[Design, Design]) -> Station:
+    """Displacement and strain control (the extensometer at y[4]) of the same rig and
+    specimen, the strain design's model with the frame's compliance."""
+    from backstep.modes import ControlMode
+    from backstep.reference import SineReference
+
+    d = designs[0]
+    lg = d.rig.value("extensometer_gauge_length_m")
+    mode = ControlMode.parse("strain")
+    s = BacksteppingController(d.specimen, integral=True, estimator="spool",
+                               model=DesignModel.richest(d.rig, mode), mode=mode)
+    ds = Design(d.rig, s, SineReference(10.0, (MEAN - AMP) / lg, (MEAN + AMP) / lg),
+                d.initial_state)
+    return Station((StationMode("disp", d, safe_level=1.0e-3),
+                    StationMode("strain", ds, safe_level=1.0e-3 / lg)), hold_mode="disp")
+
+
+@pytest.fixture(scope="module")
+def strain_plant(strain_station: Station):  # type: ignore[no-untyped-def]
+    from backstep.simulation import mode_validation_plant
+
+    d = strain_station.modes[1].design
+    return mode_validation_plant(d.rig, d.controller, d.specimen)
+
+
+def test_strain_station_reads_five_channels(strain_station: Station, station: Station,
+                                            plant) -> None:  # type: ignore[no-untyped-def]
+    assert strain_station.n_measured == 5 and station.n_measured == 4
+    assert strain_station.modes[1].output.channel == 4
+    assert strain_station.modes[1].output.unit == "m_per_m"
+    with pytest.raises(ValueError, match=r"detectors\[0\].signal: 'strain' reads the"
+                                         r" extensometer"):
+        Station(station.modes, (Detector("range", "strain", "fault", upper=0.1),))
+    with pytest.raises(ValueError, match="plant: the station reads 5 measured channels"):
+        simulate_station(strain_station, plant, 0.01)  # the rigid plant: no extensometer
+
+
+@pytest.mark.codegen
+def test_switch_into_strain_is_bumpless_on_the_compliant_frame(strain_station: Station,
+                                                               strain_plant) -> None:  # type: ignore[no-untyped-def]
+    """disp -> strain -> disp during a 10 Hz test on the two-chamber plant with the frame's
+    compliance and the extensometer: the command changes by <= 1 % of u_max over the
+    switch's sample and the next, the strain reference starts at the extensometer's
+    reading, and a strain limit trips the displacement hold in closed loop."""
+    st = strain_station
+    lg = st.modes[1].design.rig.value("extensometer_gauge_length_m")
+    e_mean, e_amp = MEAN / lg, AMP / lg
+    prog = Program((Segment("ramp", "disp", level=MEAN, duration_s=0.05),
+                    Segment("cyclic", "disp", mean=MEAN, amplitude=AMP, frequency_Hz=FREQ,
+                            cycles=3),
+                    Segment("cyclic", "strain", mean=e_mean, amplitude=e_amp, frequency_Hz=FREQ,
+                            cycles=3),
+                    Segment("cyclic", "disp", mean=MEAN, amplitude=AMP, frequency_Hz=FREQ,
+                            cycles=3),
+                    Segment("end", "disp")))
+    run = simulate_station(st, strain_plant, prog.duration_s(FS), program=prog)
+    assert run.diverged_at is None and int(run.cycles[-1]) == 9 and run.y.shape[0] == 5
+    switches = np.nonzero(np.diff(run.mode))[0] + 1
+    assert list(switches) == [1750, 3250]
+    u_max = st.rig.limits.u_max_V
+    for k, ch, rng in ((switches[0], 4, 2 * e_amp), (switches[1], 0, 2 * AMP)):
+        assert abs(run.u[k] - run.u[k - 1]) <= 0.01 * u_max
+        assert abs(run.u[k + 1] - run.u[k]) <= 0.01 * u_max
+        assert run.yr[0, k] == run.y[ch, k]  # the new reference starts at the measurement
+        assert np.max(np.abs(run.y[ch, k:k + 25] - run.yr[0, k:k + 25])) <= 0.01 * rng
+    seg = slice(switches[0] + 500, switches[1])  # strain control settled: the extensometer
+    assert np.max(np.abs(run.y[4, seg] - run.yr[0, seg])) <= 0.01 * 2 * e_amp
+    # A strain limit above the displacement cycles' peaks, below the strain cycles' (now
+    # larger): it trips in strain control and the position is held where it was.
+    limit = e_mean + 1.1 * e_amp
+    big = Program(tuple(Segment("cyclic", "strain", mean=e_mean, amplitude=1.25 * e_amp,
+                                frequency_Hz=FREQ, cycles=3) if g.mode == "strain" else g
+                        for g in prog.segments))
+    det = (Detector("range", "strain", "displacement-hold", upper=limit),)
+    run = simulate_station(st, strain_plant, big.duration_s(FS), program=big, detectors=det)
+    k_det = int(np.argmax(run.tripped & 1))
+    assert run.y[4, k_det] > limit and np.all(run.y[4, :k_det] <= limit)
+    assert k_det > switches[0] and run.mode[k_det - 1] == 1 and np.all(run.mode[k_det:] == 0)
+    assert np.max(np.abs(run.x[0, k_det:] - run.y[0, k_det])) < 0.1e-3
+
+
+@pytest.mark.codegen
+def test_strain_station_builds_strict_in_float32_and_cross_compiles(strain_station: Station,
+                                                                    tmp_path: Path) -> None:
+    """The five-channel station (BS_ST_N_MEASURED 5, a strain limit in the exported table)
+    builds under the strict float32 flags, runs, and has no double routine on the M4."""
+    lg = strain_station.modes[1].design.rig.value("extensometer_gauge_length_m")
+    st = Station(strain_station.modes, (Detector("range", "strain", "fault", upper=3e-3 / lg),
+                                        Detector("range", "position", "hold", upper=3e-3)),
+                 "disp")
+    export_station(st, tmp_path / "s", _program("disp", "strain"), precision="float32")
+    folder = tmp_path / "s"
+    assert "#define BS_ST_N_MEASURED 5" in (folder / "bs_station.h").read_text()
+    # ... and a NaN on the extensometer alone latches 0 V (the fifth channel is checked).
+    main = _MAIN.replace("bs_st_real y[4] = {1.3e-3f, 2.0e5f, 0.0f, 220.0f};",
+                         "bs_st_real y[5] = {1.3e-3f, 2.0e5f, 0.0f, 220.0f, 0.05f};")
+    main = main.replace("  return rc < 0 ? 1 : 0;", "  if (rc < 0) return 1;\n"
+                        "  y[4] = NAN;\n"
+                        "  if (bs_station_step(&s, y, &u) != BS_ST_FAULT_INPUT || u != 0.0f)"
+                        " return 3;\n  return 0;")
+    assert "y[4] = NAN" in main
+    (folder / "main.c").write_text("#include <math.h>\n" + main)
+    srcs = [str(folder / f) for f in ("bs_station.c", "bs_station_casadi.c", "bs_program.c")]
+    proc = subprocess.run(["gcc", *STRICT, *FLOAT_STRICT, "-I", str(folder), "-o",
+                           str(folder / "main"), *srcs, str(folder / "main.c"), "-lm"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0 and not proc.stderr, proc.stderr
+    assert subprocess.run([str(folder / "main")]).returncode == 0
+    gcc = shutil.which("arm-none-eabi-gcc")
+    assert gcc is not None, "arm-none-eabi-gcc not found: install gcc-arm-none-eabi"
+    proc = subprocess.run([gcc, *STRICT, *FLOAT_STRICT, *CORTEX_M4, "--specs=nosys.specs", "-I",
+                           str(folder), "-o", str(tmp_path / "s.elf"), *srcs,
+                           str(folder / "main.c"), "-lm"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    symbols = subprocess.run(["arm-none-eabi-nm", str(tmp_path / "s.elf")], capture_output=True,
+                             text=True, check=True).stdout.split()
+    assert not [s for s in symbols if s.startswith("__aeabi_d")]
+
+
+
+@pytest.mark.codegen
+@pytest.mark.parametrize("kind, corner, hold", [("triangle", 0.05, 0.0),
+                                                ("trapezoid", 0.04, 0.1)])
+def test_smoothed_waveform_in_closed_loop(station: Station, plant, kind: str, corner: float,  # type: ignore[no-untyped-def]
+                                          hold: float) -> None:
+    """A cyclic block of a triangle / trapezoid with smoothed corners: the reference the C
+    gives the law is backstep.program.waveform's (value and four derivatives), the piston
+    follows it, every cycle is counted and its peak/valley recorded."""
+    from backstep.program import waveform
+
+    prog = Program((Segment("ramp", "disp", level=MEAN, duration_s=0.05),
+                    Segment("cyclic", "disp", mean=MEAN, amplitude=AMP, frequency_Hz=FREQ,
+                            cycles=3, waveform=kind, corner_fraction=corner,  # type: ignore[arg-type]
+                            hold_fraction=hold),
+                    Segment("end", "disp")))
+    run = simulate_station(station, plant, prog.duration_s(FS), program=prog)
+    assert run.diverged_at is None and int(run.cycles[-1]) == 3 and run.peak_valley.shape[1] == 3
+    k0 = 250
+    step, mod = phase_fraction(FREQ, FS)
+    ks = np.arange(k0 + 100, k0 + 1500)  # past the blend into the segment
+    want = np.array([waveform(kind, ((k - k0) * step % mod) / mod, corner, hold) for k in ks]).T
+    scale = AMP * FREQ ** np.arange(5)[:, None]
+    ref = np.vstack([MEAN + AMP * want[0], (scale * want)[1:]])
+    err = np.abs(run.yr[:, ks] - ref) / (scale[:, 0] * np.max(np.abs(want), axis=1))[:, None]
+    assert np.max(err) < 1e-9
+    # the piston follows the waveform; the records hold its peak and valley
+    assert np.max(np.abs(run.x[0, ks] - run.yr[0, ks])) < 0.03 * 2 * AMP
+    np.testing.assert_allclose(run.peak_valley[2], MEAN + AMP, atol=0.03 * AMP)
+    np.testing.assert_allclose(run.peak_valley[3], MEAN - AMP, atol=0.03 * AMP)
