@@ -1,8 +1,12 @@
 """Compile a CasADi Function to a shared library once, and reuse it (content-hashed cache).
 
 CasADi's virtual machine runs the closed-loop rollout about 4x slower than compiled
-code (see ``bench/``). The generated C is hashed, so an unchanged graph compiles once
-per machine; the cache lives in ``$XDG_CACHE_HOME/backstep`` (default
+code (see ``bench/``). The library is keyed by the Function's content: the hash of
+``Function.serialize()`` (the whole graph, names and options; stable across processes),
+the gcc flags and the code generator's version tag, so an unchanged graph compiles once
+per machine and a cached one loads without generating its C (serialising the closed-loop
+step measured 1 ms against 11-32 ms of code generation). A Function that cannot be
+serialised is keyed by its generated C instead; the cache lives in ``$XDG_CACHE_HOME/backstep`` (default
 ``~/.cache/backstep``) and can be deleted at any time. :func:`compiled_loop` loops a step Function over
 samples in C (the simulator's inner loop), without the copies ``mapaccum`` makes.
 """
@@ -24,8 +28,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["compiled", "compiled_map", "cache_dir", "shared_library", "BufferedFunction",
-           "map_columns", "compile_many", "CompiledLoop", "compiled_loop"]
+__all__ = ["compiled", "compiled_map", "cache_dir", "content_key", "shared_library",
+           "BufferedFunction", "map_columns", "compile_many", "CompiledLoop", "compiled_loop"]
 
 
 def cache_dir() -> Path:
@@ -36,6 +40,32 @@ def cache_dir() -> Path:
 
 
 _LOADED: dict[tuple[int, tuple[str, ...]], tuple[ca.Function, ca.Function]] = {}
+
+
+#: Part of every cache key: change it whenever the C generated from the same graph changes
+#: (the code generator's options here; :func:`compiled_loop` adds its template's text).
+_CODEGEN_TAG = "backstep-codegen-1 with_header=False"
+
+
+def content_key(f: ca.Function, flags: tuple[str, ...], extra: str = "") -> str | None:
+    """The cache key of ``f`` compiled with ``flags``: a hash of its serialised graph (None
+    when it cannot be serialised, e.g. a Callback: then its C is hashed)."""
+    try:
+        text = f.serialize()
+    except RuntimeError:
+        return None
+    h = hashlib.sha256(_CODEGEN_TAG.encode())
+    for part in (text, " ".join(flags), extra):
+        h.update(b"\0" + part.encode())
+    return h.hexdigest()[:20]
+
+
+def _cached(name: str, key: str | None) -> Path | None:
+    """The cached library of ``name`` under ``key``, if gcc built it before."""
+    if key is None or (shutil.which("gcc") or shutil.which("cc")) is None:
+        return None
+    so = cache_dir() / f"{name}_{key}.so"
+    return so if so.exists() else None
 
 
 def compiled(f: ca.Function, *, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
@@ -87,9 +117,14 @@ def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Funct
             jobs.append((key, f, f.map(n), flags_for(f) if flags_for else flags))
     if not jobs:
         return
+    keys = [content_key(g, fl) for _, _, g, fl in jobs]
+    libs: list[Path | None] = [_cached(g.name(), k) for (_, _, g, _), k in zip(jobs, keys,
+                                                                                strict=True)]
+    todo = [i for i, so in enumerate(libs) if so is None]
     with tempfile.TemporaryDirectory() as tmp:
         sources = []
-        for i, (_, _, g, _) in enumerate(jobs):
+        for i in todo:
+            g = jobs[i][2]
             folder = Path(tmp) / str(i)
             folder.mkdir()
             cg = ca.CodeGenerator(f"{g.name()}.c", {"with_header": False})
@@ -98,8 +133,11 @@ def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Funct
             sources.append(folder / f"{g.name()}.c")
         with concurrent.futures.ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1
                                                    ) as pool:
-            libs = list(pool.map(lambda a: shared_library(a[0], a[1][2].name(), a[1][3]),
-                                 zip(sources, jobs, strict=True)))
+            built = list(pool.map(
+                lambda a: shared_library(a[0], jobs[a[1]][2].name(), jobs[a[1]][3], keys[a[1]]),
+                zip(sources, todo, strict=True)))
+        for i, so in zip(todo, built, strict=True):
+            libs[i] = so
     for (key, f, g, _), so in zip(jobs, libs, strict=True):
         loaded = g if so is None else ca.external(g.name(), str(so))
         if len(key[1]) > 1 and key[1][0] == "map":
@@ -107,14 +145,16 @@ def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Funct
         _LOADED[key] = (f, loaded)
 
 
-def shared_library(source: Path, name: str, flags: tuple[str, ...]) -> Path | None:
-    """Compile a C file into the cache (keyed by its content and flags); None without gcc
-    or when gcc fails (a warning says why)."""
+def shared_library(source: Path, name: str, flags: tuple[str, ...], key: str | None = None
+                   ) -> Path | None:
+    """Compile a C file into the cache under ``key`` (default: a hash of the file's content
+    and the flags); None without gcc or when gcc fails (a warning says why)."""
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         warnings.warn("no C compiler found: running in CasADi's virtual machine", stacklevel=3)
         return None
-    key = hashlib.sha256(source.read_bytes() + " ".join(flags).encode()).hexdigest()[:20]
+    if key is None:
+        key = hashlib.sha256(source.read_bytes() + " ".join(flags).encode()).hexdigest()[:20]
     so = cache_dir() / f"{name}_{key}.so"
     if so.exists():
         return so
@@ -134,11 +174,15 @@ def shared_library(source: Path, name: str, flags: tuple[str, ...]) -> Path | No
 
 
 def _compile(f: ca.Function, flags: tuple[str, ...]) -> ca.Function:
+    key = content_key(f, flags)
+    so = _cached(f.name(), key)
+    if so is not None:
+        return ca.external(f.name(), str(so))
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{f.name()}.c", {"with_header": False})
         cg.add(f)
         cg.generate(tmp + "/")
-        so = shared_library(Path(tmp) / f"{f.name()}.c", f.name(), flags)
+        so = shared_library(Path(tmp) / f"{f.name()}.c", f.name(), flags, key)
     return f if so is None else ca.external(f.name(), str(so))
 
 
@@ -313,9 +357,9 @@ def compiled_loop(step: ca.Function, n_carry: int, n_sequences: int, *,
     ``step`` must have dense column inputs and outputs, its first ``n_carry`` outputs
     shaped as its first ``n_carry`` inputs.
     """
-    key = (id(step), n_carry, n_sequences, flags)
-    if key in _LOOPS:
-        return _LOOPS[key][1]
+    memo = (id(step), n_carry, n_sequences, flags)
+    if memo in _LOOPS:
+        return _LOOPS[memo][1]
     for i in range(step.n_in()):
         if not step.sparsity_in(i).is_dense() or step.size2_in(i) != 1:
             raise ValueError(f"{step.name()}: input {step.name_in(i)} must be a dense column")
@@ -331,6 +375,12 @@ def compiled_loop(step: ca.Function, n_carry: int, n_sequences: int, *,
             raise ValueError(f"{step.name()}: carried input {step.name_in(i)} and output"
                              f" {step.name_out(i)} differ in size")
     loop = None
+    key = content_key(step, flags, f"{_LOOP_C} {n_carry} {n_sequences}")
+    so = _cached(f"{step.name()}_loop", key)
+    if so is not None:
+        loop = CompiledLoop(step, n_carry, n_sequences, so)
+        _LOOPS[memo] = (step, loop)
+        return loop
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{step.name()}_loop.c", {"with_header": False})
         cg.add(step)
@@ -343,8 +393,8 @@ def compiled_loop(step: ca.Function, n_carry: int, n_sequences: int, *,
                 "out_sizes": ", ".join(str(step.size1_out(i)) for i in range(step.n_out())),
                 "sz_arg": step.sz_arg(), "sz_res": step.sz_res(), "sz_iw": step.sz_iw(),
                 "sz_w": step.sz_w(), "n_carry": n_carry, "seq_end": n_carry + n_sequences})
-        so = shared_library(source, f"{step.name()}_loop", flags)
+        so = shared_library(source, f"{step.name()}_loop", flags, key)
         if so is not None:
             loop = CompiledLoop(step, n_carry, n_sequences, so)
-    _LOOPS[key] = (step, loop)
+    _LOOPS[memo] = (step, loop)
     return loop

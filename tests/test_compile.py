@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import casadi as ca
 import numpy as np
 import pytest
 
-from backstep.compile import cache_dir, compiled, compiled_loop, compiled_map
+import backstep.compile
+from backstep.compile import cache_dir, compile_many, compiled, compiled_loop, compiled_map, content_key
 
 
 def test_compiled_function_matches_vm_and_is_cached(tmp_path, monkeypatch):
@@ -75,3 +79,55 @@ def test_compiled_loop_rejects_a_step_it_cannot_carry():
         compiled_loop(f, 1, 0)
     with pytest.raises(ValueError, match="do not fit"):
         compiled_loop(f, 2, 0)
+
+
+_KEY_PROBE = """
+import casadi as ca
+from backstep.compile import content_key
+x = ca.SX.sym("x", 2)
+f = ca.Function("cache_probe", [x], [ca.vertcat(ca.sin(x[0]) * x[1], x[0] ** 3)])
+print(content_key(f, ("-O2",)))
+"""
+
+
+def _probe(expr_scale: float = 1.0) -> ca.Function:
+    x = ca.SX.sym("x", 2)
+    return ca.Function("cache_probe", [x], [ca.vertcat(ca.sin(x[0]) * x[1] * expr_scale,
+                                                       x[0] ** 3)])
+
+
+def test_the_cache_key_is_the_content_and_stable_across_processes():
+    key = content_key(_probe(), ("-O2",))
+    assert key is not None and len(key) == 20
+    assert content_key(_probe(), ("-O2",)) == key  # another object, the same graph
+    out = subprocess.run([sys.executable, "-c", _KEY_PROBE], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == [key]  # a fresh process computes the same key
+    assert content_key(_probe(2.0), ("-O2",)) != key  # another graph
+    assert content_key(_probe(), ("-O1",)) != key  # other flags
+    assert content_key(_probe(), ("-O2",), "loop") != key
+
+
+def test_a_cached_library_loads_without_generating_c(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    f = _probe(3.0)
+    g = compiled(f)
+    step = _probe_step()
+    compiled_loop(step, 1, 1)
+    h = _probe(5.0)
+    compile_many([h], [(f, 4)])
+    # A fresh process: nothing loaded; every library is in the cache, none is generated.
+    monkeypatch.setattr(backstep.compile, "_LOADED", {})
+    monkeypatch.setattr(backstep.compile, "_LOOPS", {})
+
+    def no_codegen(*_a, **_k):  # type: ignore[no-untyped-def]
+        raise AssertionError("generated C for a cached library")
+
+    monkeypatch.setattr(ca, "CodeGenerator", no_codegen)
+    g2 = compiled(_probe(3.0))
+    v = np.array([0.3, -1.2])
+    np.testing.assert_allclose(np.asarray(g2(v)), np.asarray(g(v)), rtol=1e-15)
+    assert compiled_loop(_probe_step(), 1, 1) is not None
+    compile_many([_probe(5.0)], [(_probe(3.0), 4)])
+    with pytest.raises(AssertionError, match="generated C"):
+        compiled(_probe(7.0))  # not in the cache: generated
