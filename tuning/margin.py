@@ -12,14 +12,17 @@ smooth upper bound instead: the Frobenius norm of Phi in scaled coordinates,
 spectral decay rate (the leading modes' eigenvector conditioning over a 5-period
 window). Its gradient, exactly:
 
-``d ln||Phi||_F = sum_k tr(A_k^T dJ_k B_k) / tr(A_k^T J_k B_k)``
+``d ln||Phi||_F = sum_k tr(A_k^T dJ_k B_k) / ||Phi||_F^2``
 
-with ``B_k = J_(k-1) ... J_0`` and ``A_k = (J_(N-1) ... J_(k+1))^T Phi`` (every term's
-denominator equals ``||Phi||_F^2``, so the matrices may be rescaled freely as they are
-propagated). ``dJ_k`` is the total derivative of the step's Jacobian along the
-trajectory, ``d/dtheta + (d/dz) S_k`` with S_k the rollout's forward sensitivities: the
-form ``tr(A^T J B)`` is differentiated by AD (``jtimes`` inside ``ca.gradient``), mapped
-over the window, compiled.
+with ``B_k = J_(k-1) ... J_0`` and ``A_k = (J_(N-1) ... J_(k+1))^T Phi``, ``dJ_k`` the total
+derivative of the step's Jacobian along the trajectory, ``d/dtheta + (d/dz) S_k`` with S_k
+the rollout's forward sensitivities. It is computed by reverse AD through one compiled
+function of the window (:func:`margin_window_functions`): the step's Jacobians mapped over
+the window, the forward sweep ``B_(k+1) = J_k B_k`` renormalised at every sample (the log
+scales summed, so that ``ln ||Phi||_F`` itself is the output and AD of the normalisation
+cancels exactly), and its adjoint (the backward sweep of the ``A_k``, and the trace forms
+differentiated in z and theta at every sample) contracted with the S_k inside the same
+code: one call per evaluation, no per-sample work in Python.
 """
 
 from __future__ import annotations
@@ -32,49 +35,16 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from backstep.compile import map_columns
 from backstep.rig import Rig
 from backstep.simulation import closed_loop_step_function
 from backstep.validation import PlantModel
 from tuning.sensitivity import FLAGS, ThetaMap
 
-__all__ = ["MarginValue", "margin_functions", "margin_value", "propagation_functions"]
+__all__ = ["MarginValue", "margin_functions", "margin_value", "margin_window_functions",
+           "MARGIN_FLAGS"]
 
-
-@functools.lru_cache(maxsize=16)
-def propagation_functions(nz: int, n: int) -> tuple[ca.Function, ca.Function]:
-    """Sweeps over the window's (scaled) Jacobians, each step renormalised:
-    forward ``B_(k+1) = J_k B_k / |J_k B_k|_max`` from ``B_0 = I`` (outputs every B_k, the
-    last product and the sum of the log scales), and backward ``A_k = J_(k+1)^T A_(k+1)``
-    from ``A_(N-1)`` (outputs every A_k). Jacobians come as one (nz, nz n) matrix."""
-    B = ca.SX.sym("B", nz, nz)
-    J = ca.SX.sym("J", nz, nz)
-    ls = ca.SX.sym("ls")
-    P = ca.mtimes(J, B)
-    sc = ca.mmax(ca.fabs(P))
-    fwd_step = ca.Function("fwd", [B, ls, J], [P / sc, ls + ca.log(sc), B])
-    fwd = fwd_step.mapaccum("window_forward", n, 2)
-    A = ca.SX.sym("A", nz, nz)
-    Q = ca.mtimes(J.T, A)
-    bwd_step = ca.Function("bwd", [A, J], [Q / ca.mmax(ca.fabs(Q)), A])
-    bwd = bwd_step.mapaccum("window_backward", n, 1)
-    return fwd, bwd
-
-
-def _call(f: ca.Function, *args: np.ndarray) -> list[np.ndarray]:
-    """``f`` compiled, on numpy arrays through a buffer (no DM conversion)."""
-    from backstep.compile import BufferedFunction, compiled
-
-    key = id(f)
-    if key not in _BUFFERS:
-        _BUFFERS[key] = (f, BufferedFunction(compiled(f, flags=FLAGS)))
-    call = _BUFFERS[key][1]
-    outs = [np.zeros((f.size1_out(i), f.size2_out(i)), order="F") for i in range(f.n_out())]
-    call([np.asfortranarray(np.atleast_1d(np.asarray(a, dtype=float))) for a in args], outs)
-    return outs
-
-
-_BUFFERS: dict[int, tuple[ca.Function, Any]] = {}
+#: gcc flags of the compiled window functions (see bench/bench_tuning.py).
+MARGIN_FLAGS = FLAGS
 
 
 @dataclass(frozen=True)
@@ -98,9 +68,9 @@ class MarginValue:
 
 
 @functools.lru_cache(maxsize=32)
-def margin_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap
-                     ) -> tuple[ca.Function, ca.Function]:
-    """(Jacobian of the step in z, gradient of the bilinear forms) as SX Functions."""
+def margin_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap) -> ca.Function:
+    """The step's Jacobian in z, scaled (``D^-1 J D``, D the states' typical magnitudes),
+    as an SX Function (with the Jacobian's sparsity)."""
     step = closed_loop_step_function(plant, structure, rig, substeps=2, saturate=False)
     nxp, nxc = step.size1_in(0), step.size1_in(1)
     nz, nth = nxp + nxc, tmap.n_theta
@@ -111,21 +81,84 @@ def margin_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap
     gamma = ca.SX.sym("gamma")
     pc = ca.SX.sym("pc", step.size1_in(8))
     pp = ca.SX.sym("pp", step.size1_in(9))
+    D = ca.SX.sym("D", nz)
     C, sched = tmap.symbolic(theta)
     out = step(z[:nxp], z[nxp:], k, yr, ca.DM.zeros(step.size1_in(4)), 0, gamma * C, sched, pc,
                pp)
     F = ca.vertcat(out[0], out[1])
-    J = ca.densify(ca.jacobian(F, z))
-    jac = ca.Function("margin_jacobian", [z, k, yr, theta, gamma, pc, pp], [J],
-                      ["z", "k", "yr", "theta", "gamma", "pc", "pp"], ["J"])
-    A = ca.SX.sym("A", nz, nz)
+    J = ca.jacobian(F, z)  # sparse (47 of 144 entries for the default structure)
+    Js = ca.mtimes(ca.mtimes(ca.diag(1 / D), J), ca.diag(D))  # D^-1 J D, J's sparsity
+    return ca.Function("margin_jacobian", [z, k, yr, theta, gamma, pc, pp, D], [Js],
+                       ["z", "k", "yr", "theta", "gamma", "pc", "pp", "D"], ["J"])
+
+
+@functools.lru_cache(maxsize=32)
+def margin_window_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, n: int
+                            ) -> tuple[ca.Function, ca.Function]:
+    """(value, gradient) of the margin over an ``n``-sample window, as MX Functions.
+
+    Both take ``x = [vec(z_window); theta]`` (z_window: (nz, n), the states at the
+    window's samples), ``k`` (1, n) their sample indices, ``yr`` (n_ref, n), ``gamma``,
+    ``pc``, ``pp`` and ``D`` (nz); the gradient's also ``S`` (nz n_theta, n): the states'
+    sensitivities, column-major per sample. Outputs: ``P`` (nz, nz), Phi of the scaled
+    Jacobians divided by ``exp(log_scale)``, and ``log_scale``; the gradient's adds
+    ``grad`` (n_theta), the total derivative of ``ln ||Phi||_F`` in theta.
+    """
+    jac = margin_functions(plant, structure, rig, tmap)
+    nz, nth = jac.size1_in(0), tmap.n_theta
+    # One SX step: the Jacobian at z_k and the sweep's product (fused: the reverse pass
+    # recomputes J_k from z_k instead of storing n Jacobians, which spilled the cache).
     B = ca.SX.sym("B", nz, nz)
-    q = ca.sum1(ca.sum2(A * ca.jtimes(F, z, B)))  # tr(A^T J B)
-    dq = ca.densify(ca.gradient(q, ca.vertcat(z, theta)))  # nz + n_theta
-    bil = ca.Function("margin_trace_form", [z, k, yr, theta, gamma, pc, pp,
-                                            ca.reshape(A, nz * nz, 1), ca.reshape(B, nz * nz, 1)],
-                      [dq], ["z", "k", "yr", "theta", "gamma", "pc", "pp", "A", "B"], ["dq"])
-    return jac, bil
+    ls = ca.SX.sym("ls")
+    sx_in = [ca.SX.sym(jac.name_in(i), jac.sparsity_in(i)) for i in range(jac.n_in())]
+    Pk = ca.mtimes(jac(*sx_in), B)
+    sc = ca.mmax(ca.fabs(Pk))
+    fwd = ca.Function("margin_sweep_step", [B, ls, *sx_in], [Pk / sc, ls + ca.log(sc)],
+                      ["B", "ls", *jac.name_in()], ["B_next", "ls_next"]
+                      ).mapaccum("margin_sweep", n, 2)
+    x = ca.MX.sym("x", nz * n + nth)
+    kk = ca.MX.sym("k", 1, n)
+    yr = ca.MX.sym("yr", jac.size1_in(2), n)
+    gamma = ca.MX.sym("gamma")
+    pc = ca.MX.sym("pc", jac.size1_in(5))
+    pp = ca.MX.sym("pp", jac.size1_in(6))
+    D = ca.MX.sym("D", nz)
+    S = ca.MX.sym("S", nz * nth, n)
+    Z = ca.reshape(x[:nz * n], nz, n)
+    th = x[nz * n:]
+    Bs, lss = fwd(ca.DM.eye(nz), 0, Z, kk, yr,
+                  *[ca.repmat(v, 1, n) for v in (th, gamma, pc, pp, D)])
+    P, log_scale = Bs[:, (n - 1) * nz:], lss[0, n - 1]
+    log_bound = 0.5 * ca.log(ca.sumsqr(P)) + log_scale
+    ins = [x, kk, yr, gamma, pc, pp, D]
+    names = ["x", "k", "yr", "gamma", "pc", "pp", "D"]
+    value = ca.Function("margin_window", ins, [P, log_scale], names, ["P", "log_scale"])
+    g = ca.gradient(log_bound, x)
+    gz = ca.reshape(g[:nz * n], nz, n)
+    s_k = ca.MX.sym("s", nz * nth)
+    g_k = ca.MX.sym("g", nz)
+    chain = ca.Function("margin_chain", [s_k, g_k], [ca.mtimes(ca.reshape(s_k, nz, nth).T, g_k)]
+                        ).map("margin_chain_window", "serial", n, [], [0])
+    grad = g[nz * n:] + chain(S, gz)
+    gradient = ca.Function("margin_window_gradient", [*ins, S], [P, log_scale, grad],
+                           [*names, "S"], ["P", "log_scale", "grad"])
+    return value, gradient
+
+
+def _call(f: ca.Function, *args: np.ndarray) -> list[np.ndarray]:
+    """``f`` compiled, on numpy arrays through a buffer (no DM conversion)."""
+    from backstep.compile import BufferedFunction, compiled
+
+    key = id(f)
+    if key not in _BUFFERS:
+        _BUFFERS[key] = (f, BufferedFunction(compiled(f, flags=MARGIN_FLAGS)))
+    call = _BUFFERS[key][1]
+    outs = [np.zeros((f.size1_out(i), f.size2_out(i)), order="F") for i in range(f.n_out())]
+    call([np.asfortranarray(np.atleast_1d(np.asarray(a, dtype=float))) for a in args], outs)
+    return outs
+
+
+_BUFFERS: dict[int, tuple[ca.Function, Any]] = {}
 
 
 def margin_value(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap,
@@ -138,44 +171,22 @@ def margin_value(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap,
     ``z`` (nz, N) and ``S`` (nz, n_theta, N) are the rollout's stored states and
     sensitivities, ``scale`` the states' typical magnitudes.
     """
-    jac, bil = margin_functions(plant, structure, rig, tmap)
-    nz, nth = z.shape[0], tmap.n_theta
     n = samples.size
+    value, gradient = margin_window_functions(plant, structure, rig, tmap, n)
+    nz, nth = z.shape[0], tmap.n_theta
     fs = rig.limits.sample_rate_Hz
-    th = np.asarray(theta, float)
-    args = [z[:, samples], samples.astype(float).reshape(1, -1), yr[:, samples], th,
-            np.array([gamma]), np.asarray(pc, float), np.asarray(plant.parameters, float)]
-    Jall = np.asarray(map_columns(jac, *args, flags=FLAGS)[0]).reshape(nz, n, nz).transpose(0, 2, 1)
-    if not np.all(np.isfinite(Jall)):
-        return MarginValue(math.inf, math.inf, np.zeros(nth), n / fs)
-    D = np.asarray(scale, float)
-    Js = Jall * (D[None, :, None] / D[:, None, None])  # D^-1 J_k D
-    fwd, bwd = propagation_functions(nz, n)
-    Jcat = np.asfortranarray(Js.transpose(0, 2, 1).reshape(nz, n * nz))  # [J_0, J_1, ...]
-    # B_k = J_(k-1) ... J_0 (normalised) and the product Phi = J_(N-1) B_(N-1).
-    Bn, lsn, Bk_all = _call(fwd, np.eye(nz), np.zeros(1), Jcat)
-    P = Bn[:, -nz:]
-    log_s = float(lsn[0, -1])
-    if not (np.all(np.isfinite(P)) and math.isfinite(log_s)):
+    args = [np.r_[z[:, samples].ravel(order="F"), np.asarray(theta, float).ravel()],
+            samples.astype(float).reshape(1, -1), yr[:, samples], np.array([gamma]),
+            np.asarray(pc, float), np.asarray(plant.parameters, float), np.asarray(scale, float)]
+    if S is None:
+        P, ls = _call(value, *args)
+        grad = np.zeros(nth)
+    else:
+        P, ls, g = _call(gradient, *args, S[:, :, samples].reshape(nz * nth, n, order="F"))
+        grad = g.ravel()
+    log_s = float(ls[0, 0])
+    if not (np.all(np.isfinite(P)) and math.isfinite(log_s) and np.all(np.isfinite(grad))):
         return MarginValue(math.inf, math.inf, np.zeros(nth), n / fs)
     log_r = math.log(float(np.max(np.abs(np.linalg.eigvals(P))))) + log_s
     log_b = math.log(float(np.linalg.norm(P))) + log_s
-    if S is None:
-        return MarginValue(log_r, log_b, np.zeros(nth), n / fs)
-    Bm = Bk_all.reshape(nz, n, nz).transpose(0, 2, 1)
-    # A_k = (J_(N-1) ... J_(k+1))^T Phi, swept backward (the Jacobians in reverse order,
-    # each used at the step after it: A_(k) = J_(k+1)^T A_(k+1)).
-    Jrev = np.asfortranarray(np.concatenate([Js[:, :, k] for k in range(n - 1, 0, -1)]
-                                            + [np.eye(nz)], axis=1))  # J_(N-1) .. J_1, unused
-    _, Ak_all = _call(bwd, P / np.max(np.abs(P)), Jrev)
-    Am = Ak_all.reshape(nz, n, nz).transpose(0, 2, 1)[:, :, ::-1]
-    q = np.einsum("ijk,ijk->k", Am, np.einsum("ijk,jlk->ilk", Js, Bm))
-    # Back to unscaled coordinates for the AD form: tr(A~^T D^-1 J D B~).
-    A_u = (Am / D[:, None, None]).reshape(nz * nz, n, order="F")
-    B_u = (Bm * D[:, None, None]).reshape(nz * nz, n, order="F")
-    dq = np.asarray(map_columns(bil, *args, np.asfortranarray(A_u), np.asfortranarray(B_u),
-                                flags=FLAGS)[0])
-    dq_z, dq_th = dq[:nz], dq[nz:]
-    total = dq_th + np.einsum("ik,ijk->jk", dq_z, S[:, :, samples])
-    grad = np.sum(total / q[None, :], axis=1)
     return MarginValue(log_r, log_b, grad, n / fs)

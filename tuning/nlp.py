@@ -89,7 +89,7 @@ from backstep.stability import (
     state_scale,
 )
 from backstep.validation import PlantModel
-from tuning.margin import margin_functions, margin_value, propagation_functions
+from tuning.margin import MARGIN_FLAGS, margin_value, margin_window_functions
 from tuning.scenarios import NOMINAL, Scenario, robust_scenarios
 from tuning.sensitivity import (
     FLAGS,
@@ -451,28 +451,21 @@ class TuningProblem:
 
     def _precompile(self, specs: list[tuple[Any, ...]], say: Callable[[str], None]) -> None:
         """Build every rollout's graph, then compile them all at once (gcc in parallel)."""
-        functions, maps = [], []
+        functions, maps, margin_fns = [], [], []
         n_w = self.window_samples.size
         for spec in specs:
             plant, ctrl, margin = spec[2], spec[3], spec[6]
             tmap = self.margin_tmap if margin else self.tmap
             functions.append(rollout_graph(plant, ctrl.structure, self.rig, tmap, margin, 250)[1])
             if margin:
-                jac, bil = margin_functions(plant, ctrl.structure, self.rig, tmap)
-                maps += [(jac, n_w), (bil, n_w)]
-                nz = plant.n_states + len(ctrl.structure.state_names)
-                functions += list(propagation_functions(nz, n_w))
+                margin_fns += margin_window_functions(plant, ctrl.structure, self.rig, tmap, n_w)
         todo = [f for f in functions if not is_compiled(f, flags=FLAGS)] + \
-            [f for f, n in maps if not is_compiled(f, n, flags=FLAGS)]
+            [f for f, n in maps if not is_compiled(f, n, flags=FLAGS)] + \
+            [f for f in margin_fns if not is_compiled(f, flags=MARGIN_FLAGS)]
         if todo:
             say(f"  loading {len(todo)} compiled function(s); gcc builds those not yet in the"
                 f" cache ({cache_dir()})")
-        # The margin's trace form and window sweeps: gcc -O0 compiles them 3-5x faster
-        # and they run about as fast (measured; bench/bench_tuning.py).
-        fast = {id(bil) for f, _ in maps for bil in [f] if f.name() == "margin_trace_form"}
-        fast |= {id(f) for f in functions if f.name() in ("window_forward", "window_backward")}
-        compile_many(functions, maps, flags=FLAGS,
-                     flags_for=lambda f: ("-O0",) if id(f) in fast else FLAGS)
+        compile_many(functions + margin_fns, maps, flags=FLAGS)
 
     def add_margin(self, scenario_name: str) -> bool:
         """Put a scenario's margin loop and its start-up into the NLP (False if both are
