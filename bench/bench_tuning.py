@@ -10,7 +10,10 @@ it. Then every tuned design is checked against the target (stable and within u_m
 every scenario with every gain x 1.25 and one more sample of delay) and judged on the
 two-chamber and load-pressure validation plants (noise, quantisation, mean of 3 seeds).
 
-    .venv/bin/python bench/bench_tuning.py [--quick]
+    .venv/bin/python bench/bench_tuning.py [--quick] [--only TEXT] [--tuning-only]
+
+``--only TEXT`` keeps the structures whose name contains TEXT (``--only orifice``: the
+default structure); ``--tuning-only`` leaves out the margin targets and validation plants.
 """
 
 from __future__ import annotations
@@ -116,6 +119,7 @@ def margin_target(rig, ctrl, ref, x0, strict: bool = False) -> tuple[bool, float
 
 def main() -> None:
     quick = "--quick" in sys.argv
+    only = sys.argv[sys.argv.index("--only") + 1] if "--only" in sys.argv else ""
     rig = paper_rig()
     spec = paper_case(1, rig)
     ref = paper_reference(rig)
@@ -126,6 +130,8 @@ def main() -> None:
     designs: list[tuple[str, BacksteppingController]] = [
         ("paper law, paper gains", BacksteppingController(spec, PAPER_GAINS, PAPER_SCHEDULE))]
     for name, kw in STRUCTURES.items():
+        if only not in name:
+            continue
         ctrl = BacksteppingController(spec, **kw)  # type: ignore[arg-type]
         kw_src = "{}" if not kw else ('{"model": DesignModel.parse("orifice+leakage+friction"),'
                                       ' "integral": True, "estimator": "spool"}')
@@ -164,6 +170,9 @@ def main() -> None:
                   "" if sl is None else f"; NM/IPOPT time {nm.wall_time_s / t_sl:.1f}x,"
                   f" objective {nm.objective / sl.objective:.3f}x"))
         designs.append((f"{name}, tuned", ctrl.with_gains(res.gains, res.schedule)))
+        print(f"  tuned gains {', '.join(f'{c:.6g}' for c in res.gains)}; schedule {res.schedule}")
+    if "--tuning-only" in sys.argv:
+        return
     print("\ntarget: stable and within u_max in every scenario with every gain x 1.25 and one"
           " more sample of delay than designed for (the delay scenario is that loop already);"
           " strict: the delay scenario with a second sample")
