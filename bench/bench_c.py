@@ -4,7 +4,11 @@ ns per ``bs_step_measured`` in C (float and double, gcc -O2) against the same st
 CasADi Function called from Python (ratio), the Cortex-M4 code size of the float32
 export, and the operation count turned into a DSP budget.
 
-    .venv/bin/python bench/bench_c.py [--models paper,orifice] [--repeat 30]
+    .venv/bin/python bench/bench_c.py [--models paper,orifice] [--repeat 30] [--callgrind]
+
+``--callgrind`` adds the instructions per ``bs_step_measured`` (double), counted by
+valgrind's callgrind inside that call only (``--toggle-collect``) over one round of the
+golden trajectory: a count the machine's load does not change, beside the wall time.
 """
 
 from __future__ import annotations
@@ -112,6 +116,24 @@ def c_ns_per_call(folder: Path, repeat: int) -> float:
     return float(out[0])
 
 
+def instructions_per_call(folder: Path) -> float | None:
+    """Instructions executed inside ``bs_step_measured`` per call (callgrind), or None
+    without valgrind. Run after :func:`c_ns_per_call` (its binary)."""
+    valgrind = shutil.which("valgrind")
+    if valgrind is None:
+        return None
+    out = folder / "callgrind.out"
+    subprocess.run([valgrind, "--tool=callgrind", f"--callgrind-out-file={out}",
+                    "--toggle-collect=bs_step_measured", str(folder / "bench"), "1"],
+                   capture_output=True, check=True)
+    total = next(int(line.split()[1]) for line in out.read_text().splitlines()
+                 if line.startswith("totals:"))
+    golden_n = next(int(line.split()[2].rstrip("UL")) for line in
+                    (folder / "golden_bs.h").read_text().splitlines()
+                    if line.startswith("#define GOLDEN_N"))
+    return total / (100 * golden_n)  # the harness's n = 100 replays per round
+
+
 def arm_text_bytes(folder: Path) -> int | None:
     gcc = shutil.which("arm-none-eabi-gcc")
     if gcc is None:
@@ -147,6 +169,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", default=",".join(MODELS))
     ap.add_argument("--repeat", type=int, default=30, help="timing rounds (best is kept)")
+    ap.add_argument("--callgrind", action="store_true",
+                    help="also count instructions per call with valgrind (double)")
+    ap.add_argument("--integral", choices=("both", "on", "off"), default="both")
+    ap.add_argument("--estimators", default="observer,spool,kalman")
     args = ap.parse_args()
     rig = paper_rig()
     print(f"machine: {platform.machine()} {platform.processor() or ''}, gcc -O2, Python "
@@ -154,23 +180,26 @@ def main() -> None:
     print("bs_step_measured (estimator + law + integral/anti-windup + saturation + delay +"
           " guard), best of the rounds; Python = the same step as a CasADi Function from Python")
     header = (f"{'design model':26s} {'int':>3s} {'estimator':9s} {'C float':>8s} {'C double':>8s}"
-              f" {'Python':>8s} {'Py/C':>6s} {'M4 code':>8s} {'ops':>4s} {'DSP cycles':>10s}")
+              f" {'Python':>8s} {'Py/C':>6s} {'M4 code':>8s} {'ops':>4s} {'DSP cycles':>10s}"
+              + (f" {'Ir/call':>8s}" if args.callgrind else ""))
     print(header)
     print("-" * len(header))
     worst = 0.0
     with tempfile.TemporaryDirectory() as tmp:
         for model in args.models.split(","):
-            for integral in (False, True):
-                for estimator in ("observer", "spool", "kalman"):
+            for integral in {"both": (False, True), "on": (True,), "off": (False,)}[args.integral]:
+                for estimator in args.estimators.split(","):
                     design = _design(model, integral, estimator)
                     ns = {}
-                    arm = None
+                    arm, ir = None, None
                     for precision in ("float32", "float64"):
                         out = Path(tmp) / f"{model}_{integral}_{estimator}_{precision}"
                         export_c(design, out, precision=precision, analyse=False)
                         ns[precision] = c_ns_per_call(out, args.repeat)
                         if precision == "float32":
                             arm = arm_text_bytes(out)
+                        elif args.callgrind:
+                            ir = instructions_per_call(out)
                     worst = max(worst, *ns.values())
                     py_ns = python_ns_per_call(design)
                     mix = op_mix(controller_functions(design)["measured"])
@@ -179,7 +208,9 @@ def main() -> None:
                     print(f"{model:26s} {int(integral):3d} {estimator:9s} {ns['float32']:6.1f}ns"
                           f" {ns['float64']:6.1f}ns {py_ns / 1e3:6.1f}us"
                           f" {py_ns / ns['float64']:5.0f}x {arm_s} {sum(mix.values()):4d}"
-                          f" {cycles:10d}", flush=True)
+                          f" {cycles:10d}" + ("" if not args.callgrind else
+                                               f" {ir:8.0f}" if ir is not None else "      n/a"),
+                          flush=True)
     budget = {mhz: mhz * 1e6 / rig.limits.sample_rate_Hz for mhz in (150, 200)}
     print(f"worst C time per call: {worst:.1f} ns (target <= 80 ns)")
     print(f"DSP budget per 200 us period: {budget[150]:.0f} cycles at 150 MHz, {budget[200]:.0f}"
