@@ -43,7 +43,9 @@ from tuning.sensitivity import FLAGS, ThetaMap
 __all__ = ["MarginValue", "margin_functions", "margin_value", "margin_window_functions",
            "MARGIN_FLAGS"]
 
-#: gcc flags of the compiled window functions (see bench/bench_tuning.py).
+#: gcc flags of the compiled window functions: -O0 compiles the gradient's 800 kB of C in
+#: 1.7 s of CPU instead of 10.7 s but runs it 9x slower (272 vs 30 ms per call, measured
+#: here on the default structure's 834-sample window): the cache pays gcc once.
 MARGIN_FLAGS = FLAGS
 
 
