@@ -451,7 +451,8 @@ class TuningProblem:
 
     def _precompile(self, specs: list[tuple[Any, ...]], say: Callable[[str], None]) -> None:
         """Build every rollout's graph, then compile them all at once (gcc in parallel)."""
-        functions, maps, margin_fns = [], [], []
+        functions: list[ca.Function] = []
+        margin_fns: list[ca.Function] = []
         n_w = self.window_samples.size
         for spec in specs:
             plant, ctrl, margin = spec[2], spec[3], spec[6]
@@ -460,12 +461,15 @@ class TuningProblem:
             if margin:
                 margin_fns += margin_window_functions(plant, ctrl.structure, self.rig, tmap, n_w)
         todo = [f for f in functions if not is_compiled(f, flags=FLAGS)] + \
-            [f for f, n in maps if not is_compiled(f, n, flags=FLAGS)] + \
             [f for f in margin_fns if not is_compiled(f, flags=MARGIN_FLAGS)]
         if todo:
             say(f"  loading {len(todo)} compiled function(s); gcc builds those not yet in the"
                 f" cache ({cache_dir()})")
-        compile_many(functions + margin_fns, maps, flags=FLAGS)
+        if MARGIN_FLAGS == FLAGS:  # one batch: gcc runs on every core for all of them
+            compile_many(functions + margin_fns, flags=FLAGS)
+        else:
+            compile_many(functions, flags=FLAGS)
+            compile_many(margin_fns, flags=MARGIN_FLAGS)
 
     def add_margin(self, scenario_name: str) -> bool:
         """Put a scenario's margin loop and its start-up into the NLP (False if both are
