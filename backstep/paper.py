@@ -47,7 +47,7 @@ from backstep.validation import ValidationSpecimen, Variant, validation_plant
 
 __all__ = ["PAPER_RESULTS_V", "PAPER_GAINS", "PAPER_PLANTS", "paper_reference", "PaperRun",
            "reproduce", "BeyondStep", "BEYOND_STEPS", "BEST_STRUCTURE", "BEYOND_SEEDS", "Tuner",
-           "beyond_the_paper"]
+           "beyond_the_paper", "force_control", "FORCE_SEEDS"]
 
 PAPER_GAINS = (900.0, 1000.0, 1000.0, 1000.0)
 #: The paper's steady-state tracking errors (Figures 5-8), +-V.
@@ -277,6 +277,111 @@ def beyond_the_paper(rig: Rig, plants: dict[str, PlantModel], *, seeds: int = BE
             "tuned_row": tuner is not None, "plants": out}
 
 
+#: Noise seeds of the force-control tables (0..n-1).
+FORCE_SEEDS = 2
+
+
+def _force_peak(rig: Rig, ctrl: Any, entry: Any, plant: PlantModel, ref: SineReference,
+                frame: float | None, duration_s: float, seed: int) -> dict[str, float]:
+    """One force-control run from rest on the reference: the true load-train force's peak
+    and RMS error over the final 5 periods (% of the reference's range), max |u|."""
+    F0 = float(ref.evaluate(np.array([0.0]))[0, 0])
+    x1 = entry.deformation_at(F0) + (F0 / frame if frame else 0.0)
+    opts = SimulationOptions(duration_s=duration_s, noise=True, quantise=True, seed=seed,
+                             initial_state=(x1, 0.0, F0 / rig.actuator.area_m2, 0.0))
+    res = simulate(rig, ctrl, ref, plant=plant, options=opts)
+    assert plant.load_train is not None
+    force = np.asarray(plant.load_train.map(res.t.size)(res.x, plant.parameters)[0]).ravel()
+    sel = res.t >= duration_s - 5 / ref.frequency_Hz - 1e-12
+    err = force[sel] - res.reference[0, sel]
+    return {"peak_pct": 100 * float(np.max(np.abs(err))) / ref.span_m,
+            "rms_pct": 100 * float(np.sqrt(np.mean(err**2))) / ref.span_m,
+            "max_abs_u_V": float(np.max(np.abs(res.u_cmd)))}
+
+
+def _force_rows(rig: Rig, entry: Any, ref: SineReference, force_N: float, variant: str,
+                seeds: int, duration_s: float, tuner: Tuner | None,
+                say: Callable[[str], None]) -> list[dict[str, Any]]:
+    """PIDF (tuned at ``force_N``) and backstepping (``variant``, the richest model,
+    integral action, spool estimate; default gains, and tuned with ``tuner``) on the
+    rig's validation plant (its frame and load cell, noise and quantisation)."""
+    from backstep.baseline import tune_pidf
+    from backstep.modes import ControlMode
+    from backstep.validation import rig_options
+
+    opts = rig_options(rig, extensometer=False)
+    frame = opts.frame_stiffness_N_per_m
+    plant = validation_plant(rig, entry.truth, options=opts)
+    pidf = tune_pidf(rig, entry.design, force_N, frame_stiffness_N_per_m=frame).controller
+    mode = ControlMode.parse(variant)
+    bs = BacksteppingController(entry.design, mode=mode, integral=True, estimator="spool",
+                                model=DesignModel.richest(rig, mode))
+    designs: list[tuple[str, Any, str]] = [
+        ("PIDF + feed-forward + Delta-P (python-control, tuned)", pidf, ""),
+        (f"backstepping {variant}, richest model, integral, spool: default gains", bs, "")]
+    if tuner is not None:
+        t0 = time.perf_counter()
+        F0 = float(ref.evaluate(np.array([0.0]))[0, 0])
+        x0 = (entry.deformation_at(F0) + (F0 / frame if frame else 0.0), 0.0,
+              F0 / rig.actuator.area_m2, 0.0)
+        label = f"backstepping {variant}, richest model, integral, spool: robust-tuned gains"
+        try:
+            designs.append((label, tuner(rig, bs, ref, x0),
+                            f"tuned in {time.perf_counter() - t0:.0f} s"))
+        except (RuntimeError, ValueError) as exc:
+            designs.append((label, None, f"tune failed after {time.perf_counter() - t0:.0f} s:"
+                                         f" {str(exc).splitlines()[0]}"))
+    rows: list[dict[str, Any]] = []
+    for label, ctrl, note in designs:
+        row: dict[str, Any] = {"specimen": entry.name, "design": label, "note": note,
+                               "peak_pct": None}
+        if ctrl is not None:
+            try:
+                runs = [_force_peak(rig, ctrl, entry, plant, ref, frame, duration_s, k)
+                        for k in range(seeds)]
+                row.update({k: float(np.mean([r[k] for r in runs])) for k in runs[0]})
+                row["peak_std_pct"] = float(np.std([r["peak_pct"] for r in runs]))
+                row["max_abs_u_V"] = float(np.max([r["max_abs_u_V"] for r in runs]))
+            except SimulationDiverged as exc:
+                row["note"] = (note + "; " if note else "") + f"diverged: {str(exc)[:60]}"
+        rows.append(row)
+        say(f"  force control, {entry.name}: {label}: "
+            + ("diverged" if row["peak_pct"] is None else f"{row['peak_pct']:.3g} % of range"))
+    base = rows[0]["peak_pct"]
+    for r in rows:
+        r["ratio_to_pidf"] = None if base is None or not r["peak_pct"] else base / r["peak_pct"]
+    return rows
+
+
+def force_control(rig: Rig, *, seeds: int = FORCE_SEEDS, tuner: Tuner | None = None,
+                  progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Force control beyond the paper: Case 1 at 30 Hz in force units, and the stiffness
+    sweep (issue 18): the PIDF a lab uses against backstepping, on the rig's validation plant.
+
+    ``case1``: the paper's Case 1 specimen, 30 Hz sine 100-800 N (the paper's test in
+    force units), load-cell force law. ``sweep``: 10 Hz at 10-90 % of the rig's force
+    capacity on the elastomer pad, the aluminium coupon and the steel bar
+    (:func:`backstep.specimens.specimen_set`), the chamber-pressure force law (its zero
+    dynamics keep the specimen's mechanical mode; the load-cell law cancels it and is lost
+    on a stiff specimen, ``bench/bench_modes.py``). Peak error of the true load-train
+    force over the final 5 periods, % of the range, mean over seeds 0..``seeds``-1; the
+    robust-tuned rows only with ``tuner``.
+    """
+    from backstep.specimens import specimen_set
+
+    say = progress or (lambda _msg: None)
+    entries = specimen_set(rig)
+    cap = rig.max_force_N
+    case1 = _force_rows(rig, entries["paper_case1"], SineReference(30.0, 100.0, 800.0), 450.0,
+                        "force", seeds, 0.5, tuner, say)
+    sweep: list[dict[str, Any]] = []
+    for name in ("elastomer_pad", "aluminium_coupon", "steel_bar"):
+        sweep += _force_rows(rig, entries[name], SineReference(10.0, 0.1 * cap, 0.9 * cap),
+                             0.5 * cap, "force-pressure", seeds, 1.0, tuner, say)
+    return {"seeds": list(range(seeds)), "tuned_rows": tuner is not None,
+            "capacity_N": cap, "case1": case1, "sweep": sweep}
+
+
 def reproduce(out_dir: Path, *, duration_s: float = 0.5,
               progress: Callable[[str], None] | None = None,
               beyond_seeds: int = BEYOND_SEEDS, tuner: Tuner | None = None) -> dict[str, Any]:
@@ -322,6 +427,10 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
         rig, {key: validation_plant(rig, truth, variant=variant)
               for key, (variant, _) in PAPER_PLANTS.items()},
         seeds=beyond_seeds, duration_s=duration_s, tuner=tuner, progress=say)
+    say("  force control: Case 1 at 30 Hz in newtons and the stiffness sweep (PIDF, backstepping)")
+    # Default gains only in the main job: a robust force tune per specimen costs minutes of gcc
+    # on a first run (tuned rows: force_control(rig, tuner=...)).
+    force = force_control(rig, progress=say)
 
     say(f"[{steps - 1}/{steps}] figures")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -396,6 +505,7 @@ def reproduce(out_dir: Path, *, duration_s: float = 0.5,
         "velocity_estimation": plants[judge]["velocity_estimation"],
         "plants": plants,
         "beyond": beyond,
+        "force_control": force,
         "wall_time_s": time.perf_counter() - t_start,
     }
     (out_dir / "results.json").write_text(json.dumps(summary, indent=2, default=float))
@@ -426,6 +536,8 @@ def results_markdown(summary: dict[str, Any]) -> str:
     if summary.get("beyond"):
         lines += _beyond_markdown(summary["beyond"], order, {k: plants[k]["title"] for k in order},
                                   summary.get("judge"))
+    if summary.get("force_control"):
+        lines += _force_markdown(summary["force_control"])
     lines += ["", f"Wall time {summary['wall_time_s']:.1f} s."]
     return "\n".join(lines) + "\n"
 
@@ -508,4 +620,34 @@ def _beyond_markdown(beyond: dict[str, Any], order: list[str], titles: dict[str,
         notes = [r for r in beyond["plants"][key] if r.get("note")]
         if notes and key == order[0]:
             lines += [""] + [f"- {r['design']}: {r['note']}" for r in notes]
+    return lines
+
+
+def _force_markdown(force: dict[str, Any]) -> list[str]:
+    n = len(force["seeds"])
+    lines = [
+        "",
+        "## Beyond the paper: force control",
+        "",
+        "The two-chamber plant with the rig's 50 MN/m frame and 2 kHz load cell, noise and"
+        f" quantisation; peak error of the true load-train force over the final 5 periods, % of"
+        f" the range, mean (standard deviation) over seeds 0..{n - 1}; ratio: the PIDF's peak"
+        " over the row's."
+        + ("" if force["tuned_rows"] else " (The robust-tuned rows are off: `reproduce-paper"
+                                           " --beyond-tuned`.)"),
+    ]
+    for key, title in (("case1", "Case 1, 30 Hz sine 100-800 N (the paper's test in newtons)"),
+                       ("sweep", f"The stiffness sweep: 10 Hz, 10-90 % of the"
+                                 f" {force['capacity_N']:.0f} N capacity")):
+        lines += ["", f"### {title}", "",
+                  "| specimen | design | peak % (std) | RMS % | max abs u | ratio to PIDF | note |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in force[key]:
+            if r["peak_pct"] is None:
+                lines.append(f"| {r['specimen']} | {r['design']} | diverged | | | | {r['note']} |")
+                continue
+            ratio = "-" if r["ratio_to_pidf"] is None else f"{r['ratio_to_pidf']:.2f}x"
+            lines.append(f"| {r['specimen']} | {r['design']} | {r['peak_pct']:.3g}"
+                         f" ({r['peak_std_pct']:.2g}) | {r['rms_pct']:.3g} |"
+                         f" {r['max_abs_u_V']:.3g} V | {ratio} | {r['note']} |")
     return lines

@@ -128,3 +128,29 @@ def test_cli_beyond_tuned_passes_the_robust_tuner(monkeypatch, tmp_path, case1):
     assert seen["options"] == tuning.TuningOptions() and seen["options"].margin.enabled
     assert seen["initial_state"] == paper_initial_state(rig)
     assert tuned.gains == Result.gains and tuned.structure == ctrl.structure
+
+
+@pytest.mark.slow
+def test_force_control_tables_pidf_against_backstepping(rig):
+    from backstep.paper import _force_markdown, force_control
+
+    calls = []
+
+    def failing_tuner(rig_, ctrl, ref, x0):  # type: ignore[no-untyped-def]
+        calls.append((ctrl.mode.name, ref.frequency_Hz))
+        raise RuntimeError("no starting point: (a stand-in)")
+
+    out = force_control(rig, seeds=1, tuner=failing_tuner)
+    assert calls == [("force", 30.0)] + [("force-pressure", 10.0)] * 3
+    assert [r["specimen"] for r in out["sweep"]][::3] == ["elastomer_pad", "aluminium_coupon",
+                                                         "steel_bar"]
+    for rows in (out["case1"], out["sweep"]):
+        for k in range(0, len(rows), 3):
+            pidf, default, tuned = rows[k:k + 3]
+            assert pidf["design"].startswith("PIDF") and pidf["ratio_to_pidf"] == 1.0
+            assert pidf["peak_pct"] is not None and pidf["peak_pct"] > 0
+            assert tuned["peak_pct"] is None and "tune failed" in tuned["note"]
+    # Case 1: the load-cell law beats the PIDF even untuned (first wave: 1.5 % vs 15 %).
+    assert out["case1"][1]["ratio_to_pidf"] > 3
+    md = "\n".join(_force_markdown(out))
+    assert "## Beyond the paper: force control" in md and md.count("tune failed") == 4
