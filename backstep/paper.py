@@ -633,8 +633,9 @@ def _force_markdown(force: dict[str, Any]) -> list[str]:
         f" quantisation; peak error of the true load-train force over the final 5 periods, % of"
         f" the range, mean (standard deviation) over seeds 0..{n - 1}; ratio: the PIDF's peak"
         " over the row's."
-        + ("" if force["tuned_rows"] else " (The robust-tuned rows are off: `reproduce-paper"
-                                           " --beyond-tuned`.)"),
+        + ("" if force["tuned_rows"] else " Backstepping with its default gains: robust-tuned"
+                                           " rows come from `backstep.paper.force_control(rig,"
+                                           " tuner=...)`, minutes per specimen on a first run."),
     ]
     for key, title in (("case1", "Case 1, 30 Hz sine 100-800 N (the paper's test in newtons)"),
                        ("sweep", f"The stiffness sweep: 10 Hz, 10-90 % of the"
