@@ -76,10 +76,10 @@ def test_fit_tune_simulate_export_workflow(capsys, data, tmp_path, csv, model, e
     assert code == 0 and spec.exists() and (tmp_path / "fit.png").stat().st_size > 1000
     assert "phi-2prime err" in out
     design = tmp_path / "design.json"
-    code, out, err = run(capsys, "tune", "--specimen", str(spec), "-o", str(design),
-                         "--duration-s", "0.3", *extra)
+    code, out, err = run(capsys, "--progress", "tune", "--specimen", str(spec), "-o",
+                         str(design), "--duration-s", "0.3", *extra)
     assert code == 0, err
-    assert "  iteration   1: objective" in err  # progress on stderr
+    assert "  iteration   1: objective" in err  # progress on stderr, as asked
     assert ("robust" in out) == ("--nominal" not in extra)
     assert "stability margin: with gains x 1.25" in out and "validation plant" in out
     d = json.loads(design.read_text())
