@@ -269,6 +269,7 @@ def lifted_loop(rig: Rig, controller: BacksteppingController, reference: Referen
         controlled_mode,
         default_plant,
         measured_output_channel,
+        noise_free_step,
         simulate,
     )
 
@@ -283,20 +284,13 @@ def lifted_loop(rig: Rig, controller: BacksteppingController, reference: Referen
     n0 = int(round(settle_s * fs))
     sel = np.arange(n0, res.t.size)
     step = closed_loop_step_function(plant, controller.structure, rig, saturate=False)
-    xp = ca.SX.sym("xp", step.size1_in(0))
-    xc = ca.SX.sym("xc", step.size1_in(1))
-    k = ca.SX.sym("k")
-    yr = ca.SX.sym("yr", step.size1_in(3))
-    C = ca.SX.sym("C", step.size1_in(6))
-    sched = ca.SX.sym("sched", step.size1_in(7))
-    pc = ca.SX.sym("pc", step.size1_in(8))
-    pp = ca.SX.sym("pp", step.size1_in(9))
-    out = step(xp, xc, k, yr, ca.DM.zeros(step.size1_in(4)), 0, C, sched, pc, pp)
-    z = ca.vertcat(xp, xc)
+    sym, out = noise_free_step(step)
+    z = ca.vertcat(sym["xp"], sym["xc"])
     zn = ca.vertcat(out[0], out[1])
+    yr = sym["yr"]
     # the controlled output as the compensator measures it (position, load cell, strain)
-    y_out = out[6][measured_output_channel(controlled_mode(controller))]
-    jf = ca.Function("lifted_jacobians", [xp, xc, k, yr, C, sched, pc, pp],
+    y_out = out[step.index_out("y")][measured_output_channel(controlled_mode(controller))]
+    jf = ca.Function("lifted_jacobians", list(sym.values()),
                      [ca.densify(ca.jacobian(zn, z)), ca.densify(ca.jacobian(zn, yr)),
                       ca.densify(ca.jacobian(y_out, z))])
     assert res.controller_state is not None

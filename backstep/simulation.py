@@ -63,6 +63,7 @@ from backstep.validation import (
 )
 
 __all__ = [
+    "noise_free_step",
     "Schedule",
     "BacksteppingController",
     "PIDController",
@@ -233,6 +234,16 @@ def _measure(plant: PlantModel, xp: ca.SX, pp: ca.SX, noise: ca.SX | None, quant
                  for i in range(plant.n_sensors)]
         s = ca.vertcat(*steps)
     return ca.mtimes(ca.DM(plant.sensor_matrix), s)
+
+
+def noise_free_step(step: ca.Function) -> tuple[dict[str, ca.SX], list[ca.SX]]:
+    """Symbols for a closed-loop step's inputs, by its own input names, and its outputs
+    called without noise or an added command (``noise = 0``, ``du = 0``): what the
+    Jacobians of the loop (stability margin, lifted learning loop) are taken of."""
+    sym = {n: ca.SX.sym(n, step.size1_in(n)) for n in step.name_in() if n not in ("noise", "du")}
+    args = {**sym, "noise": ca.DM.zeros(step.size1_in("noise")), "du": 0}
+    out = step.call(args)
+    return sym, [out[n] for n in step.name_out()]
 
 
 def closed_loop_step_function(plant: PlantModel, controller: Controller | Structure, rig: Rig,

@@ -54,6 +54,7 @@ from backstep.simulation import (
     SimulationOptions,
     closed_loop_step_function,
     default_plant,
+    noise_free_step,
     simulate,
 )
 
@@ -111,19 +112,10 @@ def loop_jacobian_function(plant: PlantModel, structure: Any, rig: Rig, saturate
                            ) -> ca.Function:
     """``loop_jacobian(xp, xc, k, yr, C, sched, pc, pp) -> J``: d(step)/d(xp, xc)."""
     step = closed_loop_step_function(plant, structure, rig, saturate=saturate)
-    names = ["xp", "xc", "k", "yr", "C", "sched", "pc", "pp"]
-    xp = ca.SX.sym("xp", step.size1_in(0))
-    xc = ca.SX.sym("xc", step.size1_in(1))
-    k = ca.SX.sym("k")
-    yr = ca.SX.sym("yr", step.size1_in(3))
-    C = ca.SX.sym("C", step.size1_in(6))
-    sched = ca.SX.sym("sched", step.size1_in(7))
-    pc = ca.SX.sym("pc", step.size1_in(8))
-    pp = ca.SX.sym("pp", step.size1_in(9))
-    out = step(xp, xc, k, yr, ca.DM.zeros(step.size1_in(4)), 0, C, sched, pc, pp)
-    z = ca.vertcat(xp, xc)
+    sym, out = noise_free_step(step)
+    z = ca.vertcat(sym["xp"], sym["xc"])
     J = ca.densify(ca.jacobian(ca.vertcat(out[0], out[1]), z))
-    return ca.Function("loop_jacobian", [xp, xc, k, yr, C, sched, pc, pp], [J], names, ["J"])
+    return ca.Function("loop_jacobian", list(sym.values()), [J], list(sym), ["J"])
 
 
 def transition_spectrum(jacobians: np.ndarray, scale: np.ndarray) -> np.ndarray:
