@@ -31,7 +31,7 @@ import casadi as ca
 import control
 import numpy as np
 
-from backstep.controller import Schedule
+from backstep.controller import Y_FORCE, Y_PRESSURE, Schedule
 from backstep.modes import ControlMode
 from backstep.plant import plant_function
 from backstep.rig import Rig
@@ -178,11 +178,11 @@ def _pidf_step(st: PIDFForceStructure, rig: Rig, saturate: bool) -> ca.Function:
     rho = ca.SX.sym("rho", 5)
     C = ca.SX.sym("C", 5)
     p = ca.SX.sym("p", 0)
-    e = yr[0] - y[3]
+    e = yr[0] - y[Y_FORCE]
     a_d = _filter_pole(st.derivative_filter_Hz, T)
     a_h = _filter_pole(st.dp_highpass_Hz, T)
     d = a_d * xc[2] + (1 - a_d) * (e - xc[1]) / T
-    h = a_h * (xc[5] + y[1] - xc[4])
+    h = a_h * (xc[5] + y[Y_PRESSURE] - xc[4])
     g = rho * C
     integ_new = xc[0] + e * T
     u_cmd = g[0] * e + g[1] * integ_new + g[2] * d + g[3] * yr[1] - g[4] * h
@@ -191,7 +191,7 @@ def _pidf_step(st: PIDFForceStructure, rig: Rig, saturate: bool) -> ca.Function:
     integ = ca.if_else(ca.logic_and(saturated, same_sign), xc[0], integ_new)
     u_sat = ca.fmin(ca.fmax(u_cmd, -u_max), u_max) if saturate else u_cmd
     u_out = xc[3] if st.delay_samples else u_sat
-    xc_next = ca.vertcat(integ, e, d, u_sat, y[1], h)
+    xc_next = ca.vertcat(integ, e, d, u_sat, y[Y_PRESSURE], h)
     return ca.Function("pidf_force_step", [xc, y, v_true, yr, rho, C, p],
                        [xc_next, u_cmd, u_out, v_true],
                        ["xc", "y", "v_true", "yr", "rho", "C", "p"],

@@ -39,6 +39,7 @@ MODELS = ("paper", "orifice", "orifice+leakage", "orifice+friction", "orifice+le
 HARNESS = r"""
 #define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
+#include <stdlib.h>
 #include <time.h>
 #include "bs_controller.h"
 #include "golden_bs.h"
@@ -51,7 +52,7 @@ int main(int argc, char **argv) {
     for (k = 0; k < n; ++k) {
       bs_init(&s);
       for (j = 0; j < GOLDEN_N; ++j) {
-        faults += bs_step_measured(&s, &golden_y[4 * j], &golden_yr[5 * j], &u) != BS_OK;
+        faults += bs_step_measured(&s, &golden_y[BS_N_MEASURED * j], &golden_yr[5 * j], &u) != BS_OK;
         acc += u;
       }
     }

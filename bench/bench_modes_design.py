@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bench_c import arm_text_bytes  # run as bench/bench_modes.py: bench/ is on sys.path
+from bench_c import HARNESS, arm_text_bytes  # run as bench/bench_modes_design.py: bench/ is on sys.path
 
 from backstep.controller import BacksteppingController
 from backstep.design import Design
@@ -39,35 +39,6 @@ from backstep.reference import SineReference
 from backstep.rig import paper_rig
 from backstep.simulation import SimulationOptions, rest_position, simulate
 from backstep.specimen import paper_case
-
-HARNESS = r"""
-#define _POSIX_C_SOURCE 199309L
-#include <stdio.h>
-#include <stdlib.h>
-#include <time.h>
-#include "bs_controller.h"
-#include "golden_bs.h"
-int main(int argc, char **argv) {
-  static bs_state s; bs_real u, acc = 0; struct timespec a, b; unsigned long k, j, r, rounds = 30UL, n = 100UL;
-  double best = 1e30, ns; int faults = 0;
-  if (argc > 1) { rounds = (unsigned long)atol(argv[1]); }
-  for (r = 0; r < rounds; ++r) {
-    clock_gettime(CLOCK_MONOTONIC, &a);
-    for (k = 0; k < n; ++k) {
-      bs_init(&s);
-      for (j = 0; j < GOLDEN_N; ++j) {
-        faults += bs_step_measured(&s, &golden_y[BS_N_MEASURED * j], &golden_yr[5 * j], &u) != BS_OK;
-        acc += u;
-      }
-    }
-    clock_gettime(CLOCK_MONOTONIC, &b);
-    ns = ((double)(b.tv_sec - a.tv_sec) * 1e9 + (double)(b.tv_nsec - a.tv_nsec)) / (double)(n * GOLDEN_N);
-    if (ns < best) { best = ns; }
-  }
-  printf("%.3f %d %g\n", best, faults, (double)acc);
-  return 0;
-}
-"""
 
 #: (label, mode, design model)
 CASES = (
