@@ -33,6 +33,7 @@ from __future__ import annotations
 import io
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -329,45 +330,47 @@ def _flat_extremes(x: np.ndarray, min_run: int = 5, min_places: int = 2) -> tupl
     return None
 
 
+def _peak(values: np.ndarray) -> tuple[float, int]:
+    """The largest magnitude in ``values`` and the index where it is reached."""
+    k = int(np.argmax(np.abs(values)))
+    return float(abs(values[k])), k
+
+
 def _plausibility_issues(log: ExperimentLog, rig: Rig) -> list[LogIssue]:
-    """Values no rig of this kind can log: a unit slip or a wrong column, said before any fit."""
-    issues = []
+    """Values no rig of this kind can log: a unit slip or a wrong column, said before any fit.
+
+    Each entry is (channel, logged values, the largest magnitude a rig can log, what the
+    excess says); the time of the peak is added to the message.
+    """
     t = log.time_s
     ps = rig.supply_pressure_Pa
-    p_noise = 5 * rig.sensors.pressure_noise_Pa
-    p_max = float(np.max(np.abs(log.pressure_Pa)))
-    if p_max > ps + p_noise:
-        k = int(np.argmax(np.abs(log.pressure_Pa)))
-        issues.append(LogIssue(log.column("pressure"),
-                               f"|P_L| reaches {p_max / 1e6:.4g} MPa at t = {t[k]:.6g} s, above the"
-                               f" rig's supply pressure {ps / 1e6:.4g} MPa, which a load pressure"
-                               f" cannot exceed: a unit slip (bar labelled MPa is 10x, Pa labelled"
-                               f" kPa 1000x) or the rig file's fluid.supply_pressure_Pa too low"))
     stroke = rig.actuator.stroke_m
-    x_max = float(np.max(np.abs(log.position_m)))
-    if x_max > stroke:
-        k = int(np.argmax(np.abs(log.position_m)))
-        issues.append(LogIssue(log.column("position"),
-                               f"reaches {x_max:.4g} m at t = {t[k]:.6g} s, beyond the actuator's"
-                               f" stroke +-{1e3 * stroke:.4g} mm (actuator.stroke_m): a unit slip"
-                               f" (mm labelled _m is 1000x)?"))
-    if log.force_N is not None:
-        f_lim = FORCE_PLAUSIBLE_FACTOR * ps * rig.actuator.area_m2
-        f_max = float(np.max(np.abs(log.force_N)))
-        if f_max > f_lim:
-            k = int(np.argmax(np.abs(log.force_N)))
-            issues.append(LogIssue(log.column("force"),
-                                   f"|F| reaches {f_max:.4g} N at t = {t[k]:.6g} s, more than"
-                                   f" {FORCE_PLAUSIBLE_FACTOR:g}x the actuator's P_s A ="
-                                   f" {ps * rig.actuator.area_m2:.4g} N: a unit slip (N labelled"
-                                   f" kN is 1000x)?"))
-    if log.spool is not None:
-        s_max = float(np.max(np.abs(log.spool)))
-        if s_max > SPOOL_PLAUSIBLE_MAX:
-            k = int(np.argmax(np.abs(log.spool)))
-            issues.append(LogIssue(log.column("spool"),
-                                   f"reaches {s_max:.4g} at t = {t[k]:.6g} s; the spool is +-1 at"
-                                   f" full opening: a unit slip (% labelled _1 is 100x)?"))
+    psa = ps * rig.actuator.area_m2
+    checks: list[tuple[str, np.ndarray | None, float, Callable[[float], str]]] = [
+        ("pressure", log.pressure_Pa, ps + 5 * rig.sensors.pressure_noise_Pa,
+         lambda v: f"|P_L| reaches {v / 1e6:.4g} MPa at t = {{t}} s, above the rig's supply"
+                   f" pressure {ps / 1e6:.4g} MPa, which a load pressure cannot exceed: a unit"
+                   f" slip (bar labelled MPa is 10x, Pa labelled kPa 1000x) or the rig file's"
+                   f" fluid.supply_pressure_Pa too low"),
+        ("position", log.position_m, stroke,
+         lambda v: f"reaches {v:.4g} m at t = {{t}} s, beyond the actuator's stroke"
+                   f" +-{1e3 * stroke:.4g} mm (actuator.stroke_m): a unit slip (mm labelled _m"
+                   f" is 1000x)?"),
+        ("force", log.force_N, FORCE_PLAUSIBLE_FACTOR * psa,
+         lambda v: f"|F| reaches {v:.4g} N at t = {{t}} s, more than"
+                   f" {FORCE_PLAUSIBLE_FACTOR:g}x the actuator's P_s A = {psa:.4g} N: a unit"
+                   f" slip (N labelled kN is 1000x)?"),
+        ("spool", log.spool, SPOOL_PLAUSIBLE_MAX,
+         lambda v: f"reaches {v:.4g} at t = {{t}} s; the spool is +-1 at full opening: a unit"
+                   f" slip (% labelled _1 is 100x)?"),
+    ]
+    issues = []
+    for channel, values, limit, says in checks:
+        if values is None:
+            continue
+        v, k = _peak(values)
+        if v > limit:
+            issues.append(LogIssue(log.column(channel), says(v).format(t=f"{t[k]:.6g}")))
     return issues
 
 
