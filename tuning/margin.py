@@ -16,13 +16,13 @@ window). Its gradient, exactly:
 
 with ``B_k = J_(k-1) ... J_0`` and ``A_k = (J_(N-1) ... J_(k+1))^T Phi``, ``dJ_k`` the total
 derivative of the step's Jacobian along the trajectory, ``d/dtheta + (d/dz) S_k`` with S_k
-the rollout's forward sensitivities. It is computed by reverse AD through one compiled
-function of the window (:func:`margin_window_functions`): the step's Jacobians mapped over
-the window, the forward sweep ``B_(k+1) = J_k B_k`` renormalised at every sample (the log
-scales summed, so that ``ln ||Phi||_F`` itself is the output and AD of the normalisation
-cancels exactly), and its adjoint (the backward sweep of the ``A_k``, and the trace forms
-differentiated in z and theta at every sample) contracted with the S_k inside the same
-code: one call per evaluation, no per-sample work in Python.
+the rollout's forward sensitivities. It is computed by reverse AD in two compiled calls
+(:func:`margin_window_functions`): the forward sweep ``B_(k+1) = J_k B_k`` renormalised at
+every sample (the log scales summed, so that ``ln ||Phi||_F`` itself is the output and AD of
+the normalisation cancels exactly), and the reverse sweep, a mapaccum of one step's
+reverse derivative run over the window backwards (the adjoints of the ``B_k``, the trace
+forms differentiated in z and theta at every sample, contracted with the S_k in the same
+step). No per-sample work in Python, and the C of both does not grow with the window.
 """
 
 from __future__ import annotations
@@ -43,9 +43,9 @@ from tuning.sensitivity import FLAGS, ThetaMap
 __all__ = ["MarginValue", "margin_functions", "margin_value", "margin_window_functions",
            "MARGIN_FLAGS"]
 
-#: gcc flags of the compiled window functions: -O0 compiles the gradient's 800 kB of C in
-#: 1.7 s of CPU instead of 10.7 s but runs it 9x slower (272 vs 30 ms per call, measured
-#: here on the default structure's 834-sample window): the cache pays gcc once.
+#: gcc flags of the compiled window functions (the default structure's reverse step is
+#: ~490 kB of C, its forward sweep ~180 kB): -O0 would compile in a fraction of the time but
+#: runs several times slower; the cache pays gcc once.
 MARGIN_FLAGS = FLAGS
 
 
@@ -97,14 +97,19 @@ def margin_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap
 @functools.lru_cache(maxsize=32)
 def margin_window_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, n: int
                             ) -> tuple[ca.Function, ca.Function]:
-    """(value, gradient) of the margin over an ``n``-sample window, as MX Functions.
+    """(sweep, adjoint) of the margin over an ``n``-sample window, as MX Functions.
 
-    Both take ``x = [vec(z_window); theta]`` (z_window: (nz, n), the states at the
+    ``sweep`` takes ``x = [vec(z_window); theta]`` (z_window: (nz, n), the states at the
     window's samples), ``k`` (1, n) their sample indices, ``yr`` (n_ref, n), ``gamma``,
-    ``pc``, ``pp`` and ``D`` (nz); the gradient's also ``S`` (nz n_theta, n): the states'
-    sensitivities, column-major per sample. Outputs: ``P`` (nz, nz), Phi of the scaled
-    Jacobians divided by ``exp(log_scale)``, and ``log_scale``; the gradient's adds
-    ``grad`` (n_theta), the total derivative of ``ln ||Phi||_F`` in theta.
+    ``pc``, ``pp`` and ``D`` (nz), and gives every renormalised product ``B`` (nz, nz n) of
+    the scaled Jacobians and ``log_scale``: the last block of ``B`` is ``P``, Phi divided by
+    ``exp(log_scale)``.
+    ``adjoint`` is the reverse sweep: from ``Bbar_n`` = d ln||Phi||_F / dP, the products
+    each step started from, the window's states, sample indices and references (all in
+    reverse sample order), theta and the constants, and ``S_rev`` (nz n_theta, n; the
+    states' sensitivities, column-major per sample, reversed) it gives ``grad``
+    (n_theta), the total derivative of ``ln ||Phi||_F`` in theta. Each is a mapaccum of
+    one SX step: their C does not grow with ``n``.
     """
     jac = margin_functions(plant, structure, rig, tmap)
     nz, nth = jac.size1_in(0), tmap.n_theta
@@ -115,9 +120,33 @@ def margin_window_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: T
     sx_in = [ca.SX.sym(jac.name_in(i), jac.sparsity_in(i)) for i in range(jac.n_in())]
     Pk = ca.mtimes(jac(*sx_in), B)
     sc = ca.mmax(ca.fabs(Pk))
-    fwd = ca.Function("margin_sweep_step", [B, ls, *sx_in], [Pk / sc, ls + ca.log(sc)],
-                      ["B", "ls", *jac.name_in()], ["B_next", "ls_next"]
-                      ).mapaccum("margin_sweep", n, 2)
+    step = ca.Function("margin_sweep_step", [B, ls, *sx_in], [Pk / sc, ls + ca.log(sc)],
+                       ["B", "ls", *jac.name_in()], ["B_next", "ls_next"])
+    fwd = step.mapaccum("margin_sweep", n, 2)
+    # The adjoint of one sweep step, written out (not left to AD of the mapaccum, whose
+    # reverse mode unrolls the n calls into C that grows with the window: 800 kB at 834
+    # samples). ls_next = ls + ln(sc) gives ls the adjoint 1 at every sample; the step's
+    # reverse derivative then maps the next B's adjoint to this B's, z_k's and theta's, and
+    # the chain rule through the rollout's sensitivities S_k (z_k = z_k(theta)) is
+    # contracted in the same step: grad += theta_bar + S_k^T z_bar.
+    th_i = jac.index_in("theta")
+    z_i = jac.index_in("z")
+    Bbar = ca.SX.sym("Bbar", nz, nz)
+    acc = ca.SX.sym("acc", nth)
+    s_k = ca.SX.sym("S_k", nz * nth)
+    outs = step(B, ls, *sx_in)
+    adj = ca.jtimes(ca.vertcat(ca.vec(outs[0]), outs[1]), ca.vertcat(ca.vec(B), *sx_in),
+                    ca.vertcat(ca.vec(Bbar), 1), True)
+    nb = nz * nz
+    offsets = np.cumsum([nb] + [v.numel() for v in sx_in]).tolist()
+    z_bar = adj[offsets[z_i]:offsets[z_i + 1]]
+    th_bar = adj[offsets[th_i]:offsets[th_i + 1]]
+    back = ca.Function("margin_adjoint_step",
+                       [Bbar, acc, B, *sx_in, s_k],
+                       [ca.reshape(adj[:nb], nz, nz),
+                        acc + th_bar + ca.mtimes(ca.reshape(s_k, nz, nth).T, z_bar)],
+                       ["Bbar", "acc", "B", *jac.name_in(), "S_k"], ["Bbar_prev", "acc_prev"]
+                       ).mapaccum("margin_adjoint", n, 2)
     x = ca.MX.sym("x", nz * n + nth)
     kk = ca.MX.sym("k", 1, n)
     yr = ca.MX.sym("yr", jac.size1_in(2), n)
@@ -125,26 +154,32 @@ def margin_window_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: T
     pc = ca.MX.sym("pc", jac.size1_in(5))
     pp = ca.MX.sym("pp", jac.size1_in(6))
     D = ca.MX.sym("D", nz)
-    S = ca.MX.sym("S", nz * nth, n)
     Z = ca.reshape(x[:nz * n], nz, n)
     th = x[nz * n:]
-    Bs, lss = fwd(ca.DM.eye(nz), 0, Z, kk, yr,
-                  *[ca.repmat(v, 1, n) for v in (th, gamma, pc, pp, D)])
-    P, log_scale = Bs[:, (n - 1) * nz:], lss[0, n - 1]
-    log_bound = 0.5 * ca.log(ca.sumsqr(P)) + log_scale
+    consts = [ca.repmat(v, 1, n) for v in (th, gamma, pc, pp, D)]
+    Bs, lss = fwd(ca.DM.eye(nz), 0, Z, kk, yr, *consts)
     ins = [x, kk, yr, gamma, pc, pp, D]
     names = ["x", "k", "yr", "gamma", "pc", "pp", "D"]
-    value = ca.Function("margin_window", ins, [P, log_scale], names, ["P", "log_scale"])
-    g = ca.gradient(log_bound, x)
-    gz = ca.reshape(g[:nz * n], nz, n)
-    s_k = ca.MX.sym("s", nz * nth)
-    g_k = ca.MX.sym("g", nz)
-    chain = ca.Function("margin_chain", [s_k, g_k], [ca.mtimes(ca.reshape(s_k, nz, nth).T, g_k)]
-                        ).map("margin_chain_window", "serial", n, [], [0])
-    grad = g[nz * n:] + chain(S, gz)
-    gradient = ca.Function("margin_window_gradient", [*ins, S], [P, log_scale, grad],
-                           [*names, "S"], ["P", "log_scale", "grad"])
-    return value, gradient
+    sweep = ca.Function("margin_window_sweep", ins, [Bs, lss[0, n - 1]], names,
+                        ["B", "log_scale"])
+    # The reverse sweep takes its sequences in reverse sample order (reversed in NumPy by
+    # margin_value: reversing inside the graph writes index tables of the window's size
+    # into the C).
+    Bbar_n = ca.MX.sym("Bbar_n", nz, nz)
+    B_rev = ca.MX.sym("B_rev", nz, nz * n)
+    Z_rev = ca.MX.sym("z_rev", nz, n)
+    S_rev = ca.MX.sym("S_rev", nz * nth, n)
+    k_rev = ca.MX.sym("k_rev", 1, n)
+    yr_rev = ca.MX.sym("yr_rev", jac.size1_in(2), n)
+    th_in = ca.MX.sym("theta", nth)
+    consts = [ca.repmat(v, 1, n) for v in (th_in, gamma, pc, pp, D)]
+    _, accs = back(Bbar_n, ca.DM.zeros(nth), B_rev, Z_rev, k_rev, yr_rev, *consts, S_rev)
+    adjoint = ca.Function("margin_window_adjoint",
+                          [Bbar_n, B_rev, Z_rev, k_rev, yr_rev, th_in, gamma, pc, pp, D, S_rev],
+                          [accs[:, n - 1]],
+                          ["Bbar_n", "B_rev", "z_rev", "k_rev", "yr_rev", "theta", "gamma", "pc",
+                           "pp", "D", "S_rev"], ["grad"])
+    return sweep, adjoint
 
 
 def _call(f: ca.Function, *args: np.ndarray) -> list[np.ndarray]:
@@ -174,17 +209,26 @@ def margin_value(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap,
     sensitivities, ``scale`` the states' typical magnitudes.
     """
     n = samples.size
-    value, gradient = margin_window_functions(plant, structure, rig, tmap, n)
+    sweep, adjoint = margin_window_functions(plant, structure, rig, tmap, n)
     nz, nth = z.shape[0], tmap.n_theta
     fs = rig.limits.sample_rate_Hz
-    args = [np.r_[z[:, samples].ravel(order="F"), np.asarray(theta, float).ravel()],
-            samples.astype(float).reshape(1, -1), yr[:, samples], np.array([gamma]),
-            np.asarray(pc, float), np.asarray(plant.parameters, float), np.asarray(scale, float)]
+    theta = np.asarray(theta, float).ravel()
+    zw, kw, yw = z[:, samples], samples.astype(float).reshape(1, -1), yr[:, samples]
+    consts = [np.array([gamma]), np.asarray(pc, float), np.asarray(plant.parameters, float),
+              np.asarray(scale, float)]
+    args = [np.r_[zw.ravel(order="F"), theta], kw, yw, *consts]
+    Bs, ls = _call(sweep, *args)
+    P = Bs[:, (n - 1) * nz:]
     if S is None:
-        P, ls = _call(value, *args)
         grad = np.zeros(nth)
     else:
-        P, ls, g = _call(gradient, *args, S[:, :, samples].reshape(nz * nth, n, order="F"))
+        bn = float(np.sum(P * P))
+        # B_k, the product each step starts from: I, then the sweep's first n - 1 outputs.
+        B_in = np.hstack([np.eye(nz), Bs[:, :(n - 1) * nz]]).reshape(nz, nz, n, order="F")
+        S_w = S[:, :, samples].reshape(nz * nth, n, order="F")
+        (g,) = _call(adjoint, P / bn if bn > 0 else P,
+                     B_in[:, :, ::-1].reshape(nz, nz * n, order="F"), zw[:, ::-1], kw[:, ::-1],
+                     yw[:, ::-1], theta, *consts, S_w[:, ::-1])
         grad = g.ravel()
     log_s = float(ls[0, 0])
     if not (np.all(np.isfinite(P)) and math.isfinite(log_s) and np.all(np.isfinite(grad))):
