@@ -60,10 +60,21 @@ from backstep.rig import Rig
 
 __all__ = ["CyclicOptions", "CyclicCompensator", "CyclicOff", "CyclicRun", "LearningStability",
            "cyclic_compensator", "lifted_loop", "wrap_samples", "cycle_starts",
-           "LearningUnstable"]
+           "LearningUnstable", "DEFAULT_GAINS"]
 
 Method = Literal["amplitude_phase", "learning", "both"]
 AmplitudeFrom = Literal["peak_valley", "fundamental"]
+
+
+#: Per control mode, the default (amplitude/phase ``gain``, ``learning_gain``). A force loop
+#: learns more slowly: each cycle's update takes the sensors' noise in with it (the learned
+#: coefficients' spread goes as gamma / (2 - gamma) of the noise's), and in force control that
+#: noise is the same size as the 0.2 % target. Measured on the Kalman-estimated force design,
+#: both validation plants, 10 seeds (docs/cyclic.md): 0.5 / 0.5 left 0.17-0.28 % of range in
+#: steady state, 0.2 / 0.2 left 0.16-0.24 % and still settled within 12 cycles.
+DEFAULT_GAINS: dict[str, tuple[float, float]] = {
+    "displacement": (0.5, 0.5), "force": (0.2, 0.2), "force-pressure": (0.2, 0.2),
+    "strain": (0.5, 0.5)}
 
 
 class LearningUnstable(ValueError):
@@ -89,10 +100,12 @@ class CyclicOptions:
     amplitude_from : {"peak_valley", "fundamental"}
         The amplitude ratio and mean error of amplitude/phase: from the cycle's raw
         peak and valley samples of the measured output, or its fundamental and mean.
-    gain : float
+    gain : float or None
         Amplitude/phase correction per cycle, fraction of the measured error (0, 1].
-    learning_gain : float
-        The learning gain gamma of ``L = gamma G^-1`` (0, 1].
+        None: the controlled mode's default (:data:`DEFAULT_GAINS`: 0.5, force 0.2).
+    learning_gain : float or None
+        The learning gain gamma of ``L = gamma G^-1`` (0, 1]. None: the controlled
+        mode's default (:data:`DEFAULT_GAINS`: 0.5, force 0.2).
     cutoff_Hz : float
         The Q-filter's cut-off: harmonics of the period up to it are learned.
     forgetting : float
@@ -109,8 +122,8 @@ class CyclicOptions:
 
     method: Method = "amplitude_phase"
     amplitude_from: AmplitudeFrom = "fundamental"
-    gain: float = 0.5
-    learning_gain: float = 0.5
+    gain: float | None = None
+    learning_gain: float | None = None
     cutoff_Hz: float = 300.0
     forgetting: float = 1.0
     blend_fraction: float = 0.25
@@ -127,8 +140,9 @@ class CyclicOptions:
         if self.amplitude_from not in ("peak_valley", "fundamental"):
             raise ValueError(f"CyclicOptions.amplitude_from: expected 'peak_valley' or"
                              f" 'fundamental', got {self.amplitude_from!r}")
-        _num("gain", self.gain, 0.0, 1.0)
-        _num("learning_gain", self.learning_gain, 0.0, 1.0)
+        for name in ("gain", "learning_gain"):
+            if getattr(self, name) is not None:
+                _num(name, getattr(self, name), 0.0, 1.0)
         _num("cutoff_Hz", self.cutoff_Hz, 0.0, 1e5)
         _num("forgetting", self.forgetting, 0.0, 1.0)
         _num("blend_fraction", self.blend_fraction, 0.0, 1.0)
@@ -144,6 +158,25 @@ class CyclicOptions:
     @property
     def amplitude_phase(self) -> bool:
         return self.method in ("amplitude_phase", "both")
+
+    def resolved(self, mode_name: str) -> CyclicOptions:
+        """The options with ``gain`` and ``learning_gain`` set: the given ones, else the
+        defaults of the controlled mode ``mode_name`` (``ControlMode.name``)."""
+        if mode_name not in DEFAULT_GAINS:
+            raise ValueError(f"CyclicOptions.resolved: expected a mode of"
+                             f" {', '.join(DEFAULT_GAINS)}, got {mode_name!r}")
+        gain, learning_gain = DEFAULT_GAINS[mode_name]
+        return dataclasses.replace(
+            self, gain=gain if self.gain is None else self.gain,
+            learning_gain=learning_gain if self.learning_gain is None else self.learning_gain)
+
+    @property
+    def gains(self) -> tuple[float, float]:
+        """(gain, learning_gain) of resolved options (:meth:`resolved`)."""
+        if self.gain is None or self.learning_gain is None:
+            raise ValueError("CyclicOptions: gain and learning_gain must be resolved against"
+                             " the controlled mode first (CyclicOptions.resolved)")
+        return self.gain, self.learning_gain
 
     @property
     def learning(self) -> bool:
@@ -406,11 +439,14 @@ def cyclic_compensator(rig: Rig, controller: BacksteppingController, reference: 
     >>> cyclic_compensator(rig, ctrl, ramp_hold(1.0e-3, 1.5e-3, 0.1, 0.2)).reason
     'the ramp_hold reference has no period: cyclic compensation off'
     """
+    from backstep.simulation import controlled_mode
     from backstep.stability import margin_controller
 
     options = options or CyclicOptions()
     if not isinstance(options, CyclicOptions):
         raise TypeError(f"options: expected CyclicOptions, got {type(options).__name__}")
+    options = options.resolved(controlled_mode(controller).name)
+    learning_gain = options.gains[1]
     P = reference.period_s
     if P is None:
         return CyclicOff(f"the {reference.kind} reference has no period: cyclic compensation"
@@ -434,7 +470,7 @@ def cyclic_compensator(rig: Rig, controller: BacksteppingController, reference: 
         idx = _basis_index(harmonics, with_mean=options.method == "learning")
         G = lifted_loop(rig, controller, reference, idx)
         Gm = lifted_loop(rig, margin_controller(controller), reference, idx)
-        L = options.learning_gain * np.linalg.inv(G)
+        L = learning_gain * np.linalg.inv(G)
         q = np.full(len(idx), options.forgetting)
         eye = np.eye(len(idx))
         def radius(g: np.ndarray) -> float:
@@ -459,7 +495,7 @@ def cyclic_compensator(rig: Rig, controller: BacksteppingController, reference: 
                 f"learning: the stability condition rho(Q (I - L G)) < 1 fails on the {which}"
                 f"{' plant' if which in checked else ''}:"
                 f" rho = {max(rho):.3g} with harmonics {harmonics[0]}..{harmonics[-1]} (cut-off"
-                f" {options.cutoff_Hz:g} Hz) and learning_gain {options.learning_gain:g}; lower"
+                f" {options.cutoff_Hz:g} Hz) and learning_gain {learning_gain:g}; lower"
                 f" cutoff_Hz or learning_gain")
     return CyclicCompensator(options, reference, fs, float(P), wrap_samples(reference, fs),
                              float(mean), rng, tuple(idx), L, q, stability)
@@ -476,6 +512,7 @@ class CyclicRun:
     def __init__(self, comp: CyclicCompensator) -> None:
         self.c = comp
         o = comp.options
+        self._gain = o.gains[0]
         self.g = self.g0 = 1.0
         self.m = self.m0 = 0.0
         self.tau = self.tau0 = 0.0
@@ -585,9 +622,9 @@ class CyclicRun:
                     ratio = abs(R1) / abs(Y1) if abs(Y1) > 0 else 1.0
                     e_mean = self._e1[0] / n
                 phase = math.atan2((Y1 * R1.conjugate()).imag, (Y1 * R1.conjugate()).real)
-                self.g = min(max(self.g * (1.0 + o.gain * (ratio - 1.0)), 1.0 - gmax), 1.0 + gmax)
-                self.m = min(max(self.m + o.gain * e_mean, -mmax), mmax)
-                self.tau = min(max(self.tau - o.gain * phase / self._w, -tmax), tmax)
+                self.g = min(max(self.g * (1.0 + self._gain * (ratio - 1.0)), 1.0 - gmax), 1.0 + gmax)
+                self.m = min(max(self.m + self._gain * e_mean, -mmax), mmax)
+                self.tau = min(max(self.tau - self._gain * phase / self._w, -tmax), tmax)
             if self.c.n_coefficients:
                 E = self._sums * _weights(self.c.learn_index, n)
                 self.coef = np.clip(self.c.q * (self.coef + self.c.learning_matrix @ E),

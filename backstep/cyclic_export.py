@@ -177,7 +177,7 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
         "prefix": prefix, "PREFIX": P,
         "mean_m": _lit(comp.mean_m, f32),
         "mid_m": _lit(_sine_mid_m(design), f32),
-        "gain": _lit(o.gain, f32),
+        "gain": _lit(o.gains[0], f32),
         "g_max": _lit(o.max_amplitude_correction, f32),
         "m_max": _lit(o.max_mean_fraction * comp.range_m, f32),
         "tau_max": _lit(math.radians(o.max_phase_deg) / w, f32),

@@ -13,15 +13,20 @@ noise and quantisation, seeds 0..4, 1 s (30 cycles) per run:
 * the plant's K' off by +-5 % and the specimen's stiffness by +-7.5 % (4 corners);
 * the margin loop: gains x 1.25 and one more sample of delay, the compensator designed
   for the nominal loop;
-* force control (the load-cell design of the control modes), 100-800 N at 30 Hz;
+* force control (the load-cell design of the control modes, spool and Kalman estimate,
+  the compensator's gains 0.5 and the force default), 100-800 N at 30 Hz;
 * the C cost per sample (method of bench_c.py: gcc -O2, golden trajectory replayed, best
   of ``--repeat`` rounds) of step + reference with and without the compensator, and its
   instruction count (valgrind's callgrind, if installed: not disturbed by a shared machine).
 
 Two studies run alone, by flag:
 
-* ``--force-limits``: what limits force control's peak/valley with ``both`` (noise and ADC
-  on/off, 16-bit ADCs, the learning's cut-off and gain, a longer run, the law's gains);
+* ``--force-limits [--force-estimator spool|kalman]``: what limits force control's
+  peak/valley with ``both`` (noise and ADC on/off, the compensator's gains and cut-off, a
+  longer run, the law's gains);
+* ``--force-noise``: which transducer's noise sets the force floor (the compensator learned
+  without noise and frozen; each sensor's noise alone), spool and Kalman estimates;
+* ``--force-only``: the force tables alone (spool / Kalman estimate, compensator gains);
 * ``--tuning``: the robust-tuned gains scaled (0.6..1.1) and the paper's, without and with
   ``both`` and on each one's margin loop (does tuning for the learning's presence help?).
 
@@ -150,66 +155,111 @@ def _instructions(folder: Path, mode: int) -> int | None:
     return int(line.split()[-1])
 
 
-def force_limits(seeds: int, duration: float) -> None:
-    """What limits force control's peak/valley with ``both``: the load cell's noise and
-    ADC (off), the learning's cut-off and gain, a longer run, the law's gains (x 1.5)."""
-    from backstep.controller import BacksteppingController
-    from backstep.models import DesignModel
-    from backstep.modes import ControlMode
+class _Frozen:
+    """A compensator whose runner starts from a given state and never updates: the loop's
+    own response to the noise, without the learning's (bench only)."""
+
+    def __init__(self, comp: Any, state: dict[str, Any] | None = None) -> None:
+        self.comp, self.state, self.run = comp, state, None
+
+    def runner(self) -> Any:
+        run = self.comp.runner()
+        if self.state is not None:
+            for k, v in self.state.items():
+                setattr(run, k, np.copy(v))
+            run.g0, run.m0, run.tau0, run.coef0 = run.g, run.m, run.tau, run.coef.copy()
+            run._cycle = -10**9  # never reaches start_cycles: no update
+        self.run = run
+        return run
+
+    def learned(self) -> dict[str, Any]:
+        return {k: np.copy(getattr(self.run, k)) for k in ("g", "m", "tau", "coef")}
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.comp.to_dict())
+
+
+def force_noise_sources(seeds: int, duration: float) -> None:
+    """Which sensor's noise sets force control's floor: the compensator learned without
+    noise (3 s), then frozen, with each transducer's noise alone (no ADC), per estimator."""
     from backstep.reference import SineReference
 
     rig = paper_rig()
     case1 = paper_case(1, rig)
-    mode = ControlMode("force")
-    ref = SineReference(30.0, 100.0, 800.0)
+    ref = SineReference(*FORCE_REFERENCE)
+    s0 = rig.sensors
+    zero = {"displacement_noise_m": 0.0, "pressure_noise_Pa": 0.0, "spool_noise": 0.0,
+            "force_noise_N": 0.0}
+    for estimator in ("spool", "kalman"):
+        ctrl = force_controller(estimator)
+        comp = cyclic_compensator(rig, ctrl, ref, CyclicOptions(method="both"))
+        for variant in PLANTS:
+            plant = _plant(rig, case1, variant)
+            learn = _Frozen(comp)
+            simulate(rig, ctrl, ref, plant=plant, cyclic=learn,
+                     options=SimulationOptions(duration_s=3.0))
+            frozen = _Frozen(comp, learn.learned())
+            print(f"\nnoise sources, {estimator} estimate, {variant} plant, both learned without"
+                  f" noise then frozen; seeds 0..{seeds - 1}, {duration:g} s; pv_true % (final 5)")
+            cases: list[tuple[str, Any, Any, bool]] = [
+                ("learning on (mode default gains), noise + ADC", comp, plant, True),
+                ("frozen, noise + ADC", frozen, plant, True),
+                ("frozen, noise, no ADC", frozen, plant, False)]
+            for ch in zero:
+                r2 = dataclasses.replace(rig, sensors=dataclasses.replace(
+                    s0, **{**zero, ch: getattr(s0, ch)}))
+                cases.append((f"frozen, only {ch}", frozen, _plant(r2, case1, variant), False))
+            for label, c, p, adc in cases:
+                pv = [accuracy_from_result(simulate(
+                    rig, ctrl, ref, plant=p, cyclic=c, options=SimulationOptions(
+                        duration_s=duration, noise=True, quantise=adc, seed=seed)), ref,
+                    signal="true").steady()["peak_valley_error_pct"] for seed in range(seeds)]
+                print(f"  {label:46s} {np.mean(pv):6.3f}  (worst seed {np.max(pv):.3f})")
 
-    def ctrl_with(scale: float) -> Any:
-        c = BacksteppingController(case1, model=DesignModel.richest(rig, mode), integral=True,
-                                   estimator="spool", mode=mode)
-        return c if scale == 1.0 else c.with_gains(tuple(scale * g for g in c.gains))
 
-    both = CyclicOptions(method="both")
+def force_limits(seeds: int, duration: float, estimator: str = "kalman") -> None:
+    """What limits force control's peak/valley with ``both``: the noise and ADC (off), the
+    compensator's gains and cut-off, a longer run, the law's gains."""
+    from backstep.reference import SineReference
+
+    rig = paper_rig()
+    case1 = paper_case(1, rig)
+    ref = SineReference(*FORCE_REFERENCE)
+
+    def both(g: float | None = None, **kw: Any) -> CyclicOptions:
+        return _force_options("both", None if g is None else (g, g), **kw)
+
     cases = [  # label, gain scale, options, (noise, ADC), duration factor
-        ("default (300 Hz, gamma 0.5)", 1.0, both, (True, True), 1.0),
-        ("no noise, no ADC", 1.0, both, (False, False), 1.0),
-        ("noise, no ADC", 1.0, both, (True, False), 1.0),
-        ("ADC, no noise", 1.0, both, (False, True), 1.0),
-        ("cut-off 150 Hz", 1.0, CyclicOptions(method="both", cutoff_Hz=150.0), (True, True), 1.0),
-        ("learning gain 0.3", 1.0, CyclicOptions(method="both", learning_gain=0.3), (True, True),
-         1.0),
-        ("learning gain 0.8", 1.0, CyclicOptions(method="both", learning_gain=0.8), (True, True),
-         1.0),
-        ("2x as long", 1.0, both, (True, True), 2.0),
-        ("2x as long, gain 0.3", 1.0, CyclicOptions(method="both", learning_gain=0.3),
-         (True, True), 2.0),
-        ("law gains x 0.7", 0.7, both, (True, True), 1.0),
-        ("law gains x 1.15", 1.15, both, (True, True), 1.0),
-        ("16-bit ADCs", 1.0, both, (True, True), 1.0),
-        ("16-bit ADCs, gain 0.3, 2x long", 1.0, CyclicOptions(method="both", learning_gain=0.3),
-         (True, True), 2.0),
+        ("mode default", 1.0, both(), (True, True), 1.0),
+        ("no noise, no ADC", 1.0, both(), (False, False), 1.0),
+        ("noise, no ADC", 1.0, both(), (True, False), 1.0),
+        ("ADC, no noise", 1.0, both(), (False, True), 1.0),
+        ("gains 0.5/0.5", 1.0, both(0.5), (True, True), 1.0),
+        ("gains 0.3/0.3", 1.0, both(0.3), (True, True), 1.0),
+        ("gains 0.15/0.15", 1.0, both(0.15), (True, True), 1.0),
+        ("cut-off 200 Hz", 1.0, both(cutoff_Hz=200.0), (True, True), 1.0),
+        ("2x as long", 1.0, both(), (True, True), 2.0),
+        ("law gains x 0.7", 0.7, both(), (True, True), 1.0),
+        ("law gains x 1.15", 1.15, both(), (True, True), 1.0),
     ]
-    rig16 = dataclasses.replace(rig, sensors=dataclasses.replace(
-        rig.sensors, adc_step_V=20.0 / 2**16))
-    step_pct = 100 * rig.sensors.adc_step_V / rig.sensors.force_V_per_N / 700.0
-    print(f"\nthe load cell's ADC step: {rig.sensors.adc_step_V / rig.sensors.force_V_per_N:.3g} N"
-          f" = {step_pct:.3g} % of the 700 N range; noise {rig.sensors.force_noise_N:g} N (1 sigma)")
+    print(f"\nthe load cell: ADC step {rig.sensors.adc_step_V / rig.sensors.force_V_per_N:.3g} N,"
+          f" noise {rig.sensors.force_noise_N:g} N (1 sigma); the estimator: {estimator}")
     for variant in PLANTS:
-        plants = {id(rig): _plant(rig, case1, variant), id(rig16): _plant(rig16, case1, variant)}
+        plant = _plant(rig, case1, variant)
         print(f"\nforce limits on the {variant} plant, both, seeds 0..{seeds - 1}"
               f" (steady: the final 5 cycles; true specimen force)")
         print("  case                          pv_true%  pv_meas%  pv_true% (median of the last"
               " 10 cycles)  peak_N")
         for label, scale, opts, noisy, dur in cases:
-            ctrl = ctrl_with(scale)
-            r = rig16 if label.startswith("16-bit") else rig
+            ctrl = force_controller(estimator, scale)
             try:
-                comp = cyclic_compensator(r, ctrl, ref, opts)
+                comp = cyclic_compensator(rig, ctrl, ref, opts)
             except ValueError as exc:
                 print(f"  {label:30s} refused: {exc}")
                 continue
             rows = []
             for seed in range(seeds):
-                res = simulate(r, ctrl, ref, plant=plants[id(r)], cyclic=comp, options=SimulationOptions(
+                res = simulate(rig, ctrl, ref, plant=plant, cyclic=comp, options=SimulationOptions(
                     duration_s=duration * dur, noise=noisy[0], quantise=noisy[1], seed=seed))
                 true = accuracy_from_result(res, ref, TARGET_MEAN5, signal="true")
                 meas = accuracy_from_result(res, ref, TARGET_MEAN5)
@@ -350,44 +400,82 @@ def accuracy_tables(seeds: int, duration: float) -> dict[str, Any]:
     return out
 
 
-def force_tables(seeds: int, duration: float) -> None:
-    """Force control (the modes' load-cell design: richest model, integral, spool, default
-    gains), Case 1, 100-800 N at 30 Hz: per method on both plants."""
+def force_controller(estimator: str = "kalman", scale: float = 1.0) -> Any:
+    """The force design (the modes' load-cell design: richest model, integral action,
+    default gains) with ``estimator``; its gains times ``scale``."""
     from backstep.controller import BacksteppingController
     from backstep.models import DesignModel
     from backstep.modes import ControlMode
+
+    rig = paper_rig()
+    mode = ControlMode("force")
+    c = BacksteppingController(paper_case(1, rig), model=DesignModel.richest(rig, mode),
+                               integral=True, estimator=estimator, mode=mode)  # type: ignore[arg-type]
+    return c if scale == 1.0 else c.with_gains(tuple(scale * g for g in c.gains))
+
+
+FORCE_REFERENCE = (30.0, 100.0, 800.0)  # Hz, N, N
+#: label, estimator, (gain, learning_gain) or None for the mode's default
+FORCE_DESIGNS = (("spool estimate, gains 0.5/0.5 (before)", "spool", (0.5, 0.5)),
+                 ("Kalman estimate, gains 0.5/0.5", "kalman", (0.5, 0.5)),
+                 ("Kalman estimate, force default", "kalman", None))
+
+
+def _force_options(method: str, gains: tuple[float, float] | None, **kw: Any) -> CyclicOptions:
+    if gains is None:
+        return CyclicOptions(method=method, **kw)  # type: ignore[arg-type]
+    return CyclicOptions(method=method, gain=gains[0], learning_gain=gains[1], **kw)  # type: ignore[arg-type]
+
+
+def force_tables(seeds: int, duration: float) -> None:
+    """Force control, Case 1, 100-800 N at 30 Hz: per design (estimator, compensator gains)
+    and method on both plants (pv and cycles on the true specimen force)."""
     from backstep.reference import SineReference
 
     rig = paper_rig()
     case1 = paper_case(1, rig)
-    mode = ControlMode("force")
-    ctrl = BacksteppingController(case1, model=DesignModel.richest(rig, mode), integral=True,
-                                  estimator="spool", mode=mode)
-    ref = SineReference(30.0, 100.0, 800.0)
-    comps = {"none": None, **{m: cyclic_compensator(rig, ctrl, ref, CyclicOptions(method=m))
-                              for m in ("amplitude_phase", "both")}}
-    for variant in PLANTS:
-        plant = _plant(rig, case1, variant)
-        print(f"\nforce control on the {variant} plant, 100-800 N at 30 Hz, seeds 0..{seeds - 1},"
-              f" {duration:g} s (pv and peak on the specimen force; peak in N)")
-        print("  method              pv_meas%  pv_true%  phase_deg  cycles (5-mean)  peak_N")
-        for method, comp in comps.items():
-            rows = []
-            for seed in range(seeds):
-                res = simulate(rig, ctrl, ref, plant=plant, cyclic=comp, options=SimulationOptions(
-                    duration_s=duration, noise=True, quantise=True, seed=seed))
-                meas = accuracy_from_result(res, ref, TARGET_MEAN5)
-                true = accuracy_from_result(res, ref, TARGET_MEAN5, signal="true")
-                rows.append((meas.steady()["peak_valley_error_pct"],
-                             true.steady()["peak_valley_error_pct"],
-                             true.steady()["phase_error_deg"],
-                             np.nan if true.cycles_to_converge is None else true.cycles_to_converge,
-                             res.metrics.steady_state_peak_error_output))
-            a = np.array(rows)
-            cyc = (f"{int(np.nanmax(a[:, 3]))}" if np.all(np.isfinite(a[:, 3])) else
-                   f"{int(np.sum(~np.isfinite(a[:, 3])))}/{len(rows)} never")
-            print(f"  {method:18s} {a[:, 0].mean():6.3f}  {a[:, 1].mean():6.3f}    {a[:, 2].mean():6.3f}"
-                  f"  {cyc:>12}  {a[:, 4].mean():7.2f}")
+    ref = SineReference(*FORCE_REFERENCE)
+    vplants = tuple(_plant(rig, case1, v) for v in PLANTS)
+    for label, estimator, gains in FORCE_DESIGNS:
+        ctrl = force_controller(estimator)
+        comps: dict[str, Any] = {"none": None}
+        for m in ("amplitude_phase", "both"):
+            comps[m] = cyclic_compensator(rig, ctrl, ref, _force_options(m, gains),
+                                          check_plants=vplants)
+        st = comps["both"].stability
+        o = comps["both"].options
+        print(f"\nforce control, {label} (gain {o.gain:g}, learning_gain {o.learning_gain:g};"
+              f" learning rho {st.spectral_radius_model:.2f} model, {st.spectral_radius_margin:.2f}"
+              f" margin loop, plants " + ", ".join(f"{a:.2f}/{b:.2f}" for a, b in
+                                                   st.checked_plants.values()) + ")")
+        print(f"  100-800 N at 30 Hz, seeds 0..{seeds - 1}, {duration:g} s (pv and peak on the"
+              f" specimen force; peak in N)")
+        print("  plant          method             pv_meas%  pv_true% (worst seed)  phase_deg"
+              "  cycles: each / 5-mean  peak_N")
+        for variant, plant in zip(PLANTS, vplants, strict=True):
+            for method, comp in comps.items():
+                rows = []
+                for seed in range(seeds):
+                    res = simulate(rig, ctrl, ref, plant=plant, cyclic=comp,
+                                   options=SimulationOptions(duration_s=duration, noise=True,
+                                                             quantise=True, seed=seed))
+                    meas = accuracy_from_result(res, ref, TARGET_MEAN5)
+                    true = accuracy_from_result(res, ref, TARGET_MEAN5, signal="true")
+                    each = accuracy_from_result(res, ref, TARGET, signal="true")
+                    rows.append((meas.steady()["peak_valley_error_pct"],
+                                 true.steady()["peak_valley_error_pct"],
+                                 true.steady()["phase_error_deg"],
+                                 np.nan if each.cycles_to_converge is None else each.cycles_to_converge,
+                                 np.nan if true.cycles_to_converge is None else true.cycles_to_converge,
+                                 res.metrics.steady_state_peak_error_output))
+                a = np.array(rows)
+                def conv(col: np.ndarray) -> str:
+                    return (f"{int(np.nanmax(col))}" if np.all(np.isfinite(col)) else
+                            f"{int(np.sum(~np.isfinite(col)))}/{col.size} never")
+
+                print(f"  {variant:14s} {method:16s} {a[:, 0].mean():7.3f}   {a[:, 1].mean():7.3f}"
+                      f" ({a[:, 1].max():.3f})   {a[:, 2].mean():7.3f}  {conv(a[:, 3]):>9} /"
+                      f" {conv(a[:, 4]):>9}  {a[:, 5].mean():7.2f}")
 
 
 def c_cost(repeat: int) -> None:
@@ -433,6 +521,11 @@ def main() -> None:
     ap.add_argument("--c-only", action="store_true")
     ap.add_argument("--force-limits", action="store_true",
                     help="only the force-control study: what limits peak/valley")
+    ap.add_argument("--force-estimator", choices=("spool", "kalman"), default="kalman",
+                    help="the force design's estimator for --force-limits")
+    ap.add_argument("--force-noise", action="store_true",
+                    help="only the force-control study of which sensor's noise sets the floor")
+    ap.add_argument("--force-only", action="store_true", help="only the force-control tables")
     ap.add_argument("--tuning", action="store_true",
                     help="only the study of tuning the law with the learning present")
     args = ap.parse_args()
@@ -440,8 +533,12 @@ def main() -> None:
     if args.tuning:
         tuning_study(args.seeds, args.duration_s)
     if args.force_limits:
-        force_limits(args.seeds, args.duration_s)
-    if args.force_limits or args.tuning:
+        force_limits(args.seeds, args.duration_s, args.force_estimator)
+    if args.force_noise:
+        force_noise_sources(args.seeds, args.duration_s)
+    if args.force_only:
+        force_tables(args.seeds, args.duration_s)
+    if args.force_limits or args.tuning or args.force_noise or args.force_only:
         print(f"\nwall time {time.perf_counter() - t0:.0f} s")
         return
     if not args.c_only:
