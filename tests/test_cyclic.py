@@ -187,6 +187,33 @@ def test_options_are_validated(field, value):
         CyclicOptions(**{field: value})
 
 
+def test_gains_default_per_control_mode(rig, ctrl, both):
+    # displacement keeps 0.5 / 0.5; a force loop learns more slowly (its sensors' noise is
+    # the size of the 0.2 % target); given values are kept
+    from backstep.controller import BacksteppingController
+    from backstep.modes import ControlMode
+
+    assert CyclicOptions().resolved("displacement").gains == (0.5, 0.5)
+    assert CyclicOptions().resolved("force").gains == (0.2, 0.2)
+    assert CyclicOptions(gain=0.7, learning_gain=0.4).resolved("force").gains == (0.7, 0.4)
+    assert both.options.gains == (0.5, 0.5)
+    with pytest.raises(ValueError, match="resolved"):
+        _ = CyclicOptions().gains
+    with pytest.raises(ValueError, match="mode"):
+        CyclicOptions().resolved("torque")
+    fctrl = BacksteppingController(paper_case(1, rig), integral=True, mode=ControlMode("force"))
+    comp = cyclic_compensator(rig, fctrl, SineReference(30.0, 100.0, 800.0), CyclicOptions())
+    assert comp.options.gains == (0.2, 0.2)
+    assert comp.to_dict()["options"]["gain"] == 0.2
+    # the run uses the resolved gain: a 10 % amplitude error moves g by 0.2 x 10 %
+    run = comp.runner()
+    run._r1[:] = [0.0, 0.0, -0.5 * 350.0 * 100]  # 100 samples of R1 = 350 N sin
+    run._e1[:] = [0.0, 0.0, -0.5 * 35.0 * 100]   # 10 % short
+    run._n, run._cycle = 100, 1
+    run._end_of_cycle()
+    assert run.g == pytest.approx(1.0 + 0.2 * (1 / 0.9 - 1.0))
+
+
 def test_cutoff_below_the_fundamental_is_refused(rig, ctrl):
     with pytest.raises(ValueError, match="cutoff_Hz"):
         cyclic_compensator(rig, ctrl, paper_reference(rig),
@@ -276,29 +303,35 @@ def test_needs_the_compiled_loop(rig, ctrl):
 @pytest.mark.slow
 def test_force_control_is_compensated_on_the_load_cell(rig):
     """The same compensator on a force design: it measures the load cell (the test's
-    output), and the lifted loop is the force's."""
+    output), and the lifted loop is the force's. The Kalman estimate and the force mode's
+    default gains (0.2 / 0.2) reach the issue's 0.2 % of range within 20 cycles."""
+    from backstep.accuracy import AccuracyOptions
     from backstep.controller import BacksteppingController
     from backstep.models import DesignModel
     from backstep.modes import ControlMode
+    from backstep.validation import ValidationSpecimen, validation_plant
 
     mode = ControlMode("force")
     ctrl = BacksteppingController(paper_case(1, rig), model=DesignModel.richest(rig, mode),
-                                  integral=True, estimator="spool", mode=mode)
+                                  integral=True, estimator="kalman", mode=mode)
     ref = SineReference(30.0, 100.0, 800.0)
-    from backstep.validation import ValidationSpecimen, validation_plant
-
     plant = validation_plant(rig, ValidationSpecimen(backbone=paper_case(1, rig)),
                              variant="two-chamber")
     comp = cyclic_compensator(rig, ctrl, ref, CyclicOptions(method="both"))
+    assert comp.options.gains == (0.2, 0.2)
     opts = SimulationOptions(duration_s=1.0, noise=True, quantise=True)
     base = simulate(rig, ctrl, ref, plant=plant, options=opts)
     res = simulate(rig, ctrl, ref, plant=plant, options=opts, cyclic=comp)
     a0 = accuracy_from_result(base, ref, signal="true")
     a = accuracy_from_result(res, ref, signal="true")
     assert a.signal == "force" and a.unit == "N"
-    # measured 2.6 % -> 0.37 % of range, +-18.6 N -> +-3.2 N (seed 0)
-    assert a.steady()["peak_valley_error_pct"] < 0.3 * a0.steady()["peak_valley_error_pct"]
-    assert res.metrics.steady_state_peak_error_output < 0.4 * base.metrics.steady_state_peak_error_output
+    # measured (seed 0): 1.72 % -> 0.087 % of range, +-12.9 N -> +-2.0 N; the 5-cycle mean
+    # within 0.2 % from cycle 13 (with gains 0.5 / 0.5: 0.196 %, from cycle 22)
+    assert a.steady()["peak_valley_error_pct"] < 0.15 < 0.1 * a0.steady()["peak_valley_error_pct"]
+    mean5 = accuracy_from_result(res, ref, AccuracyOptions(converge_percent=0.2,
+                                                           converge_window=5), signal="true")
+    assert mean5.cycles_to_converge is not None and mean5.cycles_to_converge <= 20
+    assert res.metrics.steady_state_peak_error_output < 0.25 * base.metrics.steady_state_peak_error_output
 
 
 @pytest.mark.slow
