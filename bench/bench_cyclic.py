@@ -27,6 +27,8 @@ Two studies run alone, by flag:
 * ``--force-noise``: which transducer's noise sets the force floor (the compensator learned
   without noise and frozen; each sensor's noise alone), spool and Kalman estimates;
 * ``--force-only``: the force tables alone (spool / Kalman estimate, compensator gains);
+* ``--force-steady --duration-s 4``: force control's steady state as a distribution over
+  cycles 21 on (mean, percentiles, the share of 5-cycle means above 0.2 %);
 * ``--tuning``: the robust-tuned gains scaled (0.6..1.1) and the paper's, without and with
   ``both`` and on each one's margin loop (does tuning for the learning's presence help?).
 
@@ -215,6 +217,35 @@ def force_noise_sources(seeds: int, duration: float) -> None:
                         duration_s=duration, noise=True, quantise=adc, seed=seed)), ref,
                     signal="true").steady()["peak_valley_error_pct"] for seed in range(seeds)]
                 print(f"  {label:46s} {np.mean(pv):6.3f}  (worst seed {np.max(pv):.3f})")
+
+
+def force_steady(seeds: int, duration: float) -> None:
+    """Force control's steady state as a distribution: cycles 21 on of ``duration`` s runs
+    (4 s: 100 cycles per seed), per design, both plants, ``both``; the share of 5-cycle
+    means above 0.2 % is what a "never settles" count depends on (the run's length)."""
+    from backstep.reference import SineReference
+
+    rig = paper_rig()
+    case1 = paper_case(1, rig)
+    ref = SineReference(*FORCE_REFERENCE)
+    print(f"\nforce control's steady state: cycles 21 on, {duration:g} s runs, seeds"
+          f" 0..{seeds - 1}, both; pv on the true specimen force, % of range")
+    for variant in PLANTS:
+        plant = _plant(rig, case1, variant)
+        for label, estimator, gains in FORCE_DESIGNS:
+            ctrl = force_controller(estimator)
+            comp = cyclic_compensator(rig, ctrl, ref, _force_options("both", gains))
+            per, win = [], []
+            for seed in range(seeds):
+                res = simulate(rig, ctrl, ref, plant=plant, cyclic=comp, options=SimulationOptions(
+                    duration_s=duration, noise=True, quantise=True, seed=seed))
+                pv = accuracy_from_result(res, ref, signal="true").peak_valley_error_pct[20:]
+                per.append(pv)
+                win.append(np.convolve(pv, np.ones(5) / 5, "valid"))
+            a, w = np.concatenate(per), np.concatenate(win)
+            print(f"  {variant:14s} {label:40s} mean {a.mean():.3f}  median {np.median(a):.3f}"
+                  f"  95th percentile {np.percentile(a, 95):.3f}  max {a.max():.3f};"
+                  f" 5-cycle means > 0.2 %: {100 * np.mean(w > 0.2):.1f} %")
 
 
 def force_limits(seeds: int, duration: float, estimator: str = "kalman") -> None:
@@ -526,6 +557,8 @@ def main() -> None:
     ap.add_argument("--force-noise", action="store_true",
                     help="only the force-control study of which sensor's noise sets the floor")
     ap.add_argument("--force-only", action="store_true", help="only the force-control tables")
+    ap.add_argument("--force-steady", action="store_true",
+                    help="only force control's steady-state distribution (use --duration-s 4)")
     ap.add_argument("--tuning", action="store_true",
                     help="only the study of tuning the law with the learning present")
     args = ap.parse_args()
@@ -538,7 +571,9 @@ def main() -> None:
         force_noise_sources(args.seeds, args.duration_s)
     if args.force_only:
         force_tables(args.seeds, args.duration_s)
-    if args.force_limits or args.tuning or args.force_noise or args.force_only:
+    if args.force_steady:
+        force_steady(args.seeds, args.duration_s)
+    if args.force_limits or args.tuning or args.force_noise or args.force_only or args.force_steady:
         print(f"\nwall time {time.perf_counter() - t0:.0f} s")
         return
     if not args.c_only:
