@@ -70,8 +70,9 @@ AmplitudeFrom = Literal["peak_valley", "fundamental"]
 #: learns more slowly: each cycle's update takes the sensors' noise in with it (the learned
 #: coefficients' spread goes as gamma / (2 - gamma) of the noise's), and in force control that
 #: noise is the same size as the 0.2 % target. Measured on the Kalman-estimated force design,
-#: both validation plants, 10 seeds (docs/cyclic.md): 0.5 / 0.5 left 0.17-0.28 % of range in
-#: steady state, 0.2 / 0.2 left 0.16-0.24 % and still settled within 12 cycles.
+#: both validation plants, 5 seeds (docs/cyclic.md): 0.5 / 0.5 left 0.21-0.22 % of range over
+#: the final 5 cycles, 0.2 / 0.2 left 0.16-0.18 %, its 5-cycle mean within 0.2 % after at most
+#: 12 cycles.
 DEFAULT_GAINS: dict[str, tuple[float, float]] = {
     "displacement": (0.5, 0.5), "force": (0.2, 0.2), "force-pressure": (0.2, 0.2),
     "strain": (0.5, 0.5)}
