@@ -39,7 +39,8 @@ from backstep.stability import floquet_margin
 from backstep.validation import ValidationSpecimen, validation_plant
 from tuning import TuningFailed, TuningOptions, TuningResult, build_problem, tune
 from tuning.derivative_free import nelder_mead
-from tuning.nlp import MarginOptions, margin_delay, scenario_plant
+from tuning.options import MarginOptions
+from tuning.problem import margin_delay, scenario_plant
 from tuning.scenarios import robust_scenarios
 
 STRUCTURES = {
@@ -94,7 +95,7 @@ def validation_peak(rig, ctrl, ref, x0, variant: str, seeds=(0, 1, 2)) -> float:
 def margin_target(rig, ctrl, ref, x0, strict: bool = False) -> tuple[bool, float, float]:  # type: ignore[no-untyped-def]
     """Every scenario, gains x 1.25, one more sample of delay than the controller is
     designed for: (ok, slowest decay, max |u|). The one-sample-delay scenario is that
-    loop already (the tuner's definition, tuning.nlp.margin_delay); ``strict`` gives it a
+    loop already (the tuner's definition, tuning.problem.margin_delay); ``strict`` gives it a
     second sample."""
     ok, slowest, umax = True, float("inf"), 0.0
     for sc in robust_scenarios(rig, ctrl.model):

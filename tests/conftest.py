@@ -35,7 +35,7 @@ def cases(rig: Rig) -> dict[int, SpecimenModel]:
 #: default run (the fast loop) leaves them to the full suite (``pytest -m ""``). Doctests
 #: take no decorators; they are named here by the object whose docstring holds them.
 SLOW_DOCTESTS = frozenset({
-    "tuning.nlp",
+    "tuning.tuner",
     "backstep.identification.identify",
     "backstep.excitation",
     "backstep.baseline",

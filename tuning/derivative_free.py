@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.optimize
 
-from tuning.nlp import TuningProblem
+from tuning.problem import TuningProblem
 
 __all__ = ["DerivativeFreeResult", "nelder_mead"]
 

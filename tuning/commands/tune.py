@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from backstep.commands._common import MODEL_CHOICES, check_output, judge_plant, say_for
+from backstep.commands._common import MODEL_CHOICES, check_output, say_for
 
 #: A profile longer than this (in samples of the rig) is refused: no run uses it.
 MAX_PROFILE_S = 60.0
@@ -132,61 +132,16 @@ def _error_units(args: argparse.Namespace, rig: Any) -> tuple[str, float]:
     return unit, 1.0 / (volts_per_output_unit(rig, mode) * scale)
 
 
-def predictions(rig: Any, controller: Any, reference: Any, x0: Any, duration_s: float,
-                progress: Any = None) -> tuple[Any, Any]:
-    """The design's run on its own design model and on the validation plant (noise on)."""
-    from backstep.simulation import SimulationDiverged, SimulationOptions, simulate
-
-    model = simulate(rig, controller, reference,
-                     options=SimulationOptions(duration_s=duration_s, initial_state=x0))
-    if progress:
-        progress("simulating the design on the validation plant (two chambers, noise)")
-    vp = judge_plant(rig, controller)
-    validation: Any
-    try:
-        validation = simulate(rig, controller, reference, plant=vp, options=SimulationOptions(
-            duration_s=duration_s, noise=True, quantise=True, seed=0, initial_state=x0))
-    except SimulationDiverged as exc:
-        validation = exc
-    return model, validation
-
-
-#: tune's Monte-Carlo range simulates at most this long per draw (its work is bounded by
-#: draws x this: 100 draws of 2 s are ~2.2 s of one core here, at ~11 ms of CPU per
-#: simulated second).
-RANGE_MAX_DURATION_S = 2.0
-#: At most this many draws for tune's range (verify runs more).
-RANGE_MAX_DRAWS = 1000
-
-
-def prediction_range(design: Any, draws: int, say: Any = None) -> Any:
-    """The design's Monte-Carlo on the validation plant (``verify``, every core, seed 0),
-    as the prediction's range: ``draws`` draws of the design's duration, at most
-    :data:`RANGE_MAX_DURATION_S` each."""
-    import dataclasses
-
-    from backstep.verification import VerificationOptions, available_cores, verify
-
-    duration = min(design.simulation_duration_s, RANGE_MAX_DURATION_S)
-    if say:
-        first = (f", the first {duration:g} s of each"
-                 if duration < design.simulation_duration_s else "")
-        say(f"Monte-Carlo range: {draws} draws on the validation plant{first},"
-            f" {available_cores()} core(s)")
-    return verify(dataclasses.replace(design, simulation_duration_s=duration),
-                  VerificationOptions(samples=draws, plant="validation", seed=0,
-                                      duration_s=duration))
-
-
 def cmd_tune(args: argparse.Namespace) -> int:
     import dataclasses
 
     import numpy as np
 
     from backstep.commands._controller_args import controller_from_args
-    from backstep.design import Design, provenance, save_design
+    from backstep.design import provenance, save_design
     from backstep.errors import RunFailed, SolverFailed
     from backstep.io import atomic_paths, guard_outputs, load_rig
+    from tuning.options import RANGE_MAX_DRAWS, RANGE_MAX_DURATION_S
 
     guard_outputs({"-o": args.output, "--plot": args.plot},
                   {"--specimen": args.specimen, "--profile": args.profile,
@@ -221,7 +176,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     # SciPy's optimisers and the simulator: loaded once the arguments and files are read
     from backstep import plots
     from backstep.simulation import SimulationDiverged
-    from tuning import MarginOptions, TuningFailed, TuningOptions, tune
+    from tuning import MarginOptions, PredictionOptions, TuningFailed, TuningOptions, tune
     from tuning.scenarios import NOMINAL
 
     x0 = initial_rest_state(rig, controller, reference)
@@ -235,122 +190,96 @@ def cmd_tune(args: argparse.Namespace) -> int:
                             margin=margin,
                             ipopt_options={"print_level": 5} if args.verbose else {},
                             max_time_s=args.max_time)
+    prediction = PredictionOptions(duration_s=args.duration_s, validation=True,
+                                   range_draws=0 if args.no_range else args.range_draws)
     try:
         result = tune(rig, controller, reference, options, initial_state=x0,
-                      progress=_with_estimate(say, args) if say else None)
+                      progress=_with_estimate(say, args) if say else None,
+                      prediction=prediction)
     except TuningFailed as exc:
         if exc.status == "max_time":
             raise RunFailed(str(exc)) from None
         raise SolverFailed(str(exc)) from None
     except SimulationDiverged as exc:
         raise SolverFailed(f"a run diverged while tuning: {exc}") from None
-    tuned = controller.with_gains(result.gains, result.schedule)
-    if say:
-        say(f"simulating the design for {args.duration_s:g} s on its design model")
-    model_run, val_run = predictions(rig, tuned, reference, x0, args.duration_s, say)
-    stability = {
-        "definition": (f"decay rate (1/s) of deviations from the steady-state orbit, from the"
-                       f" closed-loop transition matrix over the final 5 reference periods,"
-                       f" with every gain x {margin.gain_scale:g} and {margin.extra_delay} more"
-                       f" sample(s) of computation delay; required >= {margin.sigma_min_per_s:g}"
-                       " 1/s in every scenario (backstep.stability); the same loop started"
-                       " from the initial state under the schedule keeps |u| <= u_margin"
-                       " u_max (startup_max_abs_u_V)"),
-        "gain_scale": margin.gain_scale, "extra_delay_samples": margin.extra_delay,
-        "sigma_min_per_s": margin.sigma_min_per_s, "enabled": margin.enabled,
-        "scenarios": result.margin,
-    }
-    validation = ({"plant": "two-chamber validation plant, noise and quantisation, seed 0",
-                   "metrics": val_run.metrics.to_dict()}
-                  if not isinstance(val_run, Exception) else
-                  {"plant": "two-chamber validation plant", "diverged": str(val_run)})
-    design = Design(
-        rig=rig, controller=tuned, reference=reference, initial_state=x0,
+    tuned = result.controller
+    design = result.design(
         display_unit=None if args.units == "V" or tuned.mode.kind == "displacement"
         else args.units,
-        simulation_duration_s=args.duration_s,
-        predicted=model_run.metrics.to_dict(), validation=validation, stability=stability,
-        tuning=result.to_dict(),
         provenance=provenance(["backstep", *sys.argv[1:]] if args.argv is None else args.argv,
-                              inputs),
-    )
-    spread = None
-    if args.range_draws > 0 and not args.no_range and not isinstance(val_run, Exception):
-        spread = prediction_range(design, args.range_draws, say)
-        design = dataclasses.replace(design, validation={**validation,
-                                                         "monte_carlo": spread.to_dict()})
+                              inputs))
     assert out is not None
     with atomic_paths(out, plot) as (out_tmp, plot_tmp):  # the design and its figure, or none
         if plot_tmp is not None:
-            plots.save_figure(plots.simulation_figure(model_run, rig.limits.u_max_V,
+            plots.save_figure(plots.simulation_figure(result.prediction, rig.limits.u_max_V,
                                                       "Tuned design on the design model"),
                               plot_tmp)
         assert out_tmp is not None
         save_design(design, out_tmp)
     if not args.quiet:
-        unit, k = _error_units(args, rig)
-        print(f"{result.solver.upper()}: {result.status}, {result.iterations} iterations,"
-              f" {result.evaluations} evaluations, {result.wall_time_s:.1f} s"
-              f" ({len(result.scenarios)} scenario(s){', robust' if not args.nominal else ''})")
-        print(f"{tuned.describe()}")
-        g = ", ".join(f"{c:.1f}" for c in result.gains)
-        print(f"gains {', '.join(result.gain_names)} = {g} 1/s; reduction schedule"
-              f" {result.schedule.describe()}")
-        if margin.enabled and result.margin:
-            worst = min(result.margin.items(), key=lambda kv: kv[1]["decay_rate_per_s"] or -1e9)
-            print(f"stability margin: with gains x {margin.gain_scale:g} and"
-                  f" {margin.extra_delay} more sample(s) of delay, slowest decay"
-                  f" {worst[1]['decay_rate_per_s']:.0f} 1/s ({worst[0]}; required"
-                  f" >= {margin.sigma_min_per_s:g} 1/s in every scenario)")
-            ups = [m.get("startup_max_abs_u_V") for m in result.margin.values()]
-            vals = [float(u) for u in ups if isinstance(u, float)]
-            if vals and len(vals) == len(ups):
-                print(f"  start-up in that loop: max |u| {max(vals):.3g} V"
-                      f" (limit {rig.limits.u_max_V:g} V)")
-        else:
-            print("stability margin: not constrained (--no-margin)")
-        m = model_run.metrics
-        print(f"prediction, steady-state peak error (final {m.window_s:.3g} s), in {unit}:")
-        if spread is not None:
-            what = (f"median +-{k * spread.p50_peak_error_V:.4g}, 95 %"
-                    f" +-{k * spread.p95_peak_error_V:.4g}"
-                    if spread.unstable_draws < spread.samples else "every draw unstable")
-            span = (f", first {RANGE_MAX_DURATION_S:g} s"
-                    if args.duration_s > RANGE_MAX_DURATION_S else "")
-            print(f"  validation plant, {spread.samples} draws{span}  {what}; unstable"
-                  f" {spread.unstable_draws} (P(unstable) <= {spread.unstable_upper_bound:.2g}"
-                  f" at {100 * spread.confidence:g} %)")
-            print(f"    over {spread.uncertainty} ({spread.wall_time_s:.1f} s)")
-            print("  detail, at the nominal parameters:")
-        print(f"  design model                 +-{k * m.steady_state_peak_error_V:.4g}"
-              f" (offset {k * m.static_offset_V:+.2g}), max |u| {m.max_abs_u_V:.3g} V"
-              f" (limit {rig.limits.u_max_V:g} V)")
-        if isinstance(val_run, Exception):
-            print(f"  validation plant             diverged: {val_run}")
-        else:
-            v = val_run.metrics
-            print(f"  validation plant (noise)     +-{k * v.steady_state_peak_error_V:.4g}"
-                  f" (offset {k * v.static_offset_V:+.2g}), max |u| {v.max_abs_u_V:.3g} V,"
-                  f" saturated {100 * v.saturated_fraction:.2g} %")
-            ratio = v.steady_state_peak_error_V / max(m.steady_state_peak_error_V, 1e-12)
-            if ratio > 2:
-                from backstep.models import DesignModel
-
-                hints = []
-                richest = DesignModel.richest(rig, controller.mode)
-                if controller.model != richest:
-                    hints.append(f"--design-model {richest.name}")
-                if not controller.integral:
-                    hints.append("--integral")
-                if not rig.standard_errors:
-                    hints.append("identify the rig (backstep excite / identify)")
-                what = (f"try {', '.join(hints)}" if hints else
-                        "the richest design model with integral action on an identified rig"
-                        " still misses what the validation plant has: see docs/validation.md")
-                print(f"  warning: the validation plant's error is {ratio:.1f}x the design"
-                      f" model's: trust the validation figure, not the model's ({what})")
+        _print_summary(args, rig, result, RANGE_MAX_DURATION_S)
         print(f"wrote {out}" + (f" and {plot}" if plot else ""))
     return 0
+
+
+def _print_summary(args: argparse.Namespace, rig: Any, result: Any, range_max_s: float) -> None:
+    """The tune's result in the user's units: solver, design, margin, predictions."""
+    margin, spread, val = result.margin_options, result.monte_carlo, result.validation
+    unit, k = _error_units(args, rig)
+    print(f"{result.solver.upper()}: {result.status}, {result.iterations} iterations,"
+          f" {result.evaluations} evaluations, {result.wall_time_s:.1f} s"
+          f" ({len(result.scenarios)} scenario(s){', robust' if not args.nominal else ''})")
+    print(f"{result.controller.describe()}")
+    g = ", ".join(f"{c:.1f}" for c in result.gains)
+    print(f"gains {', '.join(result.gain_names)} = {g} 1/s; reduction schedule"
+          f" {result.schedule.describe()}")
+    slowest = result.slowest_margin()
+    if slowest is not None:
+        print(f"stability margin: with gains x {margin.gain_scale:g} and"
+              f" {margin.extra_delay} more sample(s) of delay, slowest decay"
+              f" {slowest[1]:.0f} 1/s ({slowest[0]}; required"
+              f" >= {margin.sigma_min_per_s:g} 1/s in every scenario)")
+        start = result.startup_max_abs_u_V()
+        if start is not None:
+            print(f"  start-up in that loop: max |u| {start:.3g} V"
+                  f" (limit {rig.limits.u_max_V:g} V)")
+    else:
+        print("stability margin: not constrained (--no-margin)")
+    m = result.prediction.metrics
+    print(f"prediction, steady-state peak error (final {m.window_s:.3g} s), in {unit}:")
+    if spread is not None:
+        what = (f"median +-{k * spread.p50_peak_error_V:.4g}, 95 %"
+                f" +-{k * spread.p95_peak_error_V:.4g}"
+                if spread.unstable_draws < spread.samples else "every draw unstable")
+        span = f", first {range_max_s:g} s" if args.duration_s > range_max_s else ""
+        print(f"  validation plant, {spread.samples} draws{span}  {what}; unstable"
+              f" {spread.unstable_draws} (P(unstable) <= {spread.unstable_upper_bound:.2g}"
+              f" at {100 * spread.confidence:g} %)")
+        print(f"    over {spread.uncertainty} ({spread.wall_time_s:.1f} s)")
+        print("  detail, at the nominal parameters:")
+    print(f"  design model                 +-{k * m.steady_state_peak_error_V:.4g}"
+          f" (offset {k * m.static_offset_V:+.2g}), max |u| {m.max_abs_u_V:.3g} V"
+          f" (limit {rig.limits.u_max_V:g} V)")
+    if val.run is None:
+        print(f"  validation plant             diverged: {val.diverged}")
+        return
+    v = val.run.metrics
+    print(f"  validation plant (noise)     +-{k * v.steady_state_peak_error_V:.4g}"
+          f" (offset {k * v.static_offset_V:+.2g}), max |u| {v.max_abs_u_V:.3g} V,"
+          f" saturated {100 * v.saturated_fraction:.2g} %")
+    if val.mismatch:
+        hints = []
+        if val.hints.richer_model is not None:
+            hints.append(f"--design-model {val.hints.richer_model}")
+        if val.hints.integral:
+            hints.append("--integral")
+        if val.hints.identify_rig:
+            hints.append("identify the rig (backstep excite / identify)")
+        what = (f"try {', '.join(hints)}" if hints else
+                "the richest design model with integral action on an identified rig"
+                " still misses what the validation plant has: see docs/validation.md")
+        print(f"  warning: the validation plant's error is {val.error_ratio:.1f}x the design"
+              f" model's: trust the validation figure, not the model's ({what})")
 
 
 def _with_estimate(say: Any, args: argparse.Namespace) -> Any:

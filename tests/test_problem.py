@@ -1,0 +1,96 @@
+"""tuning.problem: the NLP's typed terms, theta's encoding, starts that diverge, scenario plants."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from backstep.controller import BacksteppingController
+from backstep.models import DesignModel
+from backstep.paper import PAPER_SCHEDULE, paper_initial_state, paper_reference
+from tuning import tune
+from tuning.options import MarginOptions, TuningOptions
+from tuning.problem import TermSpec, build_problem, encode_theta, margin_delay, scenario_plant
+from tuning.scenarios import NOMINAL, Scenario
+
+
+@pytest.fixture(scope="module")
+def ref(rig):  # type: ignore[no-untyped-def]
+    return paper_reference(rig)
+
+
+@pytest.fixture(scope="module")
+def x0(rig):  # type: ignore[no-untyped-def]
+    return paper_initial_state(rig)
+
+
+def test_scenario_plants_apply_parameters_by_name(rig, case1):  # type: ignore[no-untyped-def]
+    ctrl = BacksteppingController(case1, model=DesignModel.parse("orifice+friction"))
+    sc = Scenario("x", {"supply_pressure_Pa": 0.5, "coulomb_friction_N": 2.0,
+                        "leakage_m3_per_s_Pa": 3.0})  # leakage: not in this model, ignored
+    plant = scenario_plant(rig, ctrl, sc)
+    names = plant.parameter_names
+    assert plant.parameters[names.index("supply_pressure_Pa")] == 0.5 * rig.supply_pressure_Pa
+    assert plant.parameters[names.index("coulomb_friction_N")] == 10.0
+    assert "leakage_m3_per_s_Pa" not in names
+
+
+@pytest.mark.slow
+def test_a_fixed_schedule_is_the_controller_s_own(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    sched = dataclasses.replace(PAPER_SCHEDULE, applies_to="all", duration_s=0.025)
+    ctrl = BacksteppingController(case1, schedule=sched)
+    prob = build_problem(rig, ctrl, ref, TuningOptions(duration_s=0.1, scenarios=NOMINAL,
+                                                       tune_schedule=False), initial_state=x0)
+    _, decoded = prob.decode(prob.theta0)
+    assert decoded == sched.resized(4)
+
+
+@pytest.mark.slow
+def test_a_diverging_start_is_lowered_and_diverging_points_are_nan(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    ctrl = BacksteppingController(case1, gains=(4000.0,) * 4)
+    opts = TuningOptions(duration_s=0.15, scenarios=NOMINAL)
+    prob = build_problem(rig, ctrl, ref, opts, initial_state=x0)
+    assert np.all(1000 * np.exp(prob.theta0[:4]) < 4000.0)  # lowered until finite
+    wild = prob.theta0.copy()
+    wild[:4] = math.log(30.0)  # 30,000 1/s: the rollouts blow up
+    ev = prob.evaluate(wild)
+    assert not (np.isfinite(ev.f) and np.all(np.isfinite(ev.g)))
+    res = tune(rig, ctrl, ref, opts, initial_state=x0)
+    assert res.solver in ("slsqp", "ipopt") and all(v["meets"] for v in res.margin.values())
+
+
+def test_theta_encodes_gains_and_schedule_and_decodes_back(rig, case1):  # type: ignore[no-untyped-def]
+    from backstep.controller import Schedule
+    from tuning.sensitivity import ThetaMap
+
+    tmap = ThetaMap(4, True, (1.0,) * 6)
+    sched = Schedule((0.3, 0.4, 0.5, 0.6), 0.025, "smoothstep", "all")
+    theta = encode_theta(tmap, (200.0, 900.0, 1100.0, 3000.0), sched)
+    C, s = tmap.numeric(theta)
+    np.testing.assert_allclose(C, (200.0, 900.0, 1100.0, 3000.0), rtol=1e-14)
+    np.testing.assert_allclose(s, (0.3, 0.4, 0.5, 0.6, 0.025, 1.0), rtol=1e-14)
+    # An inactive schedule is rho0 = 1 (the gains unreduced).
+    assert list(encode_theta(tmap, (1e3,) * 4, Schedule((1.0,) * 4))[4:8]) == [1.0] * 4
+
+
+@pytest.mark.slow
+def test_the_problem_s_terms_are_typed_and_encode_inverts_decode(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    ctrl = BacksteppingController(case1)
+    prob = build_problem(rig, ctrl, ref, TuningOptions(duration_s=0.15, scenarios=NOMINAL),
+                         initial_state=x0)
+    kinds = {t.spec.kind: t for t in prob.terms}
+    assert set(kinds) == {"scenario", "margin", "startup"} and len(prob.terms) == 3
+    assert all(isinstance(t.spec, TermSpec) for t in prob.terms)
+    scen, margin, start = kinds["scenario"], kinds["margin"], kinds["startup"]
+    assert scen.spec.weight == 1.0 and scen.spec.gamma == 1.0 and not scen.margin
+    assert margin.margin and margin.spec.weight == 0.0 and margin.spec.gamma == 1.25
+    assert margin.spec.controller.delay_samples == margin_delay(ctrl, NOMINAL[0], MarginOptions())
+    assert start.label.startswith("margin start-up:") and start.n < prob.n_samples
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        scen.spec.weight = 2.0  # type: ignore[misc]
+    theta = prob.theta0 + 0.01
+    gains, sched = prob.decode(theta)
+    np.testing.assert_allclose(prob.encode(gains, sched), theta, rtol=1e-12)
