@@ -261,12 +261,12 @@ class TuningProblem:
         self._cache: tuple[bytes, Evaluation] | None = None
         self.evaluations = 0
         self.J0 = 1.0
-        self.theta0 = self._finite_start(self.theta0, say)
+        self.theta0 = self.finite_start(self.theta0, say)
         e0 = self.evaluate(self.theta0)
         self.J0 = e0.raw["J"] if math.isfinite(e0.raw["J"]) and e0.raw["J"] > 0 else 1.0
         self._cache = None
 
-    def _finite_start(self, theta: np.ndarray, say: Callable[[str], None]) -> np.ndarray:
+    def finite_start(self, theta: np.ndarray, say: Callable[[str], None]) -> np.ndarray:
         """A starting point where every rollout stays finite (the solver needs one).
 
         A margin loop that diverges needs lower gains; a scenario that diverges during the
@@ -326,6 +326,11 @@ class TuningProblem:
             n = min(n, max(int(self.window_samples[0]),
                            int(round((self.ubx[-1] * 0.01 + 0.02) * fs))))
         return Term(spec, z0, spec.noise[:, :n], roll, tmap, n)
+
+    def labels(self) -> tuple[str, ...]:
+        """The constraints' labels, in the order of ``Evaluation.g`` (from the latest
+        evaluation; evaluated at the start if there is none)."""
+        return (self._cache[1] if self._cache is not None else self.evaluate(self.theta0)).labels
 
     def margin_names(self) -> tuple[str, ...]:
         return tuple(t.spec.scenario.name for t in self.terms if t.margin)

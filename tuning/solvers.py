@@ -298,8 +298,7 @@ def _objective_text(f: float) -> str:
 def _worst(problem: TuningProblem, g: np.ndarray) -> str:
     if not g.size:
         return "no constraints"
-    labels = problem.evaluate(problem.theta0).labels if problem._cache is None else \
-        problem._cache[1].labels
+    labels = problem.labels()
     gg = np.where(np.isfinite(g), g, np.inf)
     i = int(np.argmax(gg))
     state = "holds" if gg[i] <= 1e-6 else "violated"

@@ -157,7 +157,7 @@ def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
                                f" must be >= {options.margin.sigma_min_per_s:g} 1/s and the"
                                f" start-up within {options.u_margin:g} u_max)", status, stats)
         say(f"  margin missed in {', '.join(added)}: adding it to the NLP")
-        theta = prob._finite_start(theta, say)
+        theta = prob.finite_start(theta, say)
     check_input_limit(checks, rig, options, status, stats)
     say("re-simulating the optimum with the simulator")
     predict_s = None if prediction is None else prediction.duration_s
