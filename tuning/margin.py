@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -186,7 +187,7 @@ def _call(f: ca.Function, *args: np.ndarray) -> list[np.ndarray]:
     """``f`` compiled, on numpy arrays through a buffer (no DM conversion)."""
     from backstep.compile import BufferedFunction, compiled
 
-    key = id(f)
+    key = (id(f), threading.get_ident())  # a buffer per thread: the NLP runs terms in threads
     if key not in _BUFFERS:
         _BUFFERS[key] = (f, BufferedFunction(compiled(f, flags=MARGIN_FLAGS)))
     call = _BUFFERS[key][1]
@@ -195,7 +196,7 @@ def _call(f: ca.Function, *args: np.ndarray) -> list[np.ndarray]:
     return outs
 
 
-_BUFFERS: dict[int, tuple[ca.Function, Any]] = {}
+_BUFFERS: dict[tuple[int, int], tuple[ca.Function, Any]] = {}
 
 
 def margin_value(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap,
