@@ -10,14 +10,17 @@ it. Then every tuned design is checked against the target (stable and within u_m
 every scenario with every gain x 1.25 and one more sample of delay) and judged on the
 two-chamber and load-pressure validation plants (noise, quantisation, mean of 3 seeds).
 
-    .venv/bin/python bench/bench_tuning.py [--quick] [--only TEXT] [--tuning-only]
+    .venv/bin/python bench/bench_tuning.py [--quick] [--only TEXT] [--tuning-only] [--no-cold]
 
 ``--only TEXT`` keeps the structures whose name contains TEXT (``--only orifice``: the
-default structure); ``--tuning-only`` leaves out the margin targets and validation plants.
+default structure); ``--tuning-only`` leaves out the margin targets and validation plants;
+``--no-cold`` the fresh-process run. The warm default tune runs twice side by side: on one
+thread (``BACKSTEP_TUNING_THREADS=1``) and on every core (the terms in threads; same bits).
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import os
 import platform
@@ -119,8 +122,15 @@ def margin_target(rig, ctrl, ref, x0, strict: bool = False) -> tuple[bool, float
 
 
 def main() -> None:
-    quick = "--quick" in sys.argv
-    only = sys.argv[sys.argv.index("--only") + 1] if "--only" in sys.argv else ""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="no cold run, 300 Nelder-Mead evaluations")
+    ap.add_argument("--only", default="", metavar="TEXT",
+                    help="the structures whose name contains TEXT")
+    ap.add_argument("--tuning-only", action="store_true",
+                    help="leave out the margin targets and the validation plants")
+    ap.add_argument("--no-cold", action="store_true", help="leave out the fresh-process run")
+    args = ap.parse_args()
+    quick, only = args.quick, args.only
     rig = paper_rig()
     spec = paper_case(1, rig)
     ref = paper_reference(rig)
@@ -136,11 +146,17 @@ def main() -> None:
         ctrl = BacksteppingController(spec, **kw)  # type: ignore[arg-type]
         kw_src = "{}" if not kw else ('{"model": DesignModel.parse("orifice+leakage+friction"),'
                                       ' "integral": True, "estimator": "spool"}')
-        cold = None if quick else cold_seconds(kw_src)
+        cold = None if quick or args.no_cold else cold_seconds(kw_src)
         tune(rig, ctrl, ref, TuningOptions(), initial_state=x0)  # compile in this process
+        os.environ["BACKSTEP_TUNING_THREADS"] = "1"
+        t0 = time.perf_counter()
+        one = tune(rig, ctrl, ref, TuningOptions(), initial_state=x0)
+        warm_one = time.perf_counter() - t0
+        del os.environ["BACKSTEP_TUNING_THREADS"]
         t0 = time.perf_counter()
         res = tune(rig, ctrl, ref, TuningOptions(), initial_state=x0)
         warm = time.perf_counter() - t0
+        same = one.gains == res.gains and one.objective == res.objective
         t0 = time.perf_counter()
         try:
             sl: TuningResult | None = tune(rig, ctrl, ref, TuningOptions(solver="ipopt"),
@@ -154,6 +170,8 @@ def main() -> None:
         nm = nelder_mead(prob, max_evaluations=300 if quick else 1500)
         print(f"\n{name}: {len(res.scenarios)} scenarios x {prob.n_samples} samples,"
               f" {prob.tmap.n_theta} variables, margin loops {', '.join(prob.margin_names())}")
+        print(f"  default on one thread: {warm_one:6.2f} s warm; on {os.cpu_count()} threads"
+              f" {warm:.2f} s ({warm_one / warm:.2f}x), the same gains and objective: {same}")
         print(f"  default (solver auto: {res.solver.upper()}): {warm:6.2f} s warm"
               + (f", {cold:6.1f} s cold (fresh process, empty cache)" if cold else "")
               + f"; {res.iterations} iterations, {res.evaluations} evaluations, {res.rounds}"
@@ -172,7 +190,7 @@ def main() -> None:
                   f" objective {nm.objective / sl.objective:.3f}x"))
         designs.append((f"{name}, tuned", ctrl.with_gains(res.gains, res.schedule)))
         print(f"  tuned gains {', '.join(f'{c:.6g}' for c in res.gains)}; schedule {res.schedule}")
-    if "--tuning-only" in sys.argv:
+    if args.tuning_only:
         return
     print("\ntarget: stable and within u_max in every scenario with every gain x 1.25 and one"
           " more sample of delay than designed for (the delay scenario is that loop already);"

@@ -94,3 +94,34 @@ def test_the_problem_s_terms_are_typed_and_encode_inverts_decode(rig, case1, ref
     theta = prob.theta0 + 0.01
     gains, sched = prob.decode(theta)
     np.testing.assert_allclose(prob.encode(gains, sched), theta, rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_terms_in_threads_give_the_same_bits_as_in_one(rig, case1, ref, x0, monkeypatch
+                                                       ):  # type: ignore[no-untyped-def]
+    """The robust problem's terms run in threads; the sums keep their order, so the
+    evaluation (values and gradients, and the value-only pass) does not depend on it."""
+    ctrl = BacksteppingController(case1)
+    prob = build_problem(rig, ctrl, ref, TuningOptions(duration_s=0.15), initial_state=x0)
+    assert len(prob.terms) > 2
+    theta = prob.theta0 + 0.01
+    out = {}
+    for n in ("1", "3"):
+        monkeypatch.setenv("BACKSTEP_TUNING_THREADS", n)
+        prob._cache = None
+        ev = prob.evaluate(theta)
+        out[n] = (ev.f, ev.grad_f, ev.g, ev.jac_g, prob.value(theta))
+    for a, b in zip(out["1"][:4], out["3"][:4], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert out["1"][4][0] == out["3"][4][0]
+    np.testing.assert_array_equal(out["1"][4][1], out["3"][4][1])
+
+
+def test_a_bad_thread_count_is_named(monkeypatch):  # type: ignore[no-untyped-def]
+    from tuning.problem import tuning_threads
+
+    monkeypatch.setenv("BACKSTEP_TUNING_THREADS", "two")
+    with pytest.raises(ValueError, match="BACKSTEP_TUNING_THREADS"):
+        tuning_threads()
+    monkeypatch.setenv("BACKSTEP_TUNING_THREADS", "2")
+    assert tuning_threads() == 2

@@ -37,8 +37,11 @@ sensitivities carried through the compiled step, one pass per term).
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import functools
 import math
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -61,7 +64,7 @@ from backstep.simulation import (
 )
 from backstep.specimen import ScaledSpecimen, SpecimenModel
 from backstep.stability import state_scale
-from tuning.margin import MARGIN_FLAGS, margin_value, margin_window_functions
+from tuning.margin import MARGIN_FLAGS, MarginValue, margin_value, margin_window_functions
 from tuning.options import MarginOptions, TuningFailed, TuningOptions
 from tuning.scenarios import Scenario, robust_scenarios
 from tuning.sensitivity import (
@@ -190,6 +193,31 @@ def theta_bounds(tmap: ThetaMap, C_min: float, C_max: float) -> tuple[np.ndarray
     lbx = np.r_[[math.log(C_min / tmap.C_ref)] * ng, [0.05] * ng, 0.1]
     ubx = np.r_[[math.log(C_max / tmap.C_ref)] * ng, [1.0] * ng, 10.0]
     return lbx, ubx
+
+
+def tuning_threads() -> int:
+    """How many threads evaluate the problem's terms (the compiled rollouts run without
+    the GIL): ``BACKSTEP_TUNING_THREADS``, or every core of the machine."""
+    text = os.environ.get("BACKSTEP_TUNING_THREADS", "")
+    try:
+        n = int(text) if text else (os.cpu_count() or 1)
+    except ValueError:
+        raise ValueError(f"BACKSTEP_TUNING_THREADS: expected a whole number of threads, got"
+                         f" {text!r}") from None
+    return max(1, n)
+
+
+@functools.lru_cache(maxsize=4)
+def _pool(n: int) -> concurrent.futures.ThreadPoolExecutor:
+    return concurrent.futures.ThreadPoolExecutor(max_workers=n, thread_name_prefix="tuning")
+
+
+def in_threads(fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
+    """``[fn(x) for x in items]``, on :func:`tuning_threads` threads (in order)."""
+    n = min(tuning_threads(), len(items))
+    if n <= 1:
+        return [fn(x) for x in items]
+    return list(_pool(n).map(fn, items))
 
 
 class TuningProblem:
@@ -448,11 +476,21 @@ class TuningProblem:
         raw: dict[str, Any] = {"J": 0.0, "terms": {}}
         mo = self.options.margin
         lim2 = self.options.u_margin**2
-        for term in self.terms:
+        def run(term: Term) -> tuple[RolloutValue, MarginValue | None]:
             v = self._run(term, theta)
             if v.ks > DIVERGED_KS:
                 # |u| beyond 1e10 u_max somewhere: the loop has left any physical state.
                 v = dataclasses.replace(v, J=math.nan, ks=math.nan)
+            if not (term.margin and v.finite and v.z is not None and v.S is not None):
+                return v, None
+            spec = term.spec
+            return v, margin_value(spec.plant, spec.controller.structure, self.rig, term.tmap,
+                                   theta, spec.gamma, self.pc, v.z, v.S, self.yr,
+                                   self.window_samples, state_scale(spec.plant, spec.controller))
+
+        # The terms' rollouts run in threads; the sums below keep the terms' order, so the
+        # result is the same to the bit for any number of threads.
+        for term, (v, m) in zip(self.terms, in_threads(run, self.terms), strict=True):
             info: dict[str, Any] = {"J": v.J, "ks": v.ks}
             if not term.margin:
                 w = term.spec.weight
@@ -467,12 +505,7 @@ class TuningProblem:
                 g.append(v.ks - 1.0)
                 jg.append(v.grad_ks.copy())
                 labels.append(f"{term.label}: |u| <= u_max")
-                if v.finite and v.z is not None and v.S is not None:
-                    spec = term.spec
-                    scale = state_scale(spec.plant, spec.controller)
-                    m = margin_value(spec.plant, spec.controller.structure, self.rig, term.tmap,
-                                     theta, spec.gamma, self.pc, v.z, v.S, self.yr,
-                                     self.window_samples, scale)
+                if m is not None:
                     bound = mo.sigma_min_per_s * m.window_s
                     g.append((m.log_bound + bound) / bound)
                     jg.append(m.grad_log_bound / bound)
@@ -502,19 +535,26 @@ class TuningProblem:
         lim2 = self.options.u_margin**2
         f = 0.0
         g: list[float] = []
-        for term, roll in zip(self.terms, self._value_rollouts, strict=True):
+        def run(pair: tuple[Term, SensitivityRollout]) -> tuple[RolloutValue, MarginValue | None]:
+            term, roll = pair
             v = self._run(term, theta, roll)
+            if not (term.margin and np.isfinite(v.J) and v.z is not None
+                    and np.all(np.isfinite(v.z))):
+                return v, None
+            spec = term.spec
+            return v, margin_value(spec.plant, spec.controller.structure, self.rig, term.tmap,
+                                   theta, spec.gamma, self.pc, v.z, None, self.yr,
+                                   self.window_samples, state_scale(spec.plant, spec.controller))
+
+        pairs = list(zip(self.terms, self._value_rollouts, strict=True))
+        for term, (v, m) in zip(self.terms, in_threads(run, pairs), strict=True):
             if not term.margin:
                 if term.spec.weight:
                     f += term.spec.weight * v.J / self.J0
                 g.append(v.ks / lim2 - 1.0)
                 continue
             g.append(v.ks - 1.0)
-            if np.isfinite(v.J) and v.z is not None and np.all(np.isfinite(v.z)):
-                spec = term.spec
-                m = margin_value(spec.plant, spec.controller.structure, self.rig, term.tmap,
-                                 theta, spec.gamma, self.pc, v.z, None, self.yr,
-                                 self.window_samples, state_scale(spec.plant, spec.controller))
+            if m is not None:
                 bound = mo.sigma_min_per_s * m.window_s
                 g.append((m.log_bound + bound) / bound)
             else:
