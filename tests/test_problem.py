@@ -13,7 +13,7 @@ from backstep.models import DesignModel
 from backstep.paper import PAPER_SCHEDULE, paper_initial_state, paper_reference
 from tuning import tune
 from tuning.options import MarginOptions, TuningOptions
-from tuning.problem import TermSpec, build_problem, encode_theta, margin_delay, scenario_plant
+from tuning.problem import TermSpec, build_problem, margin_delay, scenario_plant
 from tuning.scenarios import NOMINAL, Scenario
 
 
@@ -68,12 +68,12 @@ def test_theta_encodes_gains_and_schedule_and_decodes_back(rig, case1):  # type:
 
     tmap = ThetaMap(4, True, (1.0,) * 6)
     sched = Schedule((0.3, 0.4, 0.5, 0.6), 0.025, "smoothstep", "all")
-    theta = encode_theta(tmap, (200.0, 900.0, 1100.0, 3000.0), sched)
+    theta = tmap.encode((200.0, 900.0, 1100.0, 3000.0), sched)
     C, s = tmap.numeric(theta)
     np.testing.assert_allclose(C, (200.0, 900.0, 1100.0, 3000.0), rtol=1e-14)
     np.testing.assert_allclose(s, (0.3, 0.4, 0.5, 0.6, 0.025, 1.0), rtol=1e-14)
     # An inactive schedule is rho0 = 1 (the gains unreduced).
-    assert list(encode_theta(tmap, (1e3,) * 4, Schedule((1.0,) * 4))[4:8]) == [1.0] * 4
+    assert list(tmap.encode((1e3,) * 4, Schedule((1.0,) * 4))[4:8]) == [1.0] * 4
 
 
 @pytest.mark.slow

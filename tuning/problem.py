@@ -179,22 +179,6 @@ class Evaluation:
     raw: dict[str, Any]
 
 
-def encode_theta(tmap: ThetaMap, gains: Any, schedule: Schedule) -> np.ndarray:
-    """theta of gains (1/s) and a schedule: the inverse of :meth:`ThetaMap.numeric`
-    (an inactive schedule as rho0 = 1)."""
-    rho = schedule.rho0 if schedule.active else (1.0,) * tmap.n_gains
-    return np.r_[np.log(np.asarray(gains, float) / tmap.C_ref), rho,
-                 max(schedule.duration_s, 0.001) / 0.01]
-
-
-def theta_bounds(tmap: ThetaMap, C_min: float, C_max: float) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of theta: C_i in [C_min, C_max], rho0_i in [0.05, 1], T_r in [1, 100] ms."""
-    ng = tmap.n_gains
-    lbx = np.r_[[math.log(C_min / tmap.C_ref)] * ng, [0.05] * ng, 0.1]
-    ubx = np.r_[[math.log(C_max / tmap.C_ref)] * ng, [1.0] * ng, 10.0]
-    return lbx, ubx
-
-
 def tuning_threads() -> int:
     """How many threads evaluate the problem's terms (the compiled rollouts run without
     the GIL): ``BACKSTEP_TUNING_THREADS``, or every core of the machine."""
@@ -259,8 +243,8 @@ class TuningProblem:
         self.scenarios = options.scenarios or robust_scenarios(rig, controller.model)
         self.pc = controller.parameters(rig)
         C0 = np.clip(np.asarray(controller.gains, float), options.C_min, self.C_max)
-        self.theta0 = encode_theta(self.tmap, C0, schedule_start)
-        self.lbx, self.ubx = theta_bounds(self.tmap, options.C_min, self.C_max)
+        self.theta0 = self.tmap.encode(C0, schedule_start)
+        self.lbx, self.ubx = self.tmap.bounds(options.C_min, self.C_max)
         if not options.tune_schedule:
             self.lbx[ng:] = self.ubx[ng:] = self.theta0[ng:]
         self.theta0 = np.clip(self.theta0, self.lbx, self.ubx)
@@ -578,7 +562,7 @@ class TuningProblem:
     def encode(self, gains: Any, schedule: Schedule) -> np.ndarray:
         """The variables of ``gains`` (1/s) and ``schedule``, within the bounds (the inverse
         of :meth:`decode`; an inactive schedule: rho0 = 1 and the start's duration)."""
-        theta = encode_theta(self.tmap, gains, schedule)
+        theta = self.tmap.encode(gains, schedule)
         if not schedule.active:
             theta[-1] = self.theta0[-1]
         return np.clip(theta, self.lbx, self.ubx)

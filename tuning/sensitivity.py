@@ -25,6 +25,7 @@ compiled code.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -70,6 +71,20 @@ class ThetaMap:
         else:
             sched = ca.DM(list(self.schedule_vector)) + 0 * theta[0]
         return C, sched
+
+    def encode(self, gains: Any, schedule: Any) -> np.ndarray:
+        """theta of gains (1/s) and a :class:`~backstep.controller.Schedule`: the inverse of
+        :meth:`numeric` (an inactive schedule as rho0 = 1)."""
+        rho = schedule.rho0 if schedule.active else (1.0,) * self.n_gains
+        return np.r_[np.log(np.asarray(gains, float) / self.C_ref), rho,
+                     max(schedule.duration_s, 0.001) / 0.01]
+
+    def bounds(self, C_min: float, C_max: float) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of theta: C_i in [C_min, C_max], rho0_i in [0.05, 1], T_r in [1, 100] ms."""
+        ng = self.n_gains
+        lbx = np.r_[[math.log(C_min / self.C_ref)] * ng, [0.05] * ng, 0.1]
+        ubx = np.r_[[math.log(C_max / self.C_ref)] * ng, [1.0] * ng, 10.0]
+        return lbx, ubx
 
     def numeric(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         theta = np.asarray(theta, dtype=float).ravel()
