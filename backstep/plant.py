@@ -121,6 +121,11 @@ class PlantModel:
         return len(self.state_names)
 
     @property
+    def n_parameters(self) -> int:
+        """Entries of ``p``, the rhs's third input (``parameters``, named ``parameter_names``)."""
+        return int(self.parameters.size)
+
+    @property
     def n_sensors(self) -> int:
         return len(self.sensor_names)
 
@@ -144,7 +149,7 @@ class PlantModel:
     @functools.cached_property
     def _y_as_sensors(self) -> ca.Function:
         x = ca.SX.sym("x", self.n_states)
-        p = ca.SX.sym("p", self.rhs.size1_in(2))
+        p = ca.SX.sym("p", self.n_parameters)
         return ca.Function(f"{self.identifier}_sensors", [x, p], [self.rhs(x, 0, p)[1]], ["x", "p"],
                            ["s"])
 

@@ -215,7 +215,7 @@ def output_trajectory(plant: PlantModel, mode: ControlMode, x: np.ndarray,
 def _plant_integrator(plant: PlantModel, T: float, substeps: int) -> ca.Function:
     x = ca.SX.sym("x", plant.n_states)
     u = ca.SX.sym("u")
-    p = ca.SX.sym("p", plant.rhs.size1_in(2))
+    p = ca.SX.sym("p", plant.n_parameters)
     dae = {"x": x, "u": u, "p": p, "ode": plant.rhs(x, u, p)[0]}
     return ca.integrator(f"{plant.identifier}_rk4", "rk", dae, 0.0, T,
                          {"simplify": True, "number_of_finite_elements": substeps})
@@ -265,20 +265,20 @@ def closed_loop_step_function(plant: PlantModel, controller: Controller | Struct
     ctrl = st.step_function(rig, saturate)
     integ = _plant_integrator(plant, 1.0 / fs, substeps)
     xp = ca.SX.sym("xp", plant.n_states)
-    xc = ca.SX.sym("xc", ctrl.size1_in(0))
+    xc = ca.SX.sym("xc", ctrl.size1_in("xc"))
     k = ca.SX.sym("k")
-    yr = ca.SX.sym("yr", ctrl.size1_in(3))
+    yr = ca.SX.sym("yr", ctrl.size1_in("yr"))
     nz = ca.SX.sym("noise", plant.n_sensors)
     du = ca.SX.sym("du")
-    C = ca.SX.sym("C", ctrl.size1_in(5))
-    sched = ca.SX.sym("sched", ctrl.size1_in(4) + 2)
-    pc = ca.SX.sym("pc", ctrl.size1_in(6))
-    pp = ca.SX.sym("pp", plant.rhs.size1_in(2))
+    C = ca.SX.sym("C", ctrl.size1_in("C"))
+    sched = ca.SX.sym("sched", ctrl.size1_in("rho") + 2)
+    pc = ca.SX.sym("pc", ctrl.size1_in("p"))
+    pp = ca.SX.sym("pp", plant.n_parameters)
     v_true = plant.rhs(xp, 0, pp)[2]
     y = _measure(plant, xp, pp, nz, quantise)
     rho = schedule_expression(k / fs, sched)
     # A controller reads the first entries of y it was built for (4, or 5 with strain).
-    y_ctrl = y[:ctrl.size1_in(1)]
+    y_ctrl = y[:ctrl.size1_in("y")]
     xc_next, u_cmd, u, v_hat = ctrl(xc, y_ctrl, v_true, yr, rho, C, pc)
     u = u + du
     if saturate:
@@ -662,7 +662,7 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     consts = [np.asarray(controller.gain_vector(), float), np.asarray(controller.schedule_vector(),
                                                                      float),
               np.asarray(prep.pc, float), pp]
-    nx, nxc = plant.n_states, step.size1_in(1)
+    nx, nxc = plant.n_states, step.size1_in("xc")
     X_next = np.zeros((nx, total), order="F")
     XC = np.zeros((nxc, total), order="F")
     K = np.zeros((1, total), order="F")
@@ -673,7 +673,7 @@ def simulate(rig: Rig, controller: Controller, reference: Reference,
     y0 = plant.sensor_matrix @ (np.asarray(plant.sensor_function()(prep.xp0, pp)
                                            ).ravel() + prep.noise[:, 0])
     xp = np.asarray(prep.xp0, float).copy()
-    n_read = structure.step_function(rig).size1_in(1)  # the controller's own y (cached)
+    n_read = structure.step_function(rig).size1_in("y")  # the controller's own y (cached)
     xc0 = np.asarray(structure.initial_state(y0[:n_read], yr[:, 0]), float).ravel()
     xc = xc0.copy()
     if xc.size != nxc:
@@ -741,7 +741,7 @@ def simulate_cvodes(rig: Rig, controller: Controller, reference: Reference,
     T = 1.0 / rig.limits.sample_rate_Hz
     xs = ca.SX.sym("xs", plant.n_states)
     u = ca.SX.sym("u")
-    p = ca.SX.sym("p", plant.rhs.size1_in(2))
+    p = ca.SX.sym("p", plant.n_parameters)
     scale = ca.DM(plant.state_scale)
     ode = plant.rhs(xs * scale, u, p)[0] / scale
     integ = ca.integrator("cvodes_hold", "cvodes", {"x": xs, "u": u, "p": p, "ode": ode}, 0.0, T,
@@ -757,7 +757,7 @@ def simulate_cvodes(rig: Rig, controller: Controller, reference: Reference,
     X = np.zeros((plant.n_states, n))
     U = np.zeros((3, n))
     Y = np.zeros((plant.n_measured, n))
-    n_read = ctrl.size1_in(1)
+    n_read = ctrl.size1_in("y")
     xp = prep.xp0.copy()
     xc = None
     for k in range(n):

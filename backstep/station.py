@@ -771,7 +771,7 @@ def _plant_functions(plant: Any, rig: Any, substeps: int, quantise: bool
     integ = _plant_integrator(plant, 1.0 / fs, substeps)
     xp = ca.SX.sym("xp", plant.n_states)
     nz = ca.SX.sym("noise", plant.n_sensors)
-    pp = ca.SX.sym("pp", plant.rhs.size1_in(2))
+    pp = ca.SX.sym("pp", plant.n_parameters)
     u = ca.SX.sym("u")
     measure = ca.Function("station_plant_measure", [xp, nz, pp],
                           [_measure(plant, xp, pp, nz, quantise)], ["xp", "noise", "pp"], ["y"])

@@ -75,18 +75,18 @@ def margin_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap
     """The step's Jacobian in z, scaled (``D^-1 J D``, D the states' typical magnitudes),
     as an SX Function (with the Jacobian's sparsity)."""
     step = closed_loop_step_function(plant, structure, rig, substeps=2, saturate=False)
-    nxp, nxc = step.size1_in(0), step.size1_in(1)
+    nxp, nxc = step.size1_in("xp"), step.size1_in("xc")
     nz, nth = nxp + nxc, tmap.n_theta
     z = ca.SX.sym("z", nz)
     k = ca.SX.sym("k")
-    yr = ca.SX.sym("yr", step.size1_in(3))
+    yr = ca.SX.sym("yr", step.size1_in("yr"))
     theta = ca.SX.sym("theta", nth)
     gamma = ca.SX.sym("gamma")
-    pc = ca.SX.sym("pc", step.size1_in(8))
-    pp = ca.SX.sym("pp", step.size1_in(9))
+    pc = ca.SX.sym("pc", step.size1_in("pc"))
+    pp = ca.SX.sym("pp", step.size1_in("pp"))
     D = ca.SX.sym("D", nz)
     C, sched = tmap.symbolic(theta)
-    out = step(z[:nxp], z[nxp:], k, yr, ca.DM.zeros(step.size1_in(4)), 0, gamma * C, sched, pc,
+    out = step(z[:nxp], z[nxp:], k, yr, ca.DM.zeros(step.size1_in("noise")), 0, gamma * C, sched, pc,
                pp)
     F = ca.vertcat(out[0], out[1])
     J = ca.jacobian(F, z)  # sparse (47 of 144 entries for the default structure)
@@ -113,7 +113,7 @@ def margin_window_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: T
     one SX step: their C does not grow with ``n``.
     """
     jac = margin_functions(plant, structure, rig, tmap)
-    nz, nth = jac.size1_in(0), tmap.n_theta
+    nz, nth = jac.size1_in("z"), tmap.n_theta
     # One SX step: the Jacobian at z_k and the sweep's product (fused: the reverse pass
     # recomputes J_k from z_k instead of storing n Jacobians, which spilled the cache).
     B = ca.SX.sym("B", nz, nz)
@@ -150,10 +150,10 @@ def margin_window_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: T
                        ).mapaccum("margin_adjoint", n, 2)
     x = ca.MX.sym("x", nz * n + nth)
     kk = ca.MX.sym("k", 1, n)
-    yr = ca.MX.sym("yr", jac.size1_in(2), n)
+    yr = ca.MX.sym("yr", jac.size1_in("yr"), n)
     gamma = ca.MX.sym("gamma")
-    pc = ca.MX.sym("pc", jac.size1_in(5))
-    pp = ca.MX.sym("pp", jac.size1_in(6))
+    pc = ca.MX.sym("pc", jac.size1_in("pc"))
+    pp = ca.MX.sym("pp", jac.size1_in("pp"))
     D = ca.MX.sym("D", nz)
     Z = ca.reshape(x[:nz * n], nz, n)
     th = x[nz * n:]
@@ -171,7 +171,7 @@ def margin_window_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: T
     Z_rev = ca.MX.sym("z_rev", nz, n)
     S_rev = ca.MX.sym("S_rev", nz * nth, n)
     k_rev = ca.MX.sym("k_rev", 1, n)
-    yr_rev = ca.MX.sym("yr_rev", jac.size1_in(2), n)
+    yr_rev = ca.MX.sym("yr_rev", jac.size1_in("yr"), n)
     th_in = ca.MX.sym("theta", nth)
     consts = [ca.repmat(v, 1, n) for v in (th_in, gamma, pc, pp, D)]
     _, accs = back(Bbar_n, ca.DM.zeros(nth), B_rev, Z_rev, k_rev, yr_rev, *consts, S_rev)

@@ -118,20 +118,20 @@ class RolloutValue:
 def _augmented_step(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, store: bool,
                     gradient: bool = True) -> ca.Function:
     step = closed_loop_step_function(plant, structure, rig, substeps=2, saturate=False)
-    nxp, nxc = step.size1_in(0), step.size1_in(1)
+    nxp, nxc = step.size1_in("xp"), step.size1_in("xc")
     nz, nth_all = nxp + nxc, tmap.n_theta
     nth = nth_all if gradient else 0  # sensitivity directions
     z = ca.SX.sym("z", nz)
     S = ca.SX.sym("S", nz, nth)
     acc = ca.SX.sym("acc", 2 * nth + 3)  # J, grad J, KS max, KS sum, KS weighted gradient
     k = ca.SX.sym("k")
-    yr = ca.SX.sym("yr", step.size1_in(3))
-    noise = ca.SX.sym("noise", step.size1_in(4))
+    yr = ca.SX.sym("yr", step.size1_in("yr"))
+    noise = ca.SX.sym("noise", step.size1_in("noise"))
     w = ca.SX.sym("w", 2)  # objective weight, and 1/0: this sample counts in the KS bound
     theta = ca.SX.sym("theta", nth_all)
     gamma = ca.SX.sym("gamma")  # gain scale (the stability margin's 1.25)
-    pc = ca.SX.sym("pc", step.size1_in(8))
-    pp = ca.SX.sym("pp", step.size1_in(9))
+    pc = ca.SX.sym("pc", step.size1_in("pc"))
+    pp = ca.SX.sym("pp", step.size1_in("pp"))
     consts = ca.SX.sym("consts", 4)  # u_lim, KS sharpness rho, volts per metre, input bias V
     u_lim, rho_ks, sd, bias = consts[0], consts[1], consts[2], consts[3]
     C, sched = tmap.symbolic(theta)
@@ -199,7 +199,7 @@ class SensitivityRollout:
         self.store, self.chunk, self.gradient = store, chunk, gradient
         self.step, roll = rollout_graph(plant, structure, rig, tmap, store, chunk, gradient)
         self._call = BufferedFunction(compiled(roll, flags=FLAGS))
-        self.nz = self.step.size1_in(0)
+        self.nz = self.step.size1_in("z")
 
     def __call__(self, theta: np.ndarray, z0: np.ndarray, yr: np.ndarray, noise: np.ndarray,
                  weights: np.ndarray, pc: np.ndarray, *, ks_mask: np.ndarray | None = None,

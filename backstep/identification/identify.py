@@ -434,7 +434,7 @@ def _prediction_function(name: ModelName, h: float, window: int, count: int) -> 
     count), p, Vt) -> states at the samples (n_x, window * count)."""
     step = step_function(model_by_name(name), h)
     acc = step.mapaccum(f"{name}_window", window, 1)
-    x0 = ca.MX.sym("x0", step.size1_in(0))
+    x0 = ca.MX.sym("x0", step.size1_in("x"))
     u = ca.MX.sym("u", 1, window)
     w0 = ca.MX.sym("w0", 1, window)
     w1 = ca.MX.sym("w1", 1, window)
