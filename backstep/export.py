@@ -76,7 +76,7 @@ from backstep.reference import SineReference, SweptSineReference
 from backstep.rig import RIG_PARAMETERS
 from backstep.simulation import SimulationOptions, simulate
 
-__all__ = ["ExportedCode", "export_c", "controller_functions", "template",
+__all__ = ["ExportedCode", "export_c", "controller_functions", "exported_functions", "template",
            "FLOAT32_BOUND_FACTOR", "MEASURED_PATH_FACTOR", "TEMPLATES"]
 
 Precision = Literal["float32", "float64"]
@@ -183,7 +183,200 @@ def controller_functions(design: Design, prefix: str = "bs") -> dict[str, ca.Fun
         t = ca.SX.sym("t")
         out["reference"] = ca.Function(f"{prefix}_reference_casadi", [t], [ref.function()(t)],
                                        ["t"], ["yr"], opts)
+    return {name: _shorter_chains(_fewer_divisions(f)) for name, f in out.items()}
+
+
+_Instruction = tuple[int, list[int], list[int], list[int]]
+#: Latencies (cycles) of the operations, for the chains' lengths: x86-64 (Zen 2) and the
+#: Cortex-M4F's are alike in ratio (add/mul 3 and 1, divide 13 and 14, sqrt 20 and 14).
+_LATENCY = {ca.OP_DIV: 13, ca.OP_SQRT: 20, ca.OP_INPUT: 0, ca.OP_CONST: 0, ca.OP_OUTPUT: 0,
+            ca.OP_NEG: 1, ca.OP_FABS: 1}
+
+
+def exported_functions(design: Design, prefix: str = "bs") -> dict[str, ca.Function]:
+    """:func:`controller_functions` as the export generates them: the design's gains and
+    schedule compiled in, like the plant parameters.
+
+    ``measured(xc, y, yr, t_sched)`` and ``full_state(xc, x, yr, t_sched)`` are the steps
+    with ``C`` and ``sched`` replaced by the design's values before the rewrites run, so
+    that CasADi folds rho0, 1 - rho0 and the gains' products with them (on the default
+    structure 60-70 fewer instructions a call); the others are as in
+    :func:`controller_functions`. The header's ``<PREFIX>_C*`` and ``<PREFIX>_RHO0_*`` say
+    which values are compiled in; changing them means exporting again.
+    """
+    out = controller_functions(design, prefix)
+    C, sched = ca.DM(design.controller.gain_vector()), ca.DM(design.controller.schedule_vector())
+    for name in ("measured", "full_state"):
+        f = out[name]
+        ins = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(4)]
+        folded = ca.Function(f.name(), ins, f(*ins, C, sched), f.name_in()[:4], f.name_out(),
+                             {"cse": True})
+        out[name] = _shorter_chains(_fewer_divisions(folded))
     return out
+
+
+def _instructions(f: ca.Function) -> list[_Instruction]:
+    """f's algorithm as (op, inputs, outputs, producers): ``producers`` are the indices of
+    the instructions whose results the operation reads (work slots are reused)."""
+    skip = (ca.OP_INPUT, ca.OP_CONST, ca.OP_PARAMETER)
+    ops: list[_Instruction] = []
+    producer: dict[int, int] = {}  # work slot -> the instruction that last wrote it
+    for k in range(f.n_instructions()):
+        op, i, o = f.instruction_id(k), f.instruction_input(k), f.instruction_output(k)
+        src = [] if op in skip else [producer[j] for j in i]
+        ops.append((op, i, o, src))
+        if op != ca.OP_OUTPUT:
+            producer[o[0]] = k
+    return ops
+
+
+_SUM_OPS = (ca.OP_ADD, ca.OP_SUB, ca.OP_NEG)
+
+
+def _shorter_chains(f: ca.Function) -> ca.Function:
+    """``f`` with its sums and products re-associated for a short critical path.
+
+    The law's AD expressions are long left-leaning chains ``((a + b) + c) + d`` and
+    ``((a b) c) d`` in which the operand that comes last (through the orifice's square
+    roots) often enters first and then waits through every following operation. Each
+    tree of additions/subtractions (or of multiplications) whose inner nodes have one use
+    is flattened into its terms, and rebuilt by always combining the two terms that are
+    ready first (Huffman's rule on the ready times of :data:`_LATENCY`): the late operand
+    meets one operation instead of many. The result is the same up to float rounding of
+    the re-ordered sums (products: a few ulp); the export's golden and random-point tests
+    bound it.
+    """
+    import heapq
+
+    ops = _instructions(f)
+    uses = [0] * len(ops)
+    for _, _, _, src in ops:
+        for j in src:
+            uses[j] += 1
+
+    def family(op: int) -> int:
+        return 1 if op in _SUM_OPS else 2 if op == ca.OP_MUL else 0
+
+    absorbed = [False] * len(ops)
+    for op, _, _, src in ops:
+        for j in src:
+            if family(op) and uses[j] == 1 and family(ops[j][0]) == family(op):
+                absorbed[j] = True
+    ins = [ca.SX.sym(f.name_in(j), f.sparsity_in(j)) for j in range(f.n_in())]
+    outs = [ca.SX.zeros(f.sparsity_out(j)) for j in range(f.n_out())]
+    val: dict[int, ca.SX] = {}
+    ready: dict[int, float] = {}
+
+    def leaves(k: int, sign: int) -> list[tuple[int, int]]:
+        op, _, _, src = ops[k]
+        if k != root and not absorbed[k]:
+            return [(k, sign)]
+        if op == ca.OP_NEG:
+            return leaves(src[0], -sign)
+        if op == ca.OP_SUB:
+            return leaves(src[0], sign) + leaves(src[1], -sign)
+        return leaves(src[0], sign) + leaves(src[1], sign)
+
+    for k, (op, i, o, src) in enumerate(ops):
+        if absorbed[k]:
+            continue
+        if op == ca.OP_INPUT:
+            val[k], ready[k] = ins[i[0]].nz[i[1]], 0.0
+        elif op == ca.OP_CONST:
+            val[k], ready[k] = ca.SX(f.instruction_constant(k)), -math.inf
+        elif op == ca.OP_OUTPUT:
+            outs[o[0]].nz[o[1]] = val[src[0]]
+        elif family(op):
+            root = k
+            heap = [(ready[j], n, val[j], sign) for n, (j, sign) in enumerate(leaves(k, 1))]
+            heapq.heapify(heap)
+            n = len(heap)
+            while len(heap) > 1:
+                ta, _, a, sa = heapq.heappop(heap)
+                tb, _, b, sb = heapq.heappop(heap)
+                if op == ca.OP_MUL:
+                    e, sign = a * b, 1
+                elif sa == sb:
+                    e, sign = a + b, sa
+                else:
+                    e, sign = (a - b, sa) if sa > 0 else (b - a, sb)
+                heapq.heappush(heap, (max(ta, tb) + 3.0, n, e, sign))
+                n += 1
+            t, _, e, sign = heap[0]
+            val[k], ready[k] = (e, t) if sign > 0 else (-e, t + 1.0)
+        else:
+            val[k] = (ca.SX.unary(op, val[src[0]]) if len(src) == 1
+                      else ca.SX.binary(op, val[src[0]], val[src[1]]))
+            ready[k] = max(ready[j] for j in src) + _LATENCY.get(op, 3)
+    return ca.Function(f.name(), ins, outs, f.name_in(), f.name_out(), {"cse": True})
+
+
+def _negative_reciprocal(ops: list[_Instruction],
+                         val: dict[int, ca.SX], k: int) -> ca.SX:
+    """-1/d for the value of instruction k; for d = sqrt(q), sqrt(q) * (-1/q): the
+    division then runs beside the square root instead of after it (on x86 and the M4
+    both take 13-20 cycles, and the orifice's nested roots are on the loop-carried path
+    from the applied command to the next one)."""
+    op, _, _, src = ops[k]
+    if op == ca.OP_SQRT:
+        return val[k] * ca.SX.binary(ca.OP_DIV, ca.SX(-1.0), val[src[0]])
+    return ca.SX.binary(ca.OP_DIV, ca.SX(-1.0), val[k])
+
+
+def _fewer_divisions(f: ca.Function) -> ca.Function:
+    """``f`` with its divisions strength-reduced (the same values up to float rounding).
+
+    A division costs a multiplication's 4-8 times (an x86 or Cortex-M4 divider: 13-14
+    cycles latency, one every 4-5 cycles): ``x / c`` by a constant becomes ``x * (1/c)``;
+    denominators shared by several divisions (``d``, ``2 d``: the square roots of the
+    smoothed orifice and friction terms and their AD derivatives) get one reciprocal
+    ``r = -1/d`` and ``x / d`` becomes ``-(x r)``, whose sign CasADi folds into the
+    neighbouring sums (``-1/d``: ``1/d`` would be an ``inv`` node, and ``x * inv(d)`` is
+    simplified back to ``x / d``). Each rewritten division rounds twice instead of once
+    (within 1.5 ulp of the exact quotient), far below the export's tolerances.
+    """
+    ops = _instructions(f)
+
+    def key(k: int) -> tuple[int, float]:
+        """A denominator as (instruction, scale): 2 d is (d, 0.5), -d is (d, -1)."""
+        if ops[k][0] == ca.OP_TWICE:
+            return ops[k][3][0], 0.5
+        if ops[k][0] == ca.OP_NEG:
+            return ops[k][3][0], -1.0
+        return k, 1.0
+
+    uses: dict[int, int] = {}
+    for op, _, _, src in ops:
+        if op == ca.OP_DIV:
+            uses[key(src[1])[0]] = uses.get(key(src[1])[0], 0) + 1
+    ins = [ca.SX.sym(f.name_in(j), f.sparsity_in(j)) for j in range(f.n_in())]
+    outs = [ca.SX.zeros(f.sparsity_out(j)) for j in range(f.n_out())]
+    val: dict[int, ca.SX] = {}
+    neg_recip: dict[int, ca.SX] = {}
+    for k, (op, i, o, src) in enumerate(ops):
+        if op == ca.OP_INPUT:
+            val[k] = ins[i[0]].nz[i[1]]
+        elif op == ca.OP_CONST:
+            val[k] = ca.SX(f.instruction_constant(k))
+        elif op == ca.OP_OUTPUT:
+            outs[o[0]].nz[o[1]] = val[src[0]]
+        elif op == ca.OP_DIV:
+            x, d = val[src[0]], val[src[1]]
+            base, scale = key(src[1])
+            if d.is_constant() and float(d) != 0.0 and math.isfinite(1.0 / float(d)):
+                val[k] = x * (1.0 / float(d))
+            elif uses[base] > 1:
+                if base not in neg_recip:
+                    neg_recip[base] = _negative_reciprocal(ops, val, base)
+                r = neg_recip[base] if scale == 1.0 else neg_recip[base] * scale
+                val[k] = -(x * r)
+            else:
+                val[k] = x / d
+        elif len(src) == 1:
+            val[k] = ca.SX.unary(op, val[src[0]])
+        else:
+            val[k] = ca.SX.binary(op, val[src[0]], val[src[1]])
+    return ca.Function(f.name(), ins, outs, f.name_in(), f.name_out(), {"cse": True})
 
 
 def _wrap_period_samples(design: Design) -> int:
@@ -242,14 +435,50 @@ def _single_precision(src: str) -> str:
     return "".join(out)
 
 
-def _generate(funcs: dict[str, ca.Function], name: str, folder: Path, real: str) -> None:
+_MINMAX_RE = re.compile(r"^casadi_real casadi_(fmin|fmax)\(casadi_real x, casadi_real y\) \{\n.*?^\}\n",
+                        re.M | re.S)
+
+
+def _inline_minmax(src: str) -> str:
+    """CasADi's fmin/fmax helpers as static NaN-aware comparisons, not libm calls.
+
+    A call clobbers every floating-point register (x86-64, AAPCS), so the compiler spills
+    the live ones around the schedule's and the saturation's fmin/fmax; the comparison is
+    C99's fmin/fmax for every input (a NaN operand gives the other one; the wrapper's guard
+    reads the unsaturated command anyway)."""
+    def repl(m: re.Match[str]) -> str:
+        cmp = "<" if m.group(1) == "fmin" else ">"
+        return (f"static casadi_real casadi_{m.group(1)}(casadi_real x, casadi_real y) {{\n"
+                f"  return ((y != y) || (x {cmp} y)) ? x : y;\n}}\n")
+    return _MINMAX_RE.sub(repl, src)
+
+
+_ARG_RE = re.compile(r"arg\[(\d+)\]\? arg\[\1\]\[(\d+)\] : 0")
+_RES_RE = re.compile(r"if \(res\[(\d+)\]!=0\) res\[\1\]")
+
+
+def _all_pointers_given(src: str) -> str:
+    """Drop CasADi's per-entry null tests (``arg[i]? arg[i][j] : 0``, ``if (res[i]!=0)``):
+    a test and a branch per input read and output write, for callers that pass every
+    argument and result (the controller wrapper does); a note at the top says so."""
+    note = ("/* backstep: every argument and result pointer must be non-null (CasADi's null"
+            " tests per entry removed; the wrapper passes all of them). */\n")
+    return note + _RES_RE.sub(r"res[\1]", _ARG_RE.sub(r"arg[\1][\2]", src))
+
+
+def _generate(funcs: dict[str, ca.Function], name: str, folder: Path, real: str,
+              all_pointers: bool = False) -> None:
+    """Generate ``funcs`` into ``folder/name.[ch]``, made warning-free; with
+    ``all_pointers`` the callers pass every argument and result (:func:`_all_pointers_given`)."""
     cg = ca.CodeGenerator(f"{name}.c", {"casadi_real": real, "casadi_int": "int",
                                         "with_header": True})
     for f in funcs.values():
         cg.add(f)
     cg.generate(str(folder) + "/")
     src = (folder / f"{name}.c").read_text()
-    src = _void_unused(src)
+    src = _void_unused(_inline_minmax(src))
+    if all_pointers:
+        src = _all_pointers_given(src)
     if real == "float":
         src = _single_precision(src)
     (folder / f"{name}.c").write_text(src)
@@ -372,13 +601,22 @@ def quantities(design: Design) -> dict[str, list[str]]:
                    for k, t in enumerate(ticks)]}
 
 
+def _nonfinite_sum(n: int) -> str:
+    """``(v[0] - v[0]) + ...`` over n entries as a balanced tree (short dependency chains)."""
+    terms = [f"(v[{i}] - v[{i}])" for i in range(n)]
+    while len(terms) > 1:
+        pairs = [f"({a} + {b})" for a, b in zip(terms[::2], terms[1::2], strict=False)]
+        terms = pairs + (terms[-1:] if len(terms) % 2 else [])
+    return terms[0][1:-1] if n > 1 else terms[0]  # the outer pair: the return's own
+
+
 def _wrapper(design: Design, prefix: str, precision: Precision) -> str:
     P = prefix.upper()
-    names = design.controller.structure.gain_names
+    st = design.controller.structure
     return _fill("controller.c.in", {
         "prefix": prefix, "PREFIX": P,
-        "gain_list": ", ".join(f"{P}_{g}" for g in names),
-        "rho_list": ", ".join(f"{P}_RHO0_{g[1:]}" for g in names),
+        "sum_x": _nonfinite_sum(4), "sum_y": _nonfinite_sum(st.n_measured),
+        "sum_yr": _nonfinite_sum(5), "sum_xc": _nonfinite_sum(len(st.state_names)),
         "zero": "0.0f" if precision == "float32" else "0.0",
     })
 
@@ -424,8 +662,6 @@ def _golden(design: Design, funcs: dict[str, ca.Function], n: int) -> dict[str, 
     # reads the first n_ref of them.
     yr5 = design.reference.evaluate(res.t)
     yr = yr5[:ctrl.structure.n_ref]
-    C = ctrl.gain_vector()
-    sp = ctrl.schedule_vector()
     ks = _schedule_samples(design)
     t_s = np.minimum(np.arange(n), ks) / fs
     full = funcs["full_state"]
@@ -434,12 +670,12 @@ def _golden(design: Design, funcs: dict[str, ca.Function], n: int) -> dict[str, 
     u_full = np.zeros(n)
     for k in range(n):
         xc_full[:, k] = xc
-        xn, _, u = full(xc, x[:, k], yr[:, k], t_s[k], C, sp)
+        xn, _, u = full(xc, x[:, k], yr[:, k], t_s[k])
         u_full[k] = float(u)
         xc = np.asarray(xn).ravel()
-    scale_full = np.asarray(_term_scale(full).map(n)(xc_full, x, yr, t_s[None, :], C, sp)).ravel()
+    scale_full = np.asarray(_term_scale(full).map(n)(xc_full, x, yr, t_s[None, :])).ravel()
     scale_meas = np.asarray(_term_scale(funcs["measured"]).map(n)(
-        res.controller_state, y, yr, t_s[None, :], C, sp)).ravel()
+        res.controller_state, y, yr, t_s[None, :])).ravel()
     return {"x": x.T, "y": y.T, "yr": yr5.T, "u_full": u_full, "u_measured": res.u_applied,
             "scale_full": scale_full, "scale_measured": scale_meas}
 
@@ -525,7 +761,7 @@ def export_c(design: Design, folder: str | Path, *, precision: Precision = "floa
             or not 2 <= golden_samples <= MAX_GOLDEN_SAMPLES:
         raise ValueError(f"golden_samples: expected an integer in 2..{MAX_GOLDEN_SAMPLES}, got"
                          f" {golden_samples!r}")
-    funcs = controller_functions(design, prefix)
+    funcs = exported_functions(design, prefix)
     has_ref = "reference" in funcs
     sizes = {"arg": max(f.sz_arg() for f in funcs.values()),
              "res": max(f.sz_res() for f in funcs.values()),
@@ -537,7 +773,7 @@ def export_c(design: Design, folder: str | Path, *, precision: Precision = "floa
     structure = _structure(design)
     out_path = Path(folder)
     with atomic_directory(out_path) as tmp:
-        _generate(funcs, f"{prefix}_casadi", tmp, real)
+        _generate(funcs, f"{prefix}_casadi", tmp, real, all_pointers=True)
         (tmp / f"{prefix}_controller.h").write_text(
             _header(design, prefix, precision, sizes, has_ref))
         (tmp / f"{prefix}_controller.c").write_text(_wrapper(design, prefix, precision))

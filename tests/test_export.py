@@ -23,14 +23,14 @@ import numpy as np
 import pytest
 
 from backstep.cli import main as cli_main
-from backstep.controller import BacksteppingController, Schedule
+from backstep.controller import BacksteppingController, Schedule, schedule_expression
 from backstep.design import Design, save_design
 from backstep.export import (
     FLOAT32_BOUND_FACTOR,
     MEASURED_PATH_FACTOR,
     TEMPLATES,
-    controller_functions,
     export_c,
+    exported_functions,
     template,
 )
 from backstep.fitting import fit_specimen
@@ -275,14 +275,52 @@ def _random_points(design: Design, f: ca.Function, path: str, n: int, rng: np.ra
     return pts
 
 
+def _divisions(f: ca.Function) -> int:
+    return sum(f.instruction_id(k) == ca.OP_DIV for k in range(f.n_instructions()))
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_generated_steps_are_the_structure_steps_up_to_rounding(designs, name):
+    """The export's rewrites (gains compiled in, divisions strength-reduced, sums and
+    products re-associated) against the structure's own step, as the simulator runs it."""
+    design = designs[name]
+    ctrl = design.controller
+    st = ctrl.structure
+    p, C = ca.DM(ctrl.parameters(design.rig)), ca.DM(ctrl.gain_vector())
+    rng = np.random.default_rng(11)
+    n = 2000
+    for path in ("measured", "full_state"):
+        f = exported_functions(design)[path]
+        ins = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+        rho = schedule_expression(ins[3], ca.DM(ctrl.schedule_vector()))
+        if path == "measured":
+            ref = st.step_function(design.rig, True)(ins[0], ins[1], 0, ins[2], rho, C, p)[:3]
+        else:
+            ref = st.full_state_step_function(design.rig, True)(ins[0], ins[1], ins[2], rho, C,
+                                                                 p)
+        outs = f(*ins)
+        scales = [ca.fabs(r) + sum(ca.mtimes(ca.fabs(ca.jacobian(r, v)), ca.fabs(v))
+                                   for v in ins[:3]) for r in ref]
+        err = [ca.fabs(o - r) / ca.fmax(s_, 1e-300) for o, r, s_ in zip(outs, ref, scales,
+                                                                         strict=True)]
+        check = ca.Function("check", ins, [ca.mmax(e) for e in err]).map(n)
+        errors = np.max(np.asarray(check(*_random_points(design, f, path, n, rng))), axis=0)
+        # The anti-windup's switch may flip where the command sits on its threshold to
+        # rounding: a handful of points at most.
+        assert np.sum(errors > 1e-12) <= n // 500, (path, np.sort(errors)[-5:])
+        assert np.median(errors) < 1e-14
+        f_struct = ca.Function("s", ins, ref)
+        if ctrl.model.name != "paper":  # the orifice's roots: shared denominators
+            assert _divisions(f) < _divisions(f_struct) / 2
+
+
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("name", [RICHEST, "orifice_friction_delay_feedback", "richest_kalman"])
 def test_c_matches_python_at_10000_random_points(designs, libs, name, precision):
     design = designs[name]
     ctrl = design.controller
     lib = libs(name, precision)
-    funcs = controller_functions(design)
-    C, sched = ctrl.gain_vector(), ctrl.schedule_vector()
+    funcs = exported_functions(design)
     u_max = design.rig.limits.u_max_V
     tol = _tolerance(precision)
     rng = np.random.default_rng(5)
@@ -297,11 +335,11 @@ def test_c_matches_python_at_10000_random_points(designs, libs, name, precision)
         scales = [ca.fabs(o) + sum(ca.mtimes(ca.fabs(ca.jacobian(o, v)), ca.fabs(v))
                                    for v in ins[:3]) for o in outs]
         ref = ca.Function("ref", ins, [*outs, *scales]).map(n)
-        py = [np.asarray(v) for v in ref(*pts, C, sched)]
+        py = [np.asarray(v) for v in ref(*pts)]
         worst = 0.0
         saturated = frozen = 0
         for j in range(n):
-            args = [p[:, j] for p in pts] + [C, sched]
+            args = [p[:, j] for p in pts]
             xc_next, u_cmd, u = lib.call(f, args)
             for c_out, py_out, s in ((xc_next, py[0][:, j], py[3][:, j]),
                                      (u_cmd, py[1][:, j], py[4][:, j]),
