@@ -4,7 +4,7 @@ ns per ``bs_step_measured`` in C (float and double, gcc -O2) against the same st
 CasADi Function called from Python (ratio), the Cortex-M4 code size of the float32
 export, and the operation count turned into a DSP budget.
 
-    .venv/bin/python bench/bench_c.py [--models paper,orifice] [--repeat 30] [--callgrind]
+    .venv/bin/python bench/bench_c.py [--models paper,orifice] [--repeat 300] [--callgrind]
 
 ``--callgrind`` adds the instructions per ``bs_step_measured`` (double), counted by
 valgrind's callgrind inside that call only (``--toggle-collect``) over one round of the
@@ -26,7 +26,7 @@ import numpy as np
 
 from backstep.controller import BacksteppingController
 from backstep.design import Design
-from backstep.export import controller_functions, export_c
+from backstep.export import export_c, exported_functions
 from backstep.models import DesignModel
 from backstep.paper import PAPER_SCHEDULE, paper_initial_state, paper_reference
 from backstep.rig import paper_rig
@@ -35,7 +35,9 @@ from backstep.specimen import paper_case
 MODELS = ("paper", "orifice", "orifice+leakage", "orifice+friction", "orifice+leakage+friction")
 
 # The golden trajectory (start-up with the schedule, then steady state) replayed from
-# bs_init, again and again; the best of `repeat` rounds (the machine is shared).
+# bs_init, REPLAYS times a round; the best of `repeat` rounds (the machine is shared: a
+# round of ~1 ms is often not preempted, where one of 10 ms under load rarely is).
+REPLAYS = 10
 HARNESS = r"""
 #define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
@@ -44,7 +46,7 @@ HARNESS = r"""
 #include "bs_controller.h"
 #include "golden_bs.h"
 int main(int argc, char **argv) {
-  static bs_state s; bs_real u, acc = 0; struct timespec a, b; unsigned long k, j, r, rounds = 30UL, n = 100UL;
+  static bs_state s; bs_real u, acc = 0; struct timespec a, b; unsigned long k, j, r, rounds = 30UL, n = REPLAYSUL;
   double best = 1e30, ns; int faults = 0;
   if (argc > 1) { rounds = (unsigned long)atol(argv[1]); }
   for (r = 0; r < rounds; ++r) {
@@ -63,7 +65,7 @@ int main(int argc, char **argv) {
   printf("%.3f %d %g\n", best, faults, (double)acc);
   return 0;
 }
-""".replace("#include <time.h>", "#include <time.h>\n#include <stdlib.h>")
+""".replace("REPLAYS", str(REPLAYS))
 
 CORTEX_M4 = ["-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-Wdouble-promotion",
              "-Wfloat-conversion", "-mcpu=cortex-m4", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard",
@@ -132,7 +134,7 @@ def instructions_per_call(folder: Path) -> float | None:
     golden_n = next(int(line.split()[2].rstrip("UL")) for line in
                     (folder / "golden_bs.h").read_text().splitlines()
                     if line.startswith("#define GOLDEN_N"))
-    return total / (100 * golden_n)  # the harness's n = 100 replays per round
+    return total / (REPLAYS * golden_n)
 
 
 def arm_text_bytes(folder: Path) -> int | None:
@@ -151,17 +153,16 @@ def arm_text_bytes(folder: Path) -> int | None:
 
 def python_ns_per_call(design: Design, n: int = 2000) -> float:
     """The exported measured step as a CasADi Function called from Python, numpy in."""
-    f = controller_functions(design)["measured"]
+    f = exported_functions(design)["measured"]
     c = design.controller
     xc = c.structure.initial_state(np.array([1.3e-3, 1e6, 0.01, 200.0]), np.zeros(5))
     y = np.array([1.3e-3, 1e6, 0.01, 200.0])
     yr = design.reference.evaluate(np.array([0.01]))[:, 0]
-    C, sched = c.gain_vector(), c.schedule_vector()
     best = np.inf
     for _ in range(3):
         t0 = time.perf_counter()
         for _ in range(n):
-            f(xc, y, yr, 0.001, C, sched)
+            f(xc, y, yr, 0.001)
         best = min(best, (time.perf_counter() - t0) / n * 1e9)
     return float(best)
 
@@ -169,7 +170,7 @@ def python_ns_per_call(design: Design, n: int = 2000) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", default=",".join(MODELS))
-    ap.add_argument("--repeat", type=int, default=30, help="timing rounds (best is kept)")
+    ap.add_argument("--repeat", type=int, default=300, help="timing rounds (best is kept)")
     ap.add_argument("--callgrind", action="store_true",
                     help="also count instructions per call with valgrind (double)")
     ap.add_argument("--integral", choices=("both", "on", "off"), default="both")
@@ -203,7 +204,7 @@ def main() -> None:
                             ir = instructions_per_call(out)
                     worst = max(worst, *ns.values())
                     py_ns = python_ns_per_call(design)
-                    mix = op_mix(controller_functions(design)["measured"])
+                    mix = op_mix(exported_functions(design)["measured"])
                     cycles = 2 * sum(CYCLES[k] * v for k, v in mix.items())
                     arm_s = f"{arm / 1024:6.1f}kB" if arm is not None else "     n/a"
                     print(f"{model:26s} {int(integral):3d} {estimator:9s} {ns['float32']:6.1f}ns"
