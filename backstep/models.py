@@ -68,6 +68,7 @@ from backstep.rig import PARAMETER_NAMES, RIG_PARAMETERS, Rig
 from backstep.specimen import SpecimenModel
 
 __all__ = ["DesignModel", "LawPlant", "FlowModel", "stiffness_check", "StiffnessCheck",
+           "MechanicalMode", "mechanical_mode", "QUASI_STATIC_SAMPLE_RATIO",
            "STATE_NAMES", "STATE_UNITS", "STATE_SCALE",
            "design_plant", "second_order_valve_plant"]
 
@@ -90,6 +91,9 @@ class DesignModel:
     spool_sign_width: float = 5e-3
     frame: bool = False
     frame_newton_steps: int = 3
+    quasi_static: bool = False
+    null_flow: bool = False
+    null_opening: float = 0.03
 
     def __post_init__(self) -> None:
         if self.flow not in ("linear", "orifice"):
@@ -98,10 +102,14 @@ class DesignModel:
         if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= 20:
             raise ValueError(f"DesignModel.frame_newton_steps must be an integer 1..20, got"
                              f" {steps!r}")
-        for name in ("leakage", "friction", "frame"):
+        for name in ("leakage", "friction", "frame", "quasi_static", "null_flow"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"DesignModel.{name} must be True or False")
-        for name in ("friction_velocity_m_per_s", "orifice_linear_fraction", "spool_sign_width"):
+        if self.null_flow and self.flow != "orifice":
+            raise ValueError("DesignModel: +null (the valve's null opening) is a property of the"
+                             " orifice flow; use orifice+null")
+        for name in ("friction_velocity_m_per_s", "orifice_linear_fraction", "spool_sign_width",
+                     "null_opening"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
                     or v <= 0:
@@ -110,9 +118,11 @@ class DesignModel:
     # ------------------------------------------------------------------ naming
     @property
     def name(self) -> str:
-        """``paper``, ``orifice``, with ``+leakage``/``+friction``/``+frame`` as switched on."""
+        """``paper``, ``orifice``, with ``+leakage``/``+friction``/``+frame``/``+quasistatic``."""
         parts = ["paper" if self.flow == "linear" else "orifice"]
+        parts += ["null"] if self.null_flow else []
         parts += [n for n in ("leakage", "friction", "frame") if getattr(self, n)]
+        parts += ["quasistatic"] if self.quasi_static else []
         return "+".join(parts)
 
     @classmethod
@@ -123,27 +133,39 @@ class DesignModel:
             raise ValueError(f"design model: expected 'paper' or 'orifice', optionally with"
                              f" '+leakage', '+friction' and/or '+frame', got {text!r}")
         extra = set(tokens[1:])
-        unknown = extra - {"leakage", "friction", "frame"}
+        unknown = extra - {"null", "leakage", "friction", "frame", "quasistatic"}
         if unknown or len(extra) != len(tokens) - 1:
             raise ValueError(f"design model {text!r}: unknown or repeated part(s)"
-                             f" {sorted(unknown) or tokens[1:]}; allowed: leakage, friction,"
-                             f" frame")
+                             f" {sorted(unknown) or tokens[1:]}; allowed: null, leakage,"
+                             f" friction, frame, quasistatic")
         return cls("linear" if tokens[0] == "paper" else "orifice",
                    leakage="leakage" in extra, friction="friction" in extra,
-                   frame="frame" in extra)
+                   frame="frame" in extra, quasi_static="quasistatic" in extra,
+                   null_flow="null" in extra)
 
     @classmethod
-    def richest(cls, rig: Rig, mode: ControlMode | None = None) -> DesignModel:
+    def richest(cls, rig: Rig, mode: ControlMode | None = None,
+                specimen: SpecimenModel | None = None) -> DesignModel:
         """The richest model whose parameters the rig provides (orifice always: P_s is).
 
         The frame's compliance is included for force and strain control when the rig gives
         k_f; displacement control keeps the rigid frame of the paper (the piston position
-        it controls does not depend on where the compliance sits).
+        it controls does not depend on where the compliance sits). Given the ``specimen``,
+        force and strain control take the quasi-static chain (``+quasistatic``) where
+        :func:`mechanical_mode` says the piston-specimen mode is too fast for the sample
+        rate (a stiff specimen). Force and strain control also take the valve's null opening
+        (``+null``): a force test holds the load with the spool near null (a stiff specimen
+        within a fraction of the null opening), where the sharp-edged orifice's gain is wrong
+        (bench/README.md, control modes: 1.1 -> 0.37 % on the coupon, 0.95 -> 0.28 % on the
+        elastomer pad).
         """
         frame = mode is not None and mode.kind != "displacement" \
             and rig.value("frame_stiffness_N_per_m") is not None
+        quasi = mode is not None and mode.kind != "displacement" and specimen is not None \
+            and mechanical_mode(rig, specimen).quasi_static
         return cls("orifice", leakage=rig.value("leakage_m3_per_s_Pa") is not None,
-                   friction=rig.value("coulomb_friction_N") is not None, frame=frame)
+                   friction=rig.value("coulomb_friction_N") is not None, frame=frame,
+                   quasi_static=quasi, null_flow=mode is not None and mode.kind != "displacement")
 
     @property
     def identifier(self) -> str:
@@ -183,8 +205,12 @@ class DesignModel:
         force = b * x2 + phi(x1)
         if self.friction:
             force = force + par["coulomb_friction_N"] * _sigmoid(x2, self.friction_velocity_m_per_s)
-        Q = Kq * x4 * self.orifice_factor(x4, x3, par["supply_pressure_Pa"]) \
-            if self.flow == "orifice" else Kq * x4
+        if self.null_flow:
+            Q = Kq * self.null_flow_factor(x4, x3, par["supply_pressure_Pa"])
+        elif self.flow == "orifice":
+            Q = Kq * x4 * self.orifice_factor(x4, x3, par["supply_pressure_Pa"])
+        else:
+            Q = Kq * x4
         if self.leakage:
             Q = Q - par["leakage_m3_per_s_Pa"] * x3
         return ca.vertcat(
@@ -225,6 +251,29 @@ class DesignModel:
         d = Ps - _sigmoid(x4, self.spool_sign_width) * PL
         d_abs = ca.sqrt(d**2 + (self.orifice_linear_fraction * Ps) ** 2)
         return d / ca.sqrt(d_abs * Ps)
+
+    def null_flow_factor(self, x4: ca.SX | ca.MX, PL: ca.SX | ca.MX, Ps: ca.SX | ca.MX
+                         ) -> ca.SX | ca.MX:
+        """Q / K' of a critical-centre valve with null opening d (``+null``).
+
+        Each metering edge opens as ``a(z) = (z + sqrt(z^2 + d^2)) / 2``, so that within a
+        few d of null both edges pass flow (the radial clearance of a real spool):
+        ``a(x4) r(P_s - P_L) - a(-x4) r(P_s + P_L)``, ``r`` the smoothed root of
+        :meth:`orifice_factor`. For |x4| >> d it is the orifice formula; near null the flow
+        gain is the mean of the two edges' and a pressure-dependent null flow appears. A
+        stiff specimen's force test runs within a fraction of d of null (the piston hardly
+        moves), where the sharp-edged orifice switches its gain by sqrt((P_s + P_L)/(P_s -
+        P_L)), 3x at 80 % of P_s, over ``spool_sign_width``.
+        """
+        eps = self.orifice_linear_fraction * Ps
+
+        def root(dp: ca.SX | ca.MX) -> ca.SX | ca.MX:
+            return dp / ca.sqrt(ca.sqrt(dp**2 + eps**2) * Ps)
+
+        d = self.null_opening
+        a_ext = 0.5 * (x4 + ca.sqrt(x4**2 + d**2))
+        a_ret = 0.5 * (-x4 + ca.sqrt(x4**2 + d**2))
+        return a_ext * root(Ps - PL) - a_ret * root(Ps + PL)
 
     def plant_function(self, specimen: SpecimenModel, *, force_feedback: bool = False
                        ) -> ca.Function:
@@ -268,6 +317,8 @@ class DesignModel:
         four AD derivatives (``to_law_state`` solves delta(x1) once per sample, value only).
         """
         mode = mode or ControlMode()
+        if self.quasi_static:
+            return self._quasi_static_law_plant(specimen, mode, force_feedback)
         names = self.parameter_names + mode.parameter_names
         x = ca.SX.sym("x", 4)
         u = ca.SX.sym("u")
@@ -326,9 +377,118 @@ class DesignModel:
                                 ["x", "p"], ["w"]),
         )
 
+    def specimen_deformation_at_force(self, force: ca.SX, specimen: SpecimenModel
+                                      ) -> ca.SX:
+        """phi^-1(F): the specimen's deformation carrying ``force`` (N), by unrolled Newton.
+
+        From the tangent at the middle of the specimen's valid range, then
+        ``frame_newton_steps`` + 1 Newton steps (exact after the first for a linear
+        specimen; plain SX arithmetic, so AD and the C export see no iteration).
+        """
+        lo, hi = specimen.valid_range_m
+        s = ca.SX.sym("d")
+        phi_s = specimen.force_expr(s)
+        res = ca.Function("specimen_residual", [s], [phi_s, ca.jacobian(phi_s, s)])
+        d = ca.SX(0.5 * (lo + hi))
+        linear = not ca.depends_on(ca.jacobian(phi_s, s), s)
+        for _ in range(1 if linear else self.frame_newton_steps + 1):
+            f, df = res(d)
+            d = d + (force - f) / df
+        return d
+
+    def _quasi_static_law_plant(self, specimen: SpecimenModel, mode: ControlMode,
+                                force_feedback: bool) -> LawPlant:
+        """The reduced chain for a stiff specimen (``+quasistatic``).
+
+        The piston's inertia is neglected against the oil column and the specimen (a
+        singular perturbation: the piston-specimen mode is fast): the load train carries
+        the actuator force quasi-statically, ``A P_L = phi_s(x1)`` (b x2 and friction are
+        of the next order: their derivatives are dropped), so the piston's velocity is
+        ``x2 = A P_L' / k_s`` with ``k_s`` the series stiffness of specimen and frame at
+        the deformation carrying ``A P_L``, and the pressure equation becomes::
+
+            P_L' = 4 beta_e/V_t (Q(x4, P_L) - C_L P_L) k_s / (k_s + k_h),  k_h = 4 beta_e A^2/V_t
+
+        The chain is P_L -> spool (relative degree 2 for force and strain). The output's
+        model is ``A P_L`` (force) or ``phi^-1(A P_L) / L_g`` (strain: the specimen's
+        deformation, the frame's share removed), its value the load cell's or the
+        extensometer's. x1 and x2 keep the full mechanics (``M x1'' = A P_L - b x2 -
+        F_c(x2) - phi_s(x1)``) as zero dynamics, which the chain does not read: the law
+        uses the load pressure, the spool and the measured output, not the position.
+        """
+        if mode.kind == "displacement":
+            raise ValueError("design model +quasistatic: the quasi-static chain is for force"
+                             " and strain control (the piston position is not on it); use"
+                             " displacement control without +quasistatic")
+        if force_feedback:
+            raise ValueError("design model +quasistatic: force feedback is a displacement-law"
+                             " option; the quasi-static chain reads the load cell as its"
+                             " output already")
+        names = self.parameter_names + mode.parameter_names
+        x = ca.SX.sym("x", 4)
+        u = ca.SX.sym("u")
+        p = ca.SX.sym("p", len(names))
+        par = {n: p[i] for i, n in enumerate(names)}
+        A, Vt, beta = par["area_m2"], par["total_volume_m3"], par["bulk_modulus_Pa"]
+        phi_piston = self.piston_force(specimen, p)
+        full = self.rhs(x, u, p, phi_piston)
+        d = ca.SX.sym("d")
+        dphi = ca.Function("specimen_stiffness", [d],
+                           [ca.jacobian(specimen.force_expr(d), d)])
+
+        def deformation(x3: ca.SX) -> ca.SX:
+            return self.specimen_deformation_at_force(A * x3, specimen)
+
+        k_spec = dphi(deformation(x[2]))
+        if self.frame:
+            kf = par["frame_stiffness_N_per_m"]
+            k_s = k_spec * kf / (k_spec + kf)
+        else:
+            k_s = k_spec
+        k_h = 4.0 * beta * A**2 / Vt
+        flow = ca.substitute(full[2], x[1], ca.SX(0))  # 4 beta/V_t (Q - C_L P_L)
+        xdot = ca.vertcat(full[0], full[1], flow * k_s / (k_s + k_h), full[3])
+        w_names = ("force",) if mode.kind == "force" and mode.measured_output else (
+            ("strain",) if mode.kind == "strain" else ())
+        measured = dict(zip(w_names, ca.vertsplit(ca.SX.sym("w", len(w_names))), strict=True))
+        s = ca.SX.sym("s")  # the frozen copy of P_L: derivatives of the model, value measured
+        if mode.kind == "force" and mode.force_sensor == "pressure":
+            y = A * x[2]
+        elif mode.kind == "force":
+            y = measured["force"] + A * x[2] - A * s
+        else:
+            gauge = par["extensometer_gauge_length_m"]
+            y = measured["strain"] + (deformation(x[2]) - deformation(s)) / gauge
+        uses_s = ca.depends_on(y, s)
+        w = ca.vertcat(*measured.values(), *([s] if uses_s else []))
+        ins, in_names = [x, u, p] + ([w] if w.numel() else []), ["x", "u", "p"] + (
+            ["w"] if w.numel() else [])
+        tag = f"{self.identifier}_{mode.identifier}"
+        xp = ca.SX.sym("x_plant", 4)
+        identity = ca.Function("to_law_state", [xp, p], [xp], ["x", "p"], ["q"])
+        sensors = {"force": phi_piston(x[0])}
+        if mode.kind == "strain":
+            sensors["strain"] = self.specimen_deformation(x[0], p, specimen) \
+                / par["extensometer_gauge_length_m"]
+        return LawPlant(
+            rhs=ca.Function(f"{tag}_quasi_static_plant", ins, [xdot], in_names, ["xdot"]),
+            output=ca.Function(f"{tag}_output", ins, [y], in_names, ["y"]),
+            w_names=w_names,
+            frozen_to_state={len(w_names): 2} if uses_s else {},
+            parameter_names=names,
+            to_law_state=identity,
+            to_plant_state=ca.Function("to_plant_state", [xp, p], [xp], ["q", "p"], ["x"]),
+            sensors=ca.Function("law_sensors", [x, p], [ca.vertcat(*[sensors[n] for n in
+                                                                     w_names])],
+                                ["x", "p"], ["w"]),
+        )
+
     def simulation_function(self, specimen: SpecimenModel, extensometer: bool = False
                             ) -> ca.Function:
         """``Function`` (x, u, p) -> (xdot, y, velocity): this model as a plant to simulate.
+
+        With ``+quasistatic`` the plant keeps the piston's inertia (the full mechanics):
+        the reduction is the law's, the plant a law is judged on has the mode it neglects.
 
         y = (position, load pressure, spool, load-cell force phi_s(x1)); with
         ``extensometer`` also the strain delta(x1)/L_g, and ``p`` then ends with the
@@ -389,6 +549,77 @@ def stiffness_check(specimen: SpecimenModel, points: int = 201) -> StiffnessChec
     _, dphi, _ = specimen.evaluate(grid)
     k = int(np.argmin(dphi))
     return StiffnessCheck(float(dphi[k]), float(grid[k]), points)
+
+
+#: The quasi-static chain is chosen when the specimen's antiresonance on the piston,
+#: sqrt(k_s/M) / 2 pi, is at or above the sample rate divided by this (200 Hz at 5 kHz).
+QUASI_STATIC_SAMPLE_RATIO = 25.0
+
+
+@dataclass(frozen=True)
+class MechanicalMode:
+    """The piston-specimen mode against the sample rate: which force chain to design for.
+
+    ``series_stiffness_N_per_m`` is the specimen's smallest stiffness over its valid range
+    in series with the frame (when the rig gives k_f); ``oil_stiffness_N_per_m`` the oil
+    column's ``4 beta_e A^2 / V_t``. The pressure-to-force path has the antiresonance
+    ``zero_Hz = sqrt(k_s / M) / 2 pi`` (the specimen's pole on the piston mass, a zero of
+    P_L / Q) and the mode ``mode_Hz = sqrt((k_s + k_h) / M) / 2 pi``. ``quasi_static``:
+    zero_Hz >= sample_rate / :data:`QUASI_STATIC_SAMPLE_RATIO`. Then the pole-zero pair sits
+    within a factor ``sqrt(1 + k_h/k_s)`` of each other, far above the force loop's
+    bandwidth and within a decade of Nyquist, where the full chain's derivatives through
+    x1 -> x2 (and the position ADC: the piston moves tens of um) are not resolved; the
+    pair nearly cancels, so the reduced chain neglects little.
+    """
+
+    series_stiffness_N_per_m: float
+    oil_stiffness_N_per_m: float
+    mass_kg: float
+    sample_rate_Hz: float
+
+    @property
+    def zero_Hz(self) -> float:
+        return math.sqrt(self.series_stiffness_N_per_m / self.mass_kg) / (2 * math.pi)
+
+    @property
+    def mode_Hz(self) -> float:
+        return math.sqrt((self.series_stiffness_N_per_m + self.oil_stiffness_N_per_m)
+                         / self.mass_kg) / (2 * math.pi)
+
+    @property
+    def quasi_static(self) -> bool:
+        return self.zero_Hz >= self.sample_rate_Hz / QUASI_STATIC_SAMPLE_RATIO
+
+    def describe(self) -> str:
+        which = "quasi-static chain (+quasistatic)" if self.quasi_static else "full chain"
+        return (f"piston-specimen antiresonance {self.zero_Hz:.0f} Hz, mode {self.mode_Hz:.0f} Hz"
+                f" (k_s {self.series_stiffness_N_per_m / 1e6:.3g} MN/m, oil"
+                f" {self.oil_stiffness_N_per_m / 1e6:.3g} MN/m) at {self.sample_rate_Hz:g} Hz"
+                f" sampling: {which}")
+
+
+def mechanical_mode(rig: Rig, specimen: SpecimenModel) -> MechanicalMode:
+    """The piston-specimen mode of ``specimen`` on ``rig`` (see :class:`MechanicalMode`).
+
+    Examples
+    --------
+    >>> from backstep.rig import paper_rig
+    >>> from backstep.specimen import LinearSpecimen, paper_case
+    >>> rig = paper_rig()
+    >>> mechanical_mode(rig, paper_case(1, rig)).quasi_static
+    False
+    >>> bar = LinearSpecimen(valid_range_m=(0.0, 2e-5), coefficients_N=(0.0, 3e8))
+    >>> m = mechanical_mode(rig, bar)
+    >>> m.quasi_static, round(m.zero_Hz)
+    (True, 466)
+    """
+    k = stiffness_check(specimen).min_stiffness_N_per_m
+    kf = rig.value("frame_stiffness_N_per_m")
+    if kf is not None and k > 0:
+        k = k * kf / (k + kf)
+    A, beta, Vt, M = rig.values(("area_m2", "bulk_modulus_Pa", "total_volume_m3", "mass_kg"))
+    return MechanicalMode(max(float(k), 0.0), float(4.0 * beta * A**2 / Vt), float(M),
+                          float(rig.limits.sample_rate_Hz))
 
 
 def _sigmoid(x: ca.SX | ca.MX, width: float) -> ca.SX | ca.MX:

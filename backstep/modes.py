@@ -165,6 +165,15 @@ class ControlMode:
         """States before the chain (zero dynamics): 2 for force from the pressures, else 0."""
         return 2 if self.force_sensor == "pressure" else 0
 
+    def chain_drop(self, quasi_static: bool = False) -> int:
+        """States before the chain for a design model with or without ``+quasistatic``.
+
+        The quasi-static chain (:meth:`backstep.models.DesignModel.law_plant`) starts at
+        the load pressure for force and strain alike: 2 there, else
+        :attr:`relative_degree_drop`.
+        """
+        return 2 if quasi_static and self.kind != "displacement" else self.relative_degree_drop
+
     @property
     def parameter_names(self) -> tuple[str, ...]:
         """Rig parameters the output reads beyond the design model's."""

@@ -135,16 +135,18 @@ def force_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]
 
 
 def _force_designs(rig: Rig, entry: SpecimenSetEntry) -> list[tuple[str, BacksteppingController]]:
-    """Backstepping force designs (load cell) with the toolkit's default gains (untuned:
-    ``tune`` has no force-mode scenarios on this branch): the paper's Eq. 5 law with the
-    observer, and the richest model the rig gives (orifice, leakage, friction, and the
-    frame's compliance when the rig has k_f) with integral action and the spool estimate."""
+    """Backstepping force designs (load cell) with the toolkit's default gains: the paper's
+    Eq. 5 law with the observer, and the mode's default model for this specimen
+    (``DesignModel.richest(rig, mode, specimen)``: orifice with the valve's null opening,
+    leakage, friction, the frame's compliance when the rig has k_f, and the quasi-static
+    chain where ``mechanical_mode`` picks it) with integral action and the spool estimate."""
     force = ControlMode("force")
+    model = DesignModel.richest(rig, force, entry.design)
     return [("backstepping force, Eq. 5, observer, default gains",
              BacksteppingController(entry.design, mode=force)),
-            ("backstepping force, richest model, integral, spool, default gains",
+            (f"backstepping force, {model.name}, integral, spool, default gains",
              BacksteppingController(entry.design, mode=force, integral=True, estimator="spool",
-                                    model=DesignModel.richest(rig, force)))]
+                                    model=model))]
 
 
 def _margin_test(rig: Rig, entry: SpecimenSetEntry, ctrl: PIDFForceController, force: float,

@@ -227,7 +227,7 @@ def test_frame_part_of_the_design_model(rig, case1):
     assert not DesignModel.richest(rig).frame  # displacement keeps the paper's rigid frame
     assert DesignModel.richest(rig, ControlMode("force")).frame
     assert DesignModel.richest(rig, ControlMode("strain")).frame
-    with pytest.raises(ValueError, match="allowed: leakage, friction, frame"):
+    with pytest.raises(ValueError, match="allowed: null, leakage, friction, frame, quasistatic"):
         DesignModel.parse("paper+frames")
     with pytest.raises(ValueError, match="frame_newton_steps must be an integer 1..20"):
         DesignModel(frame=True, frame_newton_steps=0)

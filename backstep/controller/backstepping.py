@@ -52,11 +52,14 @@ Y_STRAIN = len(MEASUREMENT_NAMES)
 MEASUREMENT_NAMES_WITH_STRAIN = (*MEASUREMENT_NAMES, "strain")
 
 
-def mode_gain_names(integral: bool, mode: ControlMode) -> tuple[str, ...]:
-    """The gains of a mode's law: C0 (integral) then C1..C_r, r the output's relative degree."""
-    if mode.relative_degree_drop == 0:
+def mode_gain_names(integral: bool, mode: ControlMode, quasi_static: bool = False
+                    ) -> tuple[str, ...]:
+    """The gains of a mode's law: C0 (integral) then C1..C_r, r the output's relative degree
+    (``quasi_static``: the design model's ``+quasistatic`` chain, r = 2)."""
+    drop = mode.chain_drop(quasi_static)
+    if drop == 0:
         return backstepping_gain_names(integral)
-    r = 4 - mode.relative_degree_drop
+    r = 4 - drop
     return (("C0",) if integral else ()) + tuple(f"C{i + 1}" for i in range(r))
 
 
@@ -131,12 +134,12 @@ class ControllerStructure:
 
     @property
     def gain_names(self) -> tuple[str, ...]:
-        return mode_gain_names(self.integral, self.mode)
+        return mode_gain_names(self.integral, self.mode, self.model.quasi_static)
 
     @property
     def n_ref(self) -> int:
         """Entries of yr: the output's reference and its derivatives up to the relative degree."""
-        return 5 - self.mode.relative_degree_drop
+        return 5 - self.mode.chain_drop(self.model.quasi_static)
 
     @property
     def parameter_names(self) -> tuple[str, ...]:
@@ -429,7 +432,7 @@ class BacksteppingController:
         for name in ("force_feedback", "integral", "anti_windup", "position_from_load_cell"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected True or False, got {getattr(self, name)!r}")
-        names = mode_gain_names(self.integral, self.mode)
+        names = mode_gain_names(self.integral, self.mode, self.model.quasi_static)
         n = len(names)
         gains = self.gains
         if gains is None:
@@ -492,7 +495,8 @@ class BacksteppingController:
         m = self.model
         d: dict[str, Any] = {
             "design_model": m.name,
-            "design_model_options": {k: getattr(m, k) for k in _MODEL_OPTIONS},
+            "design_model_options": {k: getattr(m, k) for k in _MODEL_OPTIONS
+                                     + (("null_opening",) if m.null_flow else ())},
             "integral": self.integral,
             "force_feedback": self.force_feedback,
             "estimator": self.estimator,
@@ -527,7 +531,7 @@ class BacksteppingController:
         if not isinstance(opts, dict):
             raise ValueError(f"{where}.design_model_options: expected an object")
         for k, v in opts.items():
-            if k not in _MODEL_OPTIONS:
+            if k not in _MODEL_OPTIONS + (("null_opening",) if model.null_flow else ()):
                 raise ValueError(f"{where}.design_model_options.{k}: unknown; allowed:"
                                  f" {', '.join(_MODEL_OPTIONS)}")
             value: Any = number(f"{where}.design_model_options.{k}", v, positive=True)
@@ -545,7 +549,7 @@ class BacksteppingController:
             mode = ControlMode.parse(str(c.get("mode", "displacement")))
         except ValueError as exc:
             raise ValueError(f"{where}.mode: {exc}") from None
-        names = mode_gain_names(integral, mode)
+        names = mode_gain_names(integral, mode, model.quasi_static)
         gains = parse_gains(section(c, "gains", f"{where}."), names, f"{where}.gains")
         schedule = parse_schedule(section(c, "schedule", f"{where}."), len(names),
                                   f"{where}.schedule")
