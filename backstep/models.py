@@ -466,10 +466,11 @@ class DesignModel:
         tag = f"{self.identifier}_{mode.identifier}"
         xp = ca.SX.sym("x_plant", 4)
         identity = ca.Function("to_law_state", [xp, p], [xp], ["x", "p"], ["q"])
-        sensors = {"force": phi_piston(x[0])}
+        # The reduced model's own sensor values: quasi-statically the load cell reads A P_L
+        # and the extensometer the deformation carrying it.
+        sensors = {"force": A * x[2]}
         if mode.kind == "strain":
-            sensors["strain"] = self.specimen_deformation(x[0], p, specimen) \
-                / par["extensometer_gauge_length_m"]
+            sensors["strain"] = deformation(x[2]) / par["extensometer_gauge_length_m"]
         return LawPlant(
             rhs=ca.Function(f"{tag}_quasi_static_plant", ins, [xdot], in_names, ["xdot"]),
             output=ca.Function(f"{tag}_output", ins, [y], in_names, ["y"]),

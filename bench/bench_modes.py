@@ -255,11 +255,14 @@ def strain_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any
     strain_mode = ControlMode("strain")
     for f in (1.0, 10.0):
         for with_frame in (True, False):
-            model = dataclasses.replace(DesignModel.richest(rig_eff, strain_mode), frame=with_frame)
+            # The mode's default for this specimen (quasi-static chain, +null, +frame), and
+            # the same law without the frame's compliance.
+            model = dataclasses.replace(DesignModel.richest(rig_eff, strain_mode, gauge),
+                                        frame=with_frame)
             ctrl_s = BacksteppingController(gauge, mode=strain_mode, integral=True, estimator="spool",
                                             model=model)
-            label = ("strain law, richest model + frame compliance, integral, spool, default gains"
-                     if with_frame else "the same law without the frame compliance")
+            label = (f"strain law, {model.name}, integral, spool, default gains"
+                     if with_frame else f"the same law without the frame compliance ({model.name})")
             for lc_label, o in (("load cell 2 kHz", opts),
                                 ("ideal load cell", rig_options(rig, load_cell_natural_frequency_Hz=None))):
                 pl = validation_plant(rig, entry.truth, options=o)

@@ -565,3 +565,122 @@ def test_frame_law_in_deformation_coordinates_equals_the_piston_coordinates_law(
         u_new = law.control(q0, yr, C, p, *([meas] if law.n_w else []))
         u_old = float(old.function(xp, yr, C, p, meas)[0])
         assert u_new == pytest.approx(u_old, rel=1e-6, abs=1e-9)
+
+
+# ------------------------------------------------------- the quasi-static chain (stiff specimens)
+def _reduced_plant(frame: bool, k_s: float, c0: float):
+    """The quasi-static chain of Eq. 5 written out again for a linear specimen: the load
+    train carries A P_L, so the piston moves as A P_L' / k (k: specimen, in series with the
+    frame if it is modelled) and P_L' = 4 beta/V_t K' x4 k / (k + 4 beta A^2 / V_t)."""
+    x = ca.SX.sym("x", 4)
+    u = ca.SX.sym("u")
+    M, b, A, Vt, beta, Kq, tau, K = P
+    k = k_s * _KF / (k_s + _KF) if frame else k_s
+    kh = 4 * beta * A**2 / Vt
+    piston = c0 + (k_s * _KF / (k_s + _KF) * x[0] if frame else k_s * x[0])
+    xdot = ca.vertcat(x[1], (A * x[2] - b * x[1] - piston) / M,
+                      4 * beta / Vt * Kq * x[3] * k / (k + kh), (K * u - x[3]) / tau)
+    force = A * x[2]
+    return ca.Function("reduced", [x, u], [xdot, force, (force - c0) / k_s / _LG])
+
+
+_QS_CASES = [(mode, model, k, integral)
+             for mode in ("force", "force-pressure", "strain")
+             for model in ("paper+quasistatic", "paper+frame+quasistatic")
+             for k in (_SPRINGS["case1-like"], _SPRINGS["steel"]) for integral in (False, True)]
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(case=st.sampled_from(_QS_CASES), x=x_strategy, seed=st.integers(0, 2**32 - 1),
+       C=st.tuples(*[st.floats(10.0, 5000.0)] * 3))
+def test_quasi_static_chain_obeys_eq29_along_an_independent_reduced_plant(case, x, seed, C):
+    mode, model, k_s, integral = case
+    spec, dm, law, p = _mode_law(mode, model, k_s, integral)
+    assert (law.relative_degree, law.chain_start, law.n) == (2, 2, 2 + integral)
+    plant = _reduced_plant(dm.frame, k_s, 20.0)
+    rng = np.random.default_rng(seed)
+    unit = {"force": 1e2, "force-pressure": 1e2, "strain": 1e-3}[mode]
+    yr = unit * rng.uniform(-1, 1, law.n_ref) * 200.0 ** np.arange(law.n_ref)
+    Cv = np.asarray(C[-law.n:])
+    xs = ca.SX.sym("x", law.n_state)
+    ys = ca.SX.sym("y", law.n_ref)
+    xp = xs[int(integral):]
+    _, force, strain = plant(xp, 0)
+    meas = {"force": force, "strain": strain}
+    extra = [ca.vertcat(*[meas[n] for n in law.w_names])] if law.n_w else []
+    out = law.function(xs, ys, Cv, p, *extra)
+    u, z = out[0], out[1]
+    # The law reads neither the position nor the velocity.
+    assert not ca.depends_on(u, xp[0]) and not ca.depends_on(u, xp[1])
+    y_true = {"force": force, "force-pressure": force, "strain": strain}[mode]
+    xdot = ca.vertcat(*([y_true - ys[0]] if integral else []), plant(xp, u)[0])
+    zdot = ca.jtimes(z, xs, xdot) + ca.jtimes(z, ys[:-1], ys[1:])
+    size = ca.mtimes(ca.fabs(ca.jacobian(z, xs)), ca.fabs(xdot)) \
+        + ca.mtimes(ca.fabs(ca.jacobian(z, ys[:-1])), ca.fabs(ys[1:]))
+    f = ca.Function("f", [xs, ys], [zdot, z, size, y_true])
+    xv = np.r_[[1e-6] * integral, x]
+    zdot_v, z_v, size_v, y_v = (np.asarray(v).ravel() for v in f(xv, yr))
+    assert z_v[int(integral)] == pytest.approx(float(y_v[0]) - yr[0] + (
+        Cv[0] * xv[0] if integral else 0.0), rel=1e-9, abs=1e-12 * unit)
+    Az = error_matrix(Cv) @ z_v
+    scale = np.maximum(size_v + np.abs(error_matrix(Cv)) @ np.abs(z_v), 1e-300)
+    assert _rel_err(zdot_v, Az, scale) <= 1e-10
+
+
+@pytest.mark.parametrize("mode", ["force", "strain", "force-pressure"])
+def test_quasi_static_law_gradient_ad_matches_finite_differences(mode):
+    # A progressive specimen (its inverse is unrolled Newton) on the richest chain.
+    spec = PolynomialSpecimen(valid_range_m=(0.0, 3e-5), coefficients_N=(0.0, 1e8, 5e12))
+    m, dm = ControlMode.parse(mode), DesignModel.parse(
+        "orifice+null+leakage+friction+frame+quasistatic")
+    law = hydraulic_law(spec, model=dm, mode=m, integral=True)
+    p = np.r_[dm.parameters(RIG), [RIG.value(n) for n in m.parameter_names]]
+    xs = ca.SX.sym("x", law.n_state)
+    w = [np.asarray(law.sensors([1e-5, 0, 0, 0], p)).ravel()] if law.n_w else []
+    yr = np.r_[{"force": 900.0, "force-pressure": 900.0, "strain": 1e-4}[mode], 1e3, 1e5][
+        :law.n_ref]
+    C = np.array([300.0, 900.0, 1000.0])
+    u = law.function(xs, yr, C, p, *w)[0]
+    g = ca.Function("g", [xs], [u, ca.jacobian(u, xs)])
+    x0 = np.array([1e-6, 1e-5, 1e-3, 2.5e6, 3e-3])
+    grad = np.asarray(g(x0)[1]).ravel()
+    assert grad[1] == 0 and grad[2] == 0  # position and velocity: not read
+    step = np.array([1e-2, 0.0, 0.0, 1.0, 1e-7])  # xi (N s), P_L (Pa), spool
+    for i in (0, 3, 4):
+        e = np.zeros(law.n_state)
+        e[i] = step[i]
+        fd = (float(g(x0 + e)[0]) - float(g(x0 - e)[0])) / (2 * step[i])
+        assert grad[i] == pytest.approx(fd, rel=1e-5)
+
+
+def test_quasi_static_zero_dynamics_are_the_loaded_mass_and_stable():
+    # M x1'' + b x1' + F_c(x1') + phi_s(x1) = F_r on z1 = 0: Hurwitz for phi' > 0.
+    spec = LinearSpecimen(valid_range_m=(2e-6, 25e-6), coefficients_N=(-300.0, 3e8))
+    dm = DesignModel.parse("orifice+null+leakage+friction+frame+quasistatic")
+    for mode in ("force", "force-pressure"):
+        law = hydraulic_law(spec, model=dm, mode=ControlMode.parse(mode), integral=True)
+        assert law.zero_dynamics is not None
+        p = dm.parameters(RIG)
+        for F in (700.0, 3700.0, 6700.0):
+            x_ref, _, _ = (np.asarray(v) for v in law.reference_state_function(
+                np.r_[F, 0.0, 0.0], p))
+            x1 = float(x_ref.ravel()[1])
+            rate, J = (np.asarray(v) for v in law.zero_dynamics([x1, 0.0], np.r_[F, 0, 0], p))
+            assert np.abs(rate).max() < 1e-6 * F
+            eig = np.linalg.eigvals(J)
+            assert eig.real.max() < 0
+            # Series stiffness of the bar (300 MN/m) and the frame (50 MN/m): k_s/M.
+            k_s = 3e8 * _KF / (3e8 + _KF)
+            assert np.prod(eig).real == pytest.approx(k_s / RIG.value("mass_kg"), rel=1e-3)
+
+
+def test_quasi_static_chain_is_refused_where_it_does_not_apply():
+    spec = LinearSpecimen(valid_range_m=(0, 2e-5), coefficients_N=(0.0, 3e8))
+    dm = DesignModel.parse("orifice+quasistatic")
+    with pytest.raises(ValueError, match="quasi-static chain is for force and strain control"):
+        hydraulic_law(spec, model=dm)
+    with pytest.raises(ValueError, match="force feedback is a displacement-law option"):
+        hydraulic_law(spec, model=dm, mode=ControlMode("force"), force_feedback=True)
+    negative = LinearSpecimen(valid_range_m=(0, 2e-5), coefficients_N=(0.0, -3e8))
+    with pytest.raises(ValueError, match="positive specimen stiffness"):
+        hydraulic_law(negative, model=dm, mode=ControlMode("force"))
