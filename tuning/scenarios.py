@@ -23,9 +23,18 @@ import numpy as np
 
 from backstep.controller import MAX_DELAY_SAMPLES
 from backstep.models import DesignModel
+from backstep.modes import ControlMode
 from backstep.rig import RIG_PARAMETERS, Rig
 
-__all__ = ["Scenario", "robust_scenarios", "NOMINAL", "identified_scenarios"]
+__all__ = ["Scenario", "robust_scenarios", "NOMINAL", "identified_scenarios",
+           "SPECIMEN_STIFFNESS_UNCERTAINTY"]
+
+#: The specimen's stiffness uncertainty the robust set covers: +15 % (a quasi-static fit
+#: against the specimen at test rate, temperature and grip seating) and, in force and
+#: strain control, -10 %: Case 1's fit (Eq. 2) has zero stiffness at its low end (0.8 mm,
+#: 62 N), and 15 % softer the load-cell force law at the paper's gains diverges on the
+#: 100-800 N test (max |u_cmd| 4.8 kV on its design model; 10 % softer: 3.2 V).
+SPECIMEN_STIFFNESS_UNCERTAINTY = (0.15, 0.10)
 
 
 @dataclass(frozen=True)
@@ -96,8 +105,8 @@ def identified_scenarios(rig: Rig, names: tuple[str, ...], *, sigmas: float = 2.
     return tuple(out)
 
 
-def robust_scenarios(rig: Rig | None = None, model: DesignModel | None = None
-                     ) -> tuple[Scenario, ...]:
+def robust_scenarios(rig: Rig | None = None, model: DesignModel | None = None,
+                     mode: ControlMode | None = None) -> tuple[Scenario, ...]:
     """The default robust set.
 
     Nominal; a second-order valve (unmodelled dynamics, damping 0.7); a one-sample
@@ -107,7 +116,15 @@ def robust_scenarios(rig: Rig | None = None, model: DesignModel | None = None
     in the rig, two 2-sigma corners of them; otherwise softer oil with a heavier mass
     (beta_e -20 %, M +15 %) and, for the orifice models, the flow path as identification
     leaves it (K' -5 %, P_s -30 %, F_c +30 %, C_L +30 %); and a 15 % stiffer specimen
-    than its model.
+    than its model. In force and strain control (``mode``), where the specimen's stiffness
+    is the loop's gain, also a 10 % softer one
+    (:data:`SPECIMEN_STIFFNESS_UNCERTAINTY`); and P_s -5 % instead of -30 % (a force test
+    runs near the capacity P_s A). Displacement control keeps its set.
+
+    >>> from backstep.modes import ControlMode
+    >>> from backstep.rig import paper_rig
+    >>> [s.name for s in robust_scenarios(paper_rig(), mode=ControlMode("force"))][-2:]
+    ['specimen +15 % stiffer', 'specimen -10 % softer']
     """
     base = [
         Scenario("nominal"),
@@ -124,8 +141,15 @@ def robust_scenarios(rig: Rig | None = None, model: DesignModel | None = None
     else:
         base.append(Scenario("beta_e -20 %, M +15 %", {"bulk_modulus_Pa": 0.8, "mass_kg": 1.15}))
         if model is not None and model.flow == "orifice":
-            base.append(Scenario("K' -5 %, P_s -30 %, F_c and C_L +30 %",
-                                 {"flow_gain_m3_per_s": 0.95, "supply_pressure_Pa": 0.7,
+            # In force and strain control a test runs up to 90 % of the capacity P_s A: a
+            # supply 30 % low cannot carry it at all (a feasibility matter, checked against
+            # the rig's capacity), so there P_s is off by the gauge's 5 % only.
+            ps = 0.7 if mode is None or mode.kind == "displacement" else 0.95
+            base.append(Scenario(f"K' -5 %, P_s -{round(100 * (1 - ps))} %, F_c and C_L +30 %",
+                                 {"flow_gain_m3_per_s": 0.95, "supply_pressure_Pa": ps,
                                   "coulomb_friction_N": 1.3, "leakage_m3_per_s_Pa": 1.3}))
-    base.append(Scenario("specimen +15 % stiffer", specimen_scale=1.15))
+    up, down = SPECIMEN_STIFFNESS_UNCERTAINTY
+    base.append(Scenario(f"specimen +{100 * up:g} % stiffer", specimen_scale=1.0 + up))
+    if mode is not None and mode.kind != "displacement":
+        base.append(Scenario(f"specimen -{100 * down:g} % softer", specimen_scale=1.0 - down))
     return tuple(base)
