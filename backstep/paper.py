@@ -302,9 +302,10 @@ def _force_peak(rig: Rig, ctrl: Any, entry: Any, plant: PlantModel, ref: SineRef
 def _force_rows(rig: Rig, entry: Any, ref: SineReference, force_N: float, variant: str,
                 seeds: int, duration_s: float, tuner: Tuner | None,
                 say: Callable[[str], None]) -> list[dict[str, Any]]:
-    """PIDF (tuned at ``force_N``) and backstepping (``variant``, the richest model,
-    integral action, spool estimate; default gains, and tuned with ``tuner``) on the
-    rig's validation plant (its frame and load cell, noise and quantisation)."""
+    """PIDF (tuned at ``force_N``) and backstepping (``variant``, the mode's default model
+    for the specimen, integral action, spool estimate; default gains, and tuned with
+    ``tuner``) on the rig's validation plant (its frame and load cell, noise and
+    quantisation)."""
     from backstep.baseline import tune_pidf
     from backstep.modes import ControlMode
     from backstep.validation import rig_options
@@ -314,17 +315,18 @@ def _force_rows(rig: Rig, entry: Any, ref: SineReference, force_N: float, varian
     plant = validation_plant(rig, entry.truth, options=opts)
     pidf = tune_pidf(rig, entry.design, force_N, frame_stiffness_N_per_m=frame).controller
     mode = ControlMode.parse(variant)
+    model = DesignModel.richest(rig, mode, entry.design)
     bs = BacksteppingController(entry.design, mode=mode, integral=True, estimator="spool",
-                                model=DesignModel.richest(rig, mode))
+                                model=model)
     designs: list[tuple[str, Any, str]] = [
         ("PIDF + feed-forward + Delta-P (python-control, tuned)", pidf, ""),
-        (f"backstepping {variant}, richest model, integral, spool: default gains", bs, "")]
+        (f"backstepping {variant}, {model.name}, integral, spool: default gains", bs, "")]
     if tuner is not None:
         t0 = time.perf_counter()
         F0 = float(ref.evaluate(np.array([0.0]))[0, 0])
         x0 = (entry.deformation_at(F0) + (F0 / frame if frame else 0.0), 0.0,
               F0 / rig.actuator.area_m2, 0.0)
-        label = f"backstepping {variant}, richest model, integral, spool: robust-tuned gains"
+        label = f"backstepping {variant}, {model.name}, integral, spool: robust-tuned gains"
         try:
             designs.append((label, tuner(rig, bs, ref, x0),
                             f"tuned in {time.perf_counter() - t0:.0f} s"))
@@ -361,9 +363,11 @@ def force_control(rig: Rig, *, seeds: int = FORCE_SEEDS, tuner: Tuner | None = N
     ``case1``: the paper's Case 1 specimen, 30 Hz sine 100-800 N (the paper's test in
     force units), load-cell force law. ``sweep``: 10 Hz at 10-90 % of the rig's force
     capacity on the elastomer pad, the aluminium coupon and the steel bar
-    (:func:`backstep.specimens.specimen_set`), the chamber-pressure force law (its zero
-    dynamics keep the specimen's mechanical mode; the load-cell law cancels it and is lost
-    on a stiff specimen, ``bench/bench_modes.py``). Peak error of the true load-train
+    (:func:`backstep.specimens.specimen_set`), the load-cell force law on the mode's default
+    model for each specimen (:meth:`backstep.models.DesignModel.richest`: the full chain for
+    the pad, the quasi-static chain P_L -> spool for the coupon and the bar, whose
+    piston-specimen mode is too fast for the sample rate; ``bench/bench_modes.py``). Peak
+    error of the true load-train
     force over the final 5 periods, % of the range, mean over seeds 0..``seeds``-1; the
     robust-tuned rows only with ``tuner``.
     """
@@ -377,7 +381,7 @@ def force_control(rig: Rig, *, seeds: int = FORCE_SEEDS, tuner: Tuner | None = N
     sweep: list[dict[str, Any]] = []
     for name in ("elastomer_pad", "aluminium_coupon", "steel_bar"):
         sweep += _force_rows(rig, entries[name], SineReference(10.0, 0.1 * cap, 0.9 * cap),
-                             0.5 * cap, "force-pressure", seeds, 1.0, tuner, say)
+                             0.5 * cap, "force", seeds, 1.0, tuner, say)
     return {"seeds": list(range(seeds)), "tuned_rows": tuner is not None,
             "capacity_N": cap, "case1": case1, "sweep": sweep}
 

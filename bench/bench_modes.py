@@ -90,6 +90,28 @@ def _force_run(rig: Rig, ctrl: Any, entry: SpecimenSetEntry, plant: PlantModel, 
             "at_limit": float(np.mean(np.abs(res.u_applied) >= rig.limits.u_max_V - 1e-12))}
 
 
+def _stressed_bs(ctrl: BacksteppingController) -> BacksteppingController:
+    """The margin test's loop: every gain x 1.25 and one more sample of computation delay."""
+    return dataclasses.replace(ctrl.with_gains(1.25 * np.asarray(ctrl.gains)),
+                               delay_samples=ctrl.delay_samples + 1)
+
+
+def _stressed_pidf(ctrl: PIDFForceController) -> PIDFForceController:
+    return dataclasses.replace(ctrl, kp_V_per_N=1.25 * ctrl.kp_V_per_N,
+                               ki_V_per_N_s=1.25 * ctrl.ki_V_per_N_s,
+                               kd_V_s_per_N=1.25 * ctrl.kd_V_s_per_N,
+                               kdp_V_per_Pa=1.25 * ctrl.kdp_V_per_Pa,
+                               delay_samples=ctrl.delay_samples + 1)
+
+
+def _margin_run(run: Any, *args: Any) -> float | str:
+    """Peak % of the margin test's run ``run(*args)``, or why it failed."""
+    try:
+        return float(run(*args)["peak_pct"])
+    except SimulationDiverged as exc:
+        return f"diverged ({str(exc)[:40]})"
+
+
 def _mean(rows: list[dict[str, float]]) -> dict[str, Any]:
     out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
     out.update({f"{k}_std": float(np.std([r[k] for r in rows])) for k in ("peak_pct",)})
@@ -112,6 +134,8 @@ def force_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]
         no_ff = dataclasses.replace(tuning.controller, kff_V_s_per_N=0.0)
         runs_noff = [_force_run(rig, no_ff, entry, plant, ref, frame, 0.5, s) for s in seeds]
         row: dict[str, Any] = {"plant": label, "controller": "PIDF + feed-forward + Delta-P (tuned)",
+               "margin_run_peak_pct": _margin_run(_force_run, rig, _stressed_pidf(tuning.controller),
+                                                  entry, plant, ref, frame, 0.5, seeds[0]),
                "tune_s": t_tune, "crossover_Hz": tuning.crossover_Hz,
                "gain_margin_dB": tuning.gain_margin_dB, "phase_margin_deg": tuning.phase_margin_deg,
                "kdp_V_per_Pa": tuning.controller.kdp_V_per_Pa,
@@ -127,6 +151,8 @@ def force_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]
             try:
                 bs = _mean([_force_run(rig_c, ctrl, entry, plant, ref, frame, 0.5, s) for s in seeds])
                 bs["ratio_to_pidf"] = float(row["peak_pct"]) / bs["peak_pct"]
+                bs["margin_run_peak_pct"] = _margin_run(_force_run, rig_c, _stressed_bs(ctrl), entry,
+                                                        plant, ref, frame, 0.5, seeds[0])
             except SimulationDiverged as exc:
                 bs = {"diverged": str(exc)[:80]}
             rows.append({"plant": label, "controller": name, **bs})
@@ -175,15 +201,8 @@ def sweep_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]
         ctrl = tuning.controller
         plant = validation_plant(rig, entry.truth, options=opts)
         runs = [_force_run(rig, ctrl, entry, plant, ref, frame, 1.0, s) for s in seeds]
-        stressed = dataclasses.replace(ctrl, kp_V_per_N=1.25 * ctrl.kp_V_per_N,
-                                       ki_V_per_N_s=1.25 * ctrl.ki_V_per_N_s,
-                                       kd_V_s_per_N=1.25 * ctrl.kd_V_s_per_N,
-                                       kdp_V_per_Pa=1.25 * ctrl.kdp_V_per_Pa, delay_samples=1)
-        try:
-            margin_run = _force_run(rig, stressed, entry, plant, ref, frame, 1.0, seeds[0])
-            margin_peak: float | str = margin_run["peak_pct"]
-        except SimulationDiverged as exc:
-            margin_peak = f"diverged ({str(exc)[:40]})"
+        margin_peak = _margin_run(_force_run, rig, _stressed_pidf(ctrl), entry, plant, ref, frame,
+                                  1.0, seeds[0])
         d_mid = entry.deformation_at(0.5 * cap)
         k_mid = float(entry.design.evaluate(np.array([d_mid]))[1][0])
         row = {"specimen": name, "stiffness_MN_per_m": k_mid / 1e6,
@@ -198,13 +217,8 @@ def sweep_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]
         bs: dict[str, Any]
         try:
             bs = _mean([_force_run(rig, bs_ctrl, entry, plant, ref, frame, 1.0, s) for s in seeds])
-            stressed_bs = dataclasses.replace(bs_ctrl.with_gains(1.25 * np.asarray(bs_ctrl.gains)),
-                                              delay_samples=1)
-            try:
-                bs["margin_run_peak_pct"] = _force_run(rig, stressed_bs, entry, plant, ref, frame, 1.0,
-                                                       seeds[0])["peak_pct"]
-            except SimulationDiverged as exc:
-                bs["margin_run_peak_pct"] = f"diverged ({str(exc)[:40]})"
+            bs["margin_run_peak_pct"] = _margin_run(_force_run, rig, _stressed_bs(bs_ctrl), entry,
+                                                    plant, ref, frame, 1.0, seeds[0])
         except SimulationDiverged as exc:
             bs = {"diverged": str(exc)[:80]}
         rows.append({"specimen": name, "controller": label, **bs})
@@ -263,31 +277,65 @@ def strain_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any
                                             model=model)
             label = (f"strain law, {model.name}, integral, spool, default gains"
                      if with_frame else f"the same law without the frame compliance ({model.name})")
-            for lc_label, o in (("load cell 2 kHz", opts),
-                                ("ideal load cell", rig_options(rig, load_cell_natural_frequency_Hz=None))):
-                pl = validation_plant(rig, entry.truth, options=o)
-                peaks, umax = [], []
-                for seed in seeds:
-                    res = simulate(rig_eff, ctrl_s, SineReference(f, -amp, amp), plant=pl,
-                                   options=SimulationOptions(duration_s=5.5 / f, noise=True,
-                                                             quantise=True, seed=seed,
-                                                             check_feasibility=False))
-                    peaks.append(100 * res.metrics.peak_error_fraction_of_range)
-                    umax.append(res.metrics.max_abs_u_V)
-                rows.append({"frequency_Hz": f, "reference": f"{label} ({lc_label})",
-                             "peak_pct": float(np.mean(peaks)), "peak_pct_std": float(np.std(peaks)),
-                             "max_abs_u_cmd_V": float(np.max(umax))})
-                log(f"strain {f:g} Hz: {rows[-1]['reference']}: {rows[-1]['peak_pct']:.3g} %")
+            # The quasi-static strain law reads the pressure, the spool and the extensometer:
+            # the load cell's dynamics do not enter (the rig's 2 kHz one is in the plant).
+            pl = validation_plant(rig, entry.truth, options=opts)
+
+            def strain_run(c: BacksteppingController, seed: int, f: float = f,
+                           pl: PlantModel = pl) -> dict[str, float]:
+                res = simulate(rig_eff, c, SineReference(f, -amp, amp), plant=pl,
+                               options=SimulationOptions(duration_s=5.5 / f, noise=True,
+                                                         quantise=True, seed=seed,
+                                                         check_feasibility=False))
+                return {"peak_pct": 100 * res.metrics.peak_error_fraction_of_range,
+                        "max_abs_u_V": res.metrics.max_abs_u_V,
+                        "at_limit": res.metrics.saturated_fraction}
+
+            runs = [strain_run(ctrl_s, seed) for seed in seeds]
+            rows.append({"frequency_Hz": f, "reference": label,
+                         "peak_pct": float(np.mean([r["peak_pct"] for r in runs])),
+                         "peak_pct_std": float(np.std([r["peak_pct"] for r in runs])),
+                         "max_abs_u_cmd_V": float(np.max([r["max_abs_u_V"] for r in runs])),
+                         "at_limit": float(np.max([r["at_limit"] for r in runs])),
+                         "margin_run_peak_pct": _margin_run(strain_run, _stressed_bs(ctrl_s),
+                                                            seeds[0])})
+            log(f"strain {f:g} Hz: {rows[-1]['reference']}: {rows[-1]['peak_pct']:.3g} %")
     return rows
 
 
 def diagnose_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]]:
-    """Where the backstepping force design loses the stiff coupon (seed ``seeds[0]``)."""
+    """What each part of the stiff-specimen design buys on the coupon (seed ``seeds[0]``):
+    the full chain (x1 -> x2 -> P_L -> spool) against the quasi-static chain, with and
+    without the valve's null opening, on v2 with the frame and load cell; then the full
+    chain on its design model and on v2 with its valve effects removed one by one."""
     entry = specimen_set(rig)["aluminium_coupon"]
     cap = rig.max_force_N
     ref = SineReference(10.0, 0.1 * cap, 0.9 * cap)
-    label, ctrl = _force_designs(rig, entry)[1]
+    force = ControlMode("force")
+    default = DesignModel.richest(rig, force, entry.design)
     rows: list[dict[str, Any]] = []
+    opts_v2 = rig_options(rig, extensometer=False)
+    plant_v2 = validation_plant(rig, entry.truth, options=opts_v2)
+    for quasi in (False, True):
+        for null in (False, True):
+            model = dataclasses.replace(default, quasi_static=quasi, null_flow=null)
+            c = BacksteppingController(entry.design, mode=force, integral=True, estimator="spool",
+                                       model=model)
+            try:
+                r = _force_run(rig, c, entry, plant_v2, ref, opts_v2.frame_stiffness_N_per_m, 1.0,
+                               seeds[0])
+                rows.append({"plant": "v2 + frame + load cell", "controller": model.name,
+                             "peak_pct": r["peak_pct"], "max_abs_u_V": r["max_abs_u_V"],
+                             "at_limit": r["at_limit"]})
+            except SimulationDiverged as exc:
+                rows.append({"plant": "v2 + frame + load cell", "controller": model.name,
+                             "diverged": str(exc)[:80]})
+            log(f"diagnose: {model.name}: {rows[-1].get('peak_pct', 'diverged')}")
+    label = "full chain: " + dataclasses.replace(default, quasi_static=False, null_flow=False).name
+    ctrl = BacksteppingController(entry.design, mode=force, integral=True, estimator="spool",
+                                  model=dataclasses.replace(default, quasi_static=False,
+                                                            null_flow=False))
+    first = len(rows)
     for name, noisy in (("design model, no noise or ADC", False), ("design model, noise and ADC", True)):
         res = simulate(rig, ctrl, ref, options=SimulationOptions(duration_s=1.0, noise=noisy,
                                                                   quantise=noisy, seed=seeds[0]))
@@ -307,7 +355,7 @@ def diagnose_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, A
         except SimulationDiverged as exc:
             rows.append({"plant": name, "diverged": str(exc)[:80]})
         log(f"diagnose: {name}: {rows[-1].get('peak_pct', 'diverged')}")
-    for row in rows:
+    for row in rows[first:]:
         row["controller"] = label
     return rows
 
@@ -316,19 +364,21 @@ def _markdown(results: dict[str, list[dict[str, Any]]], seeds: Sequence[int]) ->
     out = [f"noise and quantisation on; mean over seeds {', '.join(map(str, seeds))}", ""]
     if "force" in results:
         out += ["### Force control, Case 1, 30 Hz 100-800 N (peak error % of the 700 N range)", "",
-                "| plant | controller | peak % (std) | RMS % | max abs u V | at limit | crossover Hz"
-                " | GM dB | PM deg | tune s |", "|---|---|---|---|---|---|---|---|---|---|"]
+                "| plant | controller | peak % (std) | RMS % | max abs u V | at limit | x1.25 + delay: run peak %"
+                " | crossover Hz | GM dB | PM deg | tune s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in results["force"]:
             if "diverged" in r:
-                out.append(f"| {r['plant']} | {r['controller']} | {r['diverged']} | | | | | | | |")
+                out.append(f"| {r['plant']} | {r['controller']} | {r['diverged']} | | | | | | | | |")
                 continue
             extra = f" (PIDF / this: {r['ratio_to_pidf']:.2f}x)" if "ratio_to_pidf" in r else ""
+            mp = r.get("margin_run_peak_pct", "")
+            mp_s = f"{mp:.3f}" if isinstance(mp, float) else mp
             out.append(f"| {r['plant']} | {r['controller']} | {r['peak_pct']:.3f} ({r['peak_pct_std']:.3f}){extra}"
-                       f" | {r['rms_pct']:.3f} | {r['max_abs_u_V']:.2f} | {r['at_limit']:.3f} | "
+                       f" | {r['rms_pct']:.3f} | {r['max_abs_u_V']:.2f} | {r['at_limit']:.3f} | {mp_s} | "
                        + (f"{r['crossover_Hz']:.1f} | {r['gain_margin_dB']:.2f} | {r['phase_margin_deg']:.1f}"
                           f" | {r['tune_s']:.2f} |" if "crossover_Hz" in r else " | | | |"))
         out += ["", "Targets: backstepping <= 0.5 % and >= 5x lower than the tuned PIDF. The backstepping"
-                " rows use default gains (force-mode tuning is not on this branch).", ""]
+                " rows use the toolkit's default gains.", ""]
     if "sweep" in results:
         out += ["### Stiffness sweep, 10 Hz, 10-90 % of capacity, frame 50 MN/m + load cell on (PIDF)", "",
                 "| specimen | k at 50 % MN/m | with the frame MN/m | peak % (std) | max abs u V | at limit"
@@ -358,21 +408,27 @@ def _markdown(results: dict[str, list[dict[str, Any]]], seeds: Sequence[int]) ->
     if "strain" in results:
         out += ["### Strain control, aluminium coupon, +-0.1 %, frame 50 MN/m", "",
                 "| Hz | design (the displacement design with integral action and spool estimate on a piston"
-                " reference, or the strain law) | peak % of range (std) |", "|---|---|---|"]
+                " reference, or the strain law) | peak % of range (std) | max abs u_cmd V | at limit"
+                " | x1.25 + delay: run peak % |", "|---|---|---|---|---|---|"]
         for r in results["strain"]:
-            u = f" (max abs u_cmd {r['max_abs_u_cmd_V']:.3g} V)" if "max_abs_u_cmd_V" in r else ""
+            mp = r.get("margin_run_peak_pct", "")
+            mp_s = f"{mp:.3f}" if isinstance(mp, float) else mp
+            u = (f"{r['max_abs_u_cmd_V']:.3g} | {r['at_limit']:.3f}" if "max_abs_u_cmd_V" in r
+                 else " | ")
             out.append(f"| {r['frequency_Hz']:g} | {r['reference']} | {r['peak_pct']:.3f}"
-                       f" ({r['peak_pct_std']:.3f}){u} |")
+                       f" ({r['peak_pct_std']:.3f}) | {u} | {mp_s} |")
         out.append("")
     if "diagnose" in results:
-        out += ["### Diagnosis: the backstepping force design (richest, integral, spool, default gains) on the"
-                " aluminium coupon, 10 Hz 10-90 % (seed 0, noise and ADC on v2)", "",
-                "| plant | peak % | max abs u_cmd V | at the valve limit |", "|---|---|---|---|"]
+        out += ["### Diagnosis: backstepping force designs (integral, spool, default gains) on the"
+                " aluminium coupon, 10 Hz 10-90 % (seed 0, noise and ADC)", "",
+                "| plant | design model | peak % | max abs u_cmd V | at the valve limit |",
+                "|---|---|---|---|---|"]
         for r in results["diagnose"]:
             if "diverged" in r:
-                out.append(f"| {r['plant']} | {r['diverged']} | | |")
+                out.append(f"| {r['plant']} | {r['controller']} | {r['diverged']} | | |")
             else:
-                out.append(f"| {r['plant']} | {r['peak_pct']:.3f} | {r['max_abs_u_V']:.3g} | {r['at_limit']:.3f} |")
+                out.append(f"| {r['plant']} | {r['controller']} | {r['peak_pct']:.3f} |"
+                           f" {r['max_abs_u_V']:.3g} | {r['at_limit']:.3f} |")
         out.append("")
     return "\n".join(out)
 

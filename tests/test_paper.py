@@ -141,7 +141,9 @@ def test_force_control_tables_pidf_against_backstepping(rig):
         raise RuntimeError("no starting point: (a stand-in)")
 
     out = force_control(rig, seeds=1, tuner=failing_tuner)
-    assert calls == [("force", 30.0)] + [("force-pressure", 10.0)] * 3
+    assert calls == [("force", 30.0)] + [("force", 10.0)] * 3
+    # The mode's default model per specimen: the quasi-static chain for the stiff ones.
+    assert ["+quasistatic" in r["design"] for r in out["sweep"][1::3]] == [False, True, True]
     assert [r["specimen"] for r in out["sweep"]][::3] == ["elastomer_pad", "aluminium_coupon",
                                                          "steel_bar"]
     for rows in (out["case1"], out["sweep"]):
