@@ -186,7 +186,29 @@ def _margin_test(rig: Rig, entry: SpecimenSetEntry, ctrl: PIDFForceController, f
                                1.25 * ctrl.kd_V_s_per_N, _filter_pole(ctrl.derivative_filter_Hz, T))
 
 
-def sweep_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]]:
+def _tune_force(rig: Rig, ctrl: BacksteppingController, ref: Reference,
+                x0: tuple[float, float, float, float]) -> tuple[BacksteppingController, float, float]:
+    """Robust-tune a force design (``tuning.tune``, the mode's scenarios, started without the
+    reduction schedule as on ``forcetune``): (tuned controller, first and second wall time s).
+
+    The second solve of the same problem is the warm time (compiled code cached on disk)."""
+    from backstep.controller import Schedule
+    from tuning.nlp import TuningOptions, tune
+    from tuning.scenarios import robust_scenarios
+
+    options = TuningOptions(scenarios=robust_scenarios(rig, ctrl.model, ctrl.mode),
+                            schedule_start=Schedule((1.0,) * ctrl.structure.n_gains, 0.0))
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        res = tune(rig, ctrl, ref, options, initial_state=x0)
+        times.append(time.perf_counter() - t0)
+    tuned = dataclasses.replace(ctrl.with_gains(np.asarray(res.gains)), schedule=res.schedule)
+    return tuned, times[0], times[1]
+
+
+def sweep_table(rig: Rig, seeds: Sequence[int], log: Any, tuned: bool = False
+                ) -> list[dict[str, Any]]:
     entries = specimen_set(rig)
     cap = rig.max_force_N
     ref = SineReference(10.0, 0.1 * cap, 0.9 * cap)
@@ -223,6 +245,26 @@ def sweep_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]
             bs = {"diverged": str(exc)[:80]}
         rows.append({"specimen": name, "controller": label, **bs})
         log(f"sweep: {name}: {label}: {bs.get('peak_pct', 'diverged')}")
+        if tuned:
+            F0 = 0.1 * cap
+            x0 = (entry.deformation_at(F0) + (F0 / frame if frame else 0.0), 0.0,
+                  F0 / rig.actuator.area_m2, 0.0)
+            row_t: dict[str, Any] = {"specimen": name, "controller": label.replace(
+                "default gains", "robust-tuned gains")}
+            try:
+                ctrl_t, cold, warm = _tune_force(rig, bs_ctrl, ref, x0)
+                row_t.update(_mean([_force_run(rig, ctrl_t, entry, plant, ref, frame, 1.0, s)
+                                    for s in seeds]))
+                row_t.update({"tune_cold_s": cold, "tune_warm_s": warm,
+                              "gains": [round(float(g), 1) for g in ctrl_t.gain_vector()],
+                              "margin_run_peak_pct": _margin_run(
+                                  _force_run, rig, _stressed_bs(ctrl_t), entry, plant, ref, frame,
+                                  1.0, seeds[0])})
+            except (RuntimeError, ValueError) as exc:  # TuningFailed, InfeasibleReference
+                row_t["diverged"] = f"tune failed: {str(exc).splitlines()[0][:70]}"
+            rows.append(row_t)
+            log(f"sweep: {name}: tuned: {row_t.get('peak_pct', row_t.get('diverged'))}"
+                f" (warm {row_t.get('tune_warm_s', float('nan')):.1f} s)")
     return rows
 
 
@@ -393,9 +435,11 @@ def _markdown(results: dict[str, list[dict[str, Any]]], seeds: Sequence[int]) ->
                     continue
                 mp = r["margin_run_peak_pct"]
                 mp_s = f"{mp:.3f}" if isinstance(mp, float) else mp
+                tune_s = (f"{r['tune_warm_s']:.1f} warm ({r['tune_cold_s']:.0f} first),"
+                          f" gains {r['gains']}" if "tune_warm_s" in r else "")
                 out.append(f"| {r['specimen']}: {r['controller']} | | | {r['peak_pct']:.3f}"
                            f" ({r['peak_pct_std']:.3f}) | {r['max_abs_u_V']:.2f} | {r['at_limit']:.3f}"
-                           f" | | | | | {mp_s} | |")
+                           f" | | | | | {mp_s} | {tune_s} |")
                 continue
             mp = r["margin_run_peak_pct"]
             mp_s = f"{mp:.3f}" if isinstance(mp, float) else mp
@@ -440,6 +484,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="comma-separated: force, sweep, strain, diagnose (default: the first three)")
     ap.add_argument("--seeds", default="0,1,2", help="noise seeds (default 0,1,2)")
     ap.add_argument("-o", "--out", type=Path, help="directory for bench_modes.json and .md")
+    ap.add_argument("--tune", action="store_true",
+                    help="sweep: also robust-tune each backstepping design (tuning.tune; the"
+                         " first solve compiles, the second is the warm time)")
     args = ap.parse_args(argv)
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
     bad = [s for s in sections if s not in ("force", "sweep", "strain", "diagnose")]
@@ -460,8 +507,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
-    tables = {"force": force_table, "sweep": sweep_table, "strain": strain_table,
-              "diagnose": diagnose_table}
+    tables = {"force": force_table,
+              "sweep": lambda r, s, lg: sweep_table(r, s, lg, tuned=args.tune),
+              "strain": strain_table, "diagnose": diagnose_table}
     results = {name: tables[name](rig, seeds, log) for name in sections}
     text = _markdown(results, seeds)
     print(text)

@@ -40,28 +40,46 @@ from backstep.rig import paper_rig
 from backstep.simulation import SimulationOptions, rest_position, simulate
 from backstep.specimen import paper_case
 
-#: (label, mode, design model)
-CASES = (
-    ("displacement", "displacement", "orifice+leakage+friction"),
-    ("force (load cell)", "force", "orifice+leakage+friction"),
-    ("force (load cell, +frame)", "force", "orifice+leakage+friction+frame"),
-    ("force (A P_L)", "force-pressure", "orifice+leakage+friction"),
-    ("strain (+frame)", "strain", "orifice+leakage+friction+frame"),
+#: (label, mode, design model, specimen: Case 1 unless named)
+CASES: tuple[tuple[str, str, str, str | None], ...] = (
+    ("displacement", "displacement", "orifice+leakage+friction", None),
+    ("force (load cell)", "force", "orifice+leakage+friction", None),
+    ("force (load cell, +frame)", "force", "orifice+leakage+friction+frame", None),
+    ("force (A P_L)", "force-pressure", "orifice+leakage+friction", None),
+    ("strain (+frame)", "strain", "orifice+leakage+friction+frame", None),
+    ("force (steel bar, quasi-st.)", "force", "orifice+null+leakage+friction+frame+quasistatic",
+     "steel_bar"),
+    ("strain (coupon, quasi-st.)", "strain", "orifice+null+leakage+friction+frame+quasistatic",
+     "aluminium_coupon"),
 )
 
 
-def mode_design(mode: str, model: str, estimator: str = "spool") -> Design:
-    """The design of a case: Case 1, integral action, the paper's gains and schedule."""
+def mode_design(mode: str, model: str, estimator: str = "spool",
+                specimen: str | None = None) -> Design:
+    """The design of a case: Case 1 (or the named entry of the specimen set), integral
+    action, the paper's gains and schedule."""
+    from backstep.specimens import specimen_set
+
     rig = paper_rig()
     m = ControlMode.parse(mode)
     spec = paper_case(1, rig)
+    if specimen is not None:
+        entry = specimen_set(rig)[specimen]
+        kf = float(rig.values(("frame_stiffness_N_per_m",))[0])
+        spec = entry.gauge_model(kf)[0] if m.kind == "strain" else entry.design
+    dm = DesignModel.parse(model)
     ctrl = BacksteppingController(spec, schedule=PAPER_SCHEDULE.resized(
-        5 - m.relative_degree_drop), model=DesignModel.parse(model), integral=True,
+        5 - m.chain_drop(dm.quasi_static)), model=dm, integral=True,
         estimator=estimator, mode=m)  # type: ignore[arg-type]
     if m.kind == "displacement":
         return Design(rig, ctrl, paper_reference(rig), paper_initial_state(rig))
-    ref = SineReference(30.0, 100.0, 800.0) if m.kind == "force" else \
-        SineReference(30.0, 0.036, 0.068)  # Case 1 deformed 0.9..1.7 mm over the 25 mm gauge
+    cap = rig.max_force_N
+    if specimen is not None:
+        ref = SineReference(10.0, 0.1 * cap, 0.9 * cap) if m.kind == "force" else \
+            SineReference(10.0, -1e-3, 1e-3)
+    else:
+        ref = SineReference(30.0, 100.0, 800.0) if m.kind == "force" else \
+            SineReference(30.0, 0.036, 0.068)  # Case 1 deformed 0.9..1.7 mm over the 25 mm gauge
     x1 = rest_position(ctrl, ref.evaluate(np.array([0.0]))[:, 0], ctrl.parameters(rig))
     x0 = design_plant(rig, spec, ctrl.model, extensometer=m.n_measured > 4).rest_state(x1)
     return Design(rig, ctrl, ref, tuple(float(v) for v in x0))  # type: ignore[arg-type]
@@ -88,8 +106,8 @@ def c_table(repeat: int) -> None:
           f" {'M4 text B':>10s}")
     base: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for label, mode, model in CASES:
-            d = mode_design(mode, model)
+        for label, mode, model, specimen in CASES:
+            d = mode_design(mode, model, specimen=specimen)
             row = {}
             ops = None
             for prec in ("float32", "float64"):
