@@ -376,3 +376,8 @@ def test_stiff_specimen_export_passes_make_check(rig, tmp_path, mode):
     header = (folder / "bs_controller.h").read_text()
     assert f"#define BS_N_MEASURED {m.n_measured}\n" in header
     assert "quasistatic" in (folder / "manifest.json").read_text()
+    # float32: no double anywhere in the generated code (the Cortex-M4's single-precision FPU).
+    f32 = tmp_path / "c32"
+    export_c(d, f32, precision="float32", analyse=False)
+    for name in ("bs_casadi.c", "bs_controller.c", "bs_controller.h"):
+        assert "double" not in (f32 / name).read_text(), name
