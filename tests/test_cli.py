@@ -682,7 +682,7 @@ def test_an_interrupt_between_two_outputs_leaves_neither(capsys, tmp_path, monke
 def test_law_per_mode_states_the_output_and_its_chain(capsys):
     code, out, _ = run(capsys, "law", "--mode", "force")
     assert code == 0
-    assert "force control (load cell, N), design model orifice+leakage+friction+frame" in out
+    assert "force control (load cell, N), design model orifice+null+leakage+friction+frame" in out
     assert "relative degree 4, the chain starts at x1" in out
     code, out, _ = run(capsys, "law", "--mode", "force-pressure", "--design-model", "orifice")
     assert code == 0 and "gains C0, C1, C2 = (300, 900, 1000) 1/s" in out
