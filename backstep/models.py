@@ -26,6 +26,12 @@ or re-identifying a rig never rebuilds the symbolic graph. States are always
   relative error of delta after 3 steps: below 2e-8 for Case 1, a stiffening 300 MN/m bar
   and a strongly progressive elastomer on the 50 MN/m frame. Needed for strain
   control; a stiff specimen on a compliant frame also changes the force loop's gain.
+* ``+null`` (orifice only): the valve's null opening d (``null_opening``, 3 %): each
+  metering edge opens as ``(z + sqrt(z^2 + d^2))/2``, so near null both edges pass flow
+  (:meth:`DesignModel.null_flow_factor`) — where a force test holds its load.
+* ``+quasistatic`` (force and strain control): the law's chain for a stiff specimen,
+  P_L -> spool, with the piston's inertia neglected (``A P_L = phi_s(x1)``:
+  :meth:`DesignModel.law_plant`); :func:`mechanical_mode` says when to pick it.
 * ``+friction``: Coulomb seal friction ``F_c v / sqrt(v^2 + v_c^2)`` in x2'. The law's
   v_c (``friction_velocity_m_per_s``, 1 cm/s) is deliberately wider than a real seal's
   stick-slip transition: a narrower one would put its steep derivative at every

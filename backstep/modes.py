@@ -22,6 +22,10 @@ phi(delta)`` when the design model has the frame's compliance (``+frame``,
 :class:`backstep.models.DesignModel`). Strain is ``delta(x1) / L_g``: with the frame in the
 model it is not the piston position times a gain.
 
+With the design model ``+quasistatic`` (stiff specimens, :func:`backstep.models.mechanical_mode`)
+force and strain are derived for the reduced chain P_L -> spool: relative degree 2 for
+both (:meth:`ControlMode.chain_drop`), the law reads no position.
+
 Where the output is not a state (load-cell force, strain), the law takes its *value* from
 the measurement and its derivatives from the design model, the way force feedback treats
 the specimen force (:func:`backstep.law.hydraulic_law`): ``z1`` is then the measured
