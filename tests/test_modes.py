@@ -48,3 +48,10 @@ def test_misuse_names_the_field_and_the_allowed_values():
         unit_scale("force", "mm")
     with pytest.raises(ValueError, match="mode: expected one of"):
         unit_scale("speed", "m")
+
+
+def test_the_quasi_static_chain_drops_two_states_for_force_and_strain_only():
+    assert [ControlMode.parse(n).chain_drop(True) for n in
+            ("displacement", "force", "force-pressure", "strain")] == [0, 2, 2, 2]
+    assert [ControlMode.parse(n).chain_drop() for n in
+            ("displacement", "force", "force-pressure", "strain")] == [0, 0, 2, 0]
