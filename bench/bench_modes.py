@@ -26,12 +26,15 @@ reference periods:
    (``x1_r = d_r + phi(d_r) / k_f``): what the compliance model buys.
 
 Backstepping force and strain designs (issue 18's ``mode``) appear beside the PIDF with
-the toolkit's default gains (force/strain tuning was not on the branch). ``--sections
-diagnose``: where the force design loses the stiff coupon (design model with and without
-noise, v2 with its valve effects removed one by one).
+the toolkit's default gains on the mode's default model for the specimen
+(``DesignModel.richest(rig, mode, specimen)``: the quasi-static chain for the coupon and the
+bar); every row also runs with its gains x 1.25 and one more sample of delay. ``--tune``:
+the sweep's designs robust-tuned as well (cold and warm tuning time). ``--sections
+diagnose``: the full against the quasi-static chain on the coupon, with and without the
+valve's null opening, and where the full chain loses it.
 
-    .venv/bin/python bench/bench_modes.py                     # all three, ~1-2 min
-    .venv/bin/python bench/bench_modes.py --sections force --seeds 0,1,2 -o bench-out
+    .venv/bin/python bench/bench_modes.py                     # force, sweep, strain, ~1 min
+    .venv/bin/python bench/bench_modes.py --sections sweep --tune -o bench-out
 """
 
 from __future__ import annotations
