@@ -534,6 +534,7 @@ def _header(design: Design, prefix: str, precision: Precision, sizes: dict[str, 
     units = {n: RIG_PARAMETERS[n][2] for n in st.parameter_names}
     params = c.parameters(design.rig)
     return _fill("controller.h.in", {
+        **_range_fields(design, prefix, precision),
         "prefix": prefix, "PREFIX": P, "version": __version__,
         "design_hash": design_hash(design)[:16], "precision": precision,
         "design_model": c.model.name,
@@ -610,10 +611,49 @@ def _nonfinite_sum(n: int) -> str:
     return terms[0][1:-1] if n > 1 else terms[0]  # the outer pair: the return's own
 
 
+def measurement_ranges(design: Design) -> list[float]:
+    """The plausible magnitude of each measured entry (SI), beyond which the exported
+    controller faults as on a NaN (a broken transducer or a wrong scaling): twice the
+    stroke, twice the supply pressure, twice full spool opening, four times the
+    actuator's P_s A (the load cell may see more than the actuator: a preload), twice the
+    extensometer's range."""
+    rig = design.rig
+    out = [2.0 * rig.actuator.stroke_m, 2.0 * rig.supply_pressure_Pa, 2.0,
+           4.0 * rig.supply_pressure_Pa * rig.actuator.area_m2]
+    if design.controller.structure.n_measured > 4:
+        out.append(2.0 * float(rig.sensors.extensometer_range_m_per_m or 1.0))
+    return out
+
+
+def _range_fields(design: Design, prefix: str, precision: Precision) -> dict[str, str]:
+    P = prefix.upper()
+    sfx = "f" if precision == "float32" else ""
+    names = ["POSITION", "PRESSURE", "SPOOL", "FORCE", "STRAIN"]
+    units = ["m", "Pa", "-", "N", "m/m"]
+    r = measurement_ranges(design)
+    return {
+        "range_text": ", ".join(f"y[{i}] {names[i].lower()} +-{v:.4g} {units[i]}"
+                                for i, v in enumerate(r)),
+        "range_defines": "\n".join(f"#define {P}_RANGE_{names[i]} {_lit(v, sfx)}"
+                                   for i, v in enumerate(r)),
+        "range_test": _max_tree([f"({'fabsf' if sfx else 'fabs'}(v[{i}]) - {P}_RANGE_{names[i]})"
+                                 for i in range(len(r))], prefix),
+    }
+
+
+def _max_tree(terms: list[str], prefix: str) -> str:
+    """The largest of ``terms`` as a balanced tree of ``<prefix>_max2`` calls."""
+    while len(terms) > 1:
+        pairs = [f"{prefix}_max2({a}, {b})" for a, b in zip(terms[::2], terms[1::2], strict=False)]
+        terms = pairs + (terms[-1:] if len(terms) % 2 else [])
+    return terms[0]
+
+
 def _wrapper(design: Design, prefix: str, precision: Precision) -> str:
     P = prefix.upper()
     st = design.controller.structure
     return _fill("controller.c.in", {
+        **_range_fields(design, prefix, precision),
         "prefix": prefix, "PREFIX": P,
         "sum_x": _nonfinite_sum(4), "sum_y": _nonfinite_sum(st.n_measured),
         "sum_yr": _nonfinite_sum(5), "sum_xc": _nonfinite_sum(len(st.state_names)),

@@ -31,6 +31,7 @@ from backstep.export import (
     TEMPLATES,
     export_c,
     exported_functions,
+    measurement_ranges,
     template,
 )
 from backstep.fitting import fit_specimen
@@ -408,7 +409,22 @@ def test_nan_inf_and_overflow_never_reach_the_valve(designs, libs, precision):
     # saturation this would be a full-scale command.
     huge = np.finfo(np.float32 if precision == "float32" else np.float64).max
     c.init()
-    assert c.step(np.r_[huge, y_ok[1:]], yr, measured=True) == (-2, 0.0)
+    assert c.step(np.r_[huge, y_ok[1:]], yr, measured=True) == (-1, 0.0)
+    # Beyond a transducer's plausible range (export.measurement_ranges) is an input fault
+    # too, entry by entry; just inside it the step runs.
+    ranges = measurement_ranges(d)
+    for i, r in enumerate(ranges):
+        for scale, code in ((1.01, -1), (0.99, 0)):
+            y = y_ok.copy()
+            y[i] = scale * r
+            c.init()
+            rc, u = c.step(y, yr, measured=True)
+            assert rc == code and (u == 0.0 if code else abs(u) <= d.rig.limits.u_max_V), (i, scale)
+    # A finite position so large that the law overflows, on the full-state path (which
+    # has no transducer ranges): without the guard before the saturation this would be a
+    # full-scale command.
+    c.init()
+    assert c.step(np.r_[huge, 0.0, 0.0, 0.0], yr) == (-2, 0.0)
     # The controller restarts from the next valid input: as if freshly initialised.
     after_fault = [c.step(y_ok, yr, measured=True) for _ in range(3)]
     c.init()

@@ -367,12 +367,11 @@ def test_stiff_specimen_export_passes_make_check(rig, tmp_path, mode):
     assert found, out
     full, measured, tol_full, tol_measured, failures = found.groups()
     assert float(full) <= float(tol_full) and float(measured) <= float(tol_measured), out
-    # Known, and reported: the quasi-static law does not read the position, so an absurd
-    # but finite position (DBL_MAX) gives a valid command and the velocity observer
-    # absorbs it; the *next* valid sample faults (0 V) instead of running, and the one
-    # after restarts. That self-check is the only failure allowed here.
-    if int(failures):
-        assert int(failures) == 1 and "no restart after a fault: code -2" in out, out
+    # The quasi-static law does not read the position: an absurd but finite one would
+    # pass the law and corrupt the velocity observer; the wrapper's transducer range check
+    # rejects it as an input fault (0 V), and the next sample runs. No failure allowed.
+    assert int(failures) == 0, out
+    assert "fail-safe" not in out, out
     header = (folder / "bs_controller.h").read_text()
     assert f"#define BS_N_MEASURED {m.n_measured}\n" in header
     assert "quasistatic" in (folder / "manifest.json").read_text()

@@ -240,7 +240,8 @@ class TuningProblem:
         # The margin loop is judged at full gains over the steady-state window: its
         # rollout runs without the reduction schedule, its limit counts in the window.
         self.margin_tmap = ThetaMap(ng, False, tuple([1.0] * ng + [0.0, 0.0]))
-        self.scenarios = options.scenarios or robust_scenarios(rig, controller.model)
+        self.scenarios = options.scenarios or robust_scenarios(rig, controller.model,
+                                                               controller.mode)
         self.pc = controller.parameters(rig)
         C0 = np.clip(np.asarray(controller.gains, float), options.C_min, self.C_max)
         self.theta0 = self.tmap.encode(C0, schedule_start)
@@ -273,10 +274,35 @@ class TuningProblem:
         self._cache: tuple[bytes, Evaluation] | None = None
         self.evaluations = 0
         self.J0 = 1.0
-        self.theta0 = self.finite_start(self.theta0, say)
+        self.theta0 = self.mode_start(self.theta0, say)
         e0 = self.evaluate(self.theta0)
         self.J0 = e0.raw["J"] if math.isfinite(e0.raw["J"]) and e0.raw["J"] > 0 else 1.0
         self._cache = None
+
+    def mode_start(self, theta: np.ndarray, say: Callable[[str], None]) -> np.ndarray:
+        """The start: ``theta``, or in force and strain control with the default schedule
+        start, the same gains without the reduction (rho0 = 1) if only that is finite;
+        then :meth:`finite_start`.
+
+        A force or strain loop starts at rest on its reference: reduced gains there can
+        lose the specimen when its stiffness is off (measured on the forcetune branch,
+        3a41602/789a291: the specimen scenarios diverge from rho0 0.3 on the 49 MN/m
+        coupon and not from 1), and lowering rho0 further (:meth:`finite_start`) only
+        makes that worse. Displacement control keeps its start (its numbers unchanged)."""
+        ng = self.tmap.n_gains
+        if (self.controller.mode.kind == "displacement" or not self.options.tune_schedule
+                or self.options.schedule_start != TuningOptions().schedule_start):
+            return self.finite_start(theta, say)
+        full = theta.copy()
+        full[ng:2 * ng] = 1.0
+        for cand in (theta, full):
+            ev = self.evaluate(cand)
+            if np.isfinite(ev.f) and np.all(np.isfinite(ev.g)) and np.all(np.isfinite(ev.jac_g)):
+                if cand is full:
+                    say("  starting point without the reduction schedule (rho0 = 1): with it a"
+                        " scenario diverges")
+                return cand
+        return self.finite_start(full, say)
 
     def finite_start(self, theta: np.ndarray, say: Callable[[str], None]) -> np.ndarray:
         """A starting point where every rollout stays finite (the solver needs one).

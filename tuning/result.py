@@ -94,7 +94,7 @@ def validation_prediction(rig: Rig, controller: BacksteppingController, referenc
         return ValidationPrediction(None, str(exc))
     m, v = model_run.metrics, run.metrics
     ratio = v.steady_state_peak_error_V / max(m.steady_state_peak_error_V, 1e-12)
-    richest = DesignModel.richest(rig, controller.mode)
+    richest = DesignModel.richest(rig, controller.mode, controller.specimen)
     hints = ValidationHints(richer_model=None if controller.model == richest else richest.name,
                             integral=not controller.integral,
                             identify_rig=not rig.standard_errors)

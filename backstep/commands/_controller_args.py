@@ -64,12 +64,17 @@ def mode_from_args(args: argparse.Namespace) -> ControlMode:
     return ControlMode.parse(getattr(args, "mode", "displacement") or "displacement")
 
 
-def design_model_from_arg(text: str, rig: Rig, mode: ControlMode | None = None) -> DesignModel:
-    """``auto`` or a model name, checked against what the rig file provides."""
+def design_model_from_arg(text: str, rig: Rig, mode: ControlMode | None = None,
+                          specimen: SpecimenModel | None = None) -> DesignModel:
+    """``auto`` or a model name, checked against what the rig file provides.
+
+    ``auto`` is the richest model the rig provides; for force and strain control on a stiff
+    ``specimen`` it takes the quasi-static chain (:func:`backstep.models.mechanical_mode`).
+    """
     from backstep.models import DesignModel
 
     if text == "auto":
-        return DesignModel.richest(rig, mode)
+        return DesignModel.richest(rig, mode, specimen)
     try:
         model = DesignModel.parse(text)
     except ValueError as exc:
@@ -98,7 +103,7 @@ def controller_from_args(args: argparse.Namespace, rig: Rig, specimen: SpecimenM
                          f" sensors.extensometer_range_m_per_m in the rig file")
     # Strain without +frame is allowed: strain as position / L_g, to measure what the
     # frame's model buys.
-    model = design_model_from_arg(args.design_model, rig, mode)
+    model = design_model_from_arg(args.design_model, rig, mode, specimen)
     return BacksteppingController(
         specimen, model=model, integral=args.integral, estimator=args.estimator,
         force_feedback=args.force_feedback, mode=mode, **values)
