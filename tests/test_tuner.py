@@ -130,3 +130,27 @@ def test_robust_richer_design_beats_the_paper_on_the_validation_plant(rig, case1
     tuned = peak(rich.with_gains(res.gains, res.schedule))
     paper = peak(BacksteppingController(case1, PAPER_GAINS, PAPER_SCHEDULE))
     assert tuned < paper / 2
+
+
+@pytest.mark.slow  # a robust tune of a stiff specimen in force control (~15 s)
+def test_a_stiff_specimen_tunes_in_force_control_from_the_default_options(rig):  # type: ignore[no-untyped-def]
+    """The mode's own scenarios (specimen both ways, P_s -5 %) and start (rho0 = 1 where
+    the reduced start diverges): the aluminium coupon on the quasi-static chain tunes with
+    the margin met in every scenario, and the design stays off the valve limit."""
+    from backstep.modes import ControlMode
+    from backstep.reference import SineReference
+    from backstep.specimens import aluminium_coupon
+
+    mode = ControlMode("force")
+    spec = aluminium_coupon().design
+    model = DesignModel.richest(rig, mode, spec)
+    assert model.quasi_static
+    ctrl = BacksteppingController(spec, model=model, integral=True, estimator="spool", mode=mode)
+    cap = rig.max_force_N
+    prob = build_problem(rig, ctrl, SineReference(10.0, 0.1 * cap, 0.9 * cap), TuningOptions())
+    names = [s.name for s in prob.scenarios]
+    assert any("softer" in n for n in names) and names == [
+        s.name for s in robust_scenarios(rig, model, mode)]
+    res = tune(rig, ctrl, SineReference(10.0, 0.1 * cap, 0.9 * cap), TuningOptions())
+    assert all(v["meets"] for v in res.margin.values()), res.margin
+    assert max(res.u_margin_V.values()) < rig.limits.u_max_V
