@@ -196,7 +196,7 @@ def _tune_force(rig: Rig, ctrl: BacksteppingController, ref: Reference,
 
     The second solve of the same problem is the warm time (compiled code cached on disk)."""
     from backstep.controller import Schedule
-    from tuning.nlp import TuningOptions, tune
+    from tuning import TuningOptions, tune
     from tuning.scenarios import robust_scenarios
 
     options = TuningOptions(scenarios=robust_scenarios(rig, ctrl.model, ctrl.mode),
