@@ -325,9 +325,11 @@ def test_force_control_is_compensated_on_the_load_cell(rig):
     a0 = accuracy_from_result(base, ref, signal="true")
     a = accuracy_from_result(res, ref, signal="true")
     assert a.signal == "force" and a.unit == "N"
-    # measured (seed 0): 1.72 % -> 0.087 % of range, +-12.9 N -> +-2.0 N; the 5-cycle mean
-    # within 0.2 % from cycle 13 (with gains 0.5 / 0.5: 0.196 %, from cycle 22)
-    assert a.steady()["peak_valley_error_pct"] < 0.15 < 0.1 * a0.steady()["peak_valley_error_pct"]
+    # measured (seed 0, the force mode's richest model with the valve's null opening):
+    # peak/valley 0.52 % -> 0.097 % of range, pointwise +-12.3 N -> +-2.0 N (before +null
+    # in the model: 1.72 % -> 0.087 %); the 5-cycle mean within 0.2 % within 20 cycles
+    assert a.steady()["peak_valley_error_pct"] < 0.15
+    assert a.steady()["peak_valley_error_pct"] < 0.25 * a0.steady()["peak_valley_error_pct"]
     mean5 = accuracy_from_result(res, ref, AccuracyOptions(converge_percent=0.2,
                                                            converge_window=5), signal="true")
     assert mean5.cycles_to_converge is not None and mean5.cycles_to_converge <= 20
