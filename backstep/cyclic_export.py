@@ -60,34 +60,67 @@ def _array(name: str, values: np.ndarray, ctype: str, f32: bool, shape: str = ""
     return f"static const {ctype} {name}{shape} = {{\n  {body}\n}};\n"
 
 
+def _lanes(f32: bool) -> int:
+    """The slots' vector width: a 128-bit register of reals (SSE2, NEON)."""
+    return 4 if f32 else 2
+
+
+def _slots(comp: CyclicCompensator, f32: bool) -> tuple[int, int, int]:
+    """(lowest learned harmonic, learned harmonics, slots padded to the vector width)."""
+    hs = [h for h, _ in comp.learn_index if h > 0]
+    lanes = _lanes(f32)
+    h_lo = min(hs or [1])
+    n = (max(hs) - h_lo + 1) if hs else 0
+    return h_lo, n, max(lanes, -(-n // lanes) * lanes)
+
+
 def _tables(comp: CyclicCompensator, real: str, f32: bool) -> str:
     idx = list(comp.learn_index)
     n = max(1, len(idx))
+    lanes = _lanes(f32)
+    n_pad = -(-n // lanes) * lanes
     w = 2 * math.pi / comp.period_s
     h = np.array([i[0] for i in idx] or [0])
     kind = np.array([i[1] for i in idx] or [0])
     h_max = max(1, int(h.max()))
-    hw = np.array([[(hh * w) ** d if hh > 0 else 0.0 for d in range(5)]
-                   for hh in range(h_max + 1)])  # (h w)^d by harmonic 0..H, d = 0..4
+    h_lo, n_learned, n_slot = _slots(comp, f32)
+    # harmonics from the table: the fundamental; the first group of slots and, with more
+    # groups, the recurrence's start (harmonics below slot 0, and harmonic CYC_LANES)
+    n_lookup = 1 if n_learned == 0 else h_lo + min(lanes, n_learned) - 1
+    if n_slot > lanes:
+        n_lookup = max(n_lookup, lanes, h_lo + lanes - 1)
+    hw = np.zeros(n_slot)  # h w per slot, zero in the padding
+    hw[:n_learned] = (h_lo + np.arange(n_learned)) * w
     L = comp.learning_matrix if idx else np.zeros((1, 1))
+    Lt = np.zeros((n, n_pad))  # by columns: row p holds L[:, p], padded
+    Lt[:, :L.shape[0]] = L.T
     q = comp.q if idx else np.zeros(1)
     table = 0 < comp.wrap <= MAX_TABLE_SAMPLES
     k = np.arange(comp.wrap if table else 1)
     tk = k / comp.sample_rate_Hz
     return "\n".join([
         f"#define CYC_H_MAX {h_max}",
-        "/* the learned harmonics: the mean (CYC_DC) and CYC_H_LO..CYC_H_MAX */",
+        "/* the learned harmonics: the mean (CYC_DC) and CYC_H_LO.. in CYC_N_LEARNED slots */",
         f"#define CYC_DC {int((0, 0) in idx)}",
-        f"#define CYC_H_LO {min([hh for hh, _ in idx if hh > 0] or [1])}",
+        f"#define CYC_H_LO {h_lo}",
+        f"#define CYC_N_LEARNED {n_learned}",
+        f"#define CYC_LANES {lanes}",
+        "/* every CYC_ANCHOR-th group of slots from the table, the others by recurrence */",
+        "#define CYC_ANCHOR 8",
+        f"#define CYC_N_COEF_PAD {n_pad}",
+        f"#define CYC_N_LOOKUP {n_lookup}",
         f"#define CYC_TABLE {int(table)}",
         _array("cyc_cos_table", np.cos(w * tk), real, f32, f"[{k.size}]") if table else "",
         _array("cyc_sin_table", np.sin(w * tk), real, f32, f"[{k.size}]") if table else "",
         f"#define HUGE_VAL_REAL {'HUGE_VALF' if f32 else 'HUGE_VAL'}",
         _array("cyc_h", h, "int", f32, f"[{n}]"),
         _array("cyc_kind", kind, "int", f32, f"[{n}]"),
-        *[_array(f"cyc_k{d}", hw[:, d], real, f32, f"[{h_max + 1}]") for d in range(1, 5)],
+        "/* per slot: h w and (h w)^2 */",
+        _array("cyc_k1", hw, real, f32, f"[{n_slot}]"),
+        _array("cyc_k2", hw ** 2, real, f32, f"[{n_slot}]"),
         _array("cyc_q", q, real, f32, f"[{n}]"),
-        _array("cyc_learning", L, real, f32, f"[{n}][{n}]"),
+        "/* the learning matrix by columns: cyc_learning_t[p][q] = L[q][p] */",
+        _array("cyc_learning_t", Lt, real, f32, f"[{n}][{n_pad}]"),
     ])
 
 
@@ -148,11 +181,11 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
     o = comp.options
     P = prefix.upper()
     cycles_per_wrap = int(round(comp.wrap / comp.period_samples))
-    n_harm = 1 + max([1] + [h for h, _ in comp.learn_index])
-    # the struct's reals: coefficients and previous; per harmonic the coefficients and their
-    # change (4), 2 sums, cached cos/sin; amplitude/phase state and its shift's cos/sin,
-    # its sums and the peaks
-    state_reals = 2 * comp.n_coefficients + 8 * n_harm + 22
+    n_slot = _slots(comp, f32)[2]
+    # the struct's reals: the coefficients; per slot cos/sin, 2 sums, the coefficients, pre-
+    # scaled and their changes (12); the mean, its change and sum, cos/sin of the fundamental;
+    # amplitude/phase state and its shift's cos/sin, its sums and the peaks
+    state_reals = max(1, comp.n_coefficients) + 12 * n_slot + 5 + 22
     mem = (4 if f32 else 8) * state_reals
     method_text = {"amplitude_phase": "amplitude/phase correction per cycle",
                    "learning": "harmonic learning (repetitive control) per cycle",
@@ -171,7 +204,7 @@ def write_cyclic_c(folder: Path, design: Design, options: CyclicOptions, prefix:
         "wrap": comp.wrap, "cycles_per_wrap": cycles_per_wrap,
         "blend_samples": comp.blend_samples, "start_cycles": o.start_cycles,
         "n_coef": comp.n_coefficients, "n_coef_array": max(1, comp.n_coefficients),
-        "n_harmonic_array": 1 + max([1] + [h for h, _ in comp.learn_index])})
+        "n_slot_array": n_slot})
     w = 2 * math.pi / comp.period_s
     src = _fill("cyclic.c.in", {
         "prefix": prefix, "PREFIX": P,

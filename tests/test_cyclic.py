@@ -238,10 +238,14 @@ def test_c_export_matches_the_python_mirror(rig, ctrl, tmp_path, precision, meth
     assert {"bs_cyclic.c", "bs_cyclic.h", "golden_bs_cyclic.h", "test_bs_cyclic.c"} <= set(
         exp.files)
     cy = json.loads((out / "manifest.json").read_text())["cyclic"]
-    # both: 18 coefficients (and the previous cycle's); harmonics 0..10: the coefficients and
-    # their change, sums, cos/sin; 22 for amplitude/phase, its shift, sums and peaks
-    n_coef, n_harm = {"both": (18, 11), "learning": (21, 11), "amplitude_phase": (0, 2)}[method]
-    assert cy["state_reals"] == 2 * n_coef + 8 * n_harm + 22
+    # both: 18 coefficients, learning 21 (the mean too); one slot per learned harmonic (both
+    # 2..10, learning 1..10) padded to the vector width (2 doubles, 4 floats), 12 reals a slot:
+    # cos/sin, sums, the coefficients, pre-scaled, and their changes; the mean's 3 and the
+    # fundamental's cos/sin; 22 for amplitude/phase, its shift, sums and peaks
+    n_coef, n_slot = {"both": (18, (10, 12)), "learning": (21, (10, 12)),
+                      "amplitude_phase": (0, (2, 4))}[method]
+    n_slot_p = n_slot[precision == "float32"]
+    assert cy["state_reals"] == max(1, n_coef) + 12 * n_slot_p + 5 + 22
     assert method == "amplitude_phase" or cy["stability"]["stable"]
     # the controller's API is untouched: its header does not know the compensator
     assert "cyclic" not in (out / "bs_controller.h").read_text()
