@@ -84,11 +84,6 @@ def _tables(comp: CyclicCompensator, real: str, f32: bool) -> str:
     kind = np.array([i[1] for i in idx] or [0])
     h_max = max(1, int(h.max()))
     h_lo, n_learned, n_slot = _slots(comp, f32)
-    # harmonics from the table: the fundamental; the first group of slots and, with more
-    # groups, the recurrence's start (harmonics below slot 0, and harmonic CYC_LANES)
-    n_lookup = 1 if n_learned == 0 else h_lo + min(lanes, n_learned) - 1
-    if n_slot > lanes:
-        n_lookup = max(n_lookup, lanes, h_lo + lanes - 1)
     hw = np.zeros(n_slot)  # h w per slot, zero in the padding
     hw[:n_learned] = (h_lo + np.arange(n_learned)) * w
     L = comp.learning_matrix if idx else np.zeros((1, 1))
@@ -105,17 +100,19 @@ def _tables(comp: CyclicCompensator, real: str, f32: bool) -> str:
         f"#define CYC_H_LO {h_lo}",
         f"#define CYC_N_LEARNED {n_learned}",
         f"#define CYC_LANES {lanes}",
-        "/* every CYC_ANCHOR-th group of slots from the table, the others by recurrence */",
-        "#define CYC_ANCHOR 8",
+
         f"#define CYC_N_COEF_PAD {n_pad}",
-        f"#define CYC_N_LOOKUP {n_lookup}",
         f"#define CYC_TABLE {int(table)}",
         _array("cyc_cos_table", np.cos(w * tk), real, f32, f"[{k.size}]") if table else "",
         _array("cyc_sin_table", np.sin(w * tk), real, f32, f"[{k.size}]") if table else "",
         f"#define HUGE_VAL_REAL {'HUGE_VALF' if f32 else 'HUGE_VAL'}",
         _array("cyc_h", h, "int", f32, f"[{n}]"),
         _array("cyc_kind", kind, "int", f32, f"[{n}]"),
-        "/* per slot: h w and (h w)^2 */",
+        "/* per slot: cos/sin of h w Ts (one sample's turn), h w and (h w)^2 */",
+        _array("cyc_turn_c", np.where(hw > 0, np.cos(hw / comp.sample_rate_Hz), 0.0), real, f32,
+               f"[{n_slot}]") if table else "",
+        _array("cyc_turn_s", np.sin(hw / comp.sample_rate_Hz), real, f32,
+               f"[{n_slot}]") if table else "",
         _array("cyc_k1", hw, real, f32, f"[{n_slot}]"),
         _array("cyc_k2", hw ** 2, real, f32, f"[{n_slot}]"),
         _array("cyc_q", q, real, f32, f"[{n}]"),

@@ -254,6 +254,30 @@ def test_c_export_matches_the_python_mirror(rig, ctrl, tmp_path, precision, meth
     assert "cyclic self-check passed" in proc.stdout and "15 cycles" in proc.stdout
 
 
+@pytest.mark.codegen
+@pytest.mark.slow
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_c_export_without_the_harmonic_table(rig, ctrl, tmp_path, monkeypatch, precision):
+    """A wrap longer than the table limit: harmonics by libm and angle addition, not the
+    table and the per-sample turn; still within the tolerance of the Python mirror."""
+    import subprocess
+
+    import backstep.cyclic_export as cyclic_export
+    from backstep.design import Design
+    from backstep.export import export_c
+
+    monkeypatch.setattr(cyclic_export, "MAX_TABLE_SAMPLES", 0)
+    design = Design(rig, ctrl, paper_reference(rig), paper_initial_state(rig))
+    out = tmp_path / "c"
+    export_c(design, out, precision=precision, cyclic=CyclicOptions(method="learning"),
+             analyse=False)
+    src = (out / "bs_cyclic.c").read_text()
+    assert "#define CYC_TABLE 0" in src and " cyc_cos_table[500] = {" not in src
+    proc = subprocess.run(["make", "-s", "check"], cwd=out, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "cyclic self-check passed" in proc.stdout
+
+
 def test_c_export_refuses_what_it_cannot_run(rig, ctrl, tmp_path):
     from backstep.design import Design
     from backstep.export import export_c
