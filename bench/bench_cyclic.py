@@ -17,7 +17,9 @@ noise and quantisation, seeds 0..4, 1 s (30 cycles) per run:
   the compensator's gains 0.5 and the force default), 100-800 N at 30 Hz;
 * the C cost per sample (method of bench_c.py: gcc -O2, golden trajectory replayed, best
   of ``--repeat`` rounds) of step + reference with and without the compensator, and its
-  instruction count (valgrind's callgrind, if installed: not disturbed by a shared machine).
+  instruction count (valgrind's callgrind, if installed: not disturbed by a shared machine),
+  the mean per sample and by kind of sample (over the blend, after it, and a cycle's last
+  sample, where the update runs: the worst sample).
 
 Two studies run alone, by flag:
 
@@ -144,6 +146,72 @@ int main(int argc, char **argv) {
   return 0;
 }
 """
+
+
+# Instructions per sample by kind of sample (callgrind's collection toggled around the
+# samples of one kind only; needs valgrind's callgrind.h): a dry run marks each sample as
+# over the blend (1), after it (2) or a cycle's last sample with an update (3: the worst,
+# where the update and the learning matrix run; the first cycle's end, before any update, is
+# apart). Modes 1 / 0 as above, on the same samples; the difference is the compensator's.
+KIND_HARNESS = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include <valgrind/callgrind.h>
+#include "bs_controller.h"
+#include "bs_cyclic.h"
+#include "golden_bs.h"
+static int kind[GOLDEN_N];
+int main(int argc, char **argv) {
+  static bs_state s; static bs_cyclic c; bs_real u, yr[5], yc[5], acc = 0;
+  unsigned long j; int mode = atoi(argv[1]), want = atoi(argv[2]), ends = 0, n = 0, r, blend;
+  bs_init(&s); bs_cyclic_init(&c);
+  for (j = 0; j < GOLDEN_N; ++j) {
+    blend = c.k - c.start < BS_CYC_BLEND_SAMPLES;
+    bs_reference(&s, yr); bs_cyclic_reference(&c, yr, yc);
+    (void)bs_step_measured(&s, &golden_y[4 * j], yc, &u);
+    r = bs_cyclic_update(&c, golden_y[4 * j], yr[0]);
+    kind[j] = r == 1 ? (ends++ > 0 ? 3 : 4) : (blend ? 1 : 2);
+  }
+  bs_init(&s); bs_cyclic_init(&c);
+  for (j = 0; j < GOLDEN_N; ++j) {
+    if (kind[j] == want) { CALLGRIND_TOGGLE_COLLECT; ++n; }
+    bs_reference(&s, yr);
+    if (mode == 1) {
+      bs_cyclic_reference(&c, yr, yc);
+      (void)bs_step_measured(&s, &golden_y[4 * j], yc, &u);
+      (void)bs_cyclic_update(&c, golden_y[4 * j], yr[0]);
+    } else {
+      (void)bs_step_measured(&s, &golden_y[4 * j], yr, &u);
+    }
+    acc += u;
+    if (kind[j] == want) { CALLGRIND_TOGGLE_COLLECT; }
+  }
+  printf("%d %g\n", n, (double)acc);
+  return 0;
+}
+"""
+
+
+def _kind_instructions(folder: Path, srcs: list[str]) -> dict[str, float] | None:
+    """The compensator's instructions per sample over the blend, after it and at a cycle's
+    end (with its update): callgrind around those samples only, with minus without."""
+    exe = shutil.which("valgrind")
+    if exe is None or not Path("/usr/include/valgrind/callgrind.h").exists():
+        return None
+    (folder / "kind.c").write_text(KIND_HARNESS)
+    subprocess.run(["gcc", "-std=c99", "-O2", "-o", str(folder / "kind"), *srcs,
+                    str(folder / "kind.c"), "-lm"], check=True)
+    out = {}
+    for want, name in ((1, "blend"), (2, "after"), (3, "cycle_end")):
+        counts = []
+        for mode in (1, 0):
+            proc = subprocess.run([exe, "--tool=callgrind", "--callgrind-out-file=/dev/null",
+                                   "--collect-atstart=no", str(folder / "kind"), str(mode),
+                                   str(want)], capture_output=True, text=True, check=True)
+            line = next(ln for ln in proc.stderr.splitlines() if "Collected" in ln)
+            counts.append((int(line.split()[-1]), int(proc.stdout.split()[0])))
+        out[name] = (counts[0][0] - counts[1][0]) / counts[0][1]
+    return out
 
 
 def _instructions(folder: Path, mode: int) -> int | None:
@@ -536,11 +604,15 @@ def c_cost(repeat: int) -> None:
                 counts = [_instructions(folder, m) for m in (2, 0, 1)]
                 per = None if None in counts else [
                     (c - counts[0]) / (20 * 1000) for c in counts[1:]]  # type: ignore[operator]
+                kinds = _kind_instructions(folder, srcs[:-1])
                 label = method if method == "amplitude_phase" else f"{method} {cutoff:g} Hz"
                 print(f"  {label:16s} {precision}: without {ns[0]:7.1f} ns, with {ns[1]:7.1f} ns,"
                       f" ratio {ns[1] / ns[0]:.2f}x" + ("" if per is None else
                       f"; instructions/sample {per[0]:.0f} -> {per[1]:.0f},"
-                      f" ratio {per[1] / per[0]:.2f}x"))
+                      f" ratio {per[1] / per[0]:.2f}x") + ("" if kinds is None else
+                      f"; the compensator's instructions over the blend {kinds['blend']:.0f},"
+                      f" after it {kinds['after']:.0f}, at a cycle's end (the worst sample)"
+                      f" {kinds['cycle_end']:.0f}"))
 
 
 def main() -> None:
