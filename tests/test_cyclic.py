@@ -238,16 +238,44 @@ def test_c_export_matches_the_python_mirror(rig, ctrl, tmp_path, precision, meth
     assert {"bs_cyclic.c", "bs_cyclic.h", "golden_bs_cyclic.h", "test_bs_cyclic.c"} <= set(
         exp.files)
     cy = json.loads((out / "manifest.json").read_text())["cyclic"]
-    # both: 18 coefficients (and the previous cycle's); harmonics 0..10: the coefficients and
-    # their change, sums, cos/sin; 22 for amplitude/phase, its shift, sums and peaks
-    n_coef, n_harm = {"both": (18, 11), "learning": (21, 11), "amplitude_phase": (0, 2)}[method]
-    assert cy["state_reals"] == 2 * n_coef + 8 * n_harm + 22
+    # both: 18 coefficients, learning 21 (the mean too); one slot per learned harmonic (both
+    # 2..10, learning 1..10) padded to the vector width (2 doubles, 4 floats), 12 reals a slot:
+    # cos/sin, sums, the coefficients, pre-scaled, and their changes; the mean's 3 and the
+    # fundamental's cos/sin; 22 for amplitude/phase, its shift, sums and peaks
+    n_coef, n_slot = {"both": (18, (10, 12)), "learning": (21, (10, 12)),
+                      "amplitude_phase": (0, (2, 4))}[method]
+    n_slot_p = n_slot[precision == "float32"]
+    assert cy["state_reals"] == max(1, n_coef) + 12 * n_slot_p + 5 + 22
     assert method == "amplitude_phase" or cy["stability"]["stable"]
     # the controller's API is untouched: its header does not know the compensator
     assert "cyclic" not in (out / "bs_controller.h").read_text()
     proc = subprocess.run(["make", "-s", "check"], cwd=out, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "cyclic self-check passed" in proc.stdout and "15 cycles" in proc.stdout
+
+
+@pytest.mark.codegen
+@pytest.mark.slow
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_c_export_without_the_harmonic_table(rig, ctrl, tmp_path, monkeypatch, precision):
+    """A wrap longer than the table limit: harmonics by libm and angle addition, not the
+    table and the per-sample turn; still within the tolerance of the Python mirror."""
+    import subprocess
+
+    import backstep.cyclic_export as cyclic_export
+    from backstep.design import Design
+    from backstep.export import export_c
+
+    monkeypatch.setattr(cyclic_export, "MAX_TABLE_SAMPLES", 0)
+    design = Design(rig, ctrl, paper_reference(rig), paper_initial_state(rig))
+    out = tmp_path / "c"
+    export_c(design, out, precision=precision, cyclic=CyclicOptions(method="learning"),
+             analyse=False)
+    src = (out / "bs_cyclic.c").read_text()
+    assert "#define CYC_TABLE 0" in src and " cyc_cos_table[500] = {" not in src
+    proc = subprocess.run(["make", "-s", "check"], cwd=out, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "cyclic self-check passed" in proc.stdout
 
 
 def test_c_export_refuses_what_it_cannot_run(rig, ctrl, tmp_path):
