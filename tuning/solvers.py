@@ -184,6 +184,12 @@ def solve_ipopt(problem: TuningProblem, theta0: np.ndarray, options: TuningOptio
              "acceptable_tol": options.acceptable_tol, "acceptable_iter": 3,
              "hessian_approximation": "limited-memory", "print_level": 0, "sb": "yes",
              "theta_max_fact": 0.05,
+             # A longer quasi-Newton memory than IPOPT's 6: measured on the default
+             # structure (8 scenarios, margin), Solve_Succeeded in 49 iterations where the
+             # default history ended in Restoration_Failed after 87 (or reached only the
+             # acceptable level, depending on the gradient's last bits); the paper's law: 9
+             # iterations either way (bench/bench_tuning.py).
+             "limited_memory_max_history": 20,
              **options.ipopt_options}
     iters: list[int] = []
 
