@@ -91,11 +91,13 @@ STARTUP = "margin start-up:"
 TermKind = Literal["scenario", "margin", "startup"]
 
 
-def _scaled_specimen(spec: SpecimenModel, scale: float) -> SpecimenModel:
+def _scaled_specimen(spec: SpecimenModel, scale: float, pivot: str = "middle") -> SpecimenModel:
+    """``spec`` with its stiffness x ``scale`` about :attr:`Scenario.specimen_pivot`."""
     if scale == 1.0:
         return spec
+    lo, hi = spec.valid_range_m
     return ScaledSpecimen(valid_range_m=spec.valid_range_m, base=spec, scale=scale,
-                          pivot_m=0.5 * sum(spec.valid_range_m))
+                          pivot_m=lo if pivot == "least-loaded" else 0.5 * (lo + hi))
 
 
 def scenario_plant(rig: Rig, controller: BacksteppingController, sc: Scenario) -> PlantModel:
@@ -106,7 +108,7 @@ def scenario_plant(rig: Rig, controller: BacksteppingController, sc: Scenario) -
     for name, factor in sc.parameter_scale.items():
         if name in names:
             pp[names.index(name)] *= factor
-    spec_sc = _scaled_specimen(controller.specimen, sc.specimen_scale)
+    spec_sc = _scaled_specimen(controller.specimen, sc.specimen_scale, sc.specimen_pivot)
     strain = controller.mode.n_measured > 4  # pp then ends with the gauge length
     if sc.valve_damping_ratio is None:
         return design_plant(rig, spec_sc, model, pp, extensometer=strain)
@@ -402,7 +404,7 @@ class TuningProblem:
         mo = self.options.margin
 
         def compiled_key(sc: Scenario, delay: int) -> tuple[Any, ...]:
-            return (sc.specimen_scale, sc.valve_damping_ratio, delay)
+            return (sc.specimen_scale, sc.specimen_pivot, sc.valve_damping_ratio, delay)
 
         have = {compiled_key(sc, sc.delay_samples) for sc in self.scenarios}
         specs: list[TermSpec] = []
@@ -413,7 +415,7 @@ class TuningProblem:
             delay = margin_delay(self.controller, sc, mo)
             if only is None and sc.name not in mo.scenarios and compiled_key(sc, delay) not in have:
                 continue
-            key = (tuple(sorted(sc.parameter_scale.items())), sc.specimen_scale,
+            key = (tuple(sorted(sc.parameter_scale.items())), sc.specimen_scale, sc.specimen_pivot,
                    sc.valve_damping_ratio, sc.input_bias_V, delay)
             if key in seen:
                 continue

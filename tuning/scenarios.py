@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -27,7 +28,11 @@ from backstep.modes import ControlMode
 from backstep.rig import RIG_PARAMETERS, Rig
 
 __all__ = ["Scenario", "robust_scenarios", "NOMINAL", "identified_scenarios",
-           "SPECIMEN_STIFFNESS_UNCERTAINTY"]
+           "SPECIMEN_STIFFNESS_UNCERTAINTY", "SpecimenPivot", "SPECIMEN_PIVOTS"]
+
+#: Where a scaled specimen agrees with its model (:attr:`Scenario.specimen_pivot`).
+SpecimenPivot = Literal["middle", "least-loaded"]
+SPECIMEN_PIVOTS: tuple[str, ...] = ("middle", "least-loaded")
 
 #: The specimen's stiffness uncertainty the robust set covers: +15 % (a quasi-static fit
 #: against the specimen at test rate, temperature and grip seating) and, in force and
@@ -47,6 +52,18 @@ class Scenario:
     natural frequency that keeps the model's low-frequency lag, ``omega_n = 2 zeta/tau``.
     ``input_bias_V`` is a constant error added to the command at the valve (a spool null
     bias, in volts of command): the static offset integral action is there to remove.
+
+    ``specimen_scale`` s scales the specimen's force about a pivot position p,
+    ``phi_s(x) = phi(p) + s (phi(x) - phi(p))`` (:class:`backstep.specimen.ScaledSpecimen`):
+    its stiffness is s times the model's everywhere, and ``specimen_pivot`` says where the two
+    agree: ``"middle"`` of the fit's valid range, or its ``"least-loaded"`` end (the
+    lower bound, where a specimen of positive stiffness carries the least force). In force
+    and strain control the reference sets the force, so a middle pivot is also an offset of
+    the position at which the test's lowest force is reached: on the paper's Case 1
+    (stiffness 0.02 MN/m at its fit's low end, 0.31 MN/m at 100 N) 10 % softer about the
+    middle puts 100 N 65 um lower, where the fit's stiffness is 25 % lower, and the loop's
+    undershoot reaches 0.86-0.9 mm (0.08-0.15 MN/m): the margin loop there is a +-15 V limit
+    cycle at every gain set the tuner reached (docs/models.md, "Force control of Case 1").
     """
 
     name: str
@@ -57,6 +74,7 @@ class Scenario:
     valve_damping_ratio: float | None = None
     input_bias_V: float = 0.0
     weight: float = 1.0
+    specimen_pivot: SpecimenPivot = "middle"
 
     def __post_init__(self) -> None:
         unknown = set(self.parameter_scale) - set(RIG_PARAMETERS)
@@ -76,6 +94,9 @@ class Scenario:
             raise ValueError("Scenario.input_bias_V must be a finite number of volts")
         if not (self.weight > 0 and self.specimen_scale > 0):
             raise ValueError("Scenario.weight and specimen_scale must be positive")
+        if self.specimen_pivot not in SPECIMEN_PIVOTS:
+            raise ValueError(f"Scenario.specimen_pivot: expected one of"
+                             f" {', '.join(SPECIMEN_PIVOTS)}, got {self.specimen_pivot!r}")
 
     @property
     def structural(self) -> bool:
@@ -118,8 +139,9 @@ def robust_scenarios(rig: Rig | None = None, model: DesignModel | None = None,
     leaves it (K' -5 %, P_s -30 %, F_c +30 %, C_L +30 %); and a 15 % stiffer specimen
     than its model. In force and strain control (``mode``), where the specimen's stiffness
     is the loop's gain, also a 10 % softer one
-    (:data:`SPECIMEN_STIFFNESS_UNCERTAINTY`); and P_s -5 % instead of -30 % (a force test
-    runs near the capacity P_s A). Displacement control keeps its set.
+    (:data:`SPECIMEN_STIFFNESS_UNCERTAINTY`), both scaled about the fit's least-loaded end
+    (:attr:`Scenario.specimen_pivot`); and P_s -5 % instead of -30 % (a force test runs
+    near the capacity P_s A). Displacement control keeps its set.
 
     >>> from backstep.modes import ControlMode
     >>> from backstep.rig import paper_rig
@@ -149,7 +171,12 @@ def robust_scenarios(rig: Rig | None = None, model: DesignModel | None = None,
                                  {"flow_gain_m3_per_s": 0.95, "supply_pressure_Pa": ps,
                                   "coulomb_friction_N": 1.3, "leakage_m3_per_s_Pa": 1.3}))
     up, down = SPECIMEN_STIFFNESS_UNCERTAINTY
-    base.append(Scenario(f"specimen +{100 * up:g} % stiffer", specimen_scale=1.0 + up))
-    if mode is not None and mode.kind != "displacement":
-        base.append(Scenario(f"specimen -{100 * down:g} % softer", specimen_scale=1.0 - down))
+    if mode is None or mode.kind == "displacement":
+        base.append(Scenario(f"specimen +{100 * up:g} % stiffer", specimen_scale=1.0 + up))
+        return tuple(base)
+    # Force and strain: the stiffness scaled, the least-loaded end of the fit kept
+    # (Scenario.specimen_pivot): the test's force points stay where the fit puts them.
+    for scale, label in ((1.0 + up, f"+{100 * up:g} % stiffer"), (1.0 - down, f"-{100 * down:g} % softer")):
+        base.append(Scenario(f"specimen {label}", specimen_scale=scale,
+                             specimen_pivot="least-loaded"))
     return tuple(base)
