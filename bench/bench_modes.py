@@ -29,7 +29,8 @@ Backstepping force and strain designs (issue 18's ``mode``) appear beside the PI
 the toolkit's default gains on the mode's default model for the specimen
 (``DesignModel.richest(rig, mode, specimen)``: the quasi-static chain for the coupon and the
 bar); every row also runs with its gains x 1.25 and one more sample of delay. ``--tune``:
-the sweep's designs robust-tuned as well (cold and warm tuning time). ``--sections
+the sweep's designs robust-tuned as well (cold and warm tuning time), and the richest Case 1
+force design tuned with ``tune --mode force``'s default options. ``--sections
 diagnose``: the full against the quasi-static chain on the coupon, with and without the
 valve's null opening, and where the full chain loses it.
 
@@ -122,7 +123,7 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, Any]:
     return out
 
 
-def force_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]]:
+def force_table(rig: Rig, seeds: Sequence[int], log: Any, tuned: bool = False) -> list[dict[str, Any]]:
     entry = specimen_set(rig)["paper_case1"]
     ref = SineReference(30.0, 100.0, 800.0)
     rows = []
@@ -160,7 +161,43 @@ def force_table(rig: Rig, seeds: Sequence[int], log: Any) -> list[dict[str, Any]
                 bs = {"diverged": str(exc)[:80]}
             rows.append({"plant": label, "controller": name, **bs})
             log(f"force: {label}: {name}: {bs.get('peak_pct', 'diverged')}")
+        if tuned:
+            rows.append(_tuned_force_row(rig_c, _force_designs(rig_c, entry)[-1][1], entry, plant,
+                                         ref, frame, seeds, float(row["peak_pct"]), label, log))
     return rows
+
+
+def _tuned_force_row(rig: Rig, ctrl: BacksteppingController, entry: SpecimenSetEntry,
+                     plant: PlantModel, ref: Reference, frame: float | None, seeds: Sequence[int],
+                     pidf_peak: float, label: str, log: Any) -> dict[str, Any]:
+    """The richest design robust-tuned with the default options (``tune --mode force``'s:
+    the mode's scenarios and start, the margin), then run on ``plant`` like the others."""
+    from tuning import TuningOptions, tune
+
+    F0 = float(ref.evaluate(np.array([0.0]))[0, 0])
+    x0 = (entry.deformation_at(F0) + (F0 / frame if frame else 0.0), 0.0,
+          F0 / rig.actuator.area_m2, 0.0)
+    row: dict[str, Any] = {"plant": label, "controller": f"{ctrl.model.name}, integral, spool,"
+                           " robust-tuned (default options)"}
+    try:
+        times = []
+        for _ in range(2):  # the second solve of the same problem: the warm time
+            t0, c0 = time.perf_counter(), time.process_time()
+            res = tune(rig, ctrl, ref, TuningOptions(), initial_state=x0)
+            times.append((time.perf_counter() - t0, time.process_time() - c0))
+        ctrl_t = ctrl.with_gains(np.asarray(res.gains), res.schedule)
+        row.update(_mean([_force_run(rig, ctrl_t, entry, plant, ref, frame, 0.5, s) for s in seeds]))
+        row.update({"ratio_to_pidf": pidf_peak / row["peak_pct"], "tune_cold_s": times[0][0],
+                    "tune_warm_s": times[1][0], "tune_warm_cpu_s": times[1][1],
+                    "rounds": res.rounds, "gains": [round(float(g), 1) for g in res.gains],
+                    "margin_met": all(v["meets"] for v in res.margin.values()),
+                    "margin_run_peak_pct": _margin_run(_force_run, rig, _stressed_bs(ctrl_t), entry,
+                                                       plant, ref, frame, 0.5, seeds[0])})
+        row["controller"] += f" {row['gains']}, warm {times[1][0]:.0f} s"
+    except (RuntimeError, ValueError) as exc:  # TuningFailed, InfeasibleReference
+        row["diverged"] = f"tune failed: {str(exc).splitlines()[0][:70]}"
+    log(f"force: {label}: tuned: {row.get('peak_pct', row.get('diverged'))}")
+    return row
 
 
 def _force_designs(rig: Rig, entry: SpecimenSetEntry) -> list[tuple[str, BacksteppingController]]:
@@ -489,7 +526,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("-o", "--out", type=Path, help="directory for bench_modes.json and .md")
     ap.add_argument("--tune", action="store_true",
                     help="sweep: also robust-tune each backstepping design (tuning.tune; the"
-                         " first solve compiles, the second is the warm time)")
+                         " first solve compiles, the second is the warm time); force: the"
+                         " richest Case 1 design tuned with the default options")
     args = ap.parse_args(argv)
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
     bad = [s for s in sections if s not in ("force", "sweep", "strain", "diagnose")]
@@ -510,7 +548,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
-    tables = {"force": force_table,
+    tables = {"force": lambda r, s, lg: force_table(r, s, lg, tuned=args.tune),
               "sweep": lambda r, s, lg: sweep_table(r, s, lg, tuned=args.tune),
               "strain": strain_table, "diagnose": diagnose_table}
     results = {name: tables[name](rig, seeds, log) for name in sections}

@@ -154,3 +154,34 @@ def test_a_stiff_specimen_tunes_in_force_control_from_the_default_options(rig): 
     res = tune(rig, ctrl, SineReference(10.0, 0.1 * cap, 0.9 * cap), TuningOptions())
     assert all(v["meets"] for v in res.margin.values()), res.margin
     assert max(res.u_margin_V.values()) < rig.limits.u_max_V
+
+
+@pytest.mark.slow  # two 0.25 s closed-loop runs of the full force chain (~10 s with compiling)
+def test_case1_softer_scenario_keeps_its_margin_loop_on_the_fit_in_force_control(rig, case1):  # type: ignore[no-untyped-def]
+    """Case 1 at 100-800 N in force control: the mode's 10 % softer scenario (about the fit's
+    least-loaded end) runs its margin loop (default gains x 1.25, one more sample of delay)
+    within the input limit and without reaching the fit's near-zero stiffness below 0.9 mm;
+    the same specimen 10 % softer about the fit's middle (the set before) puts the low force
+    point lower on the fit, and the loop there limit-cycles beyond the limit."""
+    from backstep.modes import ControlMode
+    from backstep.reference import SineReference
+    from backstep.simulation import rest_position
+
+    mode = ControlMode("force")
+    ctrl = BacksteppingController(case1, model=DesignModel.richest(rig, mode, case1), integral=True,
+                                  estimator="spool", mode=mode)
+    ref = SineReference(30.0, 100.0, 800.0)
+    softer = next(s for s in robust_scenarios(rig, ctrl.model, mode) if "softer" in s.name)
+    stressed = dataclasses.replace(ctrl.with_gains(1.25 * np.asarray(ctrl.gains)),
+                                   delay_samples=ctrl.delay_samples + 1)
+    x1 = rest_position(ctrl, ref.evaluate(np.array([0.0]))[:, 0], ctrl.parameters(rig))
+    peaks = {}
+    for sc in (softer, dataclasses.replace(softer, specimen_pivot="middle")):
+        plant = scenario_plant(rig, stressed, sc)
+        run = simulate(rig, stressed, ref, plant=plant, options=SimulationOptions(
+            duration_s=0.25, initial_state=tuple(plant.rest_state(x1)), check_feasibility=False))
+        peaks[sc.specimen_pivot] = (run.metrics.max_abs_u_V, float(np.min(run.x[0])))
+    assert softer.specimen_pivot == "least-loaded"
+    assert peaks["least-loaded"][0] < 0.98 * rig.limits.u_max_V, peaks
+    assert peaks["least-loaded"][1] > 0.9e-3 and peaks["middle"][1] < 0.9e-3, peaks
+    assert peaks["middle"][0] > rig.limits.u_max_V, peaks
