@@ -63,7 +63,7 @@ class Scenario:
     (stiffness 0.02 MN/m at its fit's low end, 0.31 MN/m at 100 N) 10 % softer about the
     middle puts 100 N 65 um lower, where the fit's stiffness is 25 % lower, and the loop's
     undershoot reaches 0.86-0.9 mm (0.08-0.15 MN/m): the margin loop there is a +-15 V limit
-    cycle at every gain set the tuner reached (docs/models.md, "Force control of Case 1").
+    cycle at every gain set the tuner reached (docs/models.md, "Force control of the paper's Case 1").
     """
 
     name: str
