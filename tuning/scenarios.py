@@ -62,8 +62,9 @@ class Scenario:
     the position at which the test's lowest force is reached: on the paper's Case 1
     (stiffness 0.02 MN/m at its fit's low end, 0.31 MN/m at 100 N) 10 % softer about the
     middle puts 100 N 65 um lower, where the fit's stiffness is 25 % lower, and the loop's
-    undershoot reaches 0.86-0.9 mm (0.08-0.15 MN/m): the margin loop there is a +-15 V limit
-    cycle at every gain set the tuner reached (docs/models.md, "Force control of the paper's Case 1").
+    undershoot reaches 0.86-0.9 mm (0.08-0.15 MN/m): the margin loop there limit-cycles at
+    +-25 V at the default gains and +-15 V at the robust tune's first-round optimum
+    (docs/models.md, "Force control of the paper's Case 1").
     """
 
     name: str
