@@ -275,6 +275,19 @@ class BSplineSpecimen(SpecimenModel):
         }
 
 
+def least_loaded_position(spec: SpecimenModel, points: int = 401) -> float:
+    """The position within ``spec.valid_range_m`` where |phi| is smallest (m), on a grid of
+    ``points``: where a stiffer or softer specimen should agree with its model for force and
+    strain control (the unloaded point of a tension-compression coupon, the slack end of a
+    compression-only fit), so that the test's force levels stay where the fit puts them."""
+    lo, hi = spec.valid_range_m
+    x = ca.SX.sym("x")
+    phi = ca.Function("phi", [x], [spec.force_expr(x)])
+    grid = np.linspace(lo, hi, points)
+    f = np.abs(np.asarray(phi.map(points)(grid.reshape(1, -1))).ravel())
+    return float(grid[int(np.argmin(f))])
+
+
 @dataclass(frozen=True)
 class ScaledSpecimen(SpecimenModel):
     """phi_s(x) = phi(pivot) + scale (phi(x) - phi(pivot)): a stiffer or softer specimen.

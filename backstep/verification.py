@@ -74,7 +74,7 @@ from backstep.simulation import (
     simulate,
     volts_per_output_unit,
 )
-from backstep.specimen import ScaledSpecimen, SpecimenModel
+from backstep.specimen import ScaledSpecimen, SpecimenModel, least_loaded_position
 from backstep.validation import ValidationSpecimen, validation_plant
 
 __all__ = ["VerificationOptions", "VerificationResult", "verify", "DEFAULT_RELATIVE_SIGMA",
@@ -322,7 +322,11 @@ def _build_draws(design: Design, options: VerificationOptions, cyclic: Any = Non
     n = options.samples
     noise_seeds = np.random.default_rng([options.seed, 1]).integers(2**31, size=n)
     spec = design.specimen
-    pivot = 0.5 * sum(spec.valid_range_m)
+    # Where the drawn stiffness agrees with the model: the middle of the fit for
+    # displacement control, the least-loaded point for force and strain control (as the
+    # tuner's specimen scenarios: the test's force levels stay where the fit puts them).
+    pivot = (0.5 * sum(spec.valid_range_m) if design.controller.mode.kind == "displacement"
+             else least_loaded_position(spec))
     levels = [-1.0, 0.0, 1.0] if options.specimen_sigma > 0 else [0.0]
     plants = {lv: _plant(design, options.plant,
                          spec if lv == 0 else ScaledSpecimen(valid_range_m=spec.valid_range_m,

@@ -196,3 +196,14 @@ def test_evaluate_is_linear_in_the_points_and_exact_for_structural_zeros():
 def test_misuse_names_the_argument(rig, case1, call, error, needle):
     with pytest.raises(error, match=needle):
         call(rig, case1)
+
+
+def test_the_least_loaded_position_is_where_the_force_is_smallest(rig):  # type: ignore[no-untyped-def]
+    from backstep.specimen import LinearSpecimen, least_loaded_position
+
+    # Case 1's fit is slack at its low end; a tension-compression coupon is unloaded at 0.
+    assert least_loaded_position(paper_case(1, rig)) == paper_case(1, rig).valid_range_m[0]
+    coupon = LinearSpecimen(valid_range_m=(-8e-5, 8e-5), coefficients_N=(0.0, 4.9e7))
+    assert least_loaded_position(coupon) == pytest.approx(0.0, abs=1e-9)
+    tension = LinearSpecimen(valid_range_m=(1e-5, 5e-5), coefficients_N=(-300.0, 3e7))
+    assert least_loaded_position(tension) == pytest.approx(1e-5, abs=1e-9)

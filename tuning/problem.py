@@ -62,7 +62,7 @@ from backstep.simulation import (
     steady_state_window_s,
     volts_per_output_unit,
 )
-from backstep.specimen import ScaledSpecimen, SpecimenModel
+from backstep.specimen import ScaledSpecimen, SpecimenModel, least_loaded_position
 from backstep.stability import state_scale
 from tuning.margin import MARGIN_FLAGS, MarginValue, margin_value, margin_window_functions
 from tuning.options import MarginOptions, TuningFailed, TuningOptions
@@ -97,7 +97,8 @@ def _scaled_specimen(spec: SpecimenModel, scale: float, pivot: str = "middle") -
         return spec
     lo, hi = spec.valid_range_m
     return ScaledSpecimen(valid_range_m=spec.valid_range_m, base=spec, scale=scale,
-                          pivot_m=lo if pivot == "least-loaded" else 0.5 * (lo + hi))
+                          pivot_m=least_loaded_position(spec) if pivot == "least-loaded"
+                          else 0.5 * (lo + hi))
 
 
 def scenario_plant(rig: Rig, controller: BacksteppingController, sc: Scenario) -> PlantModel:

@@ -56,8 +56,10 @@ class Scenario:
     ``specimen_scale`` s scales the specimen's force about a pivot position p,
     ``phi_s(x) = phi(p) + s (phi(x) - phi(p))`` (:class:`backstep.specimen.ScaledSpecimen`):
     its stiffness is s times the model's everywhere, and ``specimen_pivot`` says where the two
-    agree: ``"middle"`` of the fit's valid range, or its ``"least-loaded"`` end (the
-    lower bound, where a specimen of positive stiffness carries the least force). In force
+    agree: ``"middle"`` of the fit's valid range, or its ``"least-loaded"`` point
+    (:func:`backstep.specimen.least_loaded_position`, where |phi| is smallest: the slack end
+    of a compression-only fit such as Case 1's, the unloaded middle of a tension-compression
+    coupon). In force
     and strain control the reference sets the force, so a middle pivot is also an offset of
     the position at which the test's lowest force is reached: on the paper's Case 1
     (stiffness 0.02 MN/m at its fit's low end, 0.31 MN/m at 100 N) 10 % softer about the
