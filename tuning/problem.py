@@ -52,7 +52,7 @@ import numpy as np
 from backstep.compile import cache_dir, compile_many, is_compiled
 from backstep.controller import BacksteppingController, Schedule
 from backstep.law import reference_state
-from backstep.models import design_plant, second_order_valve_plant
+from backstep.models import DesignModel, design_plant, second_order_valve_plant
 from backstep.plant import PlantModel
 from backstep.reference import Reference
 from backstep.rig import Rig
@@ -110,8 +110,20 @@ def scenario_plant(rig: Rig, controller: BacksteppingController, sc: Scenario) -
     strain = controller.mode.n_measured > 4  # pp then ends with the gauge length
     if sc.valve_damping_ratio is None:
         return design_plant(rig, spec_sc, model, pp, extensometer=strain)
-    return second_order_valve_plant(rig, spec_sc, model, pp, sc.valve_damping_ratio,
-                                    extensometer=strain)
+    return _second_order_plant(rig, spec_sc, model, tuple(pp.tolist()), sc.valve_damping_ratio,
+                               strain)
+
+
+@functools.lru_cache(maxsize=32)
+def _second_order_plant(rig: Rig, specimen: SpecimenModel, model: DesignModel,
+                        parameters: tuple[float, ...], damping_ratio: float, strain: bool
+                        ) -> PlantModel:
+    """The same arguments give the same plant object (as :func:`design_plant` does), so the
+    compiled rollouts and loops keyed by it are reused by the next tune (measured: the
+    default structure rebuilt three rollout graphs, and serialised them for the cache key,
+    in every warm tune)."""
+    return second_order_valve_plant(rig, specimen, model, np.asarray(parameters, float),
+                                    damping_ratio, extensometer=strain)
 
 
 def margin_delay(controller: BacksteppingController, sc: Scenario, mo: MarginOptions) -> int:

@@ -63,6 +63,13 @@ class ThetaMap:
     def n_theta(self) -> int:
         return 2 * self.n_gains + 1
 
+    @property
+    def n_directions(self) -> int:
+        """How many of the variables (the first ones) the loop depends on: all, or only the
+        gains when the schedule is fixed (the rollouts carry sensitivities in these
+        directions only; the others' are zero)."""
+        return self.n_theta if self.tune_schedule else self.n_gains
+
     def symbolic(self, theta: ca.SX) -> tuple[ca.SX, ca.SX]:
         n = self.n_gains
         C = self.C_ref * ca.exp(theta[:n])
@@ -120,7 +127,7 @@ def _augmented_step(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap,
     step = closed_loop_step_function(plant, structure, rig, substeps=2, saturate=False)
     nxp, nxc = step.size1_in("xp"), step.size1_in("xc")
     nz, nth_all = nxp + nxc, tmap.n_theta
-    nth = nth_all if gradient else 0  # sensitivity directions
+    nth = tmap.n_directions if gradient else 0  # sensitivity directions
     z = ca.SX.sym("z", nz)
     S = ca.SX.sym("S", nz, nth)
     acc = ca.SX.sym("acc", 2 * nth + 3)  # J, grad J, KS max, KS sum, KS weighted gradient
@@ -140,7 +147,7 @@ def _augmented_step(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap,
     u = out[3]
     if gradient:
         zt = ca.vertcat(z, theta)
-        seeds = ca.vertcat(S, ca.SX.eye(nth))
+        seeds = ca.vertcat(S, ca.SX.eye(nth_all)[:, :nth])
         S_next = ca.jtimes(z_next, zt, seeds)
         du = ca.jtimes(u, zt, seeds)  # 1 x n_theta
     else:
@@ -209,7 +216,7 @@ class SensitivityRollout:
         n = yr.shape[1]
         c = self.chunk
         pad = (-n) % c
-        nth = self.tmap.n_theta if self.gradient else 0
+        nth = self.tmap.n_directions if self.gradient else 0
         yr_p = np.asfortranarray(np.pad(yr, ((0, 0), (0, pad)), mode="edge"))
         nz_p = np.asfortranarray(np.pad(noise, ((0, 0), (0, pad))))
         mask = np.ones(n) if ks_mask is None else np.asarray(ks_mask, dtype=float)
@@ -250,10 +257,14 @@ class SensitivityRollout:
         with np.errstate(all="ignore"):
             ks = m + np.log(A) / rho_ks
             gks = B / A
+        # The directions not carried (a fixed schedule) have zero derivatives.
+        n_all = self.tmap.n_theta if self.gradient else 0
+        grads = [np.r_[gJ, np.zeros(n_all - nth)], np.r_[gks, np.zeros(n_all - nth)]]
         if not self.store:
-            return RolloutValue(float(J), gJ.copy(), float(ks), gks.copy())
-        return RolloutValue(float(J), gJ.copy(), float(ks), gks.copy(), Zk[:, :n].copy(),
-                            Sk[:, :n].reshape(self.nz, nth, n, order="F").copy(),
+            return RolloutValue(float(J), grads[0], float(ks), grads[1])
+        S_all = np.zeros((self.nz, n_all, n))
+        S_all[:, :nth, :] = Sk[:, :n].reshape(self.nz, nth, n, order="F")
+        return RolloutValue(float(J), grads[0], float(ks), grads[1], Zk[:, :n].copy(), S_all,
                             Uk[0, :n].copy())
 
 
