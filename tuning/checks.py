@@ -82,10 +82,12 @@ def check_scenarios(problem: TuningProblem, controller: BacksteppingController,
     for sc in problem.scenarios:
         plant = scenario_plant(rig, controller, sc)
         ctrl = dataclasses.replace(controller, delay_samples=sc.delay_samples)
-        # One-off runs: CasADi's VM costs less here than compiling each structure.
+        # Compiled loops (gcc once, then the cache): the default structure's check took
+        # 0.58 s in CasADi's VM and takes 0.14 s so, with the same bits. (Not in threads:
+        # the simulator's compiled loops share their argument arrays.)
         opts = SimulationOptions(duration_s=options.duration_s, noise=sc.noise,
                                  seed=options.seed, initial_state=problem.initial_state,
-                                 check_feasibility=False, compiled=False)
+                                 check_feasibility=False)
         try:
             res = simulate(rig, ctrl, problem.reference, plant=plant, options=opts,
                            input_offset=np.full(problem.n_samples, sc.input_bias_V)
@@ -97,7 +99,7 @@ def check_scenarios(problem: TuningProblem, controller: BacksteppingController,
             continue  # noise does not change the loop's stability
         m = floquet_margin(rig, ctrl, problem.reference, plant, gain_scale=mo.gain_scale,
                            extra_delay=margin_delay(controller, sc, mo) - sc.delay_samples,
-                           duration_s=options.duration_s, compiled=False)
+                           duration_s=options.duration_s)
         # The start-up of the margin's loop: from the initial state, under the schedule.
         loop = dataclasses.replace(controller.with_gains(np.asarray(controller.gains) *
                                                          mo.gain_scale),
