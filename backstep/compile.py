@@ -120,7 +120,13 @@ def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Funct
     keys = [content_key(g, fl) for _, _, g, fl in jobs]
     libs: list[Path | None] = [_cached(g.name(), k) for (_, _, g, _), k in zip(jobs, keys,
                                                                                 strict=True)]
-    todo = [i for i, so in enumerate(libs) if so is None]
+    # One build per distinct content (different Function objects can hold the same graph,
+    # e.g. the plants of scenarios that differ only in numbers); the others share it.
+    first: dict[str, int] = {}
+    todo = []
+    for i, (so, k) in enumerate(zip(libs, keys, strict=True)):
+        if so is None and (k is None or first.setdefault(k, i) == i):
+            todo.append(i)
     with tempfile.TemporaryDirectory() as tmp:
         sources = []
         for i in todo:
@@ -143,6 +149,9 @@ def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Funct
                 raise
         for i, so in zip(todo, built, strict=True):
             libs[i] = so
+        for i, k in enumerate(keys):
+            if libs[i] is None and k is not None:
+                libs[i] = libs[first[k]]
     for (key, f, g, _), so in zip(jobs, libs, strict=True):
         loaded = g if so is None else ca.external(g.name(), str(so))
         if len(key[1]) > 1 and key[1][0] == "map":

@@ -69,6 +69,7 @@ from tuning.options import MarginOptions, TuningFailed, TuningOptions
 from tuning.scenarios import Scenario, robust_scenarios
 from tuning.sensitivity import (
     FLAGS,
+    PaddedInputs,
     RolloutValue,
     SensitivityRollout,
     ThetaMap,
@@ -208,12 +209,27 @@ def _pool(n: int) -> concurrent.futures.ThreadPoolExecutor:
     return concurrent.futures.ThreadPoolExecutor(max_workers=n, thread_name_prefix="tuning")
 
 
-def in_threads(fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
-    """``[fn(x) for x in items]``, on :func:`tuning_threads` threads (in order)."""
+def in_threads(fn: Callable[[Any], Any], items: list[Any],
+               cost: Callable[[Any], float] | None = None) -> list[Any]:
+    """``[fn(x) for x in items]``, on :func:`tuning_threads` threads (in order).
+
+    ``cost``: an estimate of each item's time; the costliest start first (so that a
+    long item does not start last and leave the other threads idle), the results stay
+    in the items' order."""
     n = min(tuning_threads(), len(items))
     if n <= 1:
         return [fn(x) for x in items]
-    return list(_pool(n).map(fn, items))
+    pool = _pool(n)
+    order = sorted(range(len(items)), key=lambda i: -cost(items[i])) if cost else \
+        range(len(items))
+    futures = {i: pool.submit(fn, items[i]) for i in order}
+    return [futures[i].result() for i in range(len(items))]
+
+
+def _term_cost(term: Term) -> float:
+    """A term's relative time in an evaluation (measured on the default structure: a margin
+    loop with its margin ~2.5x a scenario's rollout of as many samples)."""
+    return term.n * (2.5 if term.margin else 1.0)
 
 
 class TuningProblem:
@@ -264,6 +280,7 @@ class TuningProblem:
         # The schedule's anchor (see TuningOptions.schedule_anchor): its start, fixed here.
         self.anchor = self.theta0[ng:].copy()
         self.terms: list[Term] = []
+        self._padded: dict[tuple[int, int], PaddedInputs] = {}
         rng = np.random.default_rng(options.seed)
         total_w = sum(sc.weight for sc in self.scenarios)
         say(f"building the NLP: {len(self.scenarios)} scenario(s) x {n} samples,"
@@ -476,10 +493,17 @@ class TuningProblem:
              rollout: SensitivityRollout | None = None) -> RolloutValue:
         """A term's rollout at ``theta`` (``rollout``: another compilation of it)."""
         n = term.n
-        return (rollout or term.rollout)(
+        roll = rollout or term.rollout
+        key = (id(term), roll.chunk)
+        padded = self._padded.get(key)
+        if padded is None:  # the same inputs at every theta: padded once per term
+            mask = self.window.astype(float) if term.margin else None
+            padded = self._padded[key] = roll.padded(self.yr[:, :n], term.noise,
+                                                     self.weights[:n], mask)
+        return roll(
             theta, term.z0, self.yr[:, :n], term.noise, self.weights[:n], self.pc,
-            ks_mask=self.window.astype(float) if term.margin else None,
-            gamma=term.spec.gamma, u_lim=self.rig.limits.u_max_V, rho_ks=self.options.ks_sharpness,
+            padded=padded, gamma=term.spec.gamma, u_lim=self.rig.limits.u_max_V,
+            rho_ks=self.options.ks_sharpness,
             volts_per_m=volts_per_output_unit(self.rig, controlled_mode(self.controller)),
             input_bias_V=0.0 if term.margin else term.spec.scenario.input_bias_V)
 
@@ -512,7 +536,8 @@ class TuningProblem:
 
         # The terms' rollouts run in threads; the sums below keep the terms' order, so the
         # result is the same to the bit for any number of threads.
-        for term, (v, m) in zip(self.terms, in_threads(run, self.terms), strict=True):
+        for term, (v, m) in zip(self.terms, in_threads(run, self.terms, _term_cost),
+                                strict=True):
             info: dict[str, Any] = {"J": v.J, "ks": v.ks}
             if not term.margin:
                 w = term.spec.weight
@@ -569,7 +594,8 @@ class TuningProblem:
                                    self.window_samples, state_scale(spec.plant, spec.controller))
 
         pairs = list(zip(self.terms, self._value_rollouts, strict=True))
-        for term, (v, m) in zip(self.terms, in_threads(run, pairs), strict=True):
+        for term, (v, m) in zip(self.terms, in_threads(run, pairs, lambda p: _term_cost(p[0])),
+                                strict=True):
             if not term.margin:
                 if term.spec.weight:
                     f += term.spec.weight * v.J / self.J0

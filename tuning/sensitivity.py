@@ -38,7 +38,7 @@ from backstep.plant import PlantModel
 from backstep.rig import Rig
 from backstep.simulation import closed_loop_step_function
 
-__all__ = ["ThetaMap", "SensitivityRollout", "RolloutValue", "rollout_for", "rollout_graph",
+__all__ = ["ThetaMap", "SensitivityRollout", "RolloutValue", "PaddedInputs", "rollout_for", "rollout_graph",
            "FLAGS"]
 
 #: gcc flags of the tuning's compiled functions: -O1 measured here as fast as -O2 for these
@@ -197,6 +197,18 @@ def rollout_graph(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, s
     return step, roll
 
 
+@dataclass(frozen=True, eq=False)
+class PaddedInputs:
+    """A rollout's per-sample inputs padded to whole chunks (column-major): the
+    reference, the noise and the two weight rows (objective, KS mask) of ``n`` samples."""
+
+    n: int
+    chunk: int
+    yr: np.ndarray
+    noise: np.ndarray
+    weights: np.ndarray
+
+
 class SensitivityRollout:
     """A scenario's rollout with exact gradients (see the module docstring)."""
 
@@ -208,20 +220,34 @@ class SensitivityRollout:
         self._call = BufferedFunction(compiled(roll, flags=FLAGS))
         self.nz = self.step.size1_in("z")
 
+    def padded(self, yr: np.ndarray, noise: np.ndarray, weights: np.ndarray,
+               ks_mask: np.ndarray | None = None) -> PaddedInputs:
+        """The per-sample inputs padded to whole chunks (what :meth:`__call__` computes
+        from them; a caller that runs the same inputs at many theta can keep it)."""
+        n = yr.shape[1]
+        pad = (-n) % self.chunk
+        mask = np.ones(n) if ks_mask is None else np.asarray(ks_mask, dtype=float)
+        # Padding weighs 0 in both (its KS term exp(rho (0 - max)) only loosens the bound).
+        return PaddedInputs(
+            n, self.chunk, np.asfortranarray(np.pad(yr, ((0, 0), (0, pad)), mode="edge")),
+            np.asfortranarray(np.pad(noise, ((0, 0), (0, pad)))),
+            np.asfortranarray(np.vstack([np.pad(weights, (0, pad)), np.pad(mask, (0, pad))])))
+
     def __call__(self, theta: np.ndarray, z0: np.ndarray, yr: np.ndarray, noise: np.ndarray,
                  weights: np.ndarray, pc: np.ndarray, *, ks_mask: np.ndarray | None = None,
                  gamma: float = 1.0, u_lim: float,
                  rho_ks: float, volts_per_m: float, input_bias_V: float = 0.0,
-                 progress: Callable[[], None] | None = None) -> RolloutValue:
-        n = yr.shape[1]
+                 progress: Callable[[], None] | None = None,
+                 padded: PaddedInputs | None = None) -> RolloutValue:
+        """One pass from ``z0`` over the samples of ``yr`` (``padded``: those inputs
+        already padded by :meth:`padded`, with the same chunk)."""
+        if padded is None or padded.chunk != self.chunk or padded.n != yr.shape[1]:
+            padded = self.padded(yr, noise, weights, ks_mask)
+        n = padded.n
         c = self.chunk
         pad = (-n) % c
         nth = self.tmap.n_directions if self.gradient else 0
-        yr_p = np.asfortranarray(np.pad(yr, ((0, 0), (0, pad)), mode="edge"))
-        nz_p = np.asfortranarray(np.pad(noise, ((0, 0), (0, pad))))
-        mask = np.ones(n) if ks_mask is None else np.asarray(ks_mask, dtype=float)
-        # Padding weighs 0 in both (its KS term exp(rho (0 - max)) only loosens the bound).
-        w_p = np.asfortranarray(np.vstack([np.pad(weights, (0, pad)), np.pad(mask, (0, pad))]))
+        yr_p, nz_p, w_p = padded.yr, padded.noise, padded.weights
         z = np.asarray(z0, dtype=float).copy()
         S = np.zeros((self.nz, nth), order="F")
         acc = np.zeros(2 * nth + 3)
