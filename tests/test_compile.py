@@ -131,3 +131,25 @@ def test_a_cached_library_loads_without_generating_c(tmp_path, monkeypatch):
     compile_many([_probe(5.0)], [(_probe(3.0), 4)])
     with pytest.raises(AssertionError, match="generated C"):
         compiled(_probe(7.0))  # not in the cache: generated
+
+
+def test_compile_many_builds_one_library_per_distinct_graph(tmp_path, monkeypatch):
+    """Two Function objects with the same graph (e.g. the plants of two scenarios that
+    differ only in numbers) share one build; both load and evaluate."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    built = []
+    real = backstep.compile.shared_library
+
+    def counting(source, name, flags, key=None):  # type: ignore[no-untyped-def]
+        built.append(name)
+        return real(source, name, flags, key)
+
+    monkeypatch.setattr(backstep.compile, "shared_library", counting)
+    f, g, h = _probe(11.0), _probe(11.0), _probe(12.0)
+    assert f is not g and content_key(f, ("-O1",)) == content_key(g, ("-O1",))
+    compile_many([f, g, h], flags=("-O1",))
+    assert len(built) == 2  # f and g once, h once
+    v = np.array([0.3, -1.2])
+    for fn in (f, g, h):
+        np.testing.assert_allclose(np.asarray(compiled(fn, flags=("-O1",))(v)),
+                                   np.asarray(fn(v)), rtol=1e-15)

@@ -38,6 +38,18 @@ def test_scenario_plants_apply_parameters_by_name(rig, case1):  # type: ignore[n
     assert "leakage_m3_per_s_Pa" not in names
 
 
+def test_a_scenario_s_plant_is_the_same_object_every_time(rig, case1):  # type: ignore[no-untyped-def]
+    """So the compiled rollouts keyed by it are reused by the next tune (the second-order
+    valve's plant too)."""
+    ctrl = BacksteppingController(case1, model=DesignModel.parse("orifice+friction"))
+    for sc in (Scenario("valve", valve_damping_ratio=0.7),
+               Scenario("p", {"supply_pressure_Pa": 0.5}, specimen_scale=1.15)):
+        assert scenario_plant(rig, ctrl, sc) is scenario_plant(rig, ctrl, sc)
+    a = scenario_plant(rig, ctrl, Scenario("valve", valve_damping_ratio=0.7))
+    b = scenario_plant(rig, ctrl, Scenario("valve", valve_damping_ratio=0.5))
+    assert a is not b and a.n_states == 5
+
+
 @pytest.mark.slow
 def test_a_fixed_schedule_is_the_controller_s_own(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
     sched = dataclasses.replace(PAPER_SCHEDULE, applies_to="all", duration_s=0.025)

@@ -91,3 +91,32 @@ def test_a_diverging_rollout_is_non_finite_not_an_error(rig, case):  # type: ign
     v = roll(wild, z0, yr, np.zeros((plant.n_sensors, N)), np.ones(N) / N,
              ctrl.parameters(rig), **KW)
     assert not v.finite
+
+
+def test_a_fixed_schedule_carries_the_gain_directions_only(rig, case):  # type: ignore[no-untyped-def]
+    """Without a tuned schedule (the margin loops) the rollout carries n_gains directions;
+    the schedule's derivatives are zero and the gains' match central differences."""
+    ctrl, plant, _, yr, z0, _, theta = case
+    ng = ctrl.structure.n_gains
+    fixed = ThetaMap(ng, False, tuple([1.0] * ng + [0.0, 0.0]))
+    assert fixed.n_directions == ng and fixed.n_theta == 2 * ng + 1
+    roll = rollout_for(plant, ctrl.structure, rig, fixed, store=True)
+    assert roll.step.size2_in("S") == ng
+    w = np.ones(N) / N
+
+    def run(th):  # type: ignore[no-untyped-def]
+        return roll(th, z0, yr, np.zeros((plant.n_sensors, N)), w, ctrl.parameters(rig), **KW)
+
+    v = run(theta)
+    assert v.grad_J.shape == v.grad_ks.shape == (2 * ng + 1,)
+    assert v.S is not None and v.S.shape == (roll.nz, 2 * ng + 1, N)
+    assert not np.any(v.grad_J[ng:]) and not np.any(v.grad_ks[ng:]) and not np.any(v.S[:, ng:])
+    for i in range(ng):
+        h = 1e-6
+        e = np.zeros_like(theta)
+        e[i] = h
+        vp, vm = run(theta + e), run(theta - e)
+        assert v.grad_J[i] == pytest.approx((vp.J - vm.J) / (2 * h), rel=1e-5,
+                                            abs=1e-7 * np.abs(v.grad_J).max())
+        np.testing.assert_allclose(v.S[:, i, -1], (vp.z[:, -1] - vm.z[:, -1]) / (2 * h),
+                                   rtol=1e-4, atol=1e-6 * np.abs(v.S[:, i, -1]).max())
