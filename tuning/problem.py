@@ -574,7 +574,7 @@ class TuningProblem:
         """Objective and constraints only, from rollouts without sensitivities (a separate,
         cheaper compiled pass: what a derivative-free method can use)."""
         theta = np.asarray(theta, dtype=float).ravel()
-        if not hasattr(self, "_value_rollouts"):
+        if len(getattr(self, "_value_rollouts", ())) != len(self.terms):  # add_margin adds terms
             self._value_rollouts = [rollout_for(t.spec.plant, t.spec.controller.structure,
                                                 self.rig, t.tmap, store=t.margin, gradient=False)
                                     for t in self.terms]
