@@ -1,7 +1,7 @@
 """Tuning: the exact-gradient NLP against a fair Nelder-Mead, cold and warm, and what the
 designs do on the validation plants.
 
-Paper rig, 30 Hz 0.8-1.8 V sine, the robust default (6 scenarios for the paper's law, 7
+Paper rig, 30 Hz 0.8-1.8 V sine, the robust default (7 scenarios for the paper's law, 8
 for the orifice models) with the stability-margin constraint. The baseline is SciPy's
 Nelder-Mead on the *same* compiled problem (value-only rollouts through
 Function.buffer: as fast as this problem can be evaluated), with the constraints as an
@@ -149,13 +149,13 @@ def main() -> None:
         cold = None if quick or args.no_cold else cold_seconds(kw_src)
         tune(rig, ctrl, ref, TuningOptions(), initial_state=x0)  # compile in this process
         os.environ["BACKSTEP_TUNING_THREADS"] = "1"
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         one = tune(rig, ctrl, ref, TuningOptions(), initial_state=x0)
-        warm_one = time.perf_counter() - t0
+        warm_one, cpu_one = time.perf_counter() - t0, time.process_time() - c0
         del os.environ["BACKSTEP_TUNING_THREADS"]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = tune(rig, ctrl, ref, TuningOptions(), initial_state=x0)
-        warm = time.perf_counter() - t0
+        warm, cpu = time.perf_counter() - t0, time.process_time() - c0
         same = one.gains == res.gains and one.objective == res.objective
         t0 = time.perf_counter()
         try:
@@ -170,8 +170,9 @@ def main() -> None:
         nm = nelder_mead(prob, max_evaluations=300 if quick else 1500)
         print(f"\n{name}: {len(res.scenarios)} scenarios x {prob.n_samples} samples,"
               f" {prob.tmap.n_theta} variables, margin loops {', '.join(prob.margin_names())}")
-        print(f"  default on one thread: {warm_one:6.2f} s warm; on {os.cpu_count()} threads"
-              f" {warm:.2f} s ({warm_one / warm:.2f}x), the same gains and objective: {same}")
+        print(f"  default on one thread: {warm_one:6.2f} s warm (CPU {cpu_one:.2f} s); on"
+              f" {os.cpu_count()} threads {warm:.2f} s (CPU {cpu:.2f} s; {warm_one / warm:.2f}x),"
+              f" the same gains and objective: {same}")
         print(f"  default (solver auto: {res.solver.upper()}): {warm:6.2f} s warm"
               + (f", {cold:6.1f} s cold (fresh process, empty cache)" if cold else "")
               + f"; {res.iterations} iterations, {res.evaluations} evaluations, {res.rounds}"
