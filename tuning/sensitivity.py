@@ -38,7 +38,7 @@ from backstep.plant import PlantModel
 from backstep.rig import Rig
 from backstep.simulation import closed_loop_step_function
 
-__all__ = ["ThetaMap", "SensitivityRollout", "RolloutValue", "rollout_for", "rollout_graph",
+__all__ = ["ThetaMap", "SensitivityRollout", "RolloutValue", "PaddedInputs", "rollout_for", "rollout_graph",
            "FLAGS"]
 
 #: gcc flags of the tuning's compiled functions: -O1 measured here as fast as -O2 for these
@@ -62,6 +62,13 @@ class ThetaMap:
     @property
     def n_theta(self) -> int:
         return 2 * self.n_gains + 1
+
+    @property
+    def n_directions(self) -> int:
+        """How many of the variables (the first ones) the loop depends on: all, or only the
+        gains when the schedule is fixed (the rollouts carry sensitivities in these
+        directions only; the others' are zero)."""
+        return self.n_theta if self.tune_schedule else self.n_gains
 
     def symbolic(self, theta: ca.SX) -> tuple[ca.SX, ca.SX]:
         n = self.n_gains
@@ -120,7 +127,7 @@ def _augmented_step(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap,
     step = closed_loop_step_function(plant, structure, rig, substeps=2, saturate=False)
     nxp, nxc = step.size1_in("xp"), step.size1_in("xc")
     nz, nth_all = nxp + nxc, tmap.n_theta
-    nth = nth_all if gradient else 0  # sensitivity directions
+    nth = tmap.n_directions if gradient else 0  # sensitivity directions
     z = ca.SX.sym("z", nz)
     S = ca.SX.sym("S", nz, nth)
     acc = ca.SX.sym("acc", 2 * nth + 3)  # J, grad J, KS max, KS sum, KS weighted gradient
@@ -140,7 +147,7 @@ def _augmented_step(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap,
     u = out[3]
     if gradient:
         zt = ca.vertcat(z, theta)
-        seeds = ca.vertcat(S, ca.SX.eye(nth))
+        seeds = ca.vertcat(S, ca.SX.eye(nth_all)[:, :nth])
         S_next = ca.jtimes(z_next, zt, seeds)
         du = ca.jtimes(u, zt, seeds)  # 1 x n_theta
     else:
@@ -190,6 +197,18 @@ def rollout_graph(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, s
     return step, roll
 
 
+@dataclass(frozen=True, eq=False)
+class PaddedInputs:
+    """A rollout's per-sample inputs padded to whole chunks (column-major): the
+    reference, the noise and the two weight rows (objective, KS mask) of ``n`` samples."""
+
+    n: int
+    chunk: int
+    yr: np.ndarray
+    noise: np.ndarray
+    weights: np.ndarray
+
+
 class SensitivityRollout:
     """A scenario's rollout with exact gradients (see the module docstring)."""
 
@@ -201,20 +220,34 @@ class SensitivityRollout:
         self._call = BufferedFunction(compiled(roll, flags=FLAGS))
         self.nz = self.step.size1_in("z")
 
+    def padded(self, yr: np.ndarray, noise: np.ndarray, weights: np.ndarray,
+               ks_mask: np.ndarray | None = None) -> PaddedInputs:
+        """The per-sample inputs padded to whole chunks (what :meth:`__call__` computes
+        from them; a caller that runs the same inputs at many theta can keep it)."""
+        n = yr.shape[1]
+        pad = (-n) % self.chunk
+        mask = np.ones(n) if ks_mask is None else np.asarray(ks_mask, dtype=float)
+        # Padding weighs 0 in both (its KS term exp(rho (0 - max)) only loosens the bound).
+        return PaddedInputs(
+            n, self.chunk, np.asfortranarray(np.pad(yr, ((0, 0), (0, pad)), mode="edge")),
+            np.asfortranarray(np.pad(noise, ((0, 0), (0, pad)))),
+            np.asfortranarray(np.vstack([np.pad(weights, (0, pad)), np.pad(mask, (0, pad))])))
+
     def __call__(self, theta: np.ndarray, z0: np.ndarray, yr: np.ndarray, noise: np.ndarray,
                  weights: np.ndarray, pc: np.ndarray, *, ks_mask: np.ndarray | None = None,
                  gamma: float = 1.0, u_lim: float,
                  rho_ks: float, volts_per_m: float, input_bias_V: float = 0.0,
-                 progress: Callable[[], None] | None = None) -> RolloutValue:
-        n = yr.shape[1]
+                 progress: Callable[[], None] | None = None,
+                 padded: PaddedInputs | None = None) -> RolloutValue:
+        """One pass from ``z0`` over the samples of ``yr`` (``padded``: those inputs
+        already padded by :meth:`padded`, with the same chunk)."""
+        if padded is None or padded.chunk != self.chunk or padded.n != yr.shape[1]:
+            padded = self.padded(yr, noise, weights, ks_mask)
+        n = padded.n
         c = self.chunk
         pad = (-n) % c
-        nth = self.tmap.n_theta if self.gradient else 0
-        yr_p = np.asfortranarray(np.pad(yr, ((0, 0), (0, pad)), mode="edge"))
-        nz_p = np.asfortranarray(np.pad(noise, ((0, 0), (0, pad))))
-        mask = np.ones(n) if ks_mask is None else np.asarray(ks_mask, dtype=float)
-        # Padding weighs 0 in both (its KS term exp(rho (0 - max)) only loosens the bound).
-        w_p = np.asfortranarray(np.vstack([np.pad(weights, (0, pad)), np.pad(mask, (0, pad))]))
+        nth = self.tmap.n_directions if self.gradient else 0
+        yr_p, nz_p, w_p = padded.yr, padded.noise, padded.weights
         z = np.asarray(z0, dtype=float).copy()
         S = np.zeros((self.nz, nth), order="F")
         acc = np.zeros(2 * nth + 3)
@@ -250,10 +283,14 @@ class SensitivityRollout:
         with np.errstate(all="ignore"):
             ks = m + np.log(A) / rho_ks
             gks = B / A
+        # The directions not carried (a fixed schedule) have zero derivatives.
+        n_all = self.tmap.n_theta if self.gradient else 0
+        grads = [np.r_[gJ, np.zeros(n_all - nth)], np.r_[gks, np.zeros(n_all - nth)]]
         if not self.store:
-            return RolloutValue(float(J), gJ.copy(), float(ks), gks.copy())
-        return RolloutValue(float(J), gJ.copy(), float(ks), gks.copy(), Zk[:, :n].copy(),
-                            Sk[:, :n].reshape(self.nz, nth, n, order="F").copy(),
+            return RolloutValue(float(J), grads[0], float(ks), grads[1])
+        S_all = np.zeros((self.nz, n_all, n))
+        S_all[:, :nth, :] = Sk[:, :n].reshape(self.nz, nth, n, order="F")
+        return RolloutValue(float(J), grads[0], float(ks), grads[1], Zk[:, :n].copy(), S_all,
                             Uk[0, :n].copy())
 
 
