@@ -485,6 +485,8 @@ class FeasibilityReport:
     supply_pressure_Pa: float
     position_range_m: tuple[float, float] = (0.0, 0.0)
     stroke_m: float | None = None
+    max_abs_output: float = 0.0
+    sensor_full_scale: float | None = None
 
     @property
     def message(self) -> str:
@@ -492,6 +494,9 @@ class FeasibilityReport:
         stroke = "" if self.stroke_m is None else (
             f", position {1e3 * self.position_range_m[0]:.4g}..{1e3 * self.position_range_m[1]:.4g}"
             f" mm (stroke +-{1e3 * self.stroke_m:.4g} mm)")
+        if self.sensor_full_scale is not None:
+            stroke += (f", |reference| up to {self.max_abs_output:.4g} (its sensor's full scale"
+                       f" +-{self.sensor_full_scale:.4g})")
         return (
             f"reference {verdict}: the feedforward alone needs |u| up to {self.max_abs_u_V:.3g} V"
             f" (limit {self.u_max_V:.3g} V, worst at t = {self.worst_time_s:.4g} s), spool up to"
@@ -506,15 +511,17 @@ class FeasibilityReport:
 
 def check_feasibility(law: Any, reference: Reference, p: np.ndarray, t: np.ndarray,
                       u_max_V: float, supply_pressure_Pa: float,
-                      yr: np.ndarray | None = None, stroke_m: float | None = None
-                      ) -> FeasibilityReport:
+                      yr: np.ndarray | None = None, stroke_m: float | None = None,
+                      sensor_full_scale: float | None = None) -> FeasibilityReport:
     """Feedforward along the reference against the limits.
 
     The limits: the input, the valve's full opening (flow), the load pressure below the
     supply (the force capacity P_s A) and, given ``stroke_m``, the position within the
     stroke (|x1| <= stroke, the plant's envelope). The reference is in the law's output
     (m, N or m/m: :class:`backstep.modes.ControlMode`); its rows beyond the law's
-    relative degree are not used.
+    relative degree are not used. Given ``sensor_full_scale``, the reference's magnitude
+    must be within it (what the controlled output's sensor can measure: the
+    extensometer's range in strain control).
 
     The reference state is where every error coordinate vanishes; where z_i is affine
     in x_i (Eq. 5) it is found exactly by one Newton step per state on the law's own
@@ -532,10 +539,12 @@ def check_feasibility(law: Any, reference: Reference, p: np.ndarray, t: np.ndarr
     max_spool = float(np.max(np.abs(x_ref[3])))
     max_p = float(np.max(np.abs(x_ref[2])))
     positions = (float(np.min(x_ref[0])), float(np.max(x_ref[0])))
+    max_out = float(np.max(np.abs(yr[0])))
     feasible = max_u <= u_max_V and max_spool <= 1.0 and max_p < supply_pressure_Pa \
-        and (stroke_m is None or max(abs(positions[0]), abs(positions[1])) <= stroke_m)
+        and (stroke_m is None or max(abs(positions[0]), abs(positions[1])) <= stroke_m) \
+        and (sensor_full_scale is None or max_out <= sensor_full_scale)
     return FeasibilityReport(feasible, max_u, u_max_V, float(t[k]), max_spool, max_p,
-                             supply_pressure_Pa, positions, stroke_m)
+                             supply_pressure_Pa, positions, stroke_m, max_out, sensor_full_scale)
 
 
 @dataclass(frozen=True)

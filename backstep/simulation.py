@@ -147,6 +147,15 @@ def measured_output_channel(mode: ControlMode) -> int:
     return {"displacement": 0, "force": 3, "strain": 4}[mode.kind]
 
 
+def output_full_scale(rig: Rig, mode: Any) -> float | None:
+    """What the controlled output's sensor can measure (its SI unit), where the rig states
+    it: the extensometer's range in strain control; None otherwise (the position within the
+    stroke and the force within P_s A are checked from the plant)."""
+    if getattr(mode, "kind", "displacement") == "strain":
+        return rig.sensors.extensometer_range_m_per_m
+    return None
+
+
 def rest_position(controller: Any, yr0: np.ndarray, pc: np.ndarray) -> float:
     """Where a run starts at rest: the position at which the design model's output equals
     the reference's first value (y_r itself in displacement control)."""
@@ -577,7 +586,8 @@ def _prepare(rig: Rig, controller: Controller, reference: Reference, plant: Plan
         m = n if period is None else min(n, int(math.ceil(period * fs)) + 1)
         report = check_feasibility(controller.law, reference, pc, t[:m],
                                    rig.limits.u_max_V, rig.supply_pressure_Pa, yr=yr[:, :m],
-                                   stroke_m=rig.actuator.stroke_m)
+                                   stroke_m=rig.actuator.stroke_m,
+                                   sensor_full_scale=output_full_scale(rig, controller.mode))
         if not report.feasible:
             raise InfeasibleReference(report.message)
     if options.noise:

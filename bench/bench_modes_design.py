@@ -22,6 +22,7 @@ with one transducer's noise at a time.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -62,6 +63,11 @@ def mode_design(mode: str, model: str, estimator: str = "spool",
 
     rig = paper_rig()
     m = ControlMode.parse(mode)
+    if m.kind == "strain" and specimen is None:
+        # Case 1 deforms 0.9-1.7 mm over the 25 mm gauge (3.6-6.8 % strain): beyond the paper
+        # rig's +-2 % extensometer, so a large-strain one (+-10 %) for this case.
+        rig = dataclasses.replace(rig, sensors=dataclasses.replace(
+            rig.sensors, extensometer_range_m_per_m=0.1))
     spec = paper_case(1, rig)
     if specimen is not None:
         entry = specimen_set(rig)[specimen]

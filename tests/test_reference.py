@@ -210,3 +210,29 @@ def test_profile_csv_in_force_and_strain_units(tmp_path):
         profile_from_csv(p, quantity="force")
     with pytest.raises(ValueError, match="quantity: expected one of displacement, force, strain"):
         profile_from_csv(p, quantity="torque")
+
+
+@pytest.mark.slow  # builds a strain law
+def test_a_strain_reference_beyond_the_extensometer_s_range_is_refused(rig):  # type: ignore[no-untyped-def]
+    import dataclasses
+
+    from backstep.controller import BacksteppingController
+    from backstep.models import DesignModel
+    from backstep.modes import ControlMode
+    from backstep.reference import InfeasibleReference, SineReference
+    from backstep.simulation import SimulationOptions, output_full_scale, simulate
+    from backstep.specimens import aluminium_coupon
+
+    mode = ControlMode("strain")
+    kf = float(rig.values(("frame_stiffness_N_per_m",))[0])
+    spec = aluminium_coupon().gauge_model(kf)[0]
+    ctrl = BacksteppingController(spec, model=DesignModel.richest(rig, mode, spec),
+                                  integral=True, estimator="spool", mode=mode)
+    ref = SineReference(10.0, -1e-3, 1e-3)
+    assert output_full_scale(rig, mode) == rig.sensors.extensometer_range_m_per_m
+    simulate(rig, ctrl, ref, options=SimulationOptions(duration_s=0.01))  # within +-2 %
+    small = dataclasses.replace(rig, sensors=dataclasses.replace(
+        rig.sensors, extensometer_range_m_per_m=5e-4))
+    with pytest.raises(InfeasibleReference, match=r"sensor's full scale \+-0.0005"):
+        simulate(small, ctrl, ref, options=SimulationOptions(duration_s=0.01))
+    assert output_full_scale(rig, ControlMode("force")) is None

@@ -41,6 +41,7 @@ import numpy as np
 from backstep.controller import MAX_DELAY_SAMPLES, BacksteppingController
 from backstep.reference import InfeasibleReference, Reference, check_feasibility
 from backstep.rig import Rig
+from backstep.simulation import output_full_scale
 from tuning.checks import (
     ScenarioChecks,
     check_input_limit,
@@ -107,7 +108,8 @@ def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
     fs = rig.limits.sample_rate_Hz
     t_chk = np.arange(int(round(options.duration_s * fs))) / fs
     report = check_feasibility(controller.law, reference, controller.parameters(rig), t_chk,
-                               options.u_margin * rig.limits.u_max_V, rig.supply_pressure_Pa)
+                               options.u_margin * rig.limits.u_max_V, rig.supply_pressure_Pa,
+                               sensor_full_scale=output_full_scale(rig, controller.mode))
     if not report.feasible:
         raise InfeasibleReference(report.message)
     prob = TuningProblem(rig, controller, reference, options, initial_state=initial_state,
