@@ -1,10 +1,13 @@
-"""Shared fixtures: the paper rig, its parameter vector and the paper's specimen models."""
+"""Shared fixtures: the paper rig, its parameter vector, the paper's specimen models, and the
+paper's test (its 30 Hz reference and initial state)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from backstep.paper import paper_initial_state, paper_reference
+from backstep.reference import SineReference
 from backstep.rig import Rig, paper_rig
 from backstep.specimen import SpecimenModel, paper_case
 
@@ -29,6 +32,18 @@ def case1(rig: Rig) -> SpecimenModel:
 @pytest.fixture(scope="session")
 def cases(rig: Rig) -> dict[int, SpecimenModel]:
     return {k: paper_case(k, rig) for k in (1, 2, 3)}
+
+
+@pytest.fixture(scope="session")
+def ref(rig: Rig) -> SineReference:
+    """The paper's test: a 30 Hz sine 0.8-1.8 V (position reference in metres)."""
+    return paper_reference(rig)
+
+
+@pytest.fixture(scope="session")
+def x0(rig: Rig) -> tuple[float, float, float, float]:
+    """The paper's initial state."""
+    return paper_initial_state(rig)
 
 
 #: Doctests that tune, identify or design an experiment (seconds each): marked slow, so the

@@ -8,23 +8,13 @@ import numpy as np
 import pytest
 
 from backstep.controller import BacksteppingController
-from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
+from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE
 from backstep.simulation import SimulationOptions, simulate
 from tuning import tune
 from tuning.checks import ScenarioChecks, check_input_limit, check_point, head, resimulate
 from tuning.options import TuningFailed, TuningOptions
 from tuning.problem import Evaluation
 from tuning.scenarios import NOMINAL
-
-
-@pytest.fixture(scope="module")
-def ref(rig):  # type: ignore[no-untyped-def]
-    return paper_reference(rig)
-
-
-@pytest.fixture(scope="module")
-def x0(rig):  # type: ignore[no-untyped-def]
-    return paper_initial_state(rig)
 
 
 @pytest.mark.slow

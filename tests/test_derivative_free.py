@@ -6,21 +6,10 @@ import numpy as np
 import pytest
 
 from backstep.controller import BacksteppingController
-from backstep.paper import paper_initial_state, paper_reference
 from tuning.derivative_free import nelder_mead
 from tuning.options import MarginOptions, TuningOptions
 from tuning.problem import build_problem
 from tuning.scenarios import NOMINAL
-
-
-@pytest.fixture(scope="module")
-def ref(rig):  # type: ignore[no-untyped-def]
-    return paper_reference(rig)
-
-
-@pytest.fixture(scope="module")
-def x0(rig):  # type: ignore[no-untyped-def]
-    return paper_initial_state(rig)
 
 
 @pytest.mark.slow

@@ -10,21 +10,11 @@ import pytest
 
 from backstep.controller import BacksteppingController
 from backstep.models import DesignModel
-from backstep.paper import PAPER_SCHEDULE, paper_initial_state, paper_reference
+from backstep.paper import PAPER_SCHEDULE
 from tuning import tune
 from tuning.options import MarginOptions, TuningOptions
 from tuning.problem import TermSpec, build_problem, margin_delay, scenario_plant
 from tuning.scenarios import NOMINAL, Scenario
-
-
-@pytest.fixture(scope="module")
-def ref(rig):  # type: ignore[no-untyped-def]
-    return paper_reference(rig)
-
-
-@pytest.fixture(scope="module")
-def x0(rig):  # type: ignore[no-untyped-def]
-    return paper_initial_state(rig)
 
 
 def test_scenario_plants_apply_parameters_by_name(rig, case1):  # type: ignore[no-untyped-def]

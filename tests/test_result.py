@@ -6,22 +6,11 @@ import numpy as np
 import pytest
 
 from backstep.controller import BacksteppingController
-from backstep.paper import paper_initial_state, paper_reference
 from backstep.simulation import SimulationOptions, mode_validation_plant, simulate
 from tuning import tune
 from tuning.options import PredictionOptions, TuningOptions
 from tuning.result import MISMATCH_RATIO, ValidationHints, ValidationPrediction
 from tuning.scenarios import NOMINAL
-
-
-@pytest.fixture(scope="module")
-def ref(rig):  # type: ignore[no-untyped-def]
-    return paper_reference(rig)
-
-
-@pytest.fixture(scope="module")
-def x0(rig):  # type: ignore[no-untyped-def]
-    return paper_initial_state(rig)
 
 
 def test_a_diverged_validation_run_is_recorded_not_raised():

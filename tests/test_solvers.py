@@ -7,20 +7,9 @@ import dataclasses
 import pytest
 
 from backstep.controller import BacksteppingController
-from backstep.paper import paper_initial_state, paper_reference
 from tuning import tune
 from tuning.options import TuningFailed, TuningOptions
 from tuning.scenarios import NOMINAL
-
-
-@pytest.fixture(scope="module")
-def ref(rig):  # type: ignore[no-untyped-def]
-    return paper_reference(rig)
-
-
-@pytest.fixture(scope="module")
-def x0(rig):  # type: ignore[no-untyped-def]
-    return paper_initial_state(rig)
 
 
 @pytest.mark.slow

@@ -9,7 +9,7 @@ import pytest
 
 from backstep.controller import BacksteppingController
 from backstep.models import DesignModel
-from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE, paper_initial_state, paper_reference
+from backstep.paper import PAPER_GAINS, PAPER_SCHEDULE
 from backstep.reference import InfeasibleReference
 from backstep.simulation import SimulationOptions, simulate
 from backstep.stability import floquet_margin
@@ -18,16 +18,6 @@ from tuning import tune
 from tuning.options import MarginOptions, PredictionOptions, TuningOptions
 from tuning.problem import build_problem, margin_delay, scenario_plant
 from tuning.scenarios import NOMINAL, robust_scenarios
-
-
-@pytest.fixture(scope="module")
-def ref(rig):  # type: ignore[no-untyped-def]
-    return paper_reference(rig)
-
-
-@pytest.fixture(scope="module")
-def x0(rig):  # type: ignore[no-untyped-def]
-    return paper_initial_state(rig)
 
 
 @pytest.fixture(scope="module")
