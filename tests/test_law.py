@@ -60,6 +60,24 @@ def _rel_err(a: np.ndarray, b: np.ndarray, scale: np.ndarray) -> float:
     return float(np.max(np.abs(a - b) / scale))
 
 
+def _assert_error_dynamics(z, xs, ys, xdot, y_true, Cv, x, yr, integral, unit):  # type: ignore[no-untyped-def]
+    """Eq. 29 for an output law: along ``xdot`` (the plant under the law's u) the error
+    coordinates ``z`` obey zdot = A(C) z at the point ``x`` (plant state; the integral state
+    1e-6 in front when ``integral``) and reference ``yr``, and z1 is the measured tracking
+    error (the recursion's front the integral of it)."""
+    zdot = ca.jtimes(z, xs, xdot) + ca.jtimes(z, ys[:-1], ys[1:])
+    size = ca.mtimes(ca.fabs(ca.jacobian(z, xs)), ca.fabs(xdot)) \
+        + ca.mtimes(ca.fabs(ca.jacobian(z, ys[:-1])), ca.fabs(ys[1:]))
+    f = ca.Function("f", [xs, ys], [zdot, z, size, y_true])
+    xv = np.r_[[1e-6] * integral, x]
+    zdot_v, z_v, size_v, y_v = (np.asarray(v).ravel() for v in f(xv, yr))
+    assert z_v[int(integral)] == pytest.approx(float(y_v[0]) - yr[0] + (
+        Cv[0] * xv[0] if integral else 0.0), rel=1e-9, abs=1e-12 * unit)
+    Az = error_matrix(Cv) @ z_v
+    scale = np.maximum(size_v + np.abs(error_matrix(Cv)) @ np.abs(z_v), 1e-300)
+    assert _rel_err(zdot_v, Az, scale) <= 1e-10
+
+
 @pytest.mark.slow  # 1,000 hypothesis examples
 @settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(x=x_strategy, yr=yr_strategy, C=C_strategy, coefs=poly_strategy, ff=st.booleans())
@@ -371,18 +389,7 @@ def test_each_mode_obeys_eq29_along_an_independent_plant(case, x, seed, C):
     y_true = {"force": force, "force-pressure": P[2] * xp[2], "strain": strain}[mode]
     xdot_p = plant(xp, u)[0]
     xdot = ca.vertcat(*([y_true - ys[0]] if integral else []), xdot_p)
-    zdot = ca.jtimes(z, xs, xdot) + ca.jtimes(z, ys[:-1], ys[1:])
-    size = ca.mtimes(ca.fabs(ca.jacobian(z, xs)), ca.fabs(xdot)) \
-        + ca.mtimes(ca.fabs(ca.jacobian(z, ys[:-1])), ca.fabs(ys[1:]))
-    f = ca.Function("f", [xs, ys], [zdot, z, size, y_true])
-    xv = np.r_[[1e-6] * integral, x]
-    zdot_v, z_v, size_v, y_v = (np.asarray(v).ravel() for v in f(xv, yr))
-    # z1 is the measured tracking error, the recursion's front is the integral of it.
-    assert z_v[int(integral)] == pytest.approx(float(y_v[0]) - yr[0] + (
-        Cv[0] * xv[0] if integral else 0.0), rel=1e-9, abs=1e-12 * unit)
-    Az = error_matrix(Cv) @ z_v
-    scale = np.maximum(size_v + np.abs(error_matrix(Cv)) @ np.abs(z_v), 1e-300)
-    assert _rel_err(zdot_v, Az, scale) <= 1e-10
+    _assert_error_dynamics(z, xs, ys, xdot, y_true, Cv, x, yr, integral, unit)
 
 
 def test_relative_degree_and_chain_start_come_from_the_output():
@@ -614,17 +621,7 @@ def test_quasi_static_chain_obeys_eq29_along_an_independent_reduced_plant(case, 
     assert not ca.depends_on(u, xp[0]) and not ca.depends_on(u, xp[1])
     y_true = {"force": force, "force-pressure": force, "strain": strain}[mode]
     xdot = ca.vertcat(*([y_true - ys[0]] if integral else []), plant(xp, u)[0])
-    zdot = ca.jtimes(z, xs, xdot) + ca.jtimes(z, ys[:-1], ys[1:])
-    size = ca.mtimes(ca.fabs(ca.jacobian(z, xs)), ca.fabs(xdot)) \
-        + ca.mtimes(ca.fabs(ca.jacobian(z, ys[:-1])), ca.fabs(ys[1:]))
-    f = ca.Function("f", [xs, ys], [zdot, z, size, y_true])
-    xv = np.r_[[1e-6] * integral, x]
-    zdot_v, z_v, size_v, y_v = (np.asarray(v).ravel() for v in f(xv, yr))
-    assert z_v[int(integral)] == pytest.approx(float(y_v[0]) - yr[0] + (
-        Cv[0] * xv[0] if integral else 0.0), rel=1e-9, abs=1e-12 * unit)
-    Az = error_matrix(Cv) @ z_v
-    scale = np.maximum(size_v + np.abs(error_matrix(Cv)) @ np.abs(z_v), 1e-300)
-    assert _rel_err(zdot_v, Az, scale) <= 1e-10
+    _assert_error_dynamics(z, xs, ys, xdot, y_true, Cv, x, yr, integral, unit)
 
 
 @pytest.mark.parametrize("mode", ["force", "strain", "force-pressure"])
