@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bench_c import HARNESS, arm_text_bytes  # run as bench/bench_modes_design.py: bench/ is on sys.path
+from bench_c import arm_text_bytes, c_ns_per_call  # run as bench/bench_modes_design.py: bench/ is on sys.path
 
 from backstep.controller import BacksteppingController
 from backstep.design import Design
@@ -89,20 +89,6 @@ def mode_design(mode: str, model: str, estimator: str = "spool",
     x1 = rest_position(ctrl, ref.evaluate(np.array([0.0]))[:, 0], ctrl.parameters(rig))
     x0 = design_plant(rig, spec, ctrl.model, extensometer=m.n_measured > 4).rest_state(x1)
     return Design(rig, ctrl, ref, tuple(float(v) for v in x0))  # type: ignore[arg-type]
-
-
-def c_ns_per_call(folder: Path, repeat: int) -> float:
-    import subprocess
-
-    (folder / "bench.c").write_text(HARNESS)
-    subprocess.run(["gcc", "-std=c99", "-O2", "-o", str(folder / "bench"), str(folder / "bench.c"),
-                    str(folder / "bs_controller.c"), str(folder / "bs_casadi.c"), "-lm"],
-                   check=True)
-    out = subprocess.run([str(folder / "bench"), str(repeat)], capture_output=True, text=True,
-                         check=True).stdout.split()
-    if int(out[1]) != 0:
-        raise RuntimeError(f"{folder}: {out[1]} faults while timing")
-    return float(out[0])
 
 
 def c_table(repeat: int) -> None:
