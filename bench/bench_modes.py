@@ -151,20 +151,28 @@ def force_table(rig: Rig, seeds: Sequence[int], log: Any, tuned: bool = False) -
         rig_c = rig if frame else dataclasses.replace(rig, actuator=dataclasses.replace(
             rig.actuator, frame_stiffness_N_per_m=None))  # the design knows what the plant has
         for name, ctrl in _force_designs(rig_c, entry):
-            bs: dict[str, Any]
-            try:
-                bs = _mean([_force_run(rig_c, ctrl, entry, plant, ref, frame, 0.5, s) for s in seeds])
+            bs = _force_row(rig_c, ctrl, entry, plant, ref, frame, 0.5, seeds)
+            if "peak_pct" in bs:
                 bs["ratio_to_pidf"] = float(row["peak_pct"]) / bs["peak_pct"]
-                bs["margin_run_peak_pct"] = _margin_run(_force_run, rig_c, _stressed_bs(ctrl), entry,
-                                                        plant, ref, frame, 0.5, seeds[0])
-            except SimulationDiverged as exc:
-                bs = {"diverged": str(exc)[:80]}
             rows.append({"plant": label, "controller": name, **bs})
             log(f"force: {label}: {name}: {bs.get('peak_pct', 'diverged')}")
         if tuned:
             rows.append(_tuned_force_row(rig_c, _force_designs(rig_c, entry)[-1][1], entry, plant,
                                          ref, frame, seeds, float(row["peak_pct"]), label, log))
     return rows
+
+
+def _force_row(rig: Rig, ctrl: BacksteppingController, entry: SpecimenSetEntry, plant: Any,
+               ref: Any, frame: Any, duration_s: float, seeds: Sequence[int]) -> dict[str, Any]:
+    """A backstepping row: the mean over ``seeds`` and the gains x1.25 + one more delay
+    sample run (seed ``seeds[0]``), or the divergence."""
+    try:
+        bs = _mean([_force_run(rig, ctrl, entry, plant, ref, frame, duration_s, s) for s in seeds])
+        bs["margin_run_peak_pct"] = _margin_run(_force_run, rig, _stressed_bs(ctrl), entry, plant,
+                                                ref, frame, duration_s, seeds[0])
+    except SimulationDiverged as exc:
+        return {"diverged": str(exc)[:80]}
+    return bs
 
 
 def _tuned_force_row(rig: Rig, ctrl: BacksteppingController, entry: SpecimenSetEntry,
@@ -276,13 +284,7 @@ def sweep_table(rig: Rig, seeds: Sequence[int], log: Any, tuned: bool = False
         rows.append(row)
         log(f"sweep: {name}: PIDF peak {row['peak_pct']:.3g} % of range")
         label, bs_ctrl = _force_designs(rig, entry)[1]
-        bs: dict[str, Any]
-        try:
-            bs = _mean([_force_run(rig, bs_ctrl, entry, plant, ref, frame, 1.0, s) for s in seeds])
-            bs["margin_run_peak_pct"] = _margin_run(_force_run, rig, _stressed_bs(bs_ctrl), entry,
-                                                    plant, ref, frame, 1.0, seeds[0])
-        except SimulationDiverged as exc:
-            bs = {"diverged": str(exc)[:80]}
+        bs = _force_row(rig, bs_ctrl, entry, plant, ref, frame, 1.0, seeds)
         rows.append({"specimen": name, "controller": label, **bs})
         log(f"sweep: {name}: {label}: {bs.get('peak_pct', 'diverged')}")
         if tuned:
