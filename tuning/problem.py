@@ -194,6 +194,12 @@ class Evaluation:
     labels: tuple[str, ...]
     raw: dict[str, Any]
 
+    @property
+    def finite(self) -> bool:
+        """Objective, constraints and their gradients all finite (a point a solver can use)."""
+        return bool(np.isfinite(self.f) and np.all(np.isfinite(self.g))
+                    and np.all(np.isfinite(self.jac_g)))
+
 
 def tuning_threads() -> int:
     """How many threads evaluate the problem's terms (the compiled rollouts run without
@@ -325,15 +331,14 @@ class TuningProblem:
         if (self.controller.mode.kind == "displacement" or not self.options.tune_schedule
                 or self.options.schedule_start != TuningOptions().schedule_start):
             return self.finite_start(theta, say)
+        if self.evaluate(theta).finite:
+            return theta
         full = theta.copy()
         full[ng:2 * ng] = 1.0
-        for cand in (theta, full):
-            ev = self.evaluate(cand)
-            if np.isfinite(ev.f) and np.all(np.isfinite(ev.g)) and np.all(np.isfinite(ev.jac_g)):
-                if cand is full:
-                    say("  starting point without the reduction schedule (rho0 = 1): with it a"
-                        " scenario diverges")
-                return cand
+        if self.evaluate(full).finite:
+            say("  starting point without the reduction schedule (rho0 = 1): with it a"
+                " scenario diverges")
+            return full
         return self.finite_start(full, say)
 
     def finite_start(self, theta: np.ndarray, say: Callable[[str], None]) -> np.ndarray:
@@ -348,7 +353,7 @@ class TuningProblem:
             ev = self.evaluate(theta)
             bad = [lab for lab, g, row in zip(ev.labels, ev.g, ev.jac_g, strict=True)
                    if not (np.isfinite(g) and np.all(np.isfinite(row)))]
-            if np.isfinite(ev.f) and not bad:
+            if ev.finite:
                 if attempt:
                     C = self.tmap.numeric(theta)[0]
                     rho = (f", reduction schedule rho0 {theta[ng]:.2g}"
