@@ -52,6 +52,26 @@ def test_an_lti_loop_decays_at_its_one_step_rate(rig, linear):  # type: ignore[n
                                atol=1e-12 * expected[-1])
 
 
+def test_the_spectrum_of_a_time_varying_product_survives_its_growth():
+    # Jacobians that differ per sample, in badly scaled coordinates, whose product grows
+    # far beyond float range unrenormalised (1.8^2000 ~ 1e510): the eigenvalues come out
+    # as those of the plain product in scaled coordinates, scaled back by its growth.
+    rng = np.random.default_rng(3)
+    nz, n = 6, 2000
+    D = np.geomspace(1e-4, 1e5, nz)
+    J = (np.eye(nz)[:, :, None] * 1.8 + 0.3 * rng.standard_normal((nz, nz, n))) \
+        * (D[:, None] / D[None, :])[:, :, None]  # D J~ D^-1: J~ is what the function sees
+    ev = transition_spectrum(J, D)
+    assert np.max(np.abs(ev)) == np.inf  # the true product's growth is beyond float range
+    P = np.eye(nz)
+    for k in range(60):  # a short product, plainly: the same eigenvalues
+        P = (J[:, :, k] * (D[None, :] / D[:, None])) @ P
+    short = transition_spectrum(J[:, :, :60], D)
+    np.testing.assert_allclose(np.sort(np.abs(short)), np.sort(np.abs(np.linalg.eigvals(P))),
+                               rtol=1e-9)
+    assert np.all(np.isinf(transition_spectrum(np.full((2, 2, 3), np.nan), np.ones(2))))
+
+
 def test_an_unstable_margin_loop_is_reported(rig, case1):  # type: ignore[no-untyped-def]
     ctrl = BacksteppingController(case1)
     ok = floquet_margin(rig, ctrl, paper_reference(rig), gain_scale=1.25, extra_delay=1)
