@@ -288,7 +288,10 @@ def sweep_table(rig: Rig, seeds: Sequence[int], log: Any, tuned: bool = False
         rows.append({"specimen": name, "controller": label, **bs})
         log(f"sweep: {name}: {label}: {bs.get('peak_pct', 'diverged')}")
         if tuned:
-            F0 = 0.1 * cap
+            # At rest on the reference's start, as the runs (_force_run) and `backstep tune`
+            # start (before 2026-12-18 the tune started at 10 % of capacity, 0.4 capacity
+            # off the sine's first value: on the pad a 5 mm step that no start survived).
+            F0 = float(ref.evaluate(np.array([0.0]))[0, 0])
             x0 = (entry.deformation_at(F0) + (F0 / frame if frame else 0.0), 0.0,
                   F0 / rig.actuator.area_m2, 0.0)
             row_t: dict[str, Any] = {"specimen": name, "controller": label.replace(
