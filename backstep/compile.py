@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import ctypes
+import functools
 import hashlib
 import os
 import shutil
@@ -29,7 +30,8 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["compiled", "compiled_map", "cache_dir", "content_key", "shared_library",
-           "BufferedFunction", "map_columns", "compile_many", "CompiledLoop", "compiled_loop"]
+           "BufferedFunction", "map_columns", "compile_many", "CompiledLoop", "compiled_loop",
+           "is_loop_compiled"]
 
 
 def cache_dir() -> Path:
@@ -97,29 +99,60 @@ def is_compiled(f: ca.Function, n: int | None = None, flags: tuple[str, ...] = (
     return key in _LOADED
 
 
+def is_loop_compiled(step: ca.Function, n_carry: int, n_sequences: int,
+                     flags: tuple[str, ...] = ("-O2",)) -> bool:
+    """Whether :func:`compiled_loop` has this loop loaded (or knows it cannot be)."""
+    return (id(step), n_carry, n_sequences, flags) in _LOOPS
+
+
 def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Function, int]] = (),
                  *, flags: tuple[str, ...] = ("-O2",), workers: int | None = None,
-                 flags_for: Callable[[ca.Function], tuple[str, ...]] | None = None) -> None:
-    """Compile several Functions (and ``f.map(n)`` of others) at once, gcc in parallel.
+                 flags_for: Callable[[ca.Function], tuple[str, ...]] | None = None,
+                 loops: Sequence[tuple[ca.Function, int, int]] = ()) -> None:
+    """Compile several Functions (``f.map(n)`` of others, and :func:`compiled_loop` s of
+    ``(step, n_carry, n_sequences)``) at once, gcc in parallel.
 
-    Afterwards :func:`compiled` and :func:`compiled_map` (with the same ``flags``) find
-    them loaded. ``flags_for`` may choose other gcc flags for some of them (the cache
-    then holds them under those). Generating the C is serial (CasADi); the compilers run
-    on every core (``workers``, default all).
+    Afterwards :func:`compiled`, :func:`compiled_map` and :func:`compiled_loop` (with the
+    same ``flags``) find them loaded. ``flags_for`` may choose other gcc flags for some
+    Functions (the cache then holds them under those; loops use ``flags``). Generating the
+    C is serial (CasADi); the compilers run on every core (``workers``, default all).
     """
-    jobs: list[tuple[tuple[int, tuple[str, ...]], ca.Function, ca.Function, tuple[str, ...]]] = []
+    # A job: (memo key, the Function asked for, what is compiled, flags, library name,
+    # the writer of its C into a folder); loops are memoised in _LOOPS, the others in _LOADED.
+    Job = tuple[Any, ca.Function, ca.Function, tuple[str, ...], str, Callable[[Path], Path]]
+
+    def function_source(g: ca.Function) -> Callable[[Path], Path]:
+        def write(folder: Path) -> Path:
+            cg = ca.CodeGenerator(f"{g.name()}.c", {"with_header": False})
+            cg.add(g)
+            cg.generate(str(folder) + "/")
+            return folder / f"{g.name()}.c"
+        return write
+
+    jobs: list[Job] = []
+    loop_jobs: list[Job] = []
     for f in functions:
         if (id(f), flags) not in _LOADED:
-            jobs.append(((id(f), flags), f, f, flags_for(f) if flags_for else flags))
+            jobs.append(((id(f), flags), f, f, flags_for(f) if flags_for else flags, f.name(),
+                         function_source(f)))
     for f, n in maps:
         key = (id(f), ("map", str(n), *flags))
         if key not in _LOADED:
-            jobs.append((key, f, f.map(n), flags_for(f) if flags_for else flags))
-    if not jobs:
+            g = f.map(n)
+            jobs.append((key, f, g, flags_for(f) if flags_for else flags, g.name(),
+                         function_source(g)))
+    for step, n_carry, n_seq in loops:
+        memo = (id(step), n_carry, n_seq, flags)
+        if memo not in _LOOPS:
+            _check_loop_step(step, n_carry, n_seq)
+            loop_jobs.append((memo, step, step, flags, f"{step.name()}_loop",
+                              functools.partial(_loop_source, step, n_carry, n_seq)))
+    every = jobs + loop_jobs
+    if not every:
         return
-    keys = [content_key(g, fl) for _, _, g, fl in jobs]
-    libs: list[Path | None] = [_cached(g.name(), k) for (_, _, g, _), k in zip(jobs, keys,
-                                                                                strict=True)]
+    keys = [content_key(j[2], j[3]) for j in jobs] + \
+        [_loop_key(j[2], j[0][1], j[0][2], j[3]) for j in loop_jobs]
+    libs: list[Path | None] = [_cached(j[4], k) for j, k in zip(every, keys, strict=True)]
     # One build per distinct content (different Function objects can hold the same graph,
     # e.g. the plants of scenarios that differ only in numbers); the others share it.
     first: dict[str, int] = {}
@@ -130,19 +163,14 @@ def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Funct
     with tempfile.TemporaryDirectory() as tmp:
         sources = []
         for i in todo:
-            g = jobs[i][2]
             folder = Path(tmp) / str(i)
             folder.mkdir()
-            cg = ca.CodeGenerator(f"{g.name()}.c", {"with_header": False})
-            cg.add(g)
-            cg.generate(str(folder) + "/")
-            sources.append(folder / f"{g.name()}.c")
+            sources.append(every[i][5](folder))
         with concurrent.futures.ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1
                                                    ) as pool:
             try:
                 built = list(pool.map(
-                    lambda a: shared_library(a[0], jobs[a[1]][2].name(), jobs[a[1]][3],
-                                             keys[a[1]]),
+                    lambda a: shared_library(a[0], every[a[1]][4], every[a[1]][3], keys[a[1]]),
                     zip(sources, todo, strict=True)))
             except BaseException:  # Ctrl-C, SIGTERM: the queued builds are not started
                 pool.shutdown(wait=False, cancel_futures=True)
@@ -152,11 +180,13 @@ def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Funct
         for i, k in enumerate(keys):
             if libs[i] is None and k is not None:
                 libs[i] = libs[first[k]]
-    for (key, f, g, _), so in zip(jobs, libs, strict=True):
+    for (key, f, g, *_), so in zip(jobs, libs, strict=False):
         loaded = g if so is None else ca.external(g.name(), str(so))
         if len(key[1]) > 1 and key[1][0] == "map":
             _LOADED[(id(g), flags)] = (g, loaded)
         _LOADED[key] = (f, loaded)
+    for (memo, step, _, _, _, _), so in zip(loop_jobs, libs[len(jobs):], strict=True):
+        _LOOPS[memo] = (step, None if so is None else CompiledLoop(step, memo[1], memo[2], so))
 
 
 def shared_library(source: Path, name: str, flags: tuple[str, ...], key: str | None = None
@@ -326,8 +356,6 @@ class CompiledLoop:
         self._size_out = [step.size1_out(i) for i in range(step.n_out())]
         self._labels_in = [f"{step.name()} {step.name_in(i)}" for i in range(step.n_in())]
         self._labels_out = [f"{step.name()} {step.name_out(i)}" for i in range(step.n_out())]
-        self._argv = (ctypes.c_void_p * step.n_in())()
-        self._resv = (ctypes.c_void_p * step.n_out())()
 
     @staticmethod
     def _pointer(a: np.ndarray, rows: int, cols: int | None, what: str) -> int:
@@ -351,12 +379,15 @@ class CompiledLoop:
         if n < 1:
             raise ValueError(f"{self.step.name()}: expected at least one sample, got {n}")
         seq = range(self.n_carry, self.n_carry + self.n_sequences)
-        for i, a in enumerate(args):
-            self._argv[i] = self._pointer(a, self._size_in[i], n if i in seq else None,
-                                          self._labels_in[i])
-        for i, r in enumerate(outs):
-            self._resv[i] = self._pointer(r, self._size_out[i], n, self._labels_out[i])
-        failed = self._fn(n, self._argv, self._resv)
+        # The pointer tables are the call's own: one loop may run in several threads at
+        # once (the tuning's terms; the C keeps its work arrays on the stack).
+        argv = (ctypes.c_void_p * len(self._size_in))(*[
+            self._pointer(a, self._size_in[i], n if i in seq else None, self._labels_in[i])
+            for i, a in enumerate(args)])
+        resv = (ctypes.c_void_p * len(self._size_out))(*[
+            self._pointer(r, self._size_out[i], n, self._labels_out[i])
+            for i, r in enumerate(outs)])
+        failed = self._fn(n, argv, resv)
         if failed:
             raise RuntimeError(f"{self.step.name()}: evaluation failed at sample {failed - 1}")
 
@@ -374,6 +405,22 @@ def compiled_loop(step: ca.Function, n_carry: int, n_sequences: int, *,
     memo = (id(step), n_carry, n_sequences, flags)
     if memo in _LOOPS:
         return _LOOPS[memo][1]
+    _check_loop_step(step, n_carry, n_sequences)
+    loop = None
+    key = _loop_key(step, n_carry, n_sequences, flags)
+    so = _cached(f"{step.name()}_loop", key)
+    if so is None:
+        with tempfile.TemporaryDirectory() as tmp:
+            so = shared_library(_loop_source(step, n_carry, n_sequences, Path(tmp)),
+                                f"{step.name()}_loop", flags, key)
+    if so is not None:
+        loop = CompiledLoop(step, n_carry, n_sequences, so)
+    _LOOPS[memo] = (step, loop)
+    return loop
+
+
+def _check_loop_step(step: ca.Function, n_carry: int, n_sequences: int) -> None:
+    """``step`` fits :class:`CompiledLoop` (dense columns, carried sizes equal)."""
     for i in range(step.n_in()):
         if not step.sparsity_in(i).is_dense() or step.size2_in(i) != 1:
             raise ValueError(f"{step.name()}: input {step.name_in(i)} must be a dense column")
@@ -388,27 +435,24 @@ def compiled_loop(step: ca.Function, n_carry: int, n_sequences: int, *,
         if step.size1_in(i) != step.size1_out(i):
             raise ValueError(f"{step.name()}: carried input {step.name_in(i)} and output"
                              f" {step.name_out(i)} differ in size")
-    loop = None
-    key = content_key(step, flags, f"{_LOOP_C} {n_carry} {n_sequences}")
-    so = _cached(f"{step.name()}_loop", key)
-    if so is not None:
-        loop = CompiledLoop(step, n_carry, n_sequences, so)
-        _LOOPS[memo] = (step, loop)
-        return loop
-    with tempfile.TemporaryDirectory() as tmp:
-        cg = ca.CodeGenerator(f"{step.name()}_loop.c", {"with_header": False})
-        cg.add(step)
-        cg.generate(tmp + "/")
-        source = Path(tmp) / f"{step.name()}_loop.c"
-        with source.open("a") as fh:
-            fh.write(_LOOP_C % {
-                "name": step.name(), "n_in": step.n_in(), "n_out": step.n_out(),
-                "in_sizes": ", ".join(str(step.size1_in(i)) for i in range(step.n_in())),
-                "out_sizes": ", ".join(str(step.size1_out(i)) for i in range(step.n_out())),
-                "sz_arg": step.sz_arg(), "sz_res": step.sz_res(), "sz_iw": step.sz_iw(),
-                "sz_w": step.sz_w(), "n_carry": n_carry, "seq_end": n_carry + n_sequences})
-        so = shared_library(source, f"{step.name()}_loop", flags, key)
-        if so is not None:
-            loop = CompiledLoop(step, n_carry, n_sequences, so)
-    _LOOPS[memo] = (step, loop)
-    return loop
+
+
+def _loop_key(step: ca.Function, n_carry: int, n_sequences: int, flags: tuple[str, ...]
+              ) -> str | None:
+    return content_key(step, flags, f"{_LOOP_C} {n_carry} {n_sequences}")
+
+
+def _loop_source(step: ca.Function, n_carry: int, n_sequences: int, folder: Path) -> Path:
+    """The C of ``step`` with the loop over samples appended, written into ``folder``."""
+    cg = ca.CodeGenerator(f"{step.name()}_loop.c", {"with_header": False})
+    cg.add(step)
+    cg.generate(str(folder) + "/")
+    source = folder / f"{step.name()}_loop.c"
+    with source.open("a") as fh:
+        fh.write(_LOOP_C % {
+            "name": step.name(), "n_in": step.n_in(), "n_out": step.n_out(),
+            "in_sizes": ", ".join(str(step.size1_in(i)) for i in range(step.n_in())),
+            "out_sizes": ", ".join(str(step.size1_out(i)) for i in range(step.n_out())),
+            "sz_arg": step.sz_arg(), "sz_res": step.sz_res(), "sz_iw": step.sz_iw(),
+            "sz_w": step.sz_w(), "n_carry": n_carry, "seq_end": n_carry + n_sequences})
+    return source

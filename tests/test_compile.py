@@ -10,7 +10,15 @@ import numpy as np
 import pytest
 
 import backstep.compile
-from backstep.compile import cache_dir, compile_many, compiled, compiled_loop, compiled_map, content_key
+from backstep.compile import (
+    cache_dir,
+    compile_many,
+    compiled,
+    compiled_loop,
+    compiled_map,
+    content_key,
+    is_loop_compiled,
+)
 
 
 def test_compiled_function_matches_vm_and_is_cached(tmp_path, monkeypatch):
@@ -153,3 +161,43 @@ def test_compile_many_builds_one_library_per_distinct_graph(tmp_path, monkeypatc
     for fn in (f, g, h):
         np.testing.assert_allclose(np.asarray(compiled(fn, flags=("-O1",))(v)),
                                    np.asarray(fn(v)), rtol=1e-15)
+
+
+def test_compile_many_builds_loops_beside_functions(tmp_path, monkeypatch):
+    """Loops asked of compile_many are built in the same batch (a graph seen twice once)
+    and then found by compiled_loop without another build; the loop runs in several
+    threads at once (the tuning's terms), each call with its own arrays."""
+    import concurrent.futures
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setattr(backstep.compile, "_LOOPS", {})
+    built = []
+    real = backstep.compile.shared_library
+
+    def counting(source, name, flags, key=None):  # type: ignore[no-untyped-def]
+        built.append(name)
+        return real(source, name, flags, key)
+
+    monkeypatch.setattr(backstep.compile, "shared_library", counting)
+    step, twin, f = _probe_step(), _probe_step(), _probe(13.0)
+    assert not is_loop_compiled(step, 1, 1, ("-O1",))
+    compile_many([f], flags=("-O1",), loops=[(step, 1, 1), (twin, 1, 1)])
+    assert sorted(built) == sorted(["loop_probe_loop", f.name()])
+    assert is_loop_compiled(step, 1, 1, ("-O1",)) and is_loop_compiled(twin, 1, 1, ("-O1",))
+    loop = compiled_loop(step, 1, 1, flags=("-O1",))
+    assert loop is not None and len(built) == 2
+    n = 400
+    rng = np.random.default_rng(4)
+    inputs = [np.asfortranarray(rng.standard_normal((1, n))) for _ in range(8)]
+    x0, c = np.array([0.5, -0.25]), np.array([0.01, -0.02])
+
+    def run(U):  # type: ignore[no-untyped-def]
+        X, Y = np.zeros((2, n), order="F"), np.zeros((1, n), order="F")
+        loop([x0, U, c], [X, Y], n)
+        return X
+
+    alone = [run(U) for U in inputs]
+    with concurrent.futures.ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(run, inputs * 4))
+    for k, X in enumerate(together):
+        assert np.array_equal(X, alone[k % len(inputs)])

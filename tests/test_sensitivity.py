@@ -120,3 +120,29 @@ def test_a_fixed_schedule_carries_the_gain_directions_only(rig, case):  # type: 
                                             abs=1e-7 * np.abs(v.grad_J).max())
         np.testing.assert_allclose(v.S[:, i, -1], (vp.z[:, -1] - vm.z[:, -1]) / (2 * h),
                                    rtol=1e-4, atol=1e-6 * np.abs(v.S[:, i, -1]).max())
+
+
+@pytest.mark.codegen
+@pytest.mark.parametrize("gradient", [True, False])
+def test_the_c_loop_gives_the_bits_of_the_chunked_mapaccum(rig, case, monkeypatch, gradient
+                                                          ):  # type: ignore[no-untyped-def]
+    """The rollout's step looped in C (the default) and the chunks' mapaccum (the path
+    without it) are the same arithmetic: every output equal to the bit, stored states and
+    sensitivities included, for a length that is not a whole number of chunks."""
+    import tuning.sensitivity as sens
+
+    ctrl, plant, tmap, yr, z0, loop, theta = case
+    if not gradient:
+        loop = rollout_for(plant, ctrl.structure, rig, tmap, store=True, gradient=False)
+    monkeypatch.setattr(sens, "compiled_loop", lambda *a, **k: None)
+    chunked = rollout_for(plant, ctrl.structure, rig, tmap, store=True, gradient=gradient)
+    assert loop._loop is not None and chunked._loop is None
+    rng = np.random.default_rng(2)
+    n = N - 37
+    noise = plant.sensor_noise[:, None] * rng.standard_normal((plant.n_sensors, n))
+    args = (theta, z0, yr[:, :n], noise, np.ones(n) / n, ctrl.parameters(rig))
+    a, b = loop(*args, **KW), chunked(*args, **KW)
+    assert a.J == b.J and a.ks == b.ks
+    for x, y in ((a.grad_J, b.grad_J), (a.grad_ks, b.grad_ks), (a.z, b.z), (a.S, b.S),
+                 (a.u, b.u)):
+        assert np.array_equal(x, y)

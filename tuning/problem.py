@@ -49,7 +49,7 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 
-from backstep.compile import cache_dir, compile_many, is_compiled
+from backstep.compile import cache_dir, compile_many, is_compiled, is_loop_compiled
 from backstep.controller import BacksteppingController, Schedule
 from backstep.law import reference_state
 from backstep.models import DesignModel, design_plant, second_order_valve_plant
@@ -69,12 +69,14 @@ from tuning.options import MarginOptions, TuningFailed, TuningOptions
 from tuning.scenarios import Scenario, robust_scenarios
 from tuning.sensitivity import (
     FLAGS,
+    LOOP_CARRY,
+    LOOP_SEQUENCES,
     PaddedInputs,
     RolloutValue,
     SensitivityRollout,
     ThetaMap,
+    loop_step,
     rollout_for,
-    rollout_graph,
 )
 
 __all__ = ["TermKind", "TermSpec", "Term", "Evaluation", "TuningProblem", "build_problem",
@@ -464,24 +466,25 @@ class TuningProblem:
 
     def _precompile(self, specs: list[TermSpec], say: Callable[[str], None]) -> None:
         """Build every rollout's graph, then compile them all at once (gcc in parallel)."""
-        functions: list[ca.Function] = []
+        loops: list[tuple[ca.Function, int, int]] = []
         margin_fns: list[ca.Function] = []
         n_w = self.window_samples.size
         for spec in specs:
             plant, structure = spec.plant, spec.controller.structure
             tmap = self.margin_tmap if spec.margin else self.tmap
-            functions.append(rollout_graph(plant, structure, self.rig, tmap, spec.margin, 250)[1])
+            loops.append((loop_step(plant, structure, self.rig, tmap, spec.margin),
+                          LOOP_CARRY, LOOP_SEQUENCES))
             if spec.margin:
                 margin_fns += margin_window_functions(plant, structure, self.rig, tmap, n_w)
-        todo = [f for f in functions if not is_compiled(f, flags=FLAGS)] + \
+        todo = [lp for lp in loops if not is_loop_compiled(*lp, flags=FLAGS)] + \
             [f for f in margin_fns if not is_compiled(f, flags=MARGIN_FLAGS)]
         if todo:
             say(f"  loading {len(todo)} compiled function(s); gcc builds those not yet in the"
                 f" cache ({cache_dir()})")
         if MARGIN_FLAGS == FLAGS:  # one batch: gcc runs on every core for all of them
-            compile_many(functions + margin_fns, flags=FLAGS)
+            compile_many(margin_fns, flags=FLAGS, loops=loops)
         else:
-            compile_many(functions, flags=FLAGS)
+            compile_many((), flags=FLAGS, loops=loops)
             compile_many(margin_fns, flags=MARGIN_FLAGS)
 
     def add_margin(self, scenario_name: str) -> bool:

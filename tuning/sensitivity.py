@@ -15,9 +15,10 @@ accumulators, so that one pass over the horizon returns
   margin's transition matrix, :mod:`tuning.margin`).
 
 The augmented step is an SX Function (forward mode with one direction per variable,
-``jtimes``), unrolled with ``mapaccum`` over chunks of samples (the accumulators carry
-over; nothing per sample is kept unless asked), compiled with gcc once per structure
-(content-hashed cache, :mod:`backstep.compile`) and called through ``Function.buffer``.
+``jtimes``), looped over chunks of samples in C (:func:`backstep.compile.compiled_loop`,
+in place; the accumulators carry over; only the stored states are read when asked),
+compiled with gcc once per structure (content-hashed cache, :mod:`backstep.compile`);
+without gcc, a chunk's ``mapaccum`` in CasADi's VM (the same arithmetic, to the bit).
 Scenarios that differ only in numbers (plant parameters, noise, gain scale) share the
 compiled code.
 """
@@ -33,7 +34,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from backstep.compile import BufferedFunction, compiled
+from backstep.compile import BufferedFunction, compiled, compiled_loop
 from backstep.plant import PlantModel
 from backstep.rig import Rig
 from backstep.simulation import closed_loop_step_function
@@ -122,6 +123,7 @@ class RolloutValue:
                     and np.all(np.isfinite(self.grad_J)) and np.all(np.isfinite(self.grad_ks)))
 
 
+@functools.lru_cache(maxsize=64)
 def _augmented_step(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, store: bool,
                     gradient: bool = True) -> ca.Function:
     step = closed_loop_step_function(plant, structure, rig, substeps=2, saturate=False)
@@ -197,6 +199,23 @@ def rollout_graph(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, s
     return step, roll
 
 
+@functools.lru_cache(maxsize=64)
+def loop_step(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, store: bool,
+              gradient: bool = True) -> ca.Function:
+    """The augmented step with every input and output a column (S as its nz n_theta
+    entries, column-major: the same memory as the matrix), for
+    :func:`backstep.compile.compiled_loop`: the same operations as the step."""
+    step = _augmented_step(plant, structure, rig, tmap, store, gradient)
+    ins = [ca.SX.sym(step.name_in(i), step.numel_in(i)) for i in range(step.n_in())]
+    args = [ca.reshape(v, step.size1_in(i), step.size2_in(i)) for i, v in enumerate(ins)]
+    outs = [ca.reshape(o, o.numel(), 1) for o in step(*args)]
+    return ca.Function("tuning_loop_step", ins, outs, step.name_in(), step.name_out())
+
+
+#: The loop's carried inputs (z, S, acc, k) and per-sample ones (yr, noise, w).
+LOOP_CARRY, LOOP_SEQUENCES = 4, 3
+
+
 @dataclass(frozen=True, eq=False)
 class PaddedInputs:
     """A rollout's per-sample inputs padded to whole chunks (column-major): the
@@ -216,8 +235,15 @@ class SensitivityRollout:
                  *, store: bool = False, chunk: int = 250, gradient: bool = True):
         self.plant, self.structure, self.rig, self.tmap = plant, structure, rig, tmap
         self.store, self.chunk, self.gradient = store, chunk, gradient
-        self.step, roll = rollout_graph(plant, structure, rig, tmap, store, chunk, gradient)
-        self._call = BufferedFunction(compiled(roll, flags=FLAGS))
+        self.step = _augmented_step(plant, structure, rig, tmap, store, gradient)
+        # The step looped in C, in place (measured on the default structure: 17 % faster
+        # than the chunk's mapaccum with sensitivities, 37 % without; the same bits);
+        # without gcc, the chunk's mapaccum in CasADi's VM.
+        self._loop = compiled_loop(loop_step(plant, structure, rig, tmap, store, gradient),
+                                   LOOP_CARRY, LOOP_SEQUENCES, flags=FLAGS)
+        if self._loop is None:
+            roll = rollout_graph(plant, structure, rig, tmap, store, chunk, gradient)[1]
+            self._call = BufferedFunction(compiled(roll, flags=FLAGS))
         self.nz = self.step.size1_in("z")
 
     def padded(self, yr: np.ndarray, noise: np.ndarray, weights: np.ndarray,
@@ -249,14 +275,15 @@ class SensitivityRollout:
         nth = self.tmap.n_directions if self.gradient else 0
         yr_p, nz_p, w_p = padded.yr, padded.noise, padded.weights
         z = np.asarray(z0, dtype=float).copy()
-        S = np.zeros((self.nz, nth), order="F")
+        S = np.zeros((self.nz, nth), order="F") if self._loop is None else \
+            np.zeros(self.nz * nth)
         acc = np.zeros(2 * nth + 3)
         k = np.zeros(1)
         consts = [np.asarray(theta, float).ravel().copy(), np.array([gamma], float),
                   np.asarray(pc, float), np.asarray(self.plant.parameters, float),
                   np.array([u_lim, rho_ks, volts_per_m, input_bias_V])]
         Zn = np.zeros((self.nz, c), order="F")
-        Sn = np.zeros((self.nz, nth * c), order="F")
+        Sn = np.zeros((self.nz, nth * c) if self._loop is None else (self.nz * nth, c), order="F")
         An = np.zeros((acc.size, c), order="F")
         Kn = np.zeros((1, c), order="F")
         total = n + pad
@@ -270,9 +297,14 @@ class SensitivityRollout:
             outs = [Zn, Sn, An, Kn]
             if self.store:
                 outs += [Zk[:, sl], Sk[:, sl], Uk[:, sl]]
-            self._call([z, S, acc, k, yr_p[:, sl], nz_p[:, sl], w_p[:, sl], *consts], outs)
+            args = [z, S, acc, k, yr_p[:, sl], nz_p[:, sl], w_p[:, sl], *consts]
+            if self._loop is None:
+                self._call(args, outs)
+                S = np.asfortranarray(Sn[:, -nth:])
+            else:
+                self._loop(args, outs, c)
+                S = Sn[:, -1].copy()
             z = Zn[:, -1].copy()
-            S = np.asfortranarray(Sn[:, -nth:])
             acc = An[:, -1].copy()
             if not np.isfinite(acc[0]):
                 break  # diverged: the caller sees a non-finite value
