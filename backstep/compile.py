@@ -166,12 +166,16 @@ def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Funct
             folder = Path(tmp) / str(i)
             folder.mkdir()
             sources.append(every[i][5](folder))
+        # The largest sources first (gcc's time grows with them): a long build started
+        # last would leave the other cores idle at the end.
+        order = sorted(range(len(todo)), key=lambda j: -sources[j].stat().st_size)
         with concurrent.futures.ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1
                                                    ) as pool:
             try:
-                built = list(pool.map(
-                    lambda a: shared_library(a[0], every[a[1]][4], every[a[1]][3], keys[a[1]]),
-                    zip(sources, todo, strict=True)))
+                done = dict(zip(order, pool.map(
+                    lambda j: shared_library(sources[j], every[todo[j]][4], every[todo[j]][3],
+                                             keys[todo[j]]), order), strict=True))
+                built = [done[j] for j in range(len(todo))]
             except BaseException:  # Ctrl-C, SIGTERM: the queued builds are not started
                 pool.shutdown(wait=False, cancel_futures=True)
                 raise
