@@ -72,3 +72,19 @@ def test_the_bound_lies_above_the_spectral_radius_and_matches_stability(rig, loo
     assert m.decay_rate_per_s == pytest.approx(fm.decay_rate_per_s, rel=0.01)
     assert m.guaranteed_decay_rate_per_s <= m.decay_rate_per_s
     assert math.isfinite(m.guaranteed_decay_rate_per_s)
+
+
+@pytest.mark.codegen
+def test_the_c_loops_give_the_bits_of_the_window_functions(loop, monkeypatch
+                                                          ):  # type: ignore[no-untyped-def]
+    """The two sweeps' steps looped in C (the default) and the window's mapaccum functions
+    (the path without them): the same radius, bound and gradient, to the bit."""
+    import tuning.margin as tm
+
+    _, _, _, _, theta, value = loop
+    a = value(theta)
+    monkeypatch.setattr(tm, "compiled_loop", lambda *args, **kw: None)
+    b = value(theta)
+    assert (a.log_radius, a.log_bound) == (b.log_radius, b.log_bound)
+    assert np.array_equal(a.grad_log_bound, b.grad_log_bound)
+    assert np.isfinite(a.grad_log_bound).all() and np.any(a.grad_log_bound)

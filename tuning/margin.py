@@ -36,17 +36,19 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from backstep.compile import compiled_loop
 from backstep.plant import PlantModel
 from backstep.rig import Rig
 from backstep.simulation import closed_loop_step_function
 from tuning.sensitivity import FLAGS, ThetaMap
 
 __all__ = ["MarginValue", "margin_functions", "margin_value", "margin_window_functions",
-           "MARGIN_FLAGS"]
+           "margin_steps", "margin_loop_steps", "MARGIN_FLAGS"]
 
 #: gcc flags of the compiled window functions (the default structure's reverse step is
-#: ~490 kB of C, its forward sweep ~180 kB): -O0 would compile in a fraction of the time but
-#: runs several times slower; the cache pays gcc once.
+#: ~490 kB of C, its forward sweep ~180 kB). Measured 2026-12-18 on the default structure:
+#: -O0 compiles the reverse step 6x faster (1.2 s against 7.4 s) and took its cold tune from
+#: 32.6 to 23.2 s, but its warm tune from 2.7 to 3.35 s; the cache pays gcc once.
 MARGIN_FLAGS = FLAGS
 
 
@@ -96,22 +98,11 @@ def margin_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap
 
 
 @functools.lru_cache(maxsize=32)
-def margin_window_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, n: int
-                            ) -> tuple[ca.Function, ca.Function]:
-    """(sweep, adjoint) of the margin over an ``n``-sample window, as MX Functions.
-
-    ``sweep`` takes ``x = [vec(z_window); theta]`` (z_window: (nz, n), the states at the
-    window's samples), ``k`` (1, n) their sample indices, ``yr`` (n_ref, n), ``gamma``,
-    ``pc``, ``pp`` and ``D`` (nz), and gives every renormalised product ``B`` (nz, nz n) of
-    the scaled Jacobians and ``log_scale``: the last block of ``B`` is ``P``, Phi divided by
-    ``exp(log_scale)``.
-    ``adjoint`` is the reverse sweep: from ``Bbar_n`` = d ln||Phi||_F / dP, the products
-    each step started from, the window's states, sample indices and references (all in
-    reverse sample order), theta and the constants, and ``S_rev`` (nz n_theta, n; the
-    states' sensitivities, column-major per sample, reversed) it gives ``grad``
-    (n_theta), the total derivative of ``ln ||Phi||_F`` in theta. Each is a mapaccum of
-    one SX step: their C does not grow with ``n``.
-    """
+def margin_steps(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap
+                 ) -> tuple[ca.Function, ca.Function]:
+    """One sample of the forward sweep and of its reverse (SX): ``margin_sweep_step(B, ls,
+    z, k, yr, theta, gamma, pc, pp, D) -> (B_next, ls_next)`` and ``margin_adjoint_step(Bbar,
+    acc, B, z, k, yr, theta, gamma, pc, pp, D, S_k) -> (Bbar_prev, acc_prev)``."""
     jac = margin_functions(plant, structure, rig, tmap)
     nz, nth = jac.size1_in("z"), tmap.n_theta
     # One SX step: the Jacobian at z_k and the sweep's product (fused: the reverse pass
@@ -123,7 +114,6 @@ def margin_window_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: T
     sc = ca.mmax(ca.fabs(Pk))
     step = ca.Function("margin_sweep_step", [B, ls, *sx_in], [Pk / sc, ls + ca.log(sc)],
                        ["B", "ls", *jac.name_in()], ["B_next", "ls_next"])
-    fwd = step.mapaccum("margin_sweep", n, 2)
     # The adjoint of one sweep step, written out (not left to AD of the mapaccum, whose
     # reverse mode unrolls the n calls into C that grows with the window: 800 kB at 834
     # samples). ls_next = ls + ln(sc) gives ls the adjoint 1 at every sample; the step's
@@ -142,12 +132,61 @@ def margin_window_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: T
     offsets = np.cumsum([nb] + [v.numel() for v in sx_in]).tolist()
     z_bar = adj[offsets[z_i]:offsets[z_i + 1]]
     th_bar = adj[offsets[th_i]:offsets[th_i + 1]]
-    back = ca.Function("margin_adjoint_step",
-                       [Bbar, acc, B, *sx_in, s_k],
-                       [ca.reshape(adj[:nb], nz, nz),
-                        acc + th_bar + ca.mtimes(ca.reshape(s_k, nz, nth).T, z_bar)],
-                       ["Bbar", "acc", "B", *jac.name_in(), "S_k"], ["Bbar_prev", "acc_prev"]
-                       ).mapaccum("margin_adjoint", n, 2)
+    adjoint = ca.Function("margin_adjoint_step",
+                          [Bbar, acc, B, *sx_in, s_k],
+                          [ca.reshape(adj[:nb], nz, nz),
+                           acc + th_bar + ca.mtimes(ca.reshape(s_k, nz, nth).T, z_bar)],
+                          ["Bbar", "acc", "B", *jac.name_in(), "S_k"], ["Bbar_prev", "acc_prev"])
+    return step, adjoint
+
+
+def _column_step(f: ca.Function, name: str, order: list[int]) -> ca.Function:
+    """``f`` with every input and output a column (matrices column-major: the same memory)
+    and its inputs in ``order``, for :func:`backstep.compile.compiled_loop`."""
+    ins = [ca.SX.sym(f.name_in(i), f.numel_in(i)) for i in range(f.n_in())]
+    args = [ca.reshape(v, f.size1_in(i), f.size2_in(i)) for i, v in enumerate(ins)]
+    outs = [ca.reshape(o, o.numel(), 1) for o in f(*args)]
+    return ca.Function(name, [ins[i] for i in order], outs, [f.name_in(i) for i in order],
+                       f.name_out())
+
+
+@functools.lru_cache(maxsize=32)
+def margin_loop_steps(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap
+                      ) -> tuple[tuple[ca.Function, int, int], tuple[ca.Function, int, int]]:
+    """The sweep's and the reverse sweep's steps as :func:`backstep.compile.compiled_loop`
+    specifications ``(step, n_carry, n_sequences)``: the sweep carries (B, ls) over the
+    samples' (z, k, yr); the reverse carries (Bbar, acc) over (B, z, k, yr, S_k); theta,
+    gamma, pc, pp and D are constants. Their C does not depend on the window's length."""
+    step, adjoint = margin_steps(plant, structure, rig, tmap)
+    sweep = _column_step(step, "margin_sweep_loop_step", list(range(step.n_in())))
+    n = adjoint.n_in()  # S_k (last) moves before the constants
+    back = _column_step(adjoint, "margin_adjoint_loop_step", [0, 1, 2, 3, 4, 5, n - 1,
+                                                               *range(6, n - 1)])
+    return (sweep, 2, 3), (back, 2, 5)
+
+
+@functools.lru_cache(maxsize=32)
+def margin_window_functions(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, n: int
+                            ) -> tuple[ca.Function, ca.Function]:
+    """(sweep, adjoint) of the margin over an ``n``-sample window, as MX Functions.
+
+    ``sweep`` takes ``x = [vec(z_window); theta]`` (z_window: (nz, n), the states at the
+    window's samples), ``k`` (1, n) their sample indices, ``yr`` (n_ref, n), ``gamma``,
+    ``pc``, ``pp`` and ``D`` (nz), and gives every renormalised product ``B`` (nz, nz n) of
+    the scaled Jacobians and ``log_scale``: the last block of ``B`` is ``P``, Phi divided by
+    ``exp(log_scale)``.
+    ``adjoint`` is the reverse sweep: from ``Bbar_n`` = d ln||Phi||_F / dP, the products
+    each step started from, the window's states, sample indices and references (all in
+    reverse sample order), theta and the constants, and ``S_rev`` (nz n_theta, n; the
+    states' sensitivities, column-major per sample, reversed) it gives ``grad``
+    (n_theta), the total derivative of ``ln ||Phi||_F`` in theta. Each is a mapaccum of
+    one SX step: their C does not grow with ``n``.
+    """
+    jac = margin_functions(plant, structure, rig, tmap)
+    nz, nth = jac.size1_in("z"), tmap.n_theta
+    step, adjoint = margin_steps(plant, structure, rig, tmap)
+    fwd = step.mapaccum("margin_sweep", n, 2)
+    back = adjoint.mapaccum("margin_adjoint", n, 2)
     x = ca.MX.sym("x", nz * n + nth)
     kk = ca.MX.sym("k", 1, n)
     yr = ca.MX.sym("yr", jac.size1_in("yr"), n)
@@ -210,28 +249,52 @@ def margin_value(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap,
     sensitivities, ``scale`` the states' typical magnitudes.
     """
     n = samples.size
-    sweep, adjoint = margin_window_functions(plant, structure, rig, tmap, n)
     nz, nth = z.shape[0], tmap.n_theta
     fs = rig.limits.sample_rate_Hz
     theta = np.asarray(theta, float).ravel()
     zw, kw, yw = z[:, samples], samples.astype(float).reshape(1, -1), yr[:, samples]
     consts = [np.array([gamma]), np.asarray(pc, float), np.asarray(plant.parameters, float),
               np.asarray(scale, float)]
-    args = [np.r_[zw.ravel(order="F"), theta], kw, yw, *consts]
-    Bs, ls = _call(sweep, *args)
-    P = Bs[:, (n - 1) * nz:]
+    sweep_spec, back_spec = margin_loop_steps(plant, structure, rig, tmap)
+    sweep_loop = compiled_loop(*sweep_spec, flags=MARGIN_FLAGS)
+    back_loop = compiled_loop(*back_spec, flags=MARGIN_FLAGS)
+    if sweep_loop is not None and back_loop is not None:
+        # The two sweeps' steps looped in C in place (the same arithmetic as the mapaccum
+        # functions below, to the bit, without copying the constants to every sample).
+        Bs = np.zeros((nz * nz, n), order="F")
+        lss = np.zeros((1, n), order="F")
+        sweep_loop([np.eye(nz).ravel(), np.zeros(1), np.asfortranarray(zw), kw,
+                    np.asfortranarray(yw), theta, *consts], [Bs, lss], n)
+        P = Bs[:, n - 1].reshape(nz, nz, order="F")
+        log_s = float(lss[0, n - 1])
+    else:
+        sweep, adjoint = margin_window_functions(plant, structure, rig, tmap, n)
+        Bm, ls = _call(sweep, np.r_[zw.ravel(order="F"), theta], kw, yw, *consts)
+        P = Bm[:, (n - 1) * nz:]
+        log_s = float(ls[0, 0])
     if S is None:
         grad = np.zeros(nth)
     else:
         bn = float(np.sum(P * P))
-        # B_k, the product each step starts from: I, then the sweep's first n - 1 outputs.
-        B_in = np.hstack([np.eye(nz), Bs[:, :(n - 1) * nz]]).reshape(nz, nz, n, order="F")
         S_w = S[:, :, samples].reshape(nz * nth, n, order="F")
-        (g,) = _call(adjoint, P / bn if bn > 0 else P,
-                     B_in[:, :, ::-1].reshape(nz, nz * n, order="F"), zw[:, ::-1], kw[:, ::-1],
-                     yw[:, ::-1], theta, *consts, S_w[:, ::-1])
-        grad = g.ravel()
-    log_s = float(ls[0, 0])
+        if back_loop is not None and sweep_loop is not None:
+            # B_k, the product each step starts from: I, then the sweep's first n - 1.
+            B_rev = np.empty((nz * nz, n), order="F")
+            B_rev[:, n - 1] = np.eye(nz).ravel()
+            B_rev[:, :n - 1] = Bs[:, :n - 1][:, ::-1]
+            Bbar = np.zeros((nz * nz, n), order="F")
+            accs = np.zeros((nth, n), order="F")
+            back_loop([(P / bn if bn > 0 else P).ravel(order="F"), np.zeros(nth), B_rev,
+                       np.asfortranarray(zw[:, ::-1]), np.asfortranarray(kw[:, ::-1]),
+                       np.asfortranarray(yw[:, ::-1]), np.asfortranarray(S_w[:, ::-1]), theta,
+                       *consts], [Bbar, accs], n)
+            grad = accs[:, n - 1].copy()
+        else:
+            B_in = np.hstack([np.eye(nz), Bm[:, :(n - 1) * nz]]).reshape(nz, nz, n, order="F")
+            (g,) = _call(adjoint, P / bn if bn > 0 else P,
+                         B_in[:, :, ::-1].reshape(nz, nz * n, order="F"), zw[:, ::-1],
+                         kw[:, ::-1], yw[:, ::-1], theta, *consts, S_w[:, ::-1])
+            grad = g.ravel()
     if not (np.all(np.isfinite(P)) and math.isfinite(log_s) and np.all(np.isfinite(grad))):
         return MarginValue(math.inf, math.inf, np.zeros(nth), n / fs)
     log_r = math.log(float(np.max(np.abs(np.linalg.eigvals(P))))) + log_s

@@ -49,7 +49,7 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 
-from backstep.compile import cache_dir, compile_many, is_compiled, is_loop_compiled
+from backstep.compile import cache_dir, compile_many, is_loop_compiled
 from backstep.controller import BacksteppingController, Schedule
 from backstep.law import reference_state
 from backstep.models import DesignModel, design_plant, second_order_valve_plant
@@ -64,7 +64,7 @@ from backstep.simulation import (
 )
 from backstep.specimen import ScaledSpecimen, SpecimenModel, least_loaded_position
 from backstep.stability import state_scale
-from tuning.margin import MARGIN_FLAGS, MarginValue, margin_value, margin_window_functions
+from tuning.margin import MARGIN_FLAGS, MarginValue, margin_loop_steps, margin_value
 from tuning.options import MarginOptions, TuningFailed, TuningOptions
 from tuning.scenarios import Scenario, robust_scenarios
 from tuning.sensitivity import (
@@ -467,25 +467,24 @@ class TuningProblem:
     def _precompile(self, specs: list[TermSpec], say: Callable[[str], None]) -> None:
         """Build every rollout's graph, then compile them all at once (gcc in parallel)."""
         loops: list[tuple[ca.Function, int, int]] = []
-        margin_fns: list[ca.Function] = []
-        n_w = self.window_samples.size
+        margin_loops: list[tuple[ca.Function, int, int]] = []
         for spec in specs:
             plant, structure = spec.plant, spec.controller.structure
             tmap = self.margin_tmap if spec.margin else self.tmap
             loops.append((loop_step(plant, structure, self.rig, tmap, spec.margin),
                           LOOP_CARRY, LOOP_SEQUENCES))
             if spec.margin:
-                margin_fns += margin_window_functions(plant, structure, self.rig, tmap, n_w)
+                margin_loops += margin_loop_steps(plant, structure, self.rig, tmap)
         todo = [lp for lp in loops if not is_loop_compiled(*lp, flags=FLAGS)] + \
-            [f for f in margin_fns if not is_compiled(f, flags=MARGIN_FLAGS)]
+            [lp for lp in margin_loops if not is_loop_compiled(*lp, flags=MARGIN_FLAGS)]
         if todo:
             say(f"  loading {len(todo)} compiled function(s); gcc builds those not yet in the"
                 f" cache ({cache_dir()})")
         if MARGIN_FLAGS == FLAGS:  # one batch: gcc runs on every core for all of them
-            compile_many(margin_fns, flags=FLAGS, loops=loops)
+            compile_many((), flags=FLAGS, loops=loops + margin_loops)
         else:
             compile_many((), flags=FLAGS, loops=loops)
-            compile_many(margin_fns, flags=MARGIN_FLAGS)
+            compile_many((), flags=MARGIN_FLAGS, loops=margin_loops)
 
     def add_margin(self, scenario_name: str) -> bool:
         """Put a scenario's margin loop and its start-up into the NLP (False if both are
