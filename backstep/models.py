@@ -234,8 +234,16 @@ class DesignModel:
             return x1
         kf = p[self.parameter_names.index("frame_stiffness_N_per_m")]
         s = ca.SX.sym("s") if isinstance(x1, ca.SX) else ca.MX.sym("s")
-        phi_s = specimen.force_expr(s)
-        residual = ca.Function("frame_residual", [s], [phi_s, ca.jacobian(phi_s, s)])
+        scaled = specimen if isinstance(specimen, _ParametricScale) else None
+        phi_s = (scaled.base if scaled else specimen).force_expr(s)
+        base_residual = ca.Function("frame_residual", [s], [phi_s, ca.jacobian(phi_s, s)])
+
+        def residual(d: ca.SX | ca.MX) -> tuple[ca.SX | ca.MX, ca.SX | ca.MX]:
+            f, df = base_residual(d)
+            if scaled is None:
+                return f, df
+            # The scale's symbols stay outside the Function (they are the plant's inputs).
+            return scaled.scale * f + (1 - scaled.scale) * scaled.pivot_force, scaled.scale * df
         # Start from the series-spring split at the stiffness at x1: within 1-4 % of the
         # root from an elastomer to a steel bar, where delta = x1 or 0 are 40-140 % off.
         delta = x1 * kf / (kf + residual(x1)[1])
@@ -490,8 +498,8 @@ class DesignModel:
                                 ["x", "p"], ["w"]),
         )
 
-    def simulation_function(self, specimen: SpecimenModel, extensometer: bool = False
-                            ) -> ca.Function:
+    def simulation_function(self, specimen: SpecimenModel, extensometer: bool = False,
+                            scaled_specimen: bool = False) -> ca.Function:
         """``Function`` (x, u, p) -> (xdot, y, velocity): this model as a plant to simulate.
 
         With ``+quasistatic`` the plant keeps the piston's inertia (the full mechanics):
@@ -499,19 +507,43 @@ class DesignModel:
 
         y = (position, load pressure, spool, load-cell force phi_s(x1)); with
         ``extensometer`` also the strain delta(x1)/L_g, and ``p`` then ends with the
-        gauge length.
+        gauge length. ``scaled_specimen``: ``p`` ends with two more entries, s and F_p
+        (:data:`SPECIMEN_SCALE_PARAMETERS`), and the specimen's force is
+        ``s phi(x) + (1 - s) F_p``: its stiffness times s about the point where it carries
+        F_p, and exactly ``phi(x)`` at s = 1 (so that scenarios that scale the specimen
+        share one compiled graph with those that do not).
         """
         names = self.parameter_names + (("extensometer_gauge_length_m",) if extensometer else ())
         x = ca.SX.sym("x", 4)
         u = ca.SX.sym("u")
         p = ca.SX.sym("p", len(names))
+        p_in = p
+        if scaled_specimen:
+            scale = ca.SX.sym("specimen_scale", len(SPECIMEN_SCALE_PARAMETERS))
+            specimen = _ParametricScale(specimen, scale[0], scale[1])  # type: ignore[assignment]
+            p_in = ca.vertcat(p, scale)
         phi = self.piston_force(specimen, p)
         y = [x[0], x[2], x[3], phi(x[0])]
         if extensometer:
             y.append(self.specimen_deformation(x[0], p, specimen) / p[len(names) - 1])
-        return ca.Function(f"{self.identifier}_model", [x, u, p],
+        return ca.Function(f"{self.identifier}_model", [x, u, p_in],
                            [self.rhs(x, u, p, phi), ca.vertcat(*y), x[1]],
                            ["x", "u", "p"], ["xdot", "y", "velocity"])
+
+
+#: The plant parameters a scaled-specimen design plant ends with (:func:`design_plant`).
+SPECIMEN_SCALE_PARAMETERS = ("specimen_stiffness_scale", "specimen_pivot_force_N")
+
+
+class _ParametricScale:
+    """A specimen whose stiffness is scaled by a symbol ``s`` about the point where it
+    carries the force ``F_p`` (another symbol): ``s phi(x) + (1 - s) F_p``."""
+
+    def __init__(self, base: SpecimenModel, scale: ca.SX, pivot_force: ca.SX):
+        self.base, self.scale, self.pivot_force = base, scale, pivot_force
+
+    def force_expr(self, x1: ca.SX | ca.MX) -> ca.SX | ca.MX:
+        return self.scale * self.base.force_expr(x1) + (1 - self.scale) * self.pivot_force
 
 
 @dataclass(frozen=True)
@@ -635,26 +667,36 @@ def _sigmoid(x: ca.SX | ca.MX, width: float) -> ca.SX | ca.MX:
 
 
 def design_plant(rig: Rig, specimen: SpecimenModel, model: DesignModel | None = None,
-                 parameters: np.ndarray | None = None, extensometer: bool = False
-                 ) -> PlantModel:
+                 parameters: np.ndarray | None = None, extensometer: bool = False,
+                 scaled_specimen: bool = False) -> PlantModel:
     """A design model as a plant to simulate (the law's own model: "the design model").
 
     ``parameters`` overrides the rig's values (e.g. a robustness scenario; with
     ``extensometer`` they end with the gauge length). ``extensometer`` adds the strain
-    delta(x1)/L_g as y[4], with the rig's extensometer noise and ADC step. The same
-    arguments give the same object, so compiled rollouts are reused.
+    delta(x1)/L_g as y[4], with the rig's extensometer noise and ADC step.
+    ``scaled_specimen``: the parameters end with the specimen's stiffness scale and pivot
+    force (:data:`SPECIMEN_SCALE_PARAMETERS`; default 1 and 0: the specimen as it is), see
+    :meth:`DesignModel.simulation_function`. The same arguments give the same object, so
+    compiled rollouts are reused.
     """
     model = model or DesignModel()
     key = None if parameters is None else tuple(np.asarray(parameters, float).tolist())
-    return _design_plant(rig, specimen, model, key, extensometer)
+    return _design_plant(rig, specimen, model, key, extensometer, scaled_specimen)
 
 
 @functools.lru_cache(maxsize=64)
 def _design_plant(rig: Rig, specimen: SpecimenModel, model: DesignModel,
-                  parameters: tuple[float, ...] | None, extensometer: bool = False
-                  ) -> PlantModel:
+                  parameters: tuple[float, ...] | None, extensometer: bool = False,
+                  scaled_specimen: bool = False) -> PlantModel:
     names = model.parameter_names + (("extensometer_gauge_length_m",) if extensometer else ())
-    params = rig.values(names) if parameters is None else np.asarray(parameters, float)
+    if scaled_specimen:
+        names += SPECIMEN_SCALE_PARAMETERS
+    if parameters is not None:
+        params = np.asarray(parameters, float)
+    elif scaled_specimen:
+        params = np.r_[rig.values(names[:-len(SPECIMEN_SCALE_PARAMETERS)]), 1.0, 0.0]
+    else:
+        params = rig.values(names)
     if params.size != len(names):
         raise ValueError(f"parameters: the {model.name} model has {len(names)}"
                          f" parameters ({', '.join(names)}), got {params.size}")
@@ -666,7 +708,7 @@ def _design_plant(rig: Rig, specimen: SpecimenModel, model: DesignModel,
         sensor_names += ("strain",)
     return PlantModel(
         name="model" if model.name == "paper" else f"model ({model.name})",
-        rhs=model.simulation_function(specimen, extensometer),
+        rhs=model.simulation_function(specimen, extensometer, scaled_specimen),
         parameters=params,
         state_names=STATE_NAMES,
         state_scale=STATE_SCALE.copy(),

@@ -112,10 +112,21 @@ def scenario_plant(rig: Rig, controller: BacksteppingController, sc: Scenario) -
     for name, factor in sc.parameter_scale.items():
         if name in names:
             pp[names.index(name)] *= factor
-    spec_sc = _scaled_specimen(controller.specimen, sc.specimen_scale, sc.specimen_pivot)
     strain = controller.mode.n_measured > 4  # pp then ends with the gauge length
     if sc.valve_damping_ratio is None:
-        return design_plant(rig, spec_sc, model, pp, extensometer=strain)
+        # The specimen's scale and pivot force as two more plant parameters: the scenarios
+        # that scale the specimen share their compiled rollouts, margins and checks with
+        # the nominal one (measured: a cold tune of the default structure compiled a
+        # second margin loop, 6.5 s, for "specimen +15 % stiffer" alone); at scale 1 the
+        # force is phi(x) to the bit.
+        spec = controller.specimen
+        lo, hi = spec.valid_range_m
+        pivot = least_loaded_position(spec) if sc.specimen_pivot == "least-loaded" \
+            else 0.5 * (lo + hi)
+        pivot_force = float(spec.force_expr(ca.DM(pivot)))
+        return design_plant(rig, spec, model, np.r_[pp, sc.specimen_scale, pivot_force],
+                            extensometer=strain, scaled_specimen=True)
+    spec_sc = _scaled_specimen(controller.specimen, sc.specimen_scale, sc.specimen_pivot)
     return _second_order_plant(rig, spec_sc, model, tuple(pp.tolist()), sc.valve_damping_ratio,
                                strain)
 
