@@ -247,6 +247,43 @@ def test_frame_part_of_the_design_model(rig, case1):
             assert k_piston < k_spec
 
 
+@pytest.mark.parametrize("frame", [False, True])
+def test_a_scaled_specimen_plant_is_the_plant_at_scale_one(rig, case1, frame):
+    """design_plant(scaled_specimen=True): at s = 1 every output and its state Jacobian
+    equal the plain plant's to the bit (any pivot force); at s = 1.15 the specimen's
+    stiffness is 1.15 times its own and the force at the pivot unchanged."""
+    m = DesignModel.parse("orifice+leakage+friction" + ("+frame" if frame else ""))
+    plain = design_plant(rig, case1, m)
+    scaled = design_plant(rig, case1, m, scaled_specimen=True)
+    assert scaled.parameter_names[-2:] == ("specimen_stiffness_scale", "specimen_pivot_force_N")
+    assert scaled.parameters[-2:].tolist() == [1.0, 0.0]
+    x = ca.SX.sym("x", 4)
+    xv = [1.3e-3, 0.05, 2.0e6, 1e-4]
+
+    def outs(plant, pp):  # type: ignore[no-untyped-def]
+        xdot, y, _ = plant.rhs(x, 0.3, pp)
+        f = ca.Function("f", [x], [xdot, y, ca.jacobian(ca.vertcat(xdot, y), x)])
+        return [np.asarray(v) for v in f(xv)]
+
+    ref = outs(plain, plain.parameters)
+    for pivot_force in (0.0, 412.5):
+        got = outs(scaled, np.r_[plain.parameters, 1.0, pivot_force])
+        for a, b in zip(ref, got, strict=True):
+            assert np.array_equal(a, b)
+    x1 = ca.SX.sym("x1")
+    pivot = 1.0e-3
+    F_p = float(case1.force_expr(ca.DM(pivot)))
+    rigid = DesignModel.parse("orifice")
+    sp = design_plant(rig, case1, rigid, scaled_specimen=True)
+    pp = np.r_[sp.parameters[:-2], 1.15, F_p]
+    y3 = sp.rhs(ca.vertcat(x1, 0, 0, 0), 0, pp)[1][3]
+    f = ca.Function("f", [x1], [y3, ca.jacobian(y3, x1)])
+    for xv1 in (pivot, 1.4e-3):
+        F, k = (float(v) for v in f(xv1))
+        assert k == pytest.approx(1.15 * float(case1.evaluate(np.array([xv1]))[1][0]), rel=1e-12)
+    assert float(f(pivot)[0]) == pytest.approx(F_p, rel=1e-14)
+
+
 # ------------------------------------------- stiff specimens: the quasi-static chain, the null
 def test_mechanical_mode_picks_the_quasi_static_chain_for_stiff_specimens(rig, case1):
     from backstep.models import QUASI_STATIC_SAMPLE_RATIO, mechanical_mode
