@@ -31,7 +31,7 @@ import numpy as np
 
 __all__ = ["compiled", "compiled_map", "cache_dir", "content_key", "shared_library",
            "BufferedFunction", "map_columns", "compile_many", "CompiledLoop", "compiled_loop",
-           "is_loop_compiled"]
+           "is_loop_compiled", "DEFAULT_FLAGS", "MapSpec", "LoopSpec"]
 
 
 def cache_dir() -> Path:
@@ -42,6 +42,10 @@ def cache_dir() -> Path:
 
 
 _LOADED: dict[tuple[int, tuple[str, ...]], tuple[ca.Function, ca.Function]] = {}
+
+#: The flags :func:`compiled`, :func:`compiled_map`, :func:`map_columns` and
+#: :func:`compiled_loop` use when not told otherwise (the simulator's).
+DEFAULT_FLAGS: tuple[str, ...] = ("-O2",)
 
 
 #: Part of every cache key: change it whenever the C generated from the same graph changes
@@ -105,17 +109,23 @@ def is_loop_compiled(step: ca.Function, n_carry: int, n_sequences: int,
     return (id(step), n_carry, n_sequences, flags) in _LOOPS
 
 
-def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Function, int]] = (),
+MapSpec = tuple[ca.Function, int] | tuple[ca.Function, int, tuple[str, ...]]
+LoopSpec = tuple[ca.Function, int, int] | tuple[ca.Function, int, int, tuple[str, ...]]
+
+
+def compile_many(functions: Sequence[ca.Function], maps: Sequence[MapSpec] = (),
                  *, flags: tuple[str, ...] = ("-O2",), workers: int | None = None,
                  flags_for: Callable[[ca.Function], tuple[str, ...]] | None = None,
-                 loops: Sequence[tuple[ca.Function, int, int]] = ()) -> None:
-    """Compile several Functions (``f.map(n)`` of others, and :func:`compiled_loop` s of
-    ``(step, n_carry, n_sequences)``) at once, gcc in parallel.
+                 loops: Sequence[LoopSpec] = ()) -> None:
+    """Compile several Functions (``f.map(n)`` of others, ``(f, n[, flags])``, and
+    :func:`compiled_loop` s of ``(step, n_carry, n_sequences[, flags])``) at once, gcc in
+    parallel.
 
     Afterwards :func:`compiled`, :func:`compiled_map` and :func:`compiled_loop` (with the
-    same ``flags``) find them loaded. ``flags_for`` may choose other gcc flags for some
-    Functions (the cache then holds them under those; loops use ``flags``). Generating the
-    C is serial (CasADi); the compilers run on every core (``workers``, default all).
+    same flags: ``flags``, or a map's or loop's own) find them loaded. ``flags_for`` may
+    choose other gcc flags for some Functions and maps (the cache then holds them under
+    those). Generating the C is serial (CasADi); the compilers run on every core
+    (``workers``, default all), the largest sources first.
     """
     # A job: (memo key, the Function asked for, what is compiled, flags, library name,
     # the writer of its C into a folder); loops are memoised in _LOOPS, the others in _LOADED.
@@ -135,17 +145,19 @@ def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Funct
         if (id(f), flags) not in _LOADED:
             jobs.append(((id(f), flags), f, f, flags_for(f) if flags_for else flags, f.name(),
                          function_source(f)))
-    for f, n in maps:
-        key = (id(f), ("map", str(n), *flags))
+    for f, n, *own in maps:
+        fl = tuple(own[0]) if own else flags
+        key = (id(f), ("map", str(n), *fl))
         if key not in _LOADED:
             g = f.map(n)
-            jobs.append((key, f, g, flags_for(f) if flags_for else flags, g.name(),
+            jobs.append((key, f, g, flags_for(f) if flags_for else fl, g.name(),
                          function_source(g)))
-    for step, n_carry, n_seq in loops:
-        memo = (id(step), n_carry, n_seq, flags)
+    for step, n_carry, n_seq, *own in loops:
+        fl = tuple(own[0]) if own else flags
+        memo = (id(step), n_carry, n_seq, fl)
         if memo not in _LOOPS:
             _check_loop_step(step, n_carry, n_seq)
-            loop_jobs.append((memo, step, step, flags, f"{step.name()}_loop",
+            loop_jobs.append((memo, step, step, fl, f"{step.name()}_loop",
                               functools.partial(_loop_source, step, n_carry, n_seq)))
     every = jobs + loop_jobs
     if not every:
@@ -187,7 +199,7 @@ def compile_many(functions: Sequence[ca.Function], maps: Sequence[tuple[ca.Funct
     for (key, f, g, *_), so in zip(jobs, libs, strict=False):
         loaded = g if so is None else ca.external(g.name(), str(so))
         if len(key[1]) > 1 and key[1][0] == "map":
-            _LOADED[(id(g), flags)] = (g, loaded)
+            _LOADED[(id(g), tuple(key[1][2:]))] = (g, loaded)
         _LOADED[key] = (f, loaded)
     for (memo, step, _, _, _, _), so in zip(loop_jobs, libs[len(jobs):], strict=True):
         _LOOPS[memo] = (step, None if so is None else CompiledLoop(step, memo[1], memo[2], so))

@@ -64,6 +64,7 @@ from backstep.validation import (
 
 __all__ = [
     "noise_free_step",
+    "simulation_loop_spec",
     "Schedule",
     "BacksteppingController",
     "PIDController",
@@ -505,11 +506,31 @@ def _rollout(plant: PlantModel, structure: Any, rig: Rig, substeps: int, quantis
     """The closed-loop step and how to run it: the step looped in compiled C, or (no
     compiler, or ``compiled`` off) its ``mapaccum`` rollout of ``chunk`` samples in
     CasADi's virtual machine."""
-    step = closed_loop_step_function(plant, structure, rig, substeps, quantise)
+    step = _loop_step(plant, structure, rig, substeps, quantise)
     loop = compiled_loop(step, _N_STATE_INPUTS, _N_SEQUENCES) if use_compiled else None
     if loop is not None:
         return step, loop, None
     return step, None, BufferedFunction(rollout_function(step, chunk))
+
+
+def simulation_loop_spec(rig: Rig, controller: Controller, plant: PlantModel,
+                         options: SimulationOptions | None = None
+                         ) -> tuple[ca.Function, int, int]:
+    """What :func:`simulate` loops in C for these arguments, as ``(step, n_carry,
+    n_sequences)``: for :func:`backstep.compile.compile_many` to build it beside others
+    (default flags) before the run needs it."""
+    options = options or SimulationOptions()
+    structure: Any = controller.structure
+    return (_loop_step(plant, structure, rig, options.substeps, options.quantise),
+            _N_STATE_INPUTS, _N_SEQUENCES)
+
+
+@functools.lru_cache(maxsize=64)
+def _loop_step(plant: PlantModel, structure: Any, rig: Rig, substeps: int, quantise: bool
+               ) -> ca.Function:
+    """The step the compiled loop runs (one object per arguments: the compiled loop is
+    found by it without hashing its graph again)."""
+    return closed_loop_step_function(plant, structure, rig, substeps, quantise)
 
 
 def _check_envelope(plant: PlantModel, xp: np.ndarray, t: np.ndarray) -> None:

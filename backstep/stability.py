@@ -56,10 +56,13 @@ from backstep.simulation import (
     default_plant,
     noise_free_step,
     simulate,
+    simulation_loop_spec,
+    steady_state_window_s,
 )
 
-__all__ = ["StabilityMargin", "floquet_margin", "transition_spectrum", "loop_jacobian_function",
-           "state_scale", "margin_controller", "GAIN_SCALE", "EXTRA_DELAY", "SIGMA_MIN_PER_S"]
+__all__ = ["StabilityMargin", "floquet_margin", "floquet_builds", "transition_spectrum",
+           "loop_jacobian_function", "state_scale", "margin_controller", "GAIN_SCALE",
+           "EXTRA_DELAY", "SIGMA_MIN_PER_S"]
 
 #: The margin loop: gains times this ...
 GAIN_SCALE = 1.25
@@ -154,6 +157,27 @@ def margin_controller(controller: BacksteppingController, gain_scale: float = GA
     """The margin loop's controller: every gain scaled, more computation delay."""
     return dataclasses.replace(controller.with_gains(np.asarray(controller.gains) * gain_scale),
                                delay_samples=controller.delay_samples + extra_delay)
+
+
+def floquet_builds(rig: Rig, controller: BacksteppingController, reference: Reference,
+                   plant: PlantModel | None = None, *, gain_scale: float = 1.0,
+                   extra_delay: int = 0, duration_s: float = 0.5
+                   ) -> tuple[list[tuple[ca.Function, int, int]], list[tuple[ca.Function, int]]]:
+    """What :func:`floquet_margin` compiles for the same arguments: its run's C loop and the
+    window's Jacobian map, as ``(loops, maps)`` for :func:`backstep.compile.compile_many`
+    (default flags), so that a batch can build them beside others."""
+    ctrl = margin_controller(controller, gain_scale, extra_delay) \
+        if (gain_scale != 1.0 or extra_delay) else controller
+    plant = plant or default_plant(rig, ctrl)
+    fs = rig.limits.sample_rate_Hz
+    t = np.arange(int(round(duration_s * fs))) / fs
+    if t.size < 2:
+        return [], []
+    # The window as the run's metrics and floquet_margin cut it.
+    window = steady_state_window_s(reference, t[-1] + (t[1] - t[0]))
+    n = int(np.count_nonzero(t >= t[-1] + 1 / fs - window - 1e-12))
+    loop = simulation_loop_spec(rig, ctrl, plant, SimulationOptions(duration_s=duration_s))
+    return [loop], [(loop_jacobian_function(plant, ctrl.structure, rig, False), n)]
 
 
 def floquet_margin(rig: Rig, controller: BacksteppingController, reference: Reference,

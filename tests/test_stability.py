@@ -15,6 +15,7 @@ from backstep.paper import paper_reference
 from backstep.reference import SineReference
 from backstep.specimen import LinearSpecimen
 from backstep.stability import (
+    floquet_builds,
     floquet_margin,
     loop_jacobian_function,
     state_scale,
@@ -89,3 +90,33 @@ def test_a_loop_on_the_valve_limit_is_not_stable(rig, case1):  # type: ignore[no
     m = floquet_margin(tight, BacksteppingController(case1, schedule=Schedule()),
                        paper_reference(tight))
     assert m.saturated_fraction > 0 and not m.stable
+
+
+@pytest.mark.codegen
+def test_floquet_builds_are_what_the_margin_compiles(rig, case1, tmp_path, monkeypatch
+                                                    ):  # type: ignore[no-untyped-def]
+    """Built ahead by compile_many (a fresh cache), the margin's run and Jacobians need no
+    further gcc run: floquet_builds names exactly what floquet_margin compiles (else the
+    tuner's batch would build for nothing and the check compile again, serially)."""
+    import backstep.compile as bc
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    for memo in ("_LOADED", "_LOOPS", "_BUFFERED"):
+        monkeypatch.setattr(bc, memo, {})
+    ctrl = BacksteppingController(case1)
+    ref = paper_reference(rig)
+    loops, maps = floquet_builds(rig, ctrl, ref, gain_scale=1.25, extra_delay=1, duration_s=0.3)
+    assert len(loops) == 1 and len(maps) == 1
+    bc.compile_many((), maps=maps, loops=loops)
+    ref.evaluate(np.arange(3) / rig.limits.sample_rate_Hz)  # the reference's own maps
+    built = []
+    real = bc.shared_library
+
+    def counting(source, name, flags, key=None):  # type: ignore[no-untyped-def]
+        built.append(name)
+        return real(source, name, flags, key)
+
+    monkeypatch.setattr(bc, "shared_library", counting)
+    m = floquet_margin(rig, ctrl, ref, gain_scale=1.25, extra_delay=1, duration_s=0.3)
+    assert m.stable
+    assert not [b for b in built if "loop" in b]  # the run's loop and the Jacobians' map

@@ -49,7 +49,14 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 
-from backstep.compile import cache_dir, compile_many, is_loop_compiled
+from backstep.compile import (
+    DEFAULT_FLAGS,
+    LoopSpec,
+    MapSpec,
+    cache_dir,
+    compile_many,
+    is_loop_compiled,
+)
 from backstep.controller import BacksteppingController, Schedule
 from backstep.law import reference_state
 from backstep.models import DesignModel, design_plant, second_order_valve_plant
@@ -58,12 +65,14 @@ from backstep.reference import Reference
 from backstep.rig import Rig
 from backstep.simulation import (
     controlled_mode,
+    default_plant,
     rest_position,
+    simulation_loop_spec,
     steady_state_window_s,
     volts_per_output_unit,
 )
 from backstep.specimen import ScaledSpecimen, SpecimenModel, least_loaded_position
-from backstep.stability import state_scale
+from backstep.stability import floquet_builds, state_scale
 from tuning.margin import MARGIN_FLAGS, MarginValue, margin_loop_steps, margin_value
 from tuning.options import MarginOptions, TuningFailed, TuningOptions
 from tuning.scenarios import Scenario, robust_scenarios
@@ -319,7 +328,7 @@ class TuningProblem:
             for name in options.margin.scenarios:
                 specs += self._margin_specs(name)
             specs += self._startup_specs()
-        self._precompile(specs, say)
+        self._precompile(specs, say, checks=True)
         for spec in specs:
             self.terms.append(self._term(spec))
         self._cache: tuple[bytes, Evaluation] | None = None
@@ -475,8 +484,34 @@ class TuningProblem:
                                   gamma=mo.gain_scale, key=key))
         return specs
 
-    def _precompile(self, specs: list[TermSpec], say: Callable[[str], None]) -> None:
-        """Build every rollout's graph, then compile them all at once (gcc in parallel)."""
+    def _check_builds(self) -> tuple[list[LoopSpec], list[MapSpec]]:
+        """What the exact re-checks of an optimum compile (:func:`tuning.checks.check_scenarios`
+        and ``resimulate``: every scenario's run, its margin loop's run and Jacobians, the
+        design model's run), at the simulator's flags: built in the NLP's batch, they fill
+        the cores that its longest builds leave idle (measured: 3.2 s of serial gcc in the
+        first check of the default structure's cold tune)."""
+        mo = self.options.margin
+        loops: list[LoopSpec] = [simulation_loop_spec(
+            self.rig, self.controller, default_plant(self.rig, self.controller))]
+        maps: list[MapSpec] = []
+        for sc in self.scenarios:
+            plant = scenario_plant(self.rig, self.controller, sc)
+            ctrl = dataclasses.replace(self.controller, delay_samples=sc.delay_samples)
+            loops.append(simulation_loop_spec(self.rig, ctrl, plant))
+            if sc.noise:
+                continue
+            more_loops, more_maps = floquet_builds(
+                self.rig, ctrl, self.reference, plant, gain_scale=mo.gain_scale,
+                extra_delay=margin_delay(self.controller, sc, mo) - sc.delay_samples,
+                duration_s=self.options.duration_s)
+            loops += more_loops
+            maps += more_maps
+        return loops, maps
+
+    def _precompile(self, specs: list[TermSpec], say: Callable[[str], None],
+                    checks: bool = False) -> None:
+        """Build every rollout's graph, then compile them all at once (gcc in parallel);
+        ``checks``: with what the re-checks will compile (:meth:`_check_builds`)."""
         loops: list[tuple[ca.Function, int, int]] = []
         margin_loops: list[tuple[ca.Function, int, int]] = []
         for spec in specs:
@@ -491,11 +526,12 @@ class TuningProblem:
         if todo:
             say(f"  loading {len(todo)} compiled function(s); gcc builds those not yet in the"
                 f" cache ({cache_dir()})")
-        if MARGIN_FLAGS == FLAGS:  # one batch: gcc runs on every core for all of them
-            compile_many((), flags=FLAGS, loops=loops + margin_loops)
-        else:
-            compile_many((), flags=FLAGS, loops=loops)
-            compile_many((), flags=MARGIN_FLAGS, loops=margin_loops)
+        check_loops, check_maps = self._check_builds() if checks else ([], [])
+        # One batch, each with its flags: gcc runs on every core for all of them.
+        compile_many((), flags=FLAGS, maps=[(f, n, DEFAULT_FLAGS) for f, n, *_ in check_maps],
+                     loops=[(*lp, FLAGS) for lp in loops] + [(*lp, MARGIN_FLAGS)
+                                                              for lp in margin_loops]
+                     + [(*lp[:3], DEFAULT_FLAGS) for lp in check_loops])
 
     def add_margin(self, scenario_name: str) -> bool:
         """Put a scenario's margin loop and its start-up into the NLP (False if both are
