@@ -31,7 +31,7 @@ import numpy as np
 
 __all__ = ["compiled", "compiled_map", "cache_dir", "content_key", "shared_library",
            "BufferedFunction", "map_columns", "compile_many", "CompiledLoop", "compiled_loop",
-           "is_loop_compiled", "DEFAULT_FLAGS", "MapSpec", "LoopSpec"]
+           "is_loop_compiled", "column_function", "DEFAULT_FLAGS", "MapSpec", "LoopSpec"]
 
 
 def cache_dir() -> Path:
@@ -101,6 +101,19 @@ def is_compiled(f: ca.Function, n: int | None = None, flags: tuple[str, ...] = (
     """Whether :func:`compiled` (or :func:`compiled_map` with ``n``) has ``f`` loaded."""
     key = (id(f), ("map", str(n), *flags)) if n is not None else (id(f), flags)
     return key in _LOADED
+
+
+def column_function(f: ca.Function, name: str, order: Sequence[int] | None = None
+                    ) -> ca.Function:
+    """``f`` (SX) with every input and output a dense column (a matrix as its entries,
+    column-major: the same memory) and its inputs in ``order`` (default theirs): the
+    shape :func:`compiled_loop` takes, with the same operations as ``f``."""
+    ins = [ca.SX.sym(f.name_in(i), f.numel_in(i)) for i in range(f.n_in())]
+    args = [ca.reshape(v, f.size1_in(i), f.size2_in(i)) for i, v in enumerate(ins)]
+    outs = [ca.reshape(o, o.numel(), 1) for o in f(*args)]
+    order = list(range(f.n_in())) if order is None else list(order)
+    return ca.Function(name, [ins[i] for i in order], outs, [f.name_in(i) for i in order],
+                       f.name_out())
 
 
 def is_loop_compiled(step: ca.Function, n_carry: int, n_sequences: int,

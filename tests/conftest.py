@@ -57,6 +57,23 @@ SLOW_DOCTESTS = frozenset({
 })
 
 
+@pytest.fixture
+def gcc_builds(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The names of the libraries gcc builds while the test runs (backstep.compile's
+    ``shared_library`` calls that reach gcc or the cache), in order."""
+    import backstep.compile
+
+    built: list[str] = []
+    real = backstep.compile.shared_library
+
+    def counting(source, name, flags, key=None):  # type: ignore[no-untyped-def]
+        built.append(name)
+        return real(source, name, flags, key)
+
+    monkeypatch.setattr(backstep.compile, "shared_library", counting)
+    return built
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:

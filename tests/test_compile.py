@@ -141,18 +141,11 @@ def test_a_cached_library_loads_without_generating_c(tmp_path, monkeypatch):
         compiled(_probe(7.0))  # not in the cache: generated
 
 
-def test_compile_many_builds_one_library_per_distinct_graph(tmp_path, monkeypatch):
+def test_compile_many_builds_one_library_per_distinct_graph(tmp_path, monkeypatch, gcc_builds):
     """Two Function objects with the same graph (e.g. the plants of two scenarios that
     differ only in numbers) share one build; both load and evaluate."""
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    built = []
-    real = backstep.compile.shared_library
-
-    def counting(source, name, flags, key=None):  # type: ignore[no-untyped-def]
-        built.append(name)
-        return real(source, name, flags, key)
-
-    monkeypatch.setattr(backstep.compile, "shared_library", counting)
+    built = gcc_builds
     f, g, h = _probe(11.0), _probe(11.0), _probe(12.0)
     assert f is not g and content_key(f, ("-O1",)) == content_key(g, ("-O1",))
     compile_many([f, g, h], flags=("-O1",))
@@ -163,7 +156,7 @@ def test_compile_many_builds_one_library_per_distinct_graph(tmp_path, monkeypatc
                                    np.asarray(fn(v)), rtol=1e-15)
 
 
-def test_compile_many_builds_loops_beside_functions(tmp_path, monkeypatch):
+def test_compile_many_builds_loops_beside_functions(tmp_path, monkeypatch, gcc_builds):
     """Loops asked of compile_many are built in the same batch (a graph seen twice once)
     and then found by compiled_loop without another build; the loop runs in several
     threads at once (the tuning's terms), each call with its own arrays."""
@@ -171,14 +164,7 @@ def test_compile_many_builds_loops_beside_functions(tmp_path, monkeypatch):
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     monkeypatch.setattr(backstep.compile, "_LOOPS", {})
-    built = []
-    real = backstep.compile.shared_library
-
-    def counting(source, name, flags, key=None):  # type: ignore[no-untyped-def]
-        built.append(name)
-        return real(source, name, flags, key)
-
-    monkeypatch.setattr(backstep.compile, "shared_library", counting)
+    built = gcc_builds
     step, twin, f = _probe_step(), _probe_step(), _probe(13.0)
     assert not is_loop_compiled(step, 1, 1, ("-O1",))
     compile_many([f], flags=("-O1",), loops=[(step, 1, 1), (twin, 1, 1)])

@@ -93,8 +93,8 @@ def test_a_loop_on_the_valve_limit_is_not_stable(rig, case1):  # type: ignore[no
 
 
 @pytest.mark.codegen
-def test_floquet_builds_are_what_the_margin_compiles(rig, case1, tmp_path, monkeypatch
-                                                    ):  # type: ignore[no-untyped-def]
+def test_floquet_builds_are_what_the_margin_compiles(rig, case1, tmp_path, monkeypatch,
+                                                    gcc_builds):  # type: ignore[no-untyped-def]
     """Built ahead by compile_many (a fresh cache), the margin's run and Jacobians need no
     further gcc run: floquet_builds names exactly what floquet_margin compiles (else the
     tuner's batch would build for nothing and the check compile again, serially)."""
@@ -109,14 +109,8 @@ def test_floquet_builds_are_what_the_margin_compiles(rig, case1, tmp_path, monke
     assert len(loops) == 1 and len(maps) == 1
     bc.compile_many((), maps=maps, loops=loops)
     ref.evaluate(np.arange(3) / rig.limits.sample_rate_Hz)  # the reference's own maps
-    built = []
-    real = bc.shared_library
-
-    def counting(source, name, flags, key=None):  # type: ignore[no-untyped-def]
-        built.append(name)
-        return real(source, name, flags, key)
-
-    monkeypatch.setattr(bc, "shared_library", counting)
+    built = gcc_builds
+    built.clear()
     m = floquet_margin(rig, ctrl, ref, gain_scale=1.25, extra_delay=1, duration_s=0.3)
     assert m.stable
     assert not [b for b in built if "loop" in b]  # the run's loop and the Jacobians' map

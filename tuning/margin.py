@@ -36,7 +36,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from backstep.compile import compiled_loop
+from backstep.compile import column_function, compiled_loop
 from backstep.plant import PlantModel
 from backstep.rig import Rig
 from backstep.simulation import closed_loop_step_function
@@ -140,16 +140,6 @@ def margin_steps(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap
     return step, adjoint
 
 
-def _column_step(f: ca.Function, name: str, order: list[int]) -> ca.Function:
-    """``f`` with every input and output a column (matrices column-major: the same memory)
-    and its inputs in ``order``, for :func:`backstep.compile.compiled_loop`."""
-    ins = [ca.SX.sym(f.name_in(i), f.numel_in(i)) for i in range(f.n_in())]
-    args = [ca.reshape(v, f.size1_in(i), f.size2_in(i)) for i, v in enumerate(ins)]
-    outs = [ca.reshape(o, o.numel(), 1) for o in f(*args)]
-    return ca.Function(name, [ins[i] for i in order], outs, [f.name_in(i) for i in order],
-                       f.name_out())
-
-
 @functools.lru_cache(maxsize=32)
 def margin_loop_steps(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap
                       ) -> tuple[tuple[ca.Function, int, int], tuple[ca.Function, int, int]]:
@@ -158,10 +148,10 @@ def margin_loop_steps(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMa
     samples' (z, k, yr); the reverse carries (Bbar, acc) over (B, z, k, yr, S_k); theta,
     gamma, pc, pp and D are constants. Their C does not depend on the window's length."""
     step, adjoint = margin_steps(plant, structure, rig, tmap)
-    sweep = _column_step(step, "margin_sweep_loop_step", list(range(step.n_in())))
+    sweep = column_function(step, "margin_sweep_loop_step")
     n = adjoint.n_in()  # S_k (last) moves before the constants
-    back = _column_step(adjoint, "margin_adjoint_loop_step", [0, 1, 2, 3, 4, 5, n - 1,
-                                                               *range(6, n - 1)])
+    back = column_function(adjoint, "margin_adjoint_loop_step",
+                           [0, 1, 2, 3, 4, 5, n - 1, *range(6, n - 1)])
     return (sweep, 2, 3), (back, 2, 5)
 
 

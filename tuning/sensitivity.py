@@ -34,7 +34,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from backstep.compile import BufferedFunction, compiled, compiled_loop
+from backstep.compile import BufferedFunction, column_function, compiled, compiled_loop
 from backstep.plant import PlantModel
 from backstep.rig import Rig
 from backstep.simulation import closed_loop_step_function
@@ -205,11 +205,8 @@ def loop_step(plant: PlantModel, structure: Any, rig: Rig, tmap: ThetaMap, store
     """The augmented step with every input and output a column (S as its nz n_theta
     entries, column-major: the same memory as the matrix), for
     :func:`backstep.compile.compiled_loop`: the same operations as the step."""
-    step = _augmented_step(plant, structure, rig, tmap, store, gradient)
-    ins = [ca.SX.sym(step.name_in(i), step.numel_in(i)) for i in range(step.n_in())]
-    args = [ca.reshape(v, step.size1_in(i), step.size2_in(i)) for i, v in enumerate(ins)]
-    outs = [ca.reshape(o, o.numel(), 1) for o in step(*args)]
-    return ca.Function("tuning_loop_step", ins, outs, step.name_in(), step.name_out())
+    return column_function(_augmented_step(plant, structure, rig, tmap, store, gradient),
+                           "tuning_loop_step")
 
 
 #: The loop's carried inputs (z, S, acc, k) and per-sample ones (yr, noise, w).
