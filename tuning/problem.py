@@ -264,11 +264,15 @@ def _term_cost(term: Term) -> float:
 
 
 class TuningProblem:
-    """The NLP for a controller structure: build once, evaluate at any theta."""
+    """The NLP for a controller structure: build once, evaluate at any theta.
+
+    ``prebuild_checks``: compile what the exact re-checks of an optimum will run in the same
+    gcc batch as the NLP (:meth:`_check_builds`; :func:`tuning.tune` asks for it).
+    """
 
     def __init__(self, rig: Rig, controller: BacksteppingController, reference: Reference,
                  options: TuningOptions, *, initial_state: tuple[float, ...] | None = None,
-                 progress: Callable[[str], None] | None = None):
+                 progress: Callable[[str], None] | None = None, prebuild_checks: bool = False):
         if not isinstance(controller, BacksteppingController):
             raise TypeError(f"controller: expected a BacksteppingController, got"
                             f" {type(controller).__name__}")
@@ -328,7 +332,7 @@ class TuningProblem:
             for name in options.margin.scenarios:
                 specs += self._margin_specs(name)
             specs += self._startup_specs()
-        self._precompile(specs, say, checks=True)
+        self._precompile(specs, say, checks=prebuild_checks)
         for spec in specs:
             self.terms.append(self._term(spec))
         self._cache: tuple[bytes, Evaluation] | None = None

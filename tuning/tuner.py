@@ -113,7 +113,7 @@ def tune(rig: Rig, controller: BacksteppingController, reference: Reference,
     if not report.feasible:
         raise InfeasibleReference(report.message)
     prob = TuningProblem(rig, controller, reference, options, initial_state=initial_state,
-                         progress=say)
+                         progress=say, prebuild_checks=True)
     theta = prob.theta0
     rounds = 0
     iterations = 0
