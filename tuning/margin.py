@@ -17,12 +17,14 @@ window). Its gradient, exactly:
 with ``B_k = J_(k-1) ... J_0`` and ``A_k = (J_(N-1) ... J_(k+1))^T Phi``, ``dJ_k`` the total
 derivative of the step's Jacobian along the trajectory, ``d/dtheta + (d/dz) S_k`` with S_k
 the rollout's forward sensitivities. It is computed by reverse AD in two compiled calls
-(:func:`margin_window_functions`): the forward sweep ``B_(k+1) = J_k B_k`` renormalised at
-every sample (the log scales summed, so that ``ln ||Phi||_F`` itself is the output and AD of
-the normalisation cancels exactly), and the reverse sweep, a mapaccum of one step's
-reverse derivative run over the window backwards (the adjoints of the ``B_k``, the trace
-forms differentiated in z and theta at every sample, contracted with the S_k in the same
-step). No per-sample work in Python, and the C of both does not grow with the window.
+(:func:`margin_steps`, looped in C by :func:`margin_loop_steps`; without gcc the
+:func:`margin_window_functions`' mapaccums, the same arithmetic): the forward sweep
+``B_(k+1) = J_k B_k`` renormalised at every sample (the log scales summed, so that
+``ln ||Phi||_F`` itself is the output and AD of the normalisation cancels exactly), and the
+reverse sweep, one step's reverse derivative run over the window backwards (the adjoints of
+the ``B_k``, the trace forms differentiated in z and theta at every sample, contracted with
+the S_k in the same step). No per-sample work in Python, and the C of both does not grow
+with the window.
 """
 
 from __future__ import annotations
