@@ -74,7 +74,7 @@ def _cached(name: str, key: str | None) -> Path | None:
     return so if so.exists() else None
 
 
-def compiled(f: ca.Function, *, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
+def compiled(f: ca.Function, *, flags: tuple[str, ...] = DEFAULT_FLAGS) -> ca.Function:
     """``f`` as compiled C loaded with ``casadi.external``, or ``f`` itself without gcc.
 
     The result has the same name, inputs and outputs (and derivatives are not
@@ -89,7 +89,7 @@ def compiled(f: ca.Function, *, flags: tuple[str, ...] = ("-O2",)) -> ca.Functio
     return out
 
 
-def compiled_map(f: ca.Function, n: int, *, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
+def compiled_map(f: ca.Function, n: int, *, flags: tuple[str, ...] = DEFAULT_FLAGS) -> ca.Function:
     """``f.map(n)`` compiled (cached per Function object, n and flags)."""
     key = (id(f), ("map", str(n), *flags))
     if key not in _LOADED:
@@ -97,7 +97,7 @@ def compiled_map(f: ca.Function, n: int, *, flags: tuple[str, ...] = ("-O2",)) -
     return _LOADED[key][1]
 
 
-def is_compiled(f: ca.Function, n: int | None = None, flags: tuple[str, ...] = ("-O2",)) -> bool:
+def is_compiled(f: ca.Function, n: int | None = None, flags: tuple[str, ...] = DEFAULT_FLAGS) -> bool:
     """Whether :func:`compiled` (or :func:`compiled_map` with ``n``) has ``f`` loaded."""
     key = (id(f), ("map", str(n), *flags)) if n is not None else (id(f), flags)
     return key in _LOADED
@@ -117,7 +117,7 @@ def column_function(f: ca.Function, name: str, order: Sequence[int] | None = Non
 
 
 def is_loop_compiled(step: ca.Function, n_carry: int, n_sequences: int,
-                     flags: tuple[str, ...] = ("-O2",)) -> bool:
+                     flags: tuple[str, ...] = DEFAULT_FLAGS) -> bool:
     """Whether :func:`compiled_loop` has this loop loaded (or knows it cannot be)."""
     return (id(step), n_carry, n_sequences, flags) in _LOOPS
 
@@ -127,7 +127,7 @@ LoopSpec = tuple[ca.Function, int, int] | tuple[ca.Function, int, int, tuple[str
 
 
 def compile_many(functions: Sequence[ca.Function], maps: Sequence[MapSpec] = (),
-                 *, flags: tuple[str, ...] = ("-O2",), workers: int | None = None,
+                 *, flags: tuple[str, ...] = DEFAULT_FLAGS, workers: int | None = None,
                  flags_for: Callable[[ca.Function], tuple[str, ...]] | None = None,
                  loops: Sequence[LoopSpec] = ()) -> None:
     """Compile several Functions (``f.map(n)`` of others, ``(f, n[, flags])``, and
@@ -144,27 +144,19 @@ def compile_many(functions: Sequence[ca.Function], maps: Sequence[MapSpec] = (),
     # the writer of its C into a folder); loops are memoised in _LOOPS, the others in _LOADED.
     Job = tuple[Any, ca.Function, ca.Function, tuple[str, ...], str, Callable[[Path], Path]]
 
-    def function_source(g: ca.Function) -> Callable[[Path], Path]:
-        def write(folder: Path) -> Path:
-            cg = ca.CodeGenerator(f"{g.name()}.c", {"with_header": False})
-            cg.add(g)
-            cg.generate(str(folder) + "/")
-            return folder / f"{g.name()}.c"
-        return write
-
     jobs: list[Job] = []
     loop_jobs: list[Job] = []
     for f in functions:
         if (id(f), flags) not in _LOADED:
             jobs.append(((id(f), flags), f, f, flags_for(f) if flags_for else flags, f.name(),
-                         function_source(f)))
+                         functools.partial(_function_source, f)))
     for f, n, *own in maps:
         fl = tuple(own[0]) if own else flags
         key = (id(f), ("map", str(n), *fl))
         if key not in _LOADED:
             g = f.map(n)
             jobs.append((key, f, g, flags_for(f) if flags_for else fl, g.name(),
-                         function_source(g)))
+                         functools.partial(_function_source, g)))
     for step, n_carry, n_seq, *own in loops:
         fl = tuple(own[0]) if own else flags
         memo = (id(step), n_carry, n_seq, fl)
@@ -209,7 +201,7 @@ def compile_many(functions: Sequence[ca.Function], maps: Sequence[MapSpec] = (),
         for i, k in enumerate(keys):
             if libs[i] is None and k is not None:
                 libs[i] = libs[first[k]]
-    for (key, f, g, *_), so in zip(jobs, libs, strict=False):
+    for (key, f, g, *_), so in zip(jobs, libs[:len(jobs)], strict=True):
         loaded = g if so is None else ca.external(g.name(), str(so))
         if len(key[1]) > 1 and key[1][0] == "map":
             _LOADED[(id(g), tuple(key[1][2:]))] = (g, loaded)
@@ -252,11 +244,16 @@ def _compile(f: ca.Function, flags: tuple[str, ...]) -> ca.Function:
     if so is not None:
         return ca.external(f.name(), str(so))
     with tempfile.TemporaryDirectory() as tmp:
-        cg = ca.CodeGenerator(f"{f.name()}.c", {"with_header": False})
-        cg.add(f)
-        cg.generate(tmp + "/")
-        so = shared_library(Path(tmp) / f"{f.name()}.c", f.name(), flags, key)
+        so = shared_library(_function_source(f, Path(tmp)), f.name(), flags, key)
     return f if so is None else ca.external(f.name(), str(so))
+
+
+def _function_source(f: ca.Function, folder: Path) -> Path:
+    """The C of ``f`` (no header), written into ``folder``."""
+    cg = ca.CodeGenerator(f"{f.name()}.c", {"with_header": False})
+    cg.add(f)
+    cg.generate(str(folder) + "/")
+    return folder / f"{f.name()}.c"
 
 
 class BufferedFunction:
@@ -312,7 +309,7 @@ class BufferedFunction:
 _BUFFERED: dict[tuple[int, int, tuple[str, ...]], BufferedFunction] = {}
 
 
-def map_columns(f: ca.Function, *args: np.ndarray, flags: tuple[str, ...] = ("-O2",)
+def map_columns(f: ca.Function, *args: np.ndarray, flags: tuple[str, ...] = DEFAULT_FLAGS
                 ) -> list[np.ndarray]:
     """``f`` evaluated column by column (compiled ``map``, buffered, no DM conversion).
 
@@ -425,7 +422,7 @@ _LOOPS: dict[tuple[int, int, int, tuple[str, ...]], tuple[ca.Function, CompiledL
 
 
 def compiled_loop(step: ca.Function, n_carry: int, n_sequences: int, *,
-                  flags: tuple[str, ...] = ("-O2",)) -> CompiledLoop | None:
+                  flags: tuple[str, ...] = DEFAULT_FLAGS) -> CompiledLoop | None:
     """:class:`CompiledLoop` of ``step`` (cached), or None without a working gcc.
 
     ``step`` must have dense column inputs and outputs, its first ``n_carry`` outputs
