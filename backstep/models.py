@@ -243,7 +243,7 @@ class DesignModel:
             if scaled is None:
                 return f, df
             # The scale's symbols stay outside the Function (they are the plant's inputs).
-            return scaled.scale * f + (1 - scaled.scale) * scaled.pivot_force, scaled.scale * df
+            return scaled.of(f), scaled.scale * df
         # Start from the series-spring split at the stiffness at x1: within 1-4 % of the
         # root from an elastomer to a steel bar, where delta = x1 or 0 are 40-140 % off.
         delta = x1 * kf / (kf + residual(x1)[1])
@@ -543,7 +543,11 @@ class _ParametricScale:
         self.base, self.scale, self.pivot_force = base, scale, pivot_force
 
     def force_expr(self, x1: ca.SX | ca.MX) -> ca.SX | ca.MX:
-        return self.scale * self.base.force_expr(x1) + (1 - self.scale) * self.pivot_force
+        return self.of(self.base.force_expr(x1))
+
+    def of(self, force: ca.SX | ca.MX) -> ca.SX | ca.MX:
+        """The scaled specimen's force where the base specimen carries ``force``."""
+        return self.scale * force + (1 - self.scale) * self.pivot_force
 
 
 @dataclass(frozen=True)

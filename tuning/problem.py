@@ -103,14 +103,18 @@ STARTUP = "margin start-up:"
 TermKind = Literal["scenario", "margin", "startup"]
 
 
+def _pivot_m(spec: SpecimenModel, pivot: str) -> float:
+    """Where :attr:`Scenario.specimen_pivot` puts the point a scaled specimen keeps (m)."""
+    lo, hi = spec.valid_range_m
+    return least_loaded_position(spec) if pivot == "least-loaded" else 0.5 * (lo + hi)
+
+
 def _scaled_specimen(spec: SpecimenModel, scale: float, pivot: str = "middle") -> SpecimenModel:
     """``spec`` with its stiffness x ``scale`` about :attr:`Scenario.specimen_pivot`."""
     if scale == 1.0:
         return spec
-    lo, hi = spec.valid_range_m
     return ScaledSpecimen(valid_range_m=spec.valid_range_m, base=spec, scale=scale,
-                          pivot_m=least_loaded_position(spec) if pivot == "least-loaded"
-                          else 0.5 * (lo + hi))
+                          pivot_m=_pivot_m(spec, pivot))
 
 
 def scenario_plant(rig: Rig, controller: BacksteppingController, sc: Scenario) -> PlantModel:
@@ -129,10 +133,7 @@ def scenario_plant(rig: Rig, controller: BacksteppingController, sc: Scenario) -
         # second margin loop, 6.5 s, for "specimen +15 % stiffer" alone); at scale 1 the
         # force is phi(x) to the bit.
         spec = controller.specimen
-        lo, hi = spec.valid_range_m
-        pivot = least_loaded_position(spec) if sc.specimen_pivot == "least-loaded" \
-            else 0.5 * (lo + hi)
-        pivot_force = float(spec.force_expr(ca.DM(pivot)))
+        pivot_force = float(spec.force_expr(ca.DM(_pivot_m(spec, sc.specimen_pivot))))
         return design_plant(rig, spec, model, np.r_[pp, sc.specimen_scale, pivot_force],
                             extensometer=strain, scaled_specimen=True)
     spec_sc = _scaled_specimen(controller.specimen, sc.specimen_scale, sc.specimen_pivot)
