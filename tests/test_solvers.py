@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from backstep.controller import BacksteppingController
 from tuning import tune
 from tuning.options import TuningFailed, TuningOptions
+from tuning.problem import Evaluation
 from tuning.scenarios import NOMINAL
 
 
@@ -58,3 +60,40 @@ def test_the_clock_fails_past_its_bound_and_raises_a_noted_signal():
     clock.interrupted = True
     with pytest.raises(KeyboardInterrupt):
         clock.check()
+
+
+class _CliffProblem:
+    """min (t - 3)^2 subject to t^3/8 - 1 <= 0, the constraint +inf beyond t = 4 (a trial
+    point whose run diverges). From t = 0 the linearised constraint is flat, so SLSQP's first
+    full step goes to t = 6, into the cliff, and its line search backs off."""
+
+    lbx = np.array([-10.0])
+    ubx = np.array([10.0])
+
+    def __init__(self) -> None:
+        self.seen: list[float] = []
+
+    def labels(self) -> tuple[str, ...]:
+        return ("cliff",)
+
+    def evaluate(self, th: np.ndarray) -> Evaluation:
+        t = float(np.asarray(th).ravel()[0])
+        self.seen.append(t)
+        g = np.array([t**3 / 8 - 1 if t <= 4 else np.inf])
+        jg = np.array([[3 * t**2 / 8 if t <= 4 else np.nan]])
+        return Evaluation(f=(t - 3) ** 2, grad_f=np.array([2 * (t - 3)]), g=g, jac_g=jg,
+                          labels=("cliff",), raw={})
+
+
+def test_slsqp_reports_its_accepted_iterates_not_line_search_trials():
+    from tuning.solvers import Clock, solve_slsqp
+
+    prob = _CliffProblem()
+    lines: list[str] = []
+    out = solve_slsqp(prob, np.array([0.0]), TuningOptions(), lines.append,  # type: ignore[arg-type]
+                      Clock(None))
+    assert out.success and out.theta[0] == pytest.approx(2.0, abs=1e-4)
+    assert any(t > 4 for t in prob.seen)  # a trial went over the cliff ...
+    assert lines and not any("inf" in ln for ln in lines)  # ... and was never reported
+    assert lines[-1].startswith("  iteration") and "+" in lines[-1]
+    assert len(lines) == out.iterations or len(lines) == out.iterations - 1

@@ -24,7 +24,7 @@ import numpy as np
 import scipy.optimize
 
 from tuning.options import TuningFailed, TuningOptions
-from tuning.problem import TuningProblem
+from tuning.problem import Evaluation, TuningProblem
 
 __all__ = ["Clock", "SolveOutcome", "solve_ipopt", "solve_slsqp", "SOLVERS"]
 
@@ -229,16 +229,28 @@ def solve_slsqp(problem: TuningProblem, theta0: np.ndarray, options: TuningOptio
         g = problem.evaluate(th).g
         return -np.where(np.isfinite(g), g, 1e3)
 
+    # The progress line is the accepted iterate's. SLSQP asks for the constraints' Jacobian
+    # at the start and at each point its line search accepts, and nowhere else; its callback
+    # runs when an iteration starts, at the line search's first trial point (a full step that
+    # may be rejected: reported there, a trial into a diverging region read as an iterate
+    # at +inf).
+    accepted: list[bytes] = []
+
+    def accept(th: np.ndarray) -> Evaluation:
+        ev = problem.evaluate(th)
+        key = np.asarray(th, dtype=float).tobytes()
+        if accepted and key != accepted[-1]:
+            say(f"  iteration {len(accepted):3d}: {_objective_text(ev.f)}, "
+                + _worst(problem, ev.g))
+        if not accepted or key != accepted[-1]:
+            accepted.append(key)
+        return ev
+
     def cons_jac(th: np.ndarray) -> np.ndarray:
-        jg = problem.evaluate(th).jac_g
+        jg = accept(th).jac_g
         return -np.where(np.isfinite(jg), jg, 0.0)
 
-    k = [0]
-
     def callback(th: np.ndarray) -> None:
-        k[0] += 1
-        ev = problem.evaluate(th)
-        say(f"  iteration {k[0]:3d}: {_objective_text(ev.f)}, " + _worst(problem, ev.g))
         clock.check()
 
     res = scipy.optimize.minimize(fun, theta0, jac=True, method="SLSQP",
@@ -246,6 +258,7 @@ def solve_slsqp(problem: TuningProblem, theta0: np.ndarray, options: TuningOptio
                                   constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
                                   callback=callback,
                                   options={"maxiter": options.max_iter, "ftol": options.tol})
+    accept(np.asarray(res.x, dtype=float))  # the last accepted point: no Jacobian asked there
     status = str(res.message)
     return SolveOutcome(np.asarray(res.x), status, bool(res.success), int(res.nit),
                         {"message": res.message})
