@@ -494,10 +494,25 @@ def test_a_signal_during_export_leaves_no_folder(tmp_path, good_design, sig, sta
 
 
 @pytest.mark.slow
-def test_tune_past_max_time_is_a_run_failure_and_writes_nothing(capsys, tmp_path, good_design):
+def test_tune_past_max_time_is_a_run_failure_and_writes_nothing(capsys, tmp_path, good_design,
+                                                                monkeypatch):
+    import time
+
+    from tuning.problem import TuningProblem
+
     spec = tmp_path / "spec.json"
     spec.write_text(json.dumps({"schema": "backstep.specimen/1",
                                 "specimen": good_design["specimen"]}))
+    # Every evaluation made 0.25 s slower: in a process where everything is compiled and
+    # loaded the robust tune's solve itself can finish within the 1 s (the test failed so in
+    # the whole suite on 2026-12-18).
+    evaluate = TuningProblem.evaluate
+
+    def slow(self, theta):  # type: ignore[no-untyped-def]
+        time.sleep(0.25)
+        return evaluate(self, theta)
+
+    monkeypatch.setattr(TuningProblem, "evaluate", slow)
     code, out, err = run(capsys, "tune", "--specimen", str(spec), "-o", str(tmp_path / "t.json"),
                          "--max-time", "1")
     assert code == 1 and out == ""

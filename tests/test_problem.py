@@ -127,3 +127,44 @@ def test_a_bad_thread_count_is_named(monkeypatch):  # type: ignore[no-untyped-de
         tuning_threads()
     monkeypatch.setenv("BACKSTEP_TUNING_THREADS", "2")
     assert tuning_threads() == 2
+
+
+@pytest.mark.slow
+def test_the_limit_constraints_are_logarithmic_with_exact_gradients(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    """g = ln(KS / u_margin^2) (scenarios, start-ups), ln KS (margin loops); the value-only
+    pass gives the same g; the Jacobian against central differences."""
+    prob = build_problem(rig, BacksteppingController(case1), ref,
+                         TuningOptions(duration_s=0.15, scenarios=NOMINAL), initial_state=x0)
+    theta = prob.theta0 + 0.01
+    ev = prob.evaluate(theta)
+    lim2 = prob.options.u_margin ** 2
+    limits = [i for i, lab in enumerate(ev.labels) if "|u| <=" in lab]
+    assert len(limits) == 3
+    for i in limits:
+        name = ev.labels[i].split(": |u|")[0]
+        ks = ev.raw["terms"][name]["ks"]
+        bound = 1.0 if ev.labels[i].startswith("margin:") else lim2
+        assert ev.g[i] == math.log(ks / bound)
+    np.testing.assert_array_equal(prob.value(theta)[1], ev.g)
+    h = 1e-6
+    for j in (0, 3, prob.tmap.n_gains):  # C0, C3 and the first rho0
+        e = np.zeros_like(theta)
+        e[j] = h
+        gp, gm = prob.evaluate(theta + e).g, prob.evaluate(theta - e).g
+        fd = (gp[limits] - gm[limits]) / (2 * h)
+        np.testing.assert_allclose(ev.jac_g[limits, j], fd, rtol=2e-4, atol=1e-7)
+
+
+@pytest.mark.slow
+def test_a_small_tuned_reduction_is_kept(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    """decode drops the schedule only where the solver left rho0 at 1: a reduction of 0.5 %
+    (dropped below 0.995 until 2026-12-18) held a start-up 3 % under the limit."""
+    from backstep.controller import Schedule
+
+    prob = build_problem(rig, BacksteppingController(case1), ref,
+                         TuningOptions(duration_s=0.15, scenarios=NOMINAL), initial_state=x0)
+    kept = Schedule((1.0, 0.9996, 0.9951, 0.9951), 0.0188, "smoothstep", "all")
+    _, sched = prob.decode(prob.encode((1e3,) * 4, kept))
+    np.testing.assert_allclose(sched.rho0, kept.rho0, rtol=1e-12)
+    _, none = prob.decode(prob.encode((1e3,) * 4, Schedule((1.0,) * 4)))
+    assert not none.active

@@ -18,7 +18,7 @@ for any controller structure (:mod:`backstep.controller`):
 
   - every scenario's command stays within ``u_margin`` of the limit at every sample
     (a Kreisselmeier-Steinhauser bound of ``max_k (u_k/u_max)^2``,
-    :mod:`tuning.sensitivity`);
+    :mod:`tuning.sensitivity`, constrained in logarithmic form, :func:`_limit`);
   - the **stability margin** (:mod:`backstep.stability`): in the margin loop (every
     gain x 1.25, one more sample of computation delay) of the scenarios listed in
     :class:`tuning.options.MarginOptions`, deviations from the steady-state orbit decay
@@ -97,6 +97,9 @@ DIVERGED_KS = 1e20
 
 #: Label prefix of the margin's start-up terms (limit only, no objective).
 STARTUP = "margin start-up:"
+
+#: rho0 at or above this everywhere is no reduction schedule (:meth:`TuningProblem.decode`).
+NO_REDUCTION = 1.0 - 1e-9
 
 #: What a term is: a scenario (its tracking error and its limit), a margin loop (its
 #: limit on the orbit and its decay rate), or a margin loop's start-up (a limit only).
@@ -222,6 +225,22 @@ class Evaluation:
         """Objective, constraints and their gradients all finite (a point a solver can use)."""
         return bool(np.isfinite(self.f) and np.all(np.isfinite(self.g))
                     and np.all(np.isfinite(self.jac_g)))
+
+
+def _limit(ks: float, bound: float) -> float:
+    """The input-limit constraint ``ln(KS / bound) <= 0`` (KS: the rollout's aggregate of
+    ``(u/u_max)^2``, > 0; NaN stays NaN).
+
+    The same feasible set as ``KS / bound - 1 <= 0``, and the same value and gradient to first
+    order at the limit, but it grows with the logarithm of the overshoot, not the overshoot:
+    a trial point whose margin loop runs away (|u| up to 1e10 u_max before the rollout counts
+    as diverged) gives a finite constraint with a gradient that points back. With the linear
+    form such a step left SLSQP a constraint of 1e20 whose linearisation it could not satisfy:
+    on the elastomer pad's force tune (bench_modes) it stopped ("positive directional
+    derivative"), and IPOPT crept for 100 iterations.
+    """
+    with np.errstate(all="ignore"):
+        return float(np.log(ks / bound))
 
 
 def tuning_threads() -> int:
@@ -607,12 +626,12 @@ class TuningProblem:
                     f += w * v.J / self.J0
                     gf += w * v.grad_J / self.J0
                     raw["J"] += w * v.J
-                g.append(v.ks / lim2 - 1.0)
-                jg.append(v.grad_ks / lim2)
+                g.append(_limit(v.ks, lim2))
+                jg.append(v.grad_ks / v.ks)
                 labels.append(f"{term.label}: |u| <= {self.options.u_margin:g} u_max")
             else:
-                g.append(v.ks - 1.0)
-                jg.append(v.grad_ks.copy())
+                g.append(_limit(v.ks, 1.0))
+                jg.append(v.grad_ks / v.ks)
                 labels.append(f"{term.label}: |u| <= u_max")
                 if m is not None:
                     bound = mo.sigma_min_per_s * m.window_s
@@ -661,9 +680,9 @@ class TuningProblem:
             if not term.margin:
                 if term.spec.weight:
                     f += term.spec.weight * v.J / self.J0
-                g.append(v.ks / lim2 - 1.0)
+                g.append(_limit(v.ks, lim2))
                 continue
-            g.append(v.ks - 1.0)
+            g.append(_limit(v.ks, 1.0))
             if m is not None:
                 bound = mo.sigma_min_per_s * m.window_s
                 g.append((m.log_bound + bound) / bound)
@@ -700,7 +719,10 @@ class TuningProblem:
         if not self.options.tune_schedule:  # the rollouts ran the controller's own schedule
             return C, self.controller.schedule.resized(ng)
         rho0 = tuple(float(min(1.0, max(r, 0.05))) for r in sched[:ng])
-        if min(rho0) > 0.995:  # the solver left the gains unreduced: no schedule
+        # The solver left the gains unreduced: no schedule. Only then: a reduction of 0.5 %
+        # dropped here (a threshold of 0.995 until 2026-12-18) raised a design's start-up
+        # command by 3 % over the limit the NLP had held it to (tests/test_problem.py).
+        if min(rho0) >= NO_REDUCTION:
             return C, Schedule((1.0,) * ng)
         # The tuned schedule is smoothstep (ThetaMap); how it applies is the structure's.
         return C, Schedule(rho0, float(sched[ng]), "smoothstep",
