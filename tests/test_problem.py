@@ -129,30 +129,48 @@ def test_a_bad_thread_count_is_named(monkeypatch):  # type: ignore[no-untyped-de
     assert tuning_threads() == 2
 
 
+def test_the_limit_constraint_is_linear_within_the_limit_and_logarithmic_beyond():
+    from tuning.problem import _limit
+
+    assert _limit(0.5, 2.0) == (0.25 - 1.0, 0.5)
+    assert _limit(8.0, 2.0) == (math.log(4.0), 1.0 / 8.0)
+    # the two forms meet at the limit with the same value and slope
+    h = 1e-7
+    below, above = _limit(2.0 - h, 2.0), _limit(2.0 + h, 2.0)
+    assert below[0] == pytest.approx(-h / 2, rel=1e-6) and above[0] == pytest.approx(h / 2, rel=1e-6)
+    assert below[1] == 0.5 and above[1] == pytest.approx(0.5, rel=1e-6)
+    assert _limit(1e20, 1.0)[0] == pytest.approx(46.05, rel=1e-3)  # a runaway: finite, O(10)
+    assert math.isnan(_limit(math.nan, 1.0)[0])
+
+
 @pytest.mark.slow
-def test_the_limit_constraints_are_logarithmic_with_exact_gradients(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
-    """g = ln(KS / u_margin^2) (scenarios, start-ups), ln KS (margin loops); the value-only
-    pass gives the same g; the Jacobian against central differences."""
-    prob = build_problem(rig, BacksteppingController(case1), ref,
-                         TuningOptions(duration_s=0.15, scenarios=NOMINAL), initial_state=x0)
-    theta = prob.theta0 + 0.01
-    ev = prob.evaluate(theta)
-    lim2 = prob.options.u_margin ** 2
-    limits = [i for i, lab in enumerate(ev.labels) if "|u| <=" in lab]
-    assert len(limits) == 3
-    for i in limits:
-        name = ev.labels[i].split(": |u|")[0]
-        ks = ev.raw["terms"][name]["ks"]
-        bound = 1.0 if ev.labels[i].startswith("margin:") else lim2
-        assert ev.g[i] == math.log(ks / bound)
-    np.testing.assert_array_equal(prob.value(theta)[1], ev.g)
-    h = 1e-6
-    for j in (0, 3, prob.tmap.n_gains):  # C0, C3 and the first rho0
-        e = np.zeros_like(theta)
-        e[j] = h
-        gp, gm = prob.evaluate(theta + e).g, prob.evaluate(theta - e).g
-        fd = (gp[limits] - gm[limits]) / (2 * h)
-        np.testing.assert_allclose(ev.jac_g[limits, j], fd, rtol=2e-4, atol=1e-7)
+def test_the_limit_constraints_have_exact_gradients(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    """g from KS (scenarios, start-ups: bound u_margin^2; margin loops: 1), the value-only
+    pass gives the same g, the Jacobian against central differences: within the limit, and
+    beyond it (u_margin 0.15: the paper law's 0.3-0.4 V over it)."""
+    from tuning.problem import _limit
+
+    for u_margin, beyond in ((0.98, False), (0.15, True)):
+        prob = build_problem(rig, BacksteppingController(case1), ref,
+                             TuningOptions(duration_s=0.15, scenarios=NOMINAL, u_margin=u_margin),
+                             initial_state=x0)
+        theta = prob.theta0 + 0.01
+        ev = prob.evaluate(theta)
+        limits = [i for i, lab in enumerate(ev.labels) if "|u| <=" in lab]
+        assert len(limits) == 3
+        for i in limits:
+            ks = ev.raw["terms"][ev.labels[i].split(": |u|")[0]]["ks"]
+            bound = 1.0 if ev.labels[i].startswith("margin:") else u_margin**2
+            assert ev.g[i] == _limit(ks, bound)[0]
+            assert (ev.g[i] > 0) == (beyond and bound < 1.0)
+        np.testing.assert_array_equal(prob.value(theta)[1], ev.g)
+        h = 1e-6
+        for j in (0, 3, prob.tmap.n_gains):  # C0, C3 and the first rho0
+            e = np.zeros_like(theta)
+            e[j] = h
+            gp, gm = prob.evaluate(theta + e).g, prob.evaluate(theta - e).g
+            fd = (gp[limits] - gm[limits]) / (2 * h)
+            np.testing.assert_allclose(ev.jac_g[limits, j], fd, rtol=2e-4, atol=1e-7)
 
 
 @pytest.mark.slow

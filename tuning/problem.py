@@ -18,7 +18,7 @@ for any controller structure (:mod:`backstep.controller`):
 
   - every scenario's command stays within ``u_margin`` of the limit at every sample
     (a Kreisselmeier-Steinhauser bound of ``max_k (u_k/u_max)^2``,
-    :mod:`tuning.sensitivity`, constrained in logarithmic form, :func:`_limit`);
+    :mod:`tuning.sensitivity`, logarithmic beyond the limit, :func:`_limit`);
   - the **stability margin** (:mod:`backstep.stability`): in the margin loop (every
     gain x 1.25, one more sample of computation delay) of the scenarios listed in
     :class:`tuning.options.MarginOptions`, deviations from the steady-state orbit decay
@@ -227,20 +227,24 @@ class Evaluation:
                     and np.all(np.isfinite(self.jac_g)))
 
 
-def _limit(ks: float, bound: float) -> float:
-    """The input-limit constraint ``ln(KS / bound) <= 0`` (KS: the rollout's aggregate of
-    ``(u/u_max)^2``, > 0; NaN stays NaN).
+def _limit(ks: float, bound: float) -> tuple[float, float]:
+    """The input-limit constraint from the rollout's aggregate KS of ``(u/u_max)^2`` (> 0):
+    ``KS / bound - 1`` up to the limit and ``ln(KS / bound)`` beyond it, and the factor
+    that takes KS's gradient to the constraint's (NaN stays NaN).
 
-    The same feasible set as ``KS / bound - 1 <= 0``, and the same value and gradient to first
-    order at the limit, but it grows with the logarithm of the overshoot, not the overshoot:
-    a trial point whose margin loop runs away (|u| up to 1e10 u_max before the rollout counts
-    as diverged) gives a finite constraint with a gradient that points back. With the linear
-    form such a step left SLSQP a constraint of 1e20 whose linearisation it could not satisfy:
-    on the elastomer pad's force tune (bench_modes) it stopped ("positive directional
-    derivative"), and IPOPT crept for 100 iterations.
+    The feasible set and, where the limit holds, the values are those of
+    ``KS / bound - 1 <= 0``; the two forms meet at the limit with the same slope. Beyond it
+    the constraint grows with the logarithm of the overshoot: a trial point whose margin loop
+    runs away (|u| up to 1e10 u_max before the rollout counts as diverged) gives a finite
+    constraint with a gradient that points back. With the linear form such a step left SLSQP
+    a constraint of up to 1e20 it could not linearise: on the elastomer pad's force tune
+    (bench_modes) it stopped ("positive directional derivative"), and IPOPT crept for 100
+    iterations.
     """
-    with np.errstate(all="ignore"):
-        return float(np.log(ks / bound))
+    r = ks / bound
+    if not r > 1.0:  # within the limit (or NaN)
+        return r - 1.0, 1.0 / bound
+    return math.log(r), 1.0 / ks
 
 
 def tuning_threads() -> int:
@@ -626,12 +630,14 @@ class TuningProblem:
                     f += w * v.J / self.J0
                     gf += w * v.grad_J / self.J0
                     raw["J"] += w * v.J
-                g.append(_limit(v.ks, lim2))
-                jg.append(v.grad_ks / v.ks)
+                gi, d = _limit(v.ks, lim2)
+                g.append(gi)
+                jg.append(v.grad_ks * d)
                 labels.append(f"{term.label}: |u| <= {self.options.u_margin:g} u_max")
             else:
-                g.append(_limit(v.ks, 1.0))
-                jg.append(v.grad_ks / v.ks)
+                gi, d = _limit(v.ks, 1.0)
+                g.append(gi)
+                jg.append(v.grad_ks * d)
                 labels.append(f"{term.label}: |u| <= u_max")
                 if m is not None:
                     bound = mo.sigma_min_per_s * m.window_s
@@ -680,9 +686,9 @@ class TuningProblem:
             if not term.margin:
                 if term.spec.weight:
                     f += term.spec.weight * v.J / self.J0
-                g.append(_limit(v.ks, lim2))
+                g.append(_limit(v.ks, lim2)[0])
                 continue
-            g.append(_limit(v.ks, 1.0))
+            g.append(_limit(v.ks, 1.0)[0])
             if m is not None:
                 bound = mo.sigma_min_per_s * m.window_s
                 g.append((m.log_bound + bound) / bound)
