@@ -186,3 +186,24 @@ def test_a_small_tuned_reduction_is_kept(rig, case1, ref, x0):  # type: ignore[n
     np.testing.assert_allclose(sched.rho0, kept.rho0, rtol=1e-12)
     _, none = prob.decode(prob.encode((1e3,) * 4, Schedule((1.0,) * 4)))
     assert not none.active
+
+
+@pytest.mark.slow
+def test_the_check_runs_are_every_scenario_s_re_check(rig, case1, ref, x0):  # type: ignore[no-untyped-def]
+    """One description of the exact re-checks' runs: check_scenarios runs it and the NLP's
+    gcc batch builds it (_check_builds)."""
+    ctrl = BacksteppingController(case1)
+    prob = build_problem(rig, ctrl, ref, TuningOptions(duration_s=0.15), initial_state=x0)
+    runs = prob.check_runs(ctrl)
+    assert [r.scenario for r in runs] == list(prob.scenarios)
+    assert any(r.scenario.noise for r in runs) and any(r.scenario.delay_samples for r in runs)
+    for r in runs:
+        assert r.plant is scenario_plant(rig, ctrl, r.scenario)
+        assert r.controller == dataclasses.replace(ctrl, delay_samples=r.scenario.delay_samples)
+        if r.scenario.noise:
+            assert r.margin_extra_delay is None
+        else:
+            assert r.margin_extra_delay == (margin_delay(ctrl, r.scenario, MarginOptions())
+                                            - r.scenario.delay_samples)
+    loops, _ = prob._check_builds()
+    assert len(loops) >= len(runs) + 1  # every scenario's run and the design model's

@@ -37,7 +37,7 @@ from backstep.simulation import (
 )
 from backstep.stability import floquet_margin
 from tuning.options import TuningFailed, TuningOptions
-from tuning.problem import Evaluation, TuningProblem, margin_delay, scenario_plant
+from tuning.problem import Evaluation, TuningProblem, margin_delay
 
 __all__ = ["ScenarioChecks", "Resimulation", "u_allowed", "check_point", "check_scenarios",
            "check_input_limit", "resimulate", "head"]
@@ -79,9 +79,8 @@ def check_scenarios(problem: TuningProblem, controller: BacksteppingController,
     u_margins: dict[str, float] = {}
     margins: dict[str, dict[str, Any]] = {}
     mo = options.margin
-    for sc in problem.scenarios:
-        plant = scenario_plant(rig, controller, sc)
-        ctrl = dataclasses.replace(controller, delay_samples=sc.delay_samples)
+    for chk in problem.check_runs(controller):
+        sc, plant, ctrl = chk.scenario, chk.plant, chk.controller
         # Compiled loops (gcc once, then the cache): the default structure's check took
         # 0.58 s in CasADi's VM and takes 0.14 s so, with the same bits. (Not in threads:
         # the simulator's compiled loops share their argument arrays.)
@@ -95,10 +94,10 @@ def check_scenarios(problem: TuningProblem, controller: BacksteppingController,
             u_margins[sc.name] = float(rig.limits.u_max_V - np.max(np.abs(res.u_cmd)))
         except SimulationDiverged:
             u_margins[sc.name] = -math.inf
-        if sc.noise:
+        if chk.margin_extra_delay is None:
             continue  # noise does not change the loop's stability
         m = floquet_margin(rig, ctrl, problem.reference, plant, gain_scale=mo.gain_scale,
-                           extra_delay=margin_delay(controller, sc, mo) - sc.delay_samples,
+                           extra_delay=chk.margin_extra_delay,
                            duration_s=options.duration_s)
         # The start-up of the margin's loop: from the initial state, under the schedule.
         loop = dataclasses.replace(controller.with_gains(np.asarray(controller.gains) *

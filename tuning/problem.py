@@ -88,8 +88,8 @@ from tuning.sensitivity import (
     rollout_for,
 )
 
-__all__ = ["TermKind", "TermSpec", "Term", "Evaluation", "TuningProblem", "build_problem",
-           "scenario_plant", "margin_delay", "STARTUP", "DIVERGED_KS"]
+__all__ = ["TermKind", "TermSpec", "Term", "Evaluation", "CheckRun", "TuningProblem",
+           "build_problem", "scenario_plant", "margin_delay", "STARTUP", "DIVERGED_KS"]
 
 #: A rollout whose KS input bound exceeds this ((u/u_max)^2, i.e. |u| > 1e10 u_max) has
 #: diverged: the NLP sees it as NaN (IPOPT then shortens its step).
@@ -225,6 +225,18 @@ class Evaluation:
         """Objective, constraints and their gradients all finite (a point a solver can use)."""
         return bool(np.isfinite(self.f) and np.all(np.isfinite(self.g))
                     and np.all(np.isfinite(self.jac_g)))
+
+
+@dataclass(frozen=True)
+class CheckRun:
+    """One scenario's exact re-check (:meth:`TuningProblem.check_runs`): its plant, the
+    controller with the scenario's delay, and the margin loop's extra delay (None: no margin
+    check)."""
+
+    scenario: Scenario
+    plant: PlantModel
+    controller: BacksteppingController
+    margin_extra_delay: int | None
 
 
 def _limit(ks: float, bound: float) -> tuple[float, float]:
@@ -518,23 +530,31 @@ class TuningProblem:
         design model's run), at the simulator's flags: built in the NLP's batch, they fill
         the cores that its longest builds leave idle (measured: 3.2 s of serial gcc in the
         first check of the default structure's cold tune)."""
-        mo = self.options.margin
         loops: list[LoopSpec] = [simulation_loop_spec(
             self.rig, self.controller, default_plant(self.rig, self.controller))]
         maps: list[MapSpec] = []
-        for sc in self.scenarios:
-            plant = scenario_plant(self.rig, self.controller, sc)
-            ctrl = dataclasses.replace(self.controller, delay_samples=sc.delay_samples)
-            loops.append(simulation_loop_spec(self.rig, ctrl, plant))
-            if sc.noise:
+        for run in self.check_runs(self.controller):
+            loops.append(simulation_loop_spec(self.rig, run.controller, run.plant))
+            if run.margin_extra_delay is None:
                 continue
             more_loops, more_maps = floquet_builds(
-                self.rig, ctrl, self.reference, plant, gain_scale=mo.gain_scale,
-                extra_delay=margin_delay(self.controller, sc, mo) - sc.delay_samples,
+                self.rig, run.controller, self.reference, run.plant,
+                gain_scale=self.options.margin.gain_scale, extra_delay=run.margin_extra_delay,
                 duration_s=self.options.duration_s)
             loops += more_loops
             maps += more_maps
         return loops, maps
+
+    def check_runs(self, controller: BacksteppingController) -> list[CheckRun]:
+        """What the exact re-checks run per scenario (:func:`tuning.checks.check_scenarios`,
+        and :meth:`_check_builds`, which compiles it beforehand): ``controller`` with the
+        scenario's delay on its plant and, but for a noise scenario (noise does not change the
+        loop's stability), the margin loop's extra delay."""
+        mo = self.options.margin
+        return [CheckRun(sc, scenario_plant(self.rig, controller, sc),
+                         dataclasses.replace(controller, delay_samples=sc.delay_samples),
+                         None if sc.noise else margin_delay(controller, sc, mo) - sc.delay_samples)
+                for sc in self.scenarios]
 
     def _precompile(self, specs: list[TermSpec], say: Callable[[str], None],
                     checks: bool = False) -> None:
