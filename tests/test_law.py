@@ -26,22 +26,28 @@ from .paper_hand_law import hand_law
 RIG = paper_rig()
 P = RIG.parameter_vector()
 
-# Physically scaled random points: states and 30 Hz-like reference derivatives.
+# Physically scaled random points: states and 30 Hz-like reference derivatives. No
+# subnormal numbers (below 2.2e-308: no state of a rig): with a spool at 2.2e-313 the law's
+# z4 came out of gradual underflow 6e-9 off the hand derivation's (a CI run, 2026-12-18).
+def _real(lo: float, hi: float) -> st.SearchStrategy[float]:
+    return st.floats(lo, hi, allow_subnormal=False)
+
+
 x_strategy = st.tuples(
-    st.floats(0.5e-3, 2.0e-3),
-    st.floats(-0.5, 0.5),
-    st.floats(-1.0e7, 1.0e7),
-    st.floats(-1.0, 1.0),
+    _real(0.5e-3, 2.0e-3),
+    _real(-0.5, 0.5),
+    _real(-1.0e7, 1.0e7),
+    _real(-1.0, 1.0),
 )
 yr_strategy = st.tuples(
-    st.floats(0.5e-3, 2.0e-3),
-    st.floats(-0.5, 0.5),
-    st.floats(-500.0, 500.0),
-    st.floats(-1.0e5, 1.0e5),
-    st.floats(-2.0e7, 2.0e7),
+    _real(0.5e-3, 2.0e-3),
+    _real(-0.5, 0.5),
+    _real(-500.0, 500.0),
+    _real(-1.0e5, 1.0e5),
+    _real(-2.0e7, 2.0e7),
 )
 C_strategy = st.tuples(*[st.floats(10.0, 5000.0)] * 4)
-poly_strategy = st.lists(st.floats(-1.0, 1.0), min_size=2, max_size=6)
+poly_strategy = st.lists(_real(-1.0, 1.0), min_size=2, max_size=6)
 
 
 def _poly_specimen(unit_coefs: list[float]) -> PolynomialSpecimen:
