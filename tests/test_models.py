@@ -24,10 +24,14 @@ RIG = paper_rig()
 MODELS = ("paper", "orifice", "orifice+leakage", "orifice+friction", "orifice+leakage+friction")
 SPEC = PolynomialSpecimen(valid_range_m=(0.5e-3, 2e-3), coefficients_N=(50.0, 2e5, 1e8))
 
-x_st = st.tuples(st.floats(0.6e-3, 1.9e-3), st.floats(-0.3, 0.3), st.floats(-1.2e7, 1.2e7),
-                 st.floats(-0.6, 0.6))
-yr_st = st.tuples(st.floats(0.8e-3, 1.8e-3), st.floats(-0.1, 0.1), st.floats(-300.0, 300.0),
-                  st.floats(-5e4, 5e4), st.floats(-1e7, 1e7))
+# No subnormal numbers (no state of a rig; tests/test_law.py says what one did there).
+def _real(lo: float, hi: float) -> st.SearchStrategy[float]:
+    return st.floats(lo, hi, allow_subnormal=False)
+
+
+x_st = st.tuples(_real(0.6e-3, 1.9e-3), _real(-0.3, 0.3), _real(-1.2e7, 1.2e7), _real(-0.6, 0.6))
+yr_st = st.tuples(_real(0.8e-3, 1.8e-3), _real(-0.1, 0.1), _real(-300.0, 300.0),
+                  _real(-5e4, 5e4), _real(-1e7, 1e7))
 C_st = st.tuples(*[st.floats(50.0, 3000.0)] * 5)
 
 
@@ -147,7 +151,7 @@ def _check(name: str, integral: bool, ff: bool) -> ca.Function:
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(x=x_st, yr=yr_st, C=C_st, name=st.sampled_from(MODELS), integral=st.booleans(),
-       ff=st.booleans(), xi=st.floats(-1e-5, 1e-5))
+       ff=st.booleans(), xi=_real(-1e-5, 1e-5))
 def test_closed_loop_obeys_eq29_and_lyapunov_for_every_model(x, yr, C, name, integral, ff, xi):
     n = 4 + int(integral)
     xs = np.r_[xi, x] if integral else np.array(x)
