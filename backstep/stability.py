@@ -159,6 +159,21 @@ def margin_controller(controller: BacksteppingController, gain_scale: float = GA
                                delay_samples=controller.delay_samples + extra_delay)
 
 
+def _margin_loop(rig: Rig, controller: BacksteppingController, plant: PlantModel | None,
+                 gain_scale: float, extra_delay: int
+                 ) -> tuple[BacksteppingController, PlantModel]:
+    """The loop :func:`floquet_margin` runs (and :func:`floquet_builds` compiles): the
+    controller with its gains scaled and delay added, on ``plant`` or the default one."""
+    ctrl = margin_controller(controller, gain_scale, extra_delay) \
+        if (gain_scale != 1.0 or extra_delay) else controller
+    return ctrl, plant or default_plant(rig, ctrl)
+
+
+def _window_samples(t: np.ndarray, fs: float, window_s: float) -> np.ndarray:
+    """The indices of the samples of ``t`` in the final ``window_s`` of the run."""
+    return np.nonzero(t >= t[-1] + 1 / fs - window_s - 1e-12)[0]
+
+
 def floquet_builds(rig: Rig, controller: BacksteppingController, reference: Reference,
                    plant: PlantModel | None = None, *, gain_scale: float = 1.0,
                    extra_delay: int = 0, duration_s: float = 0.5
@@ -166,16 +181,13 @@ def floquet_builds(rig: Rig, controller: BacksteppingController, reference: Refe
     """What :func:`floquet_margin` compiles for the same arguments: its run's C loop and the
     window's Jacobian map, as ``(loops, maps)`` for :func:`backstep.compile.compile_many`
     (default flags), so that a batch can build them beside others."""
-    ctrl = margin_controller(controller, gain_scale, extra_delay) \
-        if (gain_scale != 1.0 or extra_delay) else controller
-    plant = plant or default_plant(rig, ctrl)
+    ctrl, plant = _margin_loop(rig, controller, plant, gain_scale, extra_delay)
     fs = rig.limits.sample_rate_Hz
     t = np.arange(int(round(duration_s * fs))) / fs
     if t.size < 2:
         return [], []
-    # The window as the run's metrics and floquet_margin cut it.
-    window = steady_state_window_s(reference, t[-1] + (t[1] - t[0]))
-    n = int(np.count_nonzero(t >= t[-1] + 1 / fs - window - 1e-12))
+    # The window as the run's metrics cut it.
+    n = _window_samples(t, fs, steady_state_window_s(reference, t[-1] + (t[1] - t[0]))).size
     loop = simulation_loop_spec(rig, ctrl, plant, SimulationOptions(duration_s=duration_s))
     return [loop], [(loop_jacobian_function(plant, ctrl.structure, rig, False), n)]
 
@@ -198,9 +210,7 @@ def floquet_margin(rig: Rig, controller: BacksteppingController, reference: Refe
     """
     if not isinstance(controller, BacksteppingController):
         raise TypeError("controller: expected a BacksteppingController")
-    ctrl = margin_controller(controller, gain_scale, extra_delay) \
-        if (gain_scale != 1.0 or extra_delay) else controller
-    plant = plant or default_plant(rig, ctrl)
+    ctrl, plant = _margin_loop(rig, controller, plant, gain_scale, extra_delay)
     if initial_state is None:
         from backstep.law import reference_state
 
@@ -216,8 +226,7 @@ def floquet_margin(rig: Rig, controller: BacksteppingController, reference: Refe
         return StabilityMargin(-math.inf, math.inf, 0.0, gain_scale, extra_delay, plant.name,
                                diverged=True, note=str(exc))
     fs = rig.limits.sample_rate_Hz
-    window = res.metrics.window_s
-    sel = np.nonzero(res.t >= res.t[-1] + 1 / fs - window - 1e-12)[0]
+    sel = _window_samples(res.t, fs, res.metrics.window_s)
     n = sel.size
     assert res.controller_state is not None
     jac = loop_jacobian_function(plant, ctrl.structure, rig, False)

@@ -37,7 +37,7 @@ from backstep.simulation import (
 )
 from backstep.stability import floquet_margin
 from tuning.options import TuningFailed, TuningOptions
-from tuning.problem import Evaluation, TuningProblem, margin_delay
+from tuning.problem import Evaluation, TuningProblem
 
 __all__ = ["ScenarioChecks", "Resimulation", "u_allowed", "check_point", "check_scenarios",
            "check_input_limit", "resimulate", "head"]
@@ -102,7 +102,7 @@ def check_scenarios(problem: TuningProblem, controller: BacksteppingController,
         # The start-up of the margin's loop: from the initial state, under the schedule.
         loop = dataclasses.replace(controller.with_gains(np.asarray(controller.gains) *
                                                          mo.gain_scale),
-                                   delay_samples=margin_delay(controller, sc, mo))
+                                   delay_samples=ctrl.delay_samples + chk.margin_extra_delay)
         try:
             run = simulate(rig, loop, problem.reference, plant=plant, options=dataclasses.replace(
                 opts, noise=False))

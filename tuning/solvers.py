@@ -239,11 +239,12 @@ def solve_slsqp(problem: TuningProblem, theta0: np.ndarray, options: TuningOptio
     def accept(th: np.ndarray) -> Evaluation:
         ev = problem.evaluate(th)
         key = np.asarray(th, dtype=float).tobytes()
-        if accepted and key != accepted[-1]:
+        if accepted and key == accepted[-1]:
+            return ev
+        if accepted:  # the first request is the start's
             say(f"  iteration {len(accepted):3d}: {_objective_text(ev.f)}, "
                 + _worst(problem, ev.g))
-        if not accepted or key != accepted[-1]:
-            accepted.append(key)
+        accepted.append(key)
         return ev
 
     def cons_jac(th: np.ndarray) -> np.ndarray:
